@@ -1,0 +1,175 @@
+"""rosbag2 read/write (walker_dynamics.bags): real sqlite3 and mcap bags on disk, damaged on purpose."""
+import math
+import re
+
+import pytest
+import yaml
+from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from std_msgs.msg import String
+
+from walker_dynamics.bags import BagOpenError, BagReader, BagWriter, header_stamp_ns
+
+LEFT = '/walker/left_handle/wrench'
+ODOM = '/walker/predicted_odom'
+T0 = 1_700_000_000_000_000_000
+STEP = 1_000_000  # 1 kHz
+
+
+def wrench(i: int, stamp_ns: int) -> WrenchStamped:
+    msg = WrenchStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.header.frame_id = 'left_load_cell'
+    msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = 0.5 * i, -1.25 * i, 3.0
+    msg.wrench.torque.z = math.sin(i)
+    return msg
+
+
+def write_bag(path, storage, times, *, extra=(), stamps=None):
+    """Wrenches at the given bag times (header stamp = bag time unless ``stamps``), odometry at
+    every tenth, plus ``extra`` (topic, msg) pairs at the first time."""
+    with BagWriter(path, storage=storage) as bag:
+        bag.add_topic(LEFT, WrenchStamped, qos_profile_sensor_data)
+        bag.add_topic(ODOM, Odometry, QoSProfile(depth=10))
+        for topic, msg in extra:
+            bag.add_topic(topic, type(msg))
+            bag.write(topic, msg, times[0])
+        for i, t in enumerate(times):
+            bag.write(LEFT, wrench(i, stamps[i] if stamps else t), t)
+            if i % 10 == 0:
+                odom = Odometry()
+                odom.pose.pose.position.x = 0.01 * i
+                bag.write(ODOM, odom, t)
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_round_trip_keeps_values_times_types_and_qos(tmp_path, storage):
+    times = [T0 + i * STEP for i in range(300)]
+    write_bag(tmp_path / 'bag', storage, times)
+    with BagReader(tmp_path / 'bag') as bag:
+        assert bag.topics[LEFT].msgtype == 'geometry_msgs/msg/WrenchStamped'
+        assert bag.topics[LEFT].count == 300 and bag.topics[ODOM].count == 30
+        assert bag.topics[LEFT].qos.reliability == ReliabilityPolicy.BEST_EFFORT
+        assert bag.topics[ODOM].qos.reliability == ReliabilityPolicy.RELIABLE
+        assert (bag.start_ns, bag.end_ns) == (times[0], times[-1])
+        messages = list(bag.messages())
+        assert bag.issues == []
+    wrenches = [m for m in messages if m.topic == LEFT]
+    assert [m.time_ns for m in wrenches] == times
+    for i, m in enumerate(wrenches):
+        msg = m.decode()
+        assert msg.wrench.force.y == -1.25 * i and msg.wrench.torque.z == math.sin(i)
+        assert msg.header.frame_id == 'left_load_cell'
+        assert header_stamp_ns(m.data) == times[i]
+    odoms = [m.decode() for m in messages if m.topic == ODOM]
+    assert [o.pose.pose.position.x for o in odoms] == [0.01 * i for i in range(0, 300, 10)]
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_metadata_has_every_field_rosbag2_jazzy_reads(tmp_path, storage):
+    """Fields and types as rosbag2_storage/yaml.hpp decodes metadata version 9 (ros2 bag info)."""
+    times = [T0 + i * STEP for i in range(50)]
+    write_bag(tmp_path / 'bag', storage, times)
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['version'] == 9
+    assert info['storage_identifier'] == storage
+    assert info['duration']['nanoseconds'] == times[-1] - times[0]
+    assert info['starting_time']['nanoseconds_since_epoch'] == times[0]
+    assert info['message_count'] == 55
+    assert info['compression_format'] == '' and info['compression_mode'] == ''
+    assert 'custom_data' in info and isinstance(info['ros_distro'], str)
+    suffix = '.db3' if storage == 'sqlite3' else '.mcap'
+    assert [p.endswith(suffix) for p in info['relative_file_paths']] == [True]
+    assert (tmp_path / 'bag' / info['relative_file_paths'][0]).is_file()
+    assert info['files'][0]['message_count'] == 55
+    assert info['files'][0]['path'] == info['relative_file_paths'][0]
+    topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
+    assert {n: t['message_count'] for n, t in topics.items()} == {LEFT: 50, ODOM: 5}
+    left = topics[LEFT]['topic_metadata']
+    assert left['type'] == 'geometry_msgs/msg/WrenchStamped'
+    assert left['serialization_format'] == 'cdr'
+    assert re.fullmatch(r'RIHS01_[0-9a-f]{64}', left['type_description_hash'])
+    qos = left['offered_qos_profiles']  # version 9: a YAML list with string enums
+    assert qos[0]['reliability'] == 'best_effort' and qos[0]['history'] == 'keep_last'
+    assert qos[0]['depth'] == 5
+
+
+def truncate_storage(bag_dir, fraction):
+    data_file = next(p for p in bag_dir.iterdir() if p.suffix in ('.db3', '.mcap'))
+    data_file.write_bytes(data_file.read_bytes()[:int(data_file.stat().st_size * fraction)])
+    return data_file
+
+
+def test_truncated_mcap_is_salvaged_up_to_the_damage_and_reported(tmp_path):
+    """An mcap recording cut short (a killed recorder, a partial copy): the complete records are read."""
+    times = [T0 + i * STEP for i in range(20000)]
+    write_bag(tmp_path / 'bag', 'mcap', times)
+    data_file = truncate_storage(tmp_path / 'bag', 0.5)
+    with BagReader(tmp_path / 'bag') as bag:
+        wrenches = [m for m in bag.messages() if m.topic == LEFT]
+        kinds = [i.kind for i in bag.issues]
+        text = '\n'.join(bag.issue_summary())
+    assert kinds == ['truncated'], text
+    assert data_file.name in text and 'lost' in text
+    assert 5000 < len(wrenches) < 15000
+    # the salvaged part is the original prefix, value for value
+    assert [m.time_ns for m in wrenches] == times[:len(wrenches)]
+    assert wrenches[-1].decode().wrench.force.x == 0.5 * (len(wrenches) - 1)
+
+
+def test_truncated_sqlite_reads_what_sqlite_can_or_says_clearly_why_not(tmp_path):
+    """SQLite reads a truncated file only while the b-tree pages it walks survive: here the cut
+    removes interior pages, so nothing is recoverable and the error names the file and the cause."""
+    write_bag(tmp_path / 'bag', 'sqlite3', [T0 + i * STEP for i in range(20000)])
+    truncate_storage(tmp_path / 'bag', 0.5)
+    with pytest.raises(BagOpenError, match=r'bag\.db3: unreadable \(.*malformed.*no message could'):
+        BagReader(tmp_path / 'bag')
+
+
+def test_missing_metadata_reads_the_storage_file_and_says_so(tmp_path):
+    times = [T0 + i * STEP for i in range(100)]
+    write_bag(tmp_path / 'bag', 'sqlite3', times)
+    (tmp_path / 'bag' / 'metadata.yaml').unlink()
+    with BagReader(tmp_path / 'bag') as bag:
+        assert len([m for m in bag.messages() if m.topic == LEFT]) == 100
+        assert [i.kind for i in bag.issues] == ['metadata']
+        assert 'metadata.yaml' in str(bag.issues[0])
+
+
+def test_garbage_is_a_clear_open_error(tmp_path):
+    (tmp_path / 'bag').mkdir()
+    (tmp_path / 'bag' / 'bag_0.mcap').write_bytes(b'this is not a bag' * 100)
+    with pytest.raises(BagOpenError, match='bag_0.mcap'):
+        BagReader(tmp_path / 'bag')
+    with pytest.raises(BagOpenError, match='no such bag'):
+        BagReader(tmp_path / 'nothing')
+
+
+def test_gap_out_of_order_and_foreign_topic_are_reported_and_the_rest_delivered(tmp_path):
+    times = [T0 + i * STEP for i in range(100)] + [T0 + 600 * STEP + i * STEP for i in range(100)]
+    stamps = list(times)
+    stamps[150] = stamps[140]  # header stamp 9 ms behind its predecessor
+    chatter = String(data='hello')
+    write_bag(tmp_path / 'bag', 'mcap', times, stamps=stamps, extra=[('/chatter', chatter)])
+    with BagReader(tmp_path / 'bag', gap_s=0.1) as bag:
+        got = list(bag.messages({LEFT: WrenchStamped}))
+        issues = [(i.kind, i.topic) for i in bag.issues]
+        by_kind = {i.kind: i for i in bag.issues}
+    assert [m.time_ns for m in got] == times  # nothing dropped by the reader
+    assert sorted(issues) == [('foreign_topic', '/chatter'), ('foreign_topic', ODOM),
+                              ('gap', LEFT), ('out_of_order', LEFT)]
+    assert '0.501 s from 0.099 s to 0.600 s' in by_kind['gap'].detail
+    assert by_kind['out_of_order'].time_ns == times[150]
+    assert 'goes back 0.009000 s' in by_kind['out_of_order'].detail
+    assert '1 messages of std_msgs/msg/String' in str(bag.issues[issues.index(('foreign_topic', '/chatter'))])
+
+
+def test_topic_of_wrong_type_is_reported_not_decoded(tmp_path):
+    with BagWriter(tmp_path / 'bag') as bag:
+        bag.add_topic(LEFT, String)
+        bag.write(LEFT, String(data='x'), T0)
+    with BagReader(tmp_path / 'bag') as bag:
+        assert list(bag.messages({LEFT: WrenchStamped})) == []
+        assert [i.kind for i in bag.issues] == ['wrong_type']
+        assert 'std_msgs/msg/String instead of geometry_msgs/msg/WrenchStamped' in bag.issues[0].detail

@@ -1,0 +1,298 @@
+"""ModelRunner (pure): mounting rotation, zero-order hold, stale inputs, dropped samples, time jumps,
+bounded catch-up, determinism, and the translation of its results into ROS messages."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from walker_dynamics.engine import (
+    IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
+    UnknownHandleError)
+from walker_dynamics.messages import (
+    NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
+    stamp_to_seconds, tick_messages, wrench_to_array)
+from walker_dynamics.model import Mode, WalkerModel, WalkerParams
+from walker_dynamics.model.frames import odometry_from_state
+
+from ros_fixtures import REPO
+
+PARAMS = WalkerParams.from_yaml(REPO / 'config' / 'walker.yaml')
+PUSH = np.array([0.0, 12.0, 0.0, 0.0, 0.0, 0.0])
+# Load cell mounted turned by +90° about z: its x axis points forward (frame-1 y), its y axis left.
+QUARTER_TURN = (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def make_runner(**config) -> ModelRunner:
+    return ModelRunner(WalkerModel(PARAMS), RunnerConfig(**config))
+
+
+def run_core(model: WalkerModel, left, right, steps: int, dt: float, state=None):
+    """``WalkerModel.step`` applied ``steps`` times from rest at the origin, caster trailing."""
+    state = model.initial_state(x_w=0.0, y_w=0.0, theta_w=0.0, theta_c=math.pi) if state is None else state
+    for _ in range(steps):
+        state = model.step(state, left, right, dt)
+    return state
+
+
+def assert_same_state(a, b) -> None:
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.qd, b.qd)
+    assert a.mode == b.mode
+
+
+def test_ticks_equal_the_core_steps_with_the_held_wrench():
+    runner = make_runner(rate_hz=200.0, substeps=4)
+    runner.tick(0.0)
+    runner.on_wrench('left', 0.0, PUSH)
+    runner.on_wrench('right', 0.0, 0.5 * PUSH)
+    for k in range(1, 31):
+        result = runner.tick(k / 200.0)
+    assert result.steps == 4 and result.stamp == pytest.approx(30 / 200.0)
+    expected = run_core(runner.model, PUSH, 0.5 * PUSH, 30 * 4, 1.0 / 800.0)
+    assert_same_state(result.state, expected)
+    assert odometry_from_state(result.state.q, result.state.qd)[0] > 0.0
+
+
+def test_mounting_rotation_turns_force_and_torque_into_frame_1_axes():
+    runner = make_runner(mounting={'left': QUARTER_TURN, 'right': IDENTITY_ROTATION})
+    runner.on_wrench('left', 0.0, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    runner.on_wrench('right', 0.0, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    np.testing.assert_allclose(runner.held_wrench('left'), [-2.0, 1.0, 3.0, -5.0, 4.0, 6.0])
+    np.testing.assert_allclose(runner.held_wrench('right'), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+
+
+def test_a_push_along_the_mounted_cell_x_drives_the_walker_forward():
+    mounted = make_runner(mounting={'left': QUARTER_TURN, 'right': QUARTER_TURN})
+    plain = make_runner()
+    cell_push = np.array([12.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for runner, wrench in ((mounted, cell_push), (plain, PUSH)):
+        runner.tick(0.0)
+        for handle in ('left', 'right'):
+            runner.on_wrench(handle, 0.0, wrench)
+        for k in range(1, 41):
+            runner.tick(k / 200.0)
+    np.testing.assert_allclose(mounted.state.q, plain.state.q, atol=1e-12)
+    assert odometry_from_state(mounted.state.q, mounted.state.qd)[0] > 0.0
+
+
+def test_zero_order_hold_keeps_the_last_sample_between_samples():
+    sparse, dense = make_runner(), make_runner()
+    for runner in (sparse, dense):
+        runner.tick(0.0)
+    sparse.on_wrench('left', 0.0, PUSH)
+    sparse.on_wrench('right', 0.0, PUSH)
+    for k in range(1, 21):
+        dense.on_wrench('left', k / 200.0, PUSH)
+        dense.on_wrench('right', k / 200.0, PUSH)
+        a, b = sparse.tick(k / 200.0), dense.tick(k / 200.0)
+        assert_same_state(a.state, b.state)
+    assert a.stale == (False, False)
+
+
+def test_a_silent_handle_goes_stale_and_counts_as_zero():
+    runner = make_runner(rate_hz=200.0, substeps=2, input_timeout=0.05)
+    runner.tick(0.0)
+    runner.on_wrench('left', 0.0, PUSH)
+    runner.on_wrench('right', 0.0, PUSH)
+    states = {}
+    for k in range(1, 21):
+        runner.on_wrench('right', k / 200.0, PUSH)
+        result = runner.tick(k / 200.0)
+        states[k] = result
+    assert states[10].stale == (False, False)  # 0.05 s: not yet longer than the timeout
+    assert states[11].stale == (True, False)
+    held = run_core(runner.model, PUSH, PUSH, 10 * 2, 1.0 / 400.0)
+    expected = run_core(runner.model, np.zeros(6), PUSH, 10 * 2, 1.0 / 400.0, state=held)
+    assert_same_state(states[20].state, expected)
+    runner.on_wrench('left', 0.101, PUSH)
+    assert runner.tick(21 / 200.0).stale == (False, False)
+
+
+def test_handles_never_heard_of_go_stale_after_the_timeout_from_the_first_tick():
+    runner = make_runner(input_timeout=0.1)
+    assert runner.tick(5.0).stale == (False, False)
+    assert runner.tick(5.2).stale == (True, True)
+
+
+@pytest.mark.parametrize('wrench, reason', [
+    ([math.nan, 0, 0, 0, 0, 0], DropReason.NON_FINITE),
+    ([0, 0, 0, 0, 0, math.inf], DropReason.NON_FINITE),
+    ([0, 1600.0, 0, 0, 0, 0], DropReason.ABSURD),
+    ([0, 0, 0, 0, -301.0, 0], DropReason.ABSURD),
+])
+def test_bad_samples_are_dropped_counted_and_never_held(wrench, reason):
+    runner = make_runner(max_force=1500.0, max_torque=300.0)
+    assert runner.on_wrench('left', 0.0, PUSH) is None
+    assert runner.on_wrench('left', 0.01, wrench) is reason
+    counts = runner.counters.handles['left']
+    assert getattr(counts, reason.value) == 1 and counts.dropped == 1 and counts.accepted == 1
+    assert counts.received == 2
+    np.testing.assert_array_equal(runner.held_wrench('left'), PUSH)
+    assert runner.counters.handles['right'].received == 0
+
+
+def test_a_non_finite_stamp_is_dropped():
+    assert make_runner().on_wrench('right', math.nan, PUSH) is DropReason.NON_FINITE
+
+
+def test_out_of_order_samples_are_dropped_and_equal_stamps_kept():
+    runner = make_runner()
+    assert runner.on_wrench('right', 1.0, PUSH) is None
+    assert runner.on_wrench('right', 0.5, 2 * PUSH) is DropReason.OUT_OF_ORDER
+    assert runner.on_wrench('left', 0.5, 2 * PUSH) is None  # each handle has its own order
+    assert runner.on_wrench('right', 1.0, 3 * PUSH) is None
+    np.testing.assert_array_equal(runner.held_wrench('right'), 3 * PUSH)
+    assert runner.counters.handles['right'].out_of_order == 1
+
+
+def test_unknown_handle_is_an_error():
+    with pytest.raises(UnknownHandleError):
+        make_runner().on_wrench('middle', 0.0, PUSH)
+
+
+def test_a_jump_back_in_time_resets_to_the_initial_pose():
+    runner = make_runner(initial_pose=(0.1, 0.2, 0.3))
+    runner.tick(10.0)
+    for k in range(1, 41):
+        runner.on_wrench('left', 10.0 + k / 200.0, PUSH)
+        runner.on_wrench('right', 10.0 + k / 200.0, PUSH)
+        runner.tick(10.0 + k / 200.0)
+    moved = runner.state.q.copy()
+    result = runner.tick(2.0)  # the bag looped
+    assert result.time_reset and result.steps == 0
+    assert result.counters.time_resets == 1
+    np.testing.assert_array_equal(result.state.q, [0.1, 0.2, 0.3, math.pi])
+    np.testing.assert_array_equal(result.state.qd, np.zeros(4))
+    assert not np.array_equal(moved, result.state.q)
+    assert runner.on_wrench('left', 2.0, PUSH) is None  # the old stamps are forgotten too
+    later = runner.tick(2.005)
+    assert not later.time_reset and later.steps == runner.config.substeps
+
+
+def test_a_late_tick_catches_up_at_most_max_catchup_ticks_and_drops_the_rest():
+    runner = make_runner(rate_hz=100.0, substeps=2, max_catchup_ticks=3, input_timeout=1.0)
+    runner.tick(0.0)
+    runner.on_wrench('left', 0.0, PUSH)
+    runner.on_wrench('right', 0.0, PUSH)
+    result = runner.tick(0.5)  # 50 periods late
+    assert result.steps == 3 * 2
+    assert result.counters.overruns == 1 and result.counters.skipped_periods == 47
+    assert result.stamp == pytest.approx(0.5)
+    assert_same_state(result.state, run_core(runner.model, PUSH, PUSH, 6, 1.0 / 200.0))
+    following = runner.tick(0.51)
+    assert following.steps == 2 and following.stamp == pytest.approx(0.51)
+    assert following.counters.overruns == 1
+
+
+def test_timer_jitter_below_half_a_period_neither_skips_nor_doubles_a_tick():
+    runner = make_runner(rate_hz=200.0, substeps=1)
+    runner.tick(1.0)
+    jitter = np.random.default_rng(7).uniform(-0.4, 0.4, 200) / 200.0
+    results = [runner.tick(1.0 + (k + 1) / 200.0 + jitter[k]) for k in range(200)]
+    assert [r.steps for r in results] == [1] * 200
+    assert results[-1].counters.overruns == 0
+    np.testing.assert_allclose(np.diff([r.stamp for r in results]), 1.0 / 200.0, atol=1e-9)
+
+
+def test_same_inputs_give_the_same_outputs():
+    rng = np.random.default_rng(3)
+    samples = [(handle, k / 500.0, rng.normal(0.0, 8.0, 6) + PUSH) for k in range(200)
+               for handle in ('left', 'right')]
+    outputs = []
+    for _ in range(2):
+        runner = make_runner()
+        runner.tick(0.0)
+        trace = []
+        for index, (handle, stamp, wrench) in enumerate(samples):
+            runner.on_wrench(handle, stamp, wrench)
+            if index % 10 == 9:
+                result = runner.tick(stamp)
+                trace.append((result.stamp, result.steps, *result.state.q, *result.state.qd))
+        outputs.append(np.array(trace))
+    np.testing.assert_array_equal(outputs[0], outputs[1])
+    assert outputs[0][-1, 3] != 0.0
+
+
+@pytest.mark.parametrize('config, name', [
+    ({'rate_hz': 0.0}, 'rate_hz'), ({'rate_hz': 1001.0}, 'rate_hz'), ({'rate_hz': math.nan}, 'rate_hz'),
+    ({'substeps': 0}, 'substeps'), ({'substeps': 2.5}, 'substeps'),
+    ({'input_timeout': -1.0}, 'input_timeout'), ({'max_force': 0.0}, 'max_force'),
+    ({'max_catchup_ticks': 0}, 'max_catchup_ticks'),
+    ({'mounting': {'left': (2.0, 0, 0, 0, 1, 0, 0, 0, 1), 'right': IDENTITY_ROTATION}},
+     'left_handle.mounting_rotation'),
+    ({'mounting': {'left': IDENTITY_ROTATION, 'right': (-1.0, 0, 0, 0, 1, 0, 0, 0, 1)}},
+     'right_handle.mounting_rotation'),
+    ({'mounting': {'left': IDENTITY_ROTATION, 'right': (1.0, 0.0)}}, 'right_handle.mounting_rotation'),
+    ({'initial_pose': (0.0, math.inf, 0.0)}, 'initial_pose.y_w'),
+])
+def test_invalid_settings_name_the_parameter(config, name):
+    with pytest.raises(InvalidRunnerParameterError) as raised:
+        RunnerConfig(**config)
+    assert raised.value.name == name
+    assert repr(name) in str(raised.value)
+
+
+# --- translation of tick results into messages -------------------------------------------------
+
+def moved_result():
+    runner = make_runner()
+    runner.tick(3.0)
+    runner.on_wrench('left', 3.0, PUSH)
+    runner.on_wrench('right', 3.0, 1.5 * PUSH)
+    for k in range(1, 81):
+        result = runner.tick(3.0 + k / 200.0)
+    return result
+
+
+def test_tick_messages_carry_the_state_with_one_stamp():
+    result = moved_result()
+    config = OutputConfig(pose_covariance_diagonal=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0))
+    messages = tick_messages(result, config)
+    odometry = messages.odometry
+    x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(result.state.q, result.state.qd)
+    assert (odometry.header.frame_id, odometry.child_frame_id) == ('odom', 'base_link')
+    assert (odometry.pose.pose.position.x, odometry.pose.pose.position.y) == (x, y)
+    assert 2.0 * math.atan2(odometry.pose.pose.orientation.z, odometry.pose.pose.orientation.w) \
+        == pytest.approx(yaw, abs=1e-12)
+    twist = odometry.twist.twist
+    assert (twist.linear.x, twist.linear.y, twist.angular.z) == (v_forward, v_left, yaw_rate)
+    assert x > 0.0 and yaw > 0.0
+    assert [odometry.pose.covariance[7 * i] for i in range(6)] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    assert sum(odometry.pose.covariance) == 21.0
+    assert list(messages.caster_joint.name) == ['caster_swivel']
+    assert list(messages.caster_joint.position) == [result.state.q[3]]
+    assert list(messages.caster_joint.velocity) == [result.state.qd[3]]
+    normal = messages.normal_forces.vector
+    assert (normal.x, normal.y, normal.z) == tuple(result.state.normal_forces)
+    constraint = messages.constraint_forces.vector
+    assert (constraint.x, constraint.y, constraint.z) == (*result.state.lam, 0.0)
+    assert messages.slip_mode.data == slip_mode_byte(result.state)
+    stamps = {stamp_to_seconds(m.header.stamp) for m in (odometry, messages.caster_joint,
+                                                           messages.normal_forces, messages.constraint_forces)}
+    assert stamps == {pytest.approx(3.4, abs=1e-9)} and len(stamps) == 1
+
+
+def test_slip_mode_byte_bits():
+    state = moved_result().state
+    assert slip_mode_byte(dataclasses.replace(state, mode=Mode(0), lifted=False)) == 0
+    assert slip_mode_byte(dataclasses.replace(state, mode=Mode.REAR_SLIDING, lifted=False)) == 1
+    assert slip_mode_byte(dataclasses.replace(state, mode=Mode.CASTER_SLIDING, lifted=True)) == 6
+
+
+def test_a_non_finite_state_is_never_turned_into_messages():
+    result = moved_result()
+    broken = dataclasses.replace(result, state=dataclasses.replace(
+        result.state, qd=np.array([0.0, math.nan, 0.0, 0.0])))
+    with pytest.raises(NonFiniteOutputError):
+        tick_messages(broken, OutputConfig())
+
+
+def test_wrench_and_stamp_round_trip():
+    msg = array_to_wrench([1.0, -2.0, 3.5, 0.25, -0.5, 7.0], 12.345678901, 'left_load_cell')
+    assert msg.header.frame_id == 'left_load_cell'
+    np.testing.assert_array_equal(wrench_to_array(msg), [1.0, -2.0, 3.5, 0.25, -0.5, 7.0])
+    assert stamp_to_seconds(msg.header.stamp) == pytest.approx(12.345678901, abs=1e-9)
+    assert (seconds_to_stamp(1.9999999999).sec, seconds_to_stamp(1.9999999999).nanosec) == (2, 0)

@@ -1,0 +1,308 @@
+"""model_node on a real rclpy graph: the colcon-installed executable (what ``ros2 run`` starts) with
+config/walker.yaml, driven by a probe node that publishes handle wrenches and records every output."""
+from __future__ import annotations
+
+import math
+import subprocess
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import UInt8
+from std_srvs.srv import Trigger
+
+from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
+from walker_dynamics.engine import HANDLES, ModelRunner, RunnerConfig
+from walker_dynamics.messages import (
+    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
+    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench, seconds_to_stamp,
+    stamp_to_seconds)
+from walker_dynamics.model import WalkerModel, WalkerParams
+from walker_dynamics.model.frames import odometry_from_state
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+CONFIG = REPO / 'config' / 'walker.yaml'
+PARAMS = WalkerParams.from_yaml(CONFIG)
+RATE_HZ = 200.0
+STAMPED_OUTPUTS = {ODOMETRY_TOPIC: Odometry, CASTER_JOINT_TOPIC: JointState,
+                   NORMAL_FORCES_TOPIC: Vector3Stamped, CONSTRAINT_FORCES_TOPIC: Vector3Stamped}
+PUSH_RATE_HZ = 100.0
+FORWARD = np.array([0.0, 12.0, 0.0, 0.0, 0.0, 0.0])
+
+
+class Probe:
+    """A test node: publishes wrenches (and /clock), records the outputs, calls ~/reset."""
+
+    def __init__(self, name: str):
+        self.node = rclpy.create_node(name)
+        self.wrench_pubs = {h: self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h],
+                                                           qos_profile_sensor_data) for h in HANDLES}
+        self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.received: dict[str, list] = {}
+        for topic, msg_type in [*STAMPED_OUTPUTS.items(), (SLIP_MODE_TOPIC, UInt8),
+                                (DIAGNOSTICS_TOPIC, DiagnosticArray)]:
+            self.received[topic] = []
+            self.node.create_subscription(msg_type, topic, self.received[topic].append, reliable)
+        self.reset_client = self.node.create_client(Trigger, '/model_node/reset')
+
+    def clear(self) -> None:
+        for messages in self.received.values():
+            messages.clear()
+
+    @property
+    def odometry(self) -> list[Odometry]:
+        return self.received[ODOMETRY_TOPIC]
+
+    def spin_for(self, seconds: float) -> None:
+        spin_until(self.node, lambda: False, seconds)
+
+    def publish(self, left, right, stamp_s: float | None = None) -> None:
+        stamp = self.now() if stamp_s is None else stamp_s
+        for handle, wrench in zip(HANDLES, (left, right)):
+            self.wrench_pubs[handle].publish(array_to_wrench(wrench, stamp, f'{handle}_load_cell'))
+
+    def push(self, left, right, seconds: float) -> None:
+        """Publish the pair at PUSH_RATE_HZ for ``seconds`` while recording outputs."""
+        for _ in range(int(seconds * PUSH_RATE_HZ)):
+            self.publish(left, right)
+            self.spin_for(1.0 / PUSH_RATE_HZ)
+
+    def now(self) -> float:
+        return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def reset(self) -> Trigger.Response:
+        assert self.reset_client.wait_for_service(timeout_sec=10.0)
+        future = self.reset_client.call_async(Trigger.Request())
+        assert spin_until(self.node, future.done, 10.0)
+        return future.result()
+
+    def wait_for_outputs(self, count: int = 5) -> None:
+        assert spin_until(self.node, lambda: len(self.odometry) >= count, 20.0), 'model_node publishes nothing'
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+
+
+def pose(msg: Odometry) -> tuple[float, float, float]:
+    """(x, y, yaw) of an odometry message."""
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    return p.x, p.y, 2.0 * math.atan2(q.z, q.w)
+
+
+def all_finite(probe: Probe) -> bool:
+    """No NaN/Inf in any number received on the model's outputs."""
+    numbers = []
+    for msg in probe.received[ODOMETRY_TOPIC]:
+        numbers += [*msg.pose.covariance, *msg.twist.covariance, *pose(msg)]
+        t = msg.twist.twist
+        numbers += [t.linear.x, t.linear.y, t.angular.z]
+    for msg in probe.received[CASTER_JOINT_TOPIC]:
+        numbers += [*msg.position, *msg.velocity]
+    for topic in (NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC):
+        numbers += [v for msg in probe.received[topic] for v in (msg.vector.x, msg.vector.y, msg.vector.z)]
+    return bool(numbers) and all(math.isfinite(v) for v in numbers)
+
+
+def diagnostic_value(array: DiagnosticArray, status_suffix: str, key: str) -> str:
+    status = next(s for s in array.status if s.name.endswith(status_suffix))
+    return next(kv.value for kv in status.values if kv.key == key)
+
+
+def offline_runner(**config) -> ModelRunner:
+    """The same runner the node uses, on the same parameters (the shipped YAML)."""
+    return ModelRunner(WalkerModel(PARAMS), RunnerConfig(**config))
+
+
+@pytest.fixture
+def rclpy_context():
+    rclpy.init()
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
+@pytest.fixture(scope='class')
+def live_node(colcon_install, tmp_path_factory):  # noqa: F811 (fixture)
+    """The installed model_node with the shipped YAML, and a probe that sees its first outputs."""
+    rclpy.init()
+    log = tmp_path_factory.mktemp('model_node') / 'model_node.log'
+    command = [str(colcon_install.executable('model_node')), '--ros-args', '--params-file', str(CONFIG)]
+    probe = None
+    try:
+        with running(command, colcon_install.env, log) as process:
+            probe = Probe('model_node_probe')
+            probe.wait_for_outputs()
+            yield probe, process
+    finally:
+        if probe is not None:
+            probe.destroy()
+        rclpy.try_shutdown()
+
+
+class TestLiveNode:
+    """One model_node process, reset between the scenarios."""
+
+    def test_all_topics_share_each_tick_stamp_at_rate_hz(self, live_node):
+        probe, _ = live_node
+        probe.clear()
+        probe.spin_for(2.0)
+        stamps = {topic: [stamp_to_seconds(m.header.stamp) for m in probe.received[topic]]
+                  for topic in STAMPED_OUTPUTS}
+        odom = stamps[ODOMETRY_TOPIC]
+        assert len(odom) > 100
+        inner = set(odom[5:-5])
+        for topic, topic_stamps in stamps.items():
+            assert inner <= set(topic_stamps), f'{topic} misses stamps of the odometry'
+        assert abs(len(probe.received[SLIP_MODE_TOPIC]) - len(odom)) <= 5
+        rate = (len(odom) - 1) / (odom[-1] - odom[0])
+        assert rate == pytest.approx(RATE_HZ, rel=0.05)
+        assert probe.odometry[-1].header.frame_id == 'odom'
+        assert probe.odometry[-1].child_frame_id == 'base_link'
+        assert list(probe.received[CASTER_JOINT_TOPIC][-1].name) == ['caster_swivel']
+
+    def test_forward_push_moves_along_odom_x(self, live_node):
+        probe, _ = live_node
+        probe.reset()
+        probe.clear()
+        probe.push(FORWARD, FORWARD, 0.6)
+        last = probe.odometry[-1]
+        x, y, yaw = pose(last)
+        assert x > 0.02
+        assert last.twist.twist.linear.x > 0.05
+        assert abs(y) < 0.05 * x and abs(yaw) < 0.05
+        assert all_finite(probe)
+
+    def test_more_push_on_the_right_handle_turns_left(self, live_node):
+        probe, _ = live_node
+        left = np.array([0.0, 4.0, 0.0, 0.0, 0.0, 0.0])
+        right = np.array([0.0, 16.0, 0.0, 0.0, 0.0, 0.0])
+        offline = offline_runner()
+        offline.tick(0.0)
+        offline.on_wrench('left', 0.0, left)
+        offline.on_wrench('right', 0.0, right)
+        for k in range(1, 121):
+            offline.on_wrench('left', k / 200, left)
+            offline.on_wrench('right', k / 200, right)
+            expected_yaw = odometry_from_state(offline.tick(k / 200).state.q, offline.state.qd)[2]
+        assert expected_yaw > 0.0, 'the model itself should turn left'
+        probe.reset()
+        probe.clear()
+        probe.push(left, right, 0.6)
+        x, _, yaw = pose(probe.odometry[-1])
+        assert x > 0.0 and yaw > 0.01
+        assert probe.odometry[-1].twist.twist.angular.z > 0.0
+
+    def test_lateral_shove_sets_a_slip_bit(self, live_node):
+        probe, _ = live_node
+        probe.reset()
+        probe.clear()
+        probe.push(np.zeros(6), np.zeros(6), 0.2)
+        assert {m.data for m in probe.received[SLIP_MODE_TOPIC]} == {0}
+        probe.clear()
+        shove = np.array([40.0, 0.0, -60.0, 0.0, 0.0, 0.0])
+        probe.push(shove, shove, 0.4)
+        modes = {m.data for m in probe.received[SLIP_MODE_TOPIC]}
+        assert any(mode & 0b011 for mode in modes), modes
+        assert all_finite(probe)
+
+    def test_nan_wrench_is_dropped_counted_and_nothing_nan_is_published(self, live_node):
+        probe, _ = live_node
+        probe.reset()
+        probe.clear()
+        nan = np.full(6, math.nan)
+        for _ in range(20):
+            probe.publish(nan, FORWARD)
+            probe.spin_for(0.01)
+
+        def counted() -> bool:
+            arrays = probe.received[DIAGNOSTICS_TOPIC]
+            return bool(arrays) and int(diagnostic_value(arrays[-1], 'left handle wrench',
+                                                         'dropped_non_finite')) >= 15
+        assert spin_until(probe.node, counted, 5.0)
+        assert all_finite(probe)
+        assert int(diagnostic_value(probe.received[DIAGNOSTICS_TOPIC][-1], 'right handle wrench',
+                                    'dropped_non_finite')) == 0
+
+    def test_reset_returns_the_pose_to_zero(self, live_node):
+        probe, _ = live_node
+        probe.push(FORWARD, FORWARD, 0.3)
+        assert pose(probe.odometry[-1])[0] > 0.0
+        response = probe.reset()
+        assert response.success
+        probe.clear()
+        probe.wait_for_outputs(3)
+        assert pose(probe.odometry[0]) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+        assert probe.odometry[0].twist.twist.linear.x == pytest.approx(0.0, abs=1e-9)
+
+    def test_stale_handle_is_an_error_on_diagnostics(self, live_node):
+        probe, process = live_node
+        probe.clear()
+        probe.spin_for(1.5)
+        status = next(s for s in probe.received[DIAGNOSTICS_TOPIC][-1].status
+                      if s.name.endswith('left handle wrench'))
+        assert status.level == status.ERROR
+        assert process.poll() is None
+
+
+def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, rclpy_context):  # noqa: F811
+    """/clock drives the node tick by tick; its odometry equals the runner's, step for step."""
+    command = [str(colcon_install.executable('model_node')), '--ros-args', '--params-file', str(CONFIG),
+               '-p', 'use_sim_time:=true', '-p', 'input_timeout:=10.0']
+    start, period = 100.0, 1.0 / RATE_HZ
+    with running(command, colcon_install.env, tmp_path / 'model_node.log'):
+        probe = Probe('sim_time_probe')
+        try:
+            assert spin_until(probe.node, lambda: probe.node.count_subscribers('/clock') > 0
+                              and probe.wrench_pubs['left'].get_subscription_count() > 0, 20.0)
+            for _ in range(5):  # repeated: the first messages after discovery may be lost (best effort)
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
+                probe.publish(FORWARD, FORWARD, start)
+                probe.spin_for(0.1)
+            ticks = 40
+            for k in range(1, ticks + 1):
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
+                assert spin_until(probe.node, lambda: len(probe.odometry) >= k, 10.0), f'no tick {k}'
+        finally:
+            probe.destroy()
+    got = {round((stamp_to_seconds(m.header.stamp) - start) / period): m for m in probe.odometry}
+    assert sorted(got) == list(range(1, ticks + 1))
+    offline = offline_runner(input_timeout=10.0)
+    offline.tick(start)
+    offline.on_wrench('left', start, FORWARD)
+    offline.on_wrench('right', start, FORWARD)
+    for k in range(1, ticks + 1):
+        result = offline.tick(start + k * period)
+        msg = got[k]
+        assert stamp_to_seconds(msg.header.stamp) == pytest.approx(result.stamp, abs=1e-9)
+        x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(result.state.q, result.state.qd)
+        t = msg.twist.twist
+        assert (*pose(msg), t.linear.x, t.linear.y, t.angular.z) == pytest.approx(
+            (x, y, yaw, v_forward, v_left, yaw_rate), rel=1e-12, abs=1e-12)
+    assert x > 0.0
+
+
+@pytest.mark.parametrize('line, name', [('m1: 9.0 ', 'm1: -9.0'), ('rate_hz: 200.0', 'rate_hz: 5000.0'),
+                                        ('substeps: 5 ', 'substeps: 0 ')])
+def test_invalid_yaml_exits_non_zero_naming_the_parameter(colcon_install, tmp_path, line, name):  # noqa: F811
+    bad = tmp_path / 'walker.yaml'
+    text = CONFIG.read_text(encoding='utf-8')
+    assert line in text
+    bad.write_text(text.replace(line, name), encoding='utf-8')
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--ros-args', '--params-file',
+                           str(bad)], env=colcon_install.env, capture_output=True, text=True, timeout=60)
+    output = done.stdout + done.stderr
+    assert done.returncode != 0
+    parameter = name.split(':')[0]
+    expected = f"'model.{parameter}'" if parameter == 'm1' else f"'{parameter}'"
+    assert expected in output
+    assert 'Traceback' not in output
+    assert len([ln for ln in output.splitlines() if 'invalid parameter' in ln]) == 1

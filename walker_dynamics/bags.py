@@ -1,0 +1,535 @@
+"""rosbag2 bags (sqlite3 ``.db3`` or ``mcap``, with ``metadata.yaml``) read and written as rclpy messages.
+
+The container format is handled by the ``rosbags`` library; the messages are serialized and
+deserialized by rclpy (``rclpy.serialization``), so offline tools decode exactly what a node receives.
+Reading never dies on a damaged bag: problems (a missing ``metadata.yaml``, a truncated storage file,
+foreign topics, unknown types, gaps, header stamps going backwards, undecodable messages) are
+collected as :class:`BagIssue` entries while every readable message is still delivered.
+
+Times are bag receive times in integer nanoseconds (``time_ns``); header stamps are separate.
+"""
+from __future__ import annotations
+
+import importlib
+import shutil
+import sqlite3
+import struct
+import tempfile
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Optional, Sequence
+
+from rclpy.duration import Duration
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+                       ReliabilityPolicy)
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.typesys import Stores, get_typestore
+
+STORAGE_FORMATS = ('sqlite3', 'mcap')
+"""Storage identifiers accepted by :class:`BagWriter` (the two a ROS 2 Jazzy user meets)."""
+
+BAG_VERSION = 9
+"""rosbag2 metadata version written (the one ROS 2 Jazzy writes)."""
+
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+_MCAP_FOOTER = b'\x02' + struct.pack('<Q', 20) + struct.pack('<QQI', 0, 0, 0) + _MCAP_MAGIC
+_INT64_MAX = 2**63 - 1
+_TYPESTORE = None
+
+
+class BagError(Exception):
+    """Base class of the errors raised by this module."""
+
+
+class BagOpenError(BagError):
+    """The bag cannot be opened at all (no readable storage file, nothing to salvage)."""
+
+
+class BagWriteError(BagError):
+    """The bag cannot be written (target exists, unknown topic, unsupported type)."""
+
+
+class BagDecodeError(BagError):
+    """A message's bytes do not deserialize into its topic's type."""
+
+
+@dataclass(frozen=True)
+class BagIssue:
+    """One problem found while reading a bag.
+
+    ``kind`` is one of ``metadata``, ``truncated``, ``foreign_topic``, ``wrong_type``,
+    ``unknown_type``, ``gap``, ``out_of_order``, ``undecodable``. ``time_ns`` is the bag time
+    where it happened (None when it concerns the whole bag).
+    """
+
+    kind: str
+    topic: str
+    time_ns: Optional[int]
+    detail: str
+
+    def __str__(self) -> str:
+        where = f' {self.topic}' if self.topic else ''
+        return f'[{self.kind}]{where}: {self.detail}'
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """A topic of a bag: name, ROS type string (``pkg/msg/Name``), message count, offered QoS."""
+
+    name: str
+    msgtype: str
+    count: int
+    qos: QoSProfile
+
+
+class BagMessage:
+    """One message of a bag: topic, bag receive time (ns) and the serialized CDR bytes.
+
+    ``decode()`` deserializes with rclpy on first use (decoding only what is needed keeps batch
+    runs fast: a zero-order hold only needs the newest sample before each tick).
+    """
+
+    __slots__ = ('topic', 'time_ns', 'data', 'msg_type', '_msg')
+
+    def __init__(self, topic: str, time_ns: int, data: bytes, msg_type: type) -> None:
+        self.topic = topic
+        self.time_ns = time_ns
+        self.data = data
+        self.msg_type = msg_type
+        self._msg = None
+
+    def decode(self) -> Any:
+        """Return the rclpy message; raises :class:`BagDecodeError` if the bytes are not valid."""
+        if self._msg is None:
+            try:
+                self._msg = deserialize_message(self.data, self.msg_type)
+            except Exception as err:  # rclpy raises a bare RuntimeError/_rclpy error
+                raise BagDecodeError(f'{self.topic} at {self.time_ns} ns: {err}') from err
+        return self._msg
+
+
+def type_name(msg_type: type) -> str:
+    """ROS type string of an rclpy message class, e.g. ``geometry_msgs/msg/WrenchStamped``."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+def message_class(msgtype: str) -> type:
+    """rclpy message class for ``pkg/msg/Name``; raises LookupError if it is not installed."""
+    try:
+        package, kind, name = msgtype.split('/')
+        return getattr(importlib.import_module(f'{package}.{kind}'), name)
+    except (ValueError, ImportError, AttributeError) as err:
+        raise LookupError(f'message type {msgtype!r} is not available: {err}') from None
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header.
+
+    The stamp (int32 sec, uint32 nanosec) follows the 4-byte encapsulation header, whose second
+    byte tells the byte order (1 = little endian).
+    """
+    sec, nanosec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def _has_header(msg_type: type) -> bool:
+    fields = msg_type.get_fields_and_field_types()
+    return next(iter(fields.items()), ('', ''))[1] == 'std_msgs/Header'
+
+
+def _typestore():
+    global _TYPESTORE  # one Jazzy type store per process (building it takes ~0.1 s)
+    if _TYPESTORE is None:
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _duration_to_qostime(duration: Duration) -> QosTime:
+    sec, nsec = divmod(duration.nanoseconds, 1_000_000_000)
+    return QosTime(sec=sec, nsec=nsec)
+
+
+def _qostime_to_duration(value: QosTime) -> Duration:
+    return Duration(nanoseconds=min(value.sec * 1_000_000_000 + value.nsec, _INT64_MAX))
+
+
+def _enum_by_name(enum_type, name: str, default):
+    return enum_type.__members__.get(name, default)
+
+
+def qos_to_rosbags(qos: QoSProfile) -> Qos:
+    """The rosbags record of an rclpy QoS profile (as stored in ``offered_qos_profiles``)."""
+    return Qos(
+        history=_enum_by_name(QosHistory, qos.history.name, QosHistory.UNKNOWN),
+        depth=qos.depth,
+        reliability=_enum_by_name(QosReliability, qos.reliability.name, QosReliability.UNKNOWN),
+        durability=_enum_by_name(QosDurability, qos.durability.name, QosDurability.UNKNOWN),
+        deadline=_duration_to_qostime(qos.deadline),
+        lifespan=_duration_to_qostime(qos.lifespan),
+        liveliness=_enum_by_name(QosLiveliness, qos.liveliness.name, QosLiveliness.UNKNOWN),
+        liveliness_lease_duration=_duration_to_qostime(qos.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=qos.avoid_ros_namespace_conventions,
+    )
+
+
+def qos_from_rosbags(offered: Sequence[Qos]) -> QoSProfile:
+    """An rclpy QoS profile for publishing a recorded topic (reliable, keep last 10 if unknown).
+
+    Like ``ros2 bag play``: best effort if any recorded publisher offered best effort.
+    """
+    if not offered:
+        return QoSProfile(depth=10)
+    first = offered[0]
+    best_effort = any(x.reliability == QosReliability.BEST_EFFORT for x in offered)
+    history = _enum_by_name(HistoryPolicy, first.history.name, HistoryPolicy.KEEP_LAST)
+    if history not in (HistoryPolicy.KEEP_LAST, HistoryPolicy.KEEP_ALL):
+        history = HistoryPolicy.KEEP_LAST
+    return QoSProfile(
+        history=history,
+        depth=max(first.depth, 1),
+        reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL
+                    if first.durability == QosDurability.TRANSIENT_LOCAL
+                    else DurabilityPolicy.VOLATILE),
+        liveliness=LivelinessPolicy.AUTOMATIC,
+        deadline=_qostime_to_duration(first.deadline),
+        lifespan=_qostime_to_duration(first.lifespan),
+    )
+
+
+class BagWriter:
+    """Write rclpy messages to a new rosbag2 directory (``metadata.yaml`` + one storage file).
+
+    Use as a context manager::
+
+        with BagWriter(path, storage='mcap') as bag:
+            bag.add_topic('/walker/predicted_odom', Odometry, qos)
+            bag.write('/walker/predicted_odom', msg, time_ns)
+    """
+
+    def __init__(self, path: str | Path, *, storage: str = 'sqlite3') -> None:
+        if storage not in STORAGE_FORMATS:
+            raise BagWriteError(f'storage must be one of {STORAGE_FORMATS}, got {storage!r}')
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        try:
+            self._writer = Writer(Path(path), version=BAG_VERSION, storage_plugin=plugin)
+        except WriterError as err:
+            raise BagWriteError(str(err)) from None
+        self.path = Path(path)
+        self._connections: dict[str, Any] = {}
+
+    def open(self) -> BagWriter:
+        """Create the directory and the storage file."""
+        try:
+            self._writer.open()
+        except WriterError as err:
+            raise BagWriteError(str(err)) from None
+        return self
+
+    def add_topic(self, topic: str, msg_type: type, qos: Optional[QoSProfile] = None) -> None:
+        """Register a topic with its rclpy message class and the QoS its publisher offers."""
+        offered = [qos_to_rosbags(qos)] if qos is not None else []
+        try:
+            self._connections[topic] = self._writer.add_connection(
+                topic, type_name(msg_type), typestore=_typestore(), offered_qos_profiles=offered)
+        except (WriterError, KeyError) as err:
+            raise BagWriteError(f'cannot add topic {topic}: {err}') from None
+
+    def write(self, topic: str, msg: Any, time_ns: int) -> None:
+        """Write one message (an rclpy message or its serialized bytes) at bag time ``time_ns``."""
+        connection = self._connections.get(topic)
+        if connection is None:
+            raise BagWriteError(f'topic {topic} was not added to {self.path}')
+        data = msg if isinstance(msg, (bytes, bytearray, memoryview)) else serialize_message(msg)
+        self._writer.write(connection, int(time_ns), data)
+
+    def close(self) -> None:
+        """Finish the storage file and write ``metadata.yaml``."""
+        self._writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self.open()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+class BagReader:
+    """Read a rosbag2 bag (directory, or a bare ``.db3``/``.mcap`` file) as :class:`BagMessage` s.
+
+    Damage is salvaged and reported in :attr:`issues` instead of raised: a missing or broken
+    ``metadata.yaml`` falls back to the storage file; a truncated mcap or sqlite3 file is read up
+    to the last complete record/page. :class:`BagOpenError` is raised only if nothing is readable.
+
+    ``gap_s``: a topic silent for longer than this (s) is reported as a gap.
+    """
+
+    def __init__(self, path: str | Path, *, gap_s: float = 0.1) -> None:
+        self.path = Path(path)
+        self.gap_ns = int(gap_s * 1e9)
+        self.issues: list[BagIssue] = []
+        self.topics: dict[str, TopicInfo] = {}
+        self.start_ns = 0
+        self.end_ns = 0
+        self._tmp: Optional[tempfile.TemporaryDirectory] = None
+        self._reader: Optional[Reader] = None
+        self._sqlite: Optional[sqlite3.Connection] = None
+        self._open()
+
+    # --- opening --------------------------------------------------------------------------------
+    def _open(self) -> None:
+        if not self.path.exists():
+            raise BagOpenError(f'{self.path}: no such bag')
+        try:
+            self._reader = self._open_rosbags(self.path)
+            return
+        except (ReaderError, FileNotFoundError, OSError) as err:
+            error = err
+        storage = self._storage_file()
+        if storage is None:
+            raise BagOpenError(f'{self.path}: cannot read bag: {error}') from None
+        if storage != self.path:
+            try:
+                self._reader = self._open_rosbags(storage)
+                self._issue('metadata', '', None,
+                            f'{error} -- read {storage.name} without metadata.yaml')
+                return
+            except (ReaderError, OSError) as err:
+                error = err
+        self._salvage(storage, error)
+
+    def _open_rosbags(self, path: Path) -> Reader:
+        reader = Reader(path)
+        reader.open()
+        try:
+            self._load_topics([(c.topic, c.msgtype, c.msgcount, c.ext.offered_qos_profiles)
+                               for c in reader.connections])
+            self.start_ns = reader.start_time if reader.message_count else 0
+            self.end_ns = reader.end_time - 1 if reader.message_count else 0
+        except BaseException:
+            reader.close()
+            raise
+        return reader
+
+    def _storage_file(self) -> Optional[Path]:
+        if self.path.is_file():
+            return self.path
+        files = sorted(p for p in self.path.iterdir() if p.suffix in ('.db3', '.mcap'))
+        return files[0] if files else None
+
+    def _salvage(self, storage: Path, error: Exception) -> None:
+        self._tmp = tempfile.TemporaryDirectory(prefix='walker_bag_salvage_')
+        repaired = Path(self._tmp.name) / storage.name
+        try:
+            if storage.suffix == '.mcap':
+                kept, total = _repair_mcap(storage, repaired)
+                self._reader = self._open_rosbags(repaired)
+            else:
+                kept, total = _repair_sqlite(storage, repaired)
+                self._open_sqlite(repaired)
+                self._sqlite.execute('SELECT id FROM messages WHERE id > 0 ORDER BY id LIMIT 1').fetchall()
+        except (ReaderError, sqlite3.DatabaseError, OSError, struct.error, ValueError) as err:
+            self.close()
+            raise BagOpenError(f'{storage}: unreadable ({error}); no message could be recovered '
+                               f'({err})') from None
+        self._issue('truncated', '', None,
+                    f'{storage.name} is damaged ({error}); reading its first {kept} of {total} '
+                    'bytes, messages after the damage are lost')
+
+    def _open_sqlite(self, path: Path) -> None:
+        self._sqlite = sqlite3.connect(f'file:{path}?mode=ro', uri=True)
+        rows = self._sqlite.execute(
+            'SELECT name, type, offered_qos_profiles FROM topics ORDER BY id').fetchall()
+        self._load_topics([(name, msgtype, 0, []) for name, msgtype, _ in rows])
+
+    def _load_topics(self, connections) -> None:
+        for name, msgtype, count, offered in connections:
+            known = self.topics.get(name)
+            self.topics[name] = TopicInfo(name, msgtype, count + (known.count if known else 0),
+                                          qos_from_rosbags(offered))
+
+    # --- reading --------------------------------------------------------------------------------
+    @property
+    def duration_ns(self) -> int:
+        """Time from the first to the last message (ns); 0 for salvaged sqlite bags until read."""
+        return max(0, self.end_ns - self.start_ns)
+
+    def messages(self, expected: Optional[Mapping[str, type]] = None) -> Iterator[BagMessage]:
+        """Yield the messages in bag-time order.
+
+        ``expected`` maps topic → rclpy class: other topics are skipped and reported as
+        ``foreign_topic``, a topic of another type as ``wrong_type``. Without it every topic whose
+        type is installed is yielded. Gaps and header stamps going backwards are reported; the
+        messages themselves are still yielded (the consumer decides, as a subscriber would).
+        """
+        classes = self._select(expected)
+        last_time: dict[str, int] = {}
+        last_stamp: dict[str, int] = {}
+        with_header = {t: _has_header(c) for t, c in classes.items()}
+        skipped: Counter = Counter()
+        for topic, time_ns, data in self._raw():
+            msg_type = classes.get(topic)
+            if msg_type is None:
+                skipped[topic] += 1
+                continue
+            previous = last_time.get(topic)
+            if previous is not None and time_ns - previous > self.gap_ns:
+                self._issue('gap', topic, previous,
+                            f'no message for {(time_ns - previous) / 1e9:.3f} s from '
+                            f'{self._rel(previous):.3f} s to {self._rel(time_ns):.3f} s')
+            last_time[topic] = time_ns
+            if with_header[topic] and len(data) >= 12:
+                stamp = header_stamp_ns(data)
+                if stamp < last_stamp.get(topic, stamp):
+                    self._issue('out_of_order', topic, time_ns,
+                                f'header.stamp goes back {(last_stamp[topic] - stamp) / 1e9:.6f} s '
+                                f'at {self._rel(time_ns):.3f} s')
+                last_stamp[topic] = max(stamp, last_stamp.get(topic, stamp))
+            yield BagMessage(topic, time_ns, data, msg_type)
+        for topic, count in sorted(skipped.items()):
+            self._issue('foreign_topic', topic, None,
+                        f'{count} messages of {self.topics[topic].msgtype} not used')
+
+    def decode(self, message: BagMessage) -> Optional[Any]:
+        """The rclpy message, or None after recording an ``undecodable`` issue."""
+        try:
+            return message.decode()
+        except BagDecodeError as err:
+            self._issue('undecodable', message.topic, message.time_ns, str(err))
+            return None
+
+    def _select(self, expected: Optional[Mapping[str, type]]) -> dict[str, type]:
+        classes: dict[str, type] = {}
+        for name, info in self.topics.items():
+            if expected is not None and name in expected:
+                if info.msgtype != type_name(expected[name]):
+                    self._issue('wrong_type', name, None, f'{info.msgtype} instead of '
+                                f'{type_name(expected[name])}; {info.count} messages not used')
+                else:
+                    classes[name] = expected[name]
+            elif expected is None:
+                try:
+                    classes[name] = message_class(info.msgtype)
+                except LookupError as err:
+                    self._issue('unknown_type', name, None, f'{err}; {info.count} messages not used')
+        if expected is not None:
+            for name in expected:
+                if name not in self.topics:
+                    self._issue('missing_topic', name, None, 'not in the bag')
+        return classes
+
+    def _raw(self) -> Iterator[tuple[str, int, bytes]]:
+        if self._reader is not None:
+            try:
+                for connection, time_ns, data in self._reader.messages():
+                    yield connection.topic, time_ns, data
+            except (ReaderError, OSError, ValueError) as err:
+                self._issue('truncated', '', None, f'reading stopped: {err}')
+            return
+        yield from self._raw_sqlite()
+
+    def _raw_sqlite(self) -> Iterator[tuple[str, int, bytes]]:
+        assert self._sqlite is not None
+        names = dict(self._sqlite.execute('SELECT id, name FROM topics'))
+        last_id, count, times = 0, Counter(), []
+        while True:
+            try:
+                rows = self._sqlite.execute(
+                    'SELECT id, topic_id, timestamp, data FROM messages WHERE id > ? '
+                    'ORDER BY id LIMIT 2000', (last_id,)).fetchall()
+            except sqlite3.DatabaseError as err:
+                self._issue('truncated', '', None, f'messages after row {last_id} lost: {err}')
+                break
+            if not rows:
+                break
+            for row_id, topic_id, time_ns, data in sorted(rows, key=lambda r: (r[2], r[0])):
+                count[names[topic_id]] += 1
+                times.append(time_ns)
+                yield names[topic_id], time_ns, bytes(data)
+            last_id = rows[-1][0]
+        if times:
+            self.start_ns, self.end_ns = min(times), max(times)
+        for name, info in list(self.topics.items()):
+            self.topics[name] = TopicInfo(name, info.msgtype, count[name], info.qos)
+
+    def _rel(self, time_ns: int) -> float:
+        return (time_ns - self.start_ns) / 1e9
+
+    def _issue(self, kind: str, topic: str, time_ns: Optional[int], detail: str) -> None:
+        self.issues.append(BagIssue(kind, topic, time_ns, detail))
+
+    def issue_summary(self, limit: int = 3) -> list[str]:
+        """Readable lines: per kind and topic, a count and the first ``limit`` details."""
+        groups: dict[tuple[str, str], list[BagIssue]] = {}
+        for issue in self.issues:
+            groups.setdefault((issue.kind, issue.topic), []).append(issue)
+        lines = []
+        for (kind, topic), items in groups.items():
+            head = f'[{kind}]' + (f' {topic}' if topic else '')
+            if len(items) == 1:
+                lines.append(f'{head}: {items[0].detail}')
+                continue
+            lines.append(f'{head}: {len(items)} times, first: '
+                         + '; '.join(x.detail for x in items[:limit]))
+        return lines
+
+    def close(self) -> None:
+        """Release the storage files (and any salvage copy)."""
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+        if self._sqlite is not None:
+            self._sqlite.close()
+            self._sqlite = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+def _repair_mcap(source: Path, target: Path) -> tuple[int, int]:
+    """Copy the complete top-level records of a damaged mcap file and close it with a footer.
+
+    Records are ``opcode (1 byte) + length (uint64 LE) + body``; the copy stops at the first record
+    that runs past the end of the file (or a footer). Returns (bytes kept, bytes in the source).
+    """
+    data = source.read_bytes()
+    if data[:8] != _MCAP_MAGIC:
+        raise ValueError('not an mcap file (bad magic)')
+    offset = 8
+    while offset + 9 <= len(data):
+        opcode = data[offset]
+        (length,) = struct.unpack_from('<Q', data, offset + 1)
+        end = offset + 9 + length
+        if opcode in (0x02, 0x0F) or end > len(data):  # footer / data-end: summary follows
+            break
+        offset = end
+    target.write_bytes(data[:offset] + _MCAP_FOOTER)
+    return offset, len(data)
+
+
+def _repair_sqlite(source: Path, target: Path) -> tuple[int, int]:
+    """Copy a truncated sqlite3 file, cut to whole pages, with the header's page count fixed.
+
+    SQLite refuses a file shorter than the page count in its header; with the count matching the
+    file, the surviving pages are readable. Returns (bytes kept, bytes in the source).
+    """
+    data = bytearray(source.read_bytes())
+    if data[:16] != b'SQLite format 3\x00':
+        raise ValueError('not an sqlite3 file (bad header)')
+    (page_size,) = struct.unpack_from('>H', data, 16)
+    page_size = 65536 if page_size == 1 else page_size
+    pages = len(data) // page_size
+    struct.pack_into('>I', data, 28, pages)
+    target.write_bytes(bytes(data[:pages * page_size]))
+    shutil.copymode(source, target)
+    return pages * page_size, len(data)

@@ -1,0 +1,256 @@
+"""Pure decoding of load-cell CAN frames into wrenches (bytes in, numbers out; no ROS, no I/O).
+
+``SensorDecoder`` assembles the frames of one sensor into samples, checks them, applies the
+calibration matrix, axis remap, sign and tare bias; ``BusDecoder`` routes the frames of one bus to
+the sensors by arbitration ID and counts what belongs to none.
+Wrench order everywhere: (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m, sensor axes after remap/sign.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Iterable, Mapping, NamedTuple, Sequence
+
+from .errors import CanProfileError
+from .profile import AXIS_COUNT, Profile, validate_matrix
+
+IDENTITY = tuple(tuple(1.0 if r == c else 0.0 for c in range(AXIS_COUNT)) for r in range(AXIS_COUNT))
+
+
+class Sample(NamedTuple):
+    """One decoded, checked wrench sample."""
+
+    handle: str
+    wrench: tuple[float, ...]       # (Fx, Fy, Fz, Tx, Ty, Tz) N, N·m, bias removed
+    timestamp: float                # receive time of the frame that closed the sample (bus clock, s)
+    sample_number: int | None       # device sample counter, when the profile has one
+
+
+@dataclass
+class SensorCounters:
+    """What happened to the frames of one sensor since start-up (monotonic counts)."""
+
+    frames: int = 0
+    samples: int = 0          # samples handed on (published unless the host drops them)
+    incomplete: int = 0       # samples lost because a frame of them was missing or out of order
+    missed: int = 0           # gaps in the device sample counter
+    bad_dlc: int = 0
+    nonfinite: int = 0
+    out_of_order: int = 0     # sample counter repeated or went backwards
+    overload: int = 0         # samples flagged overloaded (status bit or beyond full scale)
+    status_error: int = 0     # samples with the device's error bit set
+
+    @property
+    def drops(self) -> int:
+        """Samples the device sent (or should have) that were not handed on as valid."""
+        return self.incomplete + self.missed
+
+    @property
+    def errors(self) -> int:
+        """Frames or samples rejected as invalid."""
+        return self.bad_dlc + self.nonfinite + self.out_of_order + self.status_error
+
+    def as_dict(self) -> dict[str, int]:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out.update(drops=self.drops, errors=self.errors)
+        return out
+
+
+def mounting_matrix(sign: Sequence[float], axis_map: Sequence[int],
+                    calibration: Sequence[Sequence[float]] | None) -> tuple[tuple[float, ...], ...]:
+    """The 6x6 matrix M with ``wrench = M @ raw``: out[i] = sign[i] * (C @ raw)[axis_map[i]].
+
+    ``sign`` holds +1/-1 per output axis, ``axis_map`` is a permutation of 0..5, ``calibration``
+    (C) is the 6x6 raw-gauge -> wrench matrix or None for identity.
+    """
+    if len(sign) != AXIS_COUNT or any(s not in (1, -1) for s in sign):
+        raise CanProfileError('sign', 'needs 6 entries of +1 or -1')
+    if sorted(int(a) for a in axis_map) != list(range(AXIS_COUNT)) or len(axis_map) != AXIS_COUNT:
+        raise CanProfileError('axis_map', 'must be a permutation of 0..5')
+    cal = IDENTITY if calibration is None else validate_matrix('calibration', calibration)
+    return tuple(tuple(float(sign[i]) * v for v in cal[int(axis_map[i])]) for i in range(AXIS_COUNT))
+
+
+class _TareAccumulator:
+    """Averages the next ``count`` wrenches (before bias) into a new bias."""
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+        self.sums = [0.0] * AXIS_COUNT
+        self.seen = 0
+
+    def add(self, wrench: Sequence[float]) -> tuple[float, ...] | None:
+        for i, v in enumerate(wrench):
+            self.sums[i] += v
+        self.seen += 1
+        return tuple(s / self.seen for s in self.sums) if self.seen >= self.count else None
+
+
+class SensorDecoder:
+    """Frames of one sensor (at ``base_id``) -> checked samples; counts every rejection."""
+
+    def __init__(self, handle: str, profile: Profile, base_id: int, matrix=IDENTITY) -> None:
+        self.handle = handle
+        self.profile = profile
+        self.base_id = base_id
+        self.counters = SensorCounters()
+        self.bias: tuple[float, ...] = (0.0,) * AXIS_COUNT
+        self.overload_active = False
+        self.last_status: int | None = None
+        self._matrix = None if matrix == IDENTITY else tuple(tuple(r) for r in matrix)
+        self._tare: _TareAccumulator | None = None
+        self._frames = [(f.dlc, tuple((s.name, s.codec.unpack_from, s.start, s.scale / s.divisor,
+                                       s.offset, s.is_float) for s in f.signals))
+                        for f in profile.frames]
+        self._last_index = len(profile.frames) - 1
+        self._partial: dict[str, float] = {}
+        self._next_index = 0
+        self._last_counter: int | None = None
+
+    @property
+    def frame_ids(self) -> list[int]:
+        """CAN ID of each frame of a sample, in profile order."""
+        return [self.base_id + f.offset for f in self.profile.frames]
+
+    @property
+    def tare_pending(self) -> bool:
+        return self._tare is not None
+
+    def request_tare(self, samples: int) -> None:
+        """Average the next ``samples`` valid samples (bias removed first) and use them as bias."""
+        if samples < 1:
+            raise ValueError('tare needs at least one sample')
+        self._tare = _TareAccumulator(samples)
+
+    def cancel_tare(self) -> None:
+        self._tare = None
+
+    def set_bias(self, bias: Sequence[float]) -> None:
+        self.bias = tuple(float(b) for b in bias)
+
+    def feed(self, index: int, data: bytes, timestamp: float) -> Sample | None:
+        """Feed frame number ``index`` (in profile order) of this sensor; a Sample when one closes."""
+        counters = self.counters
+        counters.frames += 1
+        dlc, signals = self._frames[index]
+        if len(data) != dlc:
+            counters.bad_dlc += 1
+            self._reset()
+            return None
+        if index != self._next_index:
+            counters.incomplete += 1
+            self._reset()
+            if index != 0:
+                return None
+        partial = self._partial
+        for name, unpack, start, factor, offset, is_float in signals:
+            raw = unpack(data, start)[0]
+            if is_float and not math.isfinite(raw):
+                counters.nonfinite += 1
+                self._reset()
+                return None
+            partial[name] = raw * factor + offset
+        if index != self._last_index:
+            self._next_index = index + 1
+            return None
+        self._reset()
+        return self._close(partial, timestamp)
+
+    def _reset(self) -> None:
+        self._partial = {}
+        self._next_index = 0
+
+    def _close(self, values: Mapping[str, float], timestamp: float) -> Sample | None:
+        profile, counters = self.profile, self.counters
+        number = None
+        if profile.counter_signal is not None:
+            number = int(values[profile.counter_signal])
+            if self._last_counter is not None:
+                step = (number - self._last_counter) % profile.counter_modulus
+                if step == 0 or step > profile.counter_modulus // 2:
+                    counters.out_of_order += 1
+                    return None
+                counters.missed += step - 1
+            self._last_counter = number
+        if profile.status_signal is not None:
+            status = int(values[profile.status_signal])
+            self.last_status = status
+            if status & profile.error_mask:
+                counters.status_error += 1
+                return None
+            if status & profile.overload_mask:
+                return self._overloaded()
+        raw = [values[a] for a in profile.axes]
+        if profile.full_scale is not None and any(abs(v) > fs for v, fs in zip(raw, profile.full_scale)):
+            return self._overloaded()
+        self.overload_active = False
+        wrench = raw if self._matrix is None else [sum(m * v for m, v in zip(row, raw)) for row in self._matrix]
+        if self._tare is not None:
+            done = self._tare.add(wrench)
+            if done is not None:
+                self.bias = done
+                self._tare = None
+        counters.samples += 1
+        bias = self.bias
+        return Sample(self.handle, tuple(w - b for w, b in zip(wrench, bias)), timestamp, number)
+
+    def _overloaded(self) -> None:
+        self.counters.overload += 1
+        self.overload_active = True
+        return None
+
+
+@dataclass
+class BusCounters:
+    """Frames of the bus that belong to no sensor, and bus-level events."""
+
+    frames: int = 0
+    unknown_id: int = 0
+    error_frames: int = 0
+    commands_seen: int = 0      # host commands (start/stop/request) seen on the bus, e.g. in a log
+
+
+class BusDecoder:
+    """Routes the frames of one bus to the sensor decoders by arbitration ID."""
+
+    def __init__(self, sensors: Iterable[SensorDecoder]) -> None:
+        self.sensors = {s.handle: s for s in sensors}
+        self.counters = BusCounters()
+        self._routes: dict[int, tuple[SensorDecoder, int]] = {}
+        self._commands: set[int] = set()
+        for sensor in self.sensors.values():
+            for index, can_id in enumerate(sensor.frame_ids):
+                self._claim(can_id, sensor)
+                self._routes[can_id] = (sensor, index)
+            for command in sensor.profile.commands.values():
+                self._commands.add(sensor.base_id + command.offset)
+        clash = self._commands & set(self._routes)
+        if clash:
+            raise CanProfileError('base_id', f'command IDs {sorted(hex(i) for i in clash)} collide with data frames')
+
+    def _claim(self, can_id: int, sensor: SensorDecoder) -> None:
+        if can_id in self._routes:
+            other = self._routes[can_id][0].handle
+            raise CanProfileError(f'{sensor.handle}.base_id',
+                                  f'CAN ID {can_id:#x} is already used by {other}')
+
+    def feed(self, arbitration_id: int, data: bytes, timestamp: float,
+             is_error_frame: bool = False, is_remote_frame: bool = False) -> Sample | None:
+        """One received frame -> a Sample when it closes one, else None (counted)."""
+        counters = self.counters
+        counters.frames += 1
+        if is_error_frame:
+            counters.error_frames += 1
+            return None
+        route = None if is_remote_frame else self._routes.get(arbitration_id)
+        if route is None:
+            if arbitration_id in self._commands:
+                counters.commands_seen += 1
+            else:
+                counters.unknown_id += 1
+            return None
+        return route[0].feed(route[1], data, timestamp)
+
+    def feed_message(self, msg) -> Sample | None:
+        """Same as feed() for a python-can ``can.Message``."""
+        return self.feed(msg.arbitration_id, msg.data, msg.timestamp, msg.is_error_frame, msg.is_remote_frame)

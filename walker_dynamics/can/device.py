@@ -1,0 +1,156 @@
+"""Emulated load cells: several sensors of one profile on one bus, behaving as the hardware does.
+
+Streaming sensors send nothing until their ``start`` command and stop on ``stop``; polled sensors
+answer each ``request`` with one sample. Forces come from ``wrench_source(handle, t)`` (t in s since
+the device started); ``faults_at(handle, t)`` names the active faults: ``dropout`` (silence),
+``overload`` (status bit, or 1.5x full scale for profiles without a status field), ``garbage`` (a
+wrong-DLC frame, a NaN frame for float profiles and a frame on an unknown ID before each sample).
+``DeviceLoop`` runs a device on a bus in its own thread.
+"""
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from typing import Callable, Iterable, Mapping, Sequence
+
+import can
+import numpy as np
+
+from .encoder import SensorEncoder
+from .profile import Profile
+
+WrenchSource = Callable[[str, float], Sequence[float]]
+FaultsAt = Callable[[str, float], Iterable[str]]   # (handle, t) -> kinds of the active faults
+GARBAGE_ID = 0x7EF
+
+
+class EmulatedDevice:
+    """Pure state machine of the sensors: commands in, frames out (no threads, no bus)."""
+
+    def __init__(self, profile: Profile, base_ids: Mapping[str, int], wrench_source: WrenchSource,
+                 rate_hz: float | None = None, noise_std: tuple[float, float] = (0.0, 0.0),
+                 seed: int = 0, faults_at: FaultsAt | None = None) -> None:
+        self.profile = profile
+        self.rate_hz = rate_hz or profile.rate_hz
+        self.encoders = {h: SensorEncoder(profile, b) for h, b in base_ids.items()}
+        self.streaming = {h: False for h in base_ids}
+        self.sample_numbers = {h: 0 for h in base_ids}
+        self.wrench_source = wrench_source
+        self.noise_std = noise_std
+        self.faults_at = faults_at or (lambda handle, t: ())
+        self._rng = np.random.default_rng(seed)
+        self._commands: dict[tuple[int, bytes], tuple[str, str]] = {}
+        for handle, base in base_ids.items():
+            for name, command in profile.commands.items():
+                self._commands[(base + command.offset, command.data)] = (handle, name)
+
+    def on_frame(self, can_id: int, data: bytes, t: float) -> list[tuple[int, bytes]]:
+        """A frame from the host; returns the frames to send in reply (possibly none)."""
+        entry = self._commands.get((can_id, bytes(data)))
+        if entry is None:
+            return []
+        handle, name = entry
+        if name == 'start':
+            self.streaming[handle] = True
+        elif name == 'stop':
+            self.streaming[handle] = False
+        elif name == 'request':
+            return self.sample(handle, t)
+        return []
+
+    def streaming_frames(self, t: float) -> list[tuple[int, bytes]]:
+        """One sample of every started streaming sensor (call at the sample rate)."""
+        out = []
+        for handle, on in self.streaming.items():
+            if on:
+                out += self.sample(handle, t)
+        return out
+
+    def sample(self, handle: str, t: float) -> list[tuple[int, bytes]]:
+        """The frames of the next sample of ``handle`` at device time ``t`` (faults applied)."""
+        number = self.sample_numbers[handle]
+        self.sample_numbers[handle] = number + 1
+        faults = set(self.faults_at(handle, t))
+        if 'dropout' in faults:
+            return []
+        wrench = np.asarray(self.wrench_source(handle, t), dtype=float)
+        force_std, torque_std = self.noise_std
+        if force_std or torque_std:
+            wrench = wrench + self._rng.normal(0.0, 1.0, 6) * np.repeat([force_std, torque_std], 3)
+        status = 0
+        if 'overload' in faults:
+            if self.profile.overload_mask:
+                status = self.profile.overload_mask
+            elif self.profile.full_scale is not None:
+                wrench = 1.5 * np.asarray(self.profile.full_scale)
+        encoder = self.encoders[handle]
+        frames = encoder.encode(wrench, status=status, sample_number=number)
+        if 'garbage' in faults:
+            frames = self._garbage(frames) + frames
+        return frames
+
+    def _garbage(self, frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
+        first_id, first = frames[0]
+        junk = [(first_id, first[:-1] or b'\x00\x00'), (GARBAGE_ID, bytes(self._rng.integers(0, 256, 8, dtype=np.uint8)))]
+        sig = self.profile.frames[0].signals[0]
+        if sig.is_float:
+            nan = bytearray(first)
+            nan[sig.start:sig.end] = sig.codec.pack(math.nan)
+            junk.append((first_id, bytes(nan)))
+        return junk
+
+
+class DeviceLoop:
+    """Runs an EmulatedDevice on a python-can bus in a thread: answers commands, streams at rate."""
+
+    def __init__(self, device: EmulatedDevice, bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> None:
+        self.device = device
+        self.bus = bus
+        self.frames_sent = 0
+        self.send_errors = 0
+        self._clock = clock
+        self._t0 = clock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='loadcell-emulator', daemon=True)
+
+    def elapsed(self) -> float:
+        return self._clock() - self._t0
+
+    def start(self) -> None:
+        self._t0 = self._clock()
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        for can_id, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+                self.frames_sent += 1
+            except Exception:  # noqa: BLE001 - the emulator keeps running whatever the bus does
+                self.send_errors += 1
+
+    def _run(self) -> None:
+        period = 1.0 / self.device.rate_hz
+        next_due = self.elapsed()
+        while not self._stop.is_set():
+            now = self.elapsed()
+            try:
+                msg = self.bus.recv(timeout=max(0.0, min(next_due - now, 0.05)))
+            except (can.CanError, struct.error, ValueError):
+                self.send_errors += 1
+                self._stop.wait(0.05)
+                continue
+            now = self.elapsed()
+            if msg is not None:
+                self._send(self.device.on_frame(msg.arbitration_id, msg.data, now))
+            if now >= next_due:
+                self._send(self.device.streaming_frames(now))
+                next_due += period
+                if now - next_due > 10 * period:
+                    next_due = now + period

@@ -1,0 +1,22 @@
+"""Exceptions of the CAN decoding layer (python-can style: specific classes, ValueError based)."""
+
+
+class CanProfileError(ValueError):
+    """A protocol profile (YAML/DBC) or a per-sensor setting is invalid.
+
+    ``name`` is the offending key or parameter (for example ``frames[1].signals[0].type``).
+    """
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f'{name}: {reason}')
+        self.name = name
+        self.reason = reason
+
+
+class InvalidCanParameterError(ValueError):
+    """A node parameter is invalid; ``name`` is the parameter (for example ``left.base_id``)."""
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"invalid parameter '{name}': {reason}")
+        self.name = name
+        self.reason = reason

@@ -1,0 +1,88 @@
+"""Load-cell emulator: speaks a CAN profile on a python-can bus as the real sensors would.
+
+Streaming profiles (SRI) stay silent until the host's start command; polled profiles (ATI) answer
+each request. Wrenches come from a scenario file (walker_dynamics.scenario, frame-1 axes = load-cell
+axes with the identity mounting) at the scenario time since the emulator started, plus the
+scenario's noise and faults (garbage frames, drop-outs, overload) when enabled.
+"""
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import can
+from rclpy.node import Node
+
+from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
+from walker_dynamics.can_driver_node import (BUS_PARAMETERS, HANDLES, check_base_ids, declare_parameters,
+                                             load_profile, parse_cli, run_node)
+from walker_dynamics.scenario import Scenario, ScenarioError
+
+NODE_NAME = 'loadcell_emulator'
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    **BUS_PARAMETERS,
+    'scenario': ('scenarios/demo.yaml', 'scenario file (absolute, or under config/)'),
+    'rate_hz': (0.0, 'streaming rate, Hz (0: the scenario rate)'),
+    'noise': (True, "add the scenario's noise"),
+    'faults': (True, "inject the scenario's faults"),
+    'loop': (False, 'restart the scenario at its end (false: hold the last wrench)'),
+}
+
+
+class LoadCellEmulatorNode(Node):
+    """Owns the emulated device thread; ``scenario`` may be given in-process instead of the file."""
+
+    def __init__(self, scenario: Any | None = None, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        values = declare_parameters(self, PARAMETERS)
+        profile = load_profile(values)
+        base_ids = check_base_ids(values, profile)
+        if scenario is None:
+            path = resolve_config_path(str(values['scenario']))
+            try:
+                scenario = Scenario.from_yaml(path)
+            except (OSError, ScenarioError) as exc:
+                raise InvalidCanParameterError('scenario', f'{path}: {exc}') from exc
+        self.scenario = scenario
+        rate_hz = float(values['rate_hz']) or float(getattr(scenario, 'rate_hz', profile.rate_hz))
+        if not rate_hz > 0:
+            raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
+        noise = scenario.noise if values['noise'] else {}
+        self._loop = bool(values['loop'])
+        self.device = EmulatedDevice(
+            profile, base_ids, self._wrench, rate_hz=rate_hz,
+            noise_std=(float(noise.get('force', 0.0)), float(noise.get('torque', 0.0))),
+            seed=int(noise.get('seed', 0)),
+            faults_at=(lambda handle, t: scenario.faults_at(self._scenario_time(t), handle))
+            if values['faults'] else None)
+        self.bus = can.Bus(interface=str(values['interface']), channel=str(values['channel']),
+                           bitrate=int(values['bitrate']), receive_own_messages=False)
+        self.loop = DeviceLoop(self.device, self.bus)
+        self.loop.start()
+        self.get_logger().info(
+            f"emulating {profile.name} ({profile.mode}, {rate_hz:g} Hz) on {values['interface']}:{values['channel']}, "
+            + ', '.join(f'{h} base {b:#x}' for h, b in base_ids.items()))
+
+    def _scenario_time(self, t: float) -> float:
+        duration = self.scenario.duration
+        return t % duration if self._loop and duration > 0 else min(t, duration)
+
+    def _wrench(self, handle: str, t: float):
+        left, right = self.scenario.wrench_at(self._scenario_time(t))
+        return left if handle == HANDLES[0] else right
+
+    def destroy_node(self) -> None:
+        self.loop.stop()
+        self.bus.shutdown()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run walker_dynamics loadcell_emulator``."""
+    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS)
+    return run_node(LoadCellEmulatorNode, NODE_NAME, ros_args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

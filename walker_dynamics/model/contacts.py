@@ -1,0 +1,54 @@
+"""The five ground contacts of the walker and the slip-mode flags.
+
+Each contact is one direction in which the ground can push on a wheel: a row ``a`` of the contact
+Jacobian (the contact's slip velocity is ``a·q̇``, its force enters the equations as ``aᵀ·f``) and a
+friction limit. A contact *sticks* (it is a constraint ``a·q̇ = 0`` whose force must stay within the
+limit) or *slips* (its force is the limit, opposing the slip).
+
+- REAR_LATERAL, CASTER_LATERAL: the document's two nonholonomic constraints (eqs. 24, 30) with the
+  multipliers λ1, λ2 and limits μ_n·(N2+N3), μ_n·N1. Sliding sideways = the constraint is dropped.
+- CASTER_ROLL, LEFT_ROLL, RIGHT_ROLL: rolling resistance μ·N_i along each wheel's rolling direction
+  (eqs. 36, 40, 41). A wheel that rolls feels μ·N_i against its motion; a wheel at rest holds up to
+  μ·N_i, so a walker pushed below break-away stays put.
+"""
+from __future__ import annotations
+
+from enum import IntEnum, IntFlag
+
+
+class Mode(IntFlag):
+    """Which lateral constraints are broken: 0 = both rolling (document case 1), 3 = both sliding."""
+
+    REAR_SLIDING = 1
+    CASTER_SLIDING = 2
+
+
+class Contact(IntEnum):
+    """Index of a contact in the arrays the model uses (rows of ``contact_rows``)."""
+
+    REAR_LATERAL = 0
+    CASTER_LATERAL = 1
+    CASTER_ROLL = 2
+    LEFT_ROLL = 3
+    RIGHT_ROLL = 4
+
+
+LATERAL = (Contact.REAR_LATERAL, Contact.CASTER_LATERAL)
+ROLLING = (Contact.CASTER_ROLL, Contact.LEFT_ROLL, Contact.RIGHT_ROLL)
+ALL = tuple(Contact)
+
+
+def mode_from_sticking(sticking: tuple[bool, ...]) -> Mode:
+    """The slip-mode flags of a contact configuration (a lateral contact that does not stick slides)."""
+    mode = Mode(0)
+    if not sticking[Contact.REAR_LATERAL]:
+        mode |= Mode.REAR_SLIDING
+    if not sticking[Contact.CASTER_LATERAL]:
+        mode |= Mode.CASTER_SLIDING
+    return mode
+
+
+def limits(mu: float, mu_n: float, normal: tuple[float, float, float]) -> tuple[float, ...]:
+    """Friction limit of each contact in N from the normal forces (N1, N2, N3); a lifted wheel gives 0."""
+    n1, n2, n3 = (max(value, 0.0) for value in normal)
+    return (mu_n * (n2 + n3), mu_n * n1, mu * n1, mu * n2, mu * n3)

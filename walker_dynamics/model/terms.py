@@ -1,0 +1,123 @@
+"""The terms of the equations of motion, M(q) q̈ + C(q, q̇) = Q + Σ a_iᵀ f_i, in plain floats.
+
+Derived from first principles (positions of the two centres of mass, the contact points and the
+load cells as functions of q = [x_w, y_w, θ_w, θ_c]) and checked against a sympy Lagrangian in the
+tests; they agree with the document's eqs. 16 (M), 17 (C), 44/45 (A) and 47 (Q). Everything here is
+float arithmetic on tuples: it is the hot path of the integrator, so it avoids numpy's per-call cost.
+
+Geometry (frame 1, see NOTES.md): body-2 axes are frame-1 axes rotated by π/2 − θ_c; the caster
+wheel contact sits at hinge + L_c·(sin θ_c, cos θ_c), so θ_c = π trails behind the hinge.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+from .params import WalkerParams
+
+
+class Terms(NamedTuple):
+    """Velocity-level terms at one state; rows are indexed by ``contacts.Contact``."""
+
+    mass: tuple[tuple[float, ...], ...]
+    """M(q), 4×4, kg / kg·m / kg·m²."""
+    coupling: tuple[float, ...]
+    """C(q, q̇), 4, the velocity-product (centripetal/Coriolis) terms, N / N·m."""
+    rows: tuple[tuple[float, ...], ...]
+    """a_i(q), 5×4: slip velocity of contact i is a_i·q̇ (m/s)."""
+    rows_dot_qd: tuple[float, ...]
+    """ȧ_i·q̇, 5, m/s²: the velocity-product part of the contacts' slip acceleration."""
+
+
+class Loads(NamedTuple):
+    """What the hands do: generalized handle forces and the quasi-static normal forces."""
+
+    handle: tuple[float, float, float, float]
+    """generalized force of both handle wrenches, N / N / N·m / N·m."""
+    normal: tuple[float, float, float]
+    """(N1 caster, N2 left rear, N3 right rear), N; negative = that wheel would lift."""
+
+
+def terms(p: WalkerParams, q: Sequence[float], qd: Sequence[float]) -> Terms:
+    """M, C and the contact rows at (q, q̇)."""
+    _, _, th_w, th_c = q
+    xd, yd, thd_w, thd_c = qd
+    sw, cw = math.sin(th_w), math.cos(th_w)
+    sc, cc = math.sin(th_c), math.cos(th_c)
+    sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
+    cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
+    m1, m2 = p.m1, p.m2
+    u1, v1, u2, v2, xc, yc, lc = p.u1, p.v1, p.u2, p.v2, p.x_c, p.y_c, p.L_c
+
+    # ∂(COM 1)/∂θ_w, and the parts of ∂(COM 2)/∂(θ_w, θ_c): hinge (h) and caster-COM (e) terms.
+    g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
+    hx, hy = -xc * sw - yc * cw, xc * cw - yc * sw
+    ex, ey = -u2 * cd - v2 * sd, u2 * sd - v2 * cd
+    j2x, j2y = hx + ex, hy + ey
+    i2_com = p.I2 - m2 * (u2 * u2 + v2 * v2)
+
+    m = m1 + m2
+    m13 = m1 * g1x + m2 * j2x
+    m23 = m1 * g1y + m2 * j2y
+    m14 = -m2 * ex
+    m24 = -m2 * ey
+    m33 = p.I1 + m2 * (j2x * j2x + j2y * j2y) + i2_com
+    m34 = -m2 * (j2x * ex + j2y * ey) - i2_com
+    m44 = m2 * (ex * ex + ey * ey) + i2_com
+    mass = ((m, 0.0, m13, m14), (0.0, m, m23, m24), (m13, m23, m33, m34), (m14, m24, m34, m44))
+
+    # C = Σ m Jᵀ (J̇ q̇): centripetal accelerations of the two centres of mass.
+    w2 = thd_w * thd_w
+    a2 = (thd_w - thd_c) ** 2
+    a1x, a1y = -w2 * (u1 * cw - v1 * sw), -w2 * (u1 * sw + v1 * cw)
+    b2x = -w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
+    b2y = -w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
+    coupling = (m1 * a1x + m2 * b2x,
+                m1 * a1y + m2 * b2y,
+                m1 * (g1x * a1x + g1y * a1y) + m2 * (j2x * b2x + j2y * b2y),
+                -m2 * (ex * b2x + ey * b2y))
+
+    arm = xc * sc + yc * cc + lc     # moment arm of the caster's lateral force about the origin
+    roll_arm = xc * cc - yc * sc
+    half = 0.5 * p.L
+    rows = ((cw, sw, 0.0, 0.0),
+            (-cd, sd, arm, -lc),
+            (sd, cd, roll_arm, 0.0),
+            (-sw, cw, -half, 0.0),
+            (-sw, cw, half, 0.0))
+    rel = thd_c - thd_w
+    rear_dot = -thd_w * (cw * xd + sw * yd)
+    rows_dot_qd = (thd_w * (-sw * xd + cw * yd),
+                   rel * (sd * xd + cd * yd) + roll_arm * thd_c * thd_w,
+                   rel * (cd * xd - sd * yd) - (xc * sc + yc * cc) * thd_c * thd_w,
+                   rear_dot,
+                   rear_dot)
+    return Terms(mass, coupling, rows, rows_dot_qd)
+
+
+def loads(p: WalkerParams, q: Sequence[float], left: Sequence[float], right: Sequence[float]) -> Loads:
+    """Generalized handle forces and normal forces for the two handle wrenches (frame-1 axes)."""
+    th_w, th_c = q[2], q[3]
+    sw, cw = math.sin(th_w), math.cos(th_w)
+    sc, cc = math.sin(th_c), math.cos(th_c)
+    fx1, fy1, fz1, tx1, ty1, tz1 = left
+    fx2, fy2, fz2, tx2, ty2, tz2 = right
+    xl, yl, h = p.x_lc, p.y_lc, p.h
+    fx, fy = fx1 + fx2, fy1 + fy2
+    handle = (cw * fx - sw * fy,
+              sw * fx + cw * fy,
+              -yl * fx + xl * (fy2 - fy1) + tz1 + tz2,
+              0.0)
+
+    # Quasi-static vertical balance (eq. 31, exact caster-contact geometry and caster COM).
+    m = p.m1 + p.m2
+    weight = m * p.g
+    x_com = (p.m1 * p.u1 + p.m2 * (p.x_c + p.u2 * sc - p.v2 * cc)) / m
+    y_com = (p.m1 * p.v1 + p.m2 * (p.y_c + p.u2 * cc + p.v2 * sc)) / m
+    x_p, y_p = p.x_c + p.L_c * sc, p.y_c + p.L_c * cc
+    moment_x = yl * (fz1 + fz2) - h * fy + tx1 + tx2            # about the rear axle (frame-1 x)
+    moment_y = h * fx + xl * (fz1 - fz2) + ty1 + ty2            # about frame-1 y through the origin
+    n1 = (weight * y_com - moment_x) / y_p
+    rear_sum = weight - fz1 - fz2 - n1
+    rear_diff = (2.0 / p.L) * (x_p * n1 - moment_y - weight * x_com)   # N2 − N3
+    return Loads(handle, (n1, 0.5 * (rear_sum + rear_diff), 0.5 * (rear_sum - rear_diff)))

@@ -1,0 +1,306 @@
+"""model_node: the walker dynamics model live on the ROS 2 graph.
+
+Subscribes to the two handle wrenches (sensor-data QoS), runs the model at a fixed ``rate_hz`` on the
+node clock (sim time works), publishes odometry, caster joint, normal and constraint forces and the
+slip mode (reliable, keep last), /diagnostics at about 1 Hz and offers ``~/reset``. All behaviour
+lives in walker_dynamics.engine and walker_dynamics.messages; this module only wires ROS to them.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import rclpy
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import JointState
+from std_msgs.msg import UInt8
+from std_srvs.srv import Trigger
+from diagnostic_msgs.msg import DiagnosticArray
+
+from walker_dynamics.engine import (
+    HANDLES, IDENTITY_ROTATION, InvalidRunnerParameterError, ModelRunner, RunnerConfig)
+from walker_dynamics.messages import (
+    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
+    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
+    OutputConfig, stamp_to_seconds, tick_messages, wrench_to_array)
+from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
+
+NODE_NAME = 'model_node'
+MODEL_PREFIX = 'model.'
+EXIT_INVALID_PARAMETER = 2
+
+
+class InvalidNodeParameterError(ValueError):
+    """A parameter of model_node is missing, of the wrong type or out of range; ``name`` names it."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(f'invalid parameter {name!r}: {message}')
+        self.name = name
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: name, default (None: required), kind, description with units."""
+
+    name: str
+    default: Any
+    kind: str
+    description: str
+
+
+_DEFAULTS = RunnerConfig()
+_OUTPUT_DEFAULTS = OutputConfig()
+
+NODE_PARAMETERS = (
+    Param('rate_hz', _DEFAULTS.rate_hz, 'float', 'Hz, output and tick rate, (0, 1000]'),
+    Param('substeps', _DEFAULTS.substeps, 'int', 'model steps per tick (dt = 1/(rate_hz·substeps))'),
+    Param('max_catchup_ticks', _DEFAULTS.max_catchup_ticks, 'int',
+          'periods integrated at most in one late tick; older lag is dropped and counted'),
+    Param('input_timeout', _DEFAULTS.input_timeout, 'float',
+          's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero'),
+    Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped'),
+    Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped'),
+    *(Param(f'{handle}_handle.mounting_rotation', list(IDENTITY_ROTATION), 'floats9',
+            f'row-major 3×3 rotation from the {handle} load-cell axes to frame-1 axes') for handle in HANDLES),
+    Param('initial_pose.x_w', _DEFAULTS.initial_pose[0], 'float', 'm, initial x_w in the model frame 0'),
+    Param('initial_pose.y_w', _DEFAULTS.initial_pose[1], 'float', 'm, initial y_w in the model frame 0'),
+    Param('initial_pose.theta_w', _DEFAULTS.initial_pose[2], 'float', 'rad, initial heading theta_w'),
+    Param('odom_frame_id', _OUTPUT_DEFAULTS.odom_frame_id, 'str', 'frame of the odometry pose'),
+    Param('base_frame_id', _OUTPUT_DEFAULTS.base_frame_id, 'str', 'frame of the walker (rear-axle midpoint)'),
+    Param('pose_covariance_diagonal', list(_OUTPUT_DEFAULTS.pose_covariance_diagonal), 'floats6',
+          'variances of x, y, z (m²), roll, pitch, yaw (rad²) of the odometry pose'),
+    Param('twist_covariance_diagonal', list(_OUTPUT_DEFAULTS.twist_covariance_diagonal), 'floats6',
+          'variances of the odometry twist (m²/s², rad²/s²)'),
+    Param('input_qos_depth', 5, 'int', 'keep-last depth of the wrench subscriptions (best effort)'),
+    Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
+    Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
+)
+
+
+def model_parameters() -> tuple[Param, ...]:
+    """The model's parameters, under ``model.``; physical ones are required (no default)."""
+    defaults = WalkerParams.__dataclass_fields__
+    required = set(WalkerParams.required_names())
+    return tuple(Param(MODEL_PREFIX + name, None if name in required else defaults[name].default,
+                       'float', f'model parameter {name} (see WalkerParams)')
+                 for name in WalkerParams.names())
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """Everything model_node reads from its parameters."""
+
+    params: WalkerParams
+    runner: RunnerConfig
+    output: OutputConfig
+    input_qos_depth: int
+    output_qos_depth: int
+    diagnostics_period: float
+
+
+def read_settings(node: Node) -> NodeSettings:
+    """Declare every parameter (one place), read and validate; raises an error naming the parameter."""
+    declared = NODE_PARAMETERS + model_parameters()
+    values = {}
+    for param in declared:
+        descriptor = ParameterDescriptor(description=param.description, dynamic_typing=True)
+        node.declare_parameter(param.name, param.default, descriptor)
+        values[param.name] = _convert(param, node.get_parameter(param.name).value)
+    _reject_undeclared(node)
+    model = {name[len(MODEL_PREFIX):]: value for name, value in values.items()
+             if name.startswith(MODEL_PREFIX) and value is not None}
+    try:
+        params = WalkerParams.from_mapping(model)
+    except InvalidParameterError as error:
+        raise InvalidNodeParameterError(MODEL_PREFIX + error.name, str(error).partition(': ')[2]) from None
+    runner = RunnerConfig(
+        rate_hz=values['rate_hz'], substeps=values['substeps'],
+        input_timeout=values['input_timeout'], max_force=values['max_force'],
+        max_torque=values['max_torque'], max_catchup_ticks=values['max_catchup_ticks'],
+        mounting={handle: tuple(values[f'{handle}_handle.mounting_rotation']) for handle in HANDLES},
+        initial_pose=(values['initial_pose.x_w'], values['initial_pose.y_w'], values['initial_pose.theta_w']))
+    output = OutputConfig(
+        odom_frame_id=values['odom_frame_id'], base_frame_id=values['base_frame_id'],
+        pose_covariance_diagonal=_variances('pose_covariance_diagonal', values),
+        twist_covariance_diagonal=_variances('twist_covariance_diagonal', values))
+    for name in ('input_qos_depth', 'output_qos_depth'):
+        if values[name] < 1:
+            raise InvalidNodeParameterError(name, f'must be >= 1, got {values[name]!r}')
+    if not values['diagnostics_period'] > 0.0:
+        raise InvalidNodeParameterError('diagnostics_period', f'must be > 0 s, got {values["diagnostics_period"]!r}')
+    return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
+                        values['diagnostics_period'])
+
+
+class ModelNode(Node):
+    """The walker model on the graph: wrenches in, odometry and friends out at rate_hz."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            settings = read_settings(self)
+        except (InvalidNodeParameterError, InvalidRunnerParameterError):
+            self.destroy_node()
+            raise
+        self._output = settings.output
+        self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+        self._diagnostics = DiagnosticsWindow(self.get_name())
+        self._stale = (False, False)
+
+        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.output_qos_depth,
+                                reliability=ReliabilityPolicy.RELIABLE)
+        self._odometry = self.create_publisher(Odometry, ODOMETRY_TOPIC, output_qos)
+        self._caster_joint = self.create_publisher(JointState, CASTER_JOINT_TOPIC, output_qos)
+        self._normal_forces = self.create_publisher(Vector3Stamped, NORMAL_FORCES_TOPIC, output_qos)
+        self._constraint_forces = self.create_publisher(Vector3Stamped, CONSTRAINT_FORCES_TOPIC, output_qos)
+        self._slip_mode = self.create_publisher(UInt8, SLIP_MODE_TOPIC, output_qos)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
+
+        input_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.input_qos_depth,
+                               reliability=qos_profile_sensor_data.reliability,
+                               durability=qos_profile_sensor_data.durability)
+        for handle in HANDLES:
+            self.create_subscription(WrenchStamped, WRENCH_TOPICS[handle], self._wrench_callback(handle),
+                                     input_qos)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_timer(settings.runner.period, self._on_tick)
+        self.create_timer(settings.diagnostics_period, self._on_diagnostics)
+        self.get_logger().info(
+            f'running at {settings.runner.rate_hz:g} Hz × {settings.runner.substeps} substeps '
+            f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s')
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _wrench_callback(self, handle: str) -> Callable[[WrenchStamped], None]:
+        def on_wrench(msg: WrenchStamped) -> None:
+            self._runner.on_wrench(handle, stamp_to_seconds(msg.header.stamp), wrench_to_array(msg),
+                                   arrival=self._now())
+        return on_wrench
+
+    def _on_tick(self) -> None:
+        result = self._runner.tick(self._now())
+        if result.time_reset:
+            self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
+        self._log_stale_changes(result.stale)
+        self._diagnostics.add(result)
+        if result.steps == 0:
+            return
+        try:
+            messages = tick_messages(result, self._output)
+        except NonFiniteOutputError as error:
+            self._diagnostics.add_unpublishable()
+            self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
+            return
+        self._odometry.publish(messages.odometry)
+        self._caster_joint.publish(messages.caster_joint)
+        self._normal_forces.publish(messages.normal_forces)
+        self._constraint_forces.publish(messages.constraint_forces)
+        self._slip_mode.publish(messages.slip_mode)
+
+    def _log_stale_changes(self, stale: tuple[bool, bool]) -> None:
+        for handle, was, now in zip(HANDLES, self._stale, stale):
+            if now and not was:
+                self.get_logger().error(f'{handle} handle stale: no valid wrench for more than input_timeout, '
+                                        'taken as zero (user let go)')
+            elif was and not now:
+                self.get_logger().info(f'{handle} handle wrench back')
+        self._stale = stale
+
+    def _on_diagnostics(self) -> None:
+        array = self._diagnostics.build(self._now())
+        if array is not None:
+            self._diagnostics_pub.publish(array)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self._runner.reset()
+        response.success = True
+        response.message = 'reset to the initial pose, caster trailing, at rest'
+        self.get_logger().info(response.message)
+        return response
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run walker_dynamics model_node [--ros-args ...]``."""
+    argv = sys.argv if argv is None else argv
+    parser = argparse.ArgumentParser(
+        prog=NODE_NAME, description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog='Run with a parameters file:\n'
+               f'  {NODE_NAME} --ros-args --params-file config/walker.yaml\n'
+               'Topics: ' + ', '.join([*WRENCH_TOPICS.values(), ODOMETRY_TOPIC, CASTER_JOINT_TOPIC,
+                                      NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC, SLIP_MODE_TOPIC,
+                                      DIAGNOSTICS_TOPIC]) + '\nSee docs/model_node.md.')
+    try:
+        parser.parse_known_args(remove_ros_args(argv)[1:])
+        rclpy.init(args=argv)
+    except rclpy_implementation.RCLInvalidROSArgsError as error:
+        rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid --ros-args: {error}')
+        return EXIT_INVALID_PARAMETER
+    node = None
+    try:
+        node = ModelNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (InvalidNodeParameterError, InvalidRunnerParameterError) as error:
+        rclpy.logging.get_logger(NODE_NAME).fatal(str(error))
+        return EXIT_INVALID_PARAMETER
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _convert(param: Param, value: Any) -> Any:
+    """Check a parameter value's type (ints are fine for floats); None stays None (missing)."""
+    if value is None:
+        return None
+    if param.kind == 'float':
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise InvalidNodeParameterError(param.name, f'must be a finite number, got {value!r}')
+        return float(value)
+    if param.kind == 'int':
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InvalidNodeParameterError(param.name, f'must be an integer, got {value!r}')
+        return value
+    if param.kind == 'str':
+        if not isinstance(value, str) or not value:
+            raise InvalidNodeParameterError(param.name, f'must be a non-empty string, got {value!r}')
+        return value
+    length = int(param.kind.removeprefix('floats'))
+    numbers = list(value) if not isinstance(value, (str, bytes)) else []
+    if len(numbers) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                         and math.isfinite(v) for v in numbers):
+        raise InvalidNodeParameterError(param.name, f'needs {length} finite numbers, got {value!r}')
+    return [float(v) for v in numbers]
+
+
+def _variances(name: str, values: dict[str, Any]) -> tuple[float, ...]:
+    if any(v < 0.0 for v in values[name]):
+        raise InvalidNodeParameterError(name, f'variances must be >= 0, got {values[name]!r}')
+    return tuple(values[name])
+
+
+def _reject_undeclared(node: Node) -> None:
+    """A parameter in the file that the node does not know is a typo: name it and stop."""
+    for name in node._parameter_overrides:  # noqa: SLF001 (rclpy keeps the file's values only here)
+        if not node.has_parameter(name) and not name.startswith('qos_overrides.'):
+            raise InvalidNodeParameterError(name, 'unknown parameter of model_node')
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,335 @@
+"""offline: run the walker model over a bag's handle wrenches, as fast as possible, deterministically.
+
+The run goes through the same code as ``model_node`` (walker_dynamics.engine.ModelRunner for the
+physics and input handling, walker_dynamics.messages for the output messages, model_node's parameter
+reading for the parameters file), on the bag's receive times instead of the node clock:
+
+- every wrench message is handed to the runner as the node's subscription would, its arrival time
+  being the clock before it (``replay`` publishes a message, then ``/clock`` at its bag time);
+- the bag clock drives a tick timer of period 1/rate_hz as it drives the node's timer on sim time:
+  the first message starts the runner's grid, later ticks fire at the first clock value at or past
+  each multiple of the period (the runner rounds onto its grid and catches up after gaps).
+
+Writes to ``--out DIR``: ``model_output/`` (a bag with model_node's topics), ``model_output.csv``,
+PNG plots and ``summary.txt``; the summary is printed too.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import UInt8
+
+from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
+from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
+from walker_dynamics.messages import (
+    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
+    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
+    slip_mode_byte, stamp_to_seconds, tick_messages, wrench_to_array)
+from walker_dynamics.model import Mode, WalkerModel
+from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.progress import ProgressLine
+
+DEFAULT_PARAMS = 'walker.yaml'
+EXIT_BAG_UNREADABLE = 1
+EXIT_INVALID_PARAMETER = 2
+
+COLUMNS = (
+    't', 'stamp_ns',
+    'x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate',           # odom / base_link (REP 105)
+    'x_w', 'y_w', 'theta_w', 'theta_c', 'theta_c_rate',           # model coordinates (frame 0)
+    'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'slip_mode',
+    *(f'{h}_{c}' for h in HANDLES for c in ('Fx', 'Fy', 'Fz', 'Tx', 'Ty', 'Tz')),  # frame 1, as used
+    'stale_left', 'stale_right',
+)
+"""CSV columns, one row per published tick: t in s from the first message, stamp_ns the message
+stamp; metres, radians, m/s, rad/s, newtons, N·m."""
+
+OUTPUT_TOPICS = (
+    (ODOMETRY_TOPIC, Odometry), (CASTER_JOINT_TOPIC, JointState),
+    (NORMAL_FORCES_TOPIC, Vector3Stamped), (CONSTRAINT_FORCES_TOPIC, Vector3Stamped),
+    (SLIP_MODE_TOPIC, UInt8), (DIAGNOSTICS_TOPIC, DiagnosticArray),
+)
+
+
+@dataclass
+class OfflineResult:
+    """What a run produced: the table (COLUMNS → arrays), bag problems, runner counters."""
+
+    table: dict[str, np.ndarray]
+    issues: list[str]
+    counters: object
+    unpublishable: int
+    bag_duration: float
+    wall_time: float
+    settings: object
+    foreign: list[str] = field(default_factory=list)
+
+
+def load_settings(params_file: str | Path):
+    """model_node's settings from a parameters file, read by model_node's own parameter code.
+
+    A throw-away rclpy context holds a node named ``model_node`` (no topics, no services) that
+    declares and validates the parameters exactly as the live node does.
+    """
+    import rclpy
+    from rclpy.node import Node
+
+    from walker_dynamics.model_node import NODE_NAME, read_settings
+
+    context = rclpy.Context()
+    rclpy.init(args=['offline', '--ros-args', '--params-file', str(params_file)], context=context)
+    node = None
+    try:
+        node = Node(NODE_NAME, context=context, start_parameter_services=False, enable_rosout=False)
+        return read_settings(node)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = None,
+        progress: Optional[Callable[[float, float], None]] = None) -> OfflineResult:
+    """Run the model over the wrench topics of ``bag_path``; write model_node's topics to ``output_bag``.
+
+    ``progress(position_s, duration_s)`` is called now and then. Raises BagOpenError if the bag
+    cannot be read at all; every other problem ends up in ``OfflineResult.issues``.
+    """
+    started = time.perf_counter()
+    runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+    diagnostics = DiagnosticsWindow('offline')
+    period_ns = int(round(1e9 / settings.runner.rate_hz))
+    diagnostics_ns = int(round(settings.diagnostics_period * 1e9))
+    rows: list[tuple] = []
+    unpublishable = 0
+    handle_of = {topic: handle for handle, topic in WRENCH_TOPICS.items()}
+    if output_bag is not None:
+        qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+        for topic, msg_type in OUTPUT_TOPICS:
+            output_bag.add_topic(topic, msg_type, qos)
+
+    with BagReader(bag_path, gap_s=settings.runner.input_timeout) as reader:
+        duration = reader.duration_ns / 1e9
+        t0 = clock = next_fire = next_diagnostics = None
+
+        def tick() -> None:
+            nonlocal unpublishable, next_diagnostics
+            result = runner.tick(clock * 1e-9)
+            diagnostics.add(result)
+            if clock >= next_diagnostics:
+                array = diagnostics.build(clock * 1e-9)
+                if output_bag is not None and array is not None:
+                    output_bag.write(DIAGNOSTICS_TOPIC, array, clock)
+                next_diagnostics += diagnostics_ns
+            if result.steps == 0:
+                return
+            try:
+                messages = tick_messages(result, settings.output)
+            except NonFiniteOutputError:
+                unpublishable += 1
+                diagnostics.add_unpublishable()
+                return
+            rows.append(_row(result, runner, t0))
+            if output_bag is not None:
+                for topic, msg in ((ODOMETRY_TOPIC, messages.odometry),
+                                   (CASTER_JOINT_TOPIC, messages.caster_joint),
+                                   (NORMAL_FORCES_TOPIC, messages.normal_forces),
+                                   (CONSTRAINT_FORCES_TOPIC, messages.constraint_forces),
+                                   (SLIP_MODE_TOPIC, messages.slip_mode)):
+                    output_bag.write(topic, msg, clock)
+
+        expected = {topic: WrenchStamped for topic in handle_of}
+        for count, message in enumerate(reader.messages(expected)):
+            if clock is None:  # the first clock value starts the runner's grid
+                t0 = clock = message.time_ns
+                next_diagnostics = t0 + diagnostics_ns
+                tick()
+                next_fire = (clock // period_ns + 1) * period_ns
+            msg = reader.decode(message)
+            if msg is not None:
+                runner.on_wrench(handle_of[message.topic], stamp_to_seconds(msg.header.stamp),
+                                 wrench_to_array(msg), arrival=clock * 1e-9)
+            clock = max(clock, message.time_ns)
+            if clock >= next_fire:  # a timer on the bag clock, phase anchored at time 0 like rcl's
+                tick()
+                next_fire = (clock // period_ns + 1) * period_ns
+            if progress is not None and count % 2000 == 0:
+                progress((clock - t0) / 1e9, duration)
+        issues = [line for line in reader.issue_summary() if not line.startswith('[foreign_topic]')]
+        foreign = [line for line in reader.issue_summary() if line.startswith('[foreign_topic]')]
+        duration = (clock - t0) / 1e9 if clock is not None else 0.0
+    table = {name: np.array([row[i] for row in rows], dtype=np.int64 if name == 'stamp_ns' else float)
+             for i, name in enumerate(COLUMNS)}
+    return OfflineResult(table, issues, runner.counters, unpublishable, duration,
+                         time.perf_counter() - started, settings, foreign)
+
+
+def _row(result: TickResult, runner: ModelRunner, t0_ns: int) -> tuple:
+    state = result.state
+    stamp_ns = int(round(result.stamp * 1e9))
+    wrenches = [np.zeros(6) if stale else runner.held_wrench(handle)
+                for handle, stale in zip(HANDLES, result.stale)]
+    return ((stamp_ns - t0_ns) / 1e9, stamp_ns,
+            *odometry_from_state(state.q, state.qd),
+            *(float(v) for v in state.q), float(state.qd[3]),
+            *(float(v) for v in state.normal_forces), *(float(v) for v in state.lam),
+            slip_mode_byte(state), *wrenches[0], *wrenches[1],
+            float(result.stale[0]), float(result.stale[1]))
+
+
+def write_csv(table: dict[str, np.ndarray], path: str | Path) -> None:
+    """The table as CSV (header = COLUMNS), full float precision (repr), deterministic."""
+    with open(path, 'w', newline='', encoding='utf-8') as stream:
+        writer = csv.writer(stream)
+        writer.writerow(COLUMNS)
+        columns = [table[name] for name in COLUMNS]
+        for i in range(len(columns[0])):
+            writer.writerow([int(c[i]) if c.dtype.kind == 'i' else repr(float(c[i])) for c in columns])
+
+
+def read_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """A table written by write_csv."""
+    data = np.genfromtxt(path, delimiter=',', names=True, dtype=None, encoding='utf-8')
+    return {name: np.asarray(data[name], dtype=np.int64 if name == 'stamp_ns' else float)
+            for name in COLUMNS}
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Headline figures of a run (m, m/s, s, N)."""
+
+    duration: float
+    distance: float
+    displacement: float
+    heading_change: float
+    max_speed: float
+    rear_sliding_time: float
+    caster_sliding_time: float
+    lift_off_times: tuple[float, ...]
+    min_normal: tuple[float, float, float]
+
+
+def summarize(table: dict[str, np.ndarray], period: float) -> Summary:
+    """Distance along the path, top speed, time each axle slid, lift-off onsets, minimum N per wheel."""
+    if len(table['t']) == 0:
+        return Summary(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (), (math.nan,) * 3)
+    x, y, mode = table['x'], table['y'], table['slip_mode'].astype(int)
+    lifted = (mode & LIFTED_BIT) != 0
+    onsets = np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
+    return Summary(
+        duration=float(table['t'][-1]),
+        distance=float(np.sum(np.hypot(np.diff(x), np.diff(y)))),
+        displacement=float(math.hypot(x[-1] - x[0], y[-1] - y[0])),
+        heading_change=float(table['yaw'][-1] - table['yaw'][0]),
+        max_speed=float(np.max(np.hypot(table['v_forward'], table['v_left']))),
+        rear_sliding_time=float(np.count_nonzero(mode & int(Mode.REAR_SLIDING)) * period),
+        caster_sliding_time=float(np.count_nonzero(mode & int(Mode.CASTER_SLIDING)) * period),
+        lift_off_times=tuple(float(table['t'][i]) for i in onsets),
+        min_normal=tuple(float(np.min(table[n])) for n in ('N1', 'N2', 'N3')),
+    )
+
+
+def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None) -> str:
+    """The one-screen text summary of a run."""
+    period = result.settings.runner.period
+    s = summarize(result.table, period)
+    speed = result.bag_duration / result.wall_time if result.wall_time > 0 else math.inf
+    lifts = ', '.join(f'{t:.2f}' for t in s.lift_off_times[:8]) or 'none'
+    lines = [
+        f'walker_dynamics offline: {bag}',
+        f'  bag time        {result.bag_duration:8.2f} s, {len(result.table["t"])} ticks at '
+        f'{result.settings.runner.rate_hz:g} Hz, run in {result.wall_time:.2f} s ({speed:.1f}x real time)',
+        f'  distance        {s.distance:8.3f} m along the path, {s.displacement:.3f} m start to end, '
+        f'heading change {math.degrees(s.heading_change):+.1f} deg',
+        f'  max speed       {s.max_speed:8.3f} m/s',
+        f'  time sliding    {s.rear_sliding_time:8.3f} s rear axle, {s.caster_sliding_time:.3f} s caster',
+        f'  lift-off events {len(s.lift_off_times):8d} (at {lifts} s)',
+        f'  min N           N1 caster {s.min_normal[0]:.1f} N, N2 left {s.min_normal[1]:.1f} N, '
+        f'N3 right {s.min_normal[2]:.1f} N',
+    ]
+    for handle in HANDLES:
+        c = result.counters.handles[handle]
+        lines.append(f'  {handle:5s} wrenches {c.received:8d} received, {c.accepted} used, dropped: '
+                     f'{c.non_finite} non-finite, {c.absurd} absurd, {c.out_of_order} out of order')
+    if result.unpublishable:
+        lines.append(f'  {result.unpublishable} ticks not published (non-finite outputs)')
+    lines += [f'  bag problem: {line}' for line in result.issues] or ['  bag problems: none']
+    lines += [f'  not used: {line.partition(": ")[0][len("[foreign_topic] "):]} '
+              f'({line.partition(": ")[2]})' for line in result.foreign]
+    if out_dir is not None:
+        lines.append(f'  outputs in {out_dir}/: model_output/ (bag), model_output.csv, *.png, summary.txt')
+    return '\n'.join(lines)
+
+
+def process(bag: str | Path, out_dir: str | Path, params_file: str | Path, *, storage: str = 'mcap',
+            plots: bool = True, show_progress: bool = True) -> OfflineResult:
+    """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = load_settings(params_file)
+    bar = ProgressLine('offline', 1.0, enabled=show_progress)
+
+    def progress(position: float, duration: float) -> None:
+        bar.total = max(duration, 1e-9)
+        bar.update(position)
+
+    with BagWriter(out / 'model_output', storage=storage) as writer:
+        result = run(bag, settings, output_bag=writer, progress=progress)
+    bar.total = max(result.bag_duration, 1e-9)
+    bar.finish(result.bag_duration)
+    write_csv(result.table, out / 'model_output.csv')
+    if plots and len(result.table['t']):
+        from walker_dynamics.plots import plot_all
+        plot_all(result.table, settings.params, out, period=settings.runner.period)
+    (out / 'summary.txt').write_text(summary_text(result, str(bag), out) + '\n', encoding='utf-8')
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run walker_dynamics offline BAG --out DIR``."""
+    parser = argparse.ArgumentParser(
+        prog='offline', description=__doc__.splitlines()[0],
+        epilog='Example: offline test/data/sample_bag --out /tmp/walker_run  (see docs/bags.md)')
+    parser.add_argument('bag', help='rosbag2 directory (sqlite3 or mcap) or a bare .db3/.mcap file')
+    parser.add_argument('--out', required=True, help='output directory (created if needed)')
+    parser.add_argument('--params', default=DEFAULT_PARAMS,
+                        help='model_node parameters file (default: the package config/walker.yaml)')
+    parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
+                        help='storage format of the output bag (default mcap)')
+    parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    params = resolve_config_path(args.params)
+    out = Path(args.out)
+    if (out / 'model_output').exists():
+        print(f'offline: {out / "model_output"} exists already; choose an empty --out', file=sys.stderr)
+        return EXIT_BAG_UNREADABLE
+    try:
+        result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
+                         show_progress=not args.quiet)
+    except BagOpenError as error:
+        print(f'offline: {error}', file=sys.stderr)
+        return EXIT_BAG_UNREADABLE
+    except ValueError as error:  # invalid parameter: InvalidNodeParameterError / InvalidRunnerParameterError
+        print(f'offline: {params}: {error}', file=sys.stderr)
+        return EXIT_INVALID_PARAMETER
+    print(summary_text(result, args.bag, out))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
