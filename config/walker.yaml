@@ -26,7 +26,7 @@ model_node:
       k: 0.01        # N*m*s/rad, viscous damping of the caster swivel
     # model_node settings (see docs/model_node.md), next to the model's parameters above.
     rate_hz: 200.0             # Hz, tick and output rate, (0, 1000]
-    substeps: 5                # model steps per tick: dt = 1/(rate_hz*substeps) = 1 ms
+    substeps: 2                # model steps per tick: dt = 1/(rate_hz*substeps) = 2.5 ms
     max_catchup_ticks: 10      # a late tick integrates at most this many periods; older lag is dropped
     input_timeout: 0.2         # s, a handle silent longer is stale: ERROR, its wrench taken as zero
     max_force: 1500.0          # N, samples with a larger |F| are dropped as absurd

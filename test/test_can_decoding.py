@@ -184,9 +184,11 @@ def test_tare_averages_the_next_samples_and_subtracts_the_bias():
     sensor = SensorDecoder('left', SRI, 0)
     bus = BusDecoder([sensor])
     sensor.request_tare(4)
-    for fz in (-10.0, -11.0, -12.0, -13.0):
+    for fz in (-10.0, -11.0, -12.0):
         (sample,) = feed_all(bus, sri_frames(0, [1.0, 0, fz, 0, 0, 0.5]))
         assert sample.wrench[2] == fz                # published unbiased while averaging
+    (sample,) = feed_all(bus, sri_frames(0, [1.0, 0, -13.0, 0, 0, 0.5]))
+    assert sample.wrench[2] == -1.5                  # the bias applies from the last averaged sample on
     assert not sensor.tare_pending
     assert sensor.bias == pytest.approx((1.0, 0, -11.5, 0, 0, 0.5))
     (sample,) = feed_all(bus, sri_frames(0, [1.0, 0, -11.5, 0, 0, 0.5]))
@@ -213,8 +215,8 @@ def test_invalid_profiles_name_the_key(key, value, name):
 def test_clock_mapper_takes_the_least_latency_and_resets_on_jumps():
     clock = ClockMapper(jump_threshold=1.0)
     assert clock.to_node_time(10.0, 110.003) == pytest.approx(110.003)
-    assert clock.to_node_time(10.001, 110.0041) == pytest.approx(110.0041)     # less latency: adopted
-    assert clock.to_node_time(10.002, 110.0082) == pytest.approx(110.0051, abs=1e-5)  # more: barely moves
+    assert clock.to_node_time(10.001, 110.0035) == pytest.approx(110.0035)     # less latency: adopted
+    assert clock.to_node_time(10.002, 110.0082) == pytest.approx(110.0045037, abs=1e-7)  # more: barely moves
     assert clock.to_node_time(10.003, 500.0) == pytest.approx(500.0)             # jump (sim time)
     assert clock.resets == 1
 

@@ -272,7 +272,7 @@ def test_tick_messages_carry_the_state_with_one_stamp():
     assert messages.slip_mode.data == slip_mode_byte(result.state)
     stamps = {stamp_to_seconds(m.header.stamp) for m in (odometry, messages.caster_joint,
                                                            messages.normal_forces, messages.constraint_forces)}
-    assert stamps == {pytest.approx(3.4, abs=1e-9)} and len(stamps) == 1
+    assert len(stamps) == 1 and stamps.pop() == pytest.approx(3.4, abs=1e-9)
 
 
 def test_slip_mode_byte_bits():

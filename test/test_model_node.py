@@ -22,7 +22,7 @@ from walker_dynamics.engine import HANDLES, ModelRunner, RunnerConfig
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench, seconds_to_stamp,
-    stamp_to_seconds)
+    slip_mode_byte, stamp_to_seconds)
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import odometry_from_state
 
@@ -79,9 +79,12 @@ class Probe:
         return self.node.get_clock().now().nanoseconds * 1e-9
 
     def reset(self) -> Trigger.Response:
+        """Call ~/reset, then drop what was still in flight from before it."""
         assert self.reset_client.wait_for_service(timeout_sec=10.0)
         future = self.reset_client.call_async(Trigger.Request())
         assert spin_until(self.node, future.done, 10.0)
+        self.spin_for(0.1)
+        self.clear()
         return future.result()
 
     def wait_for_outputs(self, count: int = 5) -> None:
@@ -172,7 +175,6 @@ class TestLiveNode:
     def test_forward_push_moves_along_odom_x(self, live_node):
         probe, _ = live_node
         probe.reset()
-        probe.clear()
         probe.push(FORWARD, FORWARD, 0.6)
         last = probe.odometry[-1]
         x, y, yaw = pose(last)
@@ -195,29 +197,39 @@ class TestLiveNode:
             expected_yaw = odometry_from_state(offline.tick(k / 200).state.q, offline.state.qd)[2]
         assert expected_yaw > 0.0, 'the model itself should turn left'
         probe.reset()
-        probe.clear()
         probe.push(left, right, 0.6)
         x, _, yaw = pose(probe.odometry[-1])
         assert x > 0.0 and yaw > 0.01
         assert probe.odometry[-1].twist.twist.angular.z > 0.0
 
-    def test_lateral_shove_sets_a_slip_bit(self, live_node):
+    @pytest.mark.parametrize('left, right, bit', [
+        # a sideways shove on both handles (+x, to the right) tips the tall walker: the left wheel lifts
+        ([40.0, 0.0, 0.0, 0.0, 0.0, 0.0], [40.0, 0.0, 0.0, 0.0, 0.0, 0.0], 0b100),
+        # twisting the handles (pull left, push right) spins it faster than the rear tyres can hold
+        ([0.0, -40.0, 0.0, 0.0, 0.0, 0.0], [0.0, 40.0, 0.0, 0.0, 0.0, 0.0], 0b001),
+    ], ids=['lateral-shove-lifts', 'twist-slides-rear'])
+    def test_shoves_set_the_slip_mode_bit_the_model_predicts(self, live_node, left, right, bit):
+        offline = offline_runner()
+        offline.tick(0.0)
+        predicted = set()
+        for k in range(1, 61):
+            offline.on_wrench('left', k / 200, left)
+            offline.on_wrench('right', k / 200, right)
+            predicted.add(slip_mode_byte(offline.tick(k / 200).state))
+        assert any(mode & bit for mode in predicted), predicted
         probe, _ = live_node
         probe.reset()
-        probe.clear()
         probe.push(np.zeros(6), np.zeros(6), 0.2)
         assert {m.data for m in probe.received[SLIP_MODE_TOPIC]} == {0}
         probe.clear()
-        shove = np.array([40.0, 0.0, -60.0, 0.0, 0.0, 0.0])
-        probe.push(shove, shove, 0.4)
+        probe.push(np.array(left), np.array(right), 0.3)
         modes = {m.data for m in probe.received[SLIP_MODE_TOPIC]}
-        assert any(mode & 0b011 for mode in modes), modes
+        assert any(mode & bit for mode in modes), modes
         assert all_finite(probe)
 
     def test_nan_wrench_is_dropped_counted_and_nothing_nan_is_published(self, live_node):
         probe, _ = live_node
         probe.reset()
-        probe.clear()
         nan = np.full(6, math.nan)
         for _ in range(20):
             probe.publish(nan, FORWARD)
@@ -238,7 +250,6 @@ class TestLiveNode:
         assert pose(probe.odometry[-1])[0] > 0.0
         response = probe.reset()
         assert response.success
-        probe.clear()
         probe.wait_for_outputs(3)
         assert pose(probe.odometry[0]) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
         assert probe.odometry[0].twist.twist.linear.x == pytest.approx(0.0, abs=1e-9)
@@ -254,7 +265,8 @@ class TestLiveNode:
 
 
 def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, rclpy_context):  # noqa: F811
-    """/clock drives the node tick by tick; its odometry equals the runner's, step for step."""
+    """/clock drives the node tick by tick: its odometry equals the runner's (the core's steps), and a
+    clock jumping back resets the model with a warning."""
     command = [str(colcon_install.executable('model_node')), '--ros-args', '--params-file', str(CONFIG),
                '-p', 'use_sim_time:=true', '-p', 'input_timeout:=10.0']
     start, period = 100.0, 1.0 / RATE_HZ
@@ -271,9 +283,19 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
             for k in range(1, ticks + 1):
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
                 assert spin_until(probe.node, lambda: len(probe.odometry) >= k, 10.0), f'no tick {k}'
+            ticked = list(probe.odometry)
+            probe.clear()
+            for _ in range(3):  # the bag loops: back to the start, then on
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
+                probe.spin_for(0.1)
+            probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + period)))
+            assert spin_until(probe.node, lambda: len(probe.odometry) >= 1, 10.0), 'no tick after the jump'
         finally:
             probe.destroy()
-    got = {round((stamp_to_seconds(m.header.stamp) - start) / period): m for m in probe.odometry}
+    assert stamp_to_seconds(probe.odometry[0].header.stamp) == pytest.approx(start + period, abs=1e-9)
+    assert pose(probe.odometry[0]) == (0.0, 0.0, 0.0)
+    assert 'clock jumped back' in (tmp_path / 'model_node.log').read_text(encoding='utf-8')
+    got = {round((stamp_to_seconds(m.header.stamp) - start) / period): m for m in ticked}
     assert sorted(got) == list(range(1, ticks + 1))
     offline = offline_runner(input_timeout=10.0)
     offline.tick(start)
@@ -291,7 +313,7 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
 
 
 @pytest.mark.parametrize('line, name', [('m1: 9.0 ', 'm1: -9.0'), ('rate_hz: 200.0', 'rate_hz: 5000.0'),
-                                        ('substeps: 5 ', 'substeps: 0 ')])
+                                        ('substeps: 2 ', 'substeps: 0 ')])
 def test_invalid_yaml_exits_non_zero_naming_the_parameter(colcon_install, tmp_path, line, name):  # noqa: F811
     bad = tmp_path / 'walker.yaml'
     text = CONFIG.read_text(encoding='utf-8')

@@ -12,6 +12,7 @@ Input handling (also in docs/model_node.md):
 - a handle with no accepted sample for more than ``input_timeout`` s is *stale*: its wrench counts
   as zero (the user let go) until a good sample arrives again;
 - a clock that jumps backwards (a bag looping) resets the model to the initial pose;
+- a model step that fails (diverges) keeps the state of before it, ends the tick early and is counted;
 - a tick that finds more than ``max_catchup_ticks`` periods elapsed integrates only that many and
   drops the rest of the lag (counted), so lag never accumulates.
 """
@@ -25,7 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from walker_dynamics.model import WalkerModel, WalkerState
+from walker_dynamics.model import NonFiniteStateError, SingularSystemError, WalkerModel, WalkerState
+from walker_dynamics.model.frames import wrench_to_frame1
 
 HANDLES = ('left', 'right')
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -62,7 +64,7 @@ class RunnerConfig:
     """
 
     rate_hz: float = 200.0
-    substeps: int = 5
+    substeps: int = 2
     input_timeout: float = 0.2
     max_force: float = 1500.0
     max_torque: float = 300.0
@@ -124,6 +126,7 @@ class RunnerCounters:
     overruns: int = 0
     skipped_periods: int = 0
     time_resets: int = 0
+    failed_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -152,7 +155,7 @@ class ModelRunner:
     def __init__(self, model: WalkerModel, config: RunnerConfig):
         self.model = model
         self.config = config
-        self._rotations = {h: np.asarray(config.mounting[h], dtype=float).reshape(3, 3) for h in HANDLES}
+        self._rotations = {h: np.asarray(config.mounting[h], dtype=float).reshape(3, 3).tolist() for h in HANDLES}
         self.counters = RunnerCounters()
         self.reset()
 
@@ -190,8 +193,7 @@ class ModelRunner:
             setattr(counts, reason.value, getattr(counts, reason.value) + 1)
             return reason
         counts.accepted += 1
-        rotation = self._rotations[handle]
-        self._held[handle] = np.concatenate((rotation @ values[:3], rotation @ values[3:]))
+        self._held[handle] = np.array(wrench_to_frame1(self._rotations[handle], values.tolist()))
         self._last_stamp[handle] = stamp
         self._last_arrival[handle] = stamp if arrival is None else arrival
         return None
@@ -219,10 +221,14 @@ class ModelRunner:
         periods = self._periods_due(now)
         left, right = (np.zeros(6) if is_stale else self._held[handle]
                        for handle, is_stale in zip(HANDLES, stale))
-        steps = periods * self.config.substeps
+        steps = 0
         state = self._state
-        for _ in range(steps):
-            state = self.model.step(state, left, right, self.config.dt)
+        try:
+            for _ in range(periods * self.config.substeps):
+                state = self.model.step(state, left, right, self.config.dt)
+                steps += 1
+        except (NonFiniteStateError, SingularSystemError):
+            self.counters.failed_steps += 1
         self._state = state
         self.counters.ticks += 1
         self.counters.steps += steps

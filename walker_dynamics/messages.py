@@ -123,8 +123,8 @@ def tick_messages(result: TickResult, config: OutputConfig) -> TickMessages:
 class DiagnosticsWindow:
     """Collects ticks between two /diagnostics messages and builds the DiagnosticArray.
 
-    Levels: ERROR while a handle is stale; WARN when samples were dropped, ticks overran or the clock
-    jumped back within the window; OK otherwise.
+    Levels: ERROR while a handle is stale; WARN when samples were dropped, ticks overran, model steps
+    failed or the clock jumped back within the window; OK otherwise.
     """
 
     def __init__(self, name: str):
@@ -187,8 +187,9 @@ class DiagnosticsWindow:
     def _dynamics_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
         counters, before = last.counters, first.counters
         if (counters.overruns > before.overruns or counters.time_resets > before.time_resets
+                or counters.failed_steps > before.failed_steps
                 or self._unpublishable > self._unpublishable_before):
-            level, message = DiagnosticStatus.WARN, 'overruns, time resets or unpublishable ticks'
+            level, message = DiagnosticStatus.WARN, 'overruns, time resets, failed steps or unpublishable ticks'
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         step_times = self._step_times or [0.0]
@@ -201,6 +202,7 @@ class DiagnosticsWindow:
             'overruns': str(counters.overruns),
             'skipped_periods': str(counters.skipped_periods),
             'time_resets': str(counters.time_resets),
+            'failed_steps': str(counters.failed_steps),
             'unpublishable_ticks': str(self._unpublishable),
         })
 

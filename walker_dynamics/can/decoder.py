@@ -14,6 +14,7 @@ from typing import Iterable, Mapping, NamedTuple, Sequence
 from .errors import CanProfileError
 from .profile import AXIS_COUNT, Profile, validate_matrix
 
+_DISCARDING = -1   # next-frame index while waiting for a sample's first frame after a rejection
 IDENTITY = tuple(tuple(1.0 if r == c else 0.0 for c in range(AXIS_COUNT)) for r in range(AXIS_COUNT))
 
 
@@ -135,19 +136,23 @@ class SensorDecoder:
         dlc, signals = self._frames[index]
         if len(data) != dlc:
             counters.bad_dlc += 1
-            self._reset()
+            self._discard()
             return None
         if index != self._next_index:
-            counters.incomplete += 1
-            self._reset()
             if index != 0:
+                if self._next_index != _DISCARDING:
+                    counters.incomplete += 1
+                self._discard()
                 return None
+            if self._next_index > 0:
+                counters.incomplete += 1
+            self._reset()
         partial = self._partial
         for name, unpack, start, factor, offset, is_float in signals:
             raw = unpack(data, start)[0]
             if is_float and not math.isfinite(raw):
                 counters.nonfinite += 1
-                self._reset()
+                self._discard()
                 return None
             partial[name] = raw * factor + offset
         if index != self._last_index:
@@ -159,6 +164,11 @@ class SensorDecoder:
     def _reset(self) -> None:
         self._partial = {}
         self._next_index = 0
+
+    def _discard(self) -> None:
+        """Drop the partial sample; frames until the next first frame are ignored (counted once)."""
+        self._partial = {}
+        self._next_index = _DISCARDING
 
     def _close(self, values: Mapping[str, float], timestamp: float) -> Sample | None:
         profile, counters = self.profile, self.counters

@@ -13,8 +13,9 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
+import numpy as np
 import yaml
 
 from .errors import CanProfileError
@@ -179,16 +180,15 @@ class Profile:
 
 def validate_matrix(name: str, rows: Any) -> tuple[tuple[float, ...], ...]:
     """A 6x6 matrix of finite numbers, given as 6 rows of 6 or as 36 numbers row-major."""
-    flat = [v for row in rows for v in row] if rows and isinstance(rows[0], Sequence) else list(rows)
-    if len(flat) != AXIS_COUNT * AXIS_COUNT:
-        raise CanProfileError(name, f'needs 36 numbers (6x6 row-major), got {len(flat)}')
     try:
-        values = [float(v) for v in flat]
+        flat = np.asarray(rows, dtype=float).ravel()
     except (TypeError, ValueError) as exc:
-        raise CanProfileError(name, f'not a number: {exc}') from exc
-    if not all(math.isfinite(v) for v in values):
+        raise CanProfileError(name, f'not a matrix of numbers: {exc}') from exc
+    if flat.size != AXIS_COUNT * AXIS_COUNT:
+        raise CanProfileError(name, f'needs 36 numbers (6x6 row-major), got {flat.size}')
+    if not np.all(np.isfinite(flat)):
         raise CanProfileError(name, 'contains a non-finite number')
-    return tuple(tuple(values[r * 6:(r + 1) * 6]) for r in range(6))
+    return tuple(tuple(float(v) for v in flat[r * 6:(r + 1) * 6]) for r in range(6))
 
 
 def _six_positive(name: str, values: Any) -> tuple[float, ...]:

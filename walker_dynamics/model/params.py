@@ -105,25 +105,17 @@ class WalkerParams:
         return params
 
     @classmethod
-    def from_yaml(cls, path: str | Path, node_name: str = 'model_node') -> 'WalkerParams':
+    def from_yaml(cls, path: str | Path, *overlays: str | Path, node_name: str = 'model_node') -> 'WalkerParams':
         """Read ``config/walker.yaml``: ``<node_name>: ros__parameters: model: {...}``.
 
-        A plain mapping of the parameters (no ROS wrapping) is accepted as well.
+        Later ``overlays`` (files of the same layout holding some parameters) override earlier
+        values, as repeated ``--params-file`` arguments do for a ROS 2 node. A plain mapping of
+        the parameters (no ROS wrapping) is accepted as well.
         """
-        with open(path, encoding='utf-8') as stream:
-            data = yaml.safe_load(stream)
-        if not isinstance(data, dict):
-            raise InvalidParameterError('model', f'{path} holds no mapping of parameters')
-        section = data
-        if node_name in section and isinstance(section[node_name], dict):
-            section = section[node_name]
-        if 'ros__parameters' in section:
-            section = section['ros__parameters'] or {}
-        if 'model' in section:
-            section = section['model']
-        if not isinstance(section, dict):
-            raise InvalidParameterError('model', f'{path}: "model" must be a mapping of parameters')
-        return cls.from_mapping(section)
+        values: dict[str, Any] = {}
+        for source in (path, *overlays):
+            values.update(_model_section(source, node_name))
+        return cls.from_mapping(values)
 
     def validate(self) -> None:
         """Raise InvalidParameterError for the first non-physical value."""
@@ -149,6 +141,24 @@ class WalkerParams:
                 'y_c', f'must exceed L_c = {self.L_c!r} so the caster contact stays ahead of the rear axle')
         if not 0.0 < self.regularization < 1e-3:
             raise InvalidParameterError('regularization', f'must lie in (0, 1e-3), got {self.regularization!r}')
+
+
+def _model_section(path: str | Path, node_name: str) -> dict[str, Any]:
+    """The ``model`` mapping of one parameters file."""
+    with open(path, encoding='utf-8') as stream:
+        data = yaml.safe_load(stream)
+    if not isinstance(data, dict):
+        raise InvalidParameterError('model', f'{path} holds no mapping of parameters')
+    section = data
+    if isinstance(section.get(node_name), dict):
+        section = section[node_name]
+    if 'ros__parameters' in section:
+        section = section['ros__parameters'] or {}
+    if 'model' in section:
+        section = section['model']
+    if not isinstance(section, dict):
+        raise InvalidParameterError('model', f'{path}: "model" must be a mapping of parameters')
+    return section
 
 
 def _number(name: str, value: Any) -> float:

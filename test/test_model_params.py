@@ -1,0 +1,71 @@
+"""Parameters load from the shipped YAML; every invalid value is a ValueError naming the parameter."""
+import math
+
+import pytest
+import yaml
+
+from walker_dynamics.model import InvalidParameterError, WalkerParams
+
+from model_fixtures import CONFIG
+
+
+def shipped_mapping():
+    with open(CONFIG, encoding='utf-8') as stream:
+        return dict(yaml.safe_load(stream)['model_node']['ros__parameters']['model'])
+
+
+def test_shipped_yaml_is_a_ros_parameters_file_with_every_physical_parameter():
+    params = WalkerParams.from_yaml(CONFIG)
+    assert set(shipped_mapping()) == set(WalkerParams.required_names())
+    assert params.m == pytest.approx(params.m1 + params.m2)
+    assert WalkerParams.from_mapping(shipped_mapping()) == params
+
+
+INVALID = [
+    ('m1', 0.0), ('m1', -9.0), ('m2', 0.0), ('L', 0.0), ('L_c', 0.0), ('L_c', -0.01), ('g', 0.0),
+    ('mu', -0.01), ('mu_n', -0.5), ('k', -1.0), ('h', -0.1), ('x_lc', -0.2),
+    ('I1', 0.3), ('I2', 1e-5), ('y_c', 0.03), ('regularization', 0.0), ('breakaway_margin', -1.0),
+    ('stick_velocity', -1e-6),
+]
+
+
+@pytest.mark.parametrize('name, value', INVALID)
+def test_out_of_range_values_name_the_parameter(name, value):
+    values = shipped_mapping()
+    values[name] = value
+    with pytest.raises(InvalidParameterError) as error:
+        WalkerParams.from_mapping(values)
+    assert error.value.name == name and repr(name) in str(error.value)
+    assert isinstance(error.value, ValueError)
+
+
+@pytest.mark.parametrize('name', WalkerParams.names())
+@pytest.mark.parametrize('value', [math.nan, math.inf, 'heavy', True, None])
+def test_non_numbers_and_non_finite_values_name_the_parameter(name, value):
+    values = shipped_mapping()
+    values[name] = value
+    with pytest.raises(InvalidParameterError, match=repr(name)):
+        WalkerParams.from_mapping(values)
+
+
+@pytest.mark.parametrize('name', WalkerParams.required_names())
+def test_missing_parameter_is_named(name):
+    values = shipped_mapping()
+    del values[name]
+    with pytest.raises(InvalidParameterError, match=f"'{name}'.*missing"):
+        WalkerParams.from_mapping(values)
+
+
+def test_unknown_parameter_is_named(tmp_path):
+    data = {'model_node': {'ros__parameters': {'model': {**shipped_mapping(), 'wheel_radius': 0.1}}}}
+    path = tmp_path / 'walker.yaml'
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(InvalidParameterError, match="'wheel_radius'.*unknown"):
+        WalkerParams.from_yaml(path)
+
+
+def test_overlay_file_overrides_only_its_parameters():
+    base = WalkerParams.from_yaml(CONFIG)
+    wet = WalkerParams.from_yaml(CONFIG, CONFIG.parent / 'wet_floor.yaml')
+    assert wet.mu_n == 0.15 and wet.mu_n < base.mu_n
+    assert {n for n in WalkerParams.names() if getattr(wet, n) != getattr(base, n)} == {'mu_n'}

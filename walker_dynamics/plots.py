@@ -1,0 +1,201 @@
+"""PNG plots of an offline run (matplotlib, Agg backend: no display needed).
+
+``trajectory.png``: the walker's path in the odom plane (REP 103: x forward at the start, y left),
+coloured by slip mode, heading arrows, the caster wheel's track and the walker's footprint now and
+then. ``timeline.png``: handle forces, normal forces N1–N3, λ1 and λ2 with their friction limits
+±μ_n·N, and the slip-mode / lift-off bands, on one time axis.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402 (the backend must be chosen first)
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from walker_dynamics.messages import LIFTED_BIT  # noqa: E402
+from walker_dynamics.model import Mode  # noqa: E402
+
+MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
+                int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}
+MODE_NAMES = {0: 'rolling', int(Mode.REAR_SLIDING): 'rear axle sliding',
+              int(Mode.CASTER_SLIDING): 'caster sliding',
+              int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): 'both sliding'}
+LIFT_COLOUR = '#e377c2'
+SLIDE_BAND = '#ffbb78'
+OUTSIDE = {'loc': 'upper left', 'bbox_to_anchor': (1.005, 1.0), 'borderaxespad': 0.0}
+
+
+def plot_all(table: dict[str, np.ndarray], params, out_dir: str | Path, *, period: float) -> list[Path]:
+    """Write trajectory.png and timeline.png into ``out_dir``; returns their paths."""
+    out = Path(out_dir)
+    return [plot_trajectory(table, params, out / 'trajectory.png'),
+            plot_timeline(table, params, out / 'timeline.png', period=period)]
+
+
+def _to_odom(table: dict[str, np.ndarray], x1: float, y1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Odom (x, y) of the frame-1 point (x1, y1) for every row (frame 0 → odom: (y0, −x0))."""
+    c, s = np.cos(table['theta_w']), np.sin(table['theta_w'])
+    x0 = table['x_w'] + c * x1 - s * y1
+    y0 = table['y_w'] + s * x1 + c * y1
+    return y0, -x0
+
+
+def _caster_contact(table: dict[str, np.ndarray], params) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-1 caster contact: hinge (x_c, y_c) + L_c·(sin θ_c, cos θ_c)."""
+    return (params.x_c + params.L_c * np.sin(table['theta_c']),
+            params.y_c + params.L_c * np.cos(table['theta_c']))
+
+
+def plot_trajectory(table: dict[str, np.ndarray], params, path: Path) -> Path:
+    """The path of base_link in odom with heading arrows, caster track and footprints."""
+    x, y, yaw, mode = table['x'], table['y'], table['yaw'], table['slip_mode'].astype(int)
+    t = table['t']
+    lateral = mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
+    fig, ax = plt.subplots(figsize=(9, 7.5), dpi=110)
+
+    cx1, cy1 = _caster_contact(table, params)
+    c, s = np.cos(table['theta_w']), np.sin(table['theta_w'])
+    caster_x = table['y_w'] + s * cx1 + c * cy1
+    caster_y = -(table['x_w'] + c * cx1 - s * cy1)
+    ax.plot(caster_x, caster_y, color='0.55', lw=0.9, ls='--', label='caster wheel track', zorder=1)
+
+    points = np.column_stack((x, y))
+    segments = np.stack((points[:-1], points[1:]), axis=1)
+    lines = LineCollection(segments, colors=[MODE_COLOURS[m] for m in lateral[1:]], linewidths=2.4,
+                           zorder=3)
+    ax.add_collection(lines)
+
+    span = max(np.ptp(x), np.ptp(y), 0.5)
+    footprints = np.linspace(0, len(t) - 1, min(len(t), 7)).astype(int)
+    for i in footprints:
+        _draw_footprint(ax, table, params, i)
+    arrows = np.linspace(0, len(t) - 1, min(len(t), 25)).astype(int)
+    ax.quiver(x[arrows], y[arrows], np.cos(yaw[arrows]), np.sin(yaw[arrows]), color='k',
+              angles='xy', scale_units='xy', scale=1.0 / (0.06 * span), width=0.004, zorder=4)
+
+    lifted = (mode & LIFTED_BIT) != 0
+    onsets = np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
+    if onsets.size:
+        ax.scatter(x[onsets], y[onsets], s=90, marker='*', color=LIFT_COLOUR, edgecolor='k',
+                   zorder=6, label='wheel lifts off')
+    ax.scatter([x[0]], [y[0]], s=60, marker='o', color='g', zorder=6, label=f'start (t={t[0]:.1f} s)')
+    ax.scatter([x[-1]], [y[-1]], s=60, marker='s', color='k', zorder=6, label=f'end (t={t[-1]:.1f} s)')
+
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], color=MODE_COLOURS[m], lw=2.4, label=f'path: {MODE_NAMES[m]}')
+                for m in sorted(set(lateral.tolist()) | {0})]
+    handles += [Line2D([], [], color='k', marker=r'$\rightarrow$', ls='', ms=12, label='heading'),
+                Line2D([], [], color='0.3', lw=1.0, label='walker footprint')]
+    ax.legend(handles=handles, loc='best', fontsize=8, framealpha=0.9)
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.autoscale_view()
+    ax.grid(True, alpha=0.3)
+    ax.set_xlabel('x (m, odom: forward at start)')
+    ax.set_ylabel('y (m, odom: left at start)')
+    ax.set_title('Walker trajectory (base_link = rear-axle midpoint)')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _draw_footprint(ax, table: dict[str, np.ndarray], params, i: int) -> None:
+    """Rear axle with its wheels, frame to the caster hinge and the caster arm at row ``i``."""
+    row = {k: table[k][i:i + 1] for k in ('x_w', 'y_w', 'theta_w', 'theta_c')}
+    half = params.L / 2.0
+    corners = [(-half, 0.0), (half, 0.0), (params.x_c, params.y_c), (-half, 0.0)]
+    xs, ys = zip(*(_to_odom(row, px, py) for px, py in corners))
+    ax.plot(np.concatenate(xs), np.concatenate(ys), color='0.3', lw=1.0, zorder=2)
+    for side in (-half, half):
+        wx, wy = _to_odom(row, side, 0.0)
+        ax.plot(wx, wy, 'o', color='0.2', ms=4, zorder=2)
+    cx1, cy1 = _caster_contact(row, params)
+    hx, hy = _to_odom(row, params.x_c, params.y_c)
+    kx, ky = _to_odom(row, float(cx1[0]), float(cy1[0]))
+    ax.plot([hx[0], kx[0]], [hy[0], ky[0]], color='0.2', lw=1.6, zorder=2)
+    ax.plot(kx, ky, 'o', color='0.2', ms=3, zorder=2)
+
+
+def _bands(ax, t: np.ndarray, mask: np.ndarray, colour: str, alpha: float) -> None:
+    for start, stop in _runs(mask):
+        ax.axvspan(t[start], t[stop - 1], color=colour, alpha=alpha, lw=0)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) index pairs of the True runs of ``mask``."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(int), [0]))))
+    return list(zip(edges[0::2], edges[1::2]))
+
+
+def plot_timeline(table: dict[str, np.ndarray], params, path: Path, *, period: float) -> Path:
+    """Handle forces, N1–N3, λ1/λ2 with ±μ_n·N, and the slip/lift bands over time."""
+    t, mode = table['t'], table['slip_mode'].astype(int)
+    sliding = (mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)) != 0
+    lifted = (mode & LIFTED_BIT) != 0
+    fig, axes = plt.subplots(6, 1, figsize=(12.5, 13), dpi=100, sharex=True,
+                             gridspec_kw={'height_ratios': [3, 2, 3, 2.5, 2.5, 1.2]})
+    force_ax, torque_ax, normal_ax, lam1_ax, lam2_ax, mode_ax = axes
+
+    colours = {'Fx': '#d62728', 'Fy': '#2ca02c', 'Fz': '#1f77b4'}
+    for component, colour in colours.items():
+        force_ax.plot(t, table[f'left_{component}'], color=colour, lw=1.1, label=f'left {component}')
+        force_ax.plot(t, table[f'right_{component}'], color=colour, lw=1.1, ls='--',
+                      label=f'right {component}')
+    force_ax.set_ylabel('handle force (N)\nframe 1: x right,\ny fwd, z up')
+    force_ax.legend(fontsize=7, **OUTSIDE)
+    torque_colours = {'Tx': '#d62728', 'Ty': '#2ca02c', 'Tz': '#1f77b4'}
+    for component, colour in torque_colours.items():
+        torque_ax.plot(t, table[f'left_{component}'], color=colour, lw=0.7, label=f'left {component}')
+        torque_ax.plot(t, table[f'right_{component}'], color=colour, lw=0.7, ls='--',
+                       label=f'right {component}')
+    torque_ax.set_ylabel('handle torque (N·m)')
+    torque_ax.legend(fontsize=7, **OUTSIDE)
+
+    for name, label, colour in (('N1', 'N1 caster', '#9467bd'), ('N2', 'N2 left rear', '#2ca02c'),
+                                ('N3', 'N3 right rear', '#ff7f0e')):
+        normal_ax.plot(t, table[name], color=colour, lw=1.3, label=label)
+    normal_ax.axhline(0.0, color='k', lw=0.8)
+    normal_ax.set_ylabel('normal force (N)')
+    normal_ax.legend(fontsize=8, **OUTSIDE)
+
+    rear_limit = params.mu_n * (np.maximum(table['N2'], 0.0) + np.maximum(table['N3'], 0.0))
+    caster_limit = params.mu_n * np.maximum(table['N1'], 0.0)
+    for ax, name, limit, label in ((lam1_ax, 'lambda1', rear_limit, 'λ1 rear axle (+x1)'),
+                                   (lam2_ax, 'lambda2', caster_limit, 'λ2 caster (+y2)')):
+        ax.fill_between(t, -limit, limit, color='0.85', lw=0, label='±μ_n·N friction limit')
+        ax.plot(t, limit, color='0.4', lw=0.8, ls=':')
+        ax.plot(t, -limit, color='0.4', lw=0.8, ls=':')
+        ax.plot(t, table[name], color='k', lw=1.2, label=label)
+        ax.set_ylabel(f'{label.split()[0]} (N)')
+        ax.legend(fontsize=8, **OUTSIDE)
+
+    for row, (bit, label, colour) in enumerate(((int(Mode.REAR_SLIDING), 'rear sliding', '#ff7f0e'),
+                                                (int(Mode.CASTER_SLIDING), 'caster sliding', '#9467bd'),
+                                                (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR))):
+        runs = [(t[a], max(t[b - 1] - t[a], period)) for a, b in _runs((mode & bit) != 0)]
+        mode_ax.broken_barh(runs, (2 - row - 0.4, 0.8), color=colour)
+    mode_ax.set_yticks([2, 1, 0], ['rear sliding', 'caster sliding', 'wheel lifted'], fontsize=8)
+    mode_ax.set_ylim(-0.6, 2.6)
+    mode_ax.set_xlabel('time (s from the first wrench)')
+
+    for ax in axes[:-1]:
+        _bands(ax, t, sliding, SLIDE_BAND, 0.35)
+        _bands(ax, t, lifted, LIFT_COLOUR, 0.18)
+        ax.grid(True, alpha=0.3)
+    mode_ax.grid(True, axis='x', alpha=0.3)
+    axes[0].set_title('Walker model over time (shaded: orange = a wheel slides sideways, '
+                      'pink = a wheel is lifted)', fontsize=10)
+    fig.legend(handles=[Patch(color=SLIDE_BAND, alpha=0.5, label='sliding'),
+                        Patch(color=LIFT_COLOUR, alpha=0.3, label='lifted')],
+               loc='lower right', fontsize=8)
+    fig.align_ylabels(axes)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
