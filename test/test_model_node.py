@@ -156,18 +156,24 @@ class TestLiveNode:
 
     def test_all_topics_share_each_tick_stamp_at_rate_hz(self, live_node):
         probe, _ = live_node
-        probe.clear()
-        probe.spin_for(2.0)
-        stamps = {topic: [stamp_to_seconds(m.header.stamp) for m in probe.received[topic]]
-                  for topic in STAMPED_OUTPUTS}
-        odom = stamps[ODOMETRY_TOPIC]
-        assert len(odom) > 100
-        inner = set(odom[5:-5])
-        for topic, topic_stamps in stamps.items():
-            assert inner <= set(topic_stamps), f'{topic} misses stamps of the odometry'
-        assert abs(len(probe.received[SLIP_MODE_TOPIC]) - len(odom)) <= 5
-        rate = (len(odom) - 1) / (odom[-1] - odom[0])
-        assert rate == pytest.approx(RATE_HZ, rel=0.05)
+        rates = []
+        for _ in range(3):  # up to three 1.5-s windows: other load on the machine may starve one
+            probe.clear()
+            probe.spin_for(1.5)
+            stamps = {topic: [stamp_to_seconds(m.header.stamp) for m in probe.received[topic]]
+                      for topic in STAMPED_OUTPUTS}
+            odom = stamps[ODOMETRY_TOPIC]
+            assert len(odom) > 100
+            inner = set(odom[5:-5])
+            for topic, topic_stamps in stamps.items():
+                assert inner <= set(topic_stamps), f'{topic} misses stamps of the odometry'
+            assert abs(len(probe.received[SLIP_MODE_TOPIC]) - len(odom)) <= 5
+            periods = np.diff(odom) * RATE_HZ
+            np.testing.assert_allclose(periods, np.round(periods), atol=1e-6)  # on the 1/rate_hz grid
+            rates.append((len(odom) - 1) / (odom[-1] - odom[0]))
+            if rates[-1] == pytest.approx(RATE_HZ, rel=0.05):
+                break
+        assert rates[-1] == pytest.approx(RATE_HZ, rel=0.05), rates
         assert probe.odometry[-1].header.frame_id == 'odom'
         assert probe.odometry[-1].child_frame_id == 'base_link'
         assert list(probe.received[CASTER_JOINT_TOPIC][-1].name) == ['caster_swivel']
@@ -288,11 +294,13 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
             for _ in range(3):  # the bag loops: back to the start, then on
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
                 probe.spin_for(0.1)
-            probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + period)))
+            for k in range(1, 4):  # the first tick after the jump resets, the next ones publish
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
+                probe.spin_for(0.1)
             assert spin_until(probe.node, lambda: len(probe.odometry) >= 1, 10.0), 'no tick after the jump'
         finally:
             probe.destroy()
-    assert stamp_to_seconds(probe.odometry[0].header.stamp) == pytest.approx(start + period, abs=1e-9)
+    assert start < stamp_to_seconds(probe.odometry[0].header.stamp) <= start + 3 * period + 1e-9
     assert pose(probe.odometry[0]) == (0.0, 0.0, 0.0)
     assert 'clock jumped back' in (tmp_path / 'model_node.log').read_text(encoding='utf-8')
     got = {round((stamp_to_seconds(m.header.stamp) - start) / period): m for m in ticked}

@@ -87,10 +87,9 @@ def _root(value: float, pivot: int) -> float:
     return math.sqrt(value)
 
 
-def dot(a: Sequence[float], b: Sequence[float]) -> float:
-    """Inner product of two equal-length sequences."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] if len(a) == 4 else sum(
-        x * y for x, y in zip(a, b))
+def dot4(a: Sequence[float], b: Sequence[float]) -> float:
+    """Inner product of two 4-vectors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
 
 def constrained_solve(mass_factor: tuple[float, ...], rhs: Sequence[float], rows: Sequence[Sequence[float]],
@@ -102,18 +101,31 @@ def constrained_solve(mass_factor: tuple[float, ...], rhs: Sequence[float], rows
     changes independent ones by that relative amount only.
     """
     x = solve4(mass_factor, rhs)
-    if not rows:
+    k = len(rows)
+    if not k:
         return x, []
     columns = [solve4(mass_factor, row) for row in rows]     # M⁻¹·rᵢ
-    k = len(rows)
-    schur = [[dot(rows[i], columns[j]) for j in range(k)] for i in range(k)]
-    eps = regularization * sum(schur[i][i] for i in range(k)) / k
-    for i in range(k):
-        schur[i][i] += eps
-    residual = [targets[i] - dot(rows[i], x) for i in range(k)]
-    forces = cholesky_solve(cholesky(schur), residual)
-    for j in range(k):
-        f, col = forces[j], columns[j]
+    residual = [targets[i] - dot4(rows[i], x) for i in range(k)]
+    if k == 2:                                               # the common case, unrolled
+        r0, r1 = rows
+        c0, c1 = columns
+        s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
+        eps = regularization * 0.5 * (s00 + s11)
+        s00 += eps
+        s11 += eps
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:
+            raise SingularSystemError(f'contact constraints are degenerate (det {det!r})')
+        f0 = (s11 * residual[0] - s01 * residual[1]) / det
+        f1 = (s00 * residual[1] - s01 * residual[0]) / det
+        forces = [f0, f1]
+    else:
+        schur = [[dot4(rows[i], columns[j]) for j in range(k)] for i in range(k)]
+        eps = regularization * sum(schur[i][i] for i in range(k)) / k
+        for i in range(k):
+            schur[i][i] += eps
+        forces = cholesky_solve(cholesky(schur), residual)
+    for f, col in zip(forces, columns):
         x[0] += f * col[0]
         x[1] += f * col[1]
         x[2] += f * col[2]

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 
 from . import contacts, linalg, terms
-from .contacts import ALL, Contact, Mode
+from .contacts import ALL, Mode
 from .params import WalkerParams
 
 
@@ -99,7 +99,7 @@ class WalkerModel:
                             _vec(wrench_right, 6, 'wrench_right'))
         t = terms.terms(self.params, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
-        forces = [0.0, 0.0] + [-limit[i] * _sign(linalg.dot(t.rows[i], qd)) for i in contacts.ROLLING]
+        forces = [0.0, 0.0] + [-limit[i] * _sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
         return np.array(self._applied(t, loads, qd, (False,) * 5, forces))
 
     def accelerations(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
@@ -117,7 +117,7 @@ class WalkerModel:
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-        directions = [-_sign(linalg.dot(row, qd)) for row in t.rows]
+        directions = [-_sign(linalg.dot4(row, qd)) for row in t.rows]
         qdd, forces = self._solve(t, loads, qd, sticking, [limit[i] * directions[i] for i in ALL])
         return np.array(qdd), np.array(forces[:2])
 
@@ -125,12 +125,12 @@ class WalkerModel:
         """½·q̇ᵀ·M(q)·q̇, J."""
         qd = _vec(qd, 4, 'qd')
         mass = terms.terms(self.params, _vec(q, 4, 'q'), qd).mass
-        return 0.5 * sum(qd[i] * linalg.dot(mass[i], qd) for i in range(4))
+        return 0.5 * sum(qd[i] * linalg.dot4(mass[i], qd) for i in range(4))
 
     def constraint_residual(self, state: WalkerState) -> float:
         """max |a_i·q̇| over the sticking contacts, m/s (0 when none sticks)."""
         t = terms.terms(self.params, tuple(state.q), tuple(state.qd))
-        return max((abs(linalg.dot(t.rows[i], state.qd)) for i in ALL if state.sticking[i]), default=0.0)
+        return max((abs(linalg.dot4(t.rows[i], state.qd)) for i in ALL if state.sticking[i]), default=0.0)
 
     # -- states and time stepping ----------------------------------------------------------------
     def initial_state(self, x_w: float = 0.0, y_w: float = 0.0, theta_w: float = 0.0,
@@ -153,7 +153,7 @@ class WalkerModel:
         t = terms.terms(p, q, qd)
         sticking, directions = [False] * 5, [0.0] * 5
         for i in ALL:
-            speed_i = linalg.dot(t.rows[i], qd)
+            speed_i = linalg.dot4(t.rows[i], qd)
             sticking[i] = limit[i] > 0.0 and abs(speed_i) <= p.stick_velocity
             directions[i] = 0.0 if sticking[i] or limit[i] <= 0.0 else -_sign(speed_i)
         _, forces = self._solve(t, loads, qd, sticking, [limit[i] * directions[i] for i in ALL])
@@ -184,7 +184,7 @@ class WalkerModel:
         def rate(qs: tuple, qds: tuple) -> tuple[tuple, list]:
             stage_loads = terms.loads(p, qs, left, right)
             stage_limit = contacts.limits(p.mu, p.mu_n, stage_loads.normal)
-            fixed = [stage_limit[i] * directions[i] for i in ALL]
+            fixed = [stage_limit[i] * directions[i] for i in _INDICES]
             return qds, self._solve(terms.terms(p, qs, qds), stage_loads, qds, sticking, fixed)[0]
 
         k1 = (qd, qdd)
@@ -206,7 +206,7 @@ class WalkerModel:
         """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
         rhs = list(loads.handle)
         rhs[3] -= self.params.k * qd[3]
-        for i in ALL:
+        for i in _INDICES:
             f = fixed_forces[i]
             if not sticking[i] and f != 0.0:
                 row = t.rows[i]
@@ -218,22 +218,25 @@ class WalkerModel:
                fixed_forces: Sequence[float]) -> tuple[list[float], list[float]]:
         """(q̈, five contact forces) with the sticking contacts as constraints."""
         rhs = self._applied(t, loads, qd, sticking, fixed_forces)
-        for i in range(4):
-            rhs[i] -= t.coupling[i]
-        active = [i for i in ALL if sticking[i]]
+        c = t.coupling
+        rhs[0] -= c[0]
+        rhs[1] -= c[1]
+        rhs[2] -= c[2]
+        rhs[3] -= c[3]
+        active = [i for i in _INDICES if sticking[i]]
         qdd, multipliers = linalg.constrained_solve(
             linalg.factor4(t.mass), rhs, [t.rows[i] for i in active],
             [-t.rows_dot_qd[i] for i in active], self.params.regularization)
-        forces = [0.0 if sticking[i] else fixed_forces[i] for i in ALL]
+        forces = [0.0 if sticking[i] else fixed_forces[i] for i in _INDICES]
         for i, f in zip(active, multipliers):
             forces[i] = f
         return qdd, forces
 
     def _project(self, t: terms.Terms, sticking: Sequence[bool], qd: Sequence[float]) -> tuple[float, ...]:
         """q̇ minus its M-orthogonal component that violates the sticking constraints."""
-        active = [t.rows[i] for i in ALL if sticking[i]]
+        active = [t.rows[i] for i in _INDICES if sticking[i]]
         moved, _ = linalg.constrained_solve(
-            linalg.factor4(t.mass), [linalg.dot(row, qd) for row in t.mass], active,
+            linalg.factor4(t.mass), [linalg.dot4(row, qd) for row in t.mass], active,
             [0.0] * len(active), self.params.regularization)
         return tuple(moved)
 
@@ -244,7 +247,7 @@ class WalkerModel:
         for i in ALL:
             if limit[i] <= 0.0:
                 continue
-            speed = linalg.dot(t.rows[i], qd)
+            speed = linalg.dot4(t.rows[i], qd)
             previous = state.slip_direction[i]
             if state.sticking[i]:
                 sticking[i] = True
@@ -308,6 +311,9 @@ class WalkerModel:
             slip_direction=tuple(float(d) for d in directions), contact_forces=_frozen(forces))
 
 
+_INDICES = tuple(int(i) for i in ALL)     # plain ints: indexing with IntEnum members is slower
+
+
 def _spans_all_coordinates(rows: Sequence[Sequence[float]], tolerance: float = 1e-9) -> bool:
     """True when the rows (contact constraints) have rank 4, i.e. they forbid every motion."""
     if len(rows) < 4:
@@ -315,11 +321,11 @@ def _spans_all_coordinates(rows: Sequence[Sequence[float]], tolerance: float = 1
     basis: list[list[float]] = []
     for row in rows:
         v = list(row)
-        scale = math.sqrt(linalg.dot(v, v))
+        scale = math.sqrt(linalg.dot4(v, v))
         for b in basis:
-            c = linalg.dot(v, b)
+            c = linalg.dot4(v, b)
             v = [v[i] - c * b[i] for i in range(4)]
-        norm = math.sqrt(linalg.dot(v, v))
+        norm = math.sqrt(linalg.dot4(v, v))
         if norm > tolerance * scale:
             basis.append([x / norm for x in v])
     return len(basis) == 4
