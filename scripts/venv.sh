@@ -5,13 +5,15 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${WALKER_VENV:-$ROOT/.venv}"
 STAMP="$VENV/.installed-$(cat "$ROOT/requirements.txt" "$ROOT/requirements-test.txt" "$ROOT/setup.py" | sha1sum | cut -c1-12)"
 if [ ! -f "$STAMP" ]; then
-    echo "[setup] creating $VENV (first run only)" >&2
+    echo "[setup] creating $VENV (first run only, about a minute; log: $VENV/install.log)" >&2
     python3 -m venv "$VENV"
-    "$VENV/bin/python" -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' >&2 || true
-    "$VENV/bin/python" -m pip install -q -r "$ROOT/requirements-test.txt" 2>&1 | grep -v '^WARNING: Location' >&2 || true
-    "$VENV/bin/python" -m pip install -q --no-deps -e "$ROOT" 2>&1 | grep -v '^WARNING: Location' >&2 || true
+    {
+        "$VENV/bin/python" -m pip install --upgrade pip &&
+        "$VENV/bin/python" -m pip install -r "$ROOT/requirements-test.txt" &&
+        "$VENV/bin/python" -m pip install --no-deps -e "$ROOT"
+    } > "$VENV/install.log" 2>&1 || { tail -20 "$VENV/install.log" >&2; echo "[setup] pip failed" >&2; exit 1; }
     "$VENV/bin/python" -c "import rclpy, numpy, scipy, can, cantools, rosbags, walker_dynamics" \
-        || { echo "[setup] installation into $VENV failed" >&2; exit 1; }
+        || { echo "[setup] installation into $VENV is broken, see $VENV/install.log" >&2; exit 1; }
     touch "$STAMP"
 fi
 # shellcheck disable=SC1091
