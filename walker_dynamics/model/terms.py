@@ -38,7 +38,34 @@ class Loads(NamedTuple):
     """(N1 caster, N2 left rear, N3 right rear), N; negative = that wheel would lift."""
 
 
-def terms(p: WalkerParams, q: Sequence[float], qd: Sequence[float]) -> Terms:
+class Constants(NamedTuple):
+    """The parameters the terms use, unpacked once per call (attribute lookups dominate otherwise)."""
+
+    m1: float
+    m2: float
+    u1: float
+    v1: float
+    u2: float
+    v2: float
+    x_c: float
+    y_c: float
+    L_c: float
+    I1: float
+    I2: float
+    L: float
+    x_lc: float
+    y_lc: float
+    h: float
+    g: float
+
+    @classmethod
+    def of(cls, p: WalkerParams) -> 'Constants':
+        """The constants of validated parameters ``p``."""
+        return cls(p.m1, p.m2, p.u1, p.v1, p.u2, p.v2, p.x_c, p.y_c, p.L_c, p.I1, p.I2, p.L, p.x_lc,
+                   p.y_lc, p.h, p.g)
+
+
+def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     """M, C and the contact rows at (q, q̇)."""
     _, _, th_w, th_c = q
     xd, yd, thd_w, thd_c = qd
@@ -46,22 +73,21 @@ def terms(p: WalkerParams, q: Sequence[float], qd: Sequence[float]) -> Terms:
     sc, cc = math.sin(th_c), math.cos(th_c)
     sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
     cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
-    m1, m2 = p.m1, p.m2
-    u1, v1, u2, v2, xc, yc, lc = p.u1, p.v1, p.u2, p.v2, p.x_c, p.y_c, p.L_c
+    m1, m2, u1, v1, u2, v2, xc, yc, lc, inertia1, inertia2, track = c[:12]
 
     # ∂(COM 1)/∂θ_w, and the parts of ∂(COM 2)/∂(θ_w, θ_c): hinge (h) and caster-COM (e) terms.
     g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
     hx, hy = -xc * sw - yc * cw, xc * cw - yc * sw
     ex, ey = -u2 * cd - v2 * sd, u2 * sd - v2 * cd
     j2x, j2y = hx + ex, hy + ey
-    i2_com = p.I2 - m2 * (u2 * u2 + v2 * v2)
+    i2_com = inertia2 - m2 * (u2 * u2 + v2 * v2)
 
     m = m1 + m2
     m13 = m1 * g1x + m2 * j2x
     m23 = m1 * g1y + m2 * j2y
     m14 = -m2 * ex
     m24 = -m2 * ey
-    m33 = p.I1 + m2 * (j2x * j2x + j2y * j2y) + i2_com
+    m33 = inertia1 + m2 * (j2x * j2x + j2y * j2y) + i2_com
     m34 = -m2 * (j2x * ex + j2y * ey) - i2_com
     m44 = m2 * (ex * ex + ey * ey) + i2_com
     mass = ((m, 0.0, m13, m14), (0.0, m, m23, m24), (m13, m23, m33, m34), (m14, m24, m34, m44))
@@ -79,7 +105,7 @@ def terms(p: WalkerParams, q: Sequence[float], qd: Sequence[float]) -> Terms:
 
     arm = xc * sc + yc * cc + lc     # moment arm of the caster's lateral force about the origin
     roll_arm = xc * cc - yc * sc
-    half = 0.5 * p.L
+    half = 0.5 * track
     rows = ((cw, sw, 0.0, 0.0),
             (-cd, sd, arm, -lc),
             (sd, cd, roll_arm, 0.0),
@@ -95,29 +121,28 @@ def terms(p: WalkerParams, q: Sequence[float], qd: Sequence[float]) -> Terms:
     return Terms(mass, coupling, rows, rows_dot_qd)
 
 
-def loads(p: WalkerParams, q: Sequence[float], left: Sequence[float], right: Sequence[float]) -> Loads:
+def loads(c: Constants, q: Sequence[float], left: Sequence[float], right: Sequence[float]) -> Loads:
     """Generalized handle forces and normal forces for the two handle wrenches (frame-1 axes)."""
     th_w, th_c = q[2], q[3]
     sw, cw = math.sin(th_w), math.cos(th_w)
     sc, cc = math.sin(th_c), math.cos(th_c)
+    m1, m2, u1, v1, u2, v2, xc, yc, lc, _, _, track, xl, yl, h, g = c
     fx1, fy1, fz1, tx1, ty1, tz1 = left
     fx2, fy2, fz2, tx2, ty2, tz2 = right
-    xl, yl, h = p.x_lc, p.y_lc, p.h
     fx, fy = fx1 + fx2, fy1 + fy2
     handle = (cw * fx - sw * fy,
               sw * fx + cw * fy,
               -yl * fx + xl * (fy2 - fy1) + tz1 + tz2,
               0.0)
 
-    # Quasi-static vertical balance (eq. 31, exact caster-contact geometry and caster COM).
-    m = p.m1 + p.m2
-    weight = m * p.g
-    x_com = (p.m1 * p.u1 + p.m2 * (p.x_c + p.u2 * sc - p.v2 * cc)) / m
-    y_com = (p.m1 * p.v1 + p.m2 * (p.y_c + p.u2 * cc + p.v2 * sc)) / m
-    x_p, y_p = p.x_c + p.L_c * sc, p.y_c + p.L_c * cc
+    # Quasi-static vertical balance (eq. 31, exact caster-contact geometry and caster COM):
+    # weight·(COM x, y) = g·(m1·(u1, v1) + m2·(caster COM)), caster contact at (x_p, y_p).
+    gx = g * (m1 * u1 + m2 * (xc + u2 * sc - v2 * cc))
+    gy = g * (m1 * v1 + m2 * (yc + u2 * cc + v2 * sc))
+    x_p, y_p = xc + lc * sc, yc + lc * cc
     moment_x = yl * (fz1 + fz2) - h * fy + tx1 + tx2            # about the rear axle (frame-1 x)
     moment_y = h * fx + xl * (fz1 - fz2) + ty1 + ty2            # about frame-1 y through the origin
-    n1 = (weight * y_com - moment_x) / y_p
-    rear_sum = weight - fz1 - fz2 - n1
-    rear_diff = (2.0 / p.L) * (x_p * n1 - moment_y - weight * x_com)   # N2 − N3
+    n1 = (gy - moment_x) / y_p
+    rear_sum = (m1 + m2) * g - fz1 - fz2 - n1
+    rear_diff = (2.0 / track) * (x_p * n1 - moment_y - gx)      # N2 − N3
     return Loads(handle, (n1, 0.5 * (rear_sum + rear_diff), 0.5 * (rear_sum - rear_diff)))

@@ -67,15 +67,16 @@ class WalkerModel:
     def __init__(self, params: WalkerParams):
         params.validate()
         self.params = params
+        self._c = terms.Constants.of(params)
 
     # -- the terms of the equations, as numpy arrays ---------------------------------------------
     def mass_matrix(self, q: Sequence[float]) -> np.ndarray:
         """M(q), 4×4 (eq. 16)."""
-        return np.array(terms.terms(self.params, _vec(q, 4, 'q'), (0.0,) * 4).mass)
+        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), (0.0,) * 4).mass)
 
     def coupling(self, q: Sequence[float], qd: Sequence[float]) -> np.ndarray:
         """C(q, q̇), 4 (eq. 17): velocity-product terms, N / N·m."""
-        return np.array(terms.terms(self.params, _vec(q, 4, 'q'), _vec(qd, 4, 'qd')).coupling)
+        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), _vec(qd, 4, 'qd')).coupling)
 
     def constraint_jacobian(self, q: Sequence[float]) -> np.ndarray:
         """A(q), 2×4: rows = rear-axle and caster lateral no-slip constraints (eqs. 44, 45)."""
@@ -83,21 +84,21 @@ class WalkerModel:
 
     def contact_jacobian(self, q: Sequence[float]) -> np.ndarray:
         """All five contact rows, 5×4, ordered as ``Contact`` (lateral rows, then rolling rows)."""
-        return np.array(terms.terms(self.params, _vec(q, 4, 'q'), (0.0,) * 4).rows)
+        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), (0.0,) * 4).rows)
 
     def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float]) -> np.ndarray:
         """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 with errata 1 and 2)."""
-        return np.array(terms.loads(self.params, _vec(q, 4, 'q'), _vec(wrench_left, 6, 'wrench_left'),
+        return np.array(terms.loads(self._c, _vec(q, 4, 'q'), _vec(wrench_left, 6, 'wrench_left'),
                                     _vec(wrench_right, 6, 'wrench_right')).normal)
 
     def generalized_forces(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                            wrench_right: Sequence[float]) -> np.ndarray:
         """Q without Aᵀλ (eq. 47): handles + rolling resistance (sign of the rolling speed) + damping."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
-        loads = terms.loads(self.params, q, _vec(wrench_left, 6, 'wrench_left'),
+        loads = terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'),
                             _vec(wrench_right, 6, 'wrench_right'))
-        t = terms.terms(self.params, q, qd)
+        t = terms.terms(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         forces = [0.0, 0.0] + [-limit[i] * _sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
         return np.array(self._applied(t, loads, qd, (False,) * 5, forces))
@@ -111,9 +112,9 @@ class WalkerModel:
         at zero speed (stiction); this is the smooth right-hand side in between.
         """
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
-        loads = terms.loads(self.params, q, _vec(wrench_left, 6, 'wrench_left'),
+        loads = terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'),
                             _vec(wrench_right, 6, 'wrench_right'))
-        t = terms.terms(self.params, q, qd)
+        t = terms.terms(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
@@ -124,12 +125,12 @@ class WalkerModel:
     def kinetic_energy(self, q: Sequence[float], qd: Sequence[float]) -> float:
         """½·q̇ᵀ·M(q)·q̇, J."""
         qd = _vec(qd, 4, 'qd')
-        mass = terms.terms(self.params, _vec(q, 4, 'q'), qd).mass
+        mass = terms.terms(self._c, _vec(q, 4, 'q'), qd).mass
         return 0.5 * sum(qd[i] * linalg.dot4(mass[i], qd) for i in range(4))
 
     def constraint_residual(self, state: WalkerState) -> float:
         """max |a_i·q̇| over the sticking contacts, m/s (0 when none sticks)."""
-        t = terms.terms(self.params, tuple(state.q), tuple(state.qd))
+        t = terms.terms(self._c, tuple(state.q), tuple(state.qd))
         return max((abs(linalg.dot4(t.rows[i], state.qd)) for i in ALL if state.sticking[i]), default=0.0)
 
     # -- states and time stepping ----------------------------------------------------------------
@@ -143,14 +144,14 @@ class WalkerModel:
         """
         q = _vec((x_w, y_w, theta_w, theta_c), 4, 'initial pose')
         speed, yaw_rate = _vec((speed, yaw_rate), 2, 'initial speed and yaw rate')
-        p = self.params
+        p, c = self.params, self._c
         sw, cw = math.sin(theta_w), math.cos(theta_w)
         arm = p.x_c * math.sin(theta_c) + p.y_c * math.cos(theta_c) + p.L_c
         qd = (-sw * speed, cw * speed, yaw_rate, (speed * math.sin(theta_c) + yaw_rate * arm) / p.L_c)
         zero = (0.0,) * 6
-        loads = terms.loads(p, q, zero, zero)
+        loads = terms.loads(c, q, zero, zero)
         limit = contacts.limits(p.mu, p.mu_n, loads.normal)
-        t = terms.terms(p, q, qd)
+        t = terms.terms(c, q, qd)
         sticking, directions = [False] * 5, [0.0] * 5
         for i in ALL:
             speed_i = linalg.dot4(t.rows[i], qd)
@@ -166,15 +167,15 @@ class WalkerModel:
         right = _vec(wrench_right, 6, 'wrench_right')
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise NonFiniteInputError(f'dt must be a finite number > 0 s, got {dt!r}')
-        p = self.params
+        p, c = self.params, self._c
         q, qd = tuple(float(v) for v in state.q), tuple(float(v) for v in state.qd)
-        loads = terms.loads(p, q, left, right)
+        loads = terms.loads(c, q, left, right)
         limit = contacts.limits(p.mu, p.mu_n, loads.normal)
-        t = terms.terms(p, q, qd)
+        t = terms.terms(c, q, qd)
         sticking, directions = self._candidates(state, t, qd, limit)
         if any(s and not before for s, before in zip(sticking, state.sticking)):
             qd = self._project(t, sticking, qd)
-            t = terms.terms(p, q, qd)
+            t = terms.terms(c, q, qd)
         if not any(qd) and _spans_all_coordinates([t.rows[i] for i in ALL if sticking[i]]):
             held = self._hold(t, loads, limit, sticking)
             if held is not None:                      # statically held: exactly at rest, no creep
@@ -182,10 +183,10 @@ class WalkerModel:
         qdd, forces = self._settle(t, loads, qd, limit, sticking, directions)
 
         def rate(qs: tuple, qds: tuple) -> tuple[tuple, list]:
-            stage_loads = terms.loads(p, qs, left, right)
+            stage_loads = terms.loads(c, qs, left, right)
             stage_limit = contacts.limits(p.mu, p.mu_n, stage_loads.normal)
             fixed = [stage_limit[i] * directions[i] for i in _INDICES]
-            return qds, self._solve(terms.terms(p, qs, qds), stage_loads, qds, sticking, fixed)[0]
+            return qds, self._solve(terms.terms(c, qs, qds), stage_loads, qds, sticking, fixed)[0]
 
         k1 = (qd, qdd)
         k2 = rate(*_advance(q, qd, k1, 0.5 * dt))
@@ -195,7 +196,7 @@ class WalkerModel:
         q_new = tuple(q[i] + w * (k1[0][i] + 2.0 * k2[0][i] + 2.0 * k3[0][i] + k4[0][i]) for i in range(4))
         qd_new = tuple(qd[i] + w * (k1[1][i] + 2.0 * k2[1][i] + 2.0 * k3[1][i] + k4[1][i]) for i in range(4))
         if any(sticking):
-            qd_new = self._project(terms.terms(p, q_new, qd_new), sticking, qd_new)
+            qd_new = self._project(terms.terms(c, q_new, qd_new), sticking, qd_new)
         if not all(math.isfinite(v) for v in q_new + qd_new + tuple(forces)):
             raise NonFiniteStateError('integration diverged (absurd wrench?); state left unchanged')
         return self._state(q_new, qd_new, loads, tuple(sticking), tuple(directions), forces)
@@ -304,11 +305,13 @@ class WalkerModel:
 
     def _state(self, q: Sequence[float], qd: Sequence[float], loads: terms.Loads, sticking: tuple,
                directions: tuple, forces: Sequence[float]) -> WalkerState:
+        values = np.array((*q, *qd, *loads.normal, *forces), dtype=float)   # one buffer, read-only views
+        values.flags.writeable = False
         return WalkerState(
-            q=_frozen(q), qd=_frozen(qd), mode=contacts.mode_from_sticking(sticking),
-            lam=_frozen(forces[:2]), normal_forces=_frozen(loads.normal),
+            q=values[0:4], qd=values[4:8], mode=contacts.mode_from_sticking(sticking),
+            lam=values[11:13], normal_forces=values[8:11],
             lifted=min(loads.normal) <= 0.0, sticking=tuple(bool(s) for s in sticking),
-            slip_direction=tuple(float(d) for d in directions), contact_forces=_frozen(forces))
+            slip_direction=tuple(float(d) for d in directions), contact_forces=values[11:16])
 
 
 _INDICES = tuple(int(i) for i in ALL)     # plain ints: indexing with IntEnum members is slower
@@ -337,12 +340,6 @@ def _advance(q: tuple, qd: tuple, k: tuple, h: float) -> tuple[tuple, tuple]:
 
 def _sign(value: float) -> float:
     return 1.0 if value > 0.0 else (-1.0 if value < 0.0 else 0.0)
-
-
-def _frozen(values: Sequence[float]) -> np.ndarray:
-    array = np.array(values, dtype=float)
-    array.flags.writeable = False
-    return array
 
 
 def _vec(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
