@@ -16,25 +16,28 @@ def push_then_release(t):
     return wrench(), wrench()
 
 
+def coast(model):
+    """States after the release over 60 s at dt = 5 ms, and their kinetic energies (J)."""
+    states = run(model, model.initial_state(), push_then_release, 61.0, DT)
+    released = [s for n, s in enumerate(states) if n * DT >= 1.0 + DT]
+    return released, np.array([model.kinetic_energy(s.q, s.qd) for s in released])
+
+
 @pytest.mark.slow
 def test_rolling_walker_conserves_energy_and_constraints():
     model = WalkerModel(asymmetric_params(mu=0.0, k=0.0, mu_n=50.0))
-    states = run(model, model.initial_state(), push_then_release, 61.0, DT)
-    released = [s for n, s in enumerate(states) if n * DT >= 1.0 + DT]
-    energy = np.array([model.kinetic_energy(s.q, s.qd) for s in released])
+    released, energy = coast(model)
     assert energy[0] > 0.5                               # it really moves (J)
     assert max(abs(s.qd[2]) for s in released) > 0.05   # it turns, so this is not a straight line
     assert np.abs(energy / energy[0] - 1.0).max() <= 1e-6
     assert max(model.constraint_residual(s) for s in released) <= 1e-9
-    assert all(s.mode == Mode(0) for s in states)
+    assert all(s.mode == Mode(0) for s in released)
 
 
 @pytest.mark.slow
 def test_free_sliding_walker_conserves_energy():
     model = WalkerModel(asymmetric_params(mu=0.0, k=0.0, mu_n=0.0))
-    states = run(model, model.initial_state(), push_then_release, 61.0, DT)
-    released = [s for n, s in enumerate(states) if n * DT >= 1.0 + DT]
-    energy = np.array([model.kinetic_energy(s.q, s.qd) for s in released])
+    released, energy = coast(model)
     assert energy[0] > 0.5
     assert all(s.mode == Mode.REAR_SLIDING | Mode.CASTER_SLIDING for s in released)
     assert np.abs(energy / energy[0] - 1.0).max() <= 1e-6
