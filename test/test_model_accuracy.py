@@ -18,7 +18,7 @@ def smooth_pushes(t):
     return (wrench(fy=9.0 - swing, fz=-20.0, fx=0.5), wrench(fy=9.0 + swing, fz=-20.0, tz=0.1))
 
 
-def test_rk4_matches_dop853_within_a_millimetre_after_10_s():
+def test_fixed_step_matches_dop853_within_a_millimetre_after_10_s():
     model = WalkerModel(asymmetric_params())
     state = model.initial_state(speed=0.6)
     steps = int(DURATION / DT)
