@@ -200,7 +200,8 @@ def test_tare_averages_the_next_samples_and_subtracts_the_bias():
     ('mode', 'push', 'mode'),
     ('rate_hz', -1, 'rate_hz'),
     ('frames', [{'offset': 5, 'signals': [{'name': 'Fx', 'start': 0, 'type': 'int12'}]}], 'frames[0].signals[0].type'),
-    ('frames', [{'offset': 5, 'dlc': 4, 'signals': [{'name': 'Fx', 'start': 2, 'type': 'int32'}]}], 'frames[0].signals.Fx'),
+    ('frames', [{'offset': 5, 'dlc': 4, 'signals': [{'name': 'Fx', 'start': 2, 'type': 'int32'}]}],
+     'frames[0].signals.Fx'),
     ('commands', {}, 'commands.request'),
 ])
 def test_invalid_profiles_name_the_key(key, value, name):

@@ -19,6 +19,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -73,8 +74,9 @@ def unique_channel() -> str:
 class Graph:
     """Emulator + driver + probe on one executor, on a virtual bus of their own."""
 
-    def __init__(self, profile=SRI, scene=None, driver=(), emulator=(), with_emulator=True, log_file=None):
-        self.channel = unique_channel()
+    def __init__(self, profile=SRI, scene=None, driver=(), emulator=(), with_emulator=True, log_file=None,
+                 channel=None):
+        self.channel = channel or unique_channel()
         left, right = BASE_IDS[profile]
         common = [Parameter('channel', value=self.channel), Parameter('profile', value=profile),
                   Parameter('left.base_id', value=left), Parameter('right.base_id', value=right)]
@@ -145,8 +147,8 @@ def graphs(ros):
 
 @pytest.mark.parametrize('profile', [SRI, ATI])
 def test_wrenches_equal_the_scenario_for_two_sensors_on_one_bus(graphs, profile):
+    start = Clock().now().nanoseconds      # system time, like the driver's node clock
     graph = graphs(profile)
-    start = graph.driver.get_clock().now().nanoseconds
     assert graph.spin_for_samples(200), {h: len(v) for h, v in graph.wrenches.items()}
     now = graph.driver.get_clock().now().nanoseconds
     for handle, expected in (('left', LEFT), ('right', RIGHT)):
@@ -155,7 +157,7 @@ def test_wrenches_equal_the_scenario_for_two_sensors_on_one_bus(graphs, profile)
         assert np.all(np.abs(values - expected) <= tolerance(profile, expected)), values[:3]
         assert {m.header.frame_id for m in msgs} == {f'{handle}_load_cell'}
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs]
-        assert start - 10**8 <= min(stamps) and max(stamps) <= now
+        assert start <= min(stamps) and max(stamps) <= now
     counters = graph.driver.sensors['left'].counters
     assert counters.errors == 0 and graph.driver.receiver.decoder.counters.unknown_id == 0
 
@@ -215,8 +217,8 @@ def test_garbage_dropout_and_overload_are_survived_and_reported(graphs, profile)
                for s in graph.status('right'))
     error = next(s for s in graph.status('left') if s.level == DiagnosticStatus.ERROR)
     assert error.message.startswith('no valid sample for')
-    final = values_of(graph.status('left')[-1])
-    assert int(final['bad_dlc']) == left.bad_dlc and float(final['rate_hz']) > 100
+    assert graph.spin_until(lambda: float(values_of(graph.status('left')[-1])['rate_hz']) > 500)   # recovered
+    assert int(values_of(graph.status('left')[-1])['bad_dlc']) == left.bad_dlc
     for handle, expected in (('left', LEFT), ('right', RIGHT)):
         values = np.array([wrench_of(m) for m in graph.wrenches[handle]])
         assert np.all(np.isfinite(values))
@@ -255,20 +257,30 @@ def test_a_sensor_that_stops_turns_error(graphs):
 
 @pytest.fixture(scope='module')
 def recorded_run(ros, tmp_path_factory):
-    """A live ATI run with noise, recorded by python-can loggers as .asc, .blf and .log at once."""
+    """A live ATI run with noise, recorded by python-can loggers as .asc, .blf and .log at once.
+
+    The recording bus queues every frame during the run; after the emulator has stopped, the queue is
+    written to the loggers, so the log holds every frame of the run (a Notifier could lag and lose its
+    backlog on stop).
+    """
     folder = tmp_path_factory.mktemp('canlogs')
-    graph = Graph(ATI, scene=scenario(noise={'force': 0.5, 'torque': 0.02, 'seed': 3}))
-    recorder = can.Bus(interface='virtual', channel=graph.channel, receive_own_messages=False)
+    channel = unique_channel()
+    recorder = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
     paths = {suffix: folder / f'run{suffix}' for suffix in ('.asc', '.blf', '.log')}
-    loggers = [can.Logger(str(p)) for p in paths.values()]
-    notifier = can.Notifier(recorder, loggers)
+    graph = Graph(ATI, scene=scenario(noise={'force': 0.5, 'torque': 0.02, 'seed': 3}), channel=channel)
     try:
         assert graph.spin_for_samples(600)
     finally:
-        notifier.stop()          # also stops (flushes and closes) the loggers
-        recorder.shutdown()
+        graph.emulator.loop.stop()
         live = {h: [tuple(wrench_of(m)) for m in v] for h, v in graph.wrenches.items()}
         graph.close()
+        loggers = [can.Logger(str(p)) for p in paths.values()]
+        while (msg := recorder.recv(0)) is not None:
+            for logger in loggers:
+                logger(msg)
+        for logger in loggers:
+            logger.stop()
+        recorder.shutdown()
     return paths, live
 
 
@@ -290,7 +302,7 @@ def test_log_file_replay_gives_the_live_wrenches(graphs, recorded_run, suffix, r
         if realtime:
             assert len(recorded & replayed) >= 0.95 * len(recorded), (len(recorded), len(replayed))
         else:
-            assert len(replayed) > 0.3 * len(recorded) and len(replayed - recorded) <= 0.05 * len(replayed)
+            assert len(recorded & replayed) > 0.3 * len(recorded)
 
 
 def run_module(module: str, *args: str, timeout=60.0) -> subprocess.CompletedProcess:

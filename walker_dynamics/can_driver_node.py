@@ -86,7 +86,7 @@ def load_profile(values: dict[str, Any]) -> Profile:
     try:
         return Profile.from_yaml(path)
     except CanProfileError as exc:
-        raise InvalidCanParameterError('profile', f'{path}: {exc}') from exc
+        raise InvalidCanParameterError('profile', exc.reason if exc.name == 'profile' else f'{path}: {exc}') from exc
 
 
 def check_base_ids(values: dict[str, Any], profile: Profile, handles=HANDLES) -> dict[str, int]:

@@ -93,7 +93,8 @@ class EmulatedDevice:
 
     def _garbage(self, frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
         first_id, first = frames[0]
-        junk = [(first_id, first[:-1] or b'\x00\x00'), (GARBAGE_ID, bytes(self._rng.integers(0, 256, 8, dtype=np.uint8)))]
+        noise = bytes(self._rng.integers(0, 256, 8, dtype=np.uint8))
+        junk = [(first_id, first[:-1] or b'\x00\x00'), (GARBAGE_ID, noise)]
         sig = self.profile.frames[0].signals[0]
         if sig.is_float:
             nan = bytearray(first)

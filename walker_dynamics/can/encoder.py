@@ -10,7 +10,8 @@ import numpy as np
 
 from .profile import SIGNAL_TYPES, Profile, SignalSpec
 
-_INT_RANGES = {name: ((-(1 << (8 * size - 1)), (1 << (8 * size - 1)) - 1) if code.islower() else (0, (1 << (8 * size)) - 1))
+_INT_RANGES = {name: ((-(1 << (8 * size - 1)), (1 << (8 * size - 1)) - 1) if code.islower()
+                      else (0, (1 << (8 * size)) - 1))
                for name, (code, size, is_float) in SIGNAL_TYPES.items() if not is_float}
 
 

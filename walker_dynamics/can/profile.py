@@ -316,7 +316,8 @@ def _frame_from_dbc(name: str, offset: int, message: str, dbc: Any) -> FrameSpec
             aligned, start = sig.start % 8 == 7, sig.start // 8
         kind = ('float' if sig.is_float else ('int' if sig.is_signed else 'uint')) + str(sig.length)
         if not aligned or kind not in SIGNAL_TYPES:
-            raise CanProfileError(f'{name}.message.{sig.name}', 'only byte-aligned 8/16/32/64-bit signals are supported')
+            raise CanProfileError(f'{name}.message.{sig.name}',
+                                  'only byte-aligned 8/16/32/64-bit signals are supported')
         signals.append(SignalSpec(name=sig.name, start=start, type=kind, byte_order=sig.byte_order,
                                   scale=float(sig.scale), offset=float(sig.offset)))
     return _checked_frame(name, offset, msg.length, signals)

@@ -1,0 +1,225 @@
+"""Benchmark of model_node against the floor of rclpy on this machine, in one run (≤ ~30 s).
+
+1. Latency: a probe publishes both handle wrenches at 1 kHz; at a random moment it switches to a
+   forward push and times, on one monotonic clock, the first publish of the push to the arrival of
+   the first odometry that moved (the tick that used it); then zero wrench, ``~/reset``, next trial.
+   The floor is a plain rclpy echo node (wrench in, Odometry out at once, same QoS) in the same run.
+2. Rate: model_node at several ``rate_hz`` with 1 kHz input; a tick that overran shows as a gap of
+   two or more periods between consecutive odometry stamps. The floor is a plain rclpy timer at the
+   same rate publishing one Odometry per tick.
+
+Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/bench_node.py
+"""
+from __future__ import annotations
+
+import argparse
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).absolute().parent.parent
+CONFIG = REPO / 'config' / 'walker.yaml'
+ECHO_TOPIC = '/bench/echo'
+INPUT_RATE_HZ = 1000.0
+PUSH = [0.0, 20.0, 0.0, 0.0, 0.0, 0.0]
+ZERO = [0.0] * 6
+
+
+def run_floor_node(mode: str, rate_hz: float) -> None:
+    """The plain rclpy floor, as its own process: 'echo' (wrench → Odometry) or 'timer' (Odometry at rate_hz)."""
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import qos_profile_sensor_data
+
+    rclpy.init()
+    node = rclpy.create_node(f'bench_floor_{mode}')
+    publisher = node.create_publisher(Odometry, ECHO_TOPIC, 10)
+
+    def echo(msg: WrenchStamped) -> None:
+        out = Odometry()
+        out.header = msg.header
+        out.twist.twist.linear.x = msg.wrench.force.y
+        publisher.publish(out)
+
+    def tick() -> None:
+        out = Odometry()
+        out.header.stamp = node.get_clock().now().to_msg()
+        publisher.publish(out)
+
+    if mode == 'echo':
+        node.create_subscription(WrenchStamped, '/walker/left_handle/wrench', echo, qos_profile_sensor_data)
+    else:
+        node.create_timer(1.0 / rate_hz, tick)
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+class Probe:
+    """Publishes both wrenches at 1 kHz and watches an Odometry topic."""
+
+    def __init__(self, odometry_topic: str):
+        import rclpy
+        from geometry_msgs.msg import WrenchStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from std_srvs.srv import Trigger
+
+        from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench
+        self._rclpy, self._array_to_wrench, self._trigger = rclpy, array_to_wrench, Trigger
+        self.node = rclpy.create_node('bench_probe')
+        self.pubs = [self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h], qos_profile_sensor_data)
+                     for h in ('left', 'right')]
+        self.node.create_subscription(Odometry, odometry_topic, self._on_odometry,
+                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self.node.create_timer(1.0 / INPUT_RATE_HZ, self._publish)
+        self.reset_client = self.node.create_client(Trigger, '/model_node/reset')
+        self.wrench = ZERO
+        self.push_published_ns: int | None = None
+        self.moved_ns: int | None = None
+        self.stamps: list[int] = []
+
+    def _publish(self) -> None:
+        if self.wrench is PUSH and self.push_published_ns is None:
+            self.push_published_ns = time.perf_counter_ns()
+        stamp = self.node.get_clock().now().nanoseconds * 1e-9
+        for pub in self.pubs:
+            pub.publish(self._array_to_wrench(self.wrench, stamp, 'load_cell'))
+
+    def _on_odometry(self, msg) -> None:
+        self.stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        if self.push_published_ns is not None and self.moved_ns is None and msg.twist.twist.linear.x > 0.0:
+            self.moved_ns = time.perf_counter_ns()
+
+    def spin_until(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate() and time.monotonic() < deadline:
+            self._rclpy.spin_once(self.node, timeout_sec=0.001)
+        return predicate()
+
+    def reset_model(self) -> None:
+        if not self.reset_client.wait_for_service(timeout_sec=10.0):
+            raise RuntimeError('no ~/reset service')
+        future = self.reset_client.call_async(self._trigger.Request())
+        self.spin_until(future.done, 5.0)
+
+    def latencies(self, trials: int, reset: bool) -> list[float]:
+        """ms from the first push sample published to the first odometry that moved, per trial."""
+        rng = random.Random(1)
+        results = []
+        for _ in range(trials):
+            self.wrench, self.push_published_ns, self.moved_ns = ZERO, None, None
+            if reset:
+                self.reset_model()
+            self.spin_until(lambda: False, rng.uniform(0.01, 0.02))
+            self.wrench = PUSH
+            if self.spin_until(lambda: self.moved_ns is not None, 2.0):
+                results.append((self.moved_ns - self.push_published_ns) * 1e-6)
+        self.wrench = ZERO
+        return results
+
+    def overrun_ticks(self, rate_hz: float, seconds: float) -> tuple[int, int]:
+        """(ticks seen, ticks whose stamp followed the previous by ≥ 1.5 periods) over ``seconds``."""
+        self.spin_until(lambda: len(self.stamps) > 10, 10.0)
+        self.stamps.clear()
+        self.spin_until(lambda: False, seconds)
+        gaps = np.diff(self.stamps) * 1e-9 * rate_hz
+        return len(self.stamps), int(np.count_nonzero(gaps >= 1.5))
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+
+
+def launch(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def launch_model_node(rate_hz: float, substeps: int) -> subprocess.Popen:
+    return launch(['-m', 'walker_dynamics.model_node', '--ros-args', '--params-file', str(CONFIG),
+                   '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0'])
+
+
+def stop(process: subprocess.Popen) -> None:
+    process.send_signal(2)
+    try:
+        process.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = True):
+    probe = Probe(topic)
+    try:
+        up = (lambda: probe.node.count_publishers(topic) > 0
+              and (not needs_input or probe.pubs[0].get_subscription_count() > 0))
+        if not probe.spin_until(up, 10.0):
+            raise RuntimeError('the node under test did not come up')
+        return work(probe)
+    finally:
+        probe.destroy()
+        stop(process)
+
+
+def percentiles(values: list[float]) -> str:
+    if not values:
+        return 'no samples'
+    p50, p99 = np.percentile(values, [50, 99])
+    return f'p50 {p50:6.2f} ms  p99 {p99:6.2f} ms  (n={len(values)})'
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--trials', type=int, default=40, help='latency trials per configuration')
+    parser.add_argument('--window', type=float, default=1.0, help='s per rate measurement')
+    parser.add_argument('--rates', type=float, nargs='+', default=[200.0, 500.0, 1000.0])
+    parser.add_argument('--substeps', type=int, default=2, help='substeps in the rate sweep (YAML: 2)')
+    parser.add_argument('--floor', choices=['echo', 'timer'], help=argparse.SUPPRESS)
+    parser.add_argument('--floor-rate', type=float, default=1000.0, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.floor:
+        run_floor_node(args.floor, args.floor_rate)
+        return 0
+
+    import rclpy
+    from walker_dynamics.messages import ODOMETRY_TOPIC
+    rclpy.init()
+    started = time.monotonic()
+    try:
+        print(f'latency, wrench published -> odometry of the tick that used it, input {INPUT_RATE_HZ:g} Hz '
+              'on both handles')
+        floor = with_probe(launch([__file__, '--floor', 'echo']), ECHO_TOPIC,
+                           lambda p: p.latencies(args.trials, reset=False))
+        print(f'  floor: plain rclpy echo            {percentiles(floor)}')
+        for rate_hz, substeps in ((200.0, 2), (1000.0, 1)):
+            values = with_probe(launch_model_node(rate_hz, substeps), ODOMETRY_TOPIC,
+                                lambda p: p.latencies(args.trials, reset=True))
+            extra = np.percentile(values, 99) - np.percentile(floor, 99) if values and floor else float('nan')
+            print(f'  model_node {rate_hz:6g} Hz x{substeps} substeps {percentiles(values)}  '
+                  f'p99 - floor p99 = {extra:+.2f} ms')
+        print(f'rate held (1 kHz input, {args.window:g} s each): ticks seen, ticks after a gap of >= 1.5 periods')
+        for rate_hz in args.rates:
+            seen, late = with_probe(launch([__file__, '--floor', 'timer', '--floor-rate', str(rate_hz)]),
+                                    ECHO_TOPIC, lambda p, r=rate_hz: p.overrun_ticks(r, args.window),
+                                    needs_input=False)
+            m_seen, m_late = with_probe(launch_model_node(rate_hz, args.substeps), ODOMETRY_TOPIC,
+                                        lambda p, r=rate_hz: p.overrun_ticks(r, args.window))
+            print(f'  {rate_hz:6g} Hz: floor timer {seen:5d} ticks {late:4d} late | model_node x{args.substeps} '
+                  f'{m_seen:5d} ticks {m_late:4d} late ({100.0 * m_late / max(m_seen, 1):.1f} %)')
+    finally:
+        rclpy.try_shutdown()
+    print(f'total {time.monotonic() - started:.1f} s')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
