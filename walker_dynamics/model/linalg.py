@@ -58,14 +58,22 @@ def factor4(a: Matrix) -> tuple[float, ...]:
     a00, a01, a02, a03 = a[0]
     a11, a12, a13 = a[1][1], a[1][2], a[1][3]
     a22, a23, a33 = a[2][2], a[2][3], a[3][3]
-    l00 = _root(a00, 0)
-    l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
-    l11 = _root(a11 - l10 * l10, 1)
-    l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
-    l22 = _root(a22 - l20 * l20 - l21 * l21, 2)
-    l32 = (a23 - l30 * l20 - l31 * l21) / l22
-    l33 = _root(a33 - l30 * l30 - l31 * l31 - l32 * l32, 3)
-    return (l00, l10, l11, l20, l21, l22, l30, l31, l32, l33)
+    d0 = a00
+    if d0 > 0.0:
+        l00 = math.sqrt(d0)
+        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+        d1 = a11 - l10 * l10
+        if d1 > 0.0:
+            l11 = math.sqrt(d1)
+            l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+            d2 = a22 - l20 * l20 - l21 * l21
+            if d2 > 0.0:
+                l22 = math.sqrt(d2)
+                l32 = (a23 - l30 * l20 - l31 * l21) / l22
+                d3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
+                if d3 > 0.0:
+                    return (l00, l10, l11, l20, l21, l22, l30, l31, l32, math.sqrt(d3))
+    raise SingularSystemError(f'mass matrix is not positive definite: {a!r}')
 
 
 def solve4(f: tuple[float, ...], b: Sequence[float]) -> list[float]:
@@ -79,12 +87,6 @@ def solve4(f: tuple[float, ...], b: Sequence[float]) -> list[float]:
     x2 = (y2 - l32 * x3) / l22
     x1 = (y1 - l21 * x2 - l31 * x3) / l11
     return [(y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00, x1, x2, x3]
-
-
-def _root(value: float, pivot: int) -> float:
-    if not value > 0.0:
-        raise SingularSystemError(f'mass matrix is not positive definite (pivot {pivot}: {value!r})')
-    return math.sqrt(value)
 
 
 def dot4(a: Sequence[float], b: Sequence[float]) -> float:

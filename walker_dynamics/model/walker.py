@@ -202,7 +202,7 @@ class WalkerModel:
         qd_new = tuple(qd[i] + w * (qdd[i] + 4.0 * k2v[i] + k3v[i]) for i in range(4))
         if any(sticking):
             qd_new = self._project(terms.terms(c, q_new, qd_new), sticking, qd_new)
-        if not all(math.isfinite(v) for v in q_new + qd_new + tuple(forces)):
+        if not math.isfinite(sum(q_new) + sum(qd_new) + sum(forces)):      # NaN and ±Inf propagate
             raise NonFiniteStateError('integration diverged (absurd wrench?); state left unchanged')
         return self._state(q_new, qd_new, loads, tuple(sticking), tuple(directions), forces)
 
@@ -351,6 +351,6 @@ def _vec(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
         raise NonFiniteInputError(f'{name} must be {n} numbers, got {values!r}') from None
     if len(out) != n:
         raise NonFiniteInputError(f'{name} must have {n} entries, got {len(out)}')
-    if not all(math.isfinite(v) for v in out):
+    if not math.isfinite(sum(out)):                    # NaN and ±Inf propagate through the sum
         raise NonFiniteInputError(f'{name} must be finite, got {out!r}')
     return out
