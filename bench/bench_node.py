@@ -179,7 +179,7 @@ def percentiles(values: list[float]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--trials', type=int, default=40, help='latency trials per configuration')
+    parser.add_argument('--trials', type=int, default=100, help='latency trials per configuration')
     parser.add_argument('--window', type=float, default=1.0, help='s per rate measurement')
     parser.add_argument('--rates', type=float, nargs='+', default=[200.0, 500.0, 1000.0])
     parser.add_argument('--substeps', type=int, default=2, help='substeps in the rate sweep (YAML: 2)')

@@ -26,7 +26,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSPro
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderError, StoragePlugin,
+                             Writer, WriterError)
 from rosbags.typesys import Stores, get_typestore
 
 STORAGE_FORMATS = ('sqlite3', 'mcap')
@@ -204,6 +205,9 @@ def qos_from_rosbags(offered: Sequence[Qos]) -> QoSProfile:
 class BagWriter:
     """Write rclpy messages to a new rosbag2 directory (``metadata.yaml`` + one storage file).
 
+    ``compress`` (mcap only) zstd-compresses the mcap chunks, as ``ros2 bag record
+    --storage-preset-profile zstd_fast`` does; every mcap reader decompresses them itself.
+
     Use as a context manager::
 
         with BagWriter(path, storage='mcap') as bag:
@@ -211,12 +215,16 @@ class BagWriter:
             bag.write('/walker/predicted_odom', msg, time_ns)
     """
 
-    def __init__(self, path: str | Path, *, storage: str = 'sqlite3') -> None:
+    def __init__(self, path: str | Path, *, storage: str = 'sqlite3', compress: bool = False) -> None:
         if storage not in STORAGE_FORMATS:
             raise BagWriteError(f'storage must be one of {STORAGE_FORMATS}, got {storage!r}')
+        if compress and storage != 'mcap':
+            raise BagWriteError('compress needs storage mcap (zstd-compressed mcap chunks)')
         plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
         try:
             self._writer = Writer(Path(path), version=BAG_VERSION, storage_plugin=plugin)
+            if compress:
+                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         except WriterError as err:
             raise BagWriteError(str(err)) from None
         self.path = Path(path)
@@ -390,9 +398,11 @@ class BagReader:
                                 f'at {self._rel(time_ns):.3f} s')
                 last_stamp[topic] = max(stamp, last_stamp.get(topic, stamp))
             yield BagMessage(topic, time_ns, data, msg_type)
+        reported = {i.topic for i in self.issues if i.kind in ('wrong_type', 'unknown_type')}
         for topic, count in sorted(skipped.items()):
-            self._issue('foreign_topic', topic, None,
-                        f'{count} messages of {self.topics[topic].msgtype} not used')
+            if topic not in reported:
+                self._issue('foreign_topic', topic, None,
+                            f'{count} messages of {self.topics[topic].msgtype} not used')
 
     def decode(self, message: BagMessage) -> Optional[Any]:
         """The rclpy message, or None after recording an ``undecodable`` issue."""
@@ -533,3 +543,23 @@ def _repair_sqlite(source: Path, target: Path) -> tuple[int, int]:
     target.write_bytes(bytes(data[:pages * page_size]))
     shutil.copymode(source, target)
     return pages * page_size, len(data)
+
+
+def copy_topics(source: str | Path, target: str | Path, topics: Sequence[str], *,
+                storage: str = 'mcap', compress: bool = False) -> dict[str, int]:
+    """Copy ``topics`` of bag ``source`` (bytes, bag times and offered QoS kept) to a new bag.
+
+    Returns the message count per topic; raises BagError if a topic is not in ``source``.
+    """
+    counts: Counter = Counter()
+    with BagReader(source) as reader, BagWriter(target, storage=storage, compress=compress) as writer:
+        missing = [t for t in topics if t not in reader.topics]
+        if missing:
+            raise BagError(f'{source}: no topic {", ".join(missing)}')
+        classes = {t: message_class(reader.topics[t].msgtype) for t in topics}
+        for topic, msg_type in classes.items():
+            writer.add_topic(topic, msg_type, reader.topics[topic].qos)
+        for message in reader.messages(classes):
+            writer.write(message.topic, message.data, message.time_ns)
+            counts[message.topic] += 1
+    return dict(counts)

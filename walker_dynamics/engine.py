@@ -18,7 +18,7 @@ Input handling (also in docs/model_node.md):
 """
 from __future__ import annotations
 
-import copy
+import dataclasses
 import enum
 import math
 import time
@@ -127,6 +127,10 @@ class RunnerCounters:
     skipped_periods: int = 0
     time_resets: int = 0
     failed_steps: int = 0
+
+    def snapshot(self) -> 'RunnerCounters':
+        """An independent copy (cheaper than copy.deepcopy, which matters at 1 kHz)."""
+        return dataclasses.replace(self, handles={h: dataclasses.replace(c) for h, c in self.handles.items()})
 
 
 @dataclass(frozen=True)
@@ -238,7 +242,7 @@ class ModelRunner:
             steps=steps,
             stale=stale,
             time_reset=time_reset,
-            counters=copy.deepcopy(self.counters),
+            counters=self.counters.snapshot(),
             constraint_residual=float(self.model.constraint_residual(state)),
             step_time=time.perf_counter() - started,
         )
@@ -262,8 +266,8 @@ class ModelRunner:
         if not (np.all(np.isfinite(values)) and math.isfinite(stamp)
                 and (arrival is None or math.isfinite(arrival))):
             return DropReason.NON_FINITE
-        if (np.linalg.norm(values[:3]) > self.config.max_force
-                or np.linalg.norm(values[3:]) > self.config.max_torque):
+        if (math.hypot(*values[:3]) > self.config.max_force
+                or math.hypot(*values[3:]) > self.config.max_torque):
             return DropReason.ABSURD
         last = self._last_stamp[handle]
         if last is not None and stamp < last:

@@ -22,7 +22,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -67,7 +67,8 @@ OUTPUT_TOPICS = (
 
 @dataclass
 class OfflineResult:
-    """What a run produced: the table (COLUMNS → arrays), bag problems, runner counters."""
+    """What a run produced: the table (COLUMNS → arrays), bag problems (readable lines), runner
+    counters, and the bag's other topics (name → message count), which a run does not use."""
 
     table: dict[str, np.ndarray]
     issues: list[str]
@@ -76,11 +77,12 @@ class OfflineResult:
     bag_duration: float
     wall_time: float
     settings: object
-    foreign: list[str] = field(default_factory=list)
+    foreign: dict[str, int] = field(default_factory=dict)
 
 
-def load_settings(params_file: str | Path):
-    """model_node's settings from a parameters file, read by model_node's own parameter code.
+def load_settings(params_files: str | Path | Sequence[str | Path]):
+    """model_node's settings from parameters files (later files override earlier ones), read by
+    model_node's own parameter code.
 
     A throw-away rclpy context holds a node named ``model_node`` (no topics, no services) that
     declares and validates the parameters exactly as the live node does.
@@ -90,8 +92,9 @@ def load_settings(params_file: str | Path):
 
     from walker_dynamics.model_node import NODE_NAME, read_settings
 
+    files = [params_files] if isinstance(params_files, (str, Path)) else list(params_files)
     context = rclpy.Context()
-    rclpy.init(args=['offline', '--ros-args', '--params-file', str(params_file)], context=context)
+    rclpy.init(args=['offline', '--ros-args', *params_file_args(files)], context=context)
     node = None
     try:
         node = Node(NODE_NAME, context=context, start_parameter_services=False, enable_rosout=False)
@@ -100,6 +103,11 @@ def load_settings(params_file: str | Path):
         if node is not None:
             node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def params_file_args(files: Sequence[str | Path]) -> list[str]:
+    """``--params-file F`` for each file, for ``--ros-args`` (later files override earlier ones)."""
+    return [arg for path in files for arg in ('--params-file', str(path))]
 
 
 def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = None,
@@ -169,8 +177,10 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
                 next_fire = (clock // period_ns + 1) * period_ns
             if progress is not None and count % 2000 == 0:
                 progress((clock - t0) / 1e9, duration)
-        issues = [line for line in reader.issue_summary() if not line.startswith('[foreign_topic]')]
-        foreign = [line for line in reader.issue_summary() if line.startswith('[foreign_topic]')]
+        foreign = {i.topic: reader.topics[i.topic].count for i in reader.issues
+                   if i.kind == 'foreign_topic'}
+        reader.issues[:] = [i for i in reader.issues if i.kind != 'foreign_topic']
+        issues = reader.issue_summary()
         duration = (clock - t0) / 1e9 if clock is not None else 0.0
     table = {name: np.array([row[i] for row in rows], dtype=np.int64 if name == 'stamp_ns' else float)
              for i, name in enumerate(COLUMNS)}
@@ -191,21 +201,22 @@ def _row(result: TickResult, runner: ModelRunner, t0_ns: int) -> tuple:
             float(result.stale[0]), float(result.stale[1]))
 
 
-def write_csv(table: dict[str, np.ndarray], path: str | Path) -> None:
-    """The table as CSV (header = COLUMNS), full float precision (repr), deterministic."""
+def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,
+              every: int = 1) -> None:
+    """The table as CSV (header = ``columns``, every ``every``-th row), full float precision."""
     with open(path, 'w', newline='', encoding='utf-8') as stream:
         writer = csv.writer(stream)
-        writer.writerow(COLUMNS)
-        columns = [table[name] for name in COLUMNS]
-        for i in range(len(columns[0])):
-            writer.writerow([int(c[i]) if c.dtype.kind == 'i' else repr(float(c[i])) for c in columns])
+        writer.writerow(columns)
+        data = [table[name] for name in columns]
+        for i in range(0, len(data[0]), every):
+            writer.writerow([int(c[i]) if c.dtype.kind == 'i' else repr(float(c[i])) for c in data])
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """A table written by write_csv."""
+    """A table written by write_csv (any subset of COLUMNS)."""
     data = np.genfromtxt(path, delimiter=',', names=True, dtype=None, encoding='utf-8')
     return {name: np.asarray(data[name], dtype=np.int64 if name == 'stamp_ns' else float)
-            for name in COLUMNS}
+            for name in data.dtype.names}
 
 
 @dataclass(frozen=True)
@@ -268,19 +279,20 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
     if result.unpublishable:
         lines.append(f'  {result.unpublishable} ticks not published (non-finite outputs)')
     lines += [f'  bag problem: {line}' for line in result.issues] or ['  bag problems: none']
-    lines += [f'  not used: {line.partition(": ")[0][len("[foreign_topic] "):]} '
-              f'({line.partition(": ")[2]})' for line in result.foreign]
+    if result.foreign:
+        lines.append('  other topics    ' + ', '.join(f'{topic} ({count})' for topic, count
+                                                      in sorted(result.foreign.items())) + ' not used')
     if out_dir is not None:
         lines.append(f'  outputs in {out_dir}/: model_output/ (bag), model_output.csv, *.png, summary.txt')
     return '\n'.join(lines)
 
 
-def process(bag: str | Path, out_dir: str | Path, params_file: str | Path, *, storage: str = 'mcap',
-            plots: bool = True, show_progress: bool = True) -> OfflineResult:
+def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
+            storage: str = 'mcap', plots: bool = True, show_progress: bool = True) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    settings = load_settings(params_file)
+    settings = load_settings(params_files)
     bar = ProgressLine('offline', 1.0, enabled=show_progress)
 
     def progress(position: float, duration: float) -> None:
@@ -306,14 +318,19 @@ def main(argv: list[str] | None = None) -> int:
         epilog='Example: offline test/data/sample_bag --out /tmp/walker_run  (see docs/bags.md)')
     parser.add_argument('bag', help='rosbag2 directory (sqlite3 or mcap) or a bare .db3/.mcap file')
     parser.add_argument('--out', required=True, help='output directory (created if needed)')
-    parser.add_argument('--params', default=DEFAULT_PARAMS,
-                        help='model_node parameters file (default: the package config/walker.yaml)')
+    parser.add_argument('--params', nargs='+', default=[DEFAULT_PARAMS], metavar='FILE',
+                        help='model_node parameters file(s), later ones override earlier ones '
+                             '(default: the package config/walker.yaml)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='storage format of the output bag (default mcap)')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    params = resolve_config_path(args.params)
+    params = [resolve_config_path(name) for name in args.params]
+    missing = [str(path) for path in params if not path.is_file()]
+    if missing:
+        print(f'offline: no parameters file {", ".join(missing)}', file=sys.stderr)
+        return EXIT_INVALID_PARAMETER
     out = Path(args.out)
     if (out / 'model_output').exists():
         print(f'offline: {out / "model_output"} exists already; choose an empty --out', file=sys.stderr)
@@ -325,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_BAG_UNREADABLE
     except ValueError as error:  # invalid parameter: InvalidNodeParameterError / InvalidRunnerParameterError
-        print(f'offline: {params}: {error}', file=sys.stderr)
+        print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
         return EXIT_INVALID_PARAMETER
     print(summary_text(result, args.bag, out))
     return 0

@@ -72,12 +72,11 @@ def plot_trajectory(table: dict[str, np.ndarray], params, path: Path) -> Path:
     ax.add_collection(lines)
 
     span = max(np.ptp(x), np.ptp(y), 0.5)
-    footprints = np.linspace(0, len(t) - 1, min(len(t), 7)).astype(int)
-    for i in footprints:
+    for i in _evenly_along_path(x, y, 6):
         _draw_footprint(ax, table, params, i)
-    arrows = np.linspace(0, len(t) - 1, min(len(t), 25)).astype(int)
-    ax.quiver(x[arrows], y[arrows], np.cos(yaw[arrows]), np.sin(yaw[arrows]), color='k',
-              angles='xy', scale_units='xy', scale=1.0 / (0.06 * span), width=0.004, zorder=4)
+    arrows = _evenly_along_path(x, y, 24)
+    ax.quiver(x[arrows], y[arrows], np.cos(yaw[arrows]), np.sin(yaw[arrows]), color='k', alpha=0.8,
+              angles='xy', scale_units='xy', scale=1.0 / (0.045 * span), width=0.003, zorder=4)
 
     lifted = (mode & LIFTED_BIT) != 0
     onsets = np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
@@ -103,6 +102,14 @@ def plot_trajectory(table: dict[str, np.ndarray], params, path: Path) -> Path:
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def _evenly_along_path(x: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
+    """Row indices ``count`` equal arc lengths apart (first and last row included)."""
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))))
+    if arc[-1] <= 0.0:
+        return np.array([0])
+    return np.unique(np.searchsorted(arc, np.linspace(0.0, arc[-1], count)).clip(0, len(x) - 1))
 
 
 def _draw_footprint(ax, table: dict[str, np.ndarray], params, i: int) -> None:

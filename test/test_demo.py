@@ -1,0 +1,94 @@
+"""demo: the README's main command end to end (emulator → CAN → driver → model_node → bag → offline)."""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from walker_dynamics.bags import BagReader
+from walker_dynamics.demo import DEFAULT_PARAMS
+from walker_dynamics.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+
+REPO = Path(__file__).resolve().parent.parent
+ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
+
+
+def own_params(tmp_path: Path) -> list[str]:
+    """Copies of the demo's parameters files under tmp_path: every process started with them has
+    tmp_path in its command line, so leftovers can be found."""
+    copies = []
+    for name in DEFAULT_PARAMS:
+        shutil.copy(REPO / 'config' / name, tmp_path / name)
+        copies.append(str(tmp_path / name))
+    return copies
+
+
+def processes_mentioning(text: str) -> list[str]:
+    found = []
+    for entry in Path('/proc').iterdir():
+        try:
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+        except (OSError, ValueError):
+            continue
+        if text in cmdline and entry.name != str(os.getpid()):
+            found.append(f'{entry.name}: {cmdline}')
+    return found
+
+
+def demo_command(tmp_path: Path, *extra: str) -> list[str]:
+    return [sys.executable, '-m', 'walker_dynamics.demo', '--out', str(tmp_path / 'out'), '--quiet',
+            '--params', *own_params(tmp_path), *extra]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_demo_runs_the_whole_chain_and_leaves_nothing_behind(tmp_path):
+    done = subprocess.run(demo_command(tmp_path), cwd=tmp_path, env=ENV, capture_output=True, text=True,
+                          timeout=180)
+    assert done.returncode == 0, done.stdout + done.stderr
+    out = tmp_path / 'out'
+    for png in ('trajectory.png', 'timeline.png'):
+        assert (out / 'offline' / png).stat().st_size > 20_000
+        assert str(out / 'offline' / png) in done.stdout  # it says where the plots are
+    assert 'distance' in done.stdout and 'time sliding' in done.stdout
+    assert processes_mentioning(str(tmp_path)) == []
+    with BagReader(out / 'demo_bag') as bag:
+        counts = {name: info.count for name, info in bag.topics.items()}
+        duration = bag.duration_ns / 1e9
+    for topic in WRENCH_TOPICS.values():  # the emulator → CAN → driver chain delivered
+        assert counts[topic] > 100 * duration
+    assert counts[ODOMETRY_TOPIC] > 100 * duration and counts[SLIP_MODE_TOPIC] > 100 * duration
+    assert counts['/diagnostics'] > duration  # driver and model_node both report
+    summary = (out / 'offline' / 'summary.txt').read_text()
+    assert summary in done.stdout.replace('\r', '')
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
+    demo = subprocess.Popen(demo_command(tmp_path), cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not any('model_node' in p for p in processes_mentioning(str(tmp_path))):
+            assert time.monotonic() < deadline and demo.poll() is None, 'model_node never started'
+            time.sleep(0.2)
+        time.sleep(3.0)  # inside the live part
+        demo.send_signal(signal.SIGINT)
+        output, _ = demo.communicate(timeout=30)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+    assert demo.returncode == 130, output
+    assert 'interrupted' in output
+    assert processes_mentioning(str(tmp_path)) == []
+
+
+def test_demo_help_needs_no_ros():
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--help'], capture_output=True,
+                          text=True, timeout=60, cwd=REPO, env=ENV)
+    assert done.returncode == 0 and '--out' in done.stdout and '--scenario' in done.stdout

@@ -1,0 +1,171 @@
+"""offline: the model over the shipped sample bag equals the stored golden output; damaged bags are
+reported and the rest is processed; the command writes bag, CSV, plots and summary."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import WrenchStamped
+from std_msgs.msg import String
+
+from walker_dynamics.bags import BagReader, BagWriter
+from walker_dynamics.demo import DEFAULT_PARAMS
+from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.offline import load_settings, main, read_csv, run, summarize
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
+GOLDEN = REPO / 'test' / 'data' / 'sample_golden.csv'
+PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample was recorded
+LEFT = WRENCH_TOPICS['left']
+EXACT = ('stamp_ns', 'slip_mode')
+# Same inputs, same code, same machine type: only floating-point summation order could differ.
+RTOL, ATOL = 1e-9, 1e-9
+
+
+@pytest.fixture(scope='module')
+def settings():
+    return load_settings(PARAMS)
+
+
+@pytest.fixture(scope='module')
+def sample_run(settings):
+    return run(SAMPLE, settings)
+
+
+def test_sample_bag_is_small_and_has_both_handles():
+    size = sum(p.stat().st_size for p in SAMPLE.iterdir())
+    assert size <= 2 * 1024 * 1024
+    with BagReader(SAMPLE) as bag:
+        assert {t: bag.topics[t].msgtype for t in WRENCH_TOPICS.values()} == {
+            t: 'geometry_msgs/msg/WrenchStamped' for t in WRENCH_TOPICS.values()}
+        assert min(bag.topics[t].count for t in WRENCH_TOPICS.values()) > 5 * bag.duration_ns / 1e9
+
+
+def test_offline_equals_the_golden_output(sample_run):
+    golden = read_csv(GOLDEN)  # every few ticks of the reference run
+    rows = np.isin(sample_run.table['stamp_ns'], golden['stamp_ns'])
+    table = {name: values[rows] for name, values in sample_run.table.items()}
+    assert len(table['t']) == len(golden['t']) > 0.15 * len(sample_run.table['t'])
+    for name, expected in golden.items():
+        if name in EXACT:
+            np.testing.assert_array_equal(table[name], expected, err_msg=name)
+        else:
+            np.testing.assert_allclose(table[name], expected, rtol=RTOL, atol=ATOL, err_msg=name)
+
+
+def test_sample_run_pushes_forward_and_turns_both_ways(sample_run):
+    table = sample_run.table
+    s = summarize(table, sample_run.settings.runner.period)
+    assert table['x'][-1] > 1.0 and s.max_speed > 0.3          # the push moved it forward (odom +x)
+    assert s.distance >= s.displacement > 1.0
+    assert table['yaw_rate'].max() > 0.1 and table['yaw_rate'].min() < -0.1  # turned left and right
+    assert sample_run.issues == [] and sample_run.unpublishable == 0
+    for handle in ('left', 'right'):
+        counters = sample_run.counters.handles[handle]
+        assert counters.received == counters.accepted > 0
+
+
+def test_sample_run_slides_sideways_and_lifts_a_wheel(sample_run):
+    """The shove slides the rear axle (friction at its limit), the lean lifts a wheel (N < 0)."""
+    table = sample_run.table
+    s = summarize(table, sample_run.settings.runner.period)
+    assert s.rear_sliding_time + s.caster_sliding_time > 0.2 and s.lift_off_times
+    sliding = (table['slip_mode'].astype(int) & 1) != 0
+    limit = sample_run.settings.params.mu_n * (np.maximum(table['N2'], 0) + np.maximum(table['N3'], 0))
+    np.testing.assert_allclose(np.abs(table['lambda1'][sliding]), limit[sliding], rtol=1e-6, atol=1e-6)
+    assert min(s.min_normal) < 0.0
+
+
+def damaged_copy(path: Path, *, gap=None, back_at=None, foreign=False, storage='mcap'):
+    """The sample bag rewritten with a gap (start, end s: left-handle messages removed), one header
+    stamp set 10 ms back at ``back_at`` s, and/or a foreign topic."""
+    with BagReader(SAMPLE) as source, BagWriter(path, storage=storage) as target:
+        for topic in WRENCH_TOPICS.values():
+            target.add_topic(topic, WrenchStamped, source.topics[topic].qos)
+        if foreign:
+            target.add_topic('/chatter', String)
+        t0, moved = source.start_ns, False
+        for message in source.messages({t: WrenchStamped for t in WRENCH_TOPICS.values()}):
+            rel = (message.time_ns - t0) / 1e9
+            data = message.data
+            if gap and message.topic == LEFT and gap[0] <= rel < gap[1]:
+                continue
+            if back_at is not None and not moved and message.topic == LEFT and rel >= back_at:
+                msg = message.decode()
+                stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec - 10_000_000
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+                data, moved = msg, True
+            if foreign and message.time_ns == t0:
+                target.write('/chatter', String(data='not a wrench'), message.time_ns)
+            target.write(message.topic, data, message.time_ns)
+    return path
+
+
+def test_gap_out_of_order_and_foreign_topic_are_reported_and_the_rest_processed(tmp_path, settings,
+                                                                                  sample_run):
+    bag = damaged_copy(tmp_path / 'damaged', gap=(5.0, 5.6), back_at=8.0, foreign=True)
+    result = run(bag, settings)
+    text = '\n'.join(result.issues)
+    assert 'gap' in text and LEFT in text and 'no message for 0.6' in text
+    assert '[out_of_order]' in text
+    assert result.foreign == {'/chatter': 1}
+    left = result.counters.handles['left']
+    assert left.out_of_order == 1 and left.received == left.accepted + 1
+    # the whole bag was still processed: to the same last tick, about as many ticks (the clock of the
+    # gap comes from the right handle alone, so a tick or two merge differently)
+    assert result.table['stamp_ns'][-1] == sample_run.table['stamp_ns'][-1]
+    assert abs(len(result.table['t']) - len(sample_run.table['t'])) <= 5
+    stale = result.table['stale_left'] > 0
+    assert stale.any() and not sample_run.table['stale_left'].any()  # the gap outlasted input_timeout
+    # before the gap both runs are the same
+    before = np.count_nonzero(result.table['t'] < 4.99)  # the tick at the gap's start differs
+    np.testing.assert_array_equal(result.table['x'][:before], sample_run.table['x'][:before])
+
+
+def test_truncated_bag_is_processed_up_to_the_damage(tmp_path, settings, sample_run):
+    bag = damaged_copy(tmp_path / 'cut', storage='mcap')
+    data_file = next(bag.glob('*.mcap'))
+    data_file.write_bytes(data_file.read_bytes()[:int(data_file.stat().st_size * 0.6)])
+    result = run(bag, settings)
+    assert any(line.startswith('[truncated]') and data_file.name in line for line in result.issues)
+    n = len(result.table['t'])
+    assert 0.4 * len(sample_run.table['t']) < n < 0.7 * len(sample_run.table['t'])
+    # what survived gives exactly the clean run's ticks up to shortly before the cut
+    for name in ('stamp_ns', 'x', 'y', 'yaw', 'N1'):
+        np.testing.assert_array_equal(result.table[name][:n - 1], sample_run.table[name][:n - 1])
+
+
+def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, sample_run):
+    out = tmp_path / 'out'
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--params', *map(str, PARAMS)]) == 0
+    printed = capsys.readouterr().out
+    assert 'distance' in printed and 'lift-off events' in printed and 'min N' in printed
+    assert (out / 'summary.txt').read_text().strip() == printed.strip()
+    for png in ('trajectory.png', 'timeline.png'):
+        assert (out / png).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' and (out / png).stat().st_size > 20_000
+    table = read_csv(out / 'model_output.csv')
+    np.testing.assert_array_equal(table['x'], sample_run.table['x'])
+    with BagReader(out / 'model_output') as bag:
+        assert bag.topics[ODOMETRY_TOPIC].count == len(sample_run.table['t'])
+        assert {'/walker/caster_joint', '/walker/normal_forces', '/walker/constraint_forces',
+                '/walker/slip_mode', '/diagnostics'} <= set(bag.topics)
+        odometry = [m.decode() for m in bag.messages() if m.topic == ODOMETRY_TOPIC]
+    assert odometry[-1].pose.pose.position.x == sample_run.table['x'][-1]
+    assert odometry[-1].header.frame_id == 'odom' and odometry[-1].child_frame_id == 'base_link'
+
+
+def test_offline_command_errors_are_clear(tmp_path, capsys):
+    assert main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'o1'), '--quiet']) == 1
+    assert 'no such bag' in capsys.readouterr().err
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(PARAMS[0].read_text().replace('mu_n: 0.6', 'mu_n: -0.6'))
+    assert main([str(SAMPLE), '--out', str(tmp_path / 'o2'), '--quiet', '--params', str(bad)]) == 2
+    assert 'mu_n' in capsys.readouterr().err
+
+
+def test_help_needs_no_ros():
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.offline', '--help'],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0 and '--out' in done.stdout and '--params' in done.stdout
