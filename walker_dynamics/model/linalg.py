@@ -103,11 +103,29 @@ def constrained_solve(mass_factor: tuple[float, ...], rhs: Sequence[float], rows
     changes independent ones by that relative amount only.
     """
     x = solve4(mass_factor, rhs)
-    k = len(rows)
-    if not k:
+    if not rows:
         return x, []
     columns = [solve4(mass_factor, row) for row in rows]     # M⁻¹·rᵢ
-    residual = [targets[i] - dot4(rows[i], x) for i in range(k)]
+    forces = _schur_solve(rows, columns, [targets[i] - dot4(rows[i], x) for i in range(len(rows))],
+                          regularization)
+    _add_columns(x, forces, columns, 1.0)
+    return x, forces
+
+
+def project_velocity(mass_factor: tuple[float, ...], rows: Sequence[Sequence[float]], v: Sequence[float],
+                     regularization: float) -> list[float]:
+    """v minus its M-orthogonal component outside null(R): v − M⁻¹Rᵀ(R M⁻¹ Rᵀ)⁻¹ R v."""
+    out = list(v)
+    if rows:
+        columns = [solve4(mass_factor, row) for row in rows]
+        forces = _schur_solve(rows, columns, [dot4(row, v) for row in rows], regularization)
+        _add_columns(out, forces, columns, -1.0)
+    return out
+
+
+def _schur_solve(rows, columns, residual, regularization: float) -> list[float]:
+    """f with (R·M⁻¹·Rᵀ + ε·I)·f = residual, given the columns M⁻¹·rᵢ."""
+    k = len(rows)
     if k == 2:                                               # the common case, unrolled
         r0, r1 = rows
         c0, c1 = columns
@@ -118,18 +136,18 @@ def constrained_solve(mass_factor: tuple[float, ...], rhs: Sequence[float], rows
         det = s00 * s11 - s01 * s01
         if not det > 0.0:
             raise SingularSystemError(f'contact constraints are degenerate (det {det!r})')
-        f0 = (s11 * residual[0] - s01 * residual[1]) / det
-        f1 = (s00 * residual[1] - s01 * residual[0]) / det
-        forces = [f0, f1]
-    else:
-        schur = [[dot4(rows[i], columns[j]) for j in range(k)] for i in range(k)]
-        eps = regularization * sum(schur[i][i] for i in range(k)) / k
-        for i in range(k):
-            schur[i][i] += eps
-        forces = cholesky_solve(cholesky(schur), residual)
+        return [(s11 * residual[0] - s01 * residual[1]) / det, (s00 * residual[1] - s01 * residual[0]) / det]
+    schur = [[dot4(rows[i], columns[j]) for j in range(k)] for i in range(k)]
+    eps = regularization * sum(schur[i][i] for i in range(k)) / k
+    for i in range(k):
+        schur[i][i] += eps
+    return cholesky_solve(cholesky(schur), residual)
+
+
+def _add_columns(x: list[float], forces: Sequence[float], columns, sign: float) -> None:
     for f, col in zip(forces, columns):
+        f *= sign
         x[0] += f * col[0]
         x[1] += f * col[1]
         x[2] += f * col[2]
         x[3] += f * col[3]
-    return x, forces

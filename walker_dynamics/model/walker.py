@@ -239,12 +239,11 @@ class WalkerModel:
         return qdd, forces
 
     def _project(self, t: terms.Terms, sticking: Sequence[bool], qd: Sequence[float]) -> tuple[float, ...]:
-        """q̇ minus its M-orthogonal component that violates the sticking constraints."""
-        active = [t.rows[i] for i in _INDICES if sticking[i]]
-        moved, _ = linalg.constrained_solve(
-            linalg.factor4(t.mass), [linalg.dot4(row, qd) for row in t.mass], active,
-            [0.0] * len(active), self.params.regularization)
-        return tuple(moved)
+        """q̇ minus its M-orthogonal component that violates the sticking constraints (0 if they lock all)."""
+        rows = [t.rows[i] for i in _INDICES if sticking[i]]
+        if _spans_all_coordinates(rows):
+            return (0.0, 0.0, 0.0, 0.0)
+        return tuple(linalg.project_velocity(linalg.factor4(t.mass), rows, qd, self.params.regularization))
 
     def _candidates(self, state: WalkerState, t: terms.Terms, qd: Sequence[float],
                     limit: Sequence[float]) -> tuple[list[bool], list[float]]:
