@@ -71,12 +71,15 @@ class Probe:
         import rclpy
         from geometry_msgs.msg import WrenchStamped
         from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from std_srvs.srv import Trigger
 
         from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench
-        self._rclpy, self._array_to_wrench, self._trigger = rclpy, array_to_wrench, Trigger
+        self._array_to_wrench, self._trigger = array_to_wrench, Trigger
         self.node = rclpy.create_node('bench_probe')
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
         self.pubs = [self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h], qos_profile_sensor_data)
                      for h in ('left', 'right')]
         self.node.create_subscription(Odometry, odometry_topic, self._on_odometry,
@@ -103,7 +106,7 @@ class Probe:
     def spin_until(self, predicate, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
         while not predicate() and time.monotonic() < deadline:
-            self._rclpy.spin_once(self.node, timeout_sec=0.001)
+            self.executor.spin_once(timeout_sec=0.001)
         return predicate()
 
     def reset_model(self) -> None:
@@ -136,6 +139,7 @@ class Probe:
         return len(self.stamps), int(np.count_nonzero(gaps >= 1.5))
 
     def destroy(self) -> None:
+        self.executor.shutdown()
         self.node.destroy_node()
 
 

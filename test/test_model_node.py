@@ -11,6 +11,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -42,6 +43,8 @@ class Probe:
 
     def __init__(self, name: str):
         self.node = rclpy.create_node(name)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
         self.wrench_pubs = {h: self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h],
                                                            qos_profile_sensor_data) for h in HANDLES}
         self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
@@ -61,8 +64,11 @@ class Probe:
     def odometry(self) -> list[Odometry]:
         return self.received[ODOMETRY_TOPIC]
 
+    def spin_until(self, predicate, timeout: float) -> bool:
+        return spin_until(self.node, predicate, timeout, self.executor)
+
     def spin_for(self, seconds: float) -> None:
-        spin_until(self.node, lambda: False, seconds)
+        self.spin_until(lambda: False, seconds)
 
     def publish(self, left, right, stamp_s: float | None = None) -> None:
         stamp = self.now() if stamp_s is None else stamp_s
@@ -82,15 +88,16 @@ class Probe:
         """Call ~/reset, then drop what was still in flight from before it."""
         assert self.reset_client.wait_for_service(timeout_sec=10.0)
         future = self.reset_client.call_async(Trigger.Request())
-        assert spin_until(self.node, future.done, 10.0)
+        assert self.spin_until(future.done, 10.0)
         self.spin_for(0.1)
         self.clear()
         return future.result()
 
     def wait_for_outputs(self, count: int = 5) -> None:
-        assert spin_until(self.node, lambda: len(self.odometry) >= count, 20.0), 'model_node publishes nothing'
+        assert self.spin_until(lambda: len(self.odometry) >= count, 20.0), 'model_node publishes nothing'
 
     def destroy(self) -> None:
+        self.executor.shutdown()
         self.node.destroy_node()
 
 
@@ -157,7 +164,7 @@ class TestLiveNode:
     def test_all_topics_share_each_tick_stamp_at_rate_hz(self, live_node):
         probe, _ = live_node
         rates = []
-        for _ in range(3):  # up to three 1.5-s windows: other load on the machine may starve one
+        for _ in range(5):  # up to five 1.5-s windows: other load on the machine may starve some
             probe.clear()
             probe.spin_for(1.5)
             stamps = {topic: [stamp_to_seconds(m.header.stamp) for m in probe.received[topic]]
@@ -246,7 +253,7 @@ class TestLiveNode:
             arrays = probe.received[DIAGNOSTICS_TOPIC]
             return bool(arrays) and int(diagnostic_value(arrays[-1], 'left handle wrench',
                                                          'dropped_non_finite')) >= 15
-        assert spin_until(probe.node, counted, 5.0)
+        assert probe.spin_until(counted, 5.0)
         assert all_finite(probe)
         assert int(diagnostic_value(probe.received[DIAGNOSTICS_TOPIC][-1], 'right handle wrench',
                                     'dropped_non_finite')) == 0
@@ -280,7 +287,7 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
     with running(command, colcon_install.env, tmp_path / 'model_node.log'):
         probe = Probe('sim_time_probe')
         try:
-            assert spin_until(probe.node, lambda: probe.node.count_subscribers('/clock') > 0
+            assert probe.spin_until(lambda: probe.node.count_subscribers('/clock') > 0
                               and probe.wrench_pubs['left'].get_subscription_count() > 0, 20.0)
             for _ in range(5):  # repeated: the first messages after discovery may be lost (best effort)
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
@@ -289,7 +296,7 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
             ticks = 40
             for k in range(1, ticks + 1):
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
-                assert spin_until(probe.node, lambda: len(probe.odometry) >= k, 10.0), f'no tick {k}'
+                assert probe.spin_until(lambda: len(probe.odometry) >= k, 10.0), f'no tick {k}'
             ticked = list(probe.odometry)
             normal = {stamp_to_seconds(m.header.stamp): m.vector for m in probe.received[NORMAL_FORCES_TOPIC]}
             caster = {stamp_to_seconds(m.header.stamp): m for m in probe.received[CASTER_JOINT_TOPIC]}
@@ -300,7 +307,7 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
             for k in range(1, 4):  # the first tick after the jump resets, the next ones publish
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
                 probe.spin_for(0.1)
-            assert spin_until(probe.node, lambda: len(probe.odometry) >= 1, 10.0), 'no tick after the jump'
+            assert probe.spin_until(lambda: len(probe.odometry) >= 1, 10.0), 'no tick after the jump'
         finally:
             probe.destroy()
     assert start < stamp_to_seconds(probe.odometry[0].header.stamp) <= start + 3 * period + 1e-9

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -25,7 +26,7 @@ PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample wa
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
 # Live vs offline (docs/bags.md): the node's timer runs late now and then on a loaded machine and
 # then integrates the missed periods with the newest wrench, where offline uses the wrench of each
-# period. Measured over the 16 s sample (9.8 m path): |Δx|, |Δy| ≤ 0.033 m, |Δyaw| ≤ 0.046 rad.
+# period. Measured over the 16 s sample (9.8 m path): |Δx|, |Δy| ≤ 0.055 m, |Δyaw| ≤ 0.046 rad.
 POSITION_TOLERANCE = 0.25   # m
 YAW_TOLERANCE = 0.10        # rad
 MIN_MATCHED = 0.85          # share of offline ticks also published live with the same stamp
@@ -89,9 +90,19 @@ def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
         live[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = (
             msg.pose.pose.position.x, msg.pose.pose.position.y, 2.0 * np.arctan2(q.z, q.w))
 
+    dynamics = {}
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.endswith('dynamics'):
+                dynamics.update({kv.key: kv.value for kv in status.values})
+
     probe.create_subscription(Odometry, ODOMETRY_TOPIC, on_odometry, QoSProfile(depth=1000))
+    probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, QoSProfile(depth=10))
+    # max_catchup_ticks: a tick delayed by the machine integrates every period it missed instead of
+    # dropping them (the default 10 drops lag beyond 50 ms, which a busy CI machine can cause)
     model_node = [sys.executable, '-m', 'walker_dynamics.model_node', '--ros-args',
-                  *params_file_args(PARAMS), '-p', 'use_sim_time:=true']
+                  *params_file_args(PARAMS), '-p', 'use_sim_time:=true', '-p', 'max_catchup_ticks:=10000']
     with running(model_node, ENV, tmp_path / 'model_node.log') as model:
         assert spin_until(probe, lambda: probe.count_publishers(ODOMETRY_TOPIC) > 0, 60), \
             (tmp_path / 'model_node.log').read_text()
@@ -107,7 +118,8 @@ def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
     expected = np.column_stack((offline['x'], offline['y'], offline['yaw']))
     error = np.abs(poses[index[matched]] - expected[matched])
     print(f'live vs offline: {matched.mean():.1%} of {len(matched)} ticks matched, max |dx| '
-          f'{error[:, 0].max():.4f} m, |dy| {error[:, 1].max():.4f} m, |dyaw| {error[:, 2].max():.4f} rad')
+          f'{error[:, 0].max():.4f} m, |dy| {error[:, 1].max():.4f} m, |dyaw| {error[:, 2].max():.4f} rad; '
+          f'live overruns {dynamics.get("overruns")}, skipped periods {dynamics.get("skipped_periods")}')
     assert matched.mean() >= MIN_MATCHED
     assert error[:, 0].max() <= POSITION_TOLERANCE and error[:, 1].max() <= POSITION_TOLERANCE
     assert error[:, 2].max() <= YAW_TOLERANCE

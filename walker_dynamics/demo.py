@@ -79,6 +79,7 @@ def record(args, params: list[Path], scenario_path: Path, bag: Path, model_log: 
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
+    from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import JointState
     from std_msgs.msg import UInt8
 
@@ -103,7 +104,8 @@ def record(args, params: list[Path], scenario_path: Path, bag: Path, model_log: 
            Parameter('profile', value=args.profile)]
     with open(model_log, 'w', encoding='utf-8') as log:
         model = subprocess.Popen(model_node_command(params), stdout=log, stderr=subprocess.STDOUT)
-    rclpy.init()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C = KeyboardInterrupt, always
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     nodes = []
     executor = SingleThreadedExecutor()
     try:

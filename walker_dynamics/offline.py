@@ -46,6 +46,7 @@ from walker_dynamics.progress import ProgressLine
 DEFAULT_PARAMS = 'walker.yaml'
 EXIT_BAG_UNREADABLE = 1
 EXIT_INVALID_PARAMETER = 2
+EXIT_INTERRUPTED = 130
 
 COLUMNS = (
     't', 'stamp_ns',
@@ -341,6 +342,9 @@ def main(argv: list[str] | None = None) -> int:
     except BagOpenError as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_BAG_UNREADABLE
+    except KeyboardInterrupt:
+        print('\noffline: interrupted', file=sys.stderr)
+        return EXIT_INTERRUPTED
     except ValueError as error:  # invalid parameter: InvalidNodeParameterError / InvalidRunnerParameterError
         print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
         return EXIT_INVALID_PARAMETER

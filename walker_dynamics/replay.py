@@ -9,6 +9,7 @@ holds the bag's start time for ``--delay`` seconds so subscribers connect and si
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from typing import Optional
@@ -135,7 +136,11 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
     from rclpy.node import Node
-    rclpy.init(args=argv)
+    from rclpy.signals import SignalHandlerOptions
+    # Ctrl-C is Python's KeyboardInterrupt (also when started in the background, where SIGINT comes
+    # in ignored): rclpy's handler would invalidate the context in the middle of a publish.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = Node(NODE_NAME)
     player = None
     try:
@@ -158,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         node.get_logger().fatal(str(error))
         return EXIT_BAG_UNREADABLE
     except KeyboardInterrupt:
+        print(file=sys.stderr)
         node.get_logger().info('interrupted')
     finally:
         if player is not None:

@@ -1,6 +1,6 @@
 """Regenerate the offline test data (run from the repository root, takes about half a minute):
 
-    python test/data/regenerate.py
+    python test/data/regenerate.py [--golden-only]
 
 1. ``demo`` plays config/scenarios/demo.yaml through the emulator → CAN driver chain and keeps the
    two wrench topics as test/data/sample_bag (mcap, zstd chunks);
@@ -8,7 +8,8 @@
    GOLDEN_EVERY-th tick of GOLDEN_COLUMNS goes to test/data/sample_golden.csv, which
    test_offline.py compares against.
 
-Regenerate both after a deliberate change of the model, the parameters or the scenario.
+Regenerate the golden output (``--golden-only``: step 2 alone, the bag kept) after a deliberate
+change of the model or the parameters, both after a change of the scenario or of the CAN chain.
 """
 import shutil
 import subprocess
@@ -32,11 +33,12 @@ GOLDEN_EVERY = 5
 
 def main() -> int:
     sample = DATA / 'sample_bag'
-    with tempfile.TemporaryDirectory() as tmp:
-        if sample.exists():
-            shutil.rmtree(sample)
-        subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--out', tmp, '--quiet',
-                        '--sample-out', str(sample)], cwd=REPO, check=True)
+    if '--golden-only' not in sys.argv[1:]:
+        with tempfile.TemporaryDirectory() as tmp:
+            if sample.exists():
+                shutil.rmtree(sample)
+            subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--out', tmp, '--quiet',
+                            '--sample-out', str(sample)], cwd=REPO, check=True)
     result = run(sample, load_settings(SAMPLE_PARAMS))
     write_csv(result.table, DATA / 'sample_golden.csv', GOLDEN_COLUMNS, GOLDEN_EVERY)
     print(f'wrote {sample} and {DATA / "sample_golden.csv"} ({len(result.table["t"])} ticks)')
