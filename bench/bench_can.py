@@ -96,7 +96,6 @@ def run_baseline(profile: Profile, bases, seconds: float) -> tuple[float, int, i
 
 
 def run_driver(profile_file: str, profile: Profile, bases, seconds: float) -> dict:
-    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from walker_dynamics.can_driver_node import CanDriverNode

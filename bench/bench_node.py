@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from walker_dynamics import processes
+
 REPO = Path(__file__).absolute().parent.parent
 CONFIG = REPO / 'config' / 'walker.yaml'
 ECHO_TOPIC = '/bench/echo'
@@ -144,21 +146,13 @@ class Probe:
 
 
 def launch(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    """``python args...`` as a child that dies with this benchmark, output discarded."""
+    return processes.start([sys.executable, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def launch_model_node(rate_hz: float, substeps: int) -> subprocess.Popen:
     return launch(['-m', 'walker_dynamics.model_node', '--ros-args', '--params-file', str(CONFIG),
                    '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0'])
-
-
-def stop(process: subprocess.Popen) -> None:
-    process.send_signal(2)
-    try:
-        process.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
 
 
 def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = True):
@@ -171,7 +165,7 @@ def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = 
         return work(probe)
     finally:
         probe.destroy()
-        stop(process)
+        processes.stop(process)
 
 
 def percentiles(values: list[float]) -> str:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import subprocess
 import sys
 import sysconfig
@@ -17,6 +16,8 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
+
+from walker_dynamics import processes
 
 REPO = Path(__file__).absolute().parent.parent
 PACKAGE = 'walker_dynamics'
@@ -72,25 +73,17 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> ColconInstall:
 
 @contextlib.contextmanager
 def running(command: list[str], env: dict[str, str], log_path: Path) -> Iterator[subprocess.Popen]:
-    """Run ``command`` (output to ``log_path``) for the block; SIGINT, then kill, on the way out."""
+    """Run ``command`` (output to ``log_path``) for the block; SIGINT, then kill, on the way out.
+
+    The child also dies with the test process (walker_dynamics.processes.start), so a test run that
+    is killed (a ``timeout``, SIGKILL) leaves no node or ``replay --loop`` behind.
+    """
     with open(log_path, 'w', encoding='utf-8') as log:
-        process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
+        process = processes.start(command, env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             yield process
         finally:
-            stop(process)
-
-
-def stop(process: subprocess.Popen) -> int:
-    """SIGINT (as Ctrl-C), wait up to 10 s, then kill; returns the exit code."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-    return process.returncode
+            processes.stop(process)
 
 
 def spin_until(node, predicate: Callable[[], bool], timeout: float, executor=None) -> bool:

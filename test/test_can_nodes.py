@@ -317,7 +317,10 @@ def run_module(module: str, *args: str, timeout=60.0) -> subprocess.CompletedPro
     ('can_driver_node', {'timeout': -1.0}, 'timeout'),
     ('can_driver_node', {'left.sign': [1.0, 1.0, 1.0, 1.0, 1.0, 0.5]}, 'left.sign'),
     ('can_driver_node', {'left.base_id': 'zero'}, 'left.base_id'),
+    ('can_driver_node', {'interface': 'no_such_interface'}, 'interface'),
+    ('can_driver_node', {'bitrate': 0}, 'bitrate'),
     ('loadcell_emulator', {'scenario': 'no_such_scenario.yaml'}, 'scenario'),
+    ('loadcell_emulator', {'interface': 'no_such_interface'}, 'interface'),
 ])
 def test_invalid_parameters_stop_the_node_with_one_line_naming_them(tmp_path, node, params, name):
     import yaml

@@ -1,4 +1,5 @@
 """demo: the README's main command end to end (emulator → CAN → driver → model_node → bag → offline)."""
+import csv
 import os
 import shutil
 import signal
@@ -7,8 +8,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from walker_dynamics import processes
 from walker_dynamics.bags import BagReader
 from walker_dynamics.demo import DEFAULT_PARAMS
 from walker_dynamics.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
@@ -65,13 +68,22 @@ def test_demo_runs_the_whole_chain_and_leaves_nothing_behind(tmp_path):
     assert counts['/diagnostics'] > duration  # driver and model_node both report
     summary = (out / 'offline' / 'summary.txt').read_text()
     assert summary in done.stdout.replace('\r', '')
+    # the physics of the demo scenario on the wet floor: walks off, the shove slides the rear axle,
+    # the lean lifts a wheel, the released walker ends at rest (test_simulate checks the same in the core)
+    with open(out / 'offline' / 'model_output.csv', newline='', encoding='utf-8') as stream:
+        rows = list(csv.DictReader(stream))
+    x = np.array([float(r['x']) for r in rows])
+    mode = np.array([int(float(r['slip_mode'])) for r in rows])
+    assert x.max() > 5.0                                   # m forward along odom +x
+    assert np.any(mode & 1) and np.any(mode & 4)           # rear axle slid; a wheel lifted
+    assert abs(float(rows[-1]['v_forward'])) < 0.05 and mode[-1] == 0   # released: at rest, rolling
 
 
 @pytest.mark.ros
 @pytest.mark.slow
 def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
-    demo = subprocess.Popen(demo_command(tmp_path), cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    demo = processes.start(demo_command(tmp_path), cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60
         while not any('model_node' in p for p in processes_mentioning(str(tmp_path))):
@@ -86,6 +98,17 @@ def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
     assert demo.returncode == 130, output
     assert 'interrupted' in output
     assert processes_mentioning(str(tmp_path)) == []
+
+
+@pytest.mark.parametrize('option, value', [('--profile', 'no_such_profile.yaml'),
+                                           ('--scenario', 'no_such_scenario.yaml'),
+                                           ('--sensor-rate', '0')])
+def test_a_bad_option_is_one_line_naming_it_and_exit_2(tmp_path, option, value):
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--out', str(tmp_path / 'out'),
+                           option, value], capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert 'Traceback' not in done.stderr
+    assert [line for line in done.stderr.splitlines() if option in line and value in line]
 
 
 def test_demo_help_needs_no_ros():

@@ -15,7 +15,7 @@ from walker_dynamics.messages import (
     NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
     stamp_to_seconds, tick_messages, wrench_to_array)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams
-from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.frames import odometry_from_state, wrench_to_frame1
 
 from ros_fixtures import REPO
 
@@ -148,6 +148,65 @@ def test_out_of_order_samples_are_dropped_and_equal_stamps_kept():
     assert runner.counters.handles['right'].out_of_order == 1
 
 
+def test_sums_that_overflow_are_still_told_apart_from_non_finite_values():
+    """The fast finiteness check sums the values; a finite sample whose sum overflows is absurd."""
+    runner = make_runner()
+    assert runner.on_wrench('left', 0.0, [1e308, 1e308, 0.0, 0.0, 0.0, 0.0]) is DropReason.ABSURD
+    assert runner.on_wrench('left', 0.0, [1e308, 0.0, 0.0, 0.0, 0.0, -math.inf]) is DropReason.NON_FINITE
+    assert runner.on_wrench('left', 0.0, PUSH, arrival=math.inf) is DropReason.NON_FINITE
+    counts = runner.counters.handles['left']
+    assert (counts.absurd, counts.non_finite, counts.accepted, counts.received) == (1, 2, 0, 3)
+
+
+@pytest.mark.parametrize('wrench', [[0.0, -0.0, 2.5, -1e-300, 7.0, -3.0],
+                                    [-0.0, -0.0, -0.0, -0.0, -0.0, -0.0]])
+def test_identity_mounting_holds_exactly_what_the_matrix_product_gives(wrench):
+    """The identity shortcut equals R·v bit for bit (the product's sum turns -0.0 into 0.0)."""
+    runner = make_runner()
+    runner.on_wrench('left', 0.0, wrench)
+    identity = [list(IDENTITY_ROTATION[3 * i:3 * i + 3]) for i in range(3)]
+    expected = wrench_to_frame1(identity, wrench)
+    held = runner.held_wrench('left')
+    assert [math.copysign(1.0, v) for v in held] == [math.copysign(1.0, v) for v in expected]
+    np.testing.assert_array_equal(held, expected)
+
+
+def test_samples_may_be_lists_tuples_or_arrays_and_give_the_same_state():
+    states = []
+    for kind in (list, tuple, np.array):
+        runner = make_runner()
+        runner.tick(0.0)
+        runner.on_wrench('left', 0.0, kind([0.0, 12.0, 0.0, 0.0, 0.0, 1.0]))
+        runner.on_wrench('right', 0.0, kind([1.0, 12.0, 0.0, 0.0, 0.0, 0.0]))
+        for k in range(1, 11):
+            result = runner.tick(k / 200.0)
+        states.append(result.state)
+    for state in states[1:]:
+        assert_same_state(state, states[0])
+    with pytest.raises(ValueError):
+        make_runner().on_wrench('left', 0.0, [1.0, 2.0])
+
+
+def test_used_wrenches_are_the_held_ones_or_zero_while_stale():
+    runner = make_runner(mounting={'left': QUARTER_TURN, 'right': IDENTITY_ROTATION})
+    runner.on_wrench('left', 0.0, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    runner.on_wrench('right', 0.0, PUSH)
+    left, right = runner.used_wrenches((False, True))
+    assert left == (-2.0, 1.0, 3.0, -5.0, 4.0, 6.0) and right == (0.0,) * 6
+    assert runner.used_wrenches((False, False))[1] == tuple(PUSH)
+
+
+def test_counter_snapshots_are_independent_copies():
+    runner = make_runner()
+    runner.on_wrench('left', 0.0, PUSH)
+    first = runner.tick(0.0).counters
+    runner.on_wrench('left', 0.01, [math.nan] * 6)
+    second = runner.tick(0.01).counters
+    assert (first.handles['left'].received, first.handles['left'].non_finite, first.ticks) == (1, 0, 1)
+    assert (second.handles['left'].received, second.handles['left'].non_finite, second.ticks) == (2, 1, 2)
+    assert runner.counters.handles['left'] is not second.handles['left']
+
+
 def test_unknown_handle_is_an_error():
     with pytest.raises(UnknownHandleError):
         make_runner().on_wrench('middle', 0.0, PUSH)
@@ -270,8 +329,8 @@ def test_tick_messages_carry_the_state_with_one_stamp():
     constraint = messages.constraint_forces.vector
     assert (constraint.x, constraint.y, constraint.z) == (*result.state.lam, 0.0)
     assert messages.slip_mode.data == slip_mode_byte(result.state)
-    stamps = {stamp_to_seconds(m.header.stamp) for m in (odometry, messages.caster_joint,
-                                                           messages.normal_forces, messages.constraint_forces)}
+    stamped = (odometry, messages.caster_joint, messages.normal_forces, messages.constraint_forces)
+    stamps = {stamp_to_seconds(m.header.stamp) for m in stamped}
     assert len(stamps) == 1 and stamps.pop() == pytest.approx(3.4, abs=1e-9)
 
 

@@ -45,8 +45,8 @@ class Probe:
         self.node = rclpy.create_node(name)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-        self.wrench_pubs = {h: self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h],
-                                                           qos_profile_sensor_data) for h in HANDLES}
+        self.wrench_pubs = {h: self.node.create_publisher(WrenchStamped, WRENCH_TOPICS[h], qos_profile_sensor_data)
+                            for h in HANDLES}
         self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
         reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.received: dict[str, list] = {}
@@ -287,8 +287,8 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
     with running(command, colcon_install.env, tmp_path / 'model_node.log'):
         probe = Probe('sim_time_probe')
         try:
-            assert probe.spin_until(lambda: probe.node.count_subscribers('/clock') > 0
-                              and probe.wrench_pubs['left'].get_subscription_count() > 0, 20.0)
+            assert probe.spin_until(lambda: (probe.node.count_subscribers('/clock') > 0
+                                             and probe.wrench_pubs['left'].get_subscription_count() > 0), 20.0)
             for _ in range(5):  # repeated: the first messages after discovery may be lost (best effort)
                 probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
                 probe.publish(FORWARD, FORWARD, start)

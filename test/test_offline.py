@@ -78,15 +78,17 @@ def test_sample_run_slides_sideways_and_lifts_a_wheel(sample_run):
     assert min(s.min_normal) < 0.0
 
 
-def damaged_copy(path: Path, *, gap=None, back_at=None, foreign=False, storage='mcap'):
+def damaged_copy(path: Path, *, gap=None, back_at=None, foreign=False, storage='mcap', cut_at=None,
+                 transform=None):
     """The sample bag rewritten with a gap (start, end s: left-handle messages removed), one header
-    stamp set 10 ms back at ``back_at`` s, and/or a foreign topic."""
+    stamp set 10 ms back at ``back_at`` s, a foreign topic, the left message at ``cut_at`` s cut to
+    30 bytes, and/or every message's bytes passed through ``transform``."""
     with BagReader(SAMPLE) as source, BagWriter(path, storage=storage) as target:
         for topic in WRENCH_TOPICS.values():
             target.add_topic(topic, WrenchStamped, source.topics[topic].qos)
         if foreign:
             target.add_topic('/chatter', String)
-        t0, moved = source.start_ns, False
+        t0, moved, cut = source.start_ns, False, False
         for message in source.messages({t: WrenchStamped for t in WRENCH_TOPICS.values()}):
             rel = (message.time_ns - t0) / 1e9
             data = message.data
@@ -97,14 +99,18 @@ def damaged_copy(path: Path, *, gap=None, back_at=None, foreign=False, storage='
                 stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec - 10_000_000
                 msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
                 data, moved = msg, True
+            if cut_at is not None and not cut and message.topic == LEFT and rel >= cut_at:
+                data, cut = data[:30], True
+            if transform is not None:
+                data = transform(data)
             if foreign and message.time_ns == t0:
                 target.write('/chatter', String(data='not a wrench'), message.time_ns)
             target.write(message.topic, data, message.time_ns)
     return path
 
 
-def test_gap_out_of_order_and_foreign_topic_are_reported_and_the_rest_processed(tmp_path, settings,
-                                                                                  sample_run):
+def test_gap_out_of_order_and_foreign_topic_are_reported_and_the_rest_processed(
+        tmp_path, settings, sample_run):
     bag = damaged_copy(tmp_path / 'damaged', gap=(5.0, 5.6), back_at=8.0, foreign=True)
     result = run(bag, settings)
     text = '\n'.join(result.issues)
@@ -122,6 +128,24 @@ def test_gap_out_of_order_and_foreign_topic_are_reported_and_the_rest_processed(
     # before the gap both runs are the same
     before = np.count_nonzero(result.table['t'] < 4.99)  # the tick at the gap's start differs
     np.testing.assert_array_equal(result.table['x'][:before], sample_run.table['x'][:before])
+
+
+def test_an_undecodable_message_is_reported_and_the_rest_processed(tmp_path, settings, sample_run):
+    bag = damaged_copy(tmp_path / 'corrupt', cut_at=3.0)
+    result = run(bag, settings)
+    assert len(result.issues) == 1 and result.issues[0].startswith(f'[undecodable] {LEFT}: ')
+    left, clean = result.counters.handles['left'], sample_run.counters.handles['left']
+    assert left.received == left.accepted == clean.received - 1
+    assert result.table['stamp_ns'][-1] == sample_run.table['stamp_ns'][-1]
+
+
+def test_a_big_endian_bag_gives_the_same_run(tmp_path, settings, sample_run):
+    """Bags from a big-endian machine (CDR big endian encapsulation) decode to the same samples."""
+    from test_cdr import big_endian
+    result = run(damaged_copy(tmp_path / 'big', transform=big_endian), settings)
+    assert result.issues == []
+    for name in ('stamp_ns', 'x', 'y', 'yaw', 'N1', 'lambda1'):
+        np.testing.assert_array_equal(result.table[name], sample_run.table[name])
 
 
 def test_truncated_bag_is_processed_up_to_the_damage(tmp_path, settings, sample_run):

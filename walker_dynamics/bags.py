@@ -18,7 +18,7 @@ import tempfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional, Sequence
+from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
@@ -29,6 +29,8 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
 from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderError, StoragePlugin,
                              Writer, WriterError)
 from rosbags.typesys import Stores, get_typestore
+
+from walker_dynamics.cdr import header_stamp_ns
 
 STORAGE_FORMATS = ('sqlite3', 'mcap')
 """Storage identifiers accepted by :class:`BagWriter` (the two a ROS 2 Jazzy user meets)."""
@@ -103,14 +105,23 @@ class BagMessage:
         self.msg_type = msg_type
         self._msg = None
 
-    def decode(self) -> Any:
-        """Return the rclpy message; raises :class:`BagDecodeError` if the bytes are not valid."""
-        if self._msg is None:
-            try:
-                self._msg = deserialize_message(self.data, self.msg_type)
-            except Exception as err:  # rclpy raises a bare RuntimeError/_rclpy error
-                raise BagDecodeError(f'{self.topic} at {self.time_ns} ns: {err}') from err
-        return self._msg
+    def decode(self, decoder: Optional[Callable[[bytes], Any]] = None) -> Any:
+        """Return the rclpy message; raises :class:`BagDecodeError` if the bytes are not valid.
+
+        ``decoder`` (bytes → value, raising on bytes that are not a message of this type) stands in
+        for rclpy's deserialization, e.g. ``walker_dynamics.messages.wrench_sample``; its result
+        is not cached.
+        """
+        if decoder is None and self._msg is not None:
+            return self._msg
+        try:
+            value = (deserialize_message(self.data, self.msg_type) if decoder is None
+                     else decoder(self.data))
+        except Exception as err:  # rclpy raises a bare RuntimeError/_rclpy error
+            raise BagDecodeError(f'{self.topic} at {self.time_ns} ns: {err}') from err
+        if decoder is None:
+            self._msg = value
+        return value
 
 
 def type_name(msg_type: type) -> str:
@@ -125,16 +136,6 @@ def message_class(msgtype: str) -> type:
         return getattr(importlib.import_module(f'{package}.{kind}'), name)
     except (ValueError, ImportError, AttributeError) as err:
         raise LookupError(f'message type {msgtype!r} is not available: {err}') from None
-
-
-def header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header.
-
-    The stamp (int32 sec, uint32 nanosec) follows the 4-byte encapsulation header, whose second
-    byte tells the byte order (1 = little endian).
-    """
-    sec, nanosec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
-    return sec * 1_000_000_000 + nanosec
 
 
 def _has_header(msg_type: type) -> bool:
@@ -404,10 +405,11 @@ class BagReader:
                 self._issue('foreign_topic', topic, None,
                             f'{count} messages of {self.topics[topic].msgtype} not used')
 
-    def decode(self, message: BagMessage) -> Optional[Any]:
-        """The rclpy message, or None after recording an ``undecodable`` issue."""
+    def decode(self, message: BagMessage, decoder: Optional[Callable[[bytes], Any]] = None) -> Optional[Any]:
+        """The rclpy message (or ``decoder``'s value, see BagMessage.decode), or None after
+        recording an ``undecodable`` issue."""
         try:
-            return message.decode()
+            return message.decode(decoder)
         except BagDecodeError as err:
             self._issue('undecodable', message.topic, message.time_ns, str(err))
             return None

@@ -14,7 +14,7 @@ import argparse
 import math
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 import rclpy
@@ -22,6 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -31,8 +32,12 @@ from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParamete
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
 
+if TYPE_CHECKING:
+    from builtin_interfaces.msg import Time
+
 HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
+RCLError = rclpy_implementation.RCLError
 
 #: bus parameters shared with the load-cell emulator: name -> (default, description)
 BUS_PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -89,7 +94,8 @@ def load_profile(values: dict[str, Any]) -> Profile:
         raise InvalidCanParameterError('profile', exc.reason if exc.name == 'profile' else f'{path}: {exc}') from exc
 
 
-def check_base_ids(values: dict[str, Any], profile: Profile, handles=HANDLES) -> dict[str, int]:
+def check_base_ids(values: dict[str, Any], profile: Profile,
+                   handles: tuple[str, ...] | list[str] = HANDLES) -> dict[str, int]:
     """Base IDs per handle: in range for 11-bit IDs and not overlapping."""
     base_ids: dict[str, int] = {}
     used: set[int] = set()
@@ -106,6 +112,21 @@ def check_base_ids(values: dict[str, Any], profile: Profile, handles=HANDLES) ->
     return base_ids
 
 
+def bus_kwargs(values: dict[str, Any]) -> dict[str, Any]:
+    """``can.Bus`` arguments from the bus parameters; an interface python-can does not know, or a
+    bitrate <= 0, raises InvalidCanParameterError (a typo is a start-up error, not a bus to reopen)."""
+    interface = str(values['interface'])
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise InvalidCanParameterError(
+            'interface', f'{interface!r} is not a python-can interface (one of '
+                         f'{", ".join(sorted(can.interfaces.VALID_INTERFACES))})')
+    bitrate = int(values['bitrate'])
+    if bitrate <= 0:
+        raise InvalidCanParameterError('bitrate', f'must be > 0 bit/s, got {bitrate}')
+    return dict(interface=interface, channel=str(values['channel']), bitrate=bitrate,
+                receive_own_messages=False)
+
+
 def _positive(values: dict[str, Any], name: str) -> float:
     value = float(values[name])
     if not (math.isfinite(value) and value > 0):
@@ -113,7 +134,7 @@ def _positive(values: dict[str, Any], name: str) -> float:
     return value
 
 
-def stamp_from_seconds(seconds: float):
+def stamp_from_seconds(seconds: float) -> 'Time':
     """builtin_interfaces/Time from seconds (clamped at 0)."""
     from builtin_interfaces.msg import Time
     nanoseconds = max(0, int(round(seconds * 1e9)))
@@ -164,16 +185,16 @@ class CanDriverNode(Node):
             self._bus_label = f'log {path}'
             open_bus, on_open = (lambda: LogReplayBus(str(path), realtime)), None
         else:
-            kwargs = dict(interface=str(values['interface']), channel=str(values['channel']),
-                          bitrate=int(values['bitrate']), receive_own_messages=False)
+            kwargs = bus_kwargs(values)
             self._bus_label = f"{kwargs['interface']}:{kwargs['channel']}"
             open_bus, on_open = (lambda: can.Bus(**kwargs)), self.commander.on_open
         self.receiver = Receiver(open_bus, decoder, self._now_seconds, on_open=on_open,
                                  backoff_min=backoff[0], backoff_max=max(backoff))
         self._topics = {h: str(values[f'{h}.topic']) for h in handles}
         self._frame_ids = {h: str(values[f'{h}.frame_id']) for h in handles}
-        self._wrench_publishers = {h: self.create_publisher(WrenchStamped, self._topics[h], qos_profile_sensor_data)
-                            for h in handles}
+        self._wrench_publishers = {h: self.create_publisher(WrenchStamped, self._topics[h],
+                                                            qos_profile_sensor_data)
+                                   for h in handles}
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._last_seen: dict[str, float | None] = {h: None for h in handles}
         self._published = {h: 0 for h in handles}
@@ -289,6 +310,7 @@ class CanDriverNode(Node):
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 
     def publish_diagnostics(self) -> None:
+        """Publish the per-sensor and bus statuses on /diagnostics (rates over the last period, Hz)."""
         self.publish_samples()
         now = time.monotonic()
         start, published, cpu = self._rate_window
@@ -303,6 +325,7 @@ class CanDriverNode(Node):
         self._diagnostics.publish(msg)
 
     def destroy_node(self) -> None:
+        """Stop polling and the receive thread, close the bus, then destroy the node."""
         self.commander.shutdown()
         self.receiver.stop()
         super().destroy_node()
@@ -321,7 +344,7 @@ def parse_cli(prog: str, description: str, argv: list[str] | None,
     return [prog, *rest]
 
 
-def run_node(node_factory, logger_name: str, ros_args: list[str]) -> int:
+def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[str]) -> int:
     """rclpy.init, build the node (one fatal line on a bad parameter), spin a single-threaded executor."""
     rclpy.init(args=ros_args)
     try:
@@ -336,6 +359,11 @@ def run_node(node_factory, logger_name: str, ros_args: list[str]) -> int:
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except RCLError:
+            # Ctrl-C: rclpy's signal handler invalidates the context asynchronously, so a callback
+            # running at that moment fails to publish; that is the shutdown, not an error.
+            if rclpy.ok():
+                raise
         finally:
             executor.remove_node(node)
             node.destroy_node()

@@ -12,11 +12,14 @@ Nothing is left running: model_node is stopped in every case (also on Ctrl-C).
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from walker_dynamics import processes
 
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
@@ -24,6 +27,7 @@ CAN_CHANNEL = 'walker_demo'
 MODEL_START_TIMEOUT = 30.0
 STOP_TIMEOUT = 5.0
 EXIT_FAILED = 1
+EXIT_INVALID_ARGUMENT = 2
 EXIT_INTERRUPTED = 130
 
 
@@ -43,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                              + ', a floor slippery enough for the shove to slide the walker)')
     parser.add_argument('--profile', default='can_profile_sri_m8123b2.yaml',
                         help='CAN protocol profile of the emulated load cells (default: SRI, streaming)')
-    parser.add_argument('--sensor-rate', type=float, default=500.0,
+    parser.add_argument('--sensor-rate', type=_positive_rate, default=500.0,
                         help='Hz, load-cell sample rate of the emulator (default 500)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='storage format of the recorded bag (default mcap)')
@@ -53,24 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _positive_rate(text: str) -> float:
+    """argparse type of ``--sensor-rate``: a finite rate > 0, Hz."""
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f'must be a rate > 0 Hz, got {text}')
+    return value
+
+
 def model_node_command(params: list[Path]) -> list[str]:
     """model_node as its own process, from this interpreter (works in a venv and a colcon install)."""
     from walker_dynamics.offline import params_file_args
     return [sys.executable, '-m', 'walker_dynamics.model_node', '--ros-args', *params_file_args(params)]
 
 
-def stop_process(process: subprocess.Popen) -> None:
-    """SIGINT (clean rclpy shutdown), then SIGKILL after STOP_TIMEOUT s."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
-def record(args, params: list[Path], scenario_path: Path, bag: Path, model_log: Path) -> dict[str, int]:
+def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, bag: Path,
+           model_log: Path) -> dict[str, int]:
     """Steps 1 and 2: run the live chain for the scenario's duration; returns messages per topic."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -102,9 +104,9 @@ def record(args, params: list[Path], scenario_path: Path, bag: Path, model_log: 
               DIAGNOSTICS_TOPIC: (DiagnosticArray, reliable)}
     bus = [Parameter('interface', value='virtual'), Parameter('channel', value=CAN_CHANNEL),
            Parameter('profile', value=args.profile)]
-    with open(model_log, 'w', encoding='utf-8') as log:
-        model = subprocess.Popen(model_node_command(params), stdout=log, stderr=subprocess.STDOUT)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C = KeyboardInterrupt, always
+    with open(model_log, 'w', encoding='utf-8') as log:  # dies with the demo, even on SIGKILL
+        model = processes.start(model_node_command(params), stdout=log, stderr=subprocess.STDOUT)
+    signal.signal(signal.SIGINT, _on_ctrl_c)  # Ctrl-C = KeyboardInterrupt, also when started with SIGINT ignored
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     nodes = []
     executor = SingleThreadedExecutor()
@@ -141,10 +143,23 @@ def record(args, params: list[Path], scenario_path: Path, bag: Path, model_log: 
                 executor.spin_once(timeout_sec=0.02)
             return dict(recorder.counts)
     finally:
-        stop_process(model)
+        processes.stop(model, STOP_TIMEOUT)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+class _CtrlC:
+    """Whether Ctrl-C came: a KeyboardInterrupt raised inside an rclpy callback can reach main as
+    another exception (pybind11 turns it into "RuntimeError: Unable to convert call argument")."""
+
+    seen = False
+
+
+def _on_ctrl_c(signum: int, frame) -> None:
+    """SIGINT handler: remember it, then raise KeyboardInterrupt as Python's default handler does."""
+    _CtrlC.seen = True
+    raise KeyboardInterrupt
 
 
 def _wait_for_model(executor, recorder, model: subprocess.Popen, model_log: Path) -> None:
@@ -183,16 +198,19 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from walker_dynamics.bags import copy_topics
+    from walker_dynamics.can import InvalidCanParameterError
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.messages import WRENCH_TOPICS
     from walker_dynamics.offline import process, summarize
+    from walker_dynamics.scenario import ScenarioError
 
     params = [resolve_config_path(name) for name in args.params]
     scenario = resolve_config_path(args.scenario)
-    for path in (*params, scenario):
+    for option, path in (*(('--params', p) for p in params), ('--scenario', scenario),
+                         ('--profile', resolve_config_path(args.profile))):
         if not path.is_file():
-            print(f'demo: {path} not found', file=sys.stderr)
-            return EXIT_FAILED
+            print(f'demo: {option}: {path} not found', file=sys.stderr)
+            return EXIT_INVALID_ARGUMENT
     out = Path(args.out).absolute()
     bag, offline_dir = out / 'demo_bag', out / 'offline'
     for old in (bag, offline_dir):
@@ -211,12 +229,15 @@ def main(argv: list[str] | None = None) -> int:
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
         result = process(bag, offline_dir, params, show_progress=not args.quiet)
-    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy's handler, or Python's
+    except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
+        print(f'demo: {error}', file=sys.stderr)
+        return EXIT_INVALID_ARGUMENT
+    except (KeyboardInterrupt, ExternalShutdownException, RuntimeError) as error:
+        if isinstance(error, RuntimeError) and not _CtrlC.seen:  # else: Ctrl-C, converted by rclpy
+            print(f'demo: {error}', file=sys.stderr)
+            return EXIT_FAILED
         print('\ndemo: interrupted, everything stopped', file=sys.stderr)
         return EXIT_INTERRUPTED
-    except RuntimeError as error:
-        print(f'demo: {error}', file=sys.stderr)
-        return EXIT_FAILED
     summary = (offline_dir / 'summary.txt').read_text(encoding='utf-8')
     print(summary, end='')
     s = summarize(result.table, result.settings.runner.period)

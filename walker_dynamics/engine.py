@@ -18,11 +18,11 @@ Input handling (also in docs/model_node.md):
 """
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -32,6 +32,7 @@ from walker_dynamics.model.frames import wrench_to_frame1
 HANDLES = ('left', 'right')
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 ROTATION_TOLERANCE = 1e-6
+_ZERO_WRENCH = (0.0,) * 6
 
 
 class InvalidRunnerParameterError(ValueError):
@@ -129,8 +130,16 @@ class RunnerCounters:
     failed_steps: int = 0
 
     def snapshot(self) -> 'RunnerCounters':
-        """An independent copy (cheaper than copy.deepcopy, which matters at 1 kHz)."""
-        return dataclasses.replace(self, handles={h: dataclasses.replace(c) for h, c in self.handles.items()})
+        """An independent copy (a plain attribute copy: deepcopy or dataclasses.replace cost more per tick)."""
+        copy = _shallow_copy(self)
+        copy.handles = {h: _shallow_copy(c) for h, c in self.handles.items()}
+        return copy
+
+
+def _shallow_copy(counters):
+    copy = object.__new__(type(counters))
+    copy.__dict__.update(counters.__dict__)
+    return copy
 
 
 @dataclass(frozen=True)
@@ -154,13 +163,27 @@ class TickResult:
 
 
 class ModelRunner:
-    """Holds the model, its state and the latest wrench per handle; advances on a fixed grid."""
+    """Holds the model, its state and the latest wrench per handle; advances on a fixed grid.
+
+    The per-sample path (``on_wrench``, up to a few kHz) works on plain floats: the settings are
+    validated once by RunnerConfig and copied into attributes here, and a mounting equal to the
+    identity is not multiplied out.
+    """
 
     def __init__(self, model: WalkerModel, config: RunnerConfig):
         self.model = model
         self.config = config
-        self._rotations = {h: np.asarray(config.mounting[h], dtype=float).reshape(3, 3).tolist() for h in HANDLES}
+        self._rotations = {h: None if tuple(config.mounting[h]) == IDENTITY_ROTATION
+                           else np.asarray(config.mounting[h], dtype=float).reshape(3, 3).tolist()
+                           for h in HANDLES}
+        self._max_force = config.max_force
+        self._max_torque = config.max_torque
+        self._timeout = config.input_timeout
+        self._period = config.period
+        self._dt = config.dt
+        self._substeps = config.substeps
         self.counters = RunnerCounters()
+        self._counts = self.counters.handles
         self.reset()
 
     @property
@@ -172,14 +195,14 @@ class ModelRunner:
         """Back to the initial pose, caster trailing, at rest; forget held wrenches and the time grid."""
         x_w, y_w, theta_w = self.config.initial_pose
         self._state = self.model.initial_state(x_w=x_w, y_w=y_w, theta_w=theta_w, theta_c=math.pi)
-        self._held = {handle: np.zeros(6) for handle in HANDLES}
+        self._held: dict[str, tuple[float, ...]] = {handle: _ZERO_WRENCH for handle in HANDLES}
         self._last_stamp: dict[str, float | None] = {handle: None for handle in HANDLES}
         self._last_arrival: dict[str, float | None] = {handle: None for handle in HANDLES}
         self._grid_start: float | None = None
         self._periods = 0
         self._last_now: float | None = None
 
-    def on_wrench(self, handle: str, stamp: float, wrench: np.ndarray | list[float],
+    def on_wrench(self, handle: str, stamp: float, wrench: Sequence[float],
                   arrival: float | None = None) -> DropReason | None:
         """Take one sample: (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m in the load cell's axes.
 
@@ -187,24 +210,43 @@ class ModelRunner:
         ``stamp``) tells when it came, for the stale timeout. Returns None if the sample is held,
         else why it was dropped.
         """
-        if handle not in HANDLES:
+        counts = self._counts.get(handle)
+        if counts is None:
             raise UnknownHandleError(handle)
-        counts = self.counters.handles[handle]
         counts.received += 1
-        values = np.asarray(wrench, dtype=float).reshape(6)
-        reason = self._check(handle, stamp, values, arrival)
-        if reason is not None:
-            setattr(counts, reason.value, getattr(counts, reason.value) + 1)
-            return reason
+        fx, fy, fz, tx, ty, tz = wrench
+        if arrival is None:
+            arrival = stamp
+        # a sum of finite numbers is finite unless it overflows: only then look at each one
+        if not (math.isfinite(fx + fy + fz + tx + ty + tz + stamp + arrival)
+                or all(math.isfinite(v) for v in (fx, fy, fz, tx, ty, tz, stamp, arrival))):
+            counts.non_finite += 1
+            return DropReason.NON_FINITE
+        if math.hypot(fx, fy, fz) > self._max_force or math.hypot(tx, ty, tz) > self._max_torque:
+            counts.absurd += 1
+            return DropReason.ABSURD
+        last = self._last_stamp[handle]
+        if last is not None and stamp < last:
+            counts.out_of_order += 1
+            return DropReason.OUT_OF_ORDER
         counts.accepted += 1
-        self._held[handle] = np.array(wrench_to_frame1(self._rotations[handle], values.tolist()))
+        rotation = self._rotations[handle]
+        if rotation is None:  # + 0.0: the same -0.0 → 0.0 as the sum of the matrix product
+            self._held[handle] = (fx + 0.0, fy + 0.0, fz + 0.0, tx + 0.0, ty + 0.0, tz + 0.0)
+        else:
+            self._held[handle] = tuple(wrench_to_frame1(rotation, (fx, fy, fz, tx, ty, tz)))
         self._last_stamp[handle] = stamp
-        self._last_arrival[handle] = stamp if arrival is None else arrival
+        self._last_arrival[handle] = arrival
         return None
 
     def held_wrench(self, handle: str) -> np.ndarray:
         """The latest accepted wrench of ``handle`` in frame-1 axes (N, N·m), staleness ignored."""
-        return self._held[handle].copy()
+        return np.array(self._held[handle], dtype=float)
+
+    def used_wrenches(self, stale: tuple[bool, bool]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The wrenches a tick with these stale flags integrates: held, or zero while stale (frame 1)."""
+        return (_ZERO_WRENCH if stale[0] else self._held[HANDLES[0]],
+                _ZERO_WRENCH if stale[1] else self._held[HANDLES[1]])
 
     def tick(self, now: float) -> TickResult:
         """Advance the model from the last tick to ``now`` (s) in whole periods; see the module doc."""
@@ -216,20 +258,21 @@ class ModelRunner:
             self.counters.time_resets += 1
             self.reset()
         self._last_now = now
+        arrivals = self._last_arrival
         if self._grid_start is None:
             self._grid_start = now
             for handle in HANDLES:
-                if self._last_arrival[handle] is None:
-                    self._last_arrival[handle] = now
-        stale = tuple(now - self._last_arrival[handle] > self.config.input_timeout for handle in HANDLES)
+                if arrivals[handle] is None:
+                    arrivals[handle] = now
+        stale = (now - arrivals['left'] > self._timeout, now - arrivals['right'] > self._timeout)
         periods = self._periods_due(now)
-        left, right = (np.zeros(6) if is_stale else self._held[handle]
-                       for handle, is_stale in zip(HANDLES, stale))
+        left, right = self.used_wrenches(stale)
         steps = 0
         state = self._state
+        step, dt = self.model.step, self._dt
         try:
-            for _ in range(periods * self.config.substeps):
-                state = self.model.step(state, left, right, self.config.dt)
+            for _ in range(periods * self._substeps):
+                state = step(state, left, right, dt)
                 steps += 1
         except (NonFiniteStateError, SingularSystemError):
             self.counters.failed_steps += 1
@@ -237,7 +280,7 @@ class ModelRunner:
         self.counters.ticks += 1
         self.counters.steps += steps
         return TickResult(
-            stamp=self._grid_start + self._periods * self.config.period,
+            stamp=self._grid_start + self._periods * self._period,
             state=state,
             steps=steps,
             stale=stale,
@@ -249,7 +292,7 @@ class ModelRunner:
 
     def _periods_due(self, now: float) -> int:
         """Whole periods to integrate now (grid rounding absorbs timer jitter below half a period)."""
-        due = round((now - self._grid_start) / self.config.period) - self._periods
+        due = round((now - self._grid_start) / self._period) - self._periods
         if due <= 0:
             return 0
         if due > 1:
@@ -257,22 +300,10 @@ class ModelRunner:
         if due > self.config.max_catchup_ticks:
             skipped = due - self.config.max_catchup_ticks
             self.counters.skipped_periods += skipped
-            self._grid_start += skipped * self.config.period
+            self._grid_start += skipped * self._period
             due = self.config.max_catchup_ticks
         self._periods += due
         return due
-
-    def _check(self, handle: str, stamp: float, values: np.ndarray, arrival: float | None) -> DropReason | None:
-        if not (np.all(np.isfinite(values)) and math.isfinite(stamp)
-                and (arrival is None or math.isfinite(arrival))):
-            return DropReason.NON_FINITE
-        if (math.hypot(*values[:3]) > self.config.max_force
-                or math.hypot(*values[3:]) > self.config.max_torque):
-            return DropReason.ABSURD
-        last = self._last_stamp[handle]
-        if last is not None and stamp < last:
-            return DropReason.OUT_OF_ORDER
-        return None
 
 
 def _require(value: float, name: str, condition: bool, message: str) -> None:

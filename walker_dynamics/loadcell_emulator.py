@@ -14,8 +14,8 @@ import can
 from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
-from walker_dynamics.can_driver_node import (BUS_PARAMETERS, HANDLES, check_base_ids, declare_parameters,
-                                             load_profile, parse_cli, run_node)
+from walker_dynamics.can_driver_node import (BUS_PARAMETERS, HANDLES, bus_kwargs, check_base_ids,
+                                             declare_parameters, load_profile, parse_cli, run_node)
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 NODE_NAME = 'loadcell_emulator'
@@ -56,8 +56,12 @@ class LoadCellEmulatorNode(Node):
             seed=int(noise.get('seed', 0)),
             faults_at=(lambda handle, t: scenario.faults_at(self._scenario_time(t), handle))
             if values['faults'] else None)
-        self.bus = can.Bus(interface=str(values['interface']), channel=str(values['channel']),
-                           bitrate=int(values['bitrate']), receive_own_messages=False)
+        kwargs = bus_kwargs(values)
+        try:
+            self.bus = can.Bus(**kwargs)
+        except (can.CanError, OSError) as exc:
+            raise InvalidCanParameterError(
+                'channel', f"cannot open {kwargs['interface']}:{kwargs['channel']}: {exc}") from exc
         self.loop = DeviceLoop(self.device, self.bus)
         self.loop.start()
         self.get_logger().info(
@@ -73,6 +77,7 @@ class LoadCellEmulatorNode(Node):
         return left if handle == HANDLES[0] else right
 
     def destroy_node(self) -> None:
+        """Stop the device thread and close the bus, then destroy the node."""
         self.loop.stop()
         self.bus.shutdown()
         super().destroy_node()

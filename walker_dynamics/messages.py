@@ -8,15 +8,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header, UInt8
 
+from walker_dynamics.cdr import (
+    LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_seconds, unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.model import WalkerState
 from walker_dynamics.model.frames import odometry_from_state
@@ -59,19 +63,44 @@ class TickMessages:
 
 def stamp_to_seconds(stamp: Time) -> float:
     """builtin_interfaces/Time → s."""
-    return stamp.sec + stamp.nanosec * 1e-9
+    return stamp_seconds(stamp.sec, stamp.nanosec)
 
 
 def seconds_to_stamp(seconds: float) -> Time:
     """s → builtin_interfaces/Time (rounded to the nanosecond)."""
-    total = int(round(seconds * 1e9))
-    return Time(sec=total // 1_000_000_000, nanosec=total % 1_000_000_000)
+    sec, nanosec = stamp_parts(seconds)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_parts(seconds: float) -> tuple[int, int]:
+    """s → (sec, nanosec) of builtin_interfaces/Time, rounded to the nanosecond."""
+    return divmod(int(round(seconds * 1e9)), 1_000_000_000)
 
 
 def wrench_to_array(msg: WrenchStamped) -> np.ndarray:
     """WrenchStamped → (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m, in the message's own frame."""
+    return np.array(wrench_values(msg), dtype=float)
+
+
+def wrench_values(msg: WrenchStamped) -> tuple[float, float, float, float, float, float]:
+    """WrenchStamped → (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m, in the message's own frame, as a tuple."""
     force, torque = msg.wrench.force, msg.wrench.torque
-    return np.array([force.x, force.y, force.z, torque.x, torque.y, torque.z], dtype=float)
+    return (force.x, force.y, force.z, torque.x, torque.y, torque.z)
+
+
+def message_sample(msg: WrenchStamped) -> WrenchSample:
+    """A received WrenchStamped as a WrenchSample."""
+    return WrenchSample(stamp_to_seconds(msg.header.stamp), msg.header.frame_id, wrench_values(msg))
+
+
+def wrench_sample(data: bytes) -> WrenchSample:
+    """The serialized bytes of a WrenchStamped as a WrenchSample, equal to rclpy's decoding.
+
+    The plain CDR layout is read directly (walker_dynamics.cdr, ~1 µs); anything else goes through
+    ``rclpy.serialization.deserialize_message`` and raises what it raises.
+    """
+    sample = unpack_wrench_stamped(data)
+    return message_sample(deserialize_message(data, WrenchStamped)) if sample is None else sample
 
 
 def array_to_wrench(wrench: np.ndarray | list[float], stamp_s: float, frame_id: str) -> WrenchStamped:
@@ -89,35 +118,109 @@ def slip_mode_byte(state: WalkerState) -> int:
     return int(state.mode) | (LIFTED_BIT if state.lifted else 0)
 
 
+class TickOutputs(NamedTuple):
+    """The numbers of one tick's messages, all finite: stamp (s, ns), odometry pose (m, yaw rad and
+    its quaternion's z and w) and twist (m/s, rad/s) in odom/base_link, caster joint (rad, rad/s), normal
+    forces N1–N3 and constraint forces λ1, λ2 (N), slip-mode byte."""
+
+    sec: int
+    nanosec: int
+    x: float
+    y: float
+    yaw: float
+    qz: float
+    qw: float
+    v_forward: float
+    v_left: float
+    yaw_rate: float
+    theta_c: float
+    theta_c_rate: float
+    n1: float
+    n2: float
+    n3: float
+    lam1: float
+    lam2: float
+    slip_mode: int
+
+
+def tick_outputs(result: TickResult) -> TickOutputs:
+    """What one tick publishes; raises NonFiniteOutputError rather than carry NaN/Inf."""
+    state = result.state
+    q, qd = _floats(state.q), _floats(state.qd)
+    x, y, yaw, v_forward, v_left, yaw_rate = _finite('odometry', odometry_from_state(q, qd))
+    theta_c, theta_c_rate = _finite('caster joint', (q[3], qd[3]))
+    n1, n2, n3 = _finite('normal forces', _floats(state.normal_forces))
+    lam1, lam2 = _finite('constraint forces', _floats(state.lam))
+    sec, nanosec = stamp_parts(result.stamp)
+    return TickOutputs(sec, nanosec, x, y, yaw, math.sin(yaw / 2.0), math.cos(yaw / 2.0),
+                       v_forward, v_left, yaw_rate, theta_c, theta_c_rate, n1, n2, n3, lam1, lam2,
+                       slip_mode_byte(state))
+
+
 def tick_messages(result: TickResult, config: OutputConfig) -> TickMessages:
     """The output messages of one tick; raises NonFiniteOutputError rather than carry NaN/Inf."""
-    state = result.state
-    x, y, yaw, v_forward, v_left, yaw_rate = _finite(
-        'odometry', odometry_from_state(state.q, state.qd))
-    theta_c, theta_c_rate = _finite('caster joint', (state.q[3], state.qd[3]))
-    n1, n2, n3 = _finite('normal forces', state.normal_forces)
-    lam1, lam2 = _finite('constraint forces', state.lam)
-    stamp = seconds_to_stamp(result.stamp)
-
+    out = tick_outputs(result)
+    stamp = Time(sec=out.sec, nanosec=out.nanosec)
     odometry = Odometry()
     odometry.header = Header(stamp=stamp, frame_id=config.odom_frame_id)
     odometry.child_frame_id = config.base_frame_id
     pose = odometry.pose.pose
-    pose.position.x, pose.position.y = x, y
-    pose.orientation.z, pose.orientation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+    pose.position.x, pose.position.y = out.x, out.y
+    pose.orientation.z, pose.orientation.w = out.qz, out.qw
     odometry.pose.covariance = _diagonal_covariance(config.pose_covariance_diagonal)
     twist = odometry.twist.twist
-    twist.linear.x, twist.linear.y, twist.angular.z = v_forward, v_left, yaw_rate
+    twist.linear.x, twist.linear.y, twist.angular.z = out.v_forward, out.v_left, out.yaw_rate
     odometry.twist.covariance = _diagonal_covariance(config.twist_covariance_diagonal)
 
     caster_joint = JointState(header=Header(stamp=stamp, frame_id=config.base_frame_id),
-                              name=[CASTER_JOINT_NAME], position=[theta_c], velocity=[theta_c_rate])
+                              name=[CASTER_JOINT_NAME], position=[out.theta_c], velocity=[out.theta_c_rate])
     normal_forces = Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id))
-    normal_forces.vector.x, normal_forces.vector.y, normal_forces.vector.z = n1, n2, n3
+    normal_forces.vector.x, normal_forces.vector.y, normal_forces.vector.z = out.n1, out.n2, out.n3
     constraint_forces = Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id))
-    constraint_forces.vector.x, constraint_forces.vector.y = lam1, lam2
-    return TickMessages(odometry, caster_joint, normal_forces, constraint_forces,
-                        UInt8(data=slip_mode_byte(state)))
+    constraint_forces.vector.x, constraint_forces.vector.y = out.lam1, out.lam2
+    return TickMessages(odometry, caster_joint, normal_forces, constraint_forces, UInt8(data=out.slip_mode))
+
+
+class TickEncoder:
+    """The CDR bytes of tick_messages (what ``serialize_message`` gives for them, up to padding
+    bytes), packed straight from TickOutputs: a batch run writes ~1000 messages per second of bag
+    and building rclpy messages first would cost more than the model."""
+
+    TOPICS = (ODOMETRY_TOPIC, CASTER_JOINT_TOPIC, NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC,
+              SLIP_MODE_TOPIC)
+    """The topics of ``encode``'s five byte strings, in order."""
+
+    def __init__(self, config: OutputConfig):
+        odom, base = cdr_string(config.odom_frame_id), cdr_string(config.base_frame_id)
+        self._odom_frames = (*odom, *base)
+        self._base_frame = base
+        self._joint_name = cdr_string(CASTER_JOINT_NAME)
+        self._pose_covariance = tuple(_diagonal_covariance(config.pose_covariance_diagonal))
+        self._twist_covariance = tuple(_diagonal_covariance(config.twist_covariance_diagonal))
+        self._odometry = (CdrLayout().header(config.odom_frame_id).string(config.base_frame_id)
+                          .primitive('d', 7 + 36 + 6 + 36).compile().pack)  # pose, covariance, twist, cov.
+        self._joint = (CdrLayout().header(config.base_frame_id)
+                       .primitive('I').string(CASTER_JOINT_NAME)                      # name[1]
+                       .primitive('I').primitive('d').primitive('I').primitive('d')   # position[1], velocity[1]
+                       .primitive('I')
+                       .compile().pack)
+        self._vector = (CdrLayout().header(config.base_frame_id)
+                        .primitive('d', 3).compile().pack)
+        self._byte = CdrLayout().primitive('B').compile().pack
+
+    def encode(self, out: TickOutputs) -> tuple[bytes, bytes, bytes, bytes, bytes]:
+        """The serialized odometry, caster joint, normal forces, constraint forces, slip mode."""
+        sec, nanosec, base = out.sec, out.nanosec, self._base_frame
+        return (
+            self._odometry(LITTLE_ENDIAN_HEADER, sec, nanosec, *self._odom_frames,
+                           out.x, out.y, 0.0, 0.0, 0.0, out.qz, out.qw, *self._pose_covariance,
+                           out.v_forward, out.v_left, 0.0, 0.0, 0.0, out.yaw_rate, *self._twist_covariance),
+            self._joint(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
+                        1, out.theta_c, 1, out.theta_c_rate, 0),
+            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.n1, out.n2, out.n3),
+            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.lam1, out.lam2, 0.0),
+            self._byte(LITTLE_ENDIAN_HEADER, out.slip_mode),
+        )
 
 
 class DiagnosticsWindow:
@@ -212,11 +315,15 @@ def _status(level: bytes, name: str, message: str, values: dict[str, str]) -> Di
                             values=[KeyValue(key=key, value=value) for key, value in values.items()])
 
 
-def _finite(what: str, values) -> tuple[float, ...]:
-    numbers = tuple(float(v) for v in values)
-    if not all(math.isfinite(v) for v in numbers):
-        raise NonFiniteOutputError(f'{what} not finite: {numbers}')
+def _finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
+    if not all(map(math.isfinite, numbers)):
+        raise NonFiniteOutputError(f'{what} not finite: {tuple(numbers)}')
     return numbers
+
+
+def _floats(values) -> list[float]:
+    """A state vector (numpy array or sequence) as Python floats."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
 def _diagonal_covariance(diagonal: tuple[float, ...]) -> list[float]:

@@ -32,7 +32,7 @@ from walker_dynamics.engine import (
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    OutputConfig, stamp_to_seconds, tick_messages, wrench_to_array)
+    OutputConfig, message_sample, tick_messages)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
 
 NODE_NAME = 'model_node'
@@ -184,8 +184,8 @@ class ModelNode(Node):
 
     def _wrench_callback(self, handle: str) -> Callable[[WrenchStamped], None]:
         def on_wrench(msg: WrenchStamped) -> None:
-            self._runner.on_wrench(handle, stamp_to_seconds(msg.header.stamp), wrench_to_array(msg),
-                                   arrival=self._now())
+            sample = message_sample(msg)
+            self._runner.on_wrench(handle, sample.stamp, sample.wrench, arrival=self._now())
         return on_wrench
 
     def _on_tick(self) -> None:

@@ -38,9 +38,8 @@ from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    slip_mode_byte, stamp_to_seconds, tick_messages, wrench_to_array)
+    TickEncoder, TickOutputs, tick_outputs, wrench_sample)
 from walker_dynamics.model import Mode, WalkerModel
-from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = 'walker.yaml'
@@ -121,6 +120,7 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
     started = time.perf_counter()
     runner = ModelRunner(WalkerModel(settings.params), settings.runner)
     diagnostics = DiagnosticsWindow('offline')
+    encoder = TickEncoder(settings.output)
     period_ns = int(round(1e9 / settings.runner.rate_hz))
     diagnostics_ns = int(round(settings.diagnostics_period * 1e9))
     rows: list[tuple] = []
@@ -130,6 +130,7 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
         qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         for topic, msg_type in OUTPUT_TOPICS:
             output_bag.add_topic(topic, msg_type, qos)
+        write = output_bag.write
 
     with BagReader(bag_path, gap_s=settings.runner.input_timeout) as reader:
         duration = reader.duration_ns / 1e9
@@ -142,37 +143,35 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
             if clock >= next_diagnostics:
                 array = diagnostics.build(clock * 1e-9)
                 if output_bag is not None and array is not None:
-                    output_bag.write(DIAGNOSTICS_TOPIC, array, clock)
+                    write(DIAGNOSTICS_TOPIC, array, clock)
                 next_diagnostics += diagnostics_ns
             if result.steps == 0:
                 return
             try:
-                messages = tick_messages(result, settings.output)
+                outputs = tick_outputs(result)
             except NonFiniteOutputError:
                 unpublishable += 1
                 diagnostics.add_unpublishable()
                 return
-            rows.append(_row(result, runner, t0))
+            rows.append(_row(result, outputs, runner, t0))
             if output_bag is not None:
-                for topic, msg in ((ODOMETRY_TOPIC, messages.odometry),
-                                   (CASTER_JOINT_TOPIC, messages.caster_joint),
-                                   (NORMAL_FORCES_TOPIC, messages.normal_forces),
-                                   (CONSTRAINT_FORCES_TOPIC, messages.constraint_forces),
-                                   (SLIP_MODE_TOPIC, messages.slip_mode)):
-                    output_bag.write(topic, msg, clock)
+                for topic, data in zip(TickEncoder.TOPICS, encoder.encode(outputs)):
+                    write(topic, data, clock)
 
         expected = {topic: WrenchStamped for topic in handle_of}
+        decode, on_wrench = reader.decode, runner.on_wrench
         for count, message in enumerate(reader.messages(expected)):
+            time_ns = message.time_ns
             if clock is None:  # the first clock value starts the runner's grid
-                t0 = clock = message.time_ns
+                t0 = clock = time_ns
                 next_diagnostics = t0 + diagnostics_ns
                 tick()
                 next_fire = (clock // period_ns + 1) * period_ns
-            msg = reader.decode(message)
-            if msg is not None:
-                runner.on_wrench(handle_of[message.topic], stamp_to_seconds(msg.header.stamp),
-                                 wrench_to_array(msg), arrival=clock * 1e-9)
-            clock = max(clock, message.time_ns)
+            sample = decode(message, wrench_sample)
+            if sample is not None:
+                on_wrench(handle_of[message.topic], sample.stamp, sample.wrench, clock * 1e-9)
+            if time_ns > clock:
+                clock = time_ns
             if clock >= next_fire:  # a timer on the bag clock, phase anchored at time 0 like rcl's
                 tick()
                 next_fire = (clock // period_ns + 1) * period_ns
@@ -183,23 +182,31 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
         reader.issues[:] = [i for i in reader.issues if i.kind != 'foreign_topic']
         issues = reader.issue_summary()
         duration = (clock - t0) / 1e9 if clock is not None else 0.0
-    table = {name: np.array([row[i] for row in rows], dtype=np.int64 if name == 'stamp_ns' else float)
-             for i, name in enumerate(COLUMNS)}
-    return OfflineResult(table, issues, runner.counters, unpublishable, duration,
+    return OfflineResult(_table(rows), issues, runner.counters, unpublishable, duration,
                          time.perf_counter() - started, settings, foreign)
 
 
-def _row(result: TickResult, runner: ModelRunner, t0_ns: int) -> tuple:
-    state = result.state
-    stamp_ns = int(round(result.stamp * 1e9))
-    wrenches = [np.zeros(6) if stale else runner.held_wrench(handle)
-                for handle, stale in zip(HANDLES, result.stale)]
+def _row(result: TickResult, outputs: TickOutputs, runner: ModelRunner, t0_ns: int) -> tuple:
+    """One CSV row (COLUMNS) of a published tick."""
+    q = result.state.q
+    stamp_ns = outputs.sec * 1_000_000_000 + outputs.nanosec
+    left, right = runner.used_wrenches(result.stale)
     return ((stamp_ns - t0_ns) / 1e9, stamp_ns,
-            *odometry_from_state(state.q, state.qd),
-            *(float(v) for v in state.q), float(state.qd[3]),
-            *(float(v) for v in state.normal_forces), *(float(v) for v in state.lam),
-            slip_mode_byte(state), *wrenches[0], *wrenches[1],
-            float(result.stale[0]), float(result.stale[1]))
+            outputs.x, outputs.y, outputs.yaw, outputs.v_forward, outputs.v_left, outputs.yaw_rate,
+            float(q[0]), float(q[1]), float(q[2]), outputs.theta_c, outputs.theta_c_rate,
+            outputs.n1, outputs.n2, outputs.n3, outputs.lam1, outputs.lam2, outputs.slip_mode,
+            *left, *right, float(result.stale[0]), float(result.stale[1]))
+
+
+def _table(rows: list[tuple]) -> dict[str, np.ndarray]:
+    """COLUMNS → arrays (stamp_ns exact as int64, the rest float)."""
+    if not rows:
+        return {name: np.zeros(0, dtype=np.int64 if name == 'stamp_ns' else float) for name in COLUMNS}
+    stamp = COLUMNS.index('stamp_ns')
+    matrix = np.array([row[:stamp] + row[stamp + 1:] for row in rows], dtype=float)
+    floats = iter(matrix.T)
+    return {name: np.array([row[stamp] for row in rows], dtype=np.int64) if name == 'stamp_ns'
+            else next(floats).copy() for name in COLUMNS}
 
 
 def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,
@@ -208,9 +215,8 @@ def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[
     with open(path, 'w', newline='', encoding='utf-8') as stream:
         writer = csv.writer(stream)
         writer.writerow(columns)
-        data = [table[name] for name in columns]
-        for i in range(0, len(data[0]), every):
-            writer.writerow([int(c[i]) if c.dtype.kind == 'i' else repr(float(c[i])) for c in data])
+        # tolist(): Python ints and floats, whose repr is exact (shortest round-trip for floats)
+        writer.writerows(zip(*(list(map(repr, table[name][::every].tolist())) for name in columns)))
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:

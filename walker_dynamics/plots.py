@@ -19,7 +19,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from walker_dynamics.messages import LIFTED_BIT  # noqa: E402
-from walker_dynamics.model import Mode  # noqa: E402
+from walker_dynamics.model import Mode, WalkerParams  # noqa: E402
 
 MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
                 int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}
@@ -31,15 +31,16 @@ SLIDE_BAND = '#ffbb78'
 OUTSIDE = {'loc': 'upper left', 'bbox_to_anchor': (1.005, 1.0), 'borderaxespad': 0.0}
 
 
-def plot_all(table: dict[str, np.ndarray], params, out_dir: str | Path, *, period: float) -> list[Path]:
+def plot_all(table: dict[str, np.ndarray], params: WalkerParams, out_dir: str | Path, *, period: float) -> list[Path]:
     """Write trajectory.png and timeline.png into ``out_dir``; returns their paths."""
     out = Path(out_dir)
     return [plot_trajectory(table, params, out / 'trajectory.png'),
             plot_timeline(table, params, out / 'timeline.png', period=period)]
 
 
-def _to_odom(table: dict[str, np.ndarray], x1: float, y1: float) -> tuple[np.ndarray, np.ndarray]:
-    """Odom (x, y) of the frame-1 point (x1, y1) for every row (frame 0 → odom: (y0, −x0))."""
+def _to_odom(table: dict[str, np.ndarray], x1, y1) -> tuple[np.ndarray, np.ndarray]:
+    """Odom (x, y) in m of the frame-1 point (x1, y1) in m (a constant, or one per row) for every row
+    (frame 0 → odom: (y0, −x0))."""
     c, s = np.cos(table['theta_w']), np.sin(table['theta_w'])
     x0 = table['x_w'] + c * x1 - s * y1
     y0 = table['y_w'] + s * x1 + c * y1
@@ -52,17 +53,14 @@ def _caster_contact(table: dict[str, np.ndarray], params) -> tuple[np.ndarray, n
             params.y_c + params.L_c * np.cos(table['theta_c']))
 
 
-def plot_trajectory(table: dict[str, np.ndarray], params, path: Path) -> Path:
+def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Path) -> Path:
     """The path of base_link in odom with heading arrows, caster track and footprints."""
     x, y, yaw, mode = table['x'], table['y'], table['yaw'], table['slip_mode'].astype(int)
     t = table['t']
     lateral = mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
     fig, ax = plt.subplots(figsize=(9, 7.5), dpi=110)
 
-    cx1, cy1 = _caster_contact(table, params)
-    c, s = np.cos(table['theta_w']), np.sin(table['theta_w'])
-    caster_x = table['y_w'] + s * cx1 + c * cy1
-    caster_y = -(table['x_w'] + c * cx1 - s * cy1)
+    caster_x, caster_y = _to_odom(table, *_caster_contact(table, params))
     ax.plot(caster_x, caster_y, color='0.55', lw=0.9, ls='--', label='caster wheel track', zorder=1)
 
     points = np.column_stack((x, y))
@@ -129,7 +127,23 @@ def _draw_footprint(ax, table: dict[str, np.ndarray], params, i: int) -> None:
     ax.plot(kx, ky, 'o', color='0.2', ms=3, zorder=2)
 
 
+COMPONENT_COLOURS = {'Fx': '#d62728', 'Fy': '#2ca02c', 'Fz': '#1f77b4',
+                     'Tx': '#d62728', 'Ty': '#2ca02c', 'Tz': '#1f77b4'}
+
+
+def _plot_handle_components(ax, table: dict[str, np.ndarray], components: tuple[str, ...], ylabel: str,
+                            lw: float = 1.1) -> None:
+    """Both handles' wrench ``components`` (frame 1, as the model used them): left solid, right dashed."""
+    for component in components:
+        for handle, style in (('left', '-'), ('right', '--')):
+            ax.plot(table['t'], table[f'{handle}_{component}'], color=COMPONENT_COLOURS[component], lw=lw,
+                    ls=style, label=f'{handle} {component}')
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7, **OUTSIDE)
+
+
 def _bands(ax, t: np.ndarray, mask: np.ndarray, colour: str, alpha: float) -> None:
+    """Shade the time spans (s) where ``mask`` holds."""
     for start, stop in _runs(mask):
         ax.axvspan(t[start], t[stop - 1], color=colour, alpha=alpha, lw=0)
 
@@ -140,29 +154,18 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(edges[0::2], edges[1::2]))
 
 
-def plot_timeline(table: dict[str, np.ndarray], params, path: Path, *, period: float) -> Path:
+def plot_timeline(table: dict[str, np.ndarray], params: WalkerParams, path: Path, *, period: float) -> Path:
     """Handle forces, N1–N3, λ1/λ2 with ±μ_n·N, and the slip/lift bands over time."""
     t, mode = table['t'], table['slip_mode'].astype(int)
     sliding = (mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)) != 0
     lifted = (mode & LIFTED_BIT) != 0
-    fig, axes = plt.subplots(6, 1, figsize=(12.5, 13), dpi=100, sharex=True,
-                             gridspec_kw={'height_ratios': [3, 2, 3, 2.5, 2.5, 1.2]})
-    force_ax, torque_ax, normal_ax, lam1_ax, lam2_ax, mode_ax = axes
+    fig, axes = plt.subplots(7, 1, figsize=(12.5, 14.5), dpi=100, sharex=True,
+                             gridspec_kw={'height_ratios': [2.5, 2, 1.8, 3, 2.5, 2.5, 1.2]})
+    push_ax, load_ax, torque_ax, normal_ax, lam1_ax, lam2_ax, mode_ax = axes
 
-    colours = {'Fx': '#d62728', 'Fy': '#2ca02c', 'Fz': '#1f77b4'}
-    for component, colour in colours.items():
-        force_ax.plot(t, table[f'left_{component}'], color=colour, lw=1.1, label=f'left {component}')
-        force_ax.plot(t, table[f'right_{component}'], color=colour, lw=1.1, ls='--',
-                      label=f'right {component}')
-    force_ax.set_ylabel('handle force (N)\nframe 1: x right,\ny fwd, z up')
-    force_ax.legend(fontsize=7, **OUTSIDE)
-    torque_colours = {'Tx': '#d62728', 'Ty': '#2ca02c', 'Tz': '#1f77b4'}
-    for component, colour in torque_colours.items():
-        torque_ax.plot(t, table[f'left_{component}'], color=colour, lw=0.7, label=f'left {component}')
-        torque_ax.plot(t, table[f'right_{component}'], color=colour, lw=0.7, ls='--',
-                       label=f'right {component}')
-    torque_ax.set_ylabel('handle torque (N·m)')
-    torque_ax.legend(fontsize=7, **OUTSIDE)
+    _plot_handle_components(push_ax, table, ('Fx', 'Fy'), 'horizontal handle\nforce (N), frame 1:\nx right, y forward')
+    _plot_handle_components(load_ax, table, ('Fz',), 'vertical handle\nforce Fz (N, z up)')
+    _plot_handle_components(torque_ax, table, ('Tx', 'Ty', 'Tz'), 'handle torque (N·m)', lw=0.6)
 
     for name, label, colour in (('N1', 'N1 caster', '#9467bd'), ('N2', 'N2 left rear', '#2ca02c'),
                                 ('N3', 'N3 right rear', '#ff7f0e')):

@@ -9,6 +9,7 @@ holds the bag's start time for ``--delay`` seconds so subscribers connect and si
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -131,8 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     from rclpy.utilities import remove_ros_args
     args = build_parser().parse_args(remove_ros_args(argv)[1:])
-    if not args.rate > 0.0:
-        build_parser().error('--rate must be > 0')
+    if not (math.isfinite(args.rate) and args.rate > 0.0):
+        build_parser().error('--rate must be a finite number > 0')
+    if not (math.isfinite(args.delay) and args.delay >= 0.0):
+        build_parser().error('--delay must be a finite number of seconds >= 0')
 
     import rclpy
     from rclpy.node import Node

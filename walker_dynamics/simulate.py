@@ -10,24 +10,27 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
-from pathlib import Path
+from typing import Iterator
 
-from .model import InvalidParameterError, WalkerModel, WalkerParams
+from .can.paths import resolve_config_path
+from .model import InvalidParameterError, WalkerModel, WalkerParams, WalkerState
 from .model.frames import odometry_from_state
 from .scenario import Scenario, ScenarioError
 
-SHARE = Path(__file__).resolve().parents[1] / 'config'
+DEFAULT_SCENARIO = 'scenarios/demo.yaml'
+DEFAULT_PARAMS = 'walker.yaml'
 COLUMNS = ('t', 'x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'N1', 'N2', 'N3',
            'lambda1', 'lambda2', 'slip_mode')
 
 
-def slip_byte(state) -> int:
+def slip_byte(state: WalkerState) -> int:
     """The /walker/slip_mode byte: bit 0 rear sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
     return int(state.mode) | (4 if state.lifted else 0)
 
 
-def rows(model: WalkerModel, scenario: Scenario, dt: float):
+def rows(model: WalkerModel, scenario: Scenario, dt: float) -> Iterator[tuple]:
     """Yield one row of COLUMNS per step over the scenario (noise-free wrenches)."""
     state = model.initial_state()
     steps = int(round(scenario.duration / dt))
@@ -40,23 +43,40 @@ def rows(model: WalkerModel, scenario: Scenario, dt: float):
         state = model.step(state, left, right, dt)
 
 
+def _positive(text: str) -> float:
+    """argparse type of ``--dt`` and ``--every``: a finite number > 0, s."""
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f'must be a finite number of seconds > 0, got {text}')
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='simulate', description=__doc__.split('\n\n')[0])
-    parser.add_argument('--scenario', default=str(SHARE / 'scenarios' / 'demo.yaml'))
-    parser.add_argument('--params', action='append', help='ROS 2 parameters file; repeat to overlay '
-                        '(default: config/walker.yaml)')
-    parser.add_argument('--dt', type=float, default=0.005, help='fixed step, s')
-    parser.add_argument('--every', type=float, default=0.5, help='print interval, s')
+    """Entry point of ``simulate``: 0 done, 2 an invalid parameter, scenario or option, 130 Ctrl-C."""
+    parser = argparse.ArgumentParser(
+        prog='simulate', description=__doc__.split('\n\n')[0].replace('``', ''))
+    parser.add_argument('--scenario', default=DEFAULT_SCENARIO,
+                        help=f'scenario file, absolute or under config/ (default {DEFAULT_SCENARIO})')
+    parser.add_argument('--params', action='append', help='ROS 2 parameters file (model_node section), '
+                        f'absolute or under config/; repeat to overlay (default {DEFAULT_PARAMS})')
+    parser.add_argument('--dt', type=_positive, default=0.005, help='fixed step, s (default 0.005)')
+    parser.add_argument('--every', type=_positive, default=0.5, help='print interval, s (default 0.5)')
     parser.add_argument('--csv', help='also write every step to this CSV file')
     args = parser.parse_args(argv)
     try:
-        model = WalkerModel(WalkerParams.from_yaml(*(args.params or [SHARE / 'walker.yaml'])))
-        scenario = Scenario.from_yaml(args.scenario)
+        return _run(args)
+    except KeyboardInterrupt:
+        print('simulate: interrupted', file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
+        model = WalkerModel(WalkerParams.from_yaml(*params))
+        scenario = Scenario.from_yaml(resolve_config_path(args.scenario))
     except (InvalidParameterError, ScenarioError, OSError) as error:
         print(f'simulate: {error}', file=sys.stderr)
-        return 2
-    if not args.dt > 0:
-        print('simulate: --dt must be > 0', file=sys.stderr)
         return 2
     print(f'scenario: {scenario.description or args.scenario} ({scenario.duration:g} s, dt {args.dt:g} s)')
     print(f'{"t s":>6} {"x m":>7} {"y m":>7} {"yaw rad":>8} {"v m/s":>6} {"N1 N":>7} {"N2 N":>7} '

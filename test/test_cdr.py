@@ -1,0 +1,161 @@
+"""The fast CDR paths (walker_dynamics.cdr) against rclpy's own (de)serialization.
+
+Decoding: random WrenchStamped messages serialized by rclpy (and the same bytes in big-endian CDR)
+decode to exactly what ``rclpy.serialization.deserialize_message`` gives; bytes that are not the
+plain layout go to rclpy, which decides (same value, or the same error). Encoding: TickEncoder's
+bytes deserialize into the messages that tick_messages builds for model_node.
+"""
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import pytest
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import UInt8
+
+from walker_dynamics.cdr import header_stamp_ns, unpack_wrench_stamped
+from walker_dynamics.messages import (
+    OutputConfig, TickEncoder, message_sample, tick_messages, tick_outputs, wrench_sample)
+
+from test_engine import make_runner
+
+SPECIAL = (math.nan, math.inf, -math.inf, -0.0, 0.0, 5e-324, -1.7976931348623157e308, 1e-300)
+ALPHABET = 'abcxyz_/0123456789ÄéΩ中 '
+
+
+def random_message(rng: random.Random) -> WrenchStamped:
+    msg = WrenchStamped()
+    msg.header.stamp.sec = rng.randint(-2**31, 2**31 - 1)
+    msg.header.stamp.nanosec = rng.randint(0, 2**32 - 1)
+    msg.header.frame_id = ''.join(rng.choice(ALPHABET) for _ in range(rng.randint(0, 40)))
+    values = [rng.choice(SPECIAL) if rng.random() < 0.2 else rng.uniform(-2000.0, 2000.0) for _ in range(6)]
+    force, torque = msg.wrench.force, msg.wrench.torque
+    force.x, force.y, force.z, torque.x, torque.y, torque.z = values
+    return msg
+
+
+def big_endian(data: bytes) -> bytes:
+    """The same message in big-endian CDR: every field's bytes reversed, the layout unchanged."""
+    out = bytearray(data)
+    out[0:2] = b'\x00\x00'
+    for offset in (4, 8, 12):  # sec, nanosec, string length
+        out[offset:offset + 4] = data[offset:offset + 4][::-1]
+    (length,) = struct.unpack_from('<I', data, 12)
+    start = 4 + ((12 + length + 7) & ~7)
+    for offset in range(start, start + 48, 8):
+        out[offset:offset + 8] = data[offset:offset + 8][::-1]
+    return bytes(out)
+
+
+def bits(values) -> tuple:
+    """Exact comparison that holds for NaN and tells -0.0 from 0.0."""
+    return tuple(struct.pack('<d', v) for v in values)
+
+
+def assert_same_sample(fast, reference) -> None:
+    assert fast.stamp == reference.stamp and fast.frame_id == reference.frame_id
+    assert bits(fast.wrench) == bits(reference.wrench)
+
+
+def test_random_messages_decode_exactly_as_rclpy_does_in_both_byte_orders():
+    rng = random.Random(20261213)
+    fast_paths = 0
+    for _ in range(3000):
+        msg = random_message(rng)
+        little = serialize_message(msg)
+        for data in (little, big_endian(little)):
+            reference = deserialize_message(data, WrenchStamped)
+            assert_same_sample(message_sample(reference), message_sample(msg))  # rclpy reads it back
+            fast = unpack_wrench_stamped(data)
+            assert fast is not None  # everything rclpy writes takes the fast path
+            fast_paths += 1
+            assert_same_sample(fast, message_sample(reference))
+            assert_same_sample(wrench_sample(data), message_sample(reference))
+            assert header_stamp_ns(data) == reference.header.stamp.sec * 10**9 + reference.header.stamp.nanosec
+    assert fast_paths == 6000
+
+
+def test_big_endian_bytes_are_what_rclpy_reads_as_the_same_message():
+    msg = random_message(random.Random(1))
+    msg.wrench.force.x, msg.header.frame_id = 12.5, 'left_load_cell'
+    data = big_endian(serialize_message(msg))
+    assert data[:2] == b'\x00\x00' and deserialize_message(data, WrenchStamped) == msg
+    assert unpack_wrench_stamped(data).wrench[0] == 12.5
+
+
+def variants(data: bytes):
+    """Bytes the fast path must not trust: (name, bytes)."""
+    (length,) = struct.unpack_from('<I', data, 12)
+    end = 16 + length
+    yield 'parameter-list encapsulation', data[:1] + b'\x03' + data[2:]
+    yield 'XCDR2 encapsulation', data[:1] + b'\x07' + data[2:]
+    yield 'string without its NUL', data[:end - 1] + b'x' + data[end:]
+    yield 'embedded NUL', data[:16] + b'\x00' + data[17:]
+    yield 'invalid UTF-8', data[:16] + b'\xff' + data[17:]
+    yield 'zero string length', data[:12] + struct.pack('<I', 0) + data[16:]
+    yield 'absurd string length', data[:12] + struct.pack('<I', 2**31) + data[16:]
+    for cut in range(0, len(data), 3):
+        yield f'truncated to {cut} bytes', data[:cut]
+
+
+def test_bytes_off_the_plain_layout_go_to_rclpy_and_give_its_value_or_its_error():
+    msg = random_message(random.Random(5))
+    msg.header.frame_id = 'right_load_cell'
+    data = serialize_message(msg)
+    checked = 0
+    for name, variant in variants(data):
+        assert unpack_wrench_stamped(variant) is None, name
+        try:
+            reference = message_sample(deserialize_message(variant, WrenchStamped))
+        except Exception as error:  # rclpy raises RMWError (or RuntimeError) for bad bytes
+            with pytest.raises(type(error)):
+                wrench_sample(variant)
+        else:
+            assert_same_sample(wrench_sample(variant), reference)
+        checked += 1
+    assert checked > 20
+
+
+def test_bytearray_and_memoryview_decode_like_bytes():
+    data = serialize_message(random_message(random.Random(11)))
+    expected = wrench_sample(data)
+    for view in (bytearray(data), memoryview(data)):
+        assert_same_sample(wrench_sample(view), expected)
+
+
+def test_trailing_bytes_are_ignored_as_rclpy_ignores_them():
+    msg = random_message(random.Random(9))
+    data = serialize_message(msg) + b'\x01\x02\x03'
+    assert unpack_wrench_stamped(data) is not None
+    assert_same_sample(wrench_sample(data), message_sample(deserialize_message(data, WrenchStamped)))
+
+
+@pytest.mark.parametrize('odom, base', [('odom', 'base_link'), ('o', 'b'), ('odöm_frame', 'walker/base_link_xyz')])
+def test_encoded_tick_messages_deserialize_into_the_messages_model_node_publishes(odom, base):
+    runner = make_runner()
+    runner.tick(1.0)
+    runner.on_wrench('left', 1.0, [0.0, 10.0, 0.0, 0.0, 0.0, 0.0])
+    runner.on_wrench('right', 1.0, [40.0, 14.0, 0.0, 0.0, 0.0, 0.0])  # pushes sideways: a slip mode
+    config = OutputConfig(odom_frame_id=odom, base_frame_id=base,
+                          pose_covariance_diagonal=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0))
+    encoder = TickEncoder(config)
+    for k in range(1, 61):
+        result = runner.tick(1.0 + k / 200.0)
+        messages = tick_messages(result, config)
+        encoded = dict(zip(TickEncoder.TOPICS, encoder.encode(tick_outputs(result))))
+        expected = {
+            '/walker/predicted_odom': (messages.odometry, Odometry),
+            '/walker/caster_joint': (messages.caster_joint, JointState),
+            '/walker/normal_forces': (messages.normal_forces, Vector3Stamped),
+            '/walker/constraint_forces': (messages.constraint_forces, Vector3Stamped),
+            '/walker/slip_mode': (messages.slip_mode, UInt8),
+        }
+        assert set(encoded) == set(expected)
+        for topic, (message, msg_type) in expected.items():
+            assert deserialize_message(encoded[topic], msg_type) == message, topic
+    assert messages.odometry.pose.pose.position.x != 0.0 and messages.caster_joint.velocity[0] != 0.0
