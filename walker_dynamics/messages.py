@@ -22,7 +22,7 @@ from std_msgs.msg import Header, UInt8
 from walker_dynamics.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_seconds, unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
-from walker_dynamics.model import WalkerState
+from walker_dynamics.model import LIFTED_BIT, slip_mode_byte  # noqa: F401 (LIFTED_BIT re-exported)
 from walker_dynamics.model.frames import odometry_from_state
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
@@ -33,7 +33,6 @@ CONSTRAINT_FORCES_TOPIC = '/walker/constraint_forces'
 SLIP_MODE_TOPIC = '/walker/slip_mode'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 CASTER_JOINT_NAME = 'caster_swivel'
-LIFTED_BIT = 4
 
 
 class NonFiniteOutputError(ValueError):
@@ -111,11 +110,6 @@ def array_to_wrench(wrench: np.ndarray | list[float], stamp_s: float, frame_id: 
     force, torque = msg.wrench.force, msg.wrench.torque
     force.x, force.y, force.z, torque.x, torque.y, torque.z = (float(v) for v in wrench)
     return msg
-
-
-def slip_mode_byte(state: WalkerState) -> int:
-    """bit 0 rear axle sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
-    return int(state.mode) | (LIFTED_BIT if state.lifted else 0)
 
 
 class TickOutputs(NamedTuple):

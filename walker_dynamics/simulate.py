@@ -15,7 +15,7 @@ import sys
 from typing import Iterator
 
 from .can.paths import resolve_config_path
-from .model import InvalidParameterError, WalkerModel, WalkerParams, WalkerState
+from .model import InvalidParameterError, WalkerModel, WalkerParams, slip_mode_byte
 from .model.frames import odometry_from_state
 from .scenario import Scenario, ScenarioError
 
@@ -23,11 +23,6 @@ DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = 'walker.yaml'
 COLUMNS = ('t', 'x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'N1', 'N2', 'N3',
            'lambda1', 'lambda2', 'slip_mode')
-
-
-def slip_byte(state: WalkerState) -> int:
-    """The /walker/slip_mode byte: bit 0 rear sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
-    return int(state.mode) | (4 if state.lifted else 0)
 
 
 def rows(model: WalkerModel, scenario: Scenario, dt: float) -> Iterator[tuple]:
@@ -38,7 +33,7 @@ def rows(model: WalkerModel, scenario: Scenario, dt: float) -> Iterator[tuple]:
         t = n * dt
         x, y, yaw, vf, vl, wz = odometry_from_state(state.q, state.qd)
         yield (t, x, y, yaw, vf, vl, wz, float(state.q[3]), *map(float, state.normal_forces),
-               *map(float, state.lam), slip_byte(state))
+               *map(float, state.lam), slip_mode_byte(state))
         left, right = scenario.wrench_at(t)
         state = model.step(state, left, right, dt)
 

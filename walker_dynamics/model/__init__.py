@@ -12,7 +12,7 @@ True
 from .contacts import Contact, Mode
 from .linalg import SingularSystemError
 from .params import InvalidParameterError, WalkerParams
-from .walker import NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerState
+from .walker import LIFTED_BIT, NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerState, slip_mode_byte
 
-__all__ = ['Contact', 'InvalidParameterError', 'Mode', 'NonFiniteInputError', 'NonFiniteStateError',
-           'SingularSystemError', 'WalkerModel', 'WalkerParams', 'WalkerState']
+__all__ = ['Contact', 'InvalidParameterError', 'LIFTED_BIT', 'Mode', 'NonFiniteInputError', 'NonFiniteStateError',
+           'SingularSystemError', 'WalkerModel', 'WalkerParams', 'WalkerState', 'slip_mode_byte']

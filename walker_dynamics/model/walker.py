@@ -65,6 +65,15 @@ class WalkerState:
     """the five contact forces, N, ordered as ``Contact`` (the first two are ``lam``)."""
 
 
+LIFTED_BIT = 4
+"""bit of the slip-mode byte that says a wheel has lifted (bits 0 and 1 are ``Mode``)."""
+
+
+def slip_mode_byte(state: WalkerState) -> int:
+    """The /walker/slip_mode byte: bit 0 rear axle sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
+    return int(state.mode) | (LIFTED_BIT if state.lifted else 0)
+
+
 class WalkerModel:
     """The constrained planar walker of walker-derivation.txt, corrected as in NOTES.md."""
 
