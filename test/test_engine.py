@@ -37,6 +37,14 @@ def run_core(model: WalkerModel, left, right, steps: int, dt: float, state=None)
     return state
 
 
+def forward_travel(push_force: float, t: float) -> float:
+    """m, y_w after pushing straight forward with ``push_force`` N (sum over both handles) for ``t`` s
+    from rest: s = a·t²/2, a = (F − μ·m·g)/m with m = m1 + m2. A horizontal push adds no vertical
+    force, so N1 + N2 + N3 = m·g and the rolling resistance μ·ΣN stays constant."""
+    mass = PARAMS.m1 + PARAMS.m2
+    return 0.5 * (push_force - PARAMS.mu * mass * PARAMS.g) / mass * t * t
+
+
 def assert_same_state(a, b) -> None:
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(a.qd, b.qd)
@@ -90,6 +98,11 @@ def test_zero_order_hold_keeps_the_last_sample_between_samples():
         a, b = sparse.tick(k / 200.0), dense.tick(k / 200.0)
         assert_same_state(a.state, b.state)
     assert a.stale == (False, False)
+    # the held push acted on every step: the core's steps with the same wrenches, and F = m·a
+    substeps = sparse.config.substeps
+    assert_same_state(a.state, run_core(sparse.model, PUSH, PUSH, 20 * substeps, 1.0 / (200.0 * substeps)))
+    assert a.state.q[1] == pytest.approx(forward_travel(2 * PUSH[1], 20 / 200.0), rel=1e-6)  # ~1.1 cm
+    assert abs(a.state.q[0]) < 1e-12 and abs(a.state.q[2]) < 1e-12  # straight ahead, no turn
 
 
 def test_a_silent_handle_goes_stale_and_counts_as_zero():
@@ -172,17 +185,25 @@ def test_identity_mounting_holds_exactly_what_the_matrix_product_gives(wrench):
 
 
 def test_samples_may_be_lists_tuples_or_arrays_and_give_the_same_state():
+    left, right = [0.0, 12.0, 0.0, 0.0, 0.0, 1.0], [1.0, 12.0, 0.0, 0.0, 0.0, 0.0]
     states = []
     for kind in (list, tuple, np.array):
         runner = make_runner()
         runner.tick(0.0)
-        runner.on_wrench('left', 0.0, kind([0.0, 12.0, 0.0, 0.0, 0.0, 1.0]))
-        runner.on_wrench('right', 0.0, kind([1.0, 12.0, 0.0, 0.0, 0.0, 0.0]))
+        runner.on_wrench('left', 0.0, kind(left))
+        runner.on_wrench('right', 0.0, kind(right))
         for k in range(1, 11):
             result = runner.tick(k / 200.0)
         states.append(result.state)
     for state in states[1:]:
         assert_same_state(state, states[0])
+    # ... and the state the core gives for these wrenches: forward by F = m·a, turned left by the
+    # net yaw moment 1 N·m − 0.1 m·1 N (the right handle's sideways 1 N acts 0.1 m ahead of the axle)
+    substeps = runner.config.substeps
+    assert_same_state(states[0], run_core(runner.model, np.array(left), np.array(right),
+                                          10 * substeps, 1.0 / (200.0 * substeps)))
+    assert states[0].q[1] == pytest.approx(forward_travel(24.0, 10 / 200.0), rel=1e-3)
+    assert states[0].q[2] > 1e-4
     with pytest.raises(ValueError):
         make_runner().on_wrench('left', 0.0, [1.0, 2.0])
 

@@ -1,7 +1,12 @@
 """offline: the model over the shipped sample bag equals the stored golden output; damaged bags are
-reported and the rest is processed; the command writes bag, CSV, plots and summary."""
+reported and the rest is processed; the command writes bag, CSV, plots and summary, or nothing at all
+(failure, Ctrl-C)."""
+import csv
+import re
+import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -9,17 +14,20 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
+from walker_dynamics import offline
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.demo import DEFAULT_PARAMS
 from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
-from walker_dynamics.offline import load_settings, main, read_csv, run, summarize
+from walker_dynamics.offline import (
+    EXIT_INTERRUPTED, INTEGER_COLUMNS, load_settings, main, read_csv, run, summarize)
+from walker_dynamics.processes import start, stop
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 GOLDEN = REPO / 'test' / 'data' / 'sample_golden.csv'
 PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample was recorded
 LEFT = WRENCH_TOPICS['left']
-EXACT = ('stamp_ns', 'slip_mode')
+PARAM_ARGS = ['--params', *map(str, PARAMS)]
 # Same inputs, same code, same machine type: only floating-point summation order could differ.
 RTOL, ATOL = 1e-9, 1e-9
 
@@ -49,10 +57,28 @@ def test_offline_equals_the_golden_output(sample_run):
     table = {name: values[rows] for name, values in sample_run.table.items()}
     assert len(table['t']) == len(golden['t']) > 0.15 * len(sample_run.table['t'])
     for name, expected in golden.items():
-        if name in EXACT:
+        if name in INTEGER_COLUMNS:
             np.testing.assert_array_equal(table[name], expected, err_msg=name)
         else:
             np.testing.assert_allclose(table[name], expected, rtol=RTOL, atol=ATOL, err_msg=name)
+
+
+def integer_columns_as_text(path: Path) -> dict[str, list[str]]:
+    """The CSV fields of the integer columns in ``path``, as written."""
+    with open(path, newline='', encoding='utf-8') as stream:
+        rows = list(csv.DictReader(stream))
+    return {name: [row[name] for row in rows] for name in INTEGER_COLUMNS if name in rows[0]}
+
+
+def assert_written_as_integers(path: Path) -> None:
+    columns = integer_columns_as_text(path)
+    assert 'slip_mode' in columns and 'stamp_ns' in columns
+    for name, fields in columns.items():
+        assert all(re.fullmatch(r'-?[0-9]+', field) for field in fields), (name, fields[:3])
+
+
+def test_the_golden_output_holds_integer_columns_as_integers():
+    assert_written_as_integers(GOLDEN)
 
 
 def test_sample_run_pushes_forward_and_turns_both_ways(sample_run):
@@ -171,6 +197,11 @@ def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, samp
         assert (out / png).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' and (out / png).stat().st_size > 20_000
     table = read_csv(out / 'model_output.csv')
     np.testing.assert_array_equal(table['x'], sample_run.table['x'])
+    assert_written_as_integers(out / 'model_output.csv')
+    assert set(integer_columns_as_text(out / 'model_output.csv')) == set(INTEGER_COLUMNS)
+    for name in INTEGER_COLUMNS:
+        np.testing.assert_array_equal(table[name], sample_run.table[name], err_msg=name)
+    assert table['slip_mode'].max() > 0  # the columns carry the run's values, not only zeros
     with BagReader(out / 'model_output') as bag:
         assert bag.topics[ODOMETRY_TOPIC].count == len(sample_run.table['t'])
         assert {'/walker/caster_joint', '/walker/normal_forces', '/walker/constraint_forces',
@@ -180,13 +211,107 @@ def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, samp
     assert odometry[-1].header.frame_id == 'odom' and odometry[-1].child_frame_id == 'base_link'
 
 
-def test_offline_command_errors_are_clear(tmp_path, capsys):
-    assert main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'o1'), '--quiet']) == 1
+def test_a_missing_bag_is_exit_1_and_leaves_nothing_behind(tmp_path, capsys):
+    out = tmp_path / 'o1'
+    assert main([str(tmp_path / 'missing'), '--out', str(out), '--quiet', *PARAM_ARGS]) == 1
     assert 'no such bag' in capsys.readouterr().err
-    bad = tmp_path / 'bad.yaml'
-    bad.write_text(PARAMS[0].read_text().replace('mu_n: 0.6', 'mu_n: -0.6'))
-    assert main([str(SAMPLE), '--out', str(tmp_path / 'o2'), '--quiet', '--params', str(bad)]) == 2
-    assert 'mu_n' in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize('line, bad, name', [
+    ('mu_n: 0.6', 'mu_n: -0.6', 'mu_n'),                                    # the model's parameters
+    ('rate_hz: 200.0', 'rate_hz: 0.0', 'rate_hz'),                          # the runner's settings
+    ('diagnostics_period: 1.0', 'diagnostics_period: 0.0', 'diagnostics_period'),  # the node's own
+])
+def test_an_invalid_parameter_is_exit_2_naming_it_and_writes_nothing(tmp_path, capsys, line, bad, name):
+    params = tmp_path / 'bad.yaml'
+    assert line in PARAMS[0].read_text()
+    params.write_text(PARAMS[0].read_text().replace(line, bad))
+    out = tmp_path / 'o2'
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--params', str(params)]) == 2
+    assert name in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_programming_error_is_not_reported_as_an_invalid_parameter(tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise ValueError('a bug, not a parameter')
+
+    monkeypatch.setattr(offline, 'run', broken)
+    with pytest.raises(ValueError, match='a bug'):
+        main([str(SAMPLE), '--out', str(tmp_path / 'out'), '--quiet', '--no-plots', *PARAM_ARGS])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_earlier_outputs_are_kept_unless_overwrite_is_given(tmp_path, capsys, sample_run):
+    out = tmp_path / 'out'
+    out.mkdir()
+    (out / 'model_output.csv').write_text('an earlier run')
+    (out / 'notes.txt').write_text('not an output of offline')
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', *PARAM_ARGS]) == 2
+    error = capsys.readouterr().err
+    assert '--overwrite' in error and 'model_output.csv' in error
+    assert (out / 'model_output.csv').read_text() == 'an earlier run'
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', '--overwrite', *PARAM_ARGS]) == 0
+    np.testing.assert_array_equal(read_csv(out / 'model_output.csv')['x'], sample_run.table['x'])
+    assert (out / 'notes.txt').read_text() == 'not an output of offline'
+    assert sorted(p.name for p in out.iterdir()) == [
+        'model_output', 'model_output.csv', 'notes.txt', 'summary.txt']  # no staging left behind
+
+
+def test_a_failure_half_way_leaves_no_partial_output_and_earlier_outputs_as_they_were(
+        tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise OSError('disk full')
+
+    monkeypatch.setattr(offline, 'write_csv', broken)  # after the output bag, before the summary
+    fresh = tmp_path / 'fresh'
+    with pytest.raises(OSError, match='disk full'):
+        main([str(SAMPLE), '--out', str(fresh), '--quiet', '--no-plots', *PARAM_ARGS])
+    assert list(tmp_path.iterdir()) == []
+    earlier = tmp_path / 'earlier'
+    earlier.mkdir()
+    (earlier / 'summary.txt').write_text('an earlier run')
+    with pytest.raises(OSError, match='disk full'):
+        main([str(SAMPLE), '--out', str(earlier), '--quiet', '--no-plots', '--overwrite', *PARAM_ARGS])
+    assert [p.name for p in earlier.iterdir()] == ['summary.txt']
+    assert (earlier / 'summary.txt').read_text() == 'an earlier run'
+
+
+def looped_copy(path: Path, times: int) -> Path:
+    """The sample bag played ``times`` times in a row (bag times and header stamps shifted on)."""
+    with BagReader(SAMPLE) as source, BagWriter(path, storage='mcap') as target:
+        for topic in WRENCH_TOPICS.values():
+            target.add_topic(topic, WrenchStamped, source.topics[topic].qos)
+        messages = [(m.topic, bytes(m.data), m.time_ns) for m in source.messages()]
+        span = source.end_ns - source.start_ns + 2_000_000
+        for loop in range(times):
+            for topic, data, time_ns in messages:
+                assert data[1] == 1  # CDR little endian: header.stamp (int32 sec, uint32 nanosec) at 4
+                sec, nanosec = struct.unpack_from('<iI', data, 4)
+                shifted = divmod(sec * 1_000_000_000 + nanosec + loop * span, 1_000_000_000)
+                target.write(topic, data[:4] + struct.pack('<iI', *shifted) + data[12:],
+                             time_ns + loop * span)
+    return path
+
+
+def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
+    bag = looped_copy(tmp_path / 'long_bag', 4)  # 4 x 16 s: several seconds of work
+    out = tmp_path / 'out'
+    process = start([sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', str(out),
+                     '--no-plots', *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE, text=True)
+    try:
+        first = process.stderr.readline()  # the first progress line: the run has started
+        assert first.startswith('offline ['), first
+        time.sleep(0.5)
+    finally:
+        code = stop(process)
+    printed, error = process.communicate()
+    assert code == EXIT_INTERRUPTED, (printed, error)
+    assert 'interrupted' in error and 'Traceback' not in error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['long_bag']
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', *PARAM_ARGS]) == 0
 
 
 def test_help_needs_no_ros():

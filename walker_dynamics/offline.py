@@ -11,18 +11,24 @@ reading for the parameters file), on the bag's receive times instead of the node
   each multiple of the period (the runner rounds onto its grid and catches up after gaps).
 
 Writes to ``--out DIR``: ``model_output/`` (a bag with model_node's topics), ``model_output.csv``,
-PNG plots and ``summary.txt``; the summary is printed too.
+PNG plots and ``summary.txt``; the summary is printed too. The outputs are made in a hidden staging
+directory and moved into DIR once all are complete: a failure or Ctrl-C leaves DIR as it was.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
+import os
+import shutil
+import signal
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -34,18 +40,21 @@ from std_msgs.msg import UInt8
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
 from walker_dynamics.can.paths import resolve_config_path
-from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
+from walker_dynamics.engine import HANDLES, InvalidRunnerParameterError, ModelRunner, TickResult
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
     TickEncoder, TickOutputs, tick_outputs, wrench_sample)
-from walker_dynamics.model import Mode, WalkerModel
+from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel
+from walker_dynamics.model_node import InvalidNodeParameterError
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = 'walker.yaml'
 EXIT_BAG_UNREADABLE = 1
 EXIT_INVALID_PARAMETER = 2
 EXIT_INTERRUPTED = 130
+INVALID_PARAMETER_ERRORS = (InvalidNodeParameterError, InvalidRunnerParameterError, InvalidParameterError)
+"""What reading a parameters file raises for a bad value (each names the parameter)."""
 
 COLUMNS = (
     't', 'stamp_ns',
@@ -57,12 +66,20 @@ COLUMNS = (
 )
 """CSV columns, one row per published tick: t in s from the first message, stamp_ns the message
 stamp; metres, radians, m/s, rad/s, newtons, N·m."""
+INTEGER_COLUMNS = ('stamp_ns', 'slip_mode', 'stale_left', 'stale_right')
+"""Columns held as int64 and written as integers (ns, the slip-mode byte, 0/1 flags)."""
+OUTPUTS = ('model_output', 'model_output.csv', 'trajectory.png', 'timeline.png', 'summary.txt')
+"""What a run writes into ``--out DIR`` (a bag directory, then files)."""
 
 OUTPUT_TOPICS = (
     (ODOMETRY_TOPIC, Odometry), (CASTER_JOINT_TOPIC, JointState),
     (NORMAL_FORCES_TOPIC, Vector3Stamped), (CONSTRAINT_FORCES_TOPIC, Vector3Stamped),
     (SLIP_MODE_TOPIC, UInt8), (DIAGNOSTICS_TOPIC, DiagnosticArray),
 )
+
+
+class OutputExistsError(FileExistsError):
+    """``--out`` already holds outputs of a run (or is a file); replacing them needs ``overwrite``."""
 
 
 @dataclass
@@ -110,12 +127,13 @@ def params_file_args(files: Sequence[str | Path]) -> list[str]:
     return [arg for path in files for arg in ('--params-file', str(path))]
 
 
-def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = None,
+def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter] = None,
         progress: Optional[Callable[[float, float], None]] = None) -> OfflineResult:
-    """Run the model over the wrench topics of ``bag_path``; write model_node's topics to ``output_bag``.
+    """Run the model over the wrench topics of ``bag``; write model_node's topics to ``output_bag``.
 
-    ``progress(position_s, duration_s)`` is called now and then. Raises BagOpenError if the bag
-    cannot be read at all; every other problem ends up in ``OfflineResult.issues``.
+    ``bag`` is a path, or a BagReader opened by the caller (who closes it). ``progress(position_s,
+    duration_s)`` is called now and then. Raises BagOpenError if the bag cannot be read at all;
+    every other problem ends up in ``OfflineResult.issues``.
     """
     started = time.perf_counter()
     runner = ModelRunner(WalkerModel(settings.params), settings.runner)
@@ -132,7 +150,9 @@ def run(bag_path: str | Path, settings, *, output_bag: Optional[BagWriter] = Non
             output_bag.add_topic(topic, msg_type, qos)
         write = output_bag.write
 
-    with BagReader(bag_path, gap_s=settings.runner.input_timeout) as reader:
+    opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
+              else BagReader(bag, gap_s=settings.runner.input_timeout))
+    with opened as reader:
         duration = reader.duration_ns / 1e9
         t0 = clock = next_fire = next_diagnostics = None
 
@@ -195,18 +215,18 @@ def _row(result: TickResult, outputs: TickOutputs, runner: ModelRunner, t0_ns: i
             outputs.x, outputs.y, outputs.yaw, outputs.v_forward, outputs.v_left, outputs.yaw_rate,
             float(q[0]), float(q[1]), float(q[2]), outputs.theta_c, outputs.theta_c_rate,
             outputs.n1, outputs.n2, outputs.n3, outputs.lam1, outputs.lam2, outputs.slip_mode,
-            *left, *right, float(result.stale[0]), float(result.stale[1]))
+            *left, *right, int(result.stale[0]), int(result.stale[1]))
+
+
+def _dtype(name: str) -> type:
+    """The array dtype of a table column."""
+    return np.int64 if name in INTEGER_COLUMNS else float
 
 
 def _table(rows: list[tuple]) -> dict[str, np.ndarray]:
-    """COLUMNS → arrays (stamp_ns exact as int64, the rest float)."""
-    if not rows:
-        return {name: np.zeros(0, dtype=np.int64 if name == 'stamp_ns' else float) for name in COLUMNS}
-    stamp = COLUMNS.index('stamp_ns')
-    matrix = np.array([row[:stamp] + row[stamp + 1:] for row in rows], dtype=float)
-    floats = iter(matrix.T)
-    return {name: np.array([row[stamp] for row in rows], dtype=np.int64) if name == 'stamp_ns'
-            else next(floats).copy() for name in COLUMNS}
+    """COLUMNS → arrays (INTEGER_COLUMNS exact as int64, the rest float)."""
+    columns = zip(*rows) if rows else [()] * len(COLUMNS)
+    return {name: np.array(values, dtype=_dtype(name)) for name, values in zip(COLUMNS, columns)}
 
 
 def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,
@@ -222,8 +242,7 @@ def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
     """A table written by write_csv (any subset of COLUMNS)."""
     data = np.genfromtxt(path, delimiter=',', names=True, dtype=None, encoding='utf-8')
-    return {name: np.asarray(data[name], dtype=np.int64 if name == 'stamp_ns' else float)
-            for name in data.dtype.names}
+    return {name: np.asarray(data[name], dtype=_dtype(name)) for name in data.dtype.names}
 
 
 @dataclass(frozen=True)
@@ -294,11 +313,30 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
     return '\n'.join(lines)
 
 
-def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
-            storage: str = 'mcap', plots: bool = True, show_progress: bool = True) -> OfflineResult:
-    """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``."""
+def existing_outputs(out_dir: str | Path) -> list[str]:
+    """The OUTPUTS an earlier run left in ``out_dir`` (none if it does not exist)."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    return [name for name in OUTPUTS if os.path.lexists(out / name)]
+
+
+def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
+            storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
+            overwrite: bool = False) -> OfflineResult:
+    """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
+
+    Nothing is written before the parameters are valid and the bag is open. The outputs are made in
+    a hidden staging directory on the same file system and moved into ``out_dir`` (created with its
+    parents if needed) only once all are complete, so an error or Ctrl-C leaves no partial output
+    and earlier outputs as they were. OUTPUTS already in ``out_dir`` raise OutputExistsError unless
+    ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f'--out {out} is a file, not a directory; choose another --out')
+    existing = existing_outputs(out)
+    if existing and not overwrite:
+        raise OutputExistsError(f'--out {out} holds the outputs of an earlier run ({", ".join(existing)}); '
+                                'pass --overwrite to replace them, or choose another --out')
     settings = load_settings(params_files)
     bar = ProgressLine('offline', 1.0, enabled=show_progress)
 
@@ -306,16 +344,57 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
         bar.total = max(duration, 1e-9)
         bar.update(position)
 
-    with BagWriter(out / 'model_output', storage=storage) as writer:
-        result = run(bag, settings, output_bag=writer, progress=progress)
-    bar.total = max(result.bag_duration, 1e-9)
-    bar.finish(result.bag_duration)
-    write_csv(result.table, out / 'model_output.csv')
-    if plots and len(result.table['t']):
-        from walker_dynamics.plots import plot_all
-        plot_all(result.table, settings.params, out, period=settings.runner.period)
-    (out / 'summary.txt').write_text(summary_text(result, str(bag), out) + '\n', encoding='utf-8')
+    with BagReader(bag, gap_s=settings.runner.input_timeout) as reader, _staging(out) as staging:
+        with BagWriter(staging / 'model_output', storage=storage) as writer:
+            result = run(reader, settings, output_bag=writer, progress=progress)
+        bar.total = max(result.bag_duration, 1e-9)
+        bar.finish(result.bag_duration)
+        write_csv(result.table, staging / 'model_output.csv')
+        if plots and len(result.table['t']):
+            from walker_dynamics.plots import plot_all
+            plot_all(result.table, settings.params, staging, period=settings.runner.period)
+        (staging / 'summary.txt').write_text(summary_text(result, str(bag), out) + '\n', encoding='utf-8')
+        _commit(staging, out)
     return result
+
+
+@contextlib.contextmanager
+def _staging(out: Path) -> Iterator[Path]:
+    """A new hidden directory inside ``out`` (or beside it if ``out`` does not exist yet), so that
+    its entries can be renamed into ``out``; removed with whatever is left in it on exit."""
+    base = out if out.is_dir() else out.parent
+    base.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix='.offline-partial-', dir=base))
+    try:
+        yield staging
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _commit(staging: Path, out: Path) -> None:
+    """Move the finished outputs from ``staging`` into ``out``; earlier OUTPUTS there go into
+    ``staging`` (deleted with it). SIGINT/SIGTERM wait until the renames are done."""
+    with _signals_held():
+        if not out.exists():
+            staging.rename(out)  # one atomic rename
+            return
+        finished = list(staging.iterdir())
+        replaced = Path(tempfile.mkdtemp(prefix='replaced-', dir=staging))
+        for name in existing_outputs(out):
+            (out / name).rename(replaced / name)
+        for path in finished:
+            path.rename(out / path.name)
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -324,7 +403,10 @@ def main(argv: list[str] | None = None) -> int:
         prog='offline', description=__doc__.splitlines()[0],
         epilog='Example: offline test/data/sample_bag --out /tmp/walker_run  (see docs/bags.md)')
     parser.add_argument('bag', help='rosbag2 directory (sqlite3 or mcap) or a bare .db3/.mcap file')
-    parser.add_argument('--out', required=True, help='output directory (created if needed)')
+    parser.add_argument('--out', required=True,
+                        help='output directory (created if needed); other files in it are left alone')
+    parser.add_argument('--overwrite', action='store_true',
+                        help='replace the outputs of an earlier run in --out (default: refuse, exit 2)')
     parser.add_argument('--params', nargs='+', default=[DEFAULT_PARAMS], metavar='FILE',
                         help='model_node parameters file(s), later ones override earlier ones '
                              '(default: the package config/walker.yaml)')
@@ -339,19 +421,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f'offline: no parameters file {", ".join(missing)}', file=sys.stderr)
         return EXIT_INVALID_PARAMETER
     out = Path(args.out)
-    if (out / 'model_output').exists():
-        print(f'offline: {out / "model_output"} exists already; choose an empty --out', file=sys.stderr)
-        return EXIT_BAG_UNREADABLE
     try:
         result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
-                         show_progress=not args.quiet)
+                         show_progress=not args.quiet, overwrite=args.overwrite)
+    except OutputExistsError as error:
+        print(f'offline: {error}', file=sys.stderr)
+        return EXIT_INVALID_PARAMETER
     except BagOpenError as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_BAG_UNREADABLE
     except KeyboardInterrupt:
         print('\noffline: interrupted', file=sys.stderr)
         return EXIT_INTERRUPTED
-    except ValueError as error:  # invalid parameter: InvalidNodeParameterError / InvalidRunnerParameterError
+    except INVALID_PARAMETER_ERRORS as error:
         print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
         return EXIT_INVALID_PARAMETER
     print(summary_text(result, args.bag, out))
