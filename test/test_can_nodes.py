@@ -321,6 +321,8 @@ def run_module(module: str, *args: str, timeout=60.0) -> subprocess.CompletedPro
     ('can_driver_node', {'bitrate': 0}, 'bitrate'),
     ('loadcell_emulator', {'scenario': 'no_such_scenario.yaml'}, 'scenario'),
     ('loadcell_emulator', {'interface': 'no_such_interface'}, 'interface'),
+    ('can_driver_node', {'left.baseid': 0}, 'left.baseid'),          # a typo: unknown parameter
+    ('loadcell_emulator', {'right.base_idd': 16}, 'right.base_idd'),
 ])
 def test_invalid_parameters_stop_the_node_with_one_line_naming_them(tmp_path, node, params, name):
     import yaml
@@ -336,9 +338,9 @@ def test_invalid_parameters_stop_the_node_with_one_line_naming_them(tmp_path, no
         'channel': unique_channel(), **nested}}}))
     done = run_module(f'walker_dynamics.{node}', '--ros-args', '--params-file', str(params_file))
     output = done.stdout + done.stderr
-    assert done.returncode != 0, output
+    assert done.returncode == 2, output
     lines = [line for line in output.splitlines() if name in line]
-    assert len(lines) == 1, output
+    assert len(lines) == 1 and '[FATAL]' in lines[0], output
     assert 'Traceback' not in output
 
 

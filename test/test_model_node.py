@@ -351,3 +351,45 @@ def test_invalid_yaml_exits_non_zero_naming_the_parameter(colcon_install, tmp_pa
     assert expected in output
     assert 'Traceback' not in output
     assert len([ln for ln in output.splitlines() if 'invalid parameter' in ln]) == 1
+
+
+def test_runs_out_of_the_box_on_the_installed_walker_yaml(colcon_install, tmp_path, rclpy_context):  # noqa: F811
+    """``ros2 run walker_dynamics model_node`` with no parameters at all: the installed config/walker.yaml
+    gives the defaults (named in the log), and the node publishes odometry that moves under a push."""
+    log = tmp_path / 'model_node.log'
+    with running([str(colcon_install.executable('model_node'))], colcon_install.env, log) as process:
+        probe = Probe('out_of_the_box_probe')
+        try:
+            probe.wait_for_outputs()
+            probe.push(FORWARD, FORWARD, 0.5)
+            assert pose(probe.odometry[-1])[0] > 0.01
+            assert process.poll() is None
+        finally:
+            probe.destroy()
+    installed = colcon_install.prefix / 'share' / 'walker_dynamics' / 'config' / 'walker.yaml'
+    assert f'no model.* parameters given: defaults from {installed}' in log.read_text(encoding='utf-8')
+
+
+def test_an_invalid_node_parameter_without_a_params_file_is_named(colcon_install):  # noqa: F811
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--ros-args', '-p', 'rate_hz:=-5'],
+                          env=colcon_install.env, capture_output=True, text=True, timeout=60)
+    output = done.stdout + done.stderr
+    assert done.returncode == 2, output
+    fatal = [line for line in output.splitlines() if '[FATAL]' in line]
+    assert len(fatal) == 1 and "invalid parameter 'rate_hz'" in fatal[0], output
+    assert 'model.m1' not in output and 'Traceback' not in output
+
+
+def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  # noqa: F811
+    from walker_dynamics.model_node import NODE_PARAMETERS, model_parameters
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
+                          env=colcon_install.env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    lines = {line.split()[0]: line for line in done.stdout.splitlines() if line.startswith('  ')}
+    for param in NODE_PARAMETERS + model_parameters():
+        assert param.name in lines, param.name
+        assert '(default: ' in lines[param.name]
+    assert lines['rate_hz'].startswith('  rate_hz') and 'Hz' in lines['rate_hz']
+    assert lines['rate_hz'].endswith(f'(default: {RunnerConfig().rate_hz!r})')
+    assert ' kg, ' in lines['model.m1'] and lines['model.m1'].endswith(f'(default: {PARAMS.m1!r})')
+    assert 'N·m·s/rad' in lines['model.k'] and lines['model.k'].endswith(f'(default: {PARAMS.k!r})')

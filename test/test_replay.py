@@ -15,6 +15,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 
 from ros_fixtures import running, spin_until
+from walker_dynamics import processes
 from walker_dynamics.bags import BagWriter
 from walker_dynamics.demo import DEFAULT_PARAMS
 from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
@@ -130,3 +131,23 @@ def test_replay_help_needs_no_ros():
     done = subprocess.run([sys.executable, '-m', 'walker_dynamics.replay', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--rate' in done.stdout and '--loop' in done.stdout
+
+
+@pytest.mark.ros
+def test_ctrl_c_exits_130_like_the_other_tools(tmp_path, probe):
+    """Ctrl-C (SIGINT) while playing: exit code 130, as offline, demo and simulate; no traceback."""
+    clocks = []
+    probe.create_subscription(Clock, '/clock', clocks.append,
+                              QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    log = tmp_path / 'replay.log'
+    with open(log, 'w', encoding='utf-8') as out:
+        replay = processes.start(replay_command(SAMPLE, '--loop', '--delay', '0.2'), env=ENV, stdout=out,
+                                 stderr=subprocess.STDOUT)
+    try:
+        assert spin_until(probe, lambda: len(clocks) > 10 or replay.poll() is not None, 60), log.read_text()
+        assert processes.stop(replay) == 130, log.read_text()
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+            replay.wait()
+    assert 'Traceback' not in log.read_text(encoding='utf-8')

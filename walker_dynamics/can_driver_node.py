@@ -10,19 +10,14 @@ Parameters: see PARAMETERS below and docs/can_driver.md.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import can
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -31,13 +26,13 @@ from std_srvs.srv import Trigger
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
+from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
 
 if TYPE_CHECKING:
     from builtin_interfaces.msg import Time
 
 HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
-RCLError = rclpy_implementation.RCLError
 
 #: bus parameters shared with the load-cell emulator: name -> (default, description)
 BUS_PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -147,6 +142,7 @@ class CanDriverNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         values = declare_parameters(self, PARAMETERS)
+        reject_undeclared(self)
         self._configure(values)
         self.receiver.start()
         self.get_logger().info(
@@ -331,50 +327,11 @@ class CanDriverNode(Node):
         super().destroy_node()
 
 
-def parse_cli(prog: str, description: str, argv: list[str] | None,
-              spec: dict[str, tuple[Any, str]]) -> list[str]:
-    """argparse before rclpy.init: ``--help`` lists the parameters; returns the args for rclpy."""
-    epilog = 'ROS parameters (--ros-args -p name:=value, or --params-file config/can_driver.yaml):\n' + '\n'.join(
-        f'  {name:24s} {description} (default: {"unset" if isinstance(default, Parameter.Type) else repr(default)})'
-        for name, (default, description) in spec.items())
-    parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    args = sys.argv[1:] if argv is None else list(argv)
-    _, rest = parser.parse_known_args(args)
-    return [prog, *rest]
-
-
-def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[str]) -> int:
-    """rclpy.init, build the node (one fatal line on a bad parameter), spin a single-threaded executor."""
-    rclpy.init(args=ros_args)
-    try:
-        try:
-            node = node_factory()
-        except (ValueError, ParameterException) as exc:
-            rclpy.logging.get_logger(logger_name).fatal(str(exc))
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except RCLError:
-            # Ctrl-C: rclpy's signal handler invalidates the context asynchronously, so a callback
-            # running at that moment fails to publish; that is the shutdown, not an error.
-            if rclpy.ok():
-                raise
-        finally:
-            executor.remove_node(node)
-            node.destroy_node()
-        return 0
-    finally:
-        rclpy.try_shutdown()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics can_driver_node``."""
-    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS)
+    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS,
+                         epilog='Example: can_driver_node --ros-args --params-file config/can_driver.yaml\n'
+                                'See docs/can_driver.md.')
     return run_node(CanDriverNode, NODE_NAME, ros_args)
 
 

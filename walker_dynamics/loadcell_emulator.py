@@ -15,7 +15,8 @@ from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
 from walker_dynamics.can_driver_node import (BUS_PARAMETERS, HANDLES, bus_kwargs, check_base_ids,
-                                             declare_parameters, load_profile, parse_cli, run_node)
+                                             declare_parameters, load_profile)
+from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 NODE_NAME = 'loadcell_emulator'
@@ -36,6 +37,7 @@ class LoadCellEmulatorNode(Node):
     def __init__(self, scenario: Any | None = None, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         values = declare_parameters(self, PARAMETERS)
+        reject_undeclared(self)
         profile = load_profile(values)
         base_ids = check_base_ids(values, profile)
         if scenario is None:
@@ -85,7 +87,9 @@ class LoadCellEmulatorNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics loadcell_emulator``."""
-    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS)
+    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS,
+                         epilog='Example: loadcell_emulator --ros-args --params-file config/can_driver.yaml\n'
+                                'See docs/can_driver.md.')
     return run_node(LoadCellEmulatorNode, NODE_NAME, ros_args)
 
 

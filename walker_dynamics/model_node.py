@@ -7,37 +7,39 @@ lives in walker_dynamics.engine and walker_dynamics.messages; this module only w
 """
 from __future__ import annotations
 
-import argparse
+import ast
+import inspect
 import math
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
-import rclpy
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 from std_srvs.srv import Trigger
 from diagnostic_msgs.msg import DiagnosticArray
 
+from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import (
-    HANDLES, IDENTITY_ROTATION, InvalidRunnerParameterError, ModelRunner, RunnerConfig)
+    HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig)
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
     OutputConfig, message_sample, tick_messages)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
+from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'
-EXIT_INVALID_PARAMETER = 2
+DEFAULT_PARAMS_FILE = 'walker.yaml'
+"""Parameters file used, from the installed share/walker_dynamics/config, when no ``model.*`` is given."""
 
 
 class InvalidNodeParameterError(ValueError):
@@ -91,9 +93,47 @@ def model_parameters() -> tuple[Param, ...]:
     """The model's parameters, under ``model.``; physical ones are required (no default)."""
     defaults = WalkerParams.__dataclass_fields__
     required = set(WalkerParams.required_names())
+    described = _field_descriptions(WalkerParams)
     return tuple(Param(MODEL_PREFIX + name, None if name in required else defaults[name].default,
-                       'float', f'model parameter {name} (see WalkerParams)')
+                       'float', described.get(name, f'model parameter {name} (see WalkerParams)'))
                  for name in WalkerParams.names())
+
+
+def _field_descriptions(cls: type) -> dict[str, str]:
+    """Field name -> the docstring under it in the class body (units first), as Sphinx reads them."""
+    try:
+        body = ast.parse(inspect.getsource(cls)).body[0].body
+    except (OSError, TypeError, IndexError, AttributeError):  # no source (frozen install): no texts
+        return {}
+    return {field.target.id: text.value.value.strip().removesuffix('.') for field, text in zip(body, body[1:])
+            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+            and isinstance(text, ast.Expr) and isinstance(text.value, ast.Constant)
+            and isinstance(text.value.value, str)}
+
+
+def shipped_defaults(node: Node) -> dict[str, Any]:
+    """Without any ``model.*`` parameter given, the shipped config/walker.yaml supplies the defaults
+    (as if ``--params-file .../config/walker.yaml`` came first; given parameters still win)."""
+    if any(name.startswith(MODEL_PREFIX) for name in node._parameter_overrides):  # noqa: SLF001
+        return {}
+    path, values = shipped_parameters()
+    if path is None:
+        raise InvalidNodeParameterError(
+            MODEL_PREFIX + WalkerParams.required_names()[0],
+            f'no model.* parameters given and no installed {DEFAULT_PARAMS_FILE}: pass '
+            f'--ros-args --params-file <prefix>/share/walker_dynamics/config/{DEFAULT_PARAMS_FILE}')
+    node.get_logger().info(f'no model.* parameters given: defaults from {path}')
+    return values
+
+
+def shipped_parameters() -> tuple[Path | None, dict[str, Any]]:
+    """The installed (else the source tree's) config/walker.yaml and its model_node parameters;
+    (None, {}) when there is none."""
+    path = resolve_config_path(DEFAULT_PARAMS_FILE)
+    if not path.is_file():
+        return None, {}
+    messages = parameter_dict_from_yaml_file(str(path), target_nodes=[NODE_NAME])
+    return path, {name: Parameter.from_parameter_msg(msg).value for name, msg in messages.items()}
 
 
 @dataclass(frozen=True)
@@ -111,12 +151,13 @@ class NodeSettings:
 def read_settings(node: Node) -> NodeSettings:
     """Declare every parameter (one place), read and validate; raises an error naming the parameter."""
     declared = NODE_PARAMETERS + model_parameters()
+    shipped = shipped_defaults(node)
     values = {}
     for param in declared:
         descriptor = ParameterDescriptor(description=param.description, dynamic_typing=True)
-        node.declare_parameter(param.name, param.default, descriptor)
+        node.declare_parameter(param.name, shipped.get(param.name, param.default), descriptor)
         values[param.name] = _convert(param, node.get_parameter(param.name).value)
-    _reject_undeclared(node)
+    reject_undeclared(node)
     model = {name[len(MODEL_PREFIX):]: value for name, value in values.items()
              if name.startswith(MODEL_PREFIX) and value is not None}
     try:
@@ -149,7 +190,7 @@ class ModelNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         try:
             settings = read_settings(self)
-        except (InvalidNodeParameterError, InvalidRunnerParameterError):
+        except ValueError:  # InvalidNodeParameterError, InvalidRunnerParameterError, UnknownParameterError
             self.destroy_node()
             raise
         self._output = settings.output
@@ -231,38 +272,20 @@ class ModelNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run walker_dynamics model_node [--ros-args ...]``."""
-    argv = sys.argv if argv is None else argv
-    parser = argparse.ArgumentParser(
-        prog=NODE_NAME, description=__doc__.splitlines()[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog='Run with a parameters file:\n'
-               f'  {NODE_NAME} --ros-args --params-file config/walker.yaml\n'
+    """Entry point of ``ros2 run walker_dynamics model_node [--ros-args ...]``; ``argv`` without the
+    program name. Exit codes: 0 (Ctrl-C or SIGTERM), 2 (invalid or unknown parameter)."""
+    path, shipped = shipped_parameters()
+    table = {p.name: (shipped.get(p.name) if p.default is None else p.default, p.description)
+             for p in NODE_PARAMETERS + model_parameters()}
+    ros_args = parse_cli(
+        NODE_NAME, __doc__.splitlines()[0], argv, table,
+        epilog=f'Without model.* parameters, {path or "config/" + DEFAULT_PARAMS_FILE} gives the defaults '
+               '(the model.* ones above come from it).\n'
+               f'Example: {NODE_NAME} --ros-args --params-file config/walker.yaml -p use_sim_time:=true\n'
                'Topics: ' + ', '.join([*WRENCH_TOPICS.values(), ODOMETRY_TOPIC, CASTER_JOINT_TOPIC,
                                       NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC, SLIP_MODE_TOPIC,
                                       DIAGNOSTICS_TOPIC]) + '\nSee docs/model_node.md.')
-    try:
-        parser.parse_known_args(remove_ros_args(argv)[1:])
-        rclpy.init(args=argv)
-    except rclpy_implementation.RCLInvalidROSArgsError as error:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid --ros-args: {error}')
-        return EXIT_INVALID_PARAMETER
-    node = None
-    try:
-        node = ModelNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (InvalidNodeParameterError, InvalidRunnerParameterError) as error:
-        rclpy.logging.get_logger(NODE_NAME).fatal(str(error))
-        return EXIT_INVALID_PARAMETER
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(ModelNode, NODE_NAME, ros_args)
 
 
 def _convert(param: Param, value: Any) -> Any:
@@ -293,13 +316,6 @@ def _variances(name: str, values: dict[str, Any]) -> tuple[float, ...]:
     if any(v < 0.0 for v in values[name]):
         raise InvalidNodeParameterError(name, f'variances must be >= 0, got {values[name]!r}')
     return tuple(values[name])
-
-
-def _reject_undeclared(node: Node) -> None:
-    """A parameter in the file that the node does not know is a typo: name it and stop."""
-    for name in node._parameter_overrides:  # noqa: SLF001 (rclpy keeps the file's values only here)
-        if not node.has_parameter(name) and not name.startswith('qos_overrides.'):
-            raise InvalidNodeParameterError(name, 'unknown parameter of model_node')
 
 
 if __name__ == '__main__':

@@ -21,6 +21,8 @@ from walker_dynamics.progress import ProgressLine
 CLOCK_TOPIC = '/clock'
 NODE_NAME = 'walker_replay'
 EXIT_BAG_UNREADABLE = 1
+EXIT_INTERRUPTED = 130
+"""Exit code after Ctrl-C (128 + SIGINT), as offline, demo and simulate."""
 WAIT_FOR_SUBSCRIBERS_TIMEOUT = 15.0
 
 
@@ -128,7 +130,9 @@ class Player:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run walker_dynamics replay BAG [--rate R] [--loop] [--topics ...]``."""
+    """Entry point of ``ros2 run walker_dynamics replay BAG [--rate R] [--loop] [--topics ...]``.
+
+    Exit codes: 0 played to the end, 1 bag unreadable, 2 bad option, 130 Ctrl-C."""
     argv = sys.argv if argv is None else argv
     from rclpy.utilities import remove_ros_args
     args = build_parser().parse_args(remove_ros_args(argv)[1:])
@@ -168,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(file=sys.stderr)
         node.get_logger().info('interrupted')
+        return EXIT_INTERRUPTED
     finally:
         if player is not None:
             player.close()
