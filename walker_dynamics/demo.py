@@ -20,15 +20,13 @@ import time
 from pathlib import Path
 
 from walker_dynamics import processes
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
 CAN_CHANNEL = 'walker_demo'
 MODEL_START_TIMEOUT = 30.0
 STOP_TIMEOUT = 5.0
-EXIT_FAILED = 1
-EXIT_INVALID_ARGUMENT = 2
-EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -210,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
                          ('--profile', resolve_config_path(args.profile))):
         if not path.is_file():
             print(f'demo: {option}: {path} not found', file=sys.stderr)
-            return EXIT_INVALID_ARGUMENT
+            return EXIT_INVALID
     out = Path(args.out).absolute()
     bag, offline_dir = out / 'demo_bag', out / 'offline'
     for old in (bag, offline_dir):
@@ -231,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         result = process(bag, offline_dir, params, show_progress=not args.quiet)
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)
-        return EXIT_INVALID_ARGUMENT
+        return EXIT_INVALID
     except (KeyboardInterrupt, ExternalShutdownException, RuntimeError) as error:
         if isinstance(error, RuntimeError) and not _CtrlC.seen:  # else: Ctrl-C, converted by rclpy
             print(f'demo: {error}', file=sys.stderr)

@@ -27,9 +27,9 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-EXIT_OK = 0
+from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
+
 """Exit code of a node stopped by Ctrl-C or SIGTERM (as ROS 2 nodes exit)."""
-EXIT_INVALID_PARAMETER = 2
 """Exit code of a node stopped at start-up by an invalid or unknown parameter or bad --ros-args."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_TIMEOUT = 0.1
@@ -66,7 +66,7 @@ def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: P
     try:
         parser.parse_known_args(remove_ros_args(args)[1:])
     except rclpy_implementation.RCLInvalidROSArgsError as error:
-        parser.exit(EXIT_INVALID_PARAMETER, f'{prog}: invalid --ros-args: {error}\n')
+        parser.exit(EXIT_INVALID, f'{prog}: invalid --ros-args: {error}\n')
     return args
 
 
@@ -108,13 +108,13 @@ def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[
         rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     except rclpy_implementation.RCLInvalidROSArgsError as error:
         logger.fatal(f'invalid --ros-args: {error}')
-        return EXIT_INVALID_PARAMETER
+        return EXIT_INVALID
     try:
         try:
             node = node_factory()
         except (ValueError, ParameterException) as error:
             logger.fatal(str(error))
-            return EXIT_INVALID_PARAMETER
+            return EXIT_INVALID
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:

@@ -40,6 +40,7 @@ from std_msgs.msg import UInt8
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
 from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import HANDLES, InvalidRunnerParameterError, ModelRunner, TickResult
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
@@ -50,9 +51,6 @@ from walker_dynamics.model_node import InvalidNodeParameterError
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = 'walker.yaml'
-EXIT_BAG_UNREADABLE = 1
-EXIT_INVALID_PARAMETER = 2
-EXIT_INTERRUPTED = 130
 INVALID_PARAMETER_ERRORS = (InvalidNodeParameterError, InvalidRunnerParameterError, InvalidParameterError)
 """What reading a parameters file raises for a bad value (each names the parameter)."""
 
@@ -419,23 +417,23 @@ def main(argv: list[str] | None = None) -> int:
     missing = [str(path) for path in params if not path.is_file()]
     if missing:
         print(f'offline: no parameters file {", ".join(missing)}', file=sys.stderr)
-        return EXIT_INVALID_PARAMETER
+        return EXIT_INVALID
     out = Path(args.out)
     try:
         result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
                          show_progress=not args.quiet, overwrite=args.overwrite)
     except OutputExistsError as error:
         print(f'offline: {error}', file=sys.stderr)
-        return EXIT_INVALID_PARAMETER
+        return EXIT_INVALID
     except BagOpenError as error:
         print(f'offline: {error}', file=sys.stderr)
-        return EXIT_BAG_UNREADABLE
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print('\noffline: interrupted', file=sys.stderr)
         return EXIT_INTERRUPTED
     except INVALID_PARAMETER_ERRORS as error:
         print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
-        return EXIT_INVALID_PARAMETER
+        return EXIT_INVALID
     print(summary_text(result, args.bag, out))
     return 0
 

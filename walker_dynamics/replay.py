@@ -16,13 +16,11 @@ import time
 from typing import Optional
 
 from walker_dynamics.bags import BagOpenError, BagReader, message_class
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED
 from walker_dynamics.progress import ProgressLine
 
 CLOCK_TOPIC = '/clock'
 NODE_NAME = 'walker_replay'
-EXIT_BAG_UNREADABLE = 1
-EXIT_INTERRUPTED = 130
-"""Exit code after Ctrl-C (128 + SIGINT), as offline, demo and simulate."""
 WAIT_FOR_SUBSCRIBERS_TIMEOUT = 15.0
 
 
@@ -168,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             player.play_once()
     except BagOpenError as error:
         node.get_logger().fatal(str(error))
-        return EXIT_BAG_UNREADABLE
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print(file=sys.stderr)
         node.get_logger().info('interrupted')

@@ -15,6 +15,7 @@ import sys
 from typing import Iterator
 
 from .can.paths import resolve_config_path
+from .exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
 from .model import InvalidParameterError, WalkerModel, WalkerParams, slip_mode_byte
 from .model.frames import odometry_from_state
 from .scenario import Scenario, ScenarioError
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args)
     except KeyboardInterrupt:
         print('simulate: interrupted', file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -72,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         scenario = Scenario.from_yaml(resolve_config_path(args.scenario))
     except (InvalidParameterError, ScenarioError, OSError) as error:
         print(f'simulate: {error}', file=sys.stderr)
-        return 2
+        return EXIT_INVALID
     print(f'scenario: {scenario.description or args.scenario} ({scenario.duration:g} s, dt {args.dt:g} s)')
     print(f'{"t s":>6} {"x m":>7} {"y m":>7} {"yaw rad":>8} {"v m/s":>6} {"N1 N":>7} {"N2 N":>7} '
           f'{"N3 N":>7} {"λ1 N":>7} {"λ2 N":>7} flags')
