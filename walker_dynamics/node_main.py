@@ -29,8 +29,6 @@ from rclpy.utilities import remove_ros_args
 
 from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
 
-"""Exit code of a node stopped by Ctrl-C or SIGTERM (as ROS 2 nodes exit)."""
-"""Exit code of a node stopped at start-up by an invalid or unknown parameter or bad --ros-args."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_TIMEOUT = 0.1
 """s, longest wait of one executor round: a stop request is seen at the latest this late."""
