@@ -165,11 +165,7 @@ class WalkerModel:
         loads = terms.loads(c, q, zero, zero)
         limit = contacts.limits(p.mu, p.mu_n, loads.normal)
         t = terms.terms(c, q, qd)
-        sticking, directions = [False] * 5, [0.0] * 5
-        for i in ALL:
-            speed_i = linalg.dot4(t.rows[i], qd)
-            sticking[i] = limit[i] > 0.0 and abs(speed_i) <= p.stick_velocity
-            directions[i] = 0.0 if sticking[i] or limit[i] <= 0.0 else -_sign(speed_i)
+        sticking, directions = self._candidates((False,) * 5, (0.0,) * 5, t, qd, limit)
         _, forces = self._solve(t, loads, qd, sticking, [limit[i] * directions[i] for i in ALL])
         return self._state(q, qd, loads, tuple(sticking), tuple(directions), forces)
 
@@ -185,7 +181,7 @@ class WalkerModel:
         loads = terms.loads(c, q, left, right)
         limit = contacts.limits(p.mu, p.mu_n, loads.normal)
         t = terms.terms(c, q, qd)
-        sticking, directions = self._candidates(state, t, qd, limit)
+        sticking, directions = self._candidates(state.sticking, state.slip_direction, t, qd, limit)
         if any(s and not before for s, before in zip(sticking, state.sticking)):
             qd = self._project(t, sticking, qd)
             t = terms.terms(c, q, qd)
@@ -254,16 +250,20 @@ class WalkerModel:
             return (0.0, 0.0, 0.0, 0.0)
         return tuple(linalg.project_velocity(linalg.factor4(t.mass), rows, qd, self.params.regularization))
 
-    def _candidates(self, state: WalkerState, t: terms.Terms, qd: Sequence[float],
-                    limit: Sequence[float]) -> tuple[list[bool], list[float]]:
-        """Which contacts try to stick this step, and the force direction of the others."""
+    def _candidates(self, was_sticking: Sequence[bool], was_direction: Sequence[float], t: terms.Terms,
+                    qd: Sequence[float], limit: Sequence[float]) -> tuple[list[bool], list[float]]:
+        """Which contacts try to stick this step, and the force direction of the others.
+
+        ``was_sticking`` and ``was_direction`` are the contact memory of the previous state; a
+        contact with no memory (direction 0) sticks when it is slower than ``stick_velocity``.
+        """
         sticking, directions = [False] * 5, [0.0] * 5
         for i in ALL:
             if limit[i] <= 0.0:
                 continue
             speed = linalg.dot4(t.rows[i], qd)
-            previous = state.slip_direction[i]
-            if state.sticking[i]:
+            previous = was_direction[i]
+            if was_sticking[i]:
                 sticking[i] = True
             elif previous == 0.0:
                 if abs(speed) <= self.params.stick_velocity:
@@ -283,10 +283,7 @@ class WalkerModel:
         while True:
             fixed = [limit[i] * directions[i] for i in ALL]
             qdd, forces = self._solve(t, loads, qd, sticking, fixed)
-            worst, ratio = None, margin
-            for i in ALL:
-                if sticking[i] and abs(forces[i]) > ratio * limit[i]:
-                    worst, ratio = i, abs(forces[i]) / limit[i]
+            worst = _worst_breakaway(forces, sticking, limit, margin)
             if worst is None:
                 return qdd, forces
             sticking[worst] = False
@@ -305,10 +302,7 @@ class WalkerModel:
         active = list(sticking)
         while True:
             _, forces = self._solve(t, loads, (0.0,) * 4, active, clamped)
-            worst, ratio = None, margin
-            for i in ALL:
-                if active[i] and abs(forces[i]) > ratio * limit[i]:
-                    worst, ratio = i, abs(forces[i]) / limit[i]
+            worst = _worst_breakaway(forces, active, limit, margin)
             if worst is None:
                 return forces
             active[worst] = False
@@ -328,6 +322,16 @@ class WalkerModel:
 
 
 _INDICES = tuple(int(i) for i in ALL)     # plain ints: indexing with IntEnum members is slower
+
+
+def _worst_breakaway(forces: Sequence[float], sticking: Sequence[bool], limit: Sequence[float],
+                     margin: float) -> int | None:
+    """The sticking contact whose force exceeds margin·limit by the largest ratio, or None."""
+    worst, ratio = None, margin
+    for i in _INDICES:
+        if sticking[i] and abs(forces[i]) > ratio * limit[i]:
+            worst, ratio = i, abs(forces[i]) / limit[i]
+    return worst
 
 
 def _spans_all_coordinates(rows: Sequence[Sequence[float]], tolerance: float = 1e-9) -> bool:
