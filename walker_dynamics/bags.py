@@ -481,10 +481,10 @@ class BagReader:
             groups.setdefault((issue.kind, issue.topic), []).append(issue)
         lines = []
         for (kind, topic), items in groups.items():
-            head = f'[{kind}]' + (f' {topic}' if topic else '')
             if len(items) == 1:
-                lines.append(f'{head}: {items[0].detail}')
+                lines.append(str(items[0]))
                 continue
+            head = f'[{kind}]' + (f' {topic}' if topic else '')
             lines.append(f'{head}: {len(items)} times, first: '
                          + '; '.join(x.detail for x in items[:limit]))
         return lines

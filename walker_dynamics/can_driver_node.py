@@ -13,11 +13,13 @@ from __future__ import annotations
 import math
 import sys
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import can
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -26,10 +28,8 @@ from std_srvs.srv import Trigger
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
+from walker_dynamics.cdr import stamp_parts
 from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
-
-if TYPE_CHECKING:
-    from builtin_interfaces.msg import Time
 
 HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
@@ -72,7 +72,6 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 
 def declare_parameters(node: Node, spec: dict[str, tuple[Any, str]]) -> dict[str, Any]:
     """Declare every parameter of ``spec`` on ``node``; returns name -> value (None when unset)."""
-    from rcl_interfaces.msg import ParameterDescriptor
     values = {}
     for name, (default, description) in spec.items():
         param = node.declare_parameter(name, default, ParameterDescriptor(description=description))
@@ -129,11 +128,10 @@ def _positive(values: dict[str, Any], name: str) -> float:
     return value
 
 
-def stamp_from_seconds(seconds: float) -> 'Time':
-    """builtin_interfaces/Time from seconds (clamped at 0)."""
-    from builtin_interfaces.msg import Time
-    nanoseconds = max(0, int(round(seconds * 1e9)))
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+def stamp_from_seconds(seconds: float) -> Time:
+    """builtin_interfaces/Time from seconds (rounded to the nanosecond, clamped at 0)."""
+    sec, nanosec = stamp_parts(seconds)
+    return Time(sec=sec, nanosec=nanosec) if sec >= 0 else Time()
 
 
 class CanDriverNode(Node):
@@ -291,7 +289,7 @@ class CanDriverNode(Node):
         return DiagnosticStatus(
             level=level, name=f'{self.get_name()}: {handle} load cell', message=message,
             hardware_id=f'{self._bus_label} base {sensor.base_id:#x}',
-            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+            values=_key_values(values))
 
     def bus_status(self) -> DiagnosticStatus:
         """Diagnostics of the bus and the receive loop."""
@@ -303,7 +301,7 @@ class CanDriverNode(Node):
                   'clock_offset_resets': receiver.clock.resets}
         return DiagnosticStatus(level=level, name=f'{self.get_name()}: CAN bus', message=state,
                                 hardware_id=self._bus_label,
-                                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+                                values=_key_values(values))
 
     def publish_diagnostics(self) -> None:
         """Publish the per-sensor and bus statuses on /diagnostics (rates over the last period, Hz)."""
@@ -325,6 +323,11 @@ class CanDriverNode(Node):
         self.commander.shutdown()
         self.receiver.stop()
         super().destroy_node()
+
+
+def _key_values(values: dict[str, Any]) -> list[KeyValue]:
+    """Diagnostic values as KeyValue entries (values as text)."""
+    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,6 +45,11 @@ def stamp_seconds(sec: int, nanosec: int) -> float:
     return sec + nanosec * 1e-9
 
 
+def stamp_parts(seconds: float) -> tuple[int, int]:
+    """s → (sec, nanosec) of builtin_interfaces/Time, rounded to the nanosecond."""
+    return divmod(int(round(seconds * 1e9)), 1_000_000_000)
+
+
 def _layout(kind: bytes, length: int) -> struct.Struct:
     """sec, nanosec, string length, the string's bytes, padding, 6 float64: one Struct per frame_id length."""
     layout = _LAYOUTS.get((kind, length))

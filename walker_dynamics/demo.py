@@ -73,22 +73,19 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
            model_log: Path) -> dict[str, int]:
     """Steps 1 and 2: run the live chain for the scenario's duration; returns messages per topic."""
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+    from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from rclpy.signals import SignalHandlerOptions
-    from sensor_msgs.msg import JointState
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.can_driver_node import CanDriverNode
     from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
-    from walker_dynamics.messages import (CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC,
-                                          DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC,
-                                          SLIP_MODE_TOPIC, WRENCH_TOPICS)
+    from walker_dynamics.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+    from walker_dynamics.offline import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.recorder import BagRecorder
     from walker_dynamics.scenario import Scenario
@@ -96,10 +93,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     scenario = Scenario.from_yaml(scenario_path)
     reliable = QoSProfile(depth=100)
     topics = {**{topic: (WrenchStamped, qos_profile_sensor_data) for topic in WRENCH_TOPICS.values()},
-              ODOMETRY_TOPIC: (Odometry, reliable), CASTER_JOINT_TOPIC: (JointState, reliable),
-              NORMAL_FORCES_TOPIC: (Vector3Stamped, reliable),
-              CONSTRAINT_FORCES_TOPIC: (Vector3Stamped, reliable), SLIP_MODE_TOPIC: (UInt8, reliable),
-              DIAGNOSTICS_TOPIC: (DiagnosticArray, reliable)}
+              **{topic: (msg_type, reliable) for topic, msg_type in OUTPUT_TOPICS}}
     bus = [Parameter('interface', value='virtual'), Parameter('channel', value=CAN_CHANNEL),
            Parameter('profile', value=args.profile)]
     with open(model_log, 'w', encoding='utf-8') as log:  # dies with the demo, even on SIGKILL

@@ -20,7 +20,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Header, UInt8
 
 from walker_dynamics.cdr import (
-    LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_seconds, unpack_wrench_stamped)
+    LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
+    unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.model import LIFTED_BIT, slip_mode_byte  # noqa: F401 (LIFTED_BIT re-exported)
 from walker_dynamics.model.frames import odometry_from_state
@@ -69,11 +70,6 @@ def seconds_to_stamp(seconds: float) -> Time:
     """s → builtin_interfaces/Time (rounded to the nanosecond)."""
     sec, nanosec = stamp_parts(seconds)
     return Time(sec=sec, nanosec=nanosec)
-
-
-def stamp_parts(seconds: float) -> tuple[int, int]:
-    """s → (sec, nanosec) of builtin_interfaces/Time, rounded to the nanosecond."""
-    return divmod(int(round(seconds * 1e9)), 1_000_000_000)
 
 
 def wrench_to_array(msg: WrenchStamped) -> np.ndarray:

@@ -34,6 +34,8 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
+import rclpy
+from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
@@ -47,10 +49,10 @@ from walker_dynamics.messages import (
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
     TickEncoder, TickOutputs, tick_outputs, wrench_sample)
 from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel
-from walker_dynamics.model_node import InvalidNodeParameterError
+from walker_dynamics.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, InvalidNodeParameterError, read_settings
 from walker_dynamics.progress import ProgressLine
 
-DEFAULT_PARAMS = 'walker.yaml'
+DEFAULT_PARAMS = DEFAULT_PARAMS_FILE
 INVALID_PARAMETER_ERRORS = (InvalidNodeParameterError, InvalidRunnerParameterError, InvalidParameterError)
 """What reading a parameters file raises for a bad value (each names the parameter)."""
 
@@ -102,11 +104,6 @@ def load_settings(params_files: str | Path | Sequence[str | Path]):
     A throw-away rclpy context holds a node named ``model_node`` (no topics, no services) that
     declares and validates the parameters exactly as the live node does.
     """
-    import rclpy
-    from rclpy.node import Node
-
-    from walker_dynamics.model_node import NODE_NAME, read_settings
-
     files = [params_files] if isinstance(params_files, (str, Path)) else list(params_files)
     context = rclpy.Context()
     rclpy.init(args=['offline', '--ros-args', *params_file_args(files)], context=context)
@@ -258,13 +255,18 @@ class Summary:
     min_normal: tuple[float, float, float]
 
 
+def lift_off_onsets(slip_mode: np.ndarray) -> np.ndarray:
+    """Row indices where a wheel lifts off: the lifted bit of ``slip_mode`` set, and clear in the row before."""
+    lifted = (slip_mode.astype(int) & LIFTED_BIT) != 0
+    return np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
+
+
 def summarize(table: dict[str, np.ndarray], period: float) -> Summary:
     """Distance along the path, top speed, time each axle slid, lift-off onsets, minimum N per wheel."""
     if len(table['t']) == 0:
         return Summary(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (), (math.nan,) * 3)
     x, y, mode = table['x'], table['y'], table['slip_mode'].astype(int)
-    lifted = (mode & LIFTED_BIT) != 0
-    onsets = np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
+    onsets = lift_off_onsets(mode)
     return Summary(
         duration=float(table['t'][-1]),
         distance=float(np.sum(np.hypot(np.diff(x), np.diff(y)))),

@@ -20,6 +20,7 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from walker_dynamics.messages import LIFTED_BIT  # noqa: E402
 from walker_dynamics.model import Mode, WalkerParams  # noqa: E402
+from walker_dynamics.offline import lift_off_onsets  # noqa: E402
 
 MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
                 int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}
@@ -76,8 +77,7 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
     ax.quiver(x[arrows], y[arrows], np.cos(yaw[arrows]), np.sin(yaw[arrows]), color='k', alpha=0.8,
               angles='xy', scale_units='xy', scale=1.0 / (0.045 * span), width=0.003, zorder=4)
 
-    lifted = (mode & LIFTED_BIT) != 0
-    onsets = np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
+    onsets = lift_off_onsets(mode)
     if onsets.size:
         ax.scatter(x[onsets], y[onsets], s=90, marker='*', color=LIFT_COLOUR, edgecolor='k',
                    zorder=6, label='wheel lifts off')

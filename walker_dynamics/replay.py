@@ -133,11 +133,12 @@ def main(argv: list[str] | None = None) -> int:
     Exit codes: 0 played to the end, 1 bag unreadable, 2 bad option, 130 Ctrl-C."""
     argv = sys.argv if argv is None else argv
     from rclpy.utilities import remove_ros_args
-    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    parser = build_parser()
+    args = parser.parse_args(remove_ros_args(argv)[1:])
     if not (math.isfinite(args.rate) and args.rate > 0.0):
-        build_parser().error('--rate must be a finite number > 0')
+        parser.error('--rate must be a finite number > 0')
     if not (math.isfinite(args.delay) and args.delay >= 0.0):
-        build_parser().error('--delay must be a finite number of seconds >= 0')
+        parser.error('--delay must be a finite number of seconds >= 0')
 
     import rclpy
     from rclpy.node import Node

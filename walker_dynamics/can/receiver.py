@@ -139,16 +139,10 @@ class Receiver:
 
     def _try_open(self) -> bool:
         try:
-            bus = self._open_bus()
-        except Exception as exc:  # noqa: BLE001
-            self.counters.open_failures += 1
-            self._fail(exc)
-            return False
-        self.bus = bus
-        try:
+            self.bus = bus = self._open_bus()
             if self._on_open is not None:
                 self._on_open(bus)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - a failed open (or start command) closes the bus
             self.counters.open_failures += 1
             self._fail(exc)
             return False
