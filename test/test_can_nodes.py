@@ -321,6 +321,8 @@ def run_module(module: str, *args: str, timeout=60.0) -> subprocess.CompletedPro
     ('can_driver_node', {'bitrate': 0}, 'bitrate'),
     ('loadcell_emulator', {'scenario': 'no_such_scenario.yaml'}, 'scenario'),
     ('loadcell_emulator', {'interface': 'no_such_interface'}, 'interface'),
+    ('loadcell_emulator', {'rate_hz': float('inf')}, 'rate_hz'),
+    ('can_driver_node', {'rate_hz': float('inf')}, 'rate_hz'),
     ('can_driver_node', {'left.baseid': 0}, 'left.baseid'),          # a typo: unknown parameter
     ('loadcell_emulator', {'right.base_idd': 16}, 'right.base_idd'),
 ])

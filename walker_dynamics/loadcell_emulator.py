@@ -7,6 +7,7 @@ scenario's noise and faults (garbage frames, drop-outs, overload) when enabled.
 """
 from __future__ import annotations
 
+import math
 import sys
 from typing import Any
 
@@ -48,7 +49,7 @@ class LoadCellEmulatorNode(Node):
                 raise InvalidCanParameterError('scenario', f'{path}: {exc}') from exc
         self.scenario = scenario
         rate_hz = float(values['rate_hz']) or float(getattr(scenario, 'rate_hz', profile.rate_hz))
-        if not rate_hz > 0:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
         noise = scenario.noise if values['noise'] else {}
         self._loop = bool(values['loop'])
