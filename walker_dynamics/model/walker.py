@@ -102,15 +102,13 @@ class WalkerModel:
     def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float]) -> np.ndarray:
         """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 with errata 1 and 2)."""
-        return np.array(terms.loads(self._c, _vec(q, 4, 'q'), _vec(wrench_left, 6, 'wrench_left'),
-                                    _vec(wrench_right, 6, 'wrench_right')).normal)
+        return np.array(self._loads(_vec(q, 4, 'q'), wrench_left, wrench_right).normal)
 
     def generalized_forces(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                            wrench_right: Sequence[float]) -> np.ndarray:
         """Q without Aᵀλ (eq. 47): handles + rolling resistance (sign of the rolling speed) + damping."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
-        loads = terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'),
-                            _vec(wrench_right, 6, 'wrench_right'))
+        loads = self._loads(q, wrench_left, wrench_right)
         t = terms.terms(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         forces = [0.0, 0.0] + [-limit[i] * _sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
@@ -125,8 +123,7 @@ class WalkerModel:
         at zero speed (stiction); this is the smooth right-hand side in between.
         """
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
-        loads = terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'),
-                            _vec(wrench_right, 6, 'wrench_right'))
+        loads = self._loads(q, wrench_left, wrench_right)
         t = terms.terms(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         mode = Mode(mode)
@@ -212,6 +209,10 @@ class WalkerModel:
         return self._state(q_new, qd_new, loads, tuple(sticking), tuple(directions), forces)
 
     # -- internals -------------------------------------------------------------------------------
+    def _loads(self, q: tuple[float, ...], wrench_left: Sequence[float], wrench_right: Sequence[float]) -> terms.Loads:
+        """Handle loads and normal forces for checked wrenches (NonFiniteInputError names a bad one)."""
+        return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
+
     def _applied(self, t: terms.Terms, loads: terms.Loads, qd: Sequence[float], sticking: Sequence[bool],
                  fixed_forces: Sequence[float]) -> list[float]:
         """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
