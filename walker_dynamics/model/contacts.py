@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
+from .jit import kernel
+
 
 class Mode(IntFlag):
     """Which lateral constraints are broken: 0 = both rolling (document case 1), 3 = both sliding."""
@@ -48,7 +50,8 @@ def mode_from_sticking(sticking: tuple[bool, ...]) -> Mode:
     return mode
 
 
+@kernel
 def limits(mu: float, mu_n: float, normal: tuple[float, float, float]) -> tuple[float, ...]:
     """Friction limit of each contact in N from the normal forces (N1, N2, N3); a lifted wheel gives 0."""
-    n1, n2, n3 = (max(value, 0.0) for value in normal)
+    n1, n2, n3 = max(normal[0], 0.0), max(normal[1], 0.0), max(normal[2], 0.0)
     return (mu_n * (n2 + n3), mu_n * n1, mu * n1, mu * n2, mu * n3)

@@ -1,60 +1,30 @@
-"""Small dense linear algebra in plain floats for the 4-coordinate KKT systems of the walker.
+"""Small dense linear algebra in plain floats for the 4-coordinate KKT systems of the walker (kernels).
 
-For matrices this small (4×4 mass matrix, at most 5 contacts) Python floats beat numpy's per-call
-overhead by an order of magnitude; both routines are exact Cholesky solves, deterministic.
+The mass matrix is 4×4 and at most five contact rows are active, so everything is unrolled on tuples
+(no allocation in the compiled code). Contact rows come as the five rows of ``terms.Terms.rows`` with
+a mask of the active ones; forces come back as five values (0 for an inactive row). A matrix that
+must be positive definite and is not gives NaN results: the integrator reports them as a diverged
+(non-finite) step, and the Python API raises ``SingularSystemError``.
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
-Matrix = Sequence[Sequence[float]]
+import numpy as np
+
+from .jit import kernel
+
+NAN = math.nan
+_NAN10 = (NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN)
 
 
 class SingularSystemError(ArithmeticError):
     """A matrix that must be symmetric positive definite is not (bad parameters or a broken state)."""
 
 
-def cholesky(a: Matrix) -> list[list[float]]:
-    """Lower-triangular L with L·Lᵀ = a for a symmetric positive definite ``a``."""
-    n = len(a)
-    low = [[0.0] * n for _ in range(n)]
-    for i in range(n):
-        row_i = low[i]
-        for j in range(i + 1):
-            row_j = low[j]
-            s = a[i][j]
-            for k in range(j):
-                s -= row_i[k] * row_j[k]
-            if i == j:
-                if not s > 0.0:
-                    raise SingularSystemError(f'matrix is not positive definite (pivot {i}: {s!r})')
-                row_i[i] = math.sqrt(s)
-            else:
-                row_i[j] = s / row_j[j]
-    return low
-
-
-def cholesky_solve(low: list[list[float]], b: Sequence[float]) -> list[float]:
-    """x with (L·Lᵀ)·x = b, for L from ``cholesky``."""
-    n = len(b)
-    y = [0.0] * n
-    for i in range(n):
-        row = low[i]
-        s = b[i]
-        for k in range(i):
-            s -= row[k] * y[k]
-        y[i] = s / row[i]
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= low[k][i] * y[k]
-        y[i] = s / low[i][i]
-    return y
-
-
-def factor4(a: Matrix) -> tuple[float, ...]:
-    """Cholesky factor of a symmetric positive definite 4×4 matrix, unrolled (the mass matrix)."""
+@kernel
+def factor4(a) -> tuple:
+    """Cholesky factor of a symmetric positive definite 4×4 matrix, unrolled (the mass matrix); NaNs if not PD."""
     a00, a01, a02, a03 = a[0]
     a11, a12, a13 = a[1][1], a[1][2], a[1][3]
     a22, a23, a33 = a[2][2], a[2][3], a[3][3]
@@ -73,10 +43,11 @@ def factor4(a: Matrix) -> tuple[float, ...]:
                 d3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
                 if d3 > 0.0:
                     return (l00, l10, l11, l20, l21, l22, l30, l31, l32, math.sqrt(d3))
-    raise SingularSystemError(f'mass matrix is not positive definite: {a!r}')
+    return _NAN10
 
 
-def solve4(f: tuple[float, ...], b: Sequence[float]) -> list[float]:
+@kernel
+def solve4(f, b) -> tuple:
     """x with a·x = b, for ``f = factor4(a)``."""
     l00, l10, l11, l20, l21, l22, l30, l31, l32, l33 = f
     y0 = b[0] / l00
@@ -86,68 +57,128 @@ def solve4(f: tuple[float, ...], b: Sequence[float]) -> list[float]:
     x3 = y3 / l33
     x2 = (y2 - l32 * x3) / l22
     x1 = (y1 - l21 * x2 - l31 * x3) / l11
-    return [(y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00, x1, x2, x3]
+    return ((y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00, x1, x2, x3)
 
 
-def dot4(a: Sequence[float], b: Sequence[float]) -> float:
+@kernel
+def dot4(a, b) -> float:
     """Inner product of two 4-vectors."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
 
-def constrained_solve(mass_factor: tuple[float, ...], rhs: Sequence[float], rows: Sequence[Sequence[float]],
-                      targets: Sequence[float], regularization: float) -> tuple[list[float], list[float]]:
-    """Solve the KKT system  M·x = rhs + Rᵀ·f,  R·x = targets  for (x, f).
+@kernel
+def axpy4(f, col, x) -> tuple:
+    """x + f·col for 4-vectors."""
+    return (x[0] + f * col[0], x[1] + f * col[1], x[2] + f * col[2], x[3] + f * col[3])
 
-    ``mass_factor`` is ``factor4(M)``. ``regularization`` (relative to the mean diagonal of
-    R·M⁻¹·Rᵀ) mixes a little compliance into the constraints, which keeps redundant ones solvable and
-    changes independent ones by that relative amount only.
+
+@kernel
+def constrained_solve(mass_factor, rhs, rows, active, targets, regularization: float) -> tuple:
+    """(x, f): the KKT system  M·x = rhs + Σ_active rᵢ·fᵢ,  rᵢ·x = targetsᵢ (i active).
+
+    ``mass_factor`` is ``factor4(M)``; ``rows`` the five contact rows, ``active`` five flags,
+    ``targets`` five values (those of inactive rows unused); f holds 0 for the inactive rows.
+    ``regularization`` (relative to the mean diagonal of R·M⁻¹·Rᵀ) mixes a little compliance into
+    the constraints, which keeps redundant ones solvable and changes independent ones by that
+    relative amount only.
     """
     x = solve4(mass_factor, rhs)
-    if not rows:
-        return x, []
-    columns = [solve4(mass_factor, row) for row in rows]     # M⁻¹·rᵢ
-    forces = _schur_solve(rows, columns, [targets[i] - dot4(rows[i], x) for i in range(len(rows))],
-                          regularization)
-    _add_columns(x, forces, columns, 1.0)
+    forces = _schur_solve(mass_factor, rows, active, targets, x, regularization)
+    for i in range(5):
+        if active[i]:
+            x = axpy4(forces[i], solve4(mass_factor, rows[i]), x)
     return x, forces
 
 
-def project_velocity(mass_factor: tuple[float, ...], rows: Sequence[Sequence[float]], v: Sequence[float],
-                     regularization: float) -> list[float]:
-    """v minus its M-orthogonal component outside null(R): v − M⁻¹Rᵀ(R M⁻¹ Rᵀ)⁻¹ R v."""
-    out = list(v)
-    if rows:
-        columns = [solve4(mass_factor, row) for row in rows]
-        forces = _schur_solve(rows, columns, [dot4(row, v) for row in rows], regularization)
-        _add_columns(out, forces, columns, -1.0)
+@kernel
+def project_velocity(mass_factor, rows, active, v, regularization: float) -> tuple:
+    """v minus its M-orthogonal component outside null(R_active): v − M⁻¹Rᵀ(R M⁻¹ Rᵀ)⁻¹ R v."""
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0)
+    forces = _schur_solve(mass_factor, rows, active, zero, (-v[0], -v[1], -v[2], -v[3]), regularization)
+    out = (v[0], v[1], v[2], v[3])
+    for i in range(5):
+        if active[i]:
+            out = axpy4(-forces[i], solve4(mass_factor, rows[i]), out)
     return out
 
 
-def _schur_solve(rows, columns, residual, regularization: float) -> list[float]:
-    """f with (R·M⁻¹·Rᵀ + ε·I)·f = residual, given the columns M⁻¹·rᵢ."""
-    k = len(rows)
+@kernel
+def _schur_solve(mass_factor, rows, active, targets, x, regularization: float) -> tuple:
+    """f (five, 0 where inactive) with (S + ε·I)·f = targets − R·x over the active rows, S = R·M⁻¹·Rᵀ."""
+    index = np.zeros(5, np.int64)
+    k = 0
+    for i in range(5):
+        if active[i]:
+            index[k] = i
+            k += 1
+    if k == 0:
+        return (0.0, 0.0, 0.0, 0.0, 0.0)
+    columns = np.empty((k, 4))
+    residual = np.empty(k)
+    for a in range(k):
+        row = rows[index[a]]
+        column = solve4(mass_factor, row)
+        for j in range(4):
+            columns[a, j] = column[j]
+        residual[a] = targets[index[a]] - dot4(row, x)
+    solution = np.empty(k)
     if k == 2:                                               # the common case, unrolled
-        r0, r1 = rows
-        c0, c1 = columns
+        r0, r1 = rows[index[0]], rows[index[1]]
+        c0, c1 = (columns[0, 0], columns[0, 1], columns[0, 2], columns[0, 3]), \
+            (columns[1, 0], columns[1, 1], columns[1, 2], columns[1, 3])
         s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
         eps = regularization * 0.5 * (s00 + s11)
         s00 += eps
         s11 += eps
         det = s00 * s11 - s01 * s01
         if not det > 0.0:
-            raise SingularSystemError(f'contact constraints are degenerate (det {det!r})')
-        return [(s11 * residual[0] - s01 * residual[1]) / det, (s00 * residual[1] - s01 * residual[0]) / det]
-    schur = [[dot4(rows[i], columns[j]) for j in range(k)] for i in range(k)]
-    eps = regularization * sum(schur[i][i] for i in range(k)) / k
-    for i in range(k):
-        schur[i][i] += eps
-    return cholesky_solve(cholesky(schur), residual)
+            return (NAN, NAN, NAN, NAN, NAN)
+        solution[0] = (s11 * residual[0] - s01 * residual[1]) / det
+        solution[1] = (s00 * residual[1] - s01 * residual[0]) / det
+    else:
+        schur = np.empty((k, k))
+        trace = 0.0
+        for a in range(k):
+            row = rows[index[a]]
+            for b in range(k):
+                schur[a, b] = dot4(row, (columns[b, 0], columns[b, 1], columns[b, 2], columns[b, 3]))
+        for a in range(k):
+            trace += schur[a, a]
+        eps = regularization * trace / k
+        for a in range(k):
+            schur[a, a] += eps
+        if not _cholesky_solve(schur, residual, solution, k):
+            return (NAN, NAN, NAN, NAN, NAN)
+    out = [0.0, 0.0, 0.0, 0.0, 0.0]
+    for a in range(k):
+        out[index[a]] = solution[a]
+    return (out[0], out[1], out[2], out[3], out[4])
 
 
-def _add_columns(x: list[float], forces: Sequence[float], columns, sign: float) -> None:
-    for f, col in zip(forces, columns):
-        f *= sign
-        x[0] += f * col[0]
-        x[1] += f * col[1]
-        x[2] += f * col[2]
-        x[3] += f * col[3]
+@kernel
+def _cholesky_solve(a, b, x, n: int) -> bool:
+    """x with a·x = b for a symmetric positive definite n×n ``a`` (False if it is not PD)."""
+    low = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                low[i, i] = math.sqrt(s)
+            else:
+                low[i, j] = s / low[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= low[i, k] * y[k]
+        y[i] = s / low[i, i]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= low[k, i] * x[k]
+        x[i] = s / low[i, i]
+    return True

@@ -3,7 +3,7 @@
 Derived from first principles (positions of the two centres of mass, the contact points and the
 load cells as functions of q = [x_w, y_w, θ_w, θ_c]) and checked against a sympy Lagrangian in the
 tests; they agree with the document's eqs. 16 (M), 17 (C), 44/45 (A) and 47 (Q). Everything here is
-float arithmetic on tuples: it is the hot path of the integrator, so it avoids numpy's per-call cost.
+float arithmetic on tuples, compiled by numba (``jit.kernel``): the hot path of the integrator.
 
 Geometry (frame 1, see NOTES.md): body-2 axes are frame-1 axes rotated by π/2 − θ_c; the caster
 wheel contact sits at hinge + L_c·(sin θ_c, cos θ_c), so θ_c = π trails behind the hinge.
@@ -13,6 +13,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Sequence
 
+import numpy as np
+
+from .jit import kernel
 from .params import WalkerParams
 
 
@@ -39,7 +42,7 @@ class Loads(NamedTuple):
 
 
 class Constants(NamedTuple):
-    """The parameters the terms use, unpacked once per call (attribute lookups dominate otherwise)."""
+    """The parameters the kernels use, by name (a compiled kernel reads them as a struct of floats)."""
 
     m1: float
     m2: float
@@ -57,14 +60,32 @@ class Constants(NamedTuple):
     y_lc: float
     h: float
     g: float
+    mu: float
+    mu_n: float
+    k: float
+    breakaway_margin: float
+    stick_velocity: float
+    regularization: float
 
     @classmethod
     def of(cls, p: WalkerParams) -> 'Constants':
         """The constants of validated parameters ``p``."""
-        return cls(p.m1, p.m2, p.u1, p.v1, p.u2, p.v2, p.x_c, p.y_c, p.L_c, p.I1, p.I2, p.L, p.x_lc,
-                   p.y_lc, p.h, p.g)
+        return cls(*(float(getattr(p, name)) for name in cls._fields))
+
+    @classmethod
+    def array(cls, p: WalkerParams) -> np.ndarray:
+        """The constants of ``p`` as the float64 array that the compiled entry points take."""
+        return np.array(cls.of(p), dtype=np.float64)
 
 
+@kernel
+def constants(p) -> Constants:
+    """Constants from their array (``Constants.array``)."""
+    return Constants(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12],
+                     p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21])
+
+
+@kernel
 def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     """M, C and the contact rows at (q, q̇)."""
     _, _, th_w, th_c = q
@@ -73,7 +94,8 @@ def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     sc, cc = math.sin(th_c), math.cos(th_c)
     sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
     cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
-    m1, m2, u1, v1, u2, v2, xc, yc, lc, inertia1, inertia2, track = c[:12]
+    m1, m2, u1, v1, u2, v2, xc, yc, lc = c.m1, c.m2, c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
+    inertia1, inertia2, track = c.I1, c.I2, c.L
 
     # ∂(COM 1)/∂θ_w, and the parts of ∂(COM 2)/∂(θ_w, θ_c): hinge (h) and caster-COM (e) terms.
     g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
@@ -94,7 +116,8 @@ def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
 
     # C = Σ m Jᵀ (J̇ q̇): centripetal accelerations of the two centres of mass.
     w2 = thd_w * thd_w
-    a2 = (thd_w - thd_c) ** 2
+    rel_w = thd_w - thd_c
+    a2 = rel_w * rel_w
     a1x, a1y = -w2 * (u1 * cw - v1 * sw), -w2 * (u1 * sw + v1 * cw)
     b2x = -w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
     b2y = -w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
@@ -121,12 +144,14 @@ def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     return Terms(mass, coupling, rows, rows_dot_qd)
 
 
+@kernel
 def loads(c: Constants, q: Sequence[float], left: Sequence[float], right: Sequence[float]) -> Loads:
     """Generalized handle forces and normal forces for the two handle wrenches (frame-1 axes)."""
     th_w, th_c = q[2], q[3]
     sw, cw = math.sin(th_w), math.cos(th_w)
     sc, cc = math.sin(th_c), math.cos(th_c)
-    m1, m2, u1, v1, u2, v2, xc, yc, lc, _, _, track, xl, yl, h, g = c
+    m1, m2, u1, v1, u2, v2, xc, yc, lc = c.m1, c.m2, c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
+    track, xl, yl, h, g = c.L, c.x_lc, c.y_lc, c.h, c.g
     fx1, fy1, fz1, tx1, ty1, tz1 = left
     fx2, fy2, fz2, tx2, ty2, tz2 = right
     fx, fy = fx1 + fx2, fy1 + fy2

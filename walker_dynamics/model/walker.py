@@ -6,11 +6,14 @@ a_i·q̈ = −ȧ_i·q̇ and its force f_i is a multiplier (λ1, λ2 for the late
 has the known force f_i = ±limit_i. Solving [q̈, f] together avoids the document's division by
 cos θ_w (erratum 3) and covers its four cases of section 6 with one code path.
 
-``step`` integrates one fixed time step: it settles the contact configuration at the start of the step
-(stick candidates from zero crossings of the slip velocity, break-away when a sticking force exceeds
-(1 + breakaway_margin)·limit), integrates a third-order Runge-Kutta step with that configuration
-frozen (so no chattering inside a step), and projects q̇ onto the sticking constraints at the end (constraint
-stabilisation; the constraints are nonholonomic, so positions need no correction).
+``step`` integrates one fixed time step (``integrator.advance``, a compiled kernel): it settles the
+contact configuration at the start of the step (stick candidates from zero crossings of the slip
+velocity, break-away when a sticking force exceeds (1 + breakaway_margin)·limit), integrates a
+third-order Runge-Kutta step with that configuration frozen (so no chattering inside a step), and
+projects q̇ onto the sticking constraints at the end (constraint stabilisation; the constraints are
+nonholonomic, so positions need no correction). A step splits itself where its own error estimate
+is too large (violent handling) and where a slipping contact's slip would reverse (friction never
+does positive work).
 
 Why third order: Kutta's RK3 keeps the kinetic energy of the undamped walker to 4e-9 over 60 s at
 dt = 5 ms and its position within 1e-7 m of DOP853 after 10 s, far inside the 1e-6 / 1 mm the
@@ -19,14 +22,17 @@ tests demand, at three evaluations a step instead of classic RK4's four (RK2 dri
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import numbers
 from typing import Sequence
 
 import numpy as np
 
-from . import contacts, linalg, terms
-from .contacts import ALL, Mode
+from . import contacts, integrator, linalg, terms
+from .contacts import Mode
 from .params import WalkerParams
+
+_Q, _QD, _NORMAL, _FORCES, _STICKING, _DIRECTIONS = (slice(0, 4), slice(4, 8), slice(8, 11), slice(11, 16),
+                                                    slice(16, 21), slice(21, 26))
 
 
 class NonFiniteInputError(ValueError):
@@ -37,32 +43,70 @@ class NonFiniteStateError(ArithmeticError):
     """Integration produced a non-finite state (an absurd input); the input state is unchanged."""
 
 
-@dataclass(frozen=True, slots=True)
 class WalkerState:
-    """A state of the walker and what the ground did to reach it.
+    """A state of the walker and what the ground did to reach it (immutable).
 
     ``lam``, ``contact_forces`` and ``normal_forces`` are those of the step that produced the state
-    (evaluated at its start, with its wrenches).
+    (evaluated at its start, or at the start of its last sub-step when the step split itself).
+    All arrays are read-only views of one packed buffer (``integrator.STATE_SIZE`` floats).
     """
 
-    q: np.ndarray
-    """[x_w, y_w, θ_w, θ_c]: rear-axle midpoint in the global frame (m), heading and swivel (rad)."""
-    qd: np.ndarray
-    """time derivative of q (m/s, m/s, rad/s, rad/s)."""
-    mode: Mode
-    """which lateral constraints slide."""
-    lam: np.ndarray
-    """[λ1, λ2], N: lateral ground force on the rear axle along +x1 and on the caster along +y2."""
-    normal_forces: np.ndarray
-    """[N1 caster, N2 left rear, N3 right rear], N (quasi-static; negative = lifting)."""
-    lifted: bool
-    """some wheel has N_i <= 0: the three-wheel model does not hold there (friction uses max(N, 0))."""
-    sticking: tuple[bool, ...]
-    """per ``Contact``: the contact is a constraint (rolls without slip / holds the wheel at rest)."""
-    slip_direction: tuple[float, ...]
-    """per ``Contact``: sign of the friction force of a slipping contact (+1, −1; 0 = no force)."""
-    contact_forces: np.ndarray
-    """the five contact forces, N, ordered as ``Contact`` (the first two are ``lam``)."""
+    __slots__ = ('packed',)
+
+    def __init__(self, packed: np.ndarray):
+        packed.flags.writeable = False
+        self.packed = packed
+        """the packed state, the layout of ``integrator.STATE_SIZE``."""
+
+    @property
+    def q(self) -> np.ndarray:
+        """[x_w, y_w, θ_w, θ_c]: rear-axle midpoint in the global frame (m), heading and swivel (rad)."""
+        return self.packed[_Q]
+
+    @property
+    def qd(self) -> np.ndarray:
+        """time derivative of q (m/s, m/s, rad/s, rad/s)."""
+        return self.packed[_QD]
+
+    @property
+    def mode(self) -> Mode:
+        """which lateral constraints slide."""
+        p = self.packed
+        return Mode((Mode.REAR_SLIDING if p[16] == 0.0 else 0) | (Mode.CASTER_SLIDING if p[17] == 0.0 else 0))
+
+    @property
+    def lam(self) -> np.ndarray:
+        """[λ1, λ2], N: lateral ground force on the rear axle along +x1 and on the caster along +y2."""
+        return self.packed[11:13]
+
+    @property
+    def normal_forces(self) -> np.ndarray:
+        """[N1 caster, N2 left rear, N3 right rear], N (quasi-static; negative = lifting)."""
+        return self.packed[_NORMAL]
+
+    @property
+    def lifted(self) -> bool:
+        """some wheel has N_i <= 0: the three-wheel model does not hold there (friction uses max(N, 0))."""
+        return bool(self.packed[8:11].min() <= 0.0)
+
+    @property
+    def sticking(self) -> tuple[bool, ...]:
+        """per ``Contact``: the contact is a constraint (rolls without slip / holds the wheel at rest)."""
+        return tuple(bool(s) for s in self.packed[_STICKING])
+
+    @property
+    def slip_direction(self) -> tuple[float, ...]:
+        """per ``Contact``: sign of the friction force of a slipping contact (+1, −1; 0 = no force)."""
+        return tuple(self.packed[_DIRECTIONS].tolist())
+
+    @property
+    def contact_forces(self) -> np.ndarray:
+        """the five contact forces, N, ordered as ``Contact`` (the first two are ``lam``)."""
+        return self.packed[_FORCES]
+
+    def __repr__(self) -> str:
+        return (f'WalkerState(q={self.q.tolist()}, qd={self.qd.tolist()}, mode={self.mode!r}, '
+                f'lam={self.lam.tolist()}, normal_forces={self.normal_forces.tolist()}, lifted={self.lifted})')
 
 
 LIFTED_BIT = 4
@@ -81,6 +125,9 @@ class WalkerModel:
         params.validate()
         self.params = params
         self._c = terms.Constants.of(params)
+        self.constants = terms.Constants.array(params)
+        """the parameters as the float64 array of the compiled entry points (read-only)."""
+        self.constants.flags.writeable = False
 
     # -- the terms of the equations, as numpy arrays ---------------------------------------------
     def mass_matrix(self, q: Sequence[float]) -> np.ndarray:
@@ -111,8 +158,8 @@ class WalkerModel:
         loads = self._loads(q, wrench_left, wrench_right)
         t = terms.terms(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
-        forces = [0.0, 0.0] + [-limit[i] * _sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
-        return np.array(self._applied(t, loads, qd, (False,) * 5, forces))
+        forces = [0.0, 0.0] + [-limit[i] * integrator.sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
+        return np.array(integrator.applied(self._c, t, loads.handle, qd, (False,) * 5, tuple(forces)))
 
     def accelerations(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float], mode: Mode = Mode(0)) -> tuple[np.ndarray, np.ndarray]:
@@ -128,8 +175,11 @@ class WalkerModel:
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-        directions = [-_sign(linalg.dot4(row, qd)) for row in t.rows]
-        qdd, forces = self._solve(t, loads, qd, sticking, [limit[i] * directions[i] for i in ALL])
+        directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in t.rows)
+        qdd, forces = integrator.solve(self._c, t, loads.handle, qd, sticking,
+                                       integrator.fixed_forces(limit, directions))
+        if not math.isfinite(sum(qdd) + sum(forces)):
+            raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
         return np.array(qdd), np.array(forces[:2])
 
     def kinetic_energy(self, q: Sequence[float], qd: Sequence[float]) -> float:
@@ -140,8 +190,7 @@ class WalkerModel:
 
     def constraint_residual(self, state: WalkerState) -> float:
         """max |a_i·q̇| over the sticking contacts, m/s (0 when none sticks)."""
-        t = terms.terms(self._c, tuple(state.q), tuple(state.qd))
-        return max((abs(linalg.dot4(t.rows[i], state.qd)) for i in ALL if state.sticking[i]), default=0.0)
+        return float(integrator.constraint_residual(self.constants, state.packed))
 
     # -- states and time stepping ----------------------------------------------------------------
     def initial_state(self, x_w: float = 0.0, y_w: float = 0.0, theta_w: float = 0.0,
@@ -154,206 +203,45 @@ class WalkerModel:
         """
         q = _vec((x_w, y_w, theta_w, theta_c), 4, 'initial pose')
         speed, yaw_rate = _vec((speed, yaw_rate), 2, 'initial speed and yaw rate')
-        p, c = self.params, self._c
-        sw, cw = math.sin(theta_w), math.cos(theta_w)
-        arm = p.x_c * math.sin(theta_c) + p.y_c * math.cos(theta_c) + p.L_c
-        qd = (-sw * speed, cw * speed, yaw_rate, (speed * math.sin(theta_c) + yaw_rate * arm) / p.L_c)
-        zero = (0.0,) * 6
-        loads = terms.loads(c, q, zero, zero)
-        limit = contacts.limits(p.mu, p.mu_n, loads.normal)
-        t = terms.terms(c, q, qd)
-        sticking, directions = self._candidates((False,) * 5, (0.0,) * 5, t, qd, limit)
-        _, forces = self._solve(t, loads, qd, sticking, [limit[i] * directions[i] for i in ALL])
-        return self._state(q, qd, loads, tuple(sticking), tuple(directions), forces)
+        out = np.empty(integrator.STATE_SIZE)
+        integrator.initial_packed(self.constants, np.array(q), speed, yaw_rate, out)
+        return WalkerState(out)
 
     def step(self, state: WalkerState, wrench_left: Sequence[float], wrench_right: Sequence[float],
              dt: float) -> WalkerState:
         """The state ``dt`` seconds later under constant handle wrenches (N, N·m, frame-1 axes)."""
-        left = _vec(wrench_left, 6, 'wrench_left')
-        right = _vec(wrench_right, 6, 'wrench_right')
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
-            raise NonFiniteInputError(f'dt must be a finite number > 0 s, got {dt!r}')
-        p, c = self.params, self._c
-        q, qd = tuple(float(v) for v in state.q), tuple(float(v) for v in state.qd)
-        loads = terms.loads(c, q, left, right)
-        limit = contacts.limits(p.mu, p.mu_n, loads.normal)
-        t = terms.terms(c, q, qd)
-        sticking, directions = self._candidates(state.sticking, state.slip_direction, t, qd, limit)
-        if any(s and not before for s, before in zip(sticking, state.sticking)):
-            qd = self._project(t, sticking, qd)
-            t = terms.terms(c, q, qd)
-        if not any(qd) and _spans_all_coordinates([t.rows[i] for i in ALL if sticking[i]]):
-            held = self._hold(t, loads, limit, sticking)
-            if held is not None:                      # statically held: exactly at rest, no creep
-                return self._state(q, qd, loads, tuple(sticking), (0.0,) * 5, held)
-        qdd, forces = self._settle(t, loads, qd, limit, sticking, directions)
-
-        def rate(qs: tuple, qds: tuple) -> tuple[tuple, list]:
-            stage_loads = terms.loads(c, qs, left, right)
-            stage_limit = contacts.limits(p.mu, p.mu_n, stage_loads.normal)
-            fixed = [stage_limit[i] * directions[i] for i in _INDICES]
-            return qds, self._solve(terms.terms(c, qs, qds), stage_loads, qds, sticking, fixed)[0]
-
-        # Kutta's third-order Runge-Kutta: k1 at the start, k2 at the midpoint, k3 at the end.
-        h = 0.5 * dt
-        k2q, k2v = rate(tuple(q[i] + h * qd[i] for i in range(4)), tuple(qd[i] + h * qdd[i] for i in range(4)))
-        k3q, k3v = rate(tuple(q[i] + dt * (2.0 * k2q[i] - qd[i]) for i in range(4)),
-                        tuple(qd[i] + dt * (2.0 * k2v[i] - qdd[i]) for i in range(4)))
-        w = dt / 6.0
-        q_new = tuple(q[i] + w * (qd[i] + 4.0 * k2q[i] + k3q[i]) for i in range(4))
-        qd_new = tuple(qd[i] + w * (qdd[i] + 4.0 * k2v[i] + k3v[i]) for i in range(4))
-        if any(sticking):
-            qd_new = self._project(terms.terms(c, q_new, qd_new), sticking, qd_new)
-        if not math.isfinite(sum(q_new) + sum(qd_new) + sum(forces)):      # NaN and ±Inf propagate
-            raise NonFiniteStateError('integration diverged (absurd wrench?); state left unchanged')
-        return self._state(q_new, qd_new, loads, tuple(sticking), tuple(directions), forces)
+        wrenches = np.empty(12)
+        _fill(wrenches, 0, wrench_left, 'wrench_left')
+        _fill(wrenches, 6, wrench_right, 'wrench_right')
+        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
+            raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
+        out = np.empty(integrator.STATE_SIZE)
+        status = integrator.step_packed(self.constants, state.packed, wrenches, float(dt), out)
+        if status == integrator.OK:
+            return WalkerState(out)
+        if status == integrator.BAD_INPUT:
+            for name, values in (('wrench_left', wrenches[:6]), ('wrench_right', wrenches[6:])):
+                if not np.all(np.isfinite(values)):
+                    raise NonFiniteInputError(f'{name} must be finite, got {tuple(values.tolist())!r}')
+            raise NonFiniteInputError(f'state must be finite, got {state!r}')
+        raise NonFiniteStateError('integration diverged (absurd wrench?); state left unchanged')
 
     # -- internals -------------------------------------------------------------------------------
     def _loads(self, q: tuple[float, ...], wrench_left: Sequence[float], wrench_right: Sequence[float]) -> terms.Loads:
         """Handle loads and normal forces for checked wrenches (NonFiniteInputError names a bad one)."""
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
-    def _applied(self, t: terms.Terms, loads: terms.Loads, qd: Sequence[float], sticking: Sequence[bool],
-                 fixed_forces: Sequence[float]) -> list[float]:
-        """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-        rhs = list(loads.handle)
-        rhs[3] -= self.params.k * qd[3]
-        for i in _INDICES:
-            f = fixed_forces[i]
-            if not sticking[i] and f != 0.0:
-                row = t.rows[i]
-                for j in range(4):
-                    rhs[j] += f * row[j]
-        return rhs
 
-    def _solve(self, t: terms.Terms, loads: terms.Loads, qd: Sequence[float], sticking: Sequence[bool],
-               fixed_forces: Sequence[float]) -> tuple[list[float], list[float]]:
-        """(q̈, five contact forces) with the sticking contacts as constraints."""
-        rhs = self._applied(t, loads, qd, sticking, fixed_forces)
-        c = t.coupling
-        rhs[0] -= c[0]
-        rhs[1] -= c[1]
-        rhs[2] -= c[2]
-        rhs[3] -= c[3]
-        active = [i for i in _INDICES if sticking[i]]
-        qdd, multipliers = linalg.constrained_solve(
-            linalg.factor4(t.mass), rhs, [t.rows[i] for i in active],
-            [-t.rows_dot_qd[i] for i in active], self.params.regularization)
-        forces = [0.0 if sticking[i] else fixed_forces[i] for i in _INDICES]
-        for i, f in zip(active, multipliers):
-            forces[i] = f
-        return qdd, forces
-
-    def _project(self, t: terms.Terms, sticking: Sequence[bool], qd: Sequence[float]) -> tuple[float, ...]:
-        """q̇ minus its M-orthogonal component that violates the sticking constraints (0 if they lock all)."""
-        rows = [t.rows[i] for i in _INDICES if sticking[i]]
-        if _spans_all_coordinates(rows):
-            return (0.0, 0.0, 0.0, 0.0)
-        return tuple(linalg.project_velocity(linalg.factor4(t.mass), rows, qd, self.params.regularization))
-
-    def _candidates(self, was_sticking: Sequence[bool], was_direction: Sequence[float], t: terms.Terms,
-                    qd: Sequence[float], limit: Sequence[float]) -> tuple[list[bool], list[float]]:
-        """Which contacts try to stick this step, and the force direction of the others.
-
-        ``was_sticking`` and ``was_direction`` are the contact memory of the previous state; a
-        contact with no memory (direction 0) sticks when it is slower than ``stick_velocity``.
-        """
-        sticking, directions = [False] * 5, [0.0] * 5
-        for i in ALL:
-            if limit[i] <= 0.0:
-                continue
-            speed = linalg.dot4(t.rows[i], qd)
-            previous = was_direction[i]
-            if was_sticking[i]:
-                sticking[i] = True
-            elif previous == 0.0:
-                if abs(speed) <= self.params.stick_velocity:
-                    sticking[i] = True
-                else:
-                    directions[i] = -_sign(speed)
-            elif _sign(speed) != -previous:
-                sticking[i] = True                   # the slip speed reached or crossed zero
-            else:
-                directions[i] = previous
-        return sticking, directions
-
-    def _settle(self, t: terms.Terms, loads: terms.Loads, qd: Sequence[float], limit: Sequence[float],
-                sticking: list[bool], directions: list[float]) -> tuple[list[float], list[float]]:
-        """Release sticking contacts that need more than their break-away force, worst first."""
-        margin = 1.0 + self.params.breakaway_margin
-        while True:
-            fixed = [limit[i] * directions[i] for i in ALL]
-            qdd, forces = self._solve(t, loads, qd, sticking, fixed)
-            worst = _worst_breakaway(forces, sticking, limit, margin)
-            if worst is None:
-                return qdd, forces
-            sticking[worst] = False
-            directions[worst] = _sign(forces[worst])
-
-    def _hold(self, t: terms.Terms, loads: terms.Loads, limit: Sequence[float],
-              sticking: Sequence[bool]) -> list[float] | None:
-        """Contact forces within the limits that keep a walker at rest, or None if it must move.
-
-        At rest, the sticking contacts may be statically indeterminate (five contacts, four
-        coordinates). Contacts over their break-away force are clamped to their limit one by one,
-        worst first; while the others still lock every coordinate, the walker does not move.
-        """
-        margin = 1.0 + self.params.breakaway_margin
-        clamped = [0.0] * 5
-        active = list(sticking)
-        while True:
-            _, forces = self._solve(t, loads, (0.0,) * 4, active, clamped)
-            worst = _worst_breakaway(forces, active, limit, margin)
-            if worst is None:
-                return forces
-            active[worst] = False
-            clamped[worst] = limit[worst] * _sign(forces[worst])
-            if not _spans_all_coordinates([t.rows[i] for i in ALL if active[i]]):
-                return None
-
-    def _state(self, q: Sequence[float], qd: Sequence[float], loads: terms.Loads, sticking: tuple,
-               directions: tuple, forces: Sequence[float]) -> WalkerState:
-        values = np.array((*q, *qd, *loads.normal, *forces), dtype=float)   # one buffer, read-only views
-        values.flags.writeable = False
-        return WalkerState(
-            q=values[0:4], qd=values[4:8], mode=contacts.mode_from_sticking(sticking),
-            lam=values[11:13], normal_forces=values[8:11],
-            lifted=min(loads.normal) <= 0.0, sticking=tuple(bool(s) for s in sticking),
-            slip_direction=tuple(float(d) for d in directions), contact_forces=values[11:16])
-
-
-_INDICES = tuple(int(i) for i in ALL)     # plain ints: indexing with IntEnum members is slower
-
-
-def _worst_breakaway(forces: Sequence[float], sticking: Sequence[bool], limit: Sequence[float],
-                     margin: float) -> int | None:
-    """The sticking contact whose force exceeds margin·limit by the largest ratio, or None."""
-    worst, ratio = None, margin
-    for i in _INDICES:
-        if sticking[i] and abs(forces[i]) > ratio * limit[i]:
-            worst, ratio = i, abs(forces[i]) / limit[i]
-    return worst
-
-
-def _spans_all_coordinates(rows: Sequence[Sequence[float]], tolerance: float = 1e-9) -> bool:
-    """True when the rows (contact constraints) have rank 4, i.e. they forbid every motion."""
-    if len(rows) < 4:
-        return False
-    basis: list[list[float]] = []
-    for row in rows:
-        v = list(row)
-        scale = math.sqrt(linalg.dot4(v, v))
-        for b in basis:
-            c = linalg.dot4(v, b)
-            v = [v[i] - c * b[i] for i in range(4)]
-        norm = math.sqrt(linalg.dot4(v, v))
-        if norm > tolerance * scale:
-            basis.append([x / norm for x in v])
-    return len(basis) == 4
-
-
-def _sign(value: float) -> float:
-    return 1.0 if value > 0.0 else (-1.0 if value < 0.0 else 0.0)
+def _fill(out: np.ndarray, offset: int, values: Sequence[float], name: str) -> None:
+    """out[offset:offset + 6] = values, or NonFiniteInputError naming ``name`` (finiteness: the kernel)."""
+    try:
+        if len(values) != 6:
+            raise NonFiniteInputError(f'{name} must have 6 entries, got {len(values)}')
+        out[offset:offset + 6] = values
+    except (TypeError, ValueError) as error:
+        if isinstance(error, NonFiniteInputError):
+            raise
+        raise NonFiniteInputError(f'{name} must be 6 numbers, got {values!r}') from None
 
 
 def _vec(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
@@ -364,6 +252,6 @@ def _vec(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
         raise NonFiniteInputError(f'{name} must be {n} numbers, got {values!r}') from None
     if len(out) != n:
         raise NonFiniteInputError(f'{name} must have {n} entries, got {len(out)}')
-    if not math.isfinite(sum(out)):                    # NaN and ±Inf propagate through the sum
+    if not all(map(math.isfinite, out)):
         raise NonFiniteInputError(f'{name} must be finite, got {out!r}')
     return out

@@ -1,0 +1,413 @@
+"""The fixed-step integrator and the contact rules of the walker, as compiled kernels.
+
+A step of ``dt`` settles the contact configuration at its start (stick candidates from zero
+crossings of the slip velocity, break-away when a sticking force exceeds (1 + breakaway_margin)·limit),
+integrates Kutta's third-order Runge-Kutta step with that configuration frozen, and projects q̇ onto
+the sticking constraints at the end (the constraints are nonholonomic: positions need no correction).
+
+Two checks make the step safe at every force the runner admits:
+
+- **its own error**: Kutta's RK3 carries the midpoint rule (second order) in its first two stages;
+  their difference is a free estimate of the step's error. A step whose velocity error exceeds
+  ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL`` is done as two halves (recursively, down to dt/2^MAX_HALVINGS);
+- **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
+  step is integrated only up to the (interpolated) reversal, where it sticks again; the rest of the
+  step starts from there with the contacts settled anew.
+
+States cross the kernels as tuples: q, q̇ (4), normal forces (3), contact forces, sticking flags and
+friction directions (5 each, ordered as ``contacts.Contact``).
+"""
+from __future__ import annotations
+
+import math
+
+from .contacts import limits
+from .jit import kernel
+from .linalg import constrained_solve, dot4, factor4, project_velocity
+from .terms import constants, loads, terms
+
+OK = 0
+"""Status of a step: done."""
+BAD_INPUT = 1
+"""Status of a step: a wrench, the state or dt is not finite."""
+DIVERGED = 2
+"""Status of a step: the result is not finite (absurd input or a singular system); nothing changed."""
+
+ERROR_RTOL = 1e-3
+"""relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
+ERROR_ATOL = 1e-4
+"""m/s or rad/s: absolute velocity error per step above which a step is split."""
+MAX_HALVINGS = 12
+"""a step is split down to dt/2^12 at most (then accepted as it is)."""
+
+STATE_SIZE = 26
+"""Length of a packed state: q (0:4), q̇ (4:8), normal forces (8:11), contact forces (11:16),
+sticking flags as 0/1 (16:21), friction directions (21:26)."""
+
+_NONE5 = (False, False, False, False, False)
+_ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+@kernel
+def sign(value: float) -> float:
+    """+1, −1 or 0."""
+    return 1.0 if value > 0.0 else (-1.0 if value < 0.0 else 0.0)
+
+
+@kernel
+def with_item(values, i: int, value):
+    """The 5-tuple ``values`` with item i replaced by ``value``."""
+    return (value if i == 0 else values[0], value if i == 1 else values[1], value if i == 2 else values[2],
+            value if i == 3 else values[3], value if i == 4 else values[4])
+
+
+@kernel
+def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
+    """True when the active rows (contact constraints) have rank 4, i.e. they forbid every motion."""
+    count = 0
+    for i in range(5):
+        if active[i]:
+            count += 1
+    if count < 4:
+        return False
+    b0 = b1 = b2 = b3 = _ZERO4
+    rank = 0
+    for i in range(5):
+        if not active[i]:
+            continue
+        v = rows[i]
+        scale = math.sqrt(dot4(v, v))
+        for j in range(rank):
+            b = b0 if j == 0 else (b1 if j == 1 else (b2 if j == 2 else b3))
+            d = dot4(v, b)
+            v = (v[0] - d * b[0], v[1] - d * b[1], v[2] - d * b[2], v[3] - d * b[3])
+        norm = math.sqrt(dot4(v, v))
+        if norm > tolerance * scale:
+            unit = (v[0] / norm, v[1] / norm, v[2] / norm, v[3] / norm)
+            if rank == 0:
+                b0 = unit
+            elif rank == 1:
+                b1 = unit
+            elif rank == 2:
+                b2 = unit
+            else:
+                b3 = unit
+            rank += 1
+    return rank == 4
+
+
+@kernel
+def applied(c, t, handle, qd, sticking, fixed) -> tuple:
+    """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
+    r0, r1, r2, r3 = handle
+    r3 -= c.k * qd[3]
+    for i in range(5):
+        f = fixed[i]
+        if not sticking[i] and f != 0.0:
+            row = t.rows[i]
+            r0 += f * row[0]
+            r1 += f * row[1]
+            r2 += f * row[2]
+            r3 += f * row[3]
+    return (r0, r1, r2, r3)
+
+
+@kernel
+def solve(c, t, handle, qd, sticking, fixed) -> tuple:
+    """(q̈, five contact forces) with the sticking contacts as constraints, the others at ``fixed``."""
+    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed)
+    cp = t.coupling
+    rhs = (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3])
+    rd = t.rows_dot_qd
+    targets = (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
+    qdd, multipliers = constrained_solve(factor4(t.mass), rhs, t.rows, sticking, targets, c.regularization)
+    forces = (multipliers[0] if sticking[0] else fixed[0], multipliers[1] if sticking[1] else fixed[1],
+              multipliers[2] if sticking[2] else fixed[2], multipliers[3] if sticking[3] else fixed[3],
+              multipliers[4] if sticking[4] else fixed[4])
+    return qdd, forces
+
+
+@kernel
+def fixed_forces(limit, directions) -> tuple:
+    """The friction force of every contact that slips: limit · direction (N)."""
+    return (limit[0] * directions[0], limit[1] * directions[1], limit[2] * directions[2],
+            limit[3] * directions[3], limit[4] * directions[4])
+
+
+@kernel
+def project(c, t, sticking, qd) -> tuple:
+    """q̇ minus its M-orthogonal component that violates the sticking constraints (0 if they lock all)."""
+    if spans_all_coordinates(t.rows, sticking):
+        return _ZERO4
+    return project_velocity(factor4(t.mass), t.rows, sticking, qd, c.regularization)
+
+
+@kernel
+def candidates(c, was_sticking, was_direction, must_stick, rows, qd, limit) -> tuple:
+    """Which contacts try to stick this step, and the force direction of the others.
+
+    ``was_sticking`` and ``was_direction`` are the contact memory of the previous state; a contact
+    with no memory (direction 0) sticks when it is slower than ``stick_velocity``; ``must_stick``
+    marks contacts whose slip just reversed (the integrator stopped there).
+    """
+    sticking, directions = _NONE5, _ZERO5
+    for i in range(5):
+        if limit[i] <= 0.0:
+            continue
+        speed = dot4(rows[i], qd)
+        previous = was_direction[i]
+        if was_sticking[i] or must_stick[i]:
+            sticking = with_item(sticking, i, True)
+        elif previous == 0.0:
+            if abs(speed) <= c.stick_velocity:
+                sticking = with_item(sticking, i, True)
+            else:
+                directions = with_item(directions, i, -sign(speed))
+        elif sign(speed) != -previous:
+            sticking = with_item(sticking, i, True)       # the slip speed reached or crossed zero
+        else:
+            directions = with_item(directions, i, previous)
+    return sticking, directions
+
+
+@kernel
+def worst_breakaway(forces, sticking, limit, margin: float) -> int:
+    """The sticking contact whose force exceeds margin·limit by the largest ratio, or −1."""
+    worst, ratio = -1, margin
+    for i in range(5):
+        if sticking[i] and abs(forces[i]) > ratio * limit[i]:
+            worst, ratio = i, abs(forces[i]) / limit[i]
+    return worst
+
+
+@kernel
+def settle(c, t, handle, qd, limit, sticking, directions) -> tuple:
+    """Release sticking contacts that need more than their break-away force, worst first.
+
+    Returns (q̈, forces, sticking, directions) of the settled configuration.
+    """
+    margin = 1.0 + c.breakaway_margin
+    while True:
+        qdd, forces = solve(c, t, handle, qd, sticking, fixed_forces(limit, directions))
+        worst = worst_breakaway(forces, sticking, limit, margin)
+        if worst < 0:
+            return qdd, forces, sticking, directions
+        sticking = with_item(sticking, worst, False)
+        directions = with_item(directions, worst, sign(forces[worst]))
+
+
+@kernel
+def hold(c, t, handle, limit, sticking) -> tuple:
+    """(held, forces): contact forces within the limits that keep a walker at rest, if there are any.
+
+    At rest, the sticking contacts may be statically indeterminate (five contacts, four
+    coordinates). Contacts over their break-away force are clamped to their limit one by one,
+    worst first; while the others still lock every coordinate, the walker does not move.
+    """
+    margin = 1.0 + c.breakaway_margin
+    clamped = _ZERO5
+    active = sticking
+    while True:
+        _, forces = solve(c, t, handle, _ZERO4, active, clamped)
+        worst = worst_breakaway(forces, active, limit, margin)
+        if worst < 0:
+            return True, forces
+        active = with_item(active, worst, False)
+        clamped = with_item(clamped, worst, limit[worst] * sign(forces[worst]))
+        if not spans_all_coordinates(t.rows, active):
+            return False, forces
+
+
+@kernel
+def rate(c, q, qd, left, right, sticking, directions) -> tuple:
+    """q̈ at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their limits)."""
+    stage = loads(c, q, left, right)
+    fixed = fixed_forces(limits(c.mu, c.mu_n, stage.normal), directions)
+    return solve(c, terms(c, q, qd), stage.handle, qd, sticking, fixed)[0]
+
+
+@kernel
+def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
+    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, velocity error ratio)."""
+    half = 0.5 * h
+    q2 = (q[0] + half * qd[0], q[1] + half * qd[1], q[2] + half * qd[2], q[3] + half * qd[3])
+    v2 = (qd[0] + half * qdd[0], qd[1] + half * qdd[1], qd[2] + half * qdd[2], qd[3] + half * qdd[3])
+    a2 = rate(c, q2, v2, left, right, sticking, directions)
+    q3 = (q[0] + h * (2.0 * v2[0] - qd[0]), q[1] + h * (2.0 * v2[1] - qd[1]),
+          q[2] + h * (2.0 * v2[2] - qd[2]), q[3] + h * (2.0 * v2[3] - qd[3]))
+    v3 = (qd[0] + h * (2.0 * a2[0] - qdd[0]), qd[1] + h * (2.0 * a2[1] - qdd[1]),
+          qd[2] + h * (2.0 * a2[2] - qdd[2]), qd[3] + h * (2.0 * a2[3] - qdd[3]))
+    a3 = rate(c, q3, v3, left, right, sticking, directions)
+    w = h / 6.0
+    q_new = (q[0] + w * (qd[0] + 4.0 * v2[0] + v3[0]), q[1] + w * (qd[1] + 4.0 * v2[1] + v3[1]),
+             q[2] + w * (qd[2] + 4.0 * v2[2] + v3[2]), q[3] + w * (qd[3] + 4.0 * v2[3] + v3[3]))
+    qd_new = (qd[0] + w * (qdd[0] + 4.0 * a2[0] + a3[0]), qd[1] + w * (qdd[1] + 4.0 * a2[1] + a3[1]),
+              qd[2] + w * (qdd[2] + 4.0 * a2[2] + a3[2]), qd[3] + w * (qdd[3] + 4.0 * a2[3] + a3[3]))
+    ratio = 0.0      # |RK3 − midpoint rule| over its tolerance, worst coordinate
+    for i in range(4):
+        error = abs(w * (qdd[i] - 2.0 * a2[i] + a3[i]))
+        bound = ERROR_ATOL + ERROR_RTOL * max(abs(qd[i]), abs(qd_new[i]))
+        ratio = max(ratio, error / bound)
+    return q_new, qd_new, ratio
+
+
+@kernel
+def reversal(t_start, qd_start, t_end, qd_end, sticking, directions) -> tuple:
+    """(fraction, contact): where in the step the first slipping contact's slip speed reverses (1, −1: none).
+
+    The reversal is interpolated linearly between the slip speeds at the step's start and end.
+    """
+    first, contact = 1.0, -1
+    for i in range(5):
+        if sticking[i] or directions[i] == 0.0:
+            continue
+        before = dot4(t_start.rows[i], qd_start)
+        after = dot4(t_end.rows[i], qd_end)
+        if after * directions[i] > 0.0 and before * directions[i] < 0.0:   # friction would now push along
+            fraction = before / (before - after)
+            if fraction < first:
+                first, contact = fraction, i
+    return first, contact
+
+
+@kernel
+def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tuple:
+    """The state dt later: (q, q̇, normal forces, contact forces, sticking, directions, substeps).
+
+    The normal and contact forces are those of the step's start (of its first sub-step); the flags
+    and directions, the contact memory of the next step, those of the configuration it ended in.
+    """
+    done = 0.0
+    h = dt
+    h_min = dt / 2.0 ** MAX_HALVINGS
+    must_stick = _NONE5
+    reversing = -1                                       # the contact whose reversal shortened this sub-step
+    substeps = 0
+    normal, forces, sticking, directions = (0.0, 0.0, 0.0), _ZERO5, _NONE5, _ZERO5
+    while True:
+        h = min(h, dt - done)
+        load = loads(c, q, left, right)
+        limit = limits(c.mu, c.mu_n, load.normal)
+        t = terms(c, q, qd)
+        sticking, directions = candidates(c, was_sticking, was_direction, must_stick, t.rows, qd, limit)
+        v = qd
+        newly = False
+        for i in range(5):
+            newly = newly or (sticking[i] and not was_sticking[i])
+        if newly:
+            v = project(c, t, sticking, v)
+            t = terms(c, q, v)
+        if v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0 and v[3] == 0.0 and spans_all_coordinates(t.rows, sticking):
+            held, held_forces = hold(c, t, load.handle, limit, sticking)
+            if held:                                   # statically held: exactly at rest, no creep
+                if substeps == 0:
+                    return q, v, load.normal, held_forces, sticking, _ZERO5, 1
+                return q, v, normal, forces, sticking, _ZERO5, substeps + 1
+        qdd, step_forces, sticking, directions = settle(c, t, load.handle, v, limit, sticking, directions)
+        q_new, v_new, error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
+        if not error <= 1.0 and h > h_min:              # too coarse (or not finite): halve and retry
+            h *= 0.5
+            reversing = -1
+            continue
+        t_new = terms(c, q_new, v_new)
+        fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
+        if contact >= 0 and reversing < 0 and fraction * h > h_min:
+            h *= fraction                               # stop where the slip reverses; it sticks there
+            reversing = contact
+            continue
+        for i in range(5):
+            if sticking[i]:
+                v_new = project(c, t_new, sticking, v_new)
+                break
+        if substeps == 0:
+            normal, forces = load.normal, step_forces
+        substeps += 1
+        done += h
+        q, qd = q_new, v_new
+        was_sticking, was_direction = sticking, directions
+        must_stick = with_item(_NONE5, reversing, True) if reversing >= 0 else _NONE5
+        reversing = -1
+        if dt - done <= 1e-9 * dt or not math.isfinite(q[0] + q[1] + q[2] + q[3] + qd[0] + qd[1] + qd[2] + qd[3]):
+            return q, qd, normal, forces, sticking, directions, substeps
+        h = 2.0 * h
+
+
+@kernel
+def step_packed(p, state, wrenches, dt: float, out) -> int:
+    """One step of the packed ``state`` (STATE_SIZE) into ``out`` under wrenches (left 0:6, right 6:12).
+
+    ``p`` is ``terms.Constants.array(params)``. Returns OK, BAD_INPUT or DIVERGED (``out`` untouched
+    unless OK).
+    """
+    total = dt
+    for i in range(12):
+        total += wrenches[i]
+    for i in range(8):
+        total += state[i]
+    if not math.isfinite(total):          # NaN and ±Inf propagate through the sum (or it overflows)
+        return BAD_INPUT
+    c = constants(p)
+    q = (state[0], state[1], state[2], state[3])
+    qd = (state[4], state[5], state[6], state[7])
+    was_sticking = (state[16] != 0.0, state[17] != 0.0, state[18] != 0.0, state[19] != 0.0, state[20] != 0.0)
+    was_direction = (state[21], state[22], state[23], state[24], state[25])
+    left = (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5])
+    right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
+    q, qd, normal, forces, sticking, directions, _ = advance(c, q, qd, was_sticking, was_direction,
+                                                             left, right, dt)
+    check = 0.0
+    for i in range(4):
+        check += q[i] + qd[i]
+    for i in range(5):
+        check += forces[i]
+    if not math.isfinite(check):
+        return DIVERGED
+    pack(q, qd, normal, forces, sticking, directions, out)
+    return OK
+
+
+@kernel
+def pack(q, qd, normal, forces, sticking, directions, out) -> None:
+    """Write a state into ``out`` (STATE_SIZE floats, the layout of step_packed)."""
+    for i in range(4):
+        out[i] = q[i]
+        out[4 + i] = qd[i]
+    for i in range(3):
+        out[8 + i] = normal[i]
+    for i in range(5):
+        out[11 + i] = forces[i]
+        out[16 + i] = 1.0 if sticking[i] else 0.0
+        out[21 + i] = directions[i]
+
+
+@kernel
+def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
+    """A consistent packed state at pose q (4) with no hands on the walker, rolling at ``speed`` (m/s,
+    forward) and ``yaw_rate`` (rad/s) with the caster swivel rate the rolling constraints demand."""
+    c = constants(p)
+    pose = (q[0], q[1], q[2], q[3])
+    sw, cw = math.sin(pose[2]), math.cos(pose[2])
+    arm = c.x_c * math.sin(pose[3]) + c.y_c * math.cos(pose[3]) + c.L_c
+    qd = (-sw * speed, cw * speed, yaw_rate, (speed * math.sin(pose[3]) + yaw_rate * arm) / c.L_c)
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    load = loads(c, pose, zero, zero)
+    limit = limits(c.mu, c.mu_n, load.normal)
+    t = terms(c, pose, qd)
+    sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
+    _, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
+    pack(pose, qd, load.normal, forces, sticking, directions, out)
+
+
+@kernel
+def constraint_residual(p, state) -> float:
+    """max |a_i·q̇| over the sticking contacts of a packed state, m/s (0 when none sticks)."""
+    c = constants(p)
+    q = (state[0], state[1], state[2], state[3])
+    qd = (state[4], state[5], state[6], state[7])
+    rows = terms(c, q, qd).rows
+    worst = 0.0
+    for i in range(5):
+        if state[16 + i] != 0.0:
+            worst = max(worst, abs(dot4(rows[i], qd)))
+    return worst
