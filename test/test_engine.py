@@ -14,7 +14,7 @@ from walker_dynamics.engine import (
 from walker_dynamics.messages import (
     NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
     stamp_to_seconds, tick_messages, wrench_to_array)
-from walker_dynamics.model import Mode, WalkerModel, WalkerParams
+from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState
 from walker_dynamics.model.frames import odometry_from_state, wrench_to_frame1
 
 from ros_fixtures import REPO
@@ -355,17 +355,30 @@ def test_tick_messages_carry_the_state_with_one_stamp():
     assert len(stamps) == 1 and stamps.pop() == pytest.approx(3.4, abs=1e-9)
 
 
+def edited(state: WalkerState, **values) -> WalkerState:
+    """``state`` with parts of its packed buffer replaced (q, qd, normal_forces, sticking)."""
+    packed = state.packed.copy()
+    for name, value in values.items():
+        packed[PACKED[name]] = value
+    return WalkerState(packed)
+
+
+PACKED = {'q': slice(0, 4), 'qd': slice(4, 8), 'normal_forces': slice(8, 11), 'sticking': slice(16, 21)}
+ROLLING, LIFTED = [1.0, 1.0, 1.0, 1.0, 1.0], [40.0, -1.0, 60.0]
+
+
 def test_slip_mode_byte_bits():
     state = moved_result().state
-    assert slip_mode_byte(dataclasses.replace(state, mode=Mode(0), lifted=False)) == 0
-    assert slip_mode_byte(dataclasses.replace(state, mode=Mode.REAR_SLIDING, lifted=False)) == 1
-    assert slip_mode_byte(dataclasses.replace(state, mode=Mode.CASTER_SLIDING, lifted=True)) == 6
+    assert slip_mode_byte(edited(state, sticking=ROLLING, normal_forces=[40.0, 20.0, 20.0])) == 0
+    assert slip_mode_byte(edited(state, sticking=[0.0, 1.0, 1.0, 1.0, 1.0])) == 1
+    caster_sliding_lifted = edited(state, sticking=[1.0, 0.0, 1.0, 1.0, 1.0], normal_forces=LIFTED)
+    assert caster_sliding_lifted.mode == Mode.CASTER_SLIDING and caster_sliding_lifted.lifted
+    assert slip_mode_byte(caster_sliding_lifted) == 6
 
 
 def test_a_non_finite_state_is_never_turned_into_messages():
     result = moved_result()
-    broken = dataclasses.replace(result, state=dataclasses.replace(
-        result.state, qd=np.array([0.0, math.nan, 0.0, 0.0])))
+    broken = dataclasses.replace(result, state=edited(result.state, qd=[0.0, math.nan, 0.0, 0.0]))
     with pytest.raises(NonFiniteOutputError):
         tick_messages(broken, OutputConfig())
 

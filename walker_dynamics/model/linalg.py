@@ -73,6 +73,15 @@ def axpy4(f, col, x) -> tuple:
 
 
 @kernel
+def columns5(mass_factor, rows, active) -> tuple:
+    """M⁻¹·rᵢ for the active rows (zeros for the others)."""
+    zero = (0.0, 0.0, 0.0, 0.0)
+    return (solve4(mass_factor, rows[0]) if active[0] else zero, solve4(mass_factor, rows[1]) if active[1] else zero,
+            solve4(mass_factor, rows[2]) if active[2] else zero, solve4(mass_factor, rows[3]) if active[3] else zero,
+            solve4(mass_factor, rows[4]) if active[4] else zero)
+
+
+@kernel
 def constrained_solve(mass_factor, rhs, rows, active, targets, regularization: float) -> tuple:
     """(x, f): the KKT system  M·x = rhs + Σ_active rᵢ·fᵢ,  rᵢ·x = targetsᵢ (i active).
 
@@ -83,10 +92,11 @@ def constrained_solve(mass_factor, rhs, rows, active, targets, regularization: f
     relative amount only.
     """
     x = solve4(mass_factor, rhs)
-    forces = _schur_solve(mass_factor, rows, active, targets, x, regularization)
+    columns = columns5(mass_factor, rows, active)
+    forces = _schur_solve(rows, columns, active, targets, x, regularization)
     for i in range(5):
         if active[i]:
-            x = axpy4(forces[i], solve4(mass_factor, rows[i]), x)
+            x = axpy4(forces[i], columns[i], x)
     return x, forces
 
 
@@ -94,38 +104,43 @@ def constrained_solve(mass_factor, rhs, rows, active, targets, regularization: f
 def project_velocity(mass_factor, rows, active, v, regularization: float) -> tuple:
     """v minus its M-orthogonal component outside null(R_active): v − M⁻¹Rᵀ(R M⁻¹ Rᵀ)⁻¹ R v."""
     zero = (0.0, 0.0, 0.0, 0.0, 0.0)
-    forces = _schur_solve(mass_factor, rows, active, zero, (-v[0], -v[1], -v[2], -v[3]), regularization)
+    columns = columns5(mass_factor, rows, active)
+    forces = _schur_solve(rows, columns, active, zero, (-v[0], -v[1], -v[2], -v[3]), regularization)
     out = (v[0], v[1], v[2], v[3])
     for i in range(5):
         if active[i]:
-            out = axpy4(-forces[i], solve4(mass_factor, rows[i]), out)
+            out = axpy4(-forces[i], columns[i], out)
     return out
 
 
 @kernel
-def _schur_solve(mass_factor, rows, active, targets, x, regularization: float) -> tuple:
-    """f (five, 0 where inactive) with (S + ε·I)·f = targets − R·x over the active rows, S = R·M⁻¹·Rᵀ."""
-    index = np.zeros(5, np.int64)
-    k = 0
+def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tuple:
+    """f (five, 0 where inactive) with (S + ε·I)·f = targets − R·x over the active rows, S = R·M⁻¹·Rᵀ.
+
+    One or two active rows (a moving walker) are solved in closed form without allocating; more
+    (a walker at rest, statically indeterminate) by a Cholesky solve.
+    """
+    k, first, second = 0, -1, -1
     for i in range(5):
         if active[i]:
-            index[k] = i
+            if k == 0:
+                first = i
+            elif k == 1:
+                second = i
             k += 1
     if k == 0:
         return (0.0, 0.0, 0.0, 0.0, 0.0)
-    columns = np.empty((k, 4))
-    residual = np.empty(k)
-    for a in range(k):
-        row = rows[index[a]]
-        column = solve4(mass_factor, row)
-        for j in range(4):
-            columns[a, j] = column[j]
-        residual[a] = targets[index[a]] - dot4(row, x)
-    solution = np.empty(k)
+    if k == 1:
+        r0 = rows[first]
+        s00 = dot4(r0, columns[first])
+        s00 += regularization * s00 / 1
+        if not s00 > 0.0:
+            return (NAN, NAN, NAN, NAN, NAN)
+        low = math.sqrt(s00)
+        return _placed(first, ((targets[first] - dot4(r0, x)) / low) / low, -1, 0.0)
     if k == 2:                                               # the common case, unrolled
-        r0, r1 = rows[index[0]], rows[index[1]]
-        c0, c1 = (columns[0, 0], columns[0, 1], columns[0, 2], columns[0, 3]), \
-            (columns[1, 0], columns[1, 1], columns[1, 2], columns[1, 3])
+        r0, r1 = rows[first], rows[second]
+        c0, c1 = columns[first], columns[second]
         s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
         eps = regularization * 0.5 * (s00 + s11)
         s00 += eps
@@ -133,26 +148,43 @@ def _schur_solve(mass_factor, rows, active, targets, x, regularization: float) -
         det = s00 * s11 - s01 * s01
         if not det > 0.0:
             return (NAN, NAN, NAN, NAN, NAN)
-        solution[0] = (s11 * residual[0] - s01 * residual[1]) / det
-        solution[1] = (s00 * residual[1] - s01 * residual[0]) / det
-    else:
-        schur = np.empty((k, k))
-        trace = 0.0
-        for a in range(k):
-            row = rows[index[a]]
-            for b in range(k):
-                schur[a, b] = dot4(row, (columns[b, 0], columns[b, 1], columns[b, 2], columns[b, 3]))
-        for a in range(k):
-            trace += schur[a, a]
-        eps = regularization * trace / k
-        for a in range(k):
-            schur[a, a] += eps
-        if not _cholesky_solve(schur, residual, solution, k):
-            return (NAN, NAN, NAN, NAN, NAN)
+        e0, e1 = targets[first] - dot4(r0, x), targets[second] - dot4(r1, x)
+        f0, f1 = (s11 * e0 - s01 * e1) / det, (s00 * e1 - s01 * e0) / det
+        return _placed(first, f0, second, f1)
+    index = np.zeros(k, np.int64)
+    a = 0
+    for i in range(5):
+        if active[i]:
+            index[a] = i
+            a += 1
+    residual = np.empty(k)
+    schur = np.empty((k, k))
+    trace = 0.0
+    for a in range(k):
+        row = rows[index[a]]
+        residual[a] = targets[index[a]] - dot4(row, x)
+        for b in range(k):
+            schur[a, b] = dot4(row, columns[index[b]])
+    for a in range(k):
+        trace += schur[a, a]
+    eps = regularization * trace / k
+    for a in range(k):
+        schur[a, a] += eps
+    solution = np.empty(k)
+    if not _cholesky_solve(schur, residual, solution, k):
+        return (NAN, NAN, NAN, NAN, NAN)
     out = [0.0, 0.0, 0.0, 0.0, 0.0]
     for a in range(k):
         out[index[a]] = solution[a]
     return (out[0], out[1], out[2], out[3], out[4])
+
+
+@kernel
+def _placed(i: int, fi: float, j: int, fj: float) -> tuple:
+    """Five values: fi at i, fj at j, 0 elsewhere."""
+    return (fi if i == 0 else (fj if j == 0 else 0.0), fi if i == 1 else (fj if j == 1 else 0.0),
+            fi if i == 2 else (fj if j == 2 else 0.0), fi if i == 3 else (fj if j == 3 else 0.0),
+            fi if i == 4 else (fj if j == 4 else 0.0))
 
 
 @kernel

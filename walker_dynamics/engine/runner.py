@@ -1,4 +1,7 @@
-"""Fixed-rate runner of the walker model: the one code path of model_node and of offline runs (ROS-free).
+"""Fixed-rate runner of the walker model for model_node: one sample or one tick per call (ROS-free).
+
+The rules themselves are the compiled kernels of ``engine.rules``, which ``engine.loop`` runs over a
+whole bag for offline runs: the live node and the offline path share them.
 
 Times are seconds on one clock: the node clock live (sim time when replaying), the recorded stamps
 offline. Wrenches arrive in each load cell's own axes, are rotated into frame-1 axes (x right along
@@ -9,6 +12,8 @@ until the next accepted sample. ``tick(now)`` then advances the model on a fixed
 Input handling (also in docs/model_node.md):
 - non-finite, absurd (|F| > max_force N or |T| > max_torque N·m) and out-of-order samples (header
   stamp older than the last accepted one of that handle) are dropped and counted, never integrated;
+  ``resync_after`` out-of-order samples in a row re-anchor the order (a stamp from the future, a
+  sensor clock that jumped back), so a handle is never locked out;
 - a handle with no accepted sample for more than ``input_timeout`` s is *stale*: its wrench counts
   as zero (the user let go) until a good sample arrives again;
 - a clock that jumps backwards (a bag looping) resets the model to the initial pose;
@@ -26,8 +31,10 @@ from typing import Sequence
 
 import numpy as np
 
-from walker_dynamics.model import NonFiniteStateError, SingularSystemError, WalkerModel, WalkerState
-from walker_dynamics.model.frames import wrench_to_frame1
+from walker_dynamics.model import WalkerModel, WalkerState
+from walker_dynamics.model.integrator import STATE_SIZE
+
+from . import rules
 
 HANDLES = ('left', 'right')
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -70,6 +77,7 @@ class RunnerConfig:
     max_force: float = 1500.0
     max_torque: float = 300.0
     max_catchup_ticks: int = 10
+    resync_after: int = 3
     mounting: dict[str, tuple[float, ...]] = field(
         default_factory=lambda: {handle: IDENTITY_ROTATION for handle in HANDLES})
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -82,6 +90,7 @@ class RunnerConfig:
         _require(self.max_force, 'max_force', self.max_force > 0.0, 'must be > 0 N')
         _require(self.max_torque, 'max_torque', self.max_torque > 0.0, 'must be > 0 N·m')
         _require_int(self.max_catchup_ticks, 'max_catchup_ticks', 1, 10000)
+        _require_int(self.resync_after, 'resync_after', 1, 1000)
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
         if len(self.initial_pose) != 3:
@@ -99,6 +108,13 @@ class RunnerConfig:
         """s, one model step."""
         return 1.0 / (self.rate_hz * self.substeps)
 
+    def settings(self) -> np.ndarray:
+        """The settings array of the rule kernels (``rules.SETTINGS_SIZE``)."""
+        values = [self.period, self.dt, self.substeps, self.input_timeout, self.max_force, self.max_torque,
+                  self.max_catchup_ticks, self.resync_after, *self.initial_pose,
+                  *self.mounting['left'], *self.mounting['right']]
+        return np.array(values, dtype=np.float64)
+
 
 @dataclass
 class HandleCounters:
@@ -109,6 +125,8 @@ class HandleCounters:
     non_finite: int = 0
     absurd: int = 0
     out_of_order: int = 0
+    resyncs: int = 0
+    """out-of-order runs that re-anchored the order (the sample is counted as accepted)."""
 
     @property
     def dropped(self) -> int:
@@ -129,17 +147,12 @@ class RunnerCounters:
     time_resets: int = 0
     failed_steps: int = 0
 
-    def snapshot(self) -> 'RunnerCounters':
-        """An independent copy (a plain attribute copy: deepcopy or dataclasses.replace cost more per tick)."""
-        copy = _shallow_copy(self)
-        copy.handles = {h: _shallow_copy(c) for h, c in self.handles.items()}
-        return copy
-
-
-def _shallow_copy(counters):
-    copy = object.__new__(type(counters))
-    copy.__dict__.update(counters.__dict__)
-    return copy
+    @classmethod
+    def of(cls, counts: Sequence[int]) -> 'RunnerCounters':
+        """The counters in a counts array of the rule kernels (``rules.COUNTS_SIZE``)."""
+        values = [int(v) for v in counts]
+        handles = {handle: HandleCounters(*values[6 * h:6 * h + 6]) for h, handle in enumerate(HANDLES)}
+        return cls(handles, *values[rules.TICKS:rules.FAILED_STEPS + 1])
 
 
 @dataclass(frozen=True)
@@ -165,25 +178,17 @@ class TickResult:
 class ModelRunner:
     """Holds the model, its state and the latest wrench per handle; advances on a fixed grid.
 
-    The per-sample path (``on_wrench``, up to a few kHz) works on plain floats: the settings are
-    validated once by RunnerConfig and copied into attributes here, and a mounting equal to the
-    identity is not multiplied out.
+    A thin shell over the rule kernels: the settings, the held wrenches, stamps and the time grid
+    and the counters are the arrays that ``engine.rules`` reads and writes.
     """
 
     def __init__(self, model: WalkerModel, config: RunnerConfig):
         self.model = model
         self.config = config
-        self._rotations = {h: None if tuple(config.mounting[h]) == IDENTITY_ROTATION
-                           else np.asarray(config.mounting[h], dtype=float).reshape(3, 3).tolist()
-                           for h in HANDLES}
-        self._max_force = config.max_force
-        self._max_torque = config.max_torque
-        self._timeout = config.input_timeout
-        self._period = config.period
-        self._dt = config.dt
-        self._substeps = config.substeps
-        self.counters = RunnerCounters()
-        self._counts = self.counters.handles
+        self._settings = config.settings()
+        self._memory = np.empty(rules.MEMORY_SIZE)
+        self._counts = np.zeros(rules.COUNTS_SIZE, dtype=np.int64)
+        self._used = np.zeros(12)
         self.reset()
 
     @property
@@ -191,16 +196,25 @@ class ModelRunner:
         """The current model state."""
         return self._state
 
+    @property
+    def counters(self) -> RunnerCounters:
+        """A snapshot of the counters."""
+        return RunnerCounters.of(self._counts)
+
     def reset(self) -> None:
         """Back to the initial pose, caster trailing, at rest; forget held wrenches and the time grid."""
-        x_w, y_w, theta_w = self.config.initial_pose
-        self._state = self.model.initial_state(x_w=x_w, y_w=y_w, theta_w=theta_w, theta_c=math.pi)
-        self._held: dict[str, tuple[float, ...]] = {handle: _ZERO_WRENCH for handle in HANDLES}
-        self._last_stamp: dict[str, float | None] = {handle: None for handle in HANDLES}
-        self._last_arrival: dict[str, float | None] = {handle: None for handle in HANDLES}
-        self._grid_start: float | None = None
-        self._periods = 0
-        self._last_now: float | None = None
+        packed = np.empty(STATE_SIZE)
+        rules.reset(self.model.constants, self._settings, self._memory, packed)
+        self._state = WalkerState(packed)
+
+    def update(self, model: WalkerModel | None = None, config: RunnerConfig | None = None) -> None:
+        """Use another model (new parameters) and/or config from the next tick on; the state, the held
+        wrenches and the time grid are kept (the contact memory carries over)."""
+        if model is not None:
+            self.model = model
+        if config is not None:
+            self.config = config
+            self._settings = config.settings()
 
     def on_wrench(self, handle: str, stamp: float, wrench: Sequence[float],
                   arrival: float | None = None) -> DropReason | None:
@@ -210,100 +224,50 @@ class ModelRunner:
         ``stamp``) tells when it came, for the stale timeout. Returns None if the sample is held,
         else why it was dropped.
         """
-        counts = self._counts.get(handle)
-        if counts is None:
+        index = _HANDLE_INDEX.get(handle)
+        if index is None:
             raise UnknownHandleError(handle)
-        counts.received += 1
-        fx, fy, fz, tx, ty, tz = wrench
-        if arrival is None:
-            arrival = stamp
-        # a sum of finite numbers is finite unless it overflows: only then look at each one
-        if not (math.isfinite(fx + fy + fz + tx + ty + tz + stamp + arrival)
-                or all(math.isfinite(v) for v in (fx, fy, fz, tx, ty, tz, stamp, arrival))):
-            counts.non_finite += 1
-            return DropReason.NON_FINITE
-        if math.hypot(fx, fy, fz) > self._max_force or math.hypot(tx, ty, tz) > self._max_torque:
-            counts.absurd += 1
-            return DropReason.ABSURD
-        last = self._last_stamp[handle]
-        if last is not None and stamp < last:
-            counts.out_of_order += 1
-            return DropReason.OUT_OF_ORDER
-        counts.accepted += 1
-        rotation = self._rotations[handle]
-        if rotation is None:  # + 0.0: the same -0.0 → 0.0 as the sum of the matrix product
-            self._held[handle] = (fx + 0.0, fy + 0.0, fz + 0.0, tx + 0.0, ty + 0.0, tz + 0.0)
-        else:
-            self._held[handle] = tuple(wrench_to_frame1(rotation, (fx, fy, fz, tx, ty, tz)))
-        self._last_stamp[handle] = stamp
-        self._last_arrival[handle] = arrival
-        return None
+        values = np.asarray(wrench, dtype=np.float64)
+        if values.shape != (6,):
+            raise ValueError(f'a wrench needs 6 numbers (Fx, Fy, Fz, Tx, Ty, Tz), got {wrench!r}')
+        verdict = rules.take_sample(self._settings, self._memory, self._counts, index, float(stamp),
+                                    float(stamp if arrival is None else arrival), values)
+        return _DROP_REASONS[verdict]
 
     def held_wrench(self, handle: str) -> np.ndarray:
         """The latest accepted wrench of ``handle`` in frame-1 axes (N, N·m), staleness ignored."""
-        return np.array(self._held[handle], dtype=float)
+        at = 10 * _HANDLE_INDEX[handle]
+        return self._memory[at:at + 6].copy()
 
     def used_wrenches(self, stale: tuple[bool, bool]) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """The wrenches a tick with these stale flags integrates: held, or zero while stale (frame 1)."""
-        return (_ZERO_WRENCH if stale[0] else self._held[HANDLES[0]],
-                _ZERO_WRENCH if stale[1] else self._held[HANDLES[1]])
+        memory = self._memory
+        return (_ZERO_WRENCH if stale[0] else tuple(memory[0:6].tolist()),
+                _ZERO_WRENCH if stale[1] else tuple(memory[10:16].tolist()))
 
     def tick(self, now: float) -> TickResult:
         """Advance the model from the last tick to ``now`` (s) in whole periods; see the module doc."""
         started = time.perf_counter()
         if not math.isfinite(now):
             raise ValueError(f'tick time must be finite, got {now!r}')
-        time_reset = self._last_now is not None and now < self._last_now
-        if time_reset:
-            self.counters.time_resets += 1
-            self.reset()
-        self._last_now = now
-        arrivals = self._last_arrival
-        if self._grid_start is None:
-            self._grid_start = now
-            for handle in HANDLES:
-                if arrivals[handle] is None:
-                    arrivals[handle] = now
-        stale = (now - arrivals['left'] > self._timeout, now - arrivals['right'] > self._timeout)
-        periods = self._periods_due(now)
-        left, right = self.used_wrenches(stale)
-        steps = 0
-        state = self._state
-        step, dt = self.model.step, self._dt
-        try:
-            for _ in range(periods * self._substeps):
-                state = step(state, left, right, dt)
-                steps += 1
-        except (NonFiniteStateError, SingularSystemError):
-            self.counters.failed_steps += 1
-        self._state = state
-        self.counters.ticks += 1
-        self.counters.steps += steps
+        packed = self._state.packed.copy()
+        stamp, steps, stale_left, stale_right, time_reset = rules.tick(
+            self.model.constants, self._settings, self._memory, self._counts, packed, float(now), self._used)
+        self._state = state = WalkerState(packed)
         return TickResult(
-            stamp=self._grid_start + self._periods * self._period,
+            stamp=stamp,
             state=state,
             steps=steps,
-            stale=stale,
+            stale=(stale_left, stale_right),
             time_reset=time_reset,
-            counters=self.counters.snapshot(),
-            constraint_residual=float(self.model.constraint_residual(state)),
+            counters=RunnerCounters.of(self._counts),
+            constraint_residual=self.model.constraint_residual(state),
             step_time=time.perf_counter() - started,
         )
 
-    def _periods_due(self, now: float) -> int:
-        """Whole periods to integrate now (grid rounding absorbs timer jitter below half a period)."""
-        due = round((now - self._grid_start) / self._period) - self._periods
-        if due <= 0:
-            return 0
-        if due > 1:
-            self.counters.overruns += 1
-        if due > self.config.max_catchup_ticks:
-            skipped = due - self.config.max_catchup_ticks
-            self.counters.skipped_periods += skipped
-            self._grid_start += skipped * self._period
-            due = self.config.max_catchup_ticks
-        self._periods += due
-        return due
+
+_HANDLE_INDEX = {handle: index for index, handle in enumerate(HANDLES)}
+_DROP_REASONS = (None, DropReason.NON_FINITE, DropReason.ABSURD, DropReason.OUT_OF_ORDER)
 
 
 def _require(value: float, name: str, condition: bool, message: str) -> None:

@@ -1,0 +1,13 @@
+"""The runner of the walker model (ROS-free): input rules, fixed tick grid, whole-bag loop.
+
+- ``rules``: the compiled kernels of the sample and timing rules (one source for both paths);
+- ``runner.ModelRunner``: one sample or one tick per call, for model_node;
+- ``loop.run_loop``: a whole bag's samples in one compiled call, for offline runs.
+"""
+from .runner import (
+    HANDLES, IDENTITY_ROTATION, ROTATION_TOLERANCE, DropReason, HandleCounters, InvalidRunnerParameterError,
+    ModelRunner, RunnerConfig, RunnerCounters, TickResult, UnknownHandleError)
+
+__all__ = ['DropReason', 'HANDLES', 'HandleCounters', 'IDENTITY_ROTATION', 'InvalidRunnerParameterError',
+           'ModelRunner', 'ROTATION_TOLERANCE', 'RunnerConfig', 'RunnerCounters', 'TickResult',
+           'UnknownHandleError']

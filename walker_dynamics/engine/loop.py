@@ -1,0 +1,108 @@
+"""The whole-bag loop: the runner's rules over arrays of samples in one compiled call (offline runs).
+
+Messages come in bag order as arrays: receive time (ns, the bag clock), handle (0 left, 1 right; −1 for
+a message that only advances the clock, e.g. one that could not be decoded), header stamp (s) and the
+wrench in the load cell's axes (N, N·m). The bag clock drives a tick timer of period ``period_ns`` as
+it drives model_node's timer on sim time (``replay`` publishes a message, then ``/clock``):
+
+- a sample arrives at the clock before it; the first message starts the grid with a tick;
+- later ticks fire at the first clock value at or past each multiple of the period (the rules round
+  onto the grid and catch up after gaps).
+
+Each tick calls ``rules.tick`` exactly as ``runner.ModelRunner.tick`` does, so a bag gives tick for
+tick what model_node gives when the bag is replayed into it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from walker_dynamics.model import WalkerModel
+from walker_dynamics.model.integrator import STATE_SIZE, constraint_residual
+from walker_dynamics.model.jit import kernel
+
+from . import rules
+from .runner import RunnerConfig
+
+INFO_STAMP, INFO_STEPS, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_TIME_RESET, INFO_RESIDUAL = range(6)
+"""Columns of ``LoopResult.info``: grid stamp (s), steps, stale flags, clock jumped back, residual (m/s)."""
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    """One row per tick: the bag clock (ns), ``info`` (INFO_* columns), the packed state after the
+    tick (``integrator.STATE_SIZE``), the wrenches it integrated (left, right in frame 1) and the
+    runner's counts (``rules.COUNTS_SIZE``, cumulative)."""
+
+    clock_ns: np.ndarray
+    info: np.ndarray
+    states: np.ndarray
+    used: np.ndarray
+    counts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.clock_ns)
+
+
+def run_loop(model: WalkerModel, config: RunnerConfig, times_ns: np.ndarray, handles: np.ndarray,
+             stamps: np.ndarray, wrenches: np.ndarray) -> LoopResult:
+    """Run the model over a bag's samples (see the module doc); arrays of equal length, bag order."""
+    times_ns = np.ascontiguousarray(times_ns, dtype=np.int64)
+    count = len(times_ns)
+    period_ns = int(round(1e9 / config.rate_hz))
+    ticks = 0 if count == 0 else int(times_ns.max() // period_ns - times_ns[0] // period_ns + 2)
+    out = LoopResult(np.zeros(ticks, np.int64), np.zeros((ticks, 6)), np.zeros((ticks, STATE_SIZE)),
+                     np.zeros((ticks, 12)), np.zeros((ticks, rules.COUNTS_SIZE), np.int64))
+    if count == 0:
+        return out
+    settings = config.settings()
+    memory = np.empty(rules.MEMORY_SIZE)
+    counts = np.zeros(rules.COUNTS_SIZE, np.int64)
+    state = np.empty(STATE_SIZE)
+    rules.reset(model.constants, settings, memory, state)
+    done = _loop(model.constants, settings, memory, counts, state, times_ns,
+                 np.ascontiguousarray(handles, dtype=np.int64), np.ascontiguousarray(stamps, dtype=np.float64),
+                 np.ascontiguousarray(wrenches, dtype=np.float64).reshape(count, 6), period_ns,
+                 out.clock_ns, out.info, out.states, out.used, out.counts)
+    return LoopResult(out.clock_ns[:done], out.info[:done], out.states[:done], out.used[:done], out.counts[:done])
+
+
+@kernel
+def _loop(p, settings, memory, counts, state, times_ns, handles, stamps, wrenches, period_ns,
+          clock_out, info_out, states_out, used_out, counts_out) -> int:
+    """The loop of ``run_loop``; returns the number of ticks written."""
+    ticks = 0
+    clock = times_ns[0]
+    ticks = _tick(p, settings, memory, counts, state, clock, ticks, clock_out, info_out, states_out,
+                  used_out, counts_out)
+    next_fire = (clock // period_ns + 1) * period_ns
+    for k in range(len(times_ns)):
+        if handles[k] >= 0:
+            rules.take_sample(settings, memory, counts, handles[k], stamps[k], clock * 1e-9, wrenches[k])
+        if times_ns[k] > clock:
+            clock = times_ns[k]
+        if clock >= next_fire:    # a timer on the bag clock, phase anchored at time 0 like rcl's
+            ticks = _tick(p, settings, memory, counts, state, clock, ticks, clock_out, info_out, states_out,
+                          used_out, counts_out)
+            next_fire = (clock // period_ns + 1) * period_ns
+    return ticks
+
+
+@kernel
+def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, states_out, used_out,
+          counts_out) -> int:
+    """One tick at bag time ``clock`` (ns), recorded in row ``row``; returns the next row."""
+    stamp, steps, stale_left, stale_right, time_reset = rules.tick(
+        p, settings, memory, counts, state, clock * 1e-9, used_out[row])
+    clock_out[row] = clock
+    info = info_out[row]
+    info[INFO_STAMP] = stamp
+    info[INFO_STEPS] = steps
+    info[INFO_STALE_LEFT] = 1.0 if stale_left else 0.0
+    info[INFO_STALE_RIGHT] = 1.0 if stale_right else 0.0
+    info[INFO_TIME_RESET] = 1.0 if time_reset else 0.0
+    info[INFO_RESIDUAL] = constraint_residual(p, state)
+    states_out[row, :] = state
+    counts_out[row, :] = counts
+    return row + 1
