@@ -9,7 +9,8 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from std_msgs.msg import String
 
-from walker_dynamics.bags import BagOpenError, BagReader, BagWriter, header_stamp_ns
+from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
+from walker_dynamics.cdr import header_stamp_ns
 
 LEFT = '/walker/left_handle/wrench'
 ODOM = '/walker/predicted_odom'

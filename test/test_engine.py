@@ -15,7 +15,7 @@ from walker_dynamics.messages import (
     NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
     stamp_to_seconds, tick_messages, wrench_to_array)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState
-from walker_dynamics.model.frames import odometry_from_state, wrench_to_frame1
+from walker_dynamics.model.frames import odometry_from_state
 
 from ros_fixtures import REPO
 
@@ -177,8 +177,8 @@ def test_identity_mounting_holds_exactly_what_the_matrix_product_gives(wrench):
     """The identity shortcut equals R·v bit for bit (the product's sum turns -0.0 into 0.0)."""
     runner = make_runner()
     runner.on_wrench('left', 0.0, wrench)
-    identity = [list(IDENTITY_ROTATION[3 * i:3 * i + 3]) for i in range(3)]
-    expected = wrench_to_frame1(identity, wrench)
+    identity = [IDENTITY_ROTATION[3 * i:3 * i + 3] for i in range(3)]
+    expected = [sum(identity[i][j] * wrench[3 * part + j] for j in range(3)) for part in range(2) for i in range(3)]
     held = runner.held_wrench('left')
     assert [math.copysign(1.0, v) for v in held] == [math.copysign(1.0, v) for v in expected]
     np.testing.assert_array_equal(held, expected)

@@ -10,6 +10,7 @@ Times are bag receive times in integer nanoseconds (``time_ns``); header stamps 
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import shutil
 import sqlite3
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
+import numpy as np
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
@@ -30,7 +32,7 @@ from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderE
                              Writer, WriterError)
 from rosbags.typesys import Stores, get_typestore
 
-from walker_dynamics.cdr import header_stamp_ns
+from walker_dynamics.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
 
 STORAGE_FORMATS = ('sqlite3', 'mcap')
 """Storage identifiers accepted by :class:`BagWriter` (the two a ROS 2 Jazzy user meets)."""
@@ -256,6 +258,34 @@ class BagWriter:
         data = msg if isinstance(msg, (bytes, bytearray, memoryview)) else serialize_message(msg)
         self._writer.write(connection, int(time_ns), data)
 
+    def write_many(self, topics: Sequence[str], times_ns: Sequence[int], datas: Sequence[bytes]) -> None:
+        """Write serialized messages in bag-time order: message i on ``topics[i]`` at ``times_ns[i]``.
+
+        The same bag as ``write`` for each message; mcap and sqlite3 storages are fed in bulk
+        (mcap: message records built and indexed a chunk at a time; sqlite3: one executemany).
+        """
+        connections = [self._connections.get(topic) for topic in dict.fromkeys(topics)]
+        if None in connections:
+            missing = [t for t in dict.fromkeys(topics) if self._connections.get(t) is None]
+            raise BagWriteError(f'topic {missing[0]} was not added to {self.path}')
+        times = [int(t) for t in times_ns]
+        ids = [self._connections[topic].id for topic in topics]
+        writer, storage = self._writer, self._writer.storage
+        if times and writer.compression_mode == CompressionMode.NONE and _bulk_storage(storage):
+            for connection in connections:
+                writer.counts[connection.id] += ids.count(connection.id)
+            writer.min_timestamp = min(writer.min_timestamp, min(times))
+            writer.max_timestamp = max(writer.max_timestamp, max(times))
+            if hasattr(storage, 'cursor'):
+                storage.cursor.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)',
+                                           zip(ids, times, datas))
+            else:
+                _mcap_write_many(storage, ids, times, datas)
+            return
+        by_id = {self._connections[topic].id: self._connections[topic] for topic in topics}
+        for cid, time_ns, data in zip(ids, times, datas):
+            writer.write(by_id[cid], time_ns, data)
+
     def close(self) -> None:
         """Finish the storage file and write ``metadata.yaml``."""
         self._writer.close()
@@ -265,6 +295,43 @@ class BagWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
+
+
+_MCAP_MESSAGE = struct.Struct('<BQHIQQ')
+_MCAP_CHUNK_SIZE = 2**20
+
+
+def _bulk_storage(storage) -> bool:
+    """The rosbags storage writers whose state ``write_many`` knows (else it writes message by message)."""
+    if hasattr(storage, 'cursor'):
+        return True
+    return all(hasattr(storage, name) for name in ('chunk', 'channel_stats', 'close_chunk', 'message_start_time'))
+
+
+def _mcap_write_many(storage, ids: list[int], times: list[int], datas: Sequence[bytes]) -> None:
+    """Append message records to rosbags' pending mcap chunk as its ``write`` does, a chunk at a time."""
+    pack, start = _MCAP_MESSAGE.pack, 0
+    while start < len(ids):
+        chunk = storage.chunk
+        offset = chunk.bio.tell()
+        end, records = start, []
+        while end < len(ids) and offset < _MCAP_CHUNK_SIZE:
+            cid, time_ns, data = ids[end], times[end], datas[end]
+            chunk.msgs[cid].append((time_ns, offset))
+            record = pack(0x05, 22 + len(data), cid, 0, time_ns, time_ns) + data
+            records.append(record)
+            offset += len(record)
+            storage.channel_stats[cid] += 1
+            end += 1
+        chunk.bio.write(b''.join(records))
+        first, last = min(times[start:end]), max(times[start:end])
+        chunk.message_start_time = min(chunk.message_start_time, first)
+        chunk.message_end_time = max(chunk.message_end_time, last)
+        storage.message_start_time = min(storage.message_start_time, first)
+        storage.message_end_time = max(storage.message_end_time, last)
+        if chunk.bio.tell() > _MCAP_CHUNK_SIZE:
+            storage.close_chunk()
+        start = end
 
 
 class BagReader:
@@ -375,33 +442,33 @@ class BagReader:
         type is installed is yielded. Gaps and header stamps going backwards are reported; the
         messages themselves are still yielded (the consumer decides, as a subscriber would).
         """
+        for raw, rows, classes in self.blocks(expected):
+            topics = raw.topics
+            for i in rows.tolist():
+                topic = topics[raw.connection[i]]
+                yield BagMessage(topic, int(raw.time_ns[i]), raw.data(i), classes[topic])
+
+    def blocks(self, expected: Optional[Mapping[str, type]] = None,
+               ) -> Iterator[tuple[RawMessages, np.ndarray, dict[str, type]]]:
+        """The bag in blocks of raw messages (one block when the storage reads in bulk): each block,
+        the indices of its messages of the selected topics (bag order), and topic → class.
+
+        The same selection and the same reports as ``messages`` (which is built on this).
+        """
         classes = self._select(expected)
-        last_time: dict[str, int] = {}
-        last_stamp: dict[str, int] = {}
-        with_header = {t: _has_header(c) for t, c in classes.items()}
+        order = _OrderCheck(self, {t: _has_header(c) for t, c in classes.items()})
         skipped: Counter = Counter()
-        for topic, time_ns, data in self._raw():
-            msg_type = classes.get(topic)
-            if msg_type is None:
-                skipped[topic] += 1
-                continue
-            previous = last_time.get(topic)
-            if previous is not None and time_ns - previous > self.gap_ns:
-                self._issue('gap', topic, previous,
-                            f'no message for {(time_ns - previous) / 1e9:.3f} s from '
-                            f'{self._rel(previous):.3f} s to {self._rel(time_ns):.3f} s')
-            last_time[topic] = time_ns
-            if with_header[topic] and len(data) >= 12:
-                stamp = header_stamp_ns(data)
-                if stamp < last_stamp.get(topic, stamp):
-                    self._issue('out_of_order', topic, time_ns,
-                                f'header.stamp goes back {(last_stamp[topic] - stamp) / 1e9:.6f} s '
-                                f'at {self._rel(time_ns):.3f} s')
-                last_stamp[topic] = max(stamp, last_stamp.get(topic, stamp))
-            yield BagMessage(topic, time_ns, data, msg_type)
+        for raw in self._raw_blocks():
+            wanted = np.array([topic in classes for topic in raw.topics], dtype=bool)
+            selected = wanted[raw.connection] if len(raw.topics) else np.zeros(0, bool)
+            for index in np.flatnonzero(~wanted):
+                skipped[raw.topics[index]] += int(np.count_nonzero(raw.connection == index))
+            rows = np.flatnonzero(selected)
+            order.check(raw, rows)
+            yield raw, rows, classes
         reported = {i.topic for i in self.issues if i.kind in ('wrong_type', 'unknown_type')}
         for topic, count in sorted(skipped.items()):
-            if topic not in reported:
+            if topic not in reported and count:
                 self._issue('foreign_topic', topic, None,
                             f'{count} messages of {self.topics[topic].msgtype} not used')
 
@@ -434,15 +501,41 @@ class BagReader:
                     self._issue('missing_topic', name, None, 'not in the bag')
         return classes
 
-    def _raw(self) -> Iterator[tuple[str, int, bytes]]:
+    def _raw_blocks(self) -> Iterator[RawMessages]:
+        """The storage files read in bulk where they are intact (one block each), else message by
+        message through rosbags (or the salvaged sqlite file) in blocks of BLOCK messages."""
         if self._reader is not None:
-            try:
-                for connection, time_ns, data in self._reader.messages():
-                    yield connection.topic, time_ns, data
-            except (ReaderError, OSError, ValueError) as err:
-                self._issue('truncated', '', None, f'reading stopped: {err}')
+            paths = self._storage_paths()
+            if paths:
+                try:
+                    yield from (scan_mcap(path) if path.suffix == '.mcap' else self._bulk_sqlite(path)
+                                for path in paths)
+                    return
+                except (BulkReadError, sqlite3.DatabaseError, OSError):
+                    pass   # read it the slow way below: it reports what is wrong
+            yield from _in_blocks(self._raw())
             return
-        yield from self._raw_sqlite()
+        yield from _in_blocks(self._raw_sqlite())
+
+    def _storage_paths(self) -> list[Path]:
+        """The storage files of an uncompressed bag that rosbags opened (none if compressed)."""
+        if self._reader.compression_mode:
+            return []
+        storage = self._reader.storage
+        files = getattr(storage, 'files', None)
+        return [storage.path / f['path'] for f in files] if files is not None else [Path(storage.path)]
+
+    @staticmethod
+    def _bulk_sqlite(path: Path) -> RawMessages:
+        with contextlib.closing(sqlite3.connect(f'file:{path}?mode=ro', uri=True)) as connection:
+            return read_sqlite(connection)
+
+    def _raw(self) -> Iterator[tuple[str, int, bytes]]:
+        try:
+            for connection, time_ns, data in self._reader.messages():
+                yield connection.topic, time_ns, data
+        except (ReaderError, OSError, ValueError) as err:
+            self._issue('truncated', '', None, f'reading stopped: {err}')
 
     def _raw_sqlite(self) -> Iterator[tuple[str, int, bytes]]:
         assert self._sqlite is not None
@@ -506,6 +599,74 @@ class BagReader:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
+
+
+BLOCK = 2000
+"""Messages per block when a bag is read message by message."""
+
+
+def _in_blocks(messages: Iterator[tuple[str, int, bytes]]) -> Iterator[RawMessages]:
+    """(topic, time_ns, data) tuples gathered into RawMessages blocks of BLOCK messages."""
+    block: list[tuple[str, int, bytes]] = []
+    for message in messages:
+        block.append(message)
+        if len(block) == BLOCK:
+            yield _block(block)
+            block = []
+    if block:
+        yield _block(block)
+
+
+def _block(messages: list[tuple[str, int, bytes]]) -> RawMessages:
+    topics = tuple(dict.fromkeys(topic for topic, _, _ in messages))
+    index = {topic: i for i, topic in enumerate(topics)}
+    length = np.array([len(data) for _, _, data in messages], dtype=np.int64)
+    offset = np.zeros(len(messages), np.int64)
+    np.cumsum(length[:-1], out=offset[1:])
+    return RawMessages(topics, np.array([index[t] for t, _, _ in messages], dtype=np.int64),
+                       np.array([t for _, t, _ in messages], dtype=np.int64),
+                       np.frombuffer(b''.join(data for _, _, data in messages), dtype=np.uint8), offset, length)
+
+
+class _OrderCheck:
+    """Reports gaps (a topic silent for longer than the reader's gap) and header stamps going backwards,
+    block by block, in message order."""
+
+    def __init__(self, reader: 'BagReader', with_header: dict[str, bool]) -> None:
+        self.reader = reader
+        self.with_header = with_header
+        self.last_time: dict[str, int] = {}
+        self.last_stamp: dict[str, int] = {}
+
+    def check(self, raw: RawMessages, rows: np.ndarray) -> None:
+        found: list[tuple[int, str, str, int, str]] = []
+        reader = self.reader
+        for index, topic in enumerate(raw.topics):
+            mine = rows[raw.connection[rows] == index]
+            if not len(mine):
+                continue
+            times = raw.time_ns[mine]
+            before = np.concatenate(([self.last_time.get(topic, times[0])], times[:-1]))
+            for k in np.flatnonzero(times - before > reader.gap_ns):
+                previous, now = int(before[k]), int(times[k])
+                found.append((int(mine[k]), 'gap', topic, previous,
+                              f'no message for {(now - previous) / 1e9:.3f} s from '
+                              f'{reader._rel(previous):.3f} s to {reader._rel(now):.3f} s'))
+            self.last_time[topic] = int(times[-1])
+            if not self.with_header.get(topic):
+                continue
+            stamped = mine[raw.length[mine] >= 12]
+            if not len(stamped):
+                continue
+            stamps = header_stamps_ns(raw.buffer, raw.offset[stamped])
+            high = np.maximum.accumulate(np.concatenate(([self.last_stamp.get(topic, stamps[0])], stamps)))
+            for k in np.flatnonzero(stamps < high[:-1]):
+                found.append((int(stamped[k]), 'out_of_order', topic, int(raw.time_ns[stamped[k]]),
+                              f'header.stamp goes back {(int(high[k]) - int(stamps[k])) / 1e9:.6f} s '
+                              f'at {reader._rel(int(raw.time_ns[stamped[k]])):.3f} s'))
+            self.last_stamp[topic] = int(high[-1])
+        for _, kind, topic, time_ns, detail in sorted(found, key=lambda issue: issue[0]):
+            reader._issue(kind, topic, time_ns, detail)
 
 
 def _repair_mcap(source: Path, target: Path) -> tuple[int, int]:

@@ -24,12 +24,13 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple, Optional
 
+import numpy as np
+
 _BYTE_ORDER = {b'\x00\x01': '<', b'\x00\x00': '>'}  # CDR little / big endian encapsulation ids
 _PAYLOAD = 4           # the encapsulation header precedes the CDR payload
 _STRING_START = 16     # offset of the frame_id characters (after sec, nanosec, length)
 _LENGTH = {kind: struct.Struct(order + 'I') for kind, order in _BYTE_ORDER.items()}
 _LAYOUTS: dict[tuple[bytes, int], struct.Struct] = {}
-_STAMP_LITTLE, _STAMP_BIG = struct.Struct('<iI'), struct.Struct('>iI')
 
 
 class WrenchSample(NamedTuple):
@@ -83,13 +84,10 @@ def unpack_wrench_stamped(data: bytes) -> Optional[WrenchSample]:
 
 
 def header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header.
-
-    The stamp (int32 sec, uint32 nanosec) follows the 4-byte encapsulation header, whose second
-    byte tells the byte order (1 = little endian).
-    """
-    sec, nanosec = (_STAMP_LITTLE if data[1] == 1 else _STAMP_BIG).unpack_from(data, _PAYLOAD)
-    return sec * 1_000_000_000 + nanosec
+    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header
+    (``bulk.header_stamps_ns`` for one message)."""
+    from walker_dynamics.bulk import header_stamps_ns
+    return int(header_stamps_ns(np.frombuffer(data, dtype=np.uint8), np.zeros(1, np.int64))[0])
 
 
 LITTLE_ENDIAN_HEADER = b'\x00\x01\x00\x00'

@@ -19,12 +19,13 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header, UInt8
 
+from walker_dynamics.bulk import pack_records
 from walker_dynamics.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
     unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.model import LIFTED_BIT, slip_mode_byte  # noqa: F401 (LIFTED_BIT re-exported)
-from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.frames import tick_values
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
 ODOMETRY_TOPIC = '/walker/predicted_odom'
@@ -135,16 +136,14 @@ class TickOutputs(NamedTuple):
 
 def tick_outputs(result: TickResult) -> TickOutputs:
     """What one tick publishes; raises NonFiniteOutputError rather than carry NaN/Inf."""
-    state = result.state
-    q, qd = _floats(state.q), _floats(state.qd)
-    x, y, yaw, v_forward, v_left, yaw_rate = _finite('odometry', odometry_from_state(q, qd))
-    theta_c, theta_c_rate = _finite('caster joint', (q[3], qd[3]))
-    n1, n2, n3 = _finite('normal forces', _floats(state.normal_forces))
-    lam1, lam2 = _finite('constraint forces', _floats(state.lam))
+    values = tick_values(result.state.packed)
+    if not math.isfinite(sum(values)):
+        _finite('odometry', values[0:8])
+        _finite('caster joint', values[8:10])
+        _finite('normal forces', values[10:13])
+        _finite('constraint forces', values[13:15])
     sec, nanosec = stamp_parts(result.stamp)
-    return TickOutputs(sec, nanosec, x, y, yaw, math.sin(yaw / 2.0), math.cos(yaw / 2.0),
-                       v_forward, v_left, yaw_rate, theta_c, theta_c_rate, n1, n2, n3, lam1, lam2,
-                       slip_mode_byte(state))
+    return TickOutputs(sec, nanosec, *values[:15], int(values[15]))
 
 
 def tick_messages(result: TickResult, config: OutputConfig) -> TickMessages:
@@ -210,6 +209,23 @@ class TickEncoder:
             self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.n1, out.n2, out.n3),
             self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.lam1, out.lam2, 0.0),
             self._byte(LITTLE_ENDIAN_HEADER, out.slip_mode),
+        )
+
+    def encode_many(self, sec: np.ndarray, nanosec: np.ndarray, values: np.ndarray) -> tuple[list[bytes], ...]:
+        """``encode`` for many ticks at once: stamps (sec, nanosec) and rows of ``frames.TICK_VALUES``;
+        the five lists of serialized messages, the same bytes as ``encode`` gives tick by tick."""
+        (x, y, _yaw, qz, qw, v_forward, v_left, yaw_rate, theta_c, theta_c_rate, n1, n2, n3, lam1, lam2,
+         slip_mode) = values.T
+        base, zero = self._base_frame, 0.0
+        return (
+            pack_records(self._odometry.__self__, [
+                LITTLE_ENDIAN_HEADER, sec, nanosec, *self._odom_frames, x, y, zero, zero, zero, qz, qw,
+                *self._pose_covariance, v_forward, v_left, zero, zero, zero, yaw_rate, *self._twist_covariance]),
+            pack_records(self._joint.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
+                                                1, theta_c, 1, theta_c_rate, 0]),
+            pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, n1, n2, n3]),
+            pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
+            pack_records(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
         )
 
 
@@ -309,11 +325,6 @@ def _finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
     if not all(map(math.isfinite, numbers)):
         raise NonFiniteOutputError(f'{what} not finite: {tuple(numbers)}')
     return numbers
-
-
-def _floats(values) -> list[float]:
-    """A state vector (numpy array or sequence) as Python floats."""
-    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
 def _diagonal_covariance(diagonal: tuple[float, ...]) -> list[float]:

@@ -17,6 +17,7 @@ directory and moved into DIR once all are complete: a failure or Ctrl-C leaves D
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import csv
 import math
@@ -37,18 +38,23 @@ from nav_msgs.msg import Odometry
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 
-from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
+from walker_dynamics.bags import BagMessage, BagOpenError, BagReader, BagWriter
+from walker_dynamics.bulk import decode_wrench_stamped
+from walker_dynamics.cdr import unpack_wrench_stamped
+from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, \
+    INFO_TIME_RESET, LoopResult, run_loop, tick_values_of
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
-from walker_dynamics.engine import HANDLES, InvalidRunnerParameterError, ModelRunner, TickResult
+from walker_dynamics.engine import HANDLES, InvalidRunnerParameterError, RunnerCounters, TickResult
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
-    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    TickEncoder, TickOutputs, tick_outputs, wrench_sample)
-from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel
+    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, TickEncoder, wrench_sample)
+from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel, WalkerState
+from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, InvalidNodeParameterError, read_settings
 from walker_dynamics.progress import ProgressLine
 
@@ -127,101 +133,179 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     """Run the model over the wrench topics of ``bag``; write model_node's topics to ``output_bag``.
 
     ``bag`` is a path, or a BagReader opened by the caller (who closes it). ``progress(position_s,
-    duration_s)`` is called now and then. Raises BagOpenError if the bag cannot be read at all;
-    every other problem ends up in ``OfflineResult.issues``.
+    duration_s)`` is called after reading and after the run. Raises BagOpenError if the bag cannot
+    be read at all; every other problem ends up in ``OfflineResult.issues``.
+
+    The bag is read and decoded in bulk (``wrench_samples``), the model and the runner's rules run
+    over all samples in one compiled call (``engine.loop.run_loop``), and the outputs are encoded
+    and written in bulk.
     """
     started = time.perf_counter()
-    runner = ModelRunner(WalkerModel(settings.params), settings.runner)
-    diagnostics = DiagnosticsWindow('offline')
-    encoder = TickEncoder(settings.output)
-    period_ns = int(round(1e9 / settings.runner.rate_hz))
-    diagnostics_ns = int(round(settings.diagnostics_period * 1e9))
-    rows: list[tuple] = []
-    unpublishable = 0
-    handle_of = {topic: handle for handle, topic in WRENCH_TOPICS.items()}
-    if output_bag is not None:
-        qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
-        for topic, msg_type in OUTPUT_TOPICS:
-            output_bag.add_topic(topic, msg_type, qos)
-        write = output_bag.write
-
     opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
               else BagReader(bag, gap_s=settings.runner.input_timeout))
     with opened as reader:
         duration = reader.duration_ns / 1e9
-        t0 = clock = next_fire = next_diagnostics = None
-
-        def tick() -> None:
-            nonlocal unpublishable, next_diagnostics
-            result = runner.tick(clock * 1e-9)
-            diagnostics.add(result)
-            if clock >= next_diagnostics:
-                array = diagnostics.build(clock * 1e-9)
-                if output_bag is not None and array is not None:
-                    write(DIAGNOSTICS_TOPIC, array, clock)
-                next_diagnostics += diagnostics_ns
-            if result.steps == 0:
-                return
-            try:
-                outputs = tick_outputs(result)
-            except NonFiniteOutputError:
-                unpublishable += 1
-                diagnostics.add_unpublishable()
-                return
-            rows.append(_row(result, outputs, runner, t0))
-            if output_bag is not None:
-                for topic, data in zip(TickEncoder.TOPICS, encoder.encode(outputs)):
-                    write(topic, data, clock)
-
-        expected = {topic: WrenchStamped for topic in handle_of}
-        decode, on_wrench = reader.decode, runner.on_wrench
-        for count, message in enumerate(reader.messages(expected)):
-            time_ns = message.time_ns
-            if clock is None:  # the first clock value starts the runner's grid
-                t0 = clock = time_ns
-                next_diagnostics = t0 + diagnostics_ns
-                tick()
-                next_fire = (clock // period_ns + 1) * period_ns
-            sample = decode(message, wrench_sample)
-            if sample is not None:
-                on_wrench(handle_of[message.topic], sample.stamp, sample.wrench, clock * 1e-9)
-            if time_ns > clock:
-                clock = time_ns
-            if clock >= next_fire:  # a timer on the bag clock, phase anchored at time 0 like rcl's
-                tick()
-                next_fire = (clock // period_ns + 1) * period_ns
-            if progress is not None and count % 2000 == 0:
-                progress((clock - t0) / 1e9, duration)
-        foreign = {i.topic: reader.topics[i.topic].count for i in reader.issues
-                   if i.kind == 'foreign_topic'}
+        samples = wrench_samples(reader)
+        foreign = {i.topic: reader.topics[i.topic].count for i in reader.issues if i.kind == 'foreign_topic'}
         reader.issues[:] = [i for i in reader.issues if i.kind != 'foreign_topic']
         issues = reader.issue_summary()
-        duration = (clock - t0) / 1e9 if clock is not None else 0.0
-    return OfflineResult(_table(rows), issues, runner.counters, unpublishable, duration,
+    if progress is not None:
+        progress(0.0, duration)
+    model = WalkerModel(settings.params)
+    loop = run_loop(model, settings.runner, *samples)
+    ticks = Ticks.of(loop, time.perf_counter() - started)
+    if output_bag is not None:
+        write_outputs(output_bag, ticks, settings)
+    counters = RunnerCounters.of(loop.counts[-1]) if len(loop) else RunnerCounters()
+    bag_duration = (loop.clock_ns[-1] - loop.clock_ns[0]) / 1e9 if len(loop) else 0.0
+    if progress is not None:
+        progress(bag_duration, bag_duration)
+    return OfflineResult(ticks.table(), issues, counters, ticks.unpublishable, bag_duration,
                          time.perf_counter() - started, settings, foreign)
 
 
-def _row(result: TickResult, outputs: TickOutputs, runner: ModelRunner, t0_ns: int) -> tuple:
-    """One CSV row (COLUMNS) of a published tick."""
-    q = result.state.q
-    stamp_ns = outputs.sec * 1_000_000_000 + outputs.nanosec
-    left, right = runner.used_wrenches(result.stale)
-    return ((stamp_ns - t0_ns) / 1e9, stamp_ns,
-            outputs.x, outputs.y, outputs.yaw, outputs.v_forward, outputs.v_left, outputs.yaw_rate,
-            float(q[0]), float(q[1]), float(q[2]), outputs.theta_c, outputs.theta_c_rate,
-            outputs.n1, outputs.n2, outputs.n3, outputs.lam1, outputs.lam2, outputs.slip_mode,
-            *left, *right, int(result.stale[0]), int(result.stale[1]))
+def wrench_samples(reader: BagReader) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The wrench messages of a bag as the arrays of ``engine.loop.run_loop``: receive time (ns),
+    handle (−1: undecodable, reported, it only advances the clock), header stamp (s), wrench.
+
+    Messages in the plain layout are decoded in bulk (``bulk.decode_wrench_stamped``); the rest one
+    by one with ``messages.wrench_sample`` (the fast CDR path, else rclpy), as model_node reads them.
+    """
+    handle_of = {topic: index for index, topic in enumerate(WRENCH_TOPICS[h] for h in HANDLES)}
+    parts = []
+    for raw, rows, classes in reader.blocks({topic: WrenchStamped for topic in handle_of}):
+        handles = np.full(len(rows), -1, np.int64)
+        connection_handle = np.array([handle_of.get(t, -1) for t in raw.topics], dtype=np.int64)
+        handles[:] = connection_handle[raw.connection[rows]]
+        frame_ids = {}
+        for index, topic in enumerate(raw.topics):
+            first = rows[raw.connection[rows] == index][:1]
+            sample = unpack_wrench_stamped(raw.data(int(first[0]))) if len(first) else None
+            if sample is not None:
+                frame_ids[index] = sample.frame_id.encode('utf-8')
+        decoded = decode_wrench_stamped(raw, rows, frame_ids)
+        stamps, wrenches = decoded.stamp, decoded.wrench
+        for k in np.flatnonzero(~decoded.ok):
+            i = int(rows[k])
+            topic = raw.topics[raw.connection[i]]
+            sample = reader.decode(BagMessage(topic, int(raw.time_ns[i]), raw.data(i), classes[topic]), wrench_sample)
+            if sample is None:
+                handles[k] = -1
+            else:
+                stamps[k], wrenches[k] = sample.stamp, sample.wrench
+        parts.append((raw.time_ns[rows], handles, stamps, wrenches))
+    if not parts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 6))
+    return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+@dataclass(frozen=True)
+class Ticks:
+    """The ticks of a run that publish (steps > 0, finite outputs), as arrays, and the loop behind them."""
+
+    loop: LoopResult
+    published: np.ndarray
+    values: np.ndarray
+    stamp_ns: np.ndarray
+    unpublishable: int
+    seconds_per_tick: float
+
+    @classmethod
+    def of(cls, loop: LoopResult, wall: float) -> 'Ticks':
+        """Select and evaluate the publishing ticks of ``loop`` (``wall`` s: the run so far, for diagnostics)."""
+        values = tick_values_of(loop.states)
+        stepped = loop.info[:, INFO_STEPS] > 0
+        finite = np.all(np.isfinite(values), axis=1)
+        published = np.flatnonzero(stepped & finite)
+        stamp_ns = np.rint(loop.info[published, INFO_STAMP] * 1e9).astype(np.int64)
+        return cls(loop, published, values[published], stamp_ns, int(np.count_nonzero(stepped & ~finite)),
+                   wall / max(len(loop), 1))
+
+    def table(self) -> dict[str, np.ndarray]:
+        """COLUMNS → arrays, one row per published tick."""
+        rows, values, loop = self.published, self.values, self.loop
+        t0 = loop.clock_ns[0] if len(loop) else 0
+        columns = dict(zip(TICK_VALUES, values.T)) if len(rows) else {name: np.zeros(0) for name in TICK_VALUES}
+        table = {'t': (self.stamp_ns - t0) / 1e9, 'stamp_ns': self.stamp_ns}
+        for name in ('x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate'):
+            table[name] = columns[name]
+        for index, name in enumerate(('x_w', 'y_w', 'theta_w')):
+            table[name] = loop.states[rows, index]
+        table['theta_c'], table['theta_c_rate'] = columns['theta_c'], columns['theta_c_rate']
+        for name, column in (('N1', 'n1'), ('N2', 'n2'), ('N3', 'n3'), ('lambda1', 'lam1'), ('lambda2', 'lam2')):
+            table[name] = columns[column]
+        table['slip_mode'] = columns['slip_mode'].astype(np.int64)
+        for index, name in enumerate(COLUMNS[19:31]):
+            table[name] = loop.used[rows, index]
+        table['stale_left'] = loop.info[rows, INFO_STALE_LEFT].astype(np.int64)
+        table['stale_right'] = loop.info[rows, INFO_STALE_RIGHT].astype(np.int64)
+        return {name: np.asarray(table[name], dtype=_dtype(name)) for name in COLUMNS}
+
+
+def write_outputs(output_bag: BagWriter, ticks: Ticks, settings) -> None:
+    """model_node's topics of every published tick and /diagnostics, at the ticks' bag times, in bulk."""
+    qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+    for topic, msg_type in OUTPUT_TOPICS:
+        output_bag.add_topic(topic, msg_type, qos)
+    loop = ticks.loop
+    sec, nanosec = np.divmod(ticks.stamp_ns, 1_000_000_000)
+    encoded = TickEncoder(settings.output).encode_many(sec, nanosec, ticks.values)
+    times = loop.clock_ns[ticks.published]
+    topics, stamps, datas = [], [], []
+    for clock, k, rows in zip(times.tolist(), ticks.published.tolist(), range(len(times))):
+        for topic, messages in zip(TickEncoder.TOPICS, encoded):
+            topics.append(topic)
+            stamps.append(clock)
+            datas.append(messages[rows])
+    for clock, array in diagnostics_messages(ticks, settings):
+        at = bisect.bisect_left(stamps, clock)   # before the outputs of that tick, as model_node
+        topics.insert(at, DIAGNOSTICS_TOPIC)
+        stamps.insert(at, clock)
+        datas.insert(at, serialize_message(array))
+    output_bag.write_many(topics, stamps, datas)
+
+
+def diagnostics_messages(ticks: Ticks, settings) -> list[tuple[int, DiagnosticArray]]:
+    """(bag time ns, DiagnosticArray) as model_node publishes them every ``diagnostics_period`` on the
+    bag clock: the runner's counters and flags of each window; the step time is the run's mean per tick."""
+    loop = ticks.loop
+    if not len(loop):
+        return []
+    diagnostics = DiagnosticsWindow('offline')
+    period_ns = int(round(settings.diagnostics_period * 1e9))
+    unpublishable = np.zeros(len(loop), bool)
+    stepped = loop.info[:, INFO_STEPS] > 0
+    unpublishable[stepped] = True
+    unpublishable[ticks.published] = False
+    out, next_at, start = [], int(loop.clock_ns[0]) + period_ns, 0
+    diagnostics.add(_tick_result(loop, 0, ticks.seconds_per_tick, loop.info[0, INFO_RESIDUAL]))
+    for k, clock in enumerate(loop.clock_ns.tolist()):
+        if clock < next_at:
+            continue
+        for _ in range(int(np.count_nonzero(unpublishable[start + 1:k + 1]))):
+            diagnostics.add_unpublishable()
+        residual = float(loop.info[start + 1:k + 1, INFO_RESIDUAL].max()) if k > start else 0.0
+        diagnostics.add(_tick_result(loop, k, ticks.seconds_per_tick, residual))
+        array = diagnostics.build(clock * 1e-9)
+        if array is not None:
+            out.append((clock, array))
+        next_at += period_ns
+        start = k
+    return out
+
+
+def _tick_result(loop: LoopResult, k: int, step_time: float, residual: float) -> TickResult:
+    """Tick k of ``loop`` as the TickResult model_node's diagnostics take."""
+    info = loop.info[k]
+    return TickResult(stamp=float(info[INFO_STAMP]), state=WalkerState(loop.states[k].copy()),
+                      steps=int(info[INFO_STEPS]), stale=(bool(info[INFO_STALE_LEFT]), bool(info[INFO_STALE_RIGHT])),
+                      time_reset=bool(info[INFO_TIME_RESET]), counters=RunnerCounters.of(loop.counts[k]),
+                      constraint_residual=float(residual), step_time=step_time)
 
 
 def _dtype(name: str) -> type:
     """The array dtype of a table column."""
     return np.int64 if name in INTEGER_COLUMNS else float
-
-
-def _table(rows: list[tuple]) -> dict[str, np.ndarray]:
-    """COLUMNS → arrays (INTEGER_COLUMNS exact as int64, the rest float)."""
-    columns = zip(*rows) if rows else [()] * len(COLUMNS)
-    return {name: np.array(values, dtype=_dtype(name)) for name, values in zip(COLUMNS, columns)}
 
 
 def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,

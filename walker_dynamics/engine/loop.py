@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from walker_dynamics.model import WalkerModel
+from walker_dynamics.model.frames import TICK_VALUES, tick_values
 from walker_dynamics.model.integrator import STATE_SIZE, constraint_residual
 from walker_dynamics.model.jit import kernel
 
@@ -93,16 +94,28 @@ def _loop(p, settings, memory, counts, state, times_ns, handles, stamps, wrenche
 def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, states_out, used_out,
           counts_out) -> int:
     """One tick at bag time ``clock`` (ns), recorded in row ``row``; returns the next row."""
+    used = np.empty(12)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
     stamp, steps, stale_left, stale_right, time_reset = rules.tick(
-        p, settings, memory, counts, state, clock * 1e-9, used_out[row])
+        p, settings, memory, counts, state, clock * 1e-9, used)
+    used_out[row, :] = used
     clock_out[row] = clock
-    info = info_out[row]
-    info[INFO_STAMP] = stamp
-    info[INFO_STEPS] = steps
-    info[INFO_STALE_LEFT] = 1.0 if stale_left else 0.0
-    info[INFO_STALE_RIGHT] = 1.0 if stale_right else 0.0
-    info[INFO_TIME_RESET] = 1.0 if time_reset else 0.0
-    info[INFO_RESIDUAL] = constraint_residual(p, state)
+    info_out[row, INFO_STAMP] = stamp
+    info_out[row, INFO_STEPS] = steps
+    info_out[row, INFO_STALE_LEFT] = 1.0 if stale_left else 0.0
+    info_out[row, INFO_STALE_RIGHT] = 1.0 if stale_right else 0.0
+    info_out[row, INFO_TIME_RESET] = 1.0 if time_reset else 0.0
+    info_out[row, INFO_RESIDUAL] = constraint_residual(p, state)
     states_out[row, :] = state
     counts_out[row, :] = counts
     return row + 1
+
+
+@kernel
+def tick_values_of(states):
+    """``frames.tick_values`` of every row of packed states: rows of ``frames.TICK_VALUES``."""
+    out = np.empty((len(states), len(TICK_VALUES)))
+    for k in range(len(states)):
+        values = tick_values(states[k])
+        for i in range(len(TICK_VALUES)):
+            out[k, i] = values[i]
+    return out

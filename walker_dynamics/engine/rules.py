@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from walker_dynamics.model import integrator
+from walker_dynamics.model.frames import rotate_into
 from walker_dynamics.model.jit import kernel
 
 ACCEPTED, NON_FINITE, ABSURD, OUT_OF_ORDER = 0, 1, 2, 3
@@ -36,20 +37,6 @@ TICKS, STEPS, OVERRUNS, SKIPPED_PERIODS, TIME_RESETS, FAILED_STEPS = range(12, 1
 """Indices of the runner's counts."""
 GRID_START, PERIODS, LAST_NOW = 20, 21, 22
 """Indices of the time grid in ``memory``."""
-
-
-@kernel
-def rotate_into(rotation, offset: int, wrench, out, at: int) -> None:
-    """out[at:at+6] = R·force, R·torque for R = rotation[offset:offset+9] (row-major 3×3, cell → frame 1).
-
-    The sums run as ``sum()`` runs them (from 0), so the identity gives exactly the input with −0.0 → 0.0.
-    """
-    for part in range(2):
-        for i in range(3):
-            total = 0.0
-            for j in range(3):
-                total += rotation[offset + 3 * i + j] * wrench[3 * part + j]
-            out[at + 3 * part + i] = total
 
 
 @kernel
@@ -147,10 +134,12 @@ def tick(p, settings, memory, counts, state, now: float, used) -> tuple:
         used[6 + i] = 0.0 if stale_right else memory[10 + i]
     steps = 0
     substeps = int(settings[2])
+    after = np.empty(integrator.STATE_SIZE)      # never step a state into itself: kernels may assume no aliasing
     for _ in range(periods * substeps):
-        if integrator.step_packed(p, state, used, settings[1], state) != integrator.OK:
+        if integrator.step_packed(p, state, used, settings[1], after) != integrator.OK:
             counts[FAILED_STEPS] += 1
             break
+        state[:] = after
         steps += 1
     counts[TICKS] += 1
     counts[STEPS] += steps

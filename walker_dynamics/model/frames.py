@@ -1,4 +1,4 @@
-"""Frame 1 of the model versus REP 103/105 (the one place that maps between them).
+"""Frame 1 of the model versus REP 103/105, and the load cells' axes (the one place that maps between them).
 
 Frame 1: x along the rear axle to the right, y forward, z up; global frame 0 with the same axes at
 θ_w = 0. REP 103 base_link: x forward, y left, z up. Hence odom (x, y, yaw) = (y_w, −x_w, θ_w): at
@@ -8,27 +8,48 @@ is θ_w itself, counter-clockwise positive.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+
+from .integrator import slip_mode_bits
+from .jit import kernel
+
+TICK_VALUES = ('x', 'y', 'yaw', 'qz', 'qw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'theta_c_rate',
+               'n1', 'n2', 'n3', 'lam1', 'lam2', 'slip_mode')
+"""What ``tick_values`` returns, in order (m, rad, quaternion z/w, m/s, rad/s, rad, rad/s, N, N, byte)."""
 
 
-def odometry_from_state(q: Sequence[float], qd: Sequence[float]) -> tuple[float, float, float, float, float, float]:
+@kernel
+def odometry_from_state(q, qd) -> tuple:
     """(x, y, yaw, v_forward, v_left, yaw_rate) of base_link (rear-axle midpoint) in odom.
 
     Pose in m and rad in the odom frame; twist in base_link axes, m/s and rad/s (REP 105).
     """
-    x_w, y_w, th_w = float(q[0]), float(q[1]), float(q[2])
-    xd, yd, thd = float(qd[0]), float(qd[1]), float(qd[2])
+    x_w, y_w, th_w = q[0], q[1], q[2]
+    xd, yd, thd = qd[0], qd[1], qd[2]
     s, c = math.sin(th_w), math.cos(th_w)
     v_forward = -s * xd + c * yd      # along frame-1 +y
     v_right = c * xd + s * yd         # along frame-1 +x (lateral slip of the rear axle)
     return y_w, -x_w, th_w, v_forward, -v_right, thd
 
 
-def wrench_to_frame1(rotation: Sequence[Sequence[float]], wrench: Sequence[float]) -> list[float]:
-    """Rotate a load-cell wrench (Fx, Fy, Fz, Tx, Ty, Tz) from its own axes into frame-1 axes.
+@kernel
+def tick_values(packed) -> tuple:
+    """The published numbers of a packed state, as named by TICK_VALUES (odom/base_link, REP 105)."""
+    x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(packed[0:4], packed[4:8])
+    return (x, y, yaw, math.sin(yaw / 2.0), math.cos(yaw / 2.0), v_forward, v_left, yaw_rate,
+            packed[3], packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
+            float(slip_mode_bits(packed)))
 
-    ``rotation`` is the 3×3 matrix whose columns are the load-cell axes expressed in frame 1.
+
+@kernel
+def rotate_into(rotation, offset: int, wrench, out, at: int) -> None:
+    """out[at:at+6] = R·force, R·torque: a load-cell wrench (Fx, Fy, Fz, Tx, Ty, Tz) into frame-1 axes.
+
+    R = rotation[offset:offset+9], row-major 3×3, its columns the load-cell axes in frame 1. The sums
+    start from 0 (as ``sum()`` does), so the identity gives exactly the input with −0.0 → 0.0.
     """
-    force = [sum(rotation[i][j] * wrench[j] for j in range(3)) for i in range(3)]
-    torque = [sum(rotation[i][j] * wrench[3 + j] for j in range(3)) for i in range(3)]
-    return force + torque
+    for part in range(2):
+        for i in range(3):
+            total = 0.0
+            for j in range(3):
+                total += rotation[offset + 3 * i + j] * wrench[3 * part + j]
+            out[at + 3 * part + i] = total

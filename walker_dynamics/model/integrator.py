@@ -338,7 +338,7 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     """One step of the packed ``state`` (STATE_SIZE) into ``out`` under wrenches (left 0:6, right 6:12).
 
     ``p`` is ``terms.Constants.array(params)``. Returns OK, BAD_INPUT or DIVERGED (``out`` untouched
-    unless OK).
+    unless OK). ``out`` must not be ``state``: compiled array arguments do not alias.
     """
     total = dt
     for i in range(12):
@@ -365,6 +365,20 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
         return DIVERGED
     pack(q, qd, normal, forces, sticking, directions, out)
     return OK
+
+
+@kernel
+def slip_mode_bits(state) -> int:
+    """The /walker/slip_mode byte of a packed state: bit 0 rear axle sliding, bit 1 caster sliding,
+    bit 2 a wheel lifted (some N_i <= 0)."""
+    bits = 0
+    if state[16] == 0.0:
+        bits |= 1
+    if state[17] == 0.0:
+        bits |= 2
+    if min(state[8], min(state[9], state[10])) <= 0.0:
+        bits |= 4
+    return bits
 
 
 @kernel

@@ -31,8 +31,10 @@ from . import contacts, integrator, linalg, terms
 from .contacts import Mode
 from .params import WalkerParams
 
-_Q, _QD, _NORMAL, _FORCES, _STICKING, _DIRECTIONS = (slice(0, 4), slice(4, 8), slice(8, 11), slice(11, 16),
-                                                    slice(16, 21), slice(21, 26))
+LIFTED_BIT = 4
+"""bit of the slip-mode byte that says a wheel has lifted (bits 0 and 1 are ``Mode``)."""
+_Q, _QD, _NORMAL, _FORCES, _STICKING, _DIRECTIONS = (
+    slice(0, 4), slice(4, 8), slice(8, 11), slice(11, 16), slice(16, 21), slice(21, 26))
 
 
 class NonFiniteInputError(ValueError):
@@ -71,8 +73,7 @@ class WalkerState:
     @property
     def mode(self) -> Mode:
         """which lateral constraints slide."""
-        p = self.packed
-        return Mode((Mode.REAR_SLIDING if p[16] == 0.0 else 0) | (Mode.CASTER_SLIDING if p[17] == 0.0 else 0))
+        return Mode(integrator.slip_mode_bits(self.packed) & ~LIFTED_BIT)
 
     @property
     def lam(self) -> np.ndarray:
@@ -87,7 +88,7 @@ class WalkerState:
     @property
     def lifted(self) -> bool:
         """some wheel has N_i <= 0: the three-wheel model does not hold there (friction uses max(N, 0))."""
-        return bool(self.packed[8:11].min() <= 0.0)
+        return bool(integrator.slip_mode_bits(self.packed) & LIFTED_BIT)
 
     @property
     def sticking(self) -> tuple[bool, ...]:
@@ -109,13 +110,9 @@ class WalkerState:
                 f'lam={self.lam.tolist()}, normal_forces={self.normal_forces.tolist()}, lifted={self.lifted})')
 
 
-LIFTED_BIT = 4
-"""bit of the slip-mode byte that says a wheel has lifted (bits 0 and 1 are ``Mode``)."""
-
-
 def slip_mode_byte(state: WalkerState) -> int:
     """The /walker/slip_mode byte: bit 0 rear axle sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
-    return int(state.mode) | (LIFTED_BIT if state.lifted else 0)
+    return int(integrator.slip_mode_bits(state.packed))
 
 
 class WalkerModel:

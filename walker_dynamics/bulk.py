@@ -1,0 +1,314 @@
+"""Bags in bulk (ROS-free): whole storage files read, and the fixed-layout CDR messages decoded and encoded,
+as arrays, for batch runs that must not pay a Python call per message.
+
+- ``scan_mcap``: the messages of an mcap file chunk by chunk (chunks decompressed and checked by
+  rosbags' own ``decompress``; the records inside are indexed by a compiled kernel);
+- ``read_sqlite``: the messages of a rosbag2 sqlite3 file in one query;
+- ``decode_wrench_stamped``: header stamps and wrenches of many ``geometry_msgs/WrenchStamped`` at
+  once, with a per-message verdict: a message that is not plainly the little-endian layout with
+  its topic's frame_id (``cdr.unpack_wrench_stamped`` decides those) is left to the caller's checked
+  per-message fallback, so the bulk path never reads bytes differently from rclpy;
+- ``pack_records``: many messages of one fixed CDR layout encoded at once (``cdr.CdrLayout``).
+
+A ``RawMessages`` holds every message of a bag: its connection index, receive time (ns) and where
+its bytes lie in one buffer.
+"""
+from __future__ import annotations
+
+import sqlite3
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2.storage_mcap import decompress
+
+from walker_dynamics.model.jit import kernel
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+_CHANNEL, _MESSAGE, _CHUNK, _DATA_END = 0x04, 0x05, 0x06, 0x0F
+_U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
+_CHUNK_HEADER = struct.Struct('<QQQI')
+
+
+class BulkReadError(ValueError):
+    """The storage file is not plainly readable in bulk (damaged, unusual): read it message by message."""
+
+
+@dataclass(frozen=True)
+class RawMessages:
+    """Messages in bag order: ``topics[connection[i]]`` is the topic of message i, ``time_ns[i]`` its
+    receive time, ``buffer[offset[i]:offset[i] + length[i]]`` its serialized bytes."""
+
+    topics: tuple[str, ...]
+    connection: np.ndarray
+    time_ns: np.ndarray
+    buffer: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+
+    def data(self, i: int) -> bytes:
+        """The bytes of message i."""
+        return self.buffer[self.offset[i]:self.offset[i] + self.length[i]].tobytes()
+
+    def in_time_order(self) -> 'RawMessages':
+        """The same messages sorted by receive time (stable: equal times keep file order)."""
+        order = np.argsort(self.time_ns, kind='stable')
+        return RawMessages(self.topics, self.connection[order], self.time_ns[order], self.buffer,
+                           self.offset[order], self.length[order])
+
+
+def scan_mcap(path: str | Path) -> RawMessages:
+    """Every message of an mcap file, in time order; BulkReadError if the file is not intact."""
+    data = Path(path).read_bytes()
+    if data[:8] != MCAP_MAGIC:
+        raise BulkReadError(f'{path}: not an mcap file')
+    channels: dict[int, str] = {}
+    pieces, parts, position, base = [], [], 8, 0
+    ended = False
+    try:
+        while position + 9 <= len(data):
+            opcode = data[position]
+            (length,) = _U64.unpack_from(data, position + 1)
+            start, end = position + 9, position + 9 + length
+            if end > len(data):
+                raise BulkReadError(f'{path}: truncated record at byte {position}')
+            if opcode == _CHUNK:
+                records = _chunk_records(data, start, end)
+            elif opcode in (_CHANNEL, _MESSAGE):
+                records = data[position:end]
+            else:
+                if opcode == _DATA_END:
+                    ended = True
+                    break
+                position = end
+                continue
+            buffer = np.frombuffer(records, dtype=np.uint8)
+            found = _index_records(buffer, base)
+            for at in found[found[:, 0] == _CHANNEL, 1]:
+                channel, topic = _channel(records, int(at) - base)   # at: the record's content
+                channels[channel] = topic
+            messages = found[found[:, 0] == _MESSAGE]
+            if len(messages):
+                parts.append(messages)
+            pieces.append(buffer)
+            base += len(buffer)
+            position = end
+    except (struct.error, IndexError, ValueError) as error:
+        raise BulkReadError(f'{path}: {error}') from None
+    if not ended:
+        raise BulkReadError(f'{path}: no data-end record (truncated?)')
+    found = np.concatenate(parts) if parts else np.zeros((0, 5), np.int64)
+    ids = sorted(channels)
+    if not set(np.unique(found[:, 2]).tolist()) <= set(ids):
+        raise BulkReadError(f'{path}: a message of an unknown channel')
+    connection = np.searchsorted(np.array(ids, dtype=np.int64), found[:, 2])
+    buffer = np.concatenate(pieces) if pieces else np.zeros(0, np.uint8)
+    raw = RawMessages(tuple(channels[i] for i in ids), connection, found[:, 3].copy(), buffer,
+                      found[:, 1] + 22, found[:, 4])
+    return raw.in_time_order()
+
+
+def _chunk_records(data: bytes, start: int, end: int) -> bytes:
+    """The (decompressed, checked) records of the chunk record whose content is data[start:end]."""
+    _, _, size, crc = _CHUNK_HEADER.unpack_from(data, start)
+    at = start + _CHUNK_HEADER.size
+    (name_length,) = _U32.unpack_from(data, at)
+    compression = data[at + 4:at + 4 + name_length].decode('ascii')
+    at += 4 + name_length
+    (records_length,) = _U64.unpack_from(data, at)
+    records = data[at + 8:at + 8 + records_length]
+    if at + 8 + records_length > end:
+        raise BulkReadError('chunk records overrun the chunk')
+    return decompress(records, compression, size, crc) if compression else records
+
+
+def _channel(records: bytes, at: int) -> tuple[int, str]:
+    """(id, topic) of the channel record whose content starts at ``records[at]``."""
+    (channel,) = _U16.unpack_from(records, at)
+    (length,) = _U32.unpack_from(records, at + 4)
+    return channel, records[at + 8:at + 8 + length].decode('utf-8')
+
+
+@kernel
+def _index_records(buffer, base: int):
+    """Rows (opcode, offset + base, channel, log time, data length) of the records in ``buffer``;
+    offsets point at the record's opcode (a message's data starts 22 bytes after its content)."""
+    rows = np.zeros((len(buffer) // 9 + 1, 5), np.int64)
+    count, position = 0, 0
+    while position + 9 <= len(buffer):
+        length = 0
+        for i in range(8):
+            length |= np.int64(buffer[position + 1 + i]) << (8 * i)
+        opcode = buffer[position]
+        start = position + 9
+        if length < 0 or start + length > len(buffer):
+            raise ValueError('record overruns its chunk')
+        if opcode == _MESSAGE or opcode == _CHANNEL:
+            rows[count, 0] = opcode
+            rows[count, 1] = start + base
+            if opcode == _MESSAGE:
+                if length < 22:
+                    raise ValueError('message record too short')
+                rows[count, 2] = np.int64(buffer[start]) | (np.int64(buffer[start + 1]) << 8)
+                time = np.int64(0)
+                for i in range(8):
+                    time |= np.int64(buffer[start + 6 + i]) << (8 * i)
+                rows[count, 3] = time
+                rows[count, 4] = length - 22
+            count += 1
+        position = start + length
+    if position != len(buffer):
+        raise ValueError('trailing bytes after the last record')
+    return rows[:count]
+
+
+def read_sqlite(connection: sqlite3.Connection) -> RawMessages:
+    """Every message of a rosbag2 sqlite3 database, in (time, id) order, in one query."""
+    names = dict(connection.execute('SELECT id, name FROM topics'))
+    ids = sorted(names)
+    rows = connection.execute('SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id').fetchall()
+    if not rows:
+        return RawMessages(tuple(names[i] for i in ids), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                           np.zeros(0, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    topic_ids, times, datas = zip(*rows)
+    length = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+    offset = np.zeros(len(datas), np.int64)
+    np.cumsum(length[:-1], out=offset[1:])
+    connection_index = np.searchsorted(np.array(ids, dtype=np.int64), np.array(topic_ids, dtype=np.int64))
+    return RawMessages(tuple(names[i] for i in ids), connection_index, np.array(times, dtype=np.int64),
+                       np.frombuffer(b''.join(datas), dtype=np.uint8), offset, length)
+
+
+@dataclass(frozen=True)
+class WrenchArrays:
+    """Decoded WrenchStamped: header stamp (ns and s), wrench (N, N·m, the message's frame), and
+    ``ok`` where the bulk decoding holds (elsewhere the values are 0: decode those one by one)."""
+
+    stamp_ns: np.ndarray
+    stamp: np.ndarray
+    wrench: np.ndarray
+    ok: np.ndarray
+
+
+def decode_wrench_stamped(raw: RawMessages, rows: np.ndarray, frame_ids: dict[int, bytes]) -> WrenchArrays:
+    """Decode messages ``rows`` of ``raw``; ``frame_ids`` maps a connection to the frame_id (UTF-8
+    bytes, checked by the caller) that its messages must carry to be decoded here."""
+    expected = np.full(len(raw.topics), -1, np.int64)
+    names = np.zeros((len(raw.topics), 4096), np.uint8)
+    for index, text in frame_ids.items():
+        if len(text) < 4096:
+            expected[index] = len(text)
+            names[index, :len(text)] = np.frombuffer(text, dtype=np.uint8)
+    count = len(rows)
+    out = WrenchArrays(np.zeros(count, np.int64), np.zeros(count), np.zeros((count, 6)), np.zeros(count, np.bool_))
+    _decode_wrenches(raw.buffer, raw.offset[rows], raw.length[rows], raw.connection[rows], expected, names,
+                     out.stamp_ns, out.stamp, out.wrench, out.ok)
+    return out
+
+
+@kernel
+def _decode_wrenches(buffer, offsets, lengths, connections, expected, names, stamp_ns, stamp, wrench, ok) -> None:
+    """The kernel of decode_wrench_stamped: little-endian CDR, the connection's frame_id, enough bytes."""
+    for m in range(len(offsets)):
+        at, size, want = offsets[m], lengths[m], expected[connections[m]]
+        if want < 0 or size < 16 or buffer[at] != 0 or buffer[at + 1] != 1:
+            continue
+        text = _u32(buffer, at + 12)
+        if text != want + 1:
+            continue
+        pad = -(16 + text - 4) % 8
+        values = at + 16 + text + pad
+        if values + 48 > at + size or buffer[at + 16 + want] != 0:
+            continue
+        same = True
+        for i in range(want):
+            same = same and buffer[at + 16 + i] == names[connections[m], i]
+        if not same:
+            continue
+        sec = np.int64(_u32(buffer, at + 4))
+        if sec >= 2 ** 31:
+            sec -= 2 ** 32
+        nanosec = np.int64(_u32(buffer, at + 8))
+        stamp_ns[m] = sec * 1_000_000_000 + nanosec
+        stamp[m] = sec + nanosec * 1e-9
+        wrench[m, :] = buffer[values:values + 48].view(np.float64)
+        ok[m] = True
+
+
+@kernel
+def _u32(buffer, at: int) -> int:
+    """The little-endian uint32 at buffer[at]."""
+    return (np.int64(buffer[at]) | (np.int64(buffer[at + 1]) << 8) | (np.int64(buffer[at + 2]) << 16)
+            | (np.int64(buffer[at + 3]) << 24))
+
+
+def pack_records(layout: struct.Struct, columns: list) -> list[bytes]:
+    """Messages of one fixed ``layout`` (``cdr.CdrLayout().compile()``), one per row of ``columns``:
+    a list of the packer's arguments, each a scalar (the same in every message) or a 1-D array."""
+    count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
+    fields = _fields(layout.format)
+    if len(fields) != len(columns):
+        raise ValueError(f'{len(columns)} columns for a layout of {len(fields)} fields')
+    table = np.zeros(count, dtype=np.dtype({'names': [f'f{i}' for i in range(len(fields))],
+                                            'formats': [f for f, _ in fields],
+                                            'offsets': [o for _, o in fields], 'itemsize': layout.size}))
+    for i, column in enumerate(columns):
+        table[f'f{i}'] = column
+    data = table.tobytes()
+    size = layout.size
+    return [data[k:k + size] for k in range(0, len(data), size)]
+
+
+def _fields(format_: str) -> list[tuple[str, int]]:
+    """(numpy format, offset) of each packer argument of a little-endian struct format."""
+    fields, offset = [], 0
+    for count, code in _tokens(format_.lstrip('<')):
+        if code == 'x':
+            offset += count
+        elif code == 's':
+            fields.append((f'S{count}', offset))
+            offset += count
+        else:
+            kind = {'i': '<i4', 'I': '<u4', 'd': '<f8', 'B': 'u1'}[code]
+            width = struct.calcsize('<' + code)
+            for _ in range(count):
+                fields.append((kind, offset))
+                offset += width
+    return fields
+
+
+def _tokens(format_: str):
+    """(count, code) pairs of a struct format without byte-order prefix."""
+    number = ''
+    for char in format_:
+        if char.isdigit():
+            number += char
+        else:
+            yield int(number or 1), char
+            number = ''
+
+
+@kernel
+def header_stamps_ns(buffer, offsets):
+    """``header.stamp`` (ns) of CDR messages whose first field is a std_msgs/Header, starting at
+    ``offsets`` in ``buffer``: int32 sec, uint32 nanosec after the 4-byte encapsulation header, whose
+    second byte tells the byte order (1 = little endian)."""
+    out = np.zeros(len(offsets), np.int64)
+    for m in range(len(offsets)):
+        at = offsets[m]
+        if buffer[at + 1] == 1:
+            sec, nanosec = _u32(buffer, at + 4), _u32(buffer, at + 8)
+        else:
+            sec, nanosec = _u32_big(buffer, at + 4), _u32_big(buffer, at + 8)
+        if sec >= 2 ** 31:
+            sec -= 2 ** 32
+        out[m] = sec * 1_000_000_000 + nanosec
+    return out
+
+
+@kernel
+def _u32_big(buffer, at: int) -> int:
+    """The big-endian uint32 at buffer[at]."""
+    return ((np.int64(buffer[at]) << 24) | (np.int64(buffer[at + 1]) << 16) | (np.int64(buffer[at + 2]) << 8)
+            | np.int64(buffer[at + 3]))
