@@ -1,24 +1,35 @@
-"""Benchmark of the model core: one fixed step versus scipy's solve_ivp (RK45, the document's ode45).
+"""Benchmark of the model core: one fixed step, compiled and interpreted, versus scipy's solve_ivp (RK45,
+the document's ode45), and the whole-loop kernel.
 
-Prints median and p99 wall time of ``WalkerModel.step`` at dt = 1 ms and 5 ms on a 1 kHz stream of
-noisy handle wrenches, simulated seconds per wall second, the same model integrated by
-``solve_ivp(method='RK45')`` one call per 1 kHz sample in the same run, the speed ratio, and the
-position error of each after the run against DOP853 at rtol 1e-12 (same zero-order-hold input).
+Prints, all in one run: median and p99 wall time of ``WalkerModel.step`` at dt = 1 ms and 5 ms on a
+1 kHz stream of noisy handle wrenches with the compiled kernels, the same with the interpreted
+kernels (a subprocess with NUMBA_DISABLE_JIT=1, shorter stream), the step kernel alone (called from
+compiled code, no Python call), ``solve_ivp(method='RK45')`` one call per 1 kHz sample, simulated
+seconds per wall second, the speed ratios, the position error of each after the run against DOP853
+at rtol 1e-12 (same zero-order-hold input), and the loop kernel (``engine.loop.run_loop``, the
+runner's rules included) over the stream as a 2 × 1 kHz bag at 200 Hz × 2 and 1000 Hz × 1.
 
     python bench/bench_model.py [--seconds 10]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from walker_dynamics.model import Mode, WalkerModel, WalkerParams
+from walker_dynamics.engine import RunnerConfig
+from walker_dynamics.engine.loop import run_loop
+from walker_dynamics.model import Mode, WalkerModel, WalkerParams, integrator, jit
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
 SAMPLE_DT = 0.001
@@ -68,6 +79,46 @@ def run_ivp(model: WalkerModel, stream, dt: float, **options):
     return x, times
 
 
+@numba.njit
+def _kernel_steps(p, packed, wrenches, dt, out):
+    """``integrator.step_packed`` over the held wrenches, from compiled code (no Python call per step)."""
+    state = packed.copy()
+    for k in range(len(wrenches)):
+        integrator.step_packed(p, state, wrenches[k], dt, out)
+        state[:] = out
+
+
+def run_kernel(model: WalkerModel, stream, dt: float) -> float:
+    """s of wall time per step of the step kernel alone."""
+    wrenches = np.array([np.concatenate(pair) for pair in held(stream, dt)])
+    packed, out = model.initial_state(speed=0.6).packed, np.empty(integrator.STATE_SIZE)
+    _kernel_steps(model.constants, packed, wrenches[:10], dt, out)
+    started = time.perf_counter()
+    _kernel_steps(model.constants, packed, wrenches, dt, out)
+    return (time.perf_counter() - started) / len(wrenches)
+
+
+def run_loop_kernel(model: WalkerModel, stream, rate_hz: float, substeps: int) -> tuple[float, int]:
+    """(simulated s per wall s, model steps) of the loop kernel over the stream as a 2 × 1 kHz bag."""
+    count = len(stream)
+    times = 1_800_000_000_000_000_000 + np.repeat(np.arange(count) * 1_000_000, 2)
+    handles = np.tile([0, 1], count)
+    wrenches = np.array([w for pair in stream for w in pair])
+    config = RunnerConfig(rate_hz=rate_hz, substeps=substeps)
+    run_loop(model, config, times[:20], handles[:20], times[:20] * 1e-9, wrenches[:20])
+    started = time.perf_counter()
+    result = run_loop(model, config, times, handles, times * 1e-9, wrenches)
+    wall = time.perf_counter() - started
+    return count * SAMPLE_DT / wall, int(result.counts[-1, 13])
+
+
+def interpreted(seconds: float) -> dict:
+    """The step medians with NUMBA_DISABLE_JIT=1 (this script in a subprocess)."""
+    done = subprocess.run([sys.executable, __file__, '--interpreted', '--seconds', str(seconds)], check=True,
+                          capture_output=True, text=True, env={**os.environ, 'NUMBA_DISABLE_JIT': '1'})
+    return json.loads(done.stdout.splitlines()[-1])
+
+
 def percentile(values, fraction):
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
@@ -76,10 +127,19 @@ def percentile(values, fraction):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seconds', type=float, default=10.0, help='simulated seconds per run')
+    parser.add_argument('--interpreted', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args()
     model = WalkerModel(WalkerParams.from_yaml(CONFIG))
     stream = wrench_stream(args.seconds)
-    print(f'walker model benchmark: {args.seconds:g} s of a 1 kHz noisy handle-wrench stream')
+    if args.interpreted:
+        assert not jit.COMPILED
+        medians = {dt: statistics.median(run_fixed(model, stream, dt)[1]) for dt in (0.001, 0.005)}
+        print(json.dumps({str(dt): value for dt, value in medians.items()}))
+        return
+    slow = interpreted(min(args.seconds, 2.0))
+    run_fixed(model, stream[:20], 0.001)       # compile (or load) before timing
+    print(f'walker model benchmark: {args.seconds:g} s of a 1 kHz noisy handle-wrench stream '
+          f'(interpreted: {min(args.seconds, 2.0):g} s)')
     rk45_state, rk45_times = run_ivp(model, stream, SAMPLE_DT, method='RK45')
     rk45_per_sample = statistics.median(rk45_times)
     print(f'{"integrator":34s} {"median µs":>10s} {"p99 µs":>9s} {"sim s/wall s":>13s} '
@@ -93,6 +153,12 @@ def main() -> None:
         ratio = (rk45_per_sample * dt / SAMPLE_DT) / median
         print(f'{"WalkerModel.step, dt = %g ms" % (dt * 1e3):34s} {median * 1e6:10.1f} '
               f'{percentile(times, 0.99) * 1e6:9.1f} {speed:13.1f} {ratio:8.1f} {error:11.2e} m')
+        kernel = run_kernel(model, stream, dt)
+        print(f'{"  step kernel alone (no Python call)":34s} {kernel * 1e6:10.2f} {"":9s} {dt / kernel:13.1f} '
+              f'{(rk45_per_sample * dt / SAMPLE_DT) / kernel:8.1f}')
+        print(f'{"  interpreted (NUMBA_DISABLE_JIT=1)":34s} {slow[str(dt)] * 1e6:10.1f} {"":9s} '
+              f'{dt / slow[str(dt)]:13.1f} {(rk45_per_sample * dt / SAMPLE_DT) / slow[str(dt)]:8.2f}   '
+              f'compiled is {slow[str(dt)] / median:.0f}x faster')
         if dt == SAMPLE_DT:
             rk45_error = math.hypot(rk45_state[0] - reference[0], rk45_state[1] - reference[1])
             loop_share = median / SAMPLE_DT
@@ -100,7 +166,11 @@ def main() -> None:
           f'{percentile(rk45_times, 0.99) * 1e6:9.1f} {SAMPLE_DT / rk45_per_sample:13.1f} {1.0:8.1f} '
           f'{rk45_error:11.2e} m')
     print(f'a 1 kHz loop of WalkerModel.step uses {100 * loop_share:.1f} % of one core '
-          f'(target: step ≤ 50 µs median, ≥ 20× RK45)')
+          f'(target: step ≤ 10 µs median from Python)')
+    for rate_hz, substeps in ((200.0, 2), (1000.0, 1)):
+        speed, steps = run_loop_kernel(model, stream, rate_hz, substeps)
+        print(f'loop kernel, {rate_hz:g} Hz x {substeps}: {speed:8.0f} simulated s per wall s '
+              f'({steps} steps, rules and hold included; target >= 3000x at 200 Hz x 2)')
 
 
 if __name__ == '__main__':

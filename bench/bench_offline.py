@@ -1,22 +1,23 @@
-"""Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz.
+"""Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz, stage by stage.
 
     python bench/bench_offline.py [--seconds 10] [--repeat 3]
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
-then times, in the same run (best of ``--repeat``):
-- ``offline``: walker_dynamics.offline.run with the output bag written (the command's work, CSV and
-  plots excepted; they are timed separately below);
-- ``model steps only``: the WalkerModel.step calls of that run (same wrenches, same dt), nothing else:
-  the bound that offline approaches;
-- ``runner only``: the same ModelRunner.on_wrench/tick calls as the run, with no bag and no outputs;
-- ``shell only``: offline.run with WalkerModel.step replaced by a no-op (the state stays at rest),
-  everything else as in ``offline``: what a run would cost with an infinitely fast model;
-- ``bag + fast decode``: reading the bag and decoding every wrench with messages.wrench_sample, the
-  bound set by the input side; and with rclpy's deserialize_message, for comparison.
-Ratios to the model-only bound show what the shell around the model still costs. The issue's target
-is ≥ 200× for ``offline``.
+then times, in the same run (best of ``--repeat``, interleaved):
+- ``offline``: walker_dynamics.offline.run with the output bag written, plus the CSV (the command's
+  work without plots; the plots are timed separately);
+- its stages: reading + decoding the wrenches (``offline.wrench_samples``), the loop kernel
+  (``engine.loop.run_loop``: the model steps and the runner's rules), selecting and evaluating the
+  published ticks, encoding + writing the output bag, writing the CSV;
+- ``per-message path``: the same run through ModelRunner, one Python call per sample and per tick
+  (what model_node does live), for comparison;
+- start-up: the ``offline`` command as a whole process on a 1 s bag, with the kernel cache warm and
+  with an empty cache (a fresh WALKER_DYNAMICS_CACHE), best of 2.
+The issue's targets: model steps ≥ 3000× and ``offline`` ≥ 300× real time.
 """
 import argparse
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -31,12 +32,13 @@ from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from walker_dynamics import offline  # noqa: E402
 from walker_dynamics.bags import BagReader, BagWriter  # noqa: E402
 from walker_dynamics.demo import DEFAULT_PARAMS  # noqa: E402
-from walker_dynamics.engine import ModelRunner  # noqa: E402
-from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench, wrench_sample  # noqa: E402
+from walker_dynamics.engine import HANDLES, ModelRunner  # noqa: E402
+from walker_dynamics.engine.loop import run_loop  # noqa: E402
+from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
 
-TARGET = 200.0
+TARGET = 300.0
 START_NS = 1_800_000_000_000_000_000
 
 
@@ -58,94 +60,70 @@ def write_bag(path: Path, seconds: float, rate_hz: float = 1000.0) -> int:
     return count
 
 
-class RecordingRunner(ModelRunner):
-    """A ModelRunner that logs its calls and the model steps they make (for the bounds)."""
-
-    calls: list = []
-    steps: list = []
-
-    def on_wrench(self, handle, stamp, wrench, arrival=None):
-        RecordingRunner.calls.append(('wrench', handle, stamp, wrench, arrival))
-        return super().on_wrench(handle, stamp, wrench, arrival)
-
-    def tick(self, now):
-        RecordingRunner.calls.append(('tick', now))
-        result = super().tick(now)
-        if result.steps:
-            RecordingRunner.steps.append((*self.used_wrenches(result.stale), result.steps))
-        return result
-
-
-def record(bag: Path, settings) -> None:
-    """One untimed offline run with RecordingRunner in place of ModelRunner."""
-    offline.ModelRunner = RecordingRunner
-    try:
-        offline.run(bag, settings)
-    finally:
-        offline.ModelRunner = ModelRunner
-
-
-class NoStepModel(WalkerModel):
-    """A model whose step costs nothing: the state stays as it is."""
-
-    def step(self, state, wrench_left, wrench_right, dt):
-        return state
-
-
-def time_offline(bag: Path, out: Path, settings):
+def time_stages(bag: Path, out: Path, settings) -> dict[str, float]:
+    """Wall times of offline.run + CSV and of each of its stages, in one pass."""
+    times = {}
     started = time.perf_counter()
-    with BagWriter(out, storage='mcap') as writer:
+    with BagReader(bag, gap_s=settings.runner.input_timeout) as reader:
+        samples = offline.wrench_samples(reader)
+    times['read + decode'] = time.perf_counter() - started
+    mark = time.perf_counter()
+    loop = run_loop(WalkerModel(settings.params), settings.runner, *samples)
+    times['loop kernel (model + rules)'] = time.perf_counter() - mark
+    mark = time.perf_counter()
+    ticks = offline.Ticks.of(loop, 0.0)
+    table = ticks.table()
+    times['published ticks + table'] = time.perf_counter() - mark
+    mark = time.perf_counter()
+    with BagWriter(out / 'stages', storage='mcap') as writer:
+        offline.write_outputs(writer, ticks, settings)
+    times['encode + write output bag'] = time.perf_counter() - mark
+    mark = time.perf_counter()
+    offline.write_csv(table, out / 'stages.csv')
+    times['CSV'] = time.perf_counter() - mark
+    mark = time.perf_counter()
+    with BagWriter(out / 'whole', storage='mcap') as writer:
         result = offline.run(bag, settings, output_bag=writer)
-    return time.perf_counter() - started, result
+    offline.write_csv(result.table, out / 'whole.csv')
+    times['offline (bag + CSV)'] = time.perf_counter() - mark
+    return times, result, samples
 
 
-def time_shell(bag: Path, out: Path, settings) -> float:
-    offline.WalkerModel = NoStepModel
-    try:
-        return time_offline(bag, out, settings)[0]
-    finally:
-        offline.WalkerModel = WalkerModel
-
-
-def time_model_steps(settings) -> float:
-    model = WalkerModel(settings.params)
-    state = ModelRunner(model, settings.runner).state
-    step, dt = model.step, settings.runner.dt
-    started = time.perf_counter()
-    for left, right, steps in RecordingRunner.steps:
-        for _ in range(steps):
-            state = step(state, left, right, dt)
-    return time.perf_counter() - started
-
-
-def time_runner(settings) -> float:
+def time_per_message(samples, settings) -> float:
+    """The same run through ModelRunner, one call per sample and per tick, on the bag clock."""
+    times, handles, stamps, wrenches = samples
     runner = ModelRunner(WalkerModel(settings.params), settings.runner)
-    on_wrench, tick = runner.on_wrench, runner.tick
+    period_ns = int(round(1e9 / settings.runner.rate_hz))
     started = time.perf_counter()
-    for call in RecordingRunner.calls:
-        if call[0] == 'tick':
-            tick(call[1])
-        else:
-            on_wrench(*call[1:])
+    clock = int(times[0])
+    runner.tick(clock * 1e-9)
+    next_fire = (clock // period_ns + 1) * period_ns
+    for time_ns, handle, stamp, wrench in zip(times.tolist(), handles.tolist(), stamps.tolist(), wrenches):
+        runner.on_wrench(HANDLES[handle], stamp, wrench, clock * 1e-9)
+        clock = max(clock, time_ns)
+        if clock >= next_fire:
+            runner.tick(clock * 1e-9)
+            next_fire = (clock // period_ns + 1) * period_ns
     return time.perf_counter() - started
 
 
-def time_decode(path: Path, decoder) -> float:
+def time_start_up(bag: Path, out: Path, cache: str | None) -> float:
+    """Wall time of the whole ``offline`` command (a new process), no plots."""
+    env = dict(os.environ)
+    if cache is not None:
+        env['WALKER_DYNAMICS_CACHE'] = cache
     started = time.perf_counter()
-    with BagReader(path) as bag:
-        for message in bag.messages({topic: WrenchStamped for topic in WRENCH_TOPICS.values()}):
-            message.decode(decoder)
+    subprocess.run([sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', str(out), '--overwrite',
+                    '--no-plots', '--quiet', '--params', *[str(REPO / 'config' / n) for n in DEFAULT_PARAMS]],
+                   check=True, capture_output=True, env=env)
     return time.perf_counter() - started
 
 
-def time_files(result, settings, out: Path) -> tuple[float, float]:
-    started = time.perf_counter()
-    offline.write_csv(result.table, out / 'model_output.csv')
-    csv = time.perf_counter() - started
+def time_plots(result, settings, out: Path) -> float:
     from walker_dynamics.plots import plot_all
     started = time.perf_counter()
     plot_all(result.table, settings.params, out, period=settings.runner.period)
-    return csv, time.perf_counter() - started
+    return time.perf_counter() - started
 
 
 def main() -> int:
@@ -155,43 +133,33 @@ def main() -> int:
     args = parser.parse_args()
     settings = offline.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
     with tempfile.TemporaryDirectory() as tmp:
-        bag = Path(tmp) / 'bench_bag'
+        tmp = Path(tmp)
+        bag, short = tmp / 'bench_bag', tmp / 'short_bag'
         messages = write_bag(bag, args.seconds)
-        record(bag, settings)
-        times = {'offline': [], 'model': [], 'runner': [], 'shell': [], 'decode': [], 'rclpy': []}
-        for k in range(args.repeat):  # interleaved, so that a load change hits every part alike
-            seconds, result = time_offline(bag, Path(tmp) / f'out{k}', settings)
-            times['offline'].append(seconds)
-            times['model'].append(time_model_steps(settings))
-            times['runner'].append(time_runner(settings))
-            times['shell'].append(time_shell(bag, Path(tmp) / f'shell{k}', settings))
-            times['decode'].append(time_decode(bag, wrench_sample))
-            times['rclpy'].append(time_decode(bag, None))
-        csv, plots = time_files(result, settings, Path(tmp))
-    best = {name: min(values) for name, values in times.items()}
+        write_bag(short, 1.0)
+        time_stages(bag, tmp, settings)                 # compile or load the kernels first
+        best: dict[str, float] = {}
+        for k in range(args.repeat):
+            (tmp / f'run{k}').mkdir()
+            stages, result, samples = time_stages(bag, tmp / f'run{k}', settings)
+            stages['per-message path (ModelRunner)'] = time_per_message(samples, settings)
+            for name, seconds in stages.items():
+                best[name] = min(best.get(name, seconds), seconds)
+        plots = time_plots(result, settings, tmp)
+        warm = min(time_start_up(short, tmp / 'warm', None) for _ in range(2))
+        cold = min(time_start_up(short, tmp / f'cold{k}', str(tmp / f'cache{k}')) for k in range(2))
     duration = result.bag_duration
-    steps = sum(n for *_, n in RecordingRunner.steps)
-    ticks = len(result.table['t'])
-    print(f'bag: {duration:.2f} s, {messages} wrench messages (2 handles x 1 kHz), {ticks} ticks at '
-          f'{settings.runner.rate_hz:g} Hz x {settings.runner.substeps} substeps; best of {args.repeat}')
-    rows = (('offline.run (output bag written)', best['offline']),
-            ('model steps only (same inputs, no I/O)', best['model']),
-            ('runner only (on_wrench + tick, no I/O)', best['runner']),
-            ('shell only (offline.run, no-op model step)', best['shell']),
-            ('bag + fast decode only', best['decode']),
-            ('bag + rclpy deserialize only', best['rclpy']))
-    for label, seconds in rows:
-        print(f'  {label:43s} {seconds:7.3f} s wall  {duration / seconds:7.1f}x real time  '
-              f'({seconds / best["model"]:5.2f} x model time)')
-    print(f'  per model step {1e6 * best["model"] / max(steps, 1):.1f} us; not counted above: CSV '
-          f'{csv:.3f} s, plots {plots:.3f} s')
-    speed = duration / best['offline']
-    print(f'offline speed: {speed:.1f}x real time (target >= {TARGET:g}x: '
-          f'{"met" if speed >= TARGET else "not met"}) = {best["model"] / best["offline"]:.0%} of the '
-          f'model-only bound {duration / best["model"]:.1f}x; shell-only bound '
-          f'{duration / best["shell"]:.1f}x, decode-only bound {duration / best["decode"]:.1f}x')
+    steps = int(result.counters.steps)
+    print(f'bag: {duration:.2f} s, {messages} wrench messages (2 handles x 1 kHz), {len(result.table["t"])} ticks '
+          f'at {settings.runner.rate_hz:g} Hz x {settings.runner.substeps} substeps, {steps} model steps; '
+          f'best of {args.repeat}')
+    for label, seconds in best.items():
+        print(f'  {label:34s} {seconds * 1e3:8.1f} ms  {duration / seconds:8.0f}x real time')
+    print(f'  per model step in the loop kernel {1e6 * best["loop kernel (model + rules)"] / max(steps, 1):.2f} us; '
+          f'plots (not counted) {plots:.2f} s')
+    print(f'  offline command, 1 s bag, whole process: {warm:.2f} s with the kernel cache warm, {cold:.1f} s cold')
+    speed = duration / best['offline (bag + CSV)']
+    model = duration / best['loop kernel (model + rules)']
+    print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}); '
+          f'model steps {model:.0f}x (target >= 3000x: {"met" if model >= 3000 else "not met"})')
     return 0
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -8,3 +8,17 @@ import random
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 100)))
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope='session', autouse=True)
+def compiled_kernels():
+    """Compile every kernel once, in this process, before any test: the nodes and tools that tests
+    start as subprocesses then load them from the cache instead of compiling under a timeout."""
+    from pathlib import Path
+
+    from walker_dynamics import offline
+
+    repo = Path(__file__).resolve().parents[1]
+    offline.run(repo / 'test' / 'data' / 'sample_bag', offline.load_settings([repo / 'config' / 'walker.yaml']))

@@ -106,9 +106,11 @@ class Player:
     def play_once(self) -> None:
         """One pass through the bag at ``rate``; each message, then /clock at its time."""
         start_ns = self.reader.start_ns
-        wall_start = time.monotonic()
+        wall_start = None     # set when the first message is read (reading may take a moment)
         last_clock = None
         for message in self.reader.messages(self.classes):
+            if wall_start is None:
+                wall_start = time.monotonic() - (message.time_ns - start_ns) * 1e-9 / self.rate
             due = wall_start + (message.time_ns - start_ns) * 1e-9 / self.rate
             delay = due - time.monotonic()
             if delay > 0.0:

@@ -32,6 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from walker_dynamics.model import WalkerModel, WalkerState
+from walker_dynamics.model.frames import tick_values
 from walker_dynamics.model.integrator import STATE_SIZE
 
 from . import rules
@@ -190,6 +191,17 @@ class ModelRunner:
         self._counts = np.zeros(rules.COUNTS_SIZE, dtype=np.int64)
         self._used = np.zeros(12)
         self.reset()
+        self.warm_up()
+
+    def warm_up(self) -> None:
+        """Compile (or load from the cache) every kernel of a sample and of a tick, on scratch copies,
+        so that the first real tick does not pay for it; the runner's state is untouched."""
+        memory, counts, packed = self._memory.copy(), self._counts.copy(), self._state.packed.copy()
+        rules.take_sample(self._settings, memory, counts, 0, 0.0, 0.0, np.zeros(6))
+        for now in (0.0, self.config.period):
+            rules.tick(self.model.constants, self._settings, memory, counts, packed, now, np.zeros(12))
+        self.model.constraint_residual(WalkerState(packed))
+        tick_values(packed)
 
     @property
     def state(self) -> WalkerState:

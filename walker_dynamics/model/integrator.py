@@ -33,16 +33,18 @@ BAD_INPUT = 1
 DIVERGED = 2
 """Status of a step: the result is not finite (absurd input or a singular system); nothing changed."""
 
-ERROR_RTOL = 1e-3
+ERROR_RTOL = 3e-5
 """relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
-ERROR_ATOL = 1e-4
+ERROR_ATOL = 3e-6
 """m/s or rad/s: absolute velocity error per step above which a step is split."""
 MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (then accepted as it is)."""
+MAX_SHORTENINGS = 6
+"""secant steps at most towards a slip reversal inside one sub-step."""
 
-STATE_SIZE = 26
+STATE_SIZE = 27
 """Length of a packed state: q (0:4), q̇ (4:8), normal forces (8:11), contact forces (11:16),
-sticking flags as 0/1 (16:21), friction directions (21:26)."""
+sticking flags as 0/1 (16:21), friction directions (21:26), sub-steps of the step that made it (26)."""
 
 _NONE5 = (False, False, False, False, False)
 _ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -283,6 +285,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
     h_min = dt / 2.0 ** MAX_HALVINGS
     must_stick = _NONE5
     reversing = -1                                       # the contact whose reversal shortened this sub-step
+    shortenings = 0
     substeps = 0
     normal, forces, sticking, directions = (0.0, 0.0, 0.0), _ZERO5, _NONE5, _ZERO5
     while True:
@@ -309,12 +312,14 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
         if not error <= 1.0 and h > h_min:              # too coarse (or not finite): halve and retry
             h *= 0.5
             reversing = -1
+            shortenings = 0
             continue
         t_new = terms(c, q_new, v_new)
         fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
-        if contact >= 0 and reversing < 0 and fraction * h > h_min:
-            h *= fraction                               # stop where the slip reverses; it sticks there
+        if contact >= 0 and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
+            h *= fraction           # stop where the slip reverses (secant steps from the late side); it sticks there
             reversing = contact
+            shortenings += 1
             continue
         for i in range(5):
             if sticking[i]:
@@ -328,6 +333,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
         was_sticking, was_direction = sticking, directions
         must_stick = with_item(_NONE5, reversing, True) if reversing >= 0 else _NONE5
         reversing = -1
+        shortenings = 0
         if dt - done <= 1e-9 * dt or not math.isfinite(q[0] + q[1] + q[2] + q[3] + qd[0] + qd[1] + qd[2] + qd[3]):
             return q, qd, normal, forces, sticking, directions, substeps
         h = 2.0 * h
@@ -354,8 +360,8 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     was_direction = (state[21], state[22], state[23], state[24], state[25])
     left = (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5])
     right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
-    q, qd, normal, forces, sticking, directions, _ = advance(c, q, qd, was_sticking, was_direction,
-                                                             left, right, dt)
+    q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
+                                                                    left, right, dt)
     check = 0.0
     for i in range(4):
         check += q[i] + qd[i]
@@ -364,6 +370,7 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     if not math.isfinite(check):
         return DIVERGED
     pack(q, qd, normal, forces, sticking, directions, out)
+    out[26] = substeps
     return OK
 
 
@@ -411,6 +418,7 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
     _, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
     pack(pose, qd, load.normal, forces, sticking, directions, out)
+    out[26] = 0.0
 
 
 @kernel

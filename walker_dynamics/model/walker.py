@@ -101,6 +101,11 @@ class WalkerState:
         return tuple(self.packed[_DIRECTIONS].tolist())
 
     @property
+    def substeps(self) -> int:
+        """sub-steps the step that made this state took (1: not split; 0: an initial state)."""
+        return int(self.packed[26])
+
+    @property
     def contact_forces(self) -> np.ndarray:
         """the five contact forces, N, ordered as ``Contact`` (the first two are ``lam``)."""
         return self.packed[_FORCES]
