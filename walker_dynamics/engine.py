@@ -305,6 +305,20 @@ class ModelRunner:
         self._periods += due
         return due
 
+    def update(self, model: WalkerModel | None = None, config: RunnerConfig | None = None) -> None:
+        """From the next tick on, use ``model`` (new parameters; the state and its contact memory are
+        kept) and/or ``config`` (only fields that may change live: not rate_hz or substeps)."""
+        if model is not None:
+            self.model = model
+        if config is not None:
+            self.config = config
+            self._rotations = {h: None if tuple(config.mounting[h]) == IDENTITY_ROTATION
+                               else np.asarray(config.mounting[h], dtype=float).reshape(3, 3).tolist()
+                               for h in HANDLES}
+            self._max_force = config.max_force
+            self._max_torque = config.max_torque
+            self._timeout = config.input_timeout
+
 
 def _require(value: float, name: str, condition: bool, message: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
