@@ -6,6 +6,10 @@ clock (walker_dynamics.can.clock). ``/diagnostics``: per-sensor rate, drops, err
 the bus state. Services ``~/tare``, ``~/tare_left``, ``~/tare_right`` (std_srvs/Trigger) average
 ``tare_samples`` samples into a bias. A dedicated receive thread decodes frames (never dies on an
 exception, reopens the bus with backoff); a timer publishes the decoded samples.
+A managed (lifecycle) node: configure checks the parameters and opens the bus (a bus that cannot
+open fails it), activate starts the sensors, the receive thread and publishing, deactivate stops
+them. The sign, axis map, calibration and bias of a sensor, ``timeout`` and ``tare_samples`` change
+at run time; the other parameters are read-only.
 Parameters: see PARAMETERS below and docs/can_driver.md.
 """
 from __future__ import annotations
@@ -19,7 +23,8 @@ import can
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -29,7 +34,7 @@ from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParamete
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
 from walker_dynamics.cdr import stamp_parts
-from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
+from walker_dynamics.node_main import AUTOSTART, ManagedNode, descriptor, parse_cli, reject_undeclared, run_node
 
 HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
@@ -67,14 +72,21 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                         '36 numbers, row-major 6x6 raw -> wrench (unset: the profile matrix or identity)'),
         'bias': ([0.0] * 6, 'initial bias subtracted from the wrench (N, N*m)'),
     }.items()},
+    AUTOSTART[0]: AUTOSTART[1:],
 }
+SENSOR_KEYS = ('sign', 'axis_map', 'calibration', 'bias')
+"""Per-handle parameters applied at run time (the sensor's wrench matrix and bias)."""
+LIVE_PARAMETERS = frozenset({'timeout', 'tare_samples', *(f'{h}.{key}' for h in HANDLES for key in SENSOR_KEYS)})
+"""Driver parameters applied at run time; every other one is read-only."""
 
 
-def declare_parameters(node: Node, spec: dict[str, tuple[Any, str]]) -> dict[str, Any]:
-    """Declare every parameter of ``spec`` on ``node``; returns name -> value (None when unset)."""
+def declare_parameters(node: Node, spec: dict[str, tuple[Any, str]],
+                       live: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """Declare every parameter of ``spec`` on ``node``, read-only unless in ``live``; returns
+    name -> value (None when unset)."""
     values = {}
     for name, (default, description) in spec.items():
-        param = node.declare_parameter(name, default, ParameterDescriptor(description=description))
+        param = node.declare_parameter(name, default, descriptor(description, name in live))
         values[name] = param.value
     return values
 
@@ -128,24 +140,100 @@ def _positive(values: dict[str, Any], name: str) -> float:
     return value
 
 
-def stamp_from_seconds(seconds: float) -> Time:
-    """builtin_interfaces/Time from seconds (rounded to the nanosecond, clamped at 0)."""
+def set_stamp(stamp: Time, seconds: float) -> None:
+    """Set a builtin_interfaces/Time in place from seconds (rounded to the nanosecond, clamped at 0)."""
     sec, nanosec = stamp_parts(seconds)
-    return Time(sec=sec, nanosec=nanosec) if sec >= 0 else Time()
+    stamp.sec, stamp.nanosec = (sec, nanosec) if sec >= 0 else (0, 0)
 
 
-class CanDriverNode(Node):
+def _tare_samples(values: dict[str, Any]) -> int:
+    count = int(values['tare_samples'])
+    if count < 1:
+        raise InvalidCanParameterError('tare_samples', f'must be >= 1, got {count}')
+    return count
+
+
+class CanDriverNode(ManagedNode):
     """Reads the handle load cells over CAN (or a log file) and publishes their wrenches."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        values = declare_parameters(self, PARAMETERS)
-        reject_undeclared(self)
-        self._configure(values)
+        self.receiver: Receiver | None = None
+        self._first_bus: can.BusABC | None = None
+        self._timers_of_activation: list = []
+        self._values = declare_parameters(self, PARAMETERS, LIVE_PARAMETERS)
+        try:
+            reject_undeclared(self)
+        except ValueError:
+            self.destroy_node()
+            raise
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.autostart()
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """Check the parameters, build the decoding pipeline and open the bus (FAILURE if it cannot)."""
+        try:
+            self._configure(self._values)
+        except ValueError as error:  # InvalidCanParameterError, or a value python-can refuses
+            self._release_bus()
+            return self.configure_failed(error)
+        return super().on_configure(state)
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        """Start the sensors, the receive thread and the publishing and diagnostics timers."""
         self.receiver.start()
+        self._timers_of_activation = [self.create_timer(self._publish_period, self.publish_samples),
+                                      self.create_timer(self._diagnostics_period, self.publish_diagnostics)]
         self.get_logger().info(
             f"{self.profile.name} on {self._bus_label}: "
             + ', '.join(f'{h} base {s.base_id:#x} -> {self._topics[h]}' for h, s in self.sensors.items()))
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        """Stop the sensors and the receive thread (the bus is closed; activate reopens it)."""
+        self._stop_receiving()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        """Destroy publishers and services: back to unconfigured."""
+        self._unconfigure()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        """From any state: stop receiving, close the bus, destroy what configure made."""
+        self._stop_receiving()
+        self._unconfigure()
+        return super().on_shutdown(state)
+
+    def _stop_receiving(self) -> None:
+        for timer in self._timers_of_activation:
+            self.destroy_timer(timer)
+        self._timers_of_activation = []
+        if self.receiver is not None and self.receiver.state != 'stopped':
+            self.commander.shutdown()
+            self.receiver.stop()
+
+    def _unconfigure(self) -> None:
+        self._release_bus()
+        if self.receiver is None:
+            return
+        for publisher in (*self._wrench_publishers.values(), self._diagnostics):
+            self.destroy_lifecycle_publisher(publisher)
+        for service in self._tare_services:
+            self.destroy_service(service)
+        self.receiver = None
+
+    def _release_bus(self) -> None:
+        """Close the bus configure opened if no activation took it over."""
+        bus, self._first_bus = self._first_bus, None
+        if bus is not None:
+            bus.shutdown()
+
+    def _open_bus(self, kwargs: dict[str, Any]) -> can.BusABC:
+        """The bus configure opened (first activation), else a new one (reopen, next activation)."""
+        bus, self._first_bus = self._first_bus, None
+        return can.Bus(**kwargs) if bus is None else bus
 
     def _configure(self, values: dict[str, Any]) -> None:
         """Validate the parameters and build the decoding pipeline; raises InvalidCanParameterError."""
@@ -155,9 +243,7 @@ class CanDriverNode(Node):
             raise InvalidCanParameterError('left.enabled', 'no sensor is enabled')
         base_ids = check_base_ids(values, profile, handles)
         self.timeout = _positive(values, 'timeout')
-        self.tare_samples = int(values['tare_samples'])
-        if self.tare_samples < 1:
-            raise InvalidCanParameterError('tare_samples', f'must be >= 1, got {self.tare_samples}')
+        self.tare_samples = _tare_samples(values)
         rate_hz = float(values['rate_hz']) or profile.rate_hz
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
@@ -181,29 +267,35 @@ class CanDriverNode(Node):
         else:
             kwargs = bus_kwargs(values)
             self._bus_label = f"{kwargs['interface']}:{kwargs['channel']}"
-            open_bus, on_open = (lambda: can.Bus(**kwargs)), self.commander.on_open
+            try:
+                self._first_bus = can.Bus(**kwargs)
+            except Exception as exc:  # noqa: BLE001 - python-can raises anything for a bus that cannot open
+                raise InvalidCanParameterError('interface', f'cannot open {self._bus_label}: {exc}') from exc
+            open_bus, on_open = (lambda: self._open_bus(kwargs)), self.commander.on_open
         self.receiver = Receiver(open_bus, decoder, self._now_seconds, on_open=on_open,
                                  backoff_min=backoff[0], backoff_max=max(backoff))
         self._topics = {h: str(values[f'{h}.topic']) for h in handles}
         self._frame_ids = {h: str(values[f'{h}.frame_id']) for h in handles}
-        self._wrench_publishers = {h: self.create_publisher(WrenchStamped, self._topics[h],
-                                                            qos_profile_sensor_data)
+        self._wrench_publishers = {h: self.create_lifecycle_publisher(WrenchStamped, self._topics[h],
+                                                                      qos_profile_sensor_data)
                                    for h in handles}
-        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._messages = {h: WrenchStamped() for h in handles}
+        self._diagnostics = self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10)
         self._last_seen: dict[str, float | None] = {h: None for h in handles}
         self._published = {h: 0 for h in handles}
         self._rate_window = (time.monotonic(), dict(self._published), self.receiver.thread_cpu_time())
         self._rates = {h: 0.0 for h in handles}
         self._cpu_share = 0.0
         self._reported = {h: (0, 0) for h in handles}
-        for handle in handles:
-            self.create_service(Trigger, f'~/tare_{handle}', lambda req, resp, h=handle: self._tare(resp, [h]))
-        self.create_service(Trigger, '~/tare', lambda req, resp: self._tare(resp, list(self.sensors)))
+        self._tare_services = [
+            *(self.create_service(Trigger, f'~/tare_{handle}', lambda req, resp, h=handle: self._tare(resp, [h]))
+              for handle in handles),
+            self.create_service(Trigger, '~/tare', lambda req, resp: self._tare(resp, list(self.sensors)))]
         if values['tare_on_start']:
             for sensor in self.sensors.values():
                 sensor.request_tare(self.tare_samples)
-        self.create_timer(_positive(values, 'publish_period'), self.publish_samples)
-        self.create_timer(_positive(values, 'diagnostics_period'), self.publish_diagnostics)
+        self._publish_period = _positive(values, 'publish_period')
+        self._diagnostics_period = _positive(values, 'diagnostics_period')
 
     @staticmethod
     def _sensor(handle: str, values: dict[str, Any], profile: Profile, base_id: int) -> SensorDecoder:
@@ -231,8 +323,8 @@ class CanDriverNode(Node):
         now = time.monotonic()
         while samples:
             sample, stamp = samples.popleft()
-            msg = WrenchStamped()
-            msg.header.stamp = stamp_from_seconds(stamp)
+            msg = self._messages[sample.handle]  # reused: publish serializes at once
+            set_stamp(msg.header.stamp, stamp)
             msg.header.frame_id = self._frame_ids[sample.handle]
             w = sample.wrench
             msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = w[0], w[1], w[2]
@@ -298,7 +390,8 @@ class CanDriverNode(Node):
         level = DiagnosticStatus.OK if state in ('open', 'finished') else DiagnosticStatus.ERROR
         values = {'state': state, **vars(receiver.counters), **vars(receiver.decoder.counters),
                   'receive_thread_cpu_share': f'{self._cpu_share:.3f}', 'last_error': receiver.last_error,
-                  'clock_offset_resets': receiver.clock.resets}
+                  'clock_offset_resets': receiver.clock.resets, 'parameter_changes': self.parameter_changes,
+                  'last_parameter_change': self.last_parameter_change}
         return DiagnosticStatus(level=level, name=f'{self.get_name()}: CAN bus', message=state,
                                 hardware_id=self._bus_label,
                                 values=_key_values(values))
@@ -318,10 +411,47 @@ class CanDriverNode(Node):
         msg.status = [self.sensor_status(h, now) for h in self.sensors] + [self.bus_status()]
         self._diagnostics.publish(msg)
 
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Refuse a live change that the configure checks reject, with the reason."""
+        if self.receiver is None:  # unconfigured: configure checks them
+            return SetParametersResult(successful=True)
+        values = {**self._values, **{p.name: p.value for p in parameters}}
+        try:
+            for name in {p.name for p in parameters} & LIVE_PARAMETERS:
+                handle = name.partition('.')[0]
+                if handle in self.sensors:
+                    self._sensor(handle, values, self.profile, self.sensors[handle].base_id)
+            _positive(values, 'timeout')
+            _tare_samples(values)
+        except (InvalidCanParameterError, TypeError, ValueError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        """Use accepted changes for the next sample: a sensor's new matrix, bias; timeout, tare_samples."""
+        old = self._values
+        self._values = {name: self.get_parameter(name).value for name in PARAMETERS}
+        changes = {name: value for name, value in self._values.items() if value != old[name]}
+        if self.receiver is None or not changes:
+            return
+        self.timeout, self.tare_samples = _positive(self._values, 'timeout'), _tare_samples(self._values)
+        for handle in {name.partition('.')[0] for name in changes} & set(self.sensors):
+            old_sensor = self.sensors[handle]
+            if changes.keys() & {f'{handle}.{key}' for key in SENSOR_KEYS[:3]}:
+                sensor = self._sensor(handle, self._values, self.profile, old_sensor.base_id)
+                sensor.counters = old_sensor.counters
+                self.sensors[handle] = sensor
+                decoder = BusDecoder(self.sensors.values())
+                decoder.counters = self.receiver.decoder.counters
+                self.receiver.decoder = decoder  # the receive thread takes it with its next frame
+            else:
+                old_sensor.set_bias([float(b) for b in self._values[f'{handle}.bias']])
+        self.log_parameter_changes(old, changes)
+
     def destroy_node(self) -> None:
         """Stop polling and the receive thread, close the bus, then destroy the node."""
-        self.commander.shutdown()
-        self.receiver.stop()
+        self._stop_receiving()
+        self._release_bus()
         super().destroy_node()
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -50,9 +50,8 @@ class OutputConfig:
     twist_covariance_diagonal: tuple[float, ...] = (1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-2)
 
 
-@dataclass(frozen=True)
-class TickMessages:
-    """The five messages of one tick, all with the same header stamp."""
+class TickMessages(NamedTuple):
+    """The five messages of one tick, all with the same header stamp, in publishing order."""
 
     odometry: Odometry
     caster_joint: JointState
@@ -147,28 +146,43 @@ def tick_outputs(result: TickResult) -> TickOutputs:
                        slip_mode_byte(state))
 
 
-def tick_messages(result: TickResult, config: OutputConfig) -> TickMessages:
-    """The output messages of one tick; raises NonFiniteOutputError rather than carry NaN/Inf."""
+def empty_tick_messages(config: OutputConfig) -> TickMessages:
+    """The five messages of a tick with what never changes filled in (frame ids, joint name,
+    covariances); the four headers share one stamp object. Build once per node, fill per tick."""
+    stamp = Time()
+    odometry = Odometry(header=Header(stamp=stamp, frame_id=config.odom_frame_id),
+                        child_frame_id=config.base_frame_id)
+    odometry.pose.covariance = _diagonal_covariance(config.pose_covariance_diagonal)
+    odometry.twist.covariance = _diagonal_covariance(config.twist_covariance_diagonal)
+    caster_joint = JointState(header=Header(stamp=stamp, frame_id=config.base_frame_id),
+                              name=[CASTER_JOINT_NAME], position=[0.0], velocity=[0.0])
+    return TickMessages(odometry, caster_joint,
+                        Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id)),
+                        Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id)),
+                        UInt8())
+
+
+def tick_messages(result: TickResult, config: OutputConfig, into: TickMessages | None = None) -> TickMessages:
+    """The output messages of one tick, filled into ``into`` (from empty_tick_messages(config), reused
+    tick after tick) or into new ones; raises NonFiniteOutputError rather than carry NaN/Inf."""
     out = tick_outputs(result)
-    stamp = Time(sec=out.sec, nanosec=out.nanosec)
-    odometry = Odometry()
-    odometry.header = Header(stamp=stamp, frame_id=config.odom_frame_id)
-    odometry.child_frame_id = config.base_frame_id
+    messages = empty_tick_messages(config) if into is None else into
+    odometry = messages.odometry
+    stamp = odometry.header.stamp
+    stamp.sec, stamp.nanosec = out.sec, out.nanosec
     pose = odometry.pose.pose
     pose.position.x, pose.position.y = out.x, out.y
     pose.orientation.z, pose.orientation.w = out.qz, out.qw
-    odometry.pose.covariance = _diagonal_covariance(config.pose_covariance_diagonal)
     twist = odometry.twist.twist
     twist.linear.x, twist.linear.y, twist.angular.z = out.v_forward, out.v_left, out.yaw_rate
-    odometry.twist.covariance = _diagonal_covariance(config.twist_covariance_diagonal)
-
-    caster_joint = JointState(header=Header(stamp=stamp, frame_id=config.base_frame_id),
-                              name=[CASTER_JOINT_NAME], position=[out.theta_c], velocity=[out.theta_c_rate])
-    normal_forces = Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id))
-    normal_forces.vector.x, normal_forces.vector.y, normal_forces.vector.z = out.n1, out.n2, out.n3
-    constraint_forces = Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id))
-    constraint_forces.vector.x, constraint_forces.vector.y = out.lam1, out.lam2
-    return TickMessages(odometry, caster_joint, normal_forces, constraint_forces, UInt8(data=out.slip_mode))
+    joint = messages.caster_joint
+    joint.position[0], joint.velocity[0] = out.theta_c, out.theta_c_rate
+    normal = messages.normal_forces.vector
+    normal.x, normal.y, normal.z = out.n1, out.n2, out.n3
+    constraint = messages.constraint_forces.vector
+    constraint.x, constraint.y = out.lam1, out.lam2
+    messages.slip_mode.data = out.slip_mode
+    return messages
 
 
 class TickEncoder:
@@ -241,14 +255,17 @@ class DiagnosticsWindow:
         """Account a tick whose outputs were not finite (and so not published)."""
         self._unpublishable += 1
 
-    def build(self, stamp_s: float) -> DiagnosticArray | None:
-        """The diagnostics of the window that ends now (None before the first tick); starts a new one."""
+    def build(self, stamp_s: float, node_values: Mapping[str, str] | None = None) -> DiagnosticArray | None:
+        """The diagnostics of the window that ends now (None before the first tick); starts a new one.
+
+        ``node_values`` are added to the dynamics status (e.g. the node's parameter changes)."""
         if self._last is None or self._window_start is None:
             return None
         last, first = self._last, self._window_start
         span = last.stamp - first.stamp
         statuses = [self._input_status(handle, index, first, last, span) for index, handle in enumerate(HANDLES)]
         statuses.append(self._dynamics_status(first, last))
+        statuses[-1].values.extend(KeyValue(key=key, value=value) for key, value in (node_values or {}).items())
         self._window_start = last
         self._step_times = []
         self._max_residual = 0.0

@@ -1,9 +1,12 @@
 """model_node: the walker dynamics model live on the ROS 2 graph.
 
-Subscribes to the two handle wrenches (sensor-data QoS), runs the model at a fixed ``rate_hz`` on the
-node clock (sim time works), publishes odometry, caster joint, normal and constraint forces and the
-slip mode (reliable, keep last), /diagnostics at about 1 Hz and offers ``~/reset``. All behaviour
-lives in walker_dynamics.engine and walker_dynamics.messages; this module only wires ROS to them.
+A managed (lifecycle) node: configure checks the parameters and builds the model, activate starts
+the ticks at the initial pose. Subscribes to the two handle wrenches (sensor-data QoS), runs the
+model at a fixed ``rate_hz`` on the node clock (sim time works), publishes odometry, caster joint,
+normal and constraint forces and the slip mode (reliable, keep last), /diagnostics at about 1 Hz
+and offers ``~/reset``. Live parameters (model.*, input limits, timeout, covariances, ...) are
+applied from the next tick on; the others are read-only. All behaviour lives in
+walker_dynamics.engine and walker_dynamics.messages; this module only wires ROS to them.
 """
 from __future__ import annotations
 
@@ -13,14 +16,17 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 from std_srvs.srv import Trigger
@@ -32,9 +38,9 @@ from walker_dynamics.engine import (
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    OutputConfig, message_sample, tick_messages)
+    OutputConfig, empty_tick_messages, message_sample, tick_messages)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
-from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
+from walker_dynamics.node_main import AUTOSTART, ManagedNode, descriptor, parse_cli, reject_undeclared, run_node
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'
@@ -52,12 +58,14 @@ class InvalidNodeParameterError(ValueError):
 
 @dataclass(frozen=True)
 class Param:
-    """One declared parameter: name, default (None: required), kind, description with units."""
+    """One declared parameter: name, default (None: required), kind, description with units, and
+    whether a change is applied at run time (``live``; else it is read-only)."""
 
     name: str
     default: Any
     kind: str
     description: str
+    live: bool = False
 
 
 _DEFAULTS = RunnerConfig()
@@ -67,25 +75,28 @@ NODE_PARAMETERS = (
     Param('rate_hz', _DEFAULTS.rate_hz, 'float', 'Hz, output and tick rate, (0, 1000]'),
     Param('substeps', _DEFAULTS.substeps, 'int', 'model steps per tick (dt = 1/(rate_hz·substeps))'),
     Param('max_catchup_ticks', _DEFAULTS.max_catchup_ticks, 'int',
-          'periods integrated at most in one late tick; older lag is dropped and counted'),
+          'periods integrated at most in one late tick; older lag is dropped and counted', live=True),
     Param('input_timeout', _DEFAULTS.input_timeout, 'float',
-          's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero'),
-    Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped'),
-    Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped'),
+          's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero', live=True),
+    Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped', live=True),
+    Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped', live=True),
     *(Param(f'{handle}_handle.mounting_rotation', list(IDENTITY_ROTATION), 'floats9',
-            f'row-major 3×3 rotation from the {handle} load-cell axes to frame-1 axes') for handle in HANDLES),
-    Param('initial_pose.x_w', _DEFAULTS.initial_pose[0], 'float', 'm, initial x_w in the model frame 0'),
-    Param('initial_pose.y_w', _DEFAULTS.initial_pose[1], 'float', 'm, initial y_w in the model frame 0'),
-    Param('initial_pose.theta_w', _DEFAULTS.initial_pose[2], 'float', 'rad, initial heading theta_w'),
+            f'row-major 3×3 rotation from the {handle} load-cell axes to frame-1 axes', live=True)
+      for handle in HANDLES),
+    Param('initial_pose.x_w', _DEFAULTS.initial_pose[0], 'float', 'm, initial x_w in the model frame 0 '
+          '(a change applies at the next ~/reset)', live=True),
+    Param('initial_pose.y_w', _DEFAULTS.initial_pose[1], 'float', 'm, initial y_w in the model frame 0', live=True),
+    Param('initial_pose.theta_w', _DEFAULTS.initial_pose[2], 'float', 'rad, initial heading theta_w', live=True),
     Param('odom_frame_id', _OUTPUT_DEFAULTS.odom_frame_id, 'str', 'frame of the odometry pose'),
     Param('base_frame_id', _OUTPUT_DEFAULTS.base_frame_id, 'str', 'frame of the walker (rear-axle midpoint)'),
     Param('pose_covariance_diagonal', list(_OUTPUT_DEFAULTS.pose_covariance_diagonal), 'floats6',
-          'variances of x, y, z (m²), roll, pitch, yaw (rad²) of the odometry pose'),
+          'variances of x, y, z (m²), roll, pitch, yaw (rad²) of the odometry pose', live=True),
     Param('twist_covariance_diagonal', list(_OUTPUT_DEFAULTS.twist_covariance_diagonal), 'floats6',
-          'variances of the odometry twist (m²/s², rad²/s²)'),
+          'variances of the odometry twist (m²/s², rad²/s²)', live=True),
     Param('input_qos_depth', 5, 'int', 'keep-last depth of the wrench subscriptions (best effort)'),
     Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
     Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
+    Param(AUTOSTART[0], AUTOSTART[1], 'bool', AUTOSTART[2]),
 )
 
 
@@ -95,7 +106,7 @@ def model_parameters() -> tuple[Param, ...]:
     required = set(WalkerParams.required_names())
     described = _field_descriptions(WalkerParams)
     return tuple(Param(MODEL_PREFIX + name, None if name in required else defaults[name].default,
-                       'float', described.get(name, f'model parameter {name} (see WalkerParams)'))
+                       'float', described.get(name, f'model parameter {name} (see WalkerParams)'), live=True)
                  for name in WalkerParams.names())
 
 
@@ -148,16 +159,24 @@ class NodeSettings:
     diagnostics_period: float
 
 
-def read_settings(node: Node) -> NodeSettings:
-    """Declare every parameter (one place), read and validate; raises an error naming the parameter."""
-    declared = NODE_PARAMETERS + model_parameters()
+def declare_parameters(node: Node) -> dict[str, Any]:
+    """Declare every parameter (one place; read-only unless live); returns name -> value."""
     shipped = shipped_defaults(node)
-    values = {}
-    for param in declared:
-        descriptor = ParameterDescriptor(description=param.description, dynamic_typing=True)
-        node.declare_parameter(param.name, shipped.get(param.name, param.default), descriptor)
-        values[param.name] = _convert(param, node.get_parameter(param.name).value)
+    for param in NODE_PARAMETERS + model_parameters():
+        node.declare_parameter(param.name, shipped.get(param.name, param.default),
+                               descriptor(param.description, param.live, dynamic_typing=True))
     reject_undeclared(node)
+    return parameter_values(node)
+
+
+def parameter_values(node: Node) -> dict[str, Any]:
+    """The node's current values of its parameter table, name -> value."""
+    return {param.name: node.get_parameter(param.name).value for param in NODE_PARAMETERS + model_parameters()}
+
+
+def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
+    """Validate parameter values (name -> value); raises a ValueError naming the parameter."""
+    values = {param.name: _convert(param, raw[param.name]) for param in NODE_PARAMETERS + model_parameters()}
     model = {name[len(MODEL_PREFIX):]: value for name, value in values.items()
              if name.startswith(MODEL_PREFIX) and value is not None}
     try:
@@ -183,42 +202,115 @@ def read_settings(node: Node) -> NodeSettings:
                         values['diagnostics_period'])
 
 
-class ModelNode(Node):
-    """The walker model on the graph: wrenches in, odometry and friends out at rate_hz."""
+class ModelNode(ManagedNode):
+    """The walker model on the graph: wrenches in, odometry and friends out at rate_hz while active."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(NODE_NAME, **kwargs)
         try:
-            settings = read_settings(self)
-        except ValueError:  # InvalidNodeParameterError, InvalidRunnerParameterError, UnknownParameterError
+            self._values = declare_parameters(self)
+        except ValueError:  # UnknownParameterError, InvalidNodeParameterError (no walker.yaml)
             self.destroy_node()
             raise
-        self._output = settings.output
+        self._settings: NodeSettings | None = None
+        self._active_entities: list[Subscription | Timer] = []
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.autostart()
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """Check the parameters, build the model and runner, publishers, ~/reset."""
+        try:
+            settings = settings_from(self._values)
+        except ValueError as error:  # InvalidNodeParameterError, InvalidRunnerParameterError
+            return self.configure_failed(error)
+        self._settings = settings
         self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+        self._messages = empty_tick_messages(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
-
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.output_qos_depth,
                                 reliability=ReliabilityPolicy.RELIABLE)
-        self._odometry = self.create_publisher(Odometry, ODOMETRY_TOPIC, output_qos)
-        self._caster_joint = self.create_publisher(JointState, CASTER_JOINT_TOPIC, output_qos)
-        self._normal_forces = self.create_publisher(Vector3Stamped, NORMAL_FORCES_TOPIC, output_qos)
-        self._constraint_forces = self.create_publisher(Vector3Stamped, CONSTRAINT_FORCES_TOPIC, output_qos)
-        self._slip_mode = self.create_publisher(UInt8, SLIP_MODE_TOPIC, output_qos)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
+        self._publishers_of_tick = [  # in the order of TickMessages
+            self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
+                (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
+                (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
+        self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
+        self._reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        return super().on_configure(state)
 
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        """Start at the initial pose: subscriptions, tick and diagnostics timers, publishing."""
+        settings = self._settings
+        self._runner.reset()
         input_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.input_qos_depth,
                                reliability=qos_profile_sensor_data.reliability,
                                durability=qos_profile_sensor_data.durability)
-        for handle in HANDLES:
-            self.create_subscription(WrenchStamped, WRENCH_TOPICS[handle], self._wrench_callback(handle),
-                                     input_qos)
-        self.create_service(Trigger, '~/reset', self._on_reset)
-        self.create_timer(settings.runner.period, self._on_tick)
-        self.create_timer(settings.diagnostics_period, self._on_diagnostics)
+        self._active_entities = [
+            *(self.create_subscription(WrenchStamped, WRENCH_TOPICS[handle], self._wrench_callback(handle),
+                                       input_qos) for handle in HANDLES),
+            self.create_timer(settings.runner.period, self._on_tick),
+            self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
         self.get_logger().info(
             f'running at {settings.runner.rate_hz:g} Hz × {settings.runner.substeps} substeps '
             f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        """Stop ticking and listening; the publishers go quiet."""
+        self._destroy_active_entities()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        """Forget the model, destroy the publishers and ~/reset: back to unconfigured."""
+        self._destroy_configured_entities()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        """From any state: release what the node holds."""
+        self._destroy_active_entities()
+        self._destroy_configured_entities()
+        return super().on_shutdown(state)
+
+    def _destroy_active_entities(self) -> None:
+        for entity in self._active_entities:
+            if isinstance(entity, Timer):
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
+        self._active_entities = []
+
+    def _destroy_configured_entities(self) -> None:
+        if self._settings is None:
+            return
+        for publisher in (*self._publishers_of_tick, self._diagnostics_pub):
+            self.destroy_lifecycle_publisher(publisher)
+        self.destroy_service(self._reset_service)
+        self._settings = None
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Refuse a change that makes the settings invalid, with the reason (unconfigured: configure checks)."""
+        if self._settings is None:
+            return SetParametersResult(successful=True)
+        try:
+            settings_from({**self._values, **{p.name: p.value for p in parameters if p.name in self._values}})
+        except ValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        """Use accepted changes from the next tick on; logged and counted."""
+        old, self._values = self._values, parameter_values(self)
+        changes = {name: value for name, value in self._values.items() if value != old[name]}
+        if self._settings is None or not changes:
+            return
+        settings = settings_from(self._values)
+        self._runner.update(model=WalkerModel(settings.params) if settings.params != self._settings.params else None,
+                            config=settings.runner if settings.runner != self._settings.runner else None)
+        if settings.output != self._settings.output:
+            self._messages = empty_tick_messages(settings.output)
+        self._settings = settings
+        self.log_parameter_changes(old, changes)
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -238,16 +330,13 @@ class ModelNode(Node):
         if result.steps == 0:
             return
         try:
-            messages = tick_messages(result, self._output)
+            messages = tick_messages(result, self._settings.output, into=self._messages)
         except NonFiniteOutputError as error:
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
-        self._odometry.publish(messages.odometry)
-        self._caster_joint.publish(messages.caster_joint)
-        self._normal_forces.publish(messages.normal_forces)
-        self._constraint_forces.publish(messages.constraint_forces)
-        self._slip_mode.publish(messages.slip_mode)
+        for publisher, msg in zip(self._publishers_of_tick, messages):
+            publisher.publish(msg)
 
     def _log_stale_changes(self, stale: tuple[bool, bool]) -> None:
         for handle, was, now in zip(HANDLES, self._stale, stale):
@@ -259,7 +348,8 @@ class ModelNode(Node):
         self._stale = stale
 
     def _on_diagnostics(self) -> None:
-        array = self._diagnostics.build(self._now())
+        array = self._diagnostics.build(self._now(), {'parameter_changes': str(self.parameter_changes),
+                                                      'last_parameter_change': self.last_parameter_change})
         if array is not None:
             self._diagnostics_pub.publish(array)
 
@@ -299,6 +389,10 @@ def _convert(param: Param, value: Any) -> Any:
     if param.kind == 'int':
         if isinstance(value, bool) or not isinstance(value, int):
             raise InvalidNodeParameterError(param.name, f'must be an integer, got {value!r}')
+        return value
+    if param.kind == 'bool':
+        if not isinstance(value, bool):
+            raise InvalidNodeParameterError(param.name, f'must be true or false, got {value!r}')
         return value
     if param.kind == 'str':
         if not isinstance(value, str) or not value:

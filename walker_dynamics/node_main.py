@@ -1,27 +1,35 @@
 """The shared ``main()`` of the ROS nodes (model_node, can_driver_node, loadcell_emulator).
 
 - ``parse_cli``: argparse before rclpy.init; ``--help`` lists the node's parameter table (name,
-  description with units, default); ``--ros-args ...`` pass through to rclpy.
+  description with units, default); ``--executor {events,single}`` picks the executor;
+  ``--ros-args ...`` pass through to rclpy.
 - ``reject_undeclared``: a parameter given to a node that the node does not declare is a typo:
   ``UnknownParameterError`` names it.
-- ``run_node``: rclpy.init, build the node, spin a single-threaded executor. A bad parameter is one
-  FATAL line naming it and exit code 2. Ctrl-C (SIGINT) or SIGTERM, at any moment after ``run_node``
-  started, only sets a flag: the executor finishes the callback it is in, the loop ends, the node is
-  destroyed, rclpy shuts down and the exit code is 0. rclpy's own signal handler is not installed:
-  it invalidates the context from another thread while a callback may be publishing
-  ("publisher's context is invalid", "failed to initialize wait set").
+- ``ManagedNode``: the lifecycle base of model_node and can_driver_node (``autostart``, configure
+  errors, parameter changes logged and counted).
+- ``run_node``: rclpy.init, build the node (a managed one with ``autostart`` configures and
+  activates itself), spin rclpy's EventsExecutor (default) or SingleThreadedExecutor. A bad parameter is
+  one FATAL line naming it and exit code 2. Ctrl-C (SIGINT) or SIGTERM, at any moment after
+  ``run_node`` started, only sets a flag: the executor finishes the callback it is in, the loop
+  ends, a managed node is shut down, the node is destroyed, rclpy shuts down and the exit code is
+  0. rclpy's own signal handler is not installed: it invalidates the context from another thread
+  while a callback may be publishing ("publisher's context is invalid", "failed to initialize wait set").
 """
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from typing import Any, Callable, Mapping
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -37,6 +45,15 @@ PARAMETER_PREFIXES_OF_ROS = ('qos_overrides.',)
 
 #: name -> (default, description with units); a default of None or a ``Parameter.Type`` means unset
 ParameterTable = Mapping[str, tuple[Any, str]]
+
+EXECUTORS: dict[str, Callable[[], Executor]] = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
+"""rclpy executors selectable with ``--executor`` (or WALKER_EXECUTOR); never the MultiThreadedExecutor
+(it stalls timers, rclpy#1223)."""
+EXECUTOR_ENV = 'WALKER_EXECUTOR'
+DEFAULT_EXECUTOR = 'events'
+AUTOSTART = ('autostart', True, 'configure and activate at start-up (false: wait for lifecycle '
+             'transitions on ~/change_state); read-only')
+"""The ``autostart`` parameter of the managed nodes, as (name, default, description)."""
 
 
 class UnknownParameterError(ValueError):
@@ -58,14 +75,32 @@ def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: P
                       for name, (default, text) in parameters.items())
     parser = argparse.ArgumentParser(
         prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter,
+        parents=[_executor_parser()],
         epilog='ROS parameters (--ros-args -p name:=value, or --params-file FILE):\n' + table
                + (f'\n\n{epilog}' if epilog else ''))
     args = [prog, *(sys.argv[1:] if argv is None else argv)]
     try:
-        parser.parse_known_args(remove_ros_args(args)[1:])
+        known, _ = parser.parse_known_args(remove_ros_args(args)[1:])
     except rclpy_implementation.RCLInvalidROSArgsError as error:
         parser.exit(EXIT_INVALID, f'{prog}: invalid --ros-args: {error}\n')
+    if known.executor not in EXECUTORS:
+        parser.error(f'${EXECUTOR_ENV}={known.executor!r} is not one of {", ".join(sorted(EXECUTORS))}')
     return args
+
+
+def _executor_parser() -> argparse.ArgumentParser:
+    """The ``--executor`` option, shared by parse_cli (help, checking) and run_node (the choice)."""
+    default = os.environ.get(EXECUTOR_ENV, DEFAULT_EXECUTOR)
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument('--executor', choices=sorted(EXECUTORS), default=default,
+                        help=f'rclpy executor: events (rclpy.experimental.EventsExecutor, less CPU) or '
+                             f'single (SingleThreadedExecutor); default {DEFAULT_EXECUTOR}, or ${EXECUTOR_ENV}')
+    return parser
+
+
+def executor_name(args: list[str]) -> str:
+    """The executor chosen by ``--executor`` in ``args`` (program name first), else its default."""
+    return _executor_parser().parse_known_args(remove_ros_args(args)[1:])[0].executor
 
 
 def _default_text(default: Any) -> str:
@@ -80,6 +115,64 @@ def reject_undeclared(node: Node) -> None:
     for name in node._parameter_overrides:  # noqa: SLF001 (rclpy keeps the given values only here)
         if not node.has_parameter(name) and not name.startswith(PARAMETER_PREFIXES_OF_ROS):
             raise UnknownParameterError(name, node.get_name())
+
+
+def descriptor(description: str, live: bool, dynamic_typing: bool = False) -> ParameterDescriptor:
+    """The descriptor of a declared parameter: read-only unless it is applied at run time (``live``)."""
+    return ParameterDescriptor(description=description if live else f'{description} (read-only)',
+                               read_only=not live, dynamic_typing=dynamic_typing)
+
+
+class ManagedNode(LifecycleNode):
+    """Lifecycle base of the managed nodes: parameters are declared at construction, checked in
+    ``on_configure``; a configure that fails (invalid parameter, bus that does not open) answers
+    FAILURE and the node stays unconfigured. With ``autostart`` the constructor configures and
+    activates (``autostart()``), so constructing one gives a running node as a plain Node would.
+    Applied parameter changes are logged (name old → new) and counted for /diagnostics."""
+
+    def __init__(self, node_name: str, **kwargs: Any):
+        super().__init__(node_name, **kwargs)
+        self.parameter_changes = 0
+        self.last_parameter_change = ''
+        self._starting = False
+        self._configure_error: Exception | None = None
+
+    def configure_failed(self, error: Exception) -> TransitionCallbackReturn:
+        """What ``on_configure`` returns for ``error``: FAILURE, the error logged (raised by autostart)."""
+        self._configure_error = error
+        if not self._starting:
+            self.get_logger().error(f'configure failed: {error}')
+        return TransitionCallbackReturn.FAILURE
+
+    def autostart(self) -> None:
+        """Call at the end of the constructor: with the ``autostart`` parameter true, configure and
+        activate; a failed configure destroys the node and raises its error (a ValueError)."""
+        if not self.get_parameter(AUTOSTART[0]).value:
+            return
+        self._starting = True
+        try:
+            configured = self.trigger_configure() == TransitionCallbackReturn.SUCCESS
+            error = None if configured else self._configure_error or ValueError('configure failed')
+            if configured and self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                error = ValueError(f'{self.get_name()}: activate failed')
+        finally:
+            self._starting = False
+        if error is not None:
+            self.stop()
+            self.destroy_node()
+            raise error
+
+    def stop(self) -> None:
+        """The shutdown transition from whatever primary state the node is in (not from finalized)."""
+        if self._state_machine.current_state[1] != 'finalized':  # noqa: SLF001 (rclpy has no getter)
+            self.trigger_shutdown()
+
+    def log_parameter_changes(self, old: Mapping[str, Any], changes: Mapping[str, Any]) -> None:
+        """One info line per applied change, name old → new; counted for /diagnostics."""
+        for name, value in changes.items():
+            self.parameter_changes += 1
+            self.last_parameter_change = f'{name}: {old.get(name)!r} → {value!r}'
+            self.get_logger().info(f'parameter {self.last_parameter_change}')
 
 
 class StopRequest:
@@ -98,7 +191,8 @@ class StopRequest:
 
 
 def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[str]) -> int:
-    """rclpy.init, build the node, spin until Ctrl-C/SIGTERM; returns the exit code (0 or 2)."""
+    """rclpy.init, build the node, spin until Ctrl-C/SIGTERM (then a managed node is shut down);
+    returns the exit code (0 or 2)."""
     stop = StopRequest()
     stop.install()
     logger = rclpy.logging.get_logger(logger_name)
@@ -113,7 +207,7 @@ def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[
         except (ValueError, ParameterException) as error:
             logger.fatal(str(error))
             return EXIT_INVALID
-        executor = SingleThreadedExecutor()
+        executor = EXECUTORS[executor_name(ros_args)]()
         executor.add_node(node)
         try:
             while not stop.requested:
@@ -122,6 +216,8 @@ def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[
             pass
         finally:
             executor.remove_node(node)
+            if isinstance(node, ManagedNode):
+                node.stop()
             node.destroy_node()
             executor.shutdown()
         return EXIT_OK
