@@ -26,6 +26,10 @@
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-cantools-pip</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!-- rosbags (bag reading/writing) has no rosdep key: pip install rosbags (README) -->
 
   <test_depend>python3-pytest</test_depend>

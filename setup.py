@@ -1,4 +1,8 @@
-"""ament_python build of walker_dynamics (also installable with pip into a venv)."""
+"""ament_python build of walker_dynamics (also installable with pip into a venv).
+
+``pip install .`` pulls the pure-Python dependencies; ``pip install .[ros]`` also the ROS 2 Jazzy
+wheels of rclpy and the message packages (a colcon/ROS install has its own, so they are an extra).
+"""
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -14,9 +18,12 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.dbc')),
         ('share/' + PACKAGE + '/config/scenarios', glob('config/scenarios/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
-    install_requires=['setuptools'],
-    extras_require={'test': ['pytest']},
+    install_requires=['setuptools', 'numpy', 'pyyaml', 'python-can', 'cantools', 'rosbags', 'matplotlib',
+                      'scipy', 'numba'],
+    extras_require={'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+                    'test': ['pytest', 'pytest-timeout', 'sympy', 'colcon-common-extensions', 'flake8']},
     zip_safe=True,
     maintainer='walker_dynamics developers',
     maintainer_email='walker-dynamics@example.com',
@@ -27,6 +34,7 @@ setup(
             'simulate = walker_dynamics.simulate:main',
             'model_node = walker_dynamics.model_node:main',
             'can_driver_node = walker_dynamics.can_driver_node:main',
+            'can_driver_with_emulator = walker_dynamics.emulated_driver:main',
             'loadcell_emulator = walker_dynamics.loadcell_emulator:main',
             'replay = walker_dynamics.replay:main',
             'offline = walker_dynamics.offline:main',

@@ -1,14 +1,17 @@
-"""``colcon build`` of the package in a temporary workspace gives what ``ros2 run`` and ament need."""
+"""``colcon build`` of the package in a temporary workspace gives what ``ros2 run`` and ament need;
+``pip install .`` installs the same files and declares the Python dependencies (the ROS wheels as the
+``ros`` extra)."""
 from __future__ import annotations
 
 import configparser
+import email
 import subprocess
 import sys
 
 from ament_index_python.packages import (
     get_package_prefix, get_package_share_directory, get_packages_with_prefixes)
 
-from ros_fixtures import PACKAGE, colcon_install  # noqa: F401 (fixture)
+from ros_fixtures import PACKAGE, REPO, colcon_install  # noqa: F401 (fixture)
 from walker_dynamics.model import WalkerParams
 
 
@@ -48,3 +51,24 @@ def test_the_installed_model_node_runs_the_installed_code(colcon_install):  # no
     where = subprocess.run([sys.executable, '-c', 'import walker_dynamics.model_node as m; print(m.__file__)'],
                            env=colcon_install.env, capture_output=True, text=True, timeout=60, cwd='/')
     assert where.stdout.strip().startswith(str(colcon_install.prefix)), where.stdout + where.stderr
+
+
+def test_colcon_build_installs_the_launch_file(colcon_install):  # noqa: F811
+    assert (colcon_install.prefix / 'share' / PACKAGE / 'launch' / 'walker.launch.py').is_file()
+
+
+def test_pip_install_declares_the_dependencies_and_installs_the_shared_files(tmp_path):
+    """Into a prefix of its own (this venv is not touched), without the dependencies themselves."""
+    done = subprocess.run([sys.executable, '-m', 'pip', 'install', '--no-deps', '--prefix', str(tmp_path), str(REPO)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    share = tmp_path / 'share' / PACKAGE
+    assert (share / 'launch' / 'walker.launch.py').is_file()
+    assert (share / 'config' / 'walker.yaml').is_file() and (share / 'package.xml').is_file()
+    metadata = next(tmp_path.glob('lib/python*/site-packages/walker_dynamics-*.dist-info/METADATA'))
+    requires = email.message_from_string(metadata.read_text(encoding='utf-8')).get_all('Requires-Dist')
+    plain = {r.split(';')[0].strip() for r in requires if 'extra ==' not in r}
+    assert {'numpy', 'pyyaml', 'python-can', 'cantools', 'rosbags', 'matplotlib', 'scipy', 'numba'} <= plain
+    assert not any(r.startswith('ros-jazzy') for r in plain), 'the ROS wheels must stay an extra'
+    ros = {r.split(';')[0].strip() for r in requires if 'extra == "ros"' in r}
+    assert ros == {'ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'}

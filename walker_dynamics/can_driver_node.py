@@ -430,7 +430,7 @@ class CanDriverNode(ManagedNode):
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Use accepted changes for the next sample: a sensor's new matrix, bias; timeout, tare_samples."""
         old = self._values
-        self._values = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self._values = {**old, **{p.name: p.value for p in parameters if p.name in old}}
         changes = {name: value for name, value in self._values.items() if value != old[name]}
         if self.receiver is None or not changes:
             return

@@ -166,11 +166,6 @@ def declare_parameters(node: Node) -> dict[str, Any]:
         node.declare_parameter(param.name, shipped.get(param.name, param.default),
                                descriptor(param.description, param.live, dynamic_typing=True))
     reject_undeclared(node)
-    return parameter_values(node)
-
-
-def parameter_values(node: Node) -> dict[str, Any]:
-    """The node's current values of its parameter table, name -> value."""
     return {param.name: node.get_parameter(param.name).value for param in NODE_PARAMETERS + model_parameters()}
 
 
@@ -300,7 +295,8 @@ class ModelNode(ManagedNode):
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Use accepted changes from the next tick on; logged and counted."""
-        old, self._values = self._values, parameter_values(self)
+        old = self._values
+        self._values = {**old, **{p.name: p.value for p in parameters if p.name in old}}
         changes = {name: value for name, value in self._values.items() if value != old[name]}
         if self._settings is None or not changes:
             return

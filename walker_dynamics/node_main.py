@@ -190,9 +190,9 @@ class StopRequest:
         self.requested = True
 
 
-def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[str]) -> int:
-    """rclpy.init, build the node, spin until Ctrl-C/SIGTERM (then a managed node is shut down);
-    returns the exit code (0 or 2)."""
+def run_node(node_factory: Callable[[], Node | list[Node]], logger_name: str, ros_args: list[str]) -> int:
+    """rclpy.init, build the node (or nodes, one process, one executor), spin until Ctrl-C/SIGTERM
+    (then managed nodes are shut down); returns the exit code (0 or 2)."""
     stop = StopRequest()
     stop.install()
     logger = rclpy.logging.get_logger(logger_name)
@@ -203,22 +203,25 @@ def run_node(node_factory: Callable[[], Node], logger_name: str, ros_args: list[
         return EXIT_INVALID
     try:
         try:
-            node = node_factory()
+            built = node_factory()
         except (ValueError, ParameterException) as error:
             logger.fatal(str(error))
             return EXIT_INVALID
+        nodes = built if isinstance(built, list) else [built]
         executor = EXECUTORS[executor_name(ros_args)]()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         try:
             while not stop.requested:
                 executor.spin_once(timeout_sec=SPIN_TIMEOUT)
         except ExternalShutdownException:
             pass
         finally:
-            executor.remove_node(node)
-            if isinstance(node, ManagedNode):
-                node.stop()
-            node.destroy_node()
+            for node in reversed(nodes):
+                executor.remove_node(node)
+                if isinstance(node, ManagedNode):
+                    node.stop()
+                node.destroy_node()
             executor.shutdown()
         return EXIT_OK
     finally:
