@@ -7,12 +7,17 @@
 2. Rate: model_node at several ``rate_hz`` with 1 kHz input; a tick that overran shows as a gap of
    two or more periods between consecutive odometry stamps. The floor is a plain rclpy timer at the
    same rate publishing one Odometry per tick.
+3. CPU: model_node's CPU time (% of one core, from /proc) at 200 Hz × 2 substeps without input and
+   with both handles at 1 kHz, and its late ticks at 1000 Hz × 2, for each executor
+   (``--executor events`` and ``single``), with the real model and with a no-op model step (the
+   shell's own cost: rclpy, messages, runner bookkeeping).
 
 Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/bench_node.py
 """
 from __future__ import annotations
 
 import argparse
+import os
 import random
 import subprocess
 import sys
@@ -22,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from walker_dynamics import processes
+from walker_dynamics.messages import ODOMETRY_TOPIC
 
 REPO = Path(__file__).absolute().parent.parent
 CONFIG = REPO / 'config' / 'walker.yaml'
@@ -89,11 +95,14 @@ class Probe:
         self.node.create_timer(1.0 / INPUT_RATE_HZ, self._publish)
         self.reset_client = self.node.create_client(Trigger, '/model_node/reset')
         self.wrench = ZERO
+        self.publishing = True
         self.push_published_ns: int | None = None
         self.moved_ns: int | None = None
         self.stamps: list[int] = []
 
     def _publish(self) -> None:
+        if not self.publishing:
+            return
         if self.wrench is PUSH and self.push_published_ns is None:
             self.push_published_ns = time.perf_counter_ns()
         stamp = self.node.get_clock().now().nanoseconds * 1e-9
@@ -150,9 +159,44 @@ def launch(args: list[str]) -> subprocess.Popen:
     return processes.start([sys.executable, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def launch_model_node(rate_hz: float, substeps: int) -> subprocess.Popen:
-    return launch(['-m', 'walker_dynamics.model_node', '--ros-args', '--params-file', str(CONFIG),
+def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', noop: bool = False) -> subprocess.Popen:
+    """model_node as a child on ``executor``; ``noop``: its model step returns the state unchanged."""
+    program = [__file__, '--noop-model-node'] if noop else ['-m', 'walker_dynamics.model_node']
+    return launch([*program, '--executor', executor, '--ros-args', '--params-file', str(CONFIG),
                    '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0'])
+
+
+def run_noop_model_node(argv: list[str]) -> int:
+    """model_node whose WalkerModel.step does nothing: what the node costs around the model."""
+    from walker_dynamics import model, model_node
+    model.WalkerModel.step = lambda self, state, left, right, dt: state
+    return model_node.main(argv)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far, s (Linux /proc)."""
+    fields = Path(f'/proc/{pid}/stat').read_text().rpartition(')')[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def cpu_percent(probe: 'Probe', pid: int, seconds: float, with_input: bool) -> float:
+    """% of one core that ``pid`` used over ``seconds`` while the probe (not) publishes at 1 kHz."""
+    probe.publishing = with_input
+    probe.spin_until(lambda: False, 1.0)  # settle: discovery, first ticks, stale handles
+    start_cpu, start = cpu_seconds(pid), time.monotonic()
+    probe.spin_until(lambda: False, seconds)
+    return 100.0 * (cpu_seconds(pid) - start_cpu) / (time.monotonic() - start)
+
+
+def cpu_figures(executor: str, noop: bool, window: float) -> tuple[float, float, float]:
+    """(CPU % at 200 Hz × 2 without input, CPU % with 2 × 1 kHz input, late-tick % at 1000 Hz × 2)."""
+    process = launch_model_node(200.0, 2, executor, noop)
+    idle, loaded = with_probe(process, ODOMETRY_TOPIC, lambda p: (
+        cpu_percent(p, process.pid, window, with_input=False),
+        cpu_percent(p, process.pid, window, with_input=True)))
+    seen, late = with_probe(launch_model_node(1000.0, 2, executor, noop), ODOMETRY_TOPIC,
+                            lambda p: p.overrun_ticks(1000.0, window))
+    return idle, loaded, 100.0 * late / max(seen, 1)
 
 
 def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = True):
@@ -175,44 +219,67 @@ def percentiles(values: list[float]) -> str:
     return f'p50 {p50:6.2f} ms  p99 {p99:6.2f} ms  (n={len(values)})'
 
 
+def latency_section(args: argparse.Namespace) -> None:
+    print(f'latency, wrench published -> odometry of the tick that used it, input {INPUT_RATE_HZ:g} Hz '
+          'on both handles')
+    floor = with_probe(launch([__file__, '--floor', 'echo']), ECHO_TOPIC,
+                       lambda p: p.latencies(args.trials, reset=False))
+    print(f'  floor: plain rclpy echo            {percentiles(floor)}')
+    for rate_hz, substeps in ((200.0, 2), (1000.0, 1)):
+        values = with_probe(launch_model_node(rate_hz, substeps), ODOMETRY_TOPIC,
+                            lambda p: p.latencies(args.trials, reset=True))
+        extra = np.percentile(values, 99) - np.percentile(floor, 99) if values and floor else float('nan')
+        print(f'  model_node {rate_hz:6g} Hz x{substeps} substeps {percentiles(values)}  '
+              f'p99 - floor p99 = {extra:+.2f} ms')
+
+
+def rate_section(args: argparse.Namespace) -> None:
+    print(f'rate held (1 kHz input, {args.window:g} s each): ticks seen, ticks after a gap of >= 1.5 periods')
+    for rate_hz in args.rates:
+        seen, late = with_probe(launch([__file__, '--floor', 'timer', '--floor-rate', str(rate_hz)]),
+                                ECHO_TOPIC, lambda p, r=rate_hz: p.overrun_ticks(r, args.window),
+                                needs_input=False)
+        m_seen, m_late = with_probe(launch_model_node(rate_hz, args.substeps), ODOMETRY_TOPIC,
+                                    lambda p, r=rate_hz: p.overrun_ticks(r, args.window))
+        print(f'  {rate_hz:6g} Hz: floor timer {seen:5d} ticks {late:4d} late | model_node x{args.substeps} '
+              f'{m_seen:5d} ticks {m_late:4d} late ({100.0 * m_late / max(m_seen, 1):.1f} %)')
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--trials', type=int, default=100, help='latency trials per configuration')
     parser.add_argument('--window', type=float, default=1.0, help='s per rate measurement')
     parser.add_argument('--rates', type=float, nargs='+', default=[200.0, 500.0, 1000.0])
     parser.add_argument('--substeps', type=int, default=2, help='substeps in the rate sweep (YAML: 2)')
+    parser.add_argument('--sections', nargs='+', choices=['latency', 'rate', 'cpu'],
+                        default=['latency', 'rate', 'cpu'], help='what to measure (default: all)')
+    parser.add_argument('--cpu-window', type=float, default=3.0, help='s per CPU measurement')
     parser.add_argument('--floor', choices=['echo', 'timer'], help=argparse.SUPPRESS)
     parser.add_argument('--floor-rate', type=float, default=1000.0, help=argparse.SUPPRESS)
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ['--noop-model-node']:
+        return run_noop_model_node(argv[1:])
     args = parser.parse_args(argv)
     if args.floor:
         run_floor_node(args.floor, args.floor_rate)
         return 0
 
     import rclpy
-    from walker_dynamics.messages import ODOMETRY_TOPIC
     rclpy.init()
     started = time.monotonic()
     try:
-        print(f'latency, wrench published -> odometry of the tick that used it, input {INPUT_RATE_HZ:g} Hz '
-              'on both handles')
-        floor = with_probe(launch([__file__, '--floor', 'echo']), ECHO_TOPIC,
-                           lambda p: p.latencies(args.trials, reset=False))
-        print(f'  floor: plain rclpy echo            {percentiles(floor)}')
-        for rate_hz, substeps in ((200.0, 2), (1000.0, 1)):
-            values = with_probe(launch_model_node(rate_hz, substeps), ODOMETRY_TOPIC,
-                                lambda p: p.latencies(args.trials, reset=True))
-            extra = np.percentile(values, 99) - np.percentile(floor, 99) if values and floor else float('nan')
-            print(f'  model_node {rate_hz:6g} Hz x{substeps} substeps {percentiles(values)}  '
-                  f'p99 - floor p99 = {extra:+.2f} ms')
-        print(f'rate held (1 kHz input, {args.window:g} s each): ticks seen, ticks after a gap of >= 1.5 periods')
-        for rate_hz in args.rates:
-            seen, late = with_probe(launch([__file__, '--floor', 'timer', '--floor-rate', str(rate_hz)]),
-                                    ECHO_TOPIC, lambda p, r=rate_hz: p.overrun_ticks(r, args.window),
-                                    needs_input=False)
-            m_seen, m_late = with_probe(launch_model_node(rate_hz, args.substeps), ODOMETRY_TOPIC,
-                                        lambda p, r=rate_hz: p.overrun_ticks(r, args.window))
-            print(f'  {rate_hz:6g} Hz: floor timer {seen:5d} ticks {late:4d} late | model_node x{args.substeps} '
-                  f'{m_seen:5d} ticks {m_late:4d} late ({100.0 * m_late / max(m_seen, 1):.1f} %)')
+        if 'latency' in args.sections:
+            latency_section(args)
+        if 'rate' in args.sections:
+            rate_section(args)
+        if 'cpu' in args.sections:
+            print(f'model_node CPU, % of one core ({args.cpu_window:g} s each): 200 Hz x2 without input | '
+                  'with both handles at 1 kHz | late ticks at 1000 Hz x2 (1 kHz input)')
+            for noop in (False, True):
+                for executor in ('events', 'single'):
+                    idle, loaded, late = cpu_figures(executor, noop, args.cpu_window)
+                    model = 'no-op model step' if noop else 'real model      '
+                    print(f'  {model} {executor:6s}: {idle:5.1f} % | {loaded:5.1f} % | {late:5.1f} % late')
     finally:
         rclpy.try_shutdown()
     print(f'total {time.monotonic() - started:.1f} s')

@@ -7,6 +7,7 @@ import configparser
 import email
 import subprocess
 import sys
+import zipfile
 
 from ament_index_python.packages import (
     get_package_prefix, get_package_share_directory, get_packages_with_prefixes)
@@ -57,16 +58,17 @@ def test_colcon_build_installs_the_launch_file(colcon_install):  # noqa: F811
     assert (colcon_install.prefix / 'share' / PACKAGE / 'launch' / 'walker.launch.py').is_file()
 
 
-def test_pip_install_declares_the_dependencies_and_installs_the_shared_files(tmp_path):
-    """Into a prefix of its own (this venv is not touched), without the dependencies themselves."""
-    done = subprocess.run([sys.executable, '-m', 'pip', 'install', '--no-deps', '--prefix', str(tmp_path), str(REPO)],
+def test_the_wheel_declares_the_dependencies_and_installs_the_shared_files(tmp_path):
+    """What ``pip install .`` installs: the wheel pip builds (built apart: this venv is not touched)."""
+    done = subprocess.run([sys.executable, '-m', 'pip', 'wheel', '--no-deps', '-w', str(tmp_path), str(REPO)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    share = tmp_path / 'share' / PACKAGE
-    assert (share / 'launch' / 'walker.launch.py').is_file()
-    assert (share / 'config' / 'walker.yaml').is_file() and (share / 'package.xml').is_file()
-    metadata = next(tmp_path.glob('lib/python*/site-packages/walker_dynamics-*.dist-info/METADATA'))
-    requires = email.message_from_string(metadata.read_text(encoding='utf-8')).get_all('Requires-Dist')
+    with zipfile.ZipFile(next(tmp_path.glob('walker_dynamics-*.whl'))) as wheel:
+        names = set(wheel.namelist())
+        metadata = wheel.read(next(n for n in names if n.endswith('.dist-info/METADATA'))).decode()
+    share = 'walker_dynamics-0.1.0.data/data/share/walker_dynamics/'
+    assert {share + 'launch/walker.launch.py', share + 'config/walker.yaml', share + 'package.xml'} <= names
+    requires = email.message_from_string(metadata).get_all('Requires-Dist')
     plain = {r.split(';')[0].strip() for r in requires if 'extra ==' not in r}
     assert {'numpy', 'pyyaml', 'python-can', 'cantools', 'rosbags', 'matplotlib', 'scipy', 'numba'} <= plain
     assert not any(r.startswith('ros-jazzy') for r in plain), 'the ROS wheels must stay an extra'
