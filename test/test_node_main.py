@@ -43,10 +43,11 @@ class Run:
     """One installed node process, output in a file, stopped by SIGINT at ``stop_at`` (monotonic)."""
 
     def __init__(self, install, name: str, folder: Path, index: int, args: list[str] | None = None,
-                 sigint_ignored: bool = False):
+                 sigint_ignored: bool = False, executor: str = 'events'):
         self.name = name
         self.log = folder / f'{name}_{index}.log'
-        command = [str(install.executable(name)), *(COMMANDS[name] if args is None else args)]
+        command = [str(install.executable(name)), '--executor', executor,
+                   *(COMMANDS[name] if args is None else args)]
         with open(self.log, 'w', encoding='utf-8') as out:
             self.process = processes.start([*IGNORING_SIGINT, *command] if sigint_ignored else command,
                                            env=install.env, stdout=out, stderr=subprocess.STDOUT)
@@ -85,10 +86,11 @@ def wrench_publisher():
         rclpy.try_shutdown()
 
 
-def interrupt_while_running(install, folder: Path, node: str, delays: list[float], probe) -> list[Run]:
+def interrupt_while_running(install, folder: Path, node: str, delays: list[float], probe,
+                            executor: str) -> list[Run]:
     """Start one process per delay at once (every other one ignoring SIGINT from its start); SIGINT
     each ``delay`` s after it is up; wait for all."""
-    runs = [Run(install, node, folder, i, sigint_ignored=i % 2 == 1) for i in range(len(delays))]
+    runs = [Run(install, node, folder, i, sigint_ignored=i % 2 == 1, executor=executor) for i in range(len(delays))]
     try:
         pending = list(zip(runs, delays))
         deadline = time.monotonic() + START_TIMEOUT
@@ -112,12 +114,14 @@ def interrupt_while_running(install, folder: Path, node: str, delays: list[float
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('node, count', [('model_node', 10), ('can_driver_node', 4), ('loadcell_emulator', 2)])
+@pytest.mark.parametrize('node, count, executor', [
+    ('model_node', 10, 'events'), ('model_node', 4, 'single'), ('can_driver_node', 4, 'events'),
+    ('can_driver_node', 2, 'single'), ('loadcell_emulator', 2, 'events')])
 def test_sigint_while_running_exits_0_without_traceback(colcon_install, tmp_path, wrench_publisher,  # noqa: F811
-                                                        node, count):
+                                                        node, count, executor):
     rng = random.Random(count)
     delays = [rng.uniform(0.3, 1.5) for _ in range(count)]
-    for run in interrupt_while_running(colcon_install, tmp_path, node, delays, wrench_publisher):
+    for run in interrupt_while_running(colcon_install, tmp_path, node, delays, wrench_publisher, executor):
         assert run.process.returncode == 0, run.output
         assert 'Traceback' not in run.output and 'RCLError' not in run.output, run.output
 
@@ -147,3 +151,18 @@ def test_unknown_parameter_is_one_fatal_line_and_exit_2(colcon_install, tmp_path
     lines = [line for line in output.splitlines() if typo in line]
     assert len(lines) == 1 and '[FATAL]' in lines[0] and 'unknown parameter' in lines[0], output
     assert 'Traceback' not in output
+
+
+@pytest.mark.parametrize('args, env', [(['--executor', 'multi'], {}), ([], {'WALKER_EXECUTOR': 'multi'})])
+def test_an_unknown_executor_is_refused_before_rclpy_starts(colcon_install, args, env):  # noqa: F811
+    done = subprocess.run([str(colcon_install.executable('model_node')), *args],
+                          env={**colcon_install.env, **env}, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "'multi'" in done.stderr and 'events' in done.stderr and 'Traceback' not in done.stderr
+
+
+def test_help_documents_the_executor_choice(colcon_install):  # noqa: F811
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
+                          env=colcon_install.env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and '--executor {events,single}' in done.stdout, done.stdout
+    assert 'WALKER_EXECUTOR' in done.stdout
