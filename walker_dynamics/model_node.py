@@ -197,6 +197,11 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
                         values['diagnostics_period'])
 
 
+def read_settings(node: Node) -> NodeSettings:
+    """Declare every parameter and validate them at once (offline runs); raises an error naming the parameter."""
+    return settings_from(declare_parameters(node))
+
+
 class ModelNode(ManagedNode):
     """The walker model on the graph: wrenches in, odometry and friends out at rate_hz while active."""
 
