@@ -187,6 +187,7 @@ def test_can_driver_bias_and_sign_changes_show_in_the_published_wrench(ros):
         refused = client.set('channel', 'elsewhere')
         assert not refused.successful and 'read-only' in refused.reason
         np.testing.assert_allclose(latest(), np.multiply(sign, left) - bias, rtol=1e-6)
+        assert client.set('left.sign', sign).successful, 'the same value again: accepted, no change'
         assert driver.parameter_changes == 2
         assert driver.last_parameter_change.startswith('left.sign: ')
         assert driver.sensors['left'].counters.samples > 0

@@ -34,7 +34,8 @@ from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParamete
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
 from walker_dynamics.cdr import stamp_parts
-from walker_dynamics.node_main import AUTOSTART, ManagedNode, descriptor, parse_cli, reject_undeclared, run_node
+from walker_dynamics.node_main import (
+    AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
 
 HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
@@ -87,7 +88,7 @@ def declare_parameters(node: Node, spec: dict[str, tuple[Any, str]],
     values = {}
     for name, (default, description) in spec.items():
         param = node.declare_parameter(name, default, descriptor(description, name in live))
-        values[name] = param.value
+        values[name] = plain_value(param.value)
     return values
 
 
@@ -423,15 +424,13 @@ class CanDriverNode(ManagedNode):
                     self._sensor(handle, values, self.profile, self.sensors[handle].base_id)
             _positive(values, 'timeout')
             _tare_samples(values)
-        except (InvalidCanParameterError, TypeError, ValueError) as error:
+        except (TypeError, ValueError) as error:  # InvalidCanParameterError is a ValueError
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Use accepted changes for the next sample: a sensor's new matrix, bias; timeout, tare_samples."""
-        old = self._values
-        self._values = {**old, **{p.name: p.value for p in parameters if p.name in old}}
-        changes = {name: value for name, value in self._values.items() if value != old[name]}
+        self._values, changes = self.apply_changes(self._values, parameters)
         if self.receiver is None or not changes:
             return
         self.timeout, self.tare_samples = _positive(self._values, 'timeout'), _tare_samples(self._values)
@@ -446,7 +445,6 @@ class CanDriverNode(ManagedNode):
                 self.receiver.decoder = decoder  # the receive thread takes it with its next frame
             else:
                 old_sensor.set_bias([float(b) for b in self._values[f'{handle}.bias']])
-        self.log_parameter_changes(old, changes)
 
     def destroy_node(self) -> None:
         """Stop polling and the receive thread, close the bus, then destroy the node."""

@@ -40,7 +40,8 @@ from walker_dynamics.messages import (
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
     OutputConfig, empty_tick_messages, message_sample, tick_messages)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
-from walker_dynamics.node_main import AUTOSTART, ManagedNode, descriptor, parse_cli, reject_undeclared, run_node
+from walker_dynamics.node_main import (
+    AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'
@@ -166,7 +167,8 @@ def declare_parameters(node: Node) -> dict[str, Any]:
         node.declare_parameter(param.name, shipped.get(param.name, param.default),
                                descriptor(param.description, param.live, dynamic_typing=True))
     reject_undeclared(node)
-    return {param.name: node.get_parameter(param.name).value for param in NODE_PARAMETERS + model_parameters()}
+    return {param.name: plain_value(node.get_parameter(param.name).value)
+            for param in NODE_PARAMETERS + model_parameters()}
 
 
 def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
@@ -300,9 +302,7 @@ class ModelNode(ManagedNode):
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Use accepted changes from the next tick on; logged and counted."""
-        old = self._values
-        self._values = {**old, **{p.name: p.value for p in parameters if p.name in old}}
-        changes = {name: value for name, value in self._values.items() if value != old[name]}
+        self._values, changes = self.apply_changes(self._values, parameters)
         if self._settings is None or not changes:
             return
         settings = settings_from(self._values)
@@ -311,7 +311,6 @@ class ModelNode(ManagedNode):
         if settings.output != self._settings.output:
             self._messages = empty_tick_messages(settings.output)
         self._settings = settings
-        self.log_parameter_changes(old, changes)
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import array
 import os
 import signal
 import sys
@@ -117,6 +118,11 @@ def reject_undeclared(node: Node) -> None:
             raise UnknownParameterError(name, node.get_name())
 
 
+def plain_value(value: Any) -> Any:
+    """A parameter value with an array as a list (rclpy gives array.array or list, depending on the source)."""
+    return list(value) if isinstance(value, array.array) else value
+
+
 def descriptor(description: str, live: bool, dynamic_typing: bool = False) -> ParameterDescriptor:
     """The descriptor of a declared parameter: read-only unless it is applied at run time (``live``)."""
     return ParameterDescriptor(description=description if live else f'{description} (read-only)',
@@ -167,12 +173,16 @@ class ManagedNode(LifecycleNode):
         if self._state_machine.current_state[1] != 'finalized':  # noqa: SLF001 (rclpy has no getter)
             self.trigger_shutdown()
 
-    def log_parameter_changes(self, old: Mapping[str, Any], changes: Mapping[str, Any]) -> None:
-        """One info line per applied change, name old → new; counted for /diagnostics."""
+    def apply_changes(self, values: dict[str, Any], parameters: list[Parameter]) -> tuple[dict[str, Any], dict]:
+        """(``values`` updated by those ``parameters`` that it holds, the entries that changed); each
+        change is logged as one info line, name old → new, and counted for /diagnostics."""
+        new = {**values, **{p.name: plain_value(p.value) for p in parameters if p.name in values}}
+        changes = {name: value for name, value in new.items() if value != values[name]}
         for name, value in changes.items():
             self.parameter_changes += 1
-            self.last_parameter_change = f'{name}: {old.get(name)!r} → {value!r}'
+            self.last_parameter_change = f'{name}: {values[name]!r} → {value!r}'
             self.get_logger().info(f'parameter {self.last_parameter_change}')
+        return new, changes
 
 
 class StopRequest:
