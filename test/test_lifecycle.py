@@ -136,6 +136,7 @@ def test_can_driver_goes_through_every_transition_and_publishes_only_while_activ
         assert client.transition('activate') and client.state() == 'active'
         assert client.spin_until(lambda: len(wrenches) >= 10)
         assert client.transition('deactivate') and client.state() == 'inactive'
+        client.spin_for(0.2)  # what was in flight
         wrenches.clear()
         client.spin_for(QUIET)
         assert wrenches == []

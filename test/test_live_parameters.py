@@ -168,8 +168,9 @@ def test_can_driver_bias_and_sign_changes_show_in_the_published_wrench(ros):
     client = NodeClient(probe, '/can_driver_node', executor)
 
     def latest() -> np.ndarray:
+        """The wrench published after what was already queued (keep-last 5, the driver's queue)."""
         received.clear()
-        assert client.spin_until(lambda: len(received) >= 5)
+        assert client.spin_until(lambda: len(received) >= 50)
         f, t = received[-1].wrench.force, received[-1].wrench.torque
         return np.array([f.x, f.y, f.z, t.x, t.y, t.z])
 

@@ -38,7 +38,7 @@ from walker_dynamics.engine import (
 from walker_dynamics.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    OutputConfig, empty_tick_messages, message_sample, tick_messages)
+    OutputConfig, empty_tick_messages, tick_messages, wrench_sample)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
 from walker_dynamics.node_main import (
     AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
@@ -250,7 +250,7 @@ class ModelNode(ManagedNode):
                                durability=qos_profile_sensor_data.durability)
         self._active_entities = [
             *(self.create_subscription(WrenchStamped, WRENCH_TOPICS[handle], self._wrench_callback(handle),
-                                       input_qos) for handle in HANDLES),
+                                       input_qos, raw=True) for handle in HANDLES),
             self.create_timer(settings.runner.period, self._on_tick),
             self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
         self.get_logger().info(
@@ -315,9 +315,9 @@ class ModelNode(ManagedNode):
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _wrench_callback(self, handle: str) -> Callable[[WrenchStamped], None]:
-        def on_wrench(msg: WrenchStamped) -> None:
-            sample = message_sample(msg)
+    def _wrench_callback(self, handle: str) -> Callable[[bytes], None]:
+        def on_wrench(data: bytes) -> None:  # serialized: ~1 µs to decode instead of rclpy's message
+            sample = wrench_sample(data)
             self._runner.on_wrench(handle, sample.stamp, sample.wrench, arrival=self._now())
         return on_wrench
 
