@@ -14,6 +14,7 @@ from launch.actions import DeclareLaunchArgument
 from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
 
 PACKAGE = 'walker_dynamics'
@@ -36,7 +37,8 @@ def generate_launch_description() -> LaunchDescription:
     ]
     use_emulator = LaunchConfiguration('use_emulator')
     sim_time = {'use_sim_time': LaunchConfiguration('use_sim_time')}
-    bus = {'interface': LaunchConfiguration('interface'), 'channel': LaunchConfiguration('channel')}
+    bus = {name: ParameterValue(LaunchConfiguration(name), value_type=str)  # channel:=0 stays a string
+           for name in ('interface', 'channel')}
     driver_params = [LaunchConfiguration('driver_params'), bus, sim_time]
     return LaunchDescription([
         *arguments,
