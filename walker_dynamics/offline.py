@@ -56,6 +56,7 @@ from walker_dynamics.messages import (
 from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, InvalidNodeParameterError, read_settings
+from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = DEFAULT_PARAMS_FILE
@@ -504,6 +505,12 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f'offline: no parameters file {", ".join(missing)}', file=sys.stderr)
         return EXIT_INVALID
+    if not args.no_plots:
+        try:
+            require('matplotlib', 'plots', '--no-plots')
+        except MissingOptionalLibraryError as error:
+            print(f'offline: {error}', file=sys.stderr)
+            return EXIT_INVALID
     out = Path(args.out)
     try:
         result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,

@@ -220,8 +220,9 @@ class ModelRunner:
         self._state = WalkerState(packed)
 
     def update(self, model: WalkerModel | None = None, config: RunnerConfig | None = None) -> None:
-        """Use another model (new parameters) and/or config from the next tick on; the state, the held
-        wrenches and the time grid are kept (the contact memory carries over)."""
+        """From the next tick on, use ``model`` (new parameters; the state and its contact memory are
+        kept) and/or ``config`` (only fields that may change live: not rate_hz or substeps); the held
+        wrenches and the time grid are kept."""
         if model is not None:
             self.model = model
         if config is not None:
