@@ -27,7 +27,7 @@ import numba
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from walker_dynamics.engine import RunnerConfig
+from walker_dynamics.engine import RunnerConfig, rules
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, integrator, jit
 
@@ -109,7 +109,7 @@ def run_loop_kernel(model: WalkerModel, stream, rate_hz: float, substeps: int) -
     started = time.perf_counter()
     result = run_loop(model, config, times, handles, times * 1e-9, wrenches)
     wall = time.perf_counter() - started
-    return count * SAMPLE_DT / wall, int(result.counts[-1, 13])
+    return count * SAMPLE_DT / wall, int(result.counts[-1, rules.STEPS])
 
 
 def interpreted(seconds: float) -> dict:

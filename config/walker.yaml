@@ -31,6 +31,8 @@ model_node:
     input_timeout: 0.2         # s, a handle silent longer is stale: ERROR, its wrench taken as zero
     max_force: 1500.0          # N, samples with a larger |F| are dropped as absurd
     max_torque: 300.0          # N*m, samples with a larger |T| are dropped as absurd
+    resync_after: 3            # out-of-order samples in a row that re-anchor a handle's stamp order
+    input_rate_hz: 0.0         # Hz, the load cells' nominal rate: stamp gaps count lost samples (0: unknown)
     left_handle:
       mounting_rotation: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]   # row-major, cell axes -> frame 1
     right_handle:

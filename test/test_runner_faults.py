@@ -64,3 +64,21 @@ def test_a_handle_recovers_within_half_a_second_of_good_input_after_any_bad_stam
         assert k * period - first_good <= RECOVERY
     assert k * period - first_good <= min(RECOVERY, resync_after * period + 1e-12)
     assert not runner.tick(k * period).stale[1]
+
+
+def test_samples_a_full_queue_dropped_are_counted_as_lost_from_the_stamps():
+    """Issue 12: at 5 kHz model_node received 36 % of the samples and /diagnostics counted no drop. With
+    the sensors' nominal rate given, every gap in the accepted stamps counts its missing samples."""
+    rate = 1000.0
+    runner = ModelRunner(MODEL, RunnerConfig(input_rate_hz=rate))
+    rng = np.random.default_rng(5)
+    kept = np.sort(rng.choice(5000, size=1800, replace=False))
+    for k in kept:
+        runner.on_wrench('left', k / rate + rng.normal(0.0, 1e-5), wrench(int(k)), arrival=k / rate)
+    counts = runner.counters.handles['left']
+    assert counts.accepted == 1800
+    assert counts.lost == kept[-1] - kept[0] + 1 - 1800
+    unknown = ModelRunner(MODEL, RunnerConfig())
+    for k in kept[:10]:
+        unknown.on_wrench('left', k / rate, wrench(int(k)), arrival=k / rate)
+    assert unknown.counters.handles['left'].lost == 0                 # no nominal rate: nothing claimed

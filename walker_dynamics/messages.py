@@ -294,8 +294,8 @@ class DiagnosticsWindow:
         rate = (now.accepted - before.accepted) / span if span > 0.0 else 0.0
         if last.stale[index]:
             level, message = DiagnosticStatus.ERROR, 'stale: no valid wrench within input_timeout, taken as zero'
-        elif now.dropped > before.dropped:
-            level, message = DiagnosticStatus.WARN, 'samples dropped'
+        elif now.dropped > before.dropped or now.lost > before.lost:
+            level, message = DiagnosticStatus.WARN, 'samples dropped or lost'
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         return _status(level, f'{self.name}: {handle} handle wrench', message, {
@@ -308,6 +308,8 @@ class DiagnosticsWindow:
             'dropped_non_finite': str(now.non_finite),
             'dropped_absurd': str(now.absurd),
             'dropped_out_of_order': str(now.out_of_order),
+            'resyncs': str(now.resyncs),
+            'lost': str(now.lost),
         })
 
     def _dynamics_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:

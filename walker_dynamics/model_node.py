@@ -81,6 +81,12 @@ NODE_PARAMETERS = (
           's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero', live=True),
     Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped', live=True),
     Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped', live=True),
+    Param('resync_after', _DEFAULTS.resync_after, 'int',
+          'out-of-order samples in a row that re-anchor a handle\'s stamp order (a sensor clock that jumped)',
+          live=True),
+    Param('input_rate_hz', _DEFAULTS.input_rate_hz, 'float',
+          'Hz, the load cells\' nominal rate: stamp gaps count lost samples on /diagnostics (0: not known)',
+          live=True),
     *(Param(f'{handle}_handle.mounting_rotation', list(IDENTITY_ROTATION), 'floats9',
             f'row-major 3×3 rotation from the {handle} load-cell axes to frame-1 axes', live=True)
       for handle in HANDLES),
@@ -184,6 +190,7 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
         rate_hz=values['rate_hz'], substeps=values['substeps'],
         input_timeout=values['input_timeout'], max_force=values['max_force'],
         max_torque=values['max_torque'], max_catchup_ticks=values['max_catchup_ticks'],
+        resync_after=values['resync_after'], input_rate_hz=values['input_rate_hz'],
         mounting={handle: tuple(values[f'{handle}_handle.mounting_rotation']) for handle in HANDLES},
         initial_pose=(values['initial_pose.x_w'], values['initial_pose.y_w'], values['initial_pose.theta_w']))
     output = OutputConfig(

@@ -8,12 +8,14 @@ The runner's whole mutable state lives in two arrays that both paths pass in:
   stamp and the arrival time of the last accepted sample (6, 7; NaN: none yet) and the number of
   consecutive out-of-order samples (8); then the time grid: its start (20; NaN: not started), the
   periods integrated since (21) and the last tick time (22; NaN: no tick yet);
-- ``counts`` (int64, COUNTS_SIZE): per handle h at 6·h received, accepted, non-finite, absurd,
-  out-of-order, resynchronised; then ticks, steps, overruns, skipped periods, time resets, failed steps.
+- ``counts`` (int64, COUNTS_SIZE): per handle h at HANDLE_COUNTS·h received, accepted, non-finite,
+  absurd, out-of-order, resynchronised, lost (samples missing between two accepted ones, from their
+  stamps and the sensors' nominal ``input_rate_hz``: what a full subscription queue dropped); then
+  ticks, steps, overruns, skipped periods, time resets, failed steps.
 
 ``settings`` (float64, SETTINGS_SIZE) holds the RunnerConfig: period, dt, substeps, input_timeout,
-max_force, max_torque, max_catchup_ticks, resync_after, the initial pose (x_w, y_w, θ_w) and the
-two mounting rotations (row-major 3×3, left then right).
+max_force, max_torque, max_catchup_ticks, resync_after, the initial pose (x_w, y_w, θ_w), the
+two mounting rotations (row-major 3×3, left then right) and input_rate_hz (0: not known).
 """
 from __future__ import annotations
 
@@ -28,12 +30,13 @@ from walker_dynamics.model.jit import kernel
 ACCEPTED, NON_FINITE, ABSURD, OUT_OF_ORDER = 0, 1, 2, 3
 """Verdicts of ``take_sample``."""
 
-SETTINGS_SIZE = 29
+SETTINGS_SIZE = 30
 MEMORY_SIZE = 23
-COUNTS_SIZE = 18
-RECEIVED, ACCEPTED_COUNT, NON_FINITE_COUNT, ABSURD_COUNT, OUT_OF_ORDER_COUNT, RESYNCS = range(6)
-"""Offsets of one handle's counts (handle h at 6·h)."""
-TICKS, STEPS, OVERRUNS, SKIPPED_PERIODS, TIME_RESETS, FAILED_STEPS = range(12, 18)
+HANDLE_COUNTS = 7
+RECEIVED, ACCEPTED_COUNT, NON_FINITE_COUNT, ABSURD_COUNT, OUT_OF_ORDER_COUNT, RESYNCS, LOST = range(HANDLE_COUNTS)
+"""Offsets of one handle's counts (handle h at HANDLE_COUNTS·h)."""
+TICKS, STEPS, OVERRUNS, SKIPPED_PERIODS, TIME_RESETS, FAILED_STEPS = range(2 * HANDLE_COUNTS, 2 * HANDLE_COUNTS + 6)
+COUNTS_SIZE = 2 * HANDLE_COUNTS + 6
 """Indices of the runner's counts."""
 GRID_START, PERIODS, LAST_NOW = 20, 21, 22
 """Indices of the time grid in ``memory``."""
@@ -48,7 +51,7 @@ def take_sample(settings, memory, counts, handle: int, stamp: float, arrival: fl
     in a row (a sensor clock that jumped back, or one stamp from the future) re-anchor the order on
     the newest: the handle recovers instead of being locked out.
     """
-    base, at = 6 * handle, 10 * handle
+    base, at = HANDLE_COUNTS * handle, 10 * handle
     counts[base + RECEIVED] += 1
     finite = math.isfinite(stamp) and math.isfinite(arrival)
     for i in range(6):
@@ -68,6 +71,8 @@ def take_sample(settings, memory, counts, handle: int, stamp: float, arrival: fl
             counts[base + OUT_OF_ORDER_COUNT] += 1
             return OUT_OF_ORDER
         counts[base + RESYNCS] += 1
+    elif not math.isnan(last) and settings[29] > 0.0:
+        counts[base + LOST] += max(0, int(np.rint((stamp - last) * settings[29])) - 1)
     memory[at + 8] = 0.0
     counts[base + ACCEPTED_COUNT] += 1
     rotate_into(settings[11:29], 9 * handle, wrench, memory, at)

@@ -79,6 +79,7 @@ class RunnerConfig:
     max_torque: float = 300.0
     max_catchup_ticks: int = 10
     resync_after: int = 3
+    input_rate_hz: float = 0.0
     mounting: dict[str, tuple[float, ...]] = field(
         default_factory=lambda: {handle: IDENTITY_ROTATION for handle in HANDLES})
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -92,6 +93,8 @@ class RunnerConfig:
         _require(self.max_torque, 'max_torque', self.max_torque > 0.0, 'must be > 0 N·m')
         _require_int(self.max_catchup_ticks, 'max_catchup_ticks', 1, 10000)
         _require_int(self.resync_after, 'resync_after', 1, 1000)
+        _require(self.input_rate_hz, 'input_rate_hz', 0.0 <= self.input_rate_hz <= 100000.0,
+                 'must lie in [0, 100000] Hz (0: not known)')
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
         if len(self.initial_pose) != 3:
@@ -113,7 +116,7 @@ class RunnerConfig:
         """The settings array of the rule kernels (``rules.SETTINGS_SIZE``)."""
         values = [self.period, self.dt, self.substeps, self.input_timeout, self.max_force, self.max_torque,
                   self.max_catchup_ticks, self.resync_after, *self.initial_pose,
-                  *self.mounting['left'], *self.mounting['right']]
+                  *self.mounting['left'], *self.mounting['right'], self.input_rate_hz]
         return np.array(values, dtype=np.float64)
 
 
@@ -128,6 +131,8 @@ class HandleCounters:
     out_of_order: int = 0
     resyncs: int = 0
     """out-of-order runs that re-anchored the order (the sample is counted as accepted)."""
+    lost: int = 0
+    """samples missing between accepted ones by their stamps at input_rate_hz (a full queue dropped them)."""
 
     @property
     def dropped(self) -> int:
@@ -152,7 +157,8 @@ class RunnerCounters:
     def of(cls, counts: Sequence[int]) -> 'RunnerCounters':
         """The counters in a counts array of the rule kernels (``rules.COUNTS_SIZE``)."""
         values = [int(v) for v in counts]
-        handles = {handle: HandleCounters(*values[6 * h:6 * h + 6]) for h, handle in enumerate(HANDLES)}
+        size = rules.HANDLE_COUNTS
+        handles = {handle: HandleCounters(*values[size * h:size * (h + 1)]) for h, handle in enumerate(HANDLES)}
         return cls(handles, *values[rules.TICKS:rules.FAILED_STEPS + 1])
 
 
