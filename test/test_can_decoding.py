@@ -201,7 +201,7 @@ def test_tare_averages_the_next_samples_and_subtracts_the_bias():
     ('rate_hz', -1, 'rate_hz'),
     ('frames', [{'offset': 5, 'signals': [{'name': 'Fx', 'start': 0, 'type': 'int12'}]}], 'frames[0].signals[0].type'),
     ('frames', [{'offset': 5, 'dlc': 4, 'signals': [{'name': 'Fx', 'start': 2, 'type': 'int32'}]}],
-     'frames[0].signals.Fx'),
+     'frames[0].signals[0].start'),
     ('commands', {}, 'commands.request'),
 ])
 def test_invalid_profiles_name_the_key(key, value, name):
@@ -271,7 +271,8 @@ class FlakyBus(can.BusABC):
             raise can.CanOperationError('cable pulled')
         data = struct.pack('<ff', 1.0, 2.0)
         index = (self.calls - 1) % 3
-        return can.Message(arbitration_id=0x291 + index, data=data, timestamp=float(self.calls)), False
+        return can.Message(arbitration_id=0x291 + index, data=data, timestamp=float(self.calls),
+                           is_extended_id=False), False
 
     def send(self, msg, timeout=None):
         pass

@@ -28,6 +28,7 @@ from std_srvs.srv import Trigger
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
+from walker_dynamics.can.profile import MAX_EXTENDED_ID, MAX_STANDARD_ID
 from walker_dynamics.cdr import stamp_parts
 from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
 
@@ -49,7 +50,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     **BUS_PARAMETERS,
     'log_file': ('', 'replay this python-can log (.asc/.blf/.log/...) instead of a live bus'),
     'log_realtime': (True, 'replay the log at recorded speed (false: as fast as possible)'),
-    'rate_hz': (0.0, 'poll rate for polled profiles, Hz (0: the profile rate)'),
+    'rate_hz': (0.0, 'sample rate, Hz: the poll rate of polled profiles; the frames of one sample must arrive '
+                     'within assembly_window / rate_hz s (0: the profile rate)'),
     'timeout': (0.5, 's without a valid sample before a sensor is reported ERROR'),
     'tare_samples': (100, 'samples averaged by the tare services'),
     'tare_on_start': (False, 'tare both sensors with the first tare_samples samples'),
@@ -90,15 +92,16 @@ def load_profile(values: dict[str, Any]) -> Profile:
 
 def check_base_ids(values: dict[str, Any], profile: Profile,
                    handles: tuple[str, ...] | list[str] = HANDLES) -> dict[str, int]:
-    """Base IDs per handle: in range for 11-bit IDs and not overlapping."""
+    """Base IDs per handle: in range for the profile's IDs (11-bit, or 29-bit extended) and not overlapping."""
     base_ids: dict[str, int] = {}
     used: set[int] = set()
     for handle in handles:
         name = f'{handle}.base_id'
         base = int(values[name])
         ids = profile.ids(base)
-        if base < 0 or max(ids) > 0x7FF:
-            raise InvalidCanParameterError(name, f'{base} puts IDs outside 0..0x7FF')
+        max_id = MAX_EXTENDED_ID if profile.extended_ids else MAX_STANDARD_ID
+        if base < 0 or max(ids) > max_id:
+            raise InvalidCanParameterError(name, f'{base} puts IDs outside 0..{max_id:#x}')
         if ids & used:
             raise InvalidCanParameterError(name, f'IDs {sorted(hex(i) for i in ids & used)} overlap another sensor')
         used |= ids
@@ -163,26 +166,26 @@ class CanDriverNode(Node):
             raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
         self.sensors: dict[str, SensorDecoder] = {}
         for handle in handles:
-            self.sensors[handle] = self._sensor(handle, values, profile, base_ids[handle])
+            self.sensors[handle] = self._sensor(handle, values, profile, base_ids[handle], rate_hz)
         try:
             decoder = BusDecoder(self.sensors.values())
         except CanProfileError as exc:
             raise InvalidCanParameterError(exc.name, exc.reason) from exc
         backoff = (_positive(values, 'reopen_backoff_min'), _positive(values, 'reopen_backoff_max'))
         log_file = str(values['log_file'])
-        self.commander = SensorCommander(list(self.sensors.values()), rate_hz)
+        self.commander = SensorCommander(list(self.sensors.values()), rate_hz, restart_after=self.timeout)
         if log_file:
             path = resolve_config_path(log_file)
             if not path.is_file():
                 raise InvalidCanParameterError('log_file', f'{log_file} does not exist')
             realtime = bool(values['log_realtime'])
             self._bus_label = f'log {path}'
-            open_bus, on_open = (lambda: LogReplayBus(str(path), realtime)), None
+            open_bus, on_open, on_tick = (lambda: LogReplayBus(str(path), realtime)), None, None
         else:
             kwargs = bus_kwargs(values)
             self._bus_label = f"{kwargs['interface']}:{kwargs['channel']}"
-            open_bus, on_open = (lambda: can.Bus(**kwargs)), self.commander.on_open
-        self.receiver = Receiver(open_bus, decoder, self._now_seconds, on_open=on_open,
+            open_bus, on_open, on_tick = (lambda: can.Bus(**kwargs)), self.commander.on_open, self.commander.watchdog
+        self.receiver = Receiver(open_bus, decoder, self._now_seconds, on_open=on_open, on_tick=on_tick,
                                  backoff_min=backoff[0], backoff_max=max(backoff))
         self._topics = {h: str(values[f'{h}.topic']) for h in handles}
         self._frame_ids = {h: str(values[f'{h}.frame_id']) for h in handles}
@@ -206,7 +209,7 @@ class CanDriverNode(Node):
         self.create_timer(_positive(values, 'diagnostics_period'), self.publish_diagnostics)
 
     @staticmethod
-    def _sensor(handle: str, values: dict[str, Any], profile: Profile, base_id: int) -> SensorDecoder:
+    def _sensor(handle: str, values: dict[str, Any], profile: Profile, base_id: int, rate_hz: float) -> SensorDecoder:
         calibration = values[f'{handle}.calibration']
         calibration = profile.calibration if calibration is None else calibration
         try:
@@ -214,7 +217,7 @@ class CanDriverNode(Node):
                                      [int(a) for a in values[f'{handle}.axis_map']], calibration)
         except CanProfileError as exc:
             raise InvalidCanParameterError(f'{handle}.{exc.name}', exc.reason) from exc
-        sensor = SensorDecoder(handle, profile, base_id, matrix)
+        sensor = SensorDecoder(handle, profile, base_id, matrix, rate_hz)
         bias = [float(b) for b in values[f'{handle}.bias']]
         if len(bias) != 6 or not all(math.isfinite(b) for b in bias):
             raise InvalidCanParameterError(f'{handle}.bias', 'needs 6 finite numbers')
@@ -283,7 +286,8 @@ class CanDriverNode(Node):
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         values = {'rate_hz': f'{self._rates[handle]:.1f}', 'published': self._published[handle],
-                  **counters.as_dict(), 'overload_active': sensor.overload_active,
+                  **counters.as_dict(), 'restarts': self.commander.restarts[handle],
+                  'overload_active': sensor.overload_active,
                   'last_status': sensor.last_status, 'age_s': f'{age:.3f}',
                   'bias': ' '.join(f'{b:.6g}' for b in sensor.bias), 'bus_state': self.receiver.state}
         return DiagnosticStatus(

@@ -2,7 +2,7 @@
 
 ``SensorDecoder`` assembles the frames of one sensor into samples, checks them, applies the
 calibration matrix, axis remap, sign and tare bias; ``BusDecoder`` routes the frames of one bus to
-the sensors by arbitration ID and counts what belongs to none.
+the sensors by arbitration ID (standard and extended IDs apart) and counts what belongs to none.
 Wrench order everywhere: (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m, sensor axes after remap/sign.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ from .errors import CanProfileError
 from .profile import AXIS_COUNT, Profile, validate_matrix
 
 _DISCARDING = -1   # next-frame index while waiting for a sample's first frame after a rejection
+EXTENDED_FLAG = 1 << 31   # routing key of a 29-bit ID: id | flag (as SocketCAN's CAN_EFF_FLAG)
 IDENTITY = tuple(tuple(1.0 if r == c else 0.0 for c in range(AXIS_COUNT)) for r in range(AXIS_COUNT))
 
 
@@ -36,8 +37,10 @@ class SensorCounters:
     incomplete: int = 0       # samples lost because a frame of them was missing or out of order
     missed: int = 0           # gaps in the device sample counter
     bad_dlc: int = 0
-    nonfinite: int = 0
+    nonfinite: int = 0        # non-finite values on the wire, or a non-finite wrench after calibration/bias
+    bad_stamp: int = 0        # frames with a non-finite receive time (dropped before assembly and stamping)
     out_of_order: int = 0     # sample counter repeated or went backwards
+    resyncs: int = 0          # counter accepted anew after resync_after consecutive out-of-order samples
     overload: int = 0         # samples flagged overloaded (status bit or beyond full scale)
     status_error: int = 0     # samples with the device's error bit set
 
@@ -49,7 +52,7 @@ class SensorCounters:
     @property
     def errors(self) -> int:
         """Frames or samples rejected as invalid."""
-        return self.bad_dlc + self.nonfinite + self.out_of_order + self.status_error
+        return self.bad_dlc + self.nonfinite + self.bad_stamp + self.out_of_order + self.status_error
 
     def as_dict(self) -> dict[str, int]:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -72,25 +75,37 @@ def mounting_matrix(sign: Sequence[float], axis_map: Sequence[int],
     return tuple(tuple(float(sign[i]) * v for v in cal[int(axis_map[i])]) for i in range(AXIS_COUNT))
 
 
+def _counter_step(last: int, number: int, modulus: int) -> int:
+    """Forward step from ``last`` to ``number`` modulo ``modulus``; 0 for a repeat or a step backwards."""
+    step = (number - last) % modulus
+    return 0 if step > modulus // 2 else step
+
+
 class _TareAccumulator:
     """Averages the next ``count`` wrenches (before bias) into a new bias."""
 
     def __init__(self, count: int) -> None:
         self.count = count
-        self.sums = [0.0] * AXIS_COUNT
+        self.means = [0.0] * AXIS_COUNT
         self.seen = 0
 
     def add(self, wrench: Sequence[float]) -> tuple[float, ...] | None:
+        """Sum of w / count (stays finite for finite wrenches); the mean once ``count`` were added."""
         for i, v in enumerate(wrench):
-            self.sums[i] += v
+            self.means[i] += v / self.count
         self.seen += 1
-        return tuple(s / self.seen for s in self.sums) if self.seen >= self.count else None
+        return tuple(self.means) if self.seen >= self.count else None
 
 
 class SensorDecoder:
-    """Frames of one sensor (at ``base_id``) -> checked samples; counts every rejection."""
+    """Frames of one sensor (at ``base_id``) -> checked samples; counts every rejection.
 
-    def __init__(self, handle: str, profile: Profile, base_id: int, matrix=IDENTITY) -> None:
+    ``rate_hz`` is the sample rate (0 or None: the profile's); the frames of one sample must have
+    receive times within ``profile.assembly_window / rate_hz`` s of its first frame.
+    """
+
+    def __init__(self, handle: str, profile: Profile, base_id: int, matrix=IDENTITY,
+                 rate_hz: float | None = None) -> None:
         self.handle = handle
         self.profile = profile
         self.base_id = base_id
@@ -100,13 +115,16 @@ class SensorDecoder:
         self.last_status: int | None = None
         self._matrix = None if matrix == IDENTITY else tuple(tuple(r) for r in matrix)
         self._tare: _TareAccumulator | None = None
-        self._frames = [(f.dlc, tuple((s.name, s.codec.unpack_from, s.start, s.scale / s.divisor,
-                                       s.offset, s.is_float) for s in f.signals))
+        self._frames = [(f.dlc, tuple((s.name, s.codec.unpack_from, s.start, s.scale / s.divisor, s.offset)
+                                      for s in f.signals))
                         for f in profile.frames]
         self._last_index = len(profile.frames) - 1
+        self.window = profile.assembly_window / (rate_hz or profile.rate_hz)
         self._partial: dict[str, float] = {}
         self._next_index = 0
+        self._first_time = 0.0
         self._last_counter: int | None = None
+        self._run: tuple[int, int] | None = None   # (last counter, length) of consecutive out-of-order samples
 
     @property
     def frame_ids(self) -> list[int]:
@@ -133,11 +151,18 @@ class SensorDecoder:
         """Feed frame number ``index`` (in profile order) of this sensor; a Sample when one closes."""
         counters = self.counters
         counters.frames += 1
+        if not math.isfinite(timestamp):
+            counters.bad_stamp += 1
+            self._discard()
+            return None
         dlc, signals = self._frames[index]
         if len(data) != dlc:
             counters.bad_dlc += 1
             self._discard()
             return None
+        if index > 0 and index == self._next_index and not 0.0 <= timestamp - self._first_time <= self.window:
+            counters.incomplete += 1          # the partial sample: its later frames were lost
+            self._next_index = 0              # and this frame belongs to another sample (joined mid-way below)
         if index != self._next_index:
             if index != 0:
                 if self._next_index != _DISCARDING:
@@ -147,14 +172,16 @@ class SensorDecoder:
             if self._next_index > 0:
                 counters.incomplete += 1
             self._reset()
+        if index == 0:
+            self._first_time = timestamp
         partial = self._partial
-        for name, unpack, start, factor, offset, is_float in signals:
-            raw = unpack(data, start)[0]
-            if is_float and not math.isfinite(raw):
+        for name, unpack, start, factor, offset in signals:
+            value = unpack(data, start)[0] * factor + offset
+            if not math.isfinite(value):
                 counters.nonfinite += 1
                 self._discard()
                 return None
-            partial[name] = raw * factor + offset
+            partial[name] = value
         if index != self._last_index:
             self._next_index = index + 1
             return None
@@ -176,11 +203,15 @@ class SensorDecoder:
         if profile.counter_signal is not None:
             number = int(values[profile.counter_signal])
             if self._last_counter is not None:
-                step = (number - self._last_counter) % profile.counter_modulus
-                if step == 0 or step > profile.counter_modulus // 2:
+                step = _counter_step(self._last_counter, number, profile.counter_modulus)
+                if step > 0:
+                    counters.missed += step - 1
+                    self._run = None
+                elif self._resynchronised(number):
+                    counters.resyncs += 1
+                else:
                     counters.out_of_order += 1
                     return None
-                counters.missed += step - 1
             self._last_counter = number
         if profile.status_signal is not None:
             status = int(values[profile.status_signal])
@@ -195,14 +226,32 @@ class SensorDecoder:
             return self._overloaded()
         self.overload_active = False
         wrench = raw if self._matrix is None else [sum(m * v for m, v in zip(row, raw)) for row in self._matrix]
+        if not all(map(math.isfinite, wrench)):
+            counters.nonfinite += 1
+            return None
         if self._tare is not None:
             done = self._tare.add(wrench)
             if done is not None:
                 self.bias = done
                 self._tare = None
+        out = tuple(w - b for w, b in zip(wrench, self.bias))
+        if not all(map(math.isfinite, out)):
+            counters.nonfinite += 1
+            return None
         counters.samples += 1
-        bias = self.bias
-        return Sample(self.handle, tuple(w - b for w, b in zip(wrench, bias)), timestamp, number)
+        return Sample(self.handle, out, timestamp, number)
+
+    def _resynchronised(self, number: int) -> bool:
+        """Count an out-of-order sample into the current run; True when the run reaches
+        ``profile.counter_resync`` samples that advance among themselves (a rebooted device)."""
+        modulus = self.profile.counter_modulus
+        run = self._run
+        length = run[1] + 1 if run is not None and _counter_step(run[0], number, modulus) > 0 else 1
+        if length >= self.profile.counter_resync:
+            self._run = None
+            return True
+        self._run = (number, length)
+        return False
 
     def _overloaded(self) -> None:
         self.counters.overload += 1
@@ -229,32 +278,38 @@ class BusDecoder:
         self._routes: dict[int, tuple[SensorDecoder, int]] = {}
         self._commands: set[int] = set()
         for sensor in self.sensors.values():
+            flag = EXTENDED_FLAG if sensor.profile.extended_ids else 0
             for index, can_id in enumerate(sensor.frame_ids):
-                self._claim(can_id, sensor)
-                self._routes[can_id] = (sensor, index)
+                self._claim(can_id | flag, sensor)
+                self._routes[can_id | flag] = (sensor, index)
             for command in sensor.profile.commands.values():
-                self._commands.add(sensor.base_id + command.offset)
+                self._commands.add((sensor.base_id + command.offset) | flag)
         clash = self._commands & set(self._routes)
         if clash:
-            raise CanProfileError('base_id', f'command IDs {sorted(hex(i) for i in clash)} collide with data frames')
+            raise CanProfileError('base_id', f'command IDs {sorted(hex(i & ~EXTENDED_FLAG) for i in clash)} '
+                                             'collide with data frames')
 
     def _claim(self, can_id: int, sensor: SensorDecoder) -> None:
         if can_id in self._routes:
             other = self._routes[can_id][0].handle
             raise CanProfileError(f'{sensor.handle}.base_id',
-                                  f'CAN ID {can_id:#x} is already used by {other}')
+                                  f'CAN ID {can_id & ~EXTENDED_FLAG:#x} is already used by {other}')
 
-    def feed(self, arbitration_id: int, data: bytes, timestamp: float,
-             is_error_frame: bool = False, is_remote_frame: bool = False) -> Sample | None:
-        """One received frame -> a Sample when it closes one, else None (counted)."""
+    def feed(self, arbitration_id: int, data: bytes, timestamp: float, is_error_frame: bool = False,
+             is_remote_frame: bool = False, is_extended_id: bool = False) -> Sample | None:
+        """One received frame (receive time in s) -> a Sample when it closes one, else None (counted).
+
+        A frame reaches only sensors whose profile uses its kind of ID (11-bit, or 29-bit extended).
+        """
         counters = self.counters
         counters.frames += 1
         if is_error_frame:
             counters.error_frames += 1
             return None
-        route = None if is_remote_frame else self._routes.get(arbitration_id)
+        key = arbitration_id | EXTENDED_FLAG if is_extended_id else arbitration_id
+        route = None if is_remote_frame else self._routes.get(key)
         if route is None:
-            if arbitration_id in self._commands:
+            if key in self._commands:
                 counters.commands_seen += 1
             else:
                 counters.unknown_id += 1
@@ -263,4 +318,5 @@ class BusDecoder:
 
     def feed_message(self, msg) -> Sample | None:
         """Same as feed() for a python-can ``can.Message``."""
-        return self.feed(msg.arbitration_id, msg.data, msg.timestamp, msg.is_error_frame, msg.is_remote_frame)
+        return self.feed(msg.arbitration_id, msg.data, msg.timestamp, msg.is_error_frame, msg.is_remote_frame,
+                         msg.is_extended_id)

@@ -5,6 +5,8 @@ answer each ``request`` with one sample. Forces come from ``wrench_source(handle
 the device started); ``faults_at(handle, t)`` names the active faults: ``dropout`` (silence),
 ``overload`` (status bit, or 1.5x full scale for profiles without a status field), ``garbage`` (a
 wrong-DLC frame, a NaN frame for float profiles and a frame on an unknown ID before each sample).
+``power(handle, on)`` switches a sensor off (silent, deaf) and on again as a reboot: a streaming
+sensor is silent until started again, the sample counter restarts at 0.
 ``DeviceLoop`` runs a device on a bus in its own thread.
 """
 from __future__ import annotations
@@ -36,6 +38,7 @@ class EmulatedDevice:
         self.rate_hz = rate_hz or profile.rate_hz
         self.encoders = {h: SensorEncoder(profile, b) for h, b in base_ids.items()}
         self.streaming = {h: False for h in base_ids}
+        self.powered = {h: True for h in base_ids}
         self.sample_numbers = {h: 0 for h in base_ids}
         self.wrench_source = wrench_source
         self.noise_std = noise_std
@@ -46,10 +49,18 @@ class EmulatedDevice:
             for name, command in profile.commands.items():
                 self._commands[(base + command.offset, command.data)] = (handle, name)
 
-    def on_frame(self, can_id: int, data: bytes, t: float) -> list[tuple[int, bytes]]:
+    def power(self, handle: str, on: bool) -> None:
+        """Switch the sensor ``handle`` off, or on again (a reboot: not streaming, counter at 0)."""
+        self.streaming[handle] = False
+        self.sample_numbers[handle] = 0
+        self.powered[handle] = on
+
+    def on_frame(self, can_id: int, data: bytes, t: float, is_extended_id: bool = False) -> list[tuple[int, bytes]]:
         """A frame from the host; returns the frames to send in reply (possibly none)."""
+        if is_extended_id != self.profile.extended_ids:
+            return []
         entry = self._commands.get((can_id, bytes(data)))
-        if entry is None:
+        if entry is None or not self.powered[entry[0]]:
             return []
         handle, name = entry
         if name == 'start':
@@ -70,6 +81,8 @@ class EmulatedDevice:
 
     def sample(self, handle: str, t: float) -> list[tuple[int, bytes]]:
         """The frames of the next sample of ``handle`` at device time ``t`` (faults applied)."""
+        if not self.powered[handle]:
+            return []
         number = self.sample_numbers[handle]
         self.sample_numbers[handle] = number + 1
         faults = set(self.faults_at(handle, t))
@@ -129,9 +142,10 @@ class DeviceLoop:
             self._thread.join(2.0)
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        extended = self.device.profile.extended_ids
         for can_id, data in frames:
             try:
-                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
                 self.frames_sent += 1
             except Exception:  # noqa: BLE001 - the emulator keeps running whatever the bus does
                 self.send_errors += 1
@@ -149,7 +163,7 @@ class DeviceLoop:
                 continue
             now = self.elapsed()
             if msg is not None:
-                self._send(self.device.on_frame(msg.arbitration_id, msg.data, now))
+                self._send(self.device.on_frame(msg.arbitration_id, msg.data, now, msg.is_extended_id))
             if now >= next_due:
                 self._send(self.device.streaming_frames(now))
                 next_due += period

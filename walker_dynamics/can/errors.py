@@ -20,3 +20,14 @@ class InvalidCanParameterError(ValueError):
         super().__init__(f"invalid parameter '{name}': {reason}")
         self.name = name
         self.reason = reason
+
+
+class InvalidProfileKeyError(CanProfileError):
+    """One key of a protocol profile is missing, mistyped or out of range.
+
+    ``key`` (= ``name``) is the key path, for example ``frames[0].signals[2].divisor``.
+    """
+
+    def __init__(self, key: str, reason: str) -> None:
+        super().__init__(key, reason)
+        self.key = key

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from .errors import CanProfileError
+from .errors import InvalidProfileKeyError
 
 #: signal type name -> (struct code, size in bytes, is_float)
 SIGNAL_TYPES: dict[str, tuple[str, int, bool]] = {
@@ -30,6 +30,10 @@ SIGNAL_TYPES: dict[str, tuple[str, int, bool]] = {
 BYTE_ORDERS = {'little_endian': '<', 'big_endian': '>'}
 MODES = ('stream', 'poll')
 AXIS_COUNT = 6
+MAX_STANDARD_ID = 0x7FF        # 11-bit CAN IDs
+MAX_EXTENDED_ID = 0x1FFFFFFF   # 29-bit CAN IDs
+TOP_LEVEL_KEYS = ('name', 'source', 'mode', 'rate_hz', 'bitrate', 'constants', 'dbc', 'frames', 'axes', 'status',
+                  'sample_counter', 'calibration', 'full_scale', 'commands', 'extended_ids', 'assembly_window')
 
 
 @dataclass(frozen=True)
@@ -96,8 +100,11 @@ class Profile:
     error_mask: int = 0
     counter_signal: str | None = None
     counter_modulus: int = 0
+    counter_resync: int = 3              # consecutive out-of-order samples that resynchronise the counter
     calibration: tuple[tuple[float, ...], ...] | None = None
     full_scale: tuple[float, ...] | None = None
+    extended_ids: bool = False           # frames and commands use 29-bit IDs
+    assembly_window: float = 0.5         # sample periods: receive times of one sample's frames may span this
     source: str = ''
     signals: Mapping[str, SignalSpec] = field(default_factory=dict)
 
@@ -108,66 +115,70 @@ class Profile:
         try:
             data = yaml.safe_load(path.read_text())
         except (OSError, yaml.YAMLError) as exc:
-            raise CanProfileError('profile', f'cannot read {path}: {exc}') from exc
+            raise InvalidProfileKeyError('profile', f'cannot read {path}: {exc}') from exc
         return cls.from_mapping(data, base_dir=path.parent)
 
     @classmethod
     def from_mapping(cls, data: Any, base_dir: Path | None = None) -> 'Profile':
-        """Validate a profile mapping (as read from YAML); raises CanProfileError naming the key."""
-        if not isinstance(data, Mapping):
-            raise CanProfileError('profile', 'must be a mapping')
+        """Validate a profile mapping (as read from YAML); raises InvalidProfileKeyError naming the key.
+
+        Every key is type-checked (an unknown key is a typo); no other exception escapes.
+        """
+        data = _mapping('profile', data, TOP_LEVEL_KEYS)
+        extended = _bool('extended_ids', data.get('extended_ids', False))
+        max_id = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
         constants = _constants(data.get('constants', {}))
-        dbc = _load_dbc(data['dbc'], base_dir) if data.get('dbc') else None
-        frames = tuple(_frame(i, f, constants, dbc) for i, f in enumerate(_list(data, 'frames')))
+        dbc = _load_dbc(_text('dbc', data['dbc']), base_dir) if data.get('dbc') is not None else None
+        frames = tuple(_frame(f'frames[{i}]', f, constants, dbc, max_id)
+                       for i, f in enumerate(_list('frames', data.get('frames'))))
         if not frames:
-            raise CanProfileError('frames', 'at least one frame is required')
+            raise InvalidProfileKeyError('frames', 'at least one frame is required')
         offsets = [f.offset for f in frames]
         if len(set(offsets)) != len(offsets):
-            raise CanProfileError('frames', 'two frames share an offset')
+            raise InvalidProfileKeyError('frames', 'two frames share an offset')
         signals: dict[str, SignalSpec] = {}
         for i, frame in enumerate(frames):
-            for sig in frame.signals:
+            for j, sig in enumerate(frame.signals):
                 if sig.name in signals:
-                    raise CanProfileError(f'frames[{i}].signals', f'duplicate signal {sig.name!r}')
+                    raise InvalidProfileKeyError(f'frames[{i}].signals[{j}].name', f'duplicate signal {sig.name!r}')
                 signals[sig.name] = sig
-        axes = tuple(str(a) for a in _list(data, 'axes'))
-        if len(axes) != AXIS_COUNT:
-            raise CanProfileError('axes', f'needs {AXIS_COUNT} signal names, got {len(axes)}')
-        for axis in axes:
-            if axis not in signals:
-                raise CanProfileError('axes', f'unknown signal {axis!r}')
-        mode = str(data.get('mode', ''))
+        status = _mapping('status', data.get('status') or {}, ('signal', 'overload_mask', 'error_mask'))
+        status_signal = _role_signal('status', status, signals)
+        overload_mask = _int('status.overload_mask', status.get('overload_mask', 0), 0)
+        error_mask = _int('status.error_mask', status.get('error_mask', 0), 0)
+        if overload_mask & error_mask:
+            raise InvalidProfileKeyError('status.error_mask', 'shares bits with overload_mask')
+        counter = _mapping('sample_counter', data.get('sample_counter') or {}, ('signal', 'modulus', 'resync_after'))
+        counter_signal = _role_signal('sample_counter', counter, signals)
+        modulus = _int('sample_counter.modulus', counter.get('modulus', 0), 0)
+        if counter_signal is not None and modulus < 2:
+            raise InvalidProfileKeyError('sample_counter.modulus', f'must be >= 2, got {modulus}')
+        if counter_signal is not None and counter_signal == status_signal:
+            raise InvalidProfileKeyError('sample_counter.signal', 'is the status signal')
+        axes = _axes(data.get('axes'), signals, {status_signal, counter_signal} - {None})
+        mode = data.get('mode')
         if mode not in MODES:
-            raise CanProfileError('mode', f'must be one of {MODES}, got {mode!r}')
-        rate_hz = _positive(data, 'rate_hz')
-        commands = {str(k): _command(f'commands.{k}', v) for k, v in dict(data.get('commands') or {}).items()}
+            raise InvalidProfileKeyError('mode', f'must be one of {MODES}, got {mode!r}')
+        commands_data = _mapping('commands', data.get('commands') or {}, None)
+        commands = {name: _command(f'commands.{name}', value, max_id) for name, value in commands_data.items()}
         required = ('request',) if mode == 'poll' else ('start', 'stop')
         for key in required:
             if key not in commands:
-                raise CanProfileError(f'commands.{key}', f'required in mode {mode!r}')
-        status = data.get('status') or {}
-        status_signal = status.get('signal')
-        if status_signal is not None and status_signal not in signals:
-            raise CanProfileError('status.signal', f'unknown signal {status_signal!r}')
-        counter = data.get('sample_counter') or {}
-        counter_signal = counter.get('signal')
-        if counter_signal is not None and counter_signal not in signals:
-            raise CanProfileError('sample_counter.signal', f'unknown signal {counter_signal!r}')
-        modulus = int(counter.get('modulus', 0))
-        if counter_signal is not None and modulus < 2:
-            raise CanProfileError('sample_counter.modulus', 'must be >= 2')
+                raise InvalidProfileKeyError(f'commands.{key}', f'required in mode {mode!r}')
         calibration = data.get('calibration')
         full_scale = data.get('full_scale')
         return cls(
-            name=str(data.get('name', 'unnamed')), mode=mode, rate_hz=rate_hz,
-            bitrate=int(data.get('bitrate', 1_000_000)), frames=frames, axes=axes,
-            commands=commands, status_signal=status_signal,
-            overload_mask=int(status.get('overload_mask', 0)),
-            error_mask=int(status.get('error_mask', 0)),
+            name=_text('name', data.get('name', 'unnamed')), mode=mode,
+            rate_hz=_positive('rate_hz', data.get('rate_hz')),
+            bitrate=_int('bitrate', data.get('bitrate', 1_000_000), 1), frames=frames, axes=axes,
+            commands=commands, status_signal=status_signal, overload_mask=overload_mask, error_mask=error_mask,
             counter_signal=counter_signal, counter_modulus=modulus,
+            counter_resync=_int('sample_counter.resync_after', counter.get('resync_after', 3), 1),
             calibration=None if calibration is None else validate_matrix('calibration', calibration),
             full_scale=None if full_scale is None else _six_positive('full_scale', full_scale),
-            source=str(data.get('source', '')), signals=signals)
+            extended_ids=extended,
+            assembly_window=_fraction('assembly_window', data.get('assembly_window', 0.5)),
+            source=_text('source', data.get('source', '')), signals=signals)
 
     def ids(self, base_id: int) -> set[int]:
         """Every CAN ID this sensor uses (frames and commands) at ``base_id``."""
@@ -179,114 +190,207 @@ class Profile:
 
 
 def validate_matrix(name: str, rows: Any) -> tuple[tuple[float, ...], ...]:
-    """A 6x6 matrix of finite numbers, given as 6 rows of 6 or as 36 numbers row-major."""
+    """A non-singular 6x6 matrix of finite numbers, given as 6 rows of 6 or as 36 numbers row-major."""
+    if isinstance(rows, (str, bytes, Mapping)) or _has_bool(rows):
+        raise InvalidProfileKeyError(name, 'not a matrix of numbers')
     try:
         flat = np.asarray(rows, dtype=float).ravel()
     except (TypeError, ValueError) as exc:
-        raise CanProfileError(name, f'not a matrix of numbers: {exc}') from exc
+        raise InvalidProfileKeyError(name, f'not a matrix of numbers: {exc}') from exc
     if flat.size != AXIS_COUNT * AXIS_COUNT:
-        raise CanProfileError(name, f'needs 36 numbers (6x6 row-major), got {flat.size}')
+        raise InvalidProfileKeyError(name, f'needs 36 numbers (6x6 row-major), got {flat.size}')
     if not np.all(np.isfinite(flat)):
-        raise CanProfileError(name, 'contains a non-finite number')
-    return tuple(tuple(float(v) for v in flat[r * 6:(r + 1) * 6]) for r in range(6))
+        raise InvalidProfileKeyError(name, 'contains a non-finite number')
+    matrix = flat.reshape(AXIS_COUNT, AXIS_COUNT)
+    if np.linalg.matrix_rank(matrix) < AXIS_COUNT:
+        raise InvalidProfileKeyError(name, 'is singular (an axis would be lost)')
+    return tuple(tuple(float(v) for v in row) for row in matrix)
 
 
-def _six_positive(name: str, values: Any) -> tuple[float, ...]:
-    vals = tuple(float(v) for v in values)
-    if len(vals) != AXIS_COUNT or not all(math.isfinite(v) and v > 0 for v in vals):
-        raise CanProfileError(name, 'needs 6 positive finite numbers')
-    return vals
+def _has_bool(value: Any) -> bool:
+    """True when ``value`` is a bool or a (nested) list holding one (YAML ``true`` is not a number)."""
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, (list, tuple)) and any(_has_bool(v) for v in value)
 
 
-def _list(data: Mapping, key: str) -> list:
-    value = data.get(key)
+def _mapping(key: str, value: Any, allowed: tuple[str, ...] | None) -> Mapping:
+    """A mapping with string keys, each in ``allowed`` (None: any name)."""
+    if not isinstance(value, Mapping):
+        raise InvalidProfileKeyError(key, f'must be a mapping, got {value!r}')
+    for name in value:
+        path = name if key == 'profile' else f'{key}.{name}'
+        if not isinstance(name, str):
+            raise InvalidProfileKeyError(path, 'key must be a string')
+        if allowed is not None and name not in allowed:
+            raise InvalidProfileKeyError(path, f'unknown key (a typo?); one of {", ".join(allowed)}')
+    return value
+
+
+def _list(key: str, value: Any) -> list:
     if not isinstance(value, list):
-        raise CanProfileError(key, 'must be a list')
+        raise InvalidProfileKeyError(key, f'must be a list, got {value!r}')
     return value
 
 
-def _positive(data: Mapping, key: str) -> float:
-    try:
-        value = float(data.get(key))
-    except (TypeError, ValueError) as exc:
-        raise CanProfileError(key, 'must be a number') from exc
-    if not (math.isfinite(value) and value > 0):
-        raise CanProfileError(key, f'must be > 0, got {value}')
+def _text(key: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise InvalidProfileKeyError(key, f'must be a string, got {value!r}')
     return value
 
 
-def _constants(data: Any) -> dict[str, float]:
-    if not isinstance(data, Mapping):
-        raise CanProfileError('constants', 'must be a mapping of name -> number')
-    out = {}
-    for key, value in data.items():
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or value == 0:
-            raise CanProfileError(f'constants.{key}', 'must be a finite non-zero number')
-        out[str(key)] = float(value)
-    return out
+def _bool(key: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise InvalidProfileKeyError(key, f'must be true or false, got {value!r}')
+    return value
 
 
-def _number(name: str, value: Any, constants: Mapping[str, float]) -> float:
-    """A number, or the name of an entry of ``constants``."""
-    if isinstance(value, str):
-        if value not in constants:
-            raise CanProfileError(name, f'unknown constant {value!r}')
-        return constants[value]
-    if not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise CanProfileError(name, f'must be a finite number or a constant name, got {value!r}')
+def _int(key: str, value: Any, low: int, high: int | None = None) -> int:
+    """An integer (not a bool) within low..high."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidProfileKeyError(key, f'must be an integer, got {value!r}')
+    if value < low or (high is not None and value > high):
+        raise InvalidProfileKeyError(key, f'must be in {low}..{"" if high is None else high}, got {value}')
+    return value
+
+
+def _real(key: str, value: Any) -> float:
+    """A finite number (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InvalidProfileKeyError(key, f'must be a finite number, got {value!r}')
     return float(value)
 
 
-def _command(name: str, data: Any) -> CommandSpec:
-    try:
-        payload = bytes(int(b) for b in data['data'])
-        offset = int(data['offset'])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CanProfileError(name, f'needs offset and data bytes: {exc}') from exc
+def _positive(key: str, value: Any) -> float:
+    number = _real(key, value)
+    if number <= 0:
+        raise InvalidProfileKeyError(key, f'must be > 0, got {number}')
+    return number
+
+
+def _fraction(key: str, value: Any) -> float:
+    number = _positive(key, value)
+    if number > 1:
+        raise InvalidProfileKeyError(key, f'must be in (0, 1] sample periods, got {number}')
+    return number
+
+
+def _six_positive(key: str, values: Any) -> tuple[float, ...]:
+    vals = tuple(_positive(f'{key}[{i}]', v) for i, v in enumerate(_list(key, values)))
+    if len(vals) != AXIS_COUNT:
+        raise InvalidProfileKeyError(key, f'needs {AXIS_COUNT} positive numbers, got {len(vals)}')
+    return vals
+
+
+def _constants(data: Any) -> dict[str, float]:
+    out = {}
+    for key, value in _mapping('constants', data, None).items():
+        number = _real(f'constants.{key}', value)
+        if number == 0:
+            raise InvalidProfileKeyError(f'constants.{key}', 'must be non-zero')
+        out[key] = number
+    return out
+
+
+def _number(key: str, value: Any, constants: Mapping[str, float]) -> float:
+    """A finite number, or the name of an entry of ``constants``."""
+    if isinstance(value, str):
+        if value not in constants:
+            raise InvalidProfileKeyError(key, f'unknown constant {value!r}')
+        return constants[value]
+    return _real(key, value)
+
+
+def _axes(value: Any, signals: Mapping[str, SignalSpec], reserved: set[str]) -> tuple[str, ...]:
+    """Six distinct data signals in wrench order (not the status or counter field)."""
+    axes = tuple(_text(f'axes[{i}]', a) for i, a in enumerate(_list('axes', value)))
+    if len(axes) != AXIS_COUNT:
+        raise InvalidProfileKeyError('axes', f'needs {AXIS_COUNT} signal names, got {len(axes)}')
+    for i, axis in enumerate(axes):
+        if axis not in signals:
+            raise InvalidProfileKeyError(f'axes[{i}]', f'unknown signal {axis!r}')
+        if axis in reserved:
+            raise InvalidProfileKeyError(f'axes[{i}]', f'{axis!r} is the status or sample counter field')
+        if axis in axes[:i]:
+            raise InvalidProfileKeyError(f'axes[{i}]', f'{axis!r} appears twice')
+    return axes
+
+
+def _role_signal(key: str, data: Mapping, signals: Mapping[str, SignalSpec]) -> str | None:
+    """The integer signal named by ``<key>.signal`` (status, sample counter), or None."""
+    name = data.get('signal')
+    if name is None:
+        return None
+    name = _text(f'{key}.signal', name)
+    if name not in signals:
+        raise InvalidProfileKeyError(f'{key}.signal', f'unknown signal {name!r}')
+    if signals[name].is_float:
+        raise InvalidProfileKeyError(f'{key}.signal', f'{name!r} must be an integer signal')
+    return name
+
+
+def _command(key: str, data: Any, max_id: int) -> CommandSpec:
+    data = _mapping(key, data, ('offset', 'data'))
+    if 'offset' not in data or 'data' not in data:
+        raise InvalidProfileKeyError(key, 'needs offset and data')
+    payload = bytes(_int(f'{key}.data[{i}]', b, 0, 255) for i, b in enumerate(_list(f'{key}.data', data['data'])))
     if len(payload) > 8:
-        raise CanProfileError(name, 'more than 8 data bytes')
-    return CommandSpec(offset=offset, data=payload)
+        raise InvalidProfileKeyError(f'{key}.data', 'more than 8 data bytes')
+    return CommandSpec(offset=_int(f'{key}.offset', data['offset'], 0, max_id), data=payload)
 
 
-def _frame(i: int, data: Any, constants: Mapping[str, float], dbc: Any) -> FrameSpec:
-    name = f'frames[{i}]'
-    if not isinstance(data, Mapping) or 'offset' not in data:
-        raise CanProfileError(name, 'needs an offset')
+def _frame(name: str, data: Any, constants: Mapping[str, float], dbc: Any, max_id: int) -> FrameSpec:
+    data = _mapping(name, data, ('offset', 'dlc', 'signals', 'message'))
+    if 'offset' not in data:
+        raise InvalidProfileKeyError(f'{name}.offset', 'required')
+    offset = _int(f'{name}.offset', data['offset'], 0, max_id)
     if 'message' in data:
         if dbc is None:
-            raise CanProfileError(f'{name}.message', 'the profile has no dbc')
-        return _frame_from_dbc(name, int(data['offset']), str(data['message']), dbc)
-    signals = []
-    for j, sig in enumerate(data.get('signals') or []):
-        sname = f'{name}.signals[{j}]'
-        if sig.get('type') not in SIGNAL_TYPES:
-            raise CanProfileError(f'{sname}.type', f'must be one of {sorted(SIGNAL_TYPES)}')
-        order = sig.get('byte_order', 'little_endian')
-        if order not in BYTE_ORDERS:
-            raise CanProfileError(f'{sname}.byte_order', f'must be one of {sorted(BYTE_ORDERS)}')
-        signals.append(SignalSpec(
-            name=str(sig.get('name', '')), start=int(sig.get('start', -1)), type=sig['type'],
-            byte_order=order, scale=_number(f'{sname}.scale', sig.get('scale', 1.0), constants),
-            divisor=_number(f'{sname}.divisor', sig.get('divisor', 1.0), constants),
-            offset=_number(f'{sname}.offset', sig.get('offset', 0.0), constants)))
-    dlc = int(data.get('dlc', max((s.end for s in signals), default=0)))
-    return _checked_frame(name, int(data['offset']), dlc, signals)
+            raise InvalidProfileKeyError(f'{name}.message', 'the profile has no dbc')
+        for key in ('dlc', 'signals'):
+            if key in data:
+                raise InvalidProfileKeyError(f'{name}.{key}', 'not allowed with message (the DBC defines it)')
+        return _frame_from_dbc(name, offset, _text(f'{name}.message', data['message']), dbc)
+    signals = [_signal(f'{name}.signals[{j}]', sig, constants)
+               for j, sig in enumerate(_list(f'{name}.signals', data.get('signals')))]
+    dlc = data.get('dlc', max((s.end for s in signals), default=0))
+    return _checked_frame(name, offset, _int(f'{name}.dlc', dlc, 1, 8), signals)
+
+
+def _signal(name: str, data: Any, constants: Mapping[str, float]) -> SignalSpec:
+    data = _mapping(name, data, ('name', 'start', 'type', 'byte_order', 'scale', 'divisor', 'offset'))
+    kind = data.get('type')
+    if kind not in SIGNAL_TYPES:
+        raise InvalidProfileKeyError(f'{name}.type', f'must be one of {sorted(SIGNAL_TYPES)}, got {kind!r}')
+    order = data.get('byte_order', 'little_endian')
+    if order not in BYTE_ORDERS:
+        raise InvalidProfileKeyError(f'{name}.byte_order', f'must be one of {sorted(BYTE_ORDERS)}, got {order!r}')
+    scale = _number(f'{name}.scale', data.get('scale', 1.0), constants)
+    divisor = _number(f'{name}.divisor', data.get('divisor', 1.0), constants)
+    for key, value in (('scale', scale), ('divisor', divisor)):
+        if value == 0:
+            raise InvalidProfileKeyError(f'{name}.{key}', 'must be non-zero')
+    if not (math.isfinite(scale / divisor) and scale / divisor != 0):
+        raise InvalidProfileKeyError(f'{name}.scale', f'scale / divisor = {scale / divisor} is not a usable factor')
+    label = _text(f'{name}.name', data.get('name'))
+    if not label:
+        raise InvalidProfileKeyError(f'{name}.name', 'must not be empty')
+    return SignalSpec(name=label, start=_int(f'{name}.start', data.get('start'), 0, 7), type=kind,
+                      byte_order=order, scale=scale, divisor=divisor,
+                      offset=_number(f'{name}.offset', data.get('offset', 0.0), constants))
 
 
 def _checked_frame(name: str, offset: int, dlc: int, signals: list[SignalSpec]) -> FrameSpec:
     if not signals:
-        raise CanProfileError(f'{name}.signals', 'at least one signal is required')
-    if not 0 < dlc <= 8:
-        raise CanProfileError(f'{name}.dlc', f'must be 1..8, got {dlc}')
+        raise InvalidProfileKeyError(f'{name}.signals', 'at least one signal is required')
     used: set[int] = set()
-    for sig in signals:
-        if not sig.name:
-            raise CanProfileError(f'{name}.signals', 'a signal has no name')
-        if sig.start < 0 or sig.end > dlc:
-            raise CanProfileError(f'{name}.signals.{sig.name}', f'bytes {sig.start}..{sig.end} outside dlc {dlc}')
+    for j, sig in enumerate(signals):
+        if sig.end > dlc:
+            raise InvalidProfileKeyError(f'{name}.signals[{j}].start',
+                                         f'bytes {sig.start}..{sig.end} outside dlc {dlc}')
         span = set(range(sig.start, sig.end))
         if span & used:
-            raise CanProfileError(f'{name}.signals.{sig.name}', 'overlaps another signal')
+            raise InvalidProfileKeyError(f'{name}.signals[{j}].start', f'{sig.name!r} overlaps another signal')
         used |= span
     return FrameSpec(offset=offset, dlc=dlc, signals=tuple(signals))
 
@@ -299,7 +403,7 @@ def _load_dbc(filename: str, base_dir: Path | None) -> Any:
     try:
         return cantools.database.load_file(str(path))
     except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
-        raise CanProfileError('dbc', f'cannot load {path}: {exc}') from exc
+        raise InvalidProfileKeyError('dbc', f'cannot load {path}: {exc}') from exc
 
 
 def _frame_from_dbc(name: str, offset: int, message: str, dbc: Any) -> FrameSpec:
@@ -307,7 +411,7 @@ def _frame_from_dbc(name: str, offset: int, message: str, dbc: Any) -> FrameSpec
     try:
         msg = dbc.get_message_by_name(message)
     except KeyError as exc:
-        raise CanProfileError(f'{name}.message', f'{message!r} not in the DBC') from exc
+        raise InvalidProfileKeyError(f'{name}.message', f'{message!r} not in the DBC') from exc
     signals = []
     for sig in msg.signals:
         if sig.byte_order == 'little_endian':
@@ -316,8 +420,8 @@ def _frame_from_dbc(name: str, offset: int, message: str, dbc: Any) -> FrameSpec
             aligned, start = sig.start % 8 == 7, sig.start // 8
         kind = ('float' if sig.is_float else ('int' if sig.is_signed else 'uint')) + str(sig.length)
         if not aligned or kind not in SIGNAL_TYPES:
-            raise CanProfileError(f'{name}.message.{sig.name}',
-                                  'only byte-aligned 8/16/32/64-bit signals are supported')
+            raise InvalidProfileKeyError(f'{name}.message.{sig.name}',
+                                         'only byte-aligned 8/16/32/64-bit signals are supported')
         signals.append(SignalSpec(name=sig.name, start=start, type=kind, byte_order=sig.byte_order,
                                   scale=float(sig.scale), offset=float(sig.offset)))
     return _checked_frame(name, offset, msg.length, signals)

@@ -2,7 +2,10 @@
 
 python-can's Notifier thread dies on the first exception from ``recv`` (python-can #1667), so
 this module runs its own thread. A bus that raises is shut down and reopened with exponential
-backoff (``backoff_min`` .. ``backoff_max`` s); every failure is counted. Samples are stamped at
+backoff (``backoff_min`` .. ``backoff_max`` s); every failure is counted. ``on_tick(bus)`` runs
+after every ``recv`` (the commander's watchdog; an exception there counts as a bus failure too).
+Frames with a non-finite receive time never get here as samples (the decoder drops and counts
+them), so every stamp is finite. Samples are stamped at
 receive with the node clock (via ClockMapper) and handed over through a bounded deque (appends and
 pops are thread-safe); when the consumer falls behind, the oldest samples are dropped and counted.
 """
@@ -63,6 +66,7 @@ class Receiver:
 
     def __init__(self, open_bus: OpenBus, decoder: BusDecoder, node_now: Callable[[], float],
                  on_open: Callable[[can.BusABC], None] | None = None,
+                 on_tick: Callable[[can.BusABC], None] | None = None,
                  backoff_min: float = 0.1, backoff_max: float = 2.0, queue_size: int = 10000,
                  recv_timeout: float = 0.05) -> None:
         self.decoder = decoder
@@ -74,6 +78,7 @@ class Receiver:
         self.bus: can.BusABC | None = None
         self._open_bus = open_bus
         self._on_open = on_open
+        self._on_tick = on_tick
         self._node_now = node_now
         self._backoff_min, self._backoff_max = backoff_min, backoff_max
         self._recv_timeout = recv_timeout
@@ -125,6 +130,8 @@ class Receiver:
                 continue
             try:
                 msg = self.bus.recv(timeout=self._recv_timeout)
+                if self._on_tick is not None:
+                    self._on_tick(self.bus)
             except Exception as exc:  # noqa: BLE001 - survive everything, python-can #1667
                 self.counters.recv_errors += 1
                 self._fail(exc)
@@ -135,7 +142,7 @@ class Receiver:
                     self.state = 'finished'
                     return
                 continue
-            self._handle(msg)
+            self.handle(msg)
 
     def _try_open(self) -> bool:
         try:
@@ -157,7 +164,8 @@ class Receiver:
         self.state = 'reopening'
         self._close()
 
-    def _handle(self, msg: can.Message) -> None:
+    def handle(self, msg: can.Message) -> None:
+        """Decode one received message; queue its sample, if it closes one, with the node-clock stamp (s)."""
         try:
             sample = self.decoder.feed_message(msg)
         except Exception as exc:  # noqa: BLE001
