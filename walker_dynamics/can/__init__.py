@@ -2,7 +2,8 @@
 
 Import from here: ``Profile``, ``SensorDecoder``, ``BusDecoder``, ``Sample``, ``mounting_matrix``,
 ``SensorEncoder``, ``ClockMapper``, ``Receiver``, ``LogReplayBus``, ``SensorCommander``,
-``EmulatedDevice``, ``DeviceLoop``, ``CanProfileError``, ``InvalidCanParameterError``,
+``EmulatedDevice``, ``DeviceLoop``, ``CanProfileError``, ``InvalidProfileKeyError``,
+``InvalidCanParameterError``,
 ``resolve_config_path``.
 """
 from .clock import ClockMapper
@@ -10,12 +11,13 @@ from .commands import SensorCommander, command_message
 from .decoder import BusDecoder, Sample, SensorCounters, SensorDecoder, mounting_matrix
 from .device import DeviceLoop, EmulatedDevice
 from .encoder import SensorEncoder
-from .errors import CanProfileError, InvalidCanParameterError
+from .errors import CanProfileError, InvalidCanParameterError, InvalidProfileKeyError
 from .paths import resolve_config_path
 from .profile import Profile
 from .receiver import LogReplayBus, Receiver
 
 __all__ = ['BusDecoder', 'CanProfileError', 'ClockMapper', 'DeviceLoop', 'EmulatedDevice',
-           'InvalidCanParameterError', 'LogReplayBus', 'Profile', 'Receiver', 'Sample', 'SensorCommander',
+           'InvalidCanParameterError', 'InvalidProfileKeyError', 'LogReplayBus', 'Profile', 'Receiver', 'Sample',
+           'SensorCommander',
            'SensorCounters', 'SensorDecoder', 'SensorEncoder', 'command_message', 'mounting_matrix',
            'resolve_config_path']
