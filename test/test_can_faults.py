@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 from pathlib import Path
 
 import can
@@ -105,7 +106,8 @@ def test_extended_id_frames_never_reach_a_standard_id_profile():
     sensor = SensorDecoder('left', SRI, 0)
     bus = BusDecoder([sensor])
     frames = [(0x291 + i, struct.pack('<ff', 1.0, 2.0)) for i in range(3)]
-    assert [bus.feed(i, d, 0.0, is_extended_id=True) for i, d in frames] == [None] * 3
+    other_device = [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
+    assert [bus.feed_message(m) for m in other_device] == [None] * 3
     assert bus.counters.unknown_id == 3 and sensor.counters.frames == 0
     assert bus.feed_message(can.Message(arbitration_id=0x80, data=b'\x02', is_extended_id=True)) is None
     assert bus.counters.commands_seen == 0 and bus.counters.unknown_id == 4
@@ -183,13 +185,15 @@ def test_mistyped_profile_keys_raise_one_error_naming_the_key(path, value, key):
 # 5. non-finite receive times are dropped before assembly and the clock mapping
 
 class StampBus(can.BusABC):
-    """Replays ``messages`` once, then is silent."""
+    """Replays ``messages`` once, then reports ``finished`` (as a log replay does)."""
 
     def __init__(self, messages):
         self.messages = list(messages)
+        self.finished = False
         super().__init__(channel='stamps')
 
     def _recv_internal(self, timeout):
+        self.finished = not self.messages
         return (self.messages.pop(0) if self.messages else None), False
 
     def send(self, msg, timeout=None):
@@ -198,11 +202,16 @@ class StampBus(can.BusABC):
 
 def test_nonfinite_receive_times_are_counted_and_never_stamped():
     sensor = SensorDecoder('left', ATI, 0)
-    receiver = Receiver(lambda: None, BusDecoder([sensor]), node_now=lambda: 1000.0)
     times = [0.0, 0.001, math.nan, math.inf, 0.004, -math.inf, 0.006]
-    for k, t in enumerate(times):
-        for can_id, data in ((5, bytes(8)), (6, struct.pack('<hhHH', 0, 0, 0, k))):
-            receiver.handle(can.Message(arbitration_id=can_id, data=data, timestamp=t, is_extended_id=False))
+    messages = [can.Message(arbitration_id=can_id, data=data, timestamp=t, is_extended_id=False)
+                for k, t in enumerate(times)
+                for can_id, data in ((5, bytes(8)), (6, struct.pack('<hhHH', 0, 0, 0, k)))]
+    receiver = Receiver(lambda: StampBus(messages), BusDecoder([sensor]), node_now=lambda: 1000.0)
+    receiver.start()
+    deadline = time.monotonic() + 5.0
+    while receiver.state != 'finished' and time.monotonic() < deadline:
+        time.sleep(0.01)
+    receiver.stop()
     stamps = [stamp for _, stamp in receiver.samples]
     assert len(stamps) == 4 and all(math.isfinite(s) for s in stamps)
     assert sensor.counters.bad_stamp == 6 and receiver.clock.resets == 0
