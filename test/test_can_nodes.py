@@ -11,6 +11,7 @@ import random
 import string
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -395,3 +396,69 @@ def test_published_wrenches_are_never_nan_even_for_nan_on_the_wire(graphs):
     assert graph.spin_for_samples(100)
     assert graph.driver.sensors['right'].counters.nonfinite > 50
     assert all(math.isfinite(v) for m in graph.wrenches['right'] for v in wrench_of(m))
+
+
+@pytest.mark.parametrize('realtime', [False, True])
+def test_a_log_with_nan_and_inf_receive_times_is_replayed_without_a_crash(graphs, tmp_path, realtime):
+    """Issue 12 fault 5: before, every later stamp became NaN and publish_samples raised (and at
+    recorded speed can.MessageSync slept forever on the Inf time)."""
+    log = tmp_path / 'bad_stamps.log'
+    lines = []
+    for k in range(300):
+        t = 1000.0 + 0.001 * k
+        first = 'inf' if k == 150 else f'{t:.6f}'
+        last = {100: 'nan', 151: '-inf'}.get(k, f'{t + 0.0001:.6f}')       # the frame that closes a sample
+        lines.append(f'({first}) vcan0 025#{bytes(8).hex().upper()}')
+        lines.append(f'({last}) vcan0 026#{(bytes(6) + k.to_bytes(2, "little")).hex().upper()}')
+    log.write_text('\n'.join(lines) + '\n')
+    graph = graphs(ATI, with_emulator=False, log_file=log,
+                   driver=[Parameter('log_realtime', value=realtime), Parameter('right.enabled', value=False)])
+    assert graph.spin_until(lambda: graph.driver.receiver.state == 'finished', timeout=20.0)
+    graph.spin_until(lambda: False, timeout=0.3)
+    counters = graph.driver.sensors['left'].counters
+    assert counters.bad_stamp == 3 and counters.samples == 297
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in graph.wrenches['left']]
+    assert stamps and all(math.isfinite(s) and s > 0 for s in stamps)
+    assert graph.spin_until(lambda: graph.status('left') and values_of(graph.status('left')[-1])['bad_stamp'] == '3')
+
+
+def test_a_power_cycled_streaming_sensor_is_started_again(graphs):
+    """Issue 12 fault 12: a rebooted SRI board is silent until started; the driver re-sends start."""
+    graph = graphs(SRI, driver=[Parameter('timeout', value=0.3)])
+    assert graph.spin_for_samples(50)
+    device = graph.emulator.device
+    device.power('left', False)
+    assert graph.spin_until(lambda: graph.level('left') == DiagnosticStatus.ERROR)
+    graph.spin_until(lambda: False, timeout=0.5)                     # off for a while: the backoff grows
+    count = len(graph.wrenches['left'])
+    device.power('left', True)
+    powered = time.monotonic()
+    assert graph.spin_until(lambda: len(graph.wrenches['left']) > count, timeout=5.0)
+    recovery = time.monotonic() - powered
+    assert recovery < 1.0, recovery
+    assert graph.spin_until(lambda: graph.level('left') == DiagnosticStatus.OK)
+    restarts = int(values_of(graph.status('left')[-1])['restarts'])
+    assert restarts >= 2 and graph.driver.commander.restarts['right'] == 0
+
+
+@pytest.mark.parametrize('path, value, key', [
+    ('frames[0].signals[0].divisor', 0, 'frames[0].signals[0].divisor'),
+    ('frames[0].signals[0].scale', True, 'frames[0].signals[0].scale'),
+    ('axes', ['Fx', 'Fy', 'Fz', 'Tx', 'Ty', 'status'], 'axes[5]'),
+    ('calibration', [[0.0] * 6] * 6, 'calibration'),
+])
+def test_a_malformed_profile_stops_the_node_with_one_line_naming_the_key(tmp_path, path, value, key):
+    """Issue 12 fault 4: one FATAL line naming the profile key, exit code 2, no traceback."""
+    import yaml
+    from test_can_faults import _with
+    profile = tmp_path / 'bad_profile.yaml'
+    profile.write_text(yaml.safe_dump(_with(path, value)))
+    params_file = tmp_path / 'params.yaml'
+    params_file.write_text(yaml.safe_dump({'can_driver_node': {'ros__parameters': {
+        'channel': unique_channel(), 'profile': str(profile), 'left': {'base_id': 32}, 'right': {'base_id': 48}}}}))
+    done = run_module('walker_dynamics.can_driver_node', '--ros-args', '--params-file', str(params_file))
+    output = done.stdout + done.stderr
+    assert done.returncode == 2, output
+    lines = [line for line in output.splitlines() if key in line]
+    assert len(lines) == 1 and '[FATAL]' in lines[0] and "'profile'" in lines[0], output
+    assert 'Traceback' not in output

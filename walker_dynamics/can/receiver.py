@@ -12,10 +12,11 @@ pops are thread-safe); when the consumer falls behind, the oldest samples are dr
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import can
 
@@ -25,14 +26,30 @@ from .decoder import BusDecoder, Sample
 OpenBus = Callable[[], can.BusABC]
 
 
+def recorded_pace(messages: Iterable[can.Message], skip: float = 3600.0) -> Iterator[can.Message]:
+    """Yield ``messages`` with their recorded gaps (as ``can.MessageSync``, which sleeps forever on an Inf
+    timestamp): messages with a non-finite time pass at once; a gap backwards or longer than ``skip`` s
+    restarts the pacing."""
+    anchor = last = None
+    for msg in messages:
+        t = msg.timestamp
+        if math.isfinite(t):
+            if last is None or not 0.0 <= t - last <= skip:
+                anchor = time.monotonic() - t
+            delay = t + anchor - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            last = t
+        yield msg
+
+
 class LogReplayBus(can.BusABC):
     """A python-can log file (.asc/.blf/.log/...) as a read-only bus, at recorded speed or at once."""
 
     def __init__(self, path: str, realtime: bool = True, **kwargs) -> None:
         self.channel_info = f'log file {path}'
         reader = can.LogReader(path)
-        self._messages: Iterator[can.Message] = iter(
-            can.MessageSync(reader, timestamps=True, skip=3600.0) if realtime else reader)
+        self._messages: Iterator[can.Message] = iter(recorded_pace(reader) if realtime else reader)
         self.finished = False
         super().__init__(channel=path, **kwargs)
 
