@@ -20,7 +20,7 @@ def encode_value(sig: SignalSpec, value: float) -> bytes:
     raw = (value - sig.offset) * sig.divisor / sig.scale
     if not sig.is_float:
         lo, hi = _INT_RANGES[sig.type]
-        raw = min(max(int(round(raw)), lo), hi)
+        raw = int(round(min(max(raw, lo), hi)))      # clipped first: an overflow to +-inf saturates too
     return sig.codec.pack(raw)
 
 

@@ -156,9 +156,7 @@ class Profile:
         if counter_signal is not None and counter_signal == status_signal:
             raise InvalidProfileKeyError('sample_counter.signal', 'is the status signal')
         axes = _axes(data.get('axes'), signals, {status_signal, counter_signal} - {None})
-        mode = data.get('mode')
-        if mode not in MODES:
-            raise InvalidProfileKeyError('mode', f'must be one of {MODES}, got {mode!r}')
+        mode = _choice('mode', data.get('mode'), MODES)
         commands_data = _mapping('commands', data.get('commands') or {}, None)
         commands = {name: _command(f'commands.{name}', value, max_id) for name, value in commands_data.items()}
         required = ('request',) if mode == 'poll' else ('start', 'stop')
@@ -236,6 +234,13 @@ def _list(key: str, value: Any) -> list:
 def _text(key: str, value: Any) -> str:
     if not isinstance(value, str):
         raise InvalidProfileKeyError(key, f'must be a string, got {value!r}')
+    return value
+
+
+def _choice(key: str, value: Any, options) -> str:
+    """One of the names in ``options``."""
+    if not isinstance(value, str) or value not in options:
+        raise InvalidProfileKeyError(key, f'must be one of {", ".join(options)}, got {value!r}')
     return value
 
 
@@ -351,20 +356,18 @@ def _frame(name: str, data: Any, constants: Mapping[str, float], dbc: Any, max_i
             if key in data:
                 raise InvalidProfileKeyError(f'{name}.{key}', 'not allowed with message (the DBC defines it)')
         return _frame_from_dbc(name, offset, _text(f'{name}.message', data['message']), dbc)
+    if 'signals' not in data:
+        raise InvalidProfileKeyError(f'{name}.signals', 'required (or a message of the dbc)')
     signals = [_signal(f'{name}.signals[{j}]', sig, constants)
-               for j, sig in enumerate(_list(f'{name}.signals', data.get('signals')))]
+               for j, sig in enumerate(_list(f'{name}.signals', data['signals']))]
     dlc = data.get('dlc', max((s.end for s in signals), default=0))
     return _checked_frame(name, offset, _int(f'{name}.dlc', dlc, 1, 8), signals)
 
 
 def _signal(name: str, data: Any, constants: Mapping[str, float]) -> SignalSpec:
     data = _mapping(name, data, ('name', 'start', 'type', 'byte_order', 'scale', 'divisor', 'offset'))
-    kind = data.get('type')
-    if kind not in SIGNAL_TYPES:
-        raise InvalidProfileKeyError(f'{name}.type', f'must be one of {sorted(SIGNAL_TYPES)}, got {kind!r}')
-    order = data.get('byte_order', 'little_endian')
-    if order not in BYTE_ORDERS:
-        raise InvalidProfileKeyError(f'{name}.byte_order', f'must be one of {sorted(BYTE_ORDERS)}, got {order!r}')
+    kind = _choice(f'{name}.type', data.get('type'), SIGNAL_TYPES)
+    order = _choice(f'{name}.byte_order', data.get('byte_order', 'little_endian'), BYTE_ORDERS)
     scale = _number(f'{name}.scale', data.get('scale', 1.0), constants)
     divisor = _number(f'{name}.divisor', data.get('divisor', 1.0), constants)
     for key, value in (('scale', scale), ('divisor', divisor)):
