@@ -60,6 +60,8 @@ class LoadCellEmulatorNode(Node):
             faults_at=(lambda handle, t: scenario.faults_at(self._scenario_time(t), handle))
             if values['faults'] else None)
         kwargs = bus_kwargs(values)
+        if kwargs['interface'] == 'virtual':
+            kwargs['preserve_timestamps'] = True      # the frames' wire times (DeviceLoop), as a kernel stamps them
         try:
             self.bus = can.Bus(**kwargs)
         except (can.CanError, OSError) as exc:

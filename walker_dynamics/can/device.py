@@ -7,7 +7,10 @@ the device started); ``faults_at(handle, t)`` names the active faults: ``dropout
 wrong-DLC frame, a NaN frame for float profiles and a frame on an unknown ID before each sample).
 ``power(handle, on)`` switches a sensor off (silent, deaf) and on again as a reboot: a streaming
 sensor is silent until started again, the sample counter restarts at 0.
-``DeviceLoop`` runs a device on a bus in its own thread.
+``DeviceLoop`` runs a device on a bus in its own thread. It stamps the frames of one reply as the
+wire would deliver them, back to back (``frame_time``); a bus that keeps the sender's timestamps
+(python-can virtual with ``preserve_timestamps=True``) passes them on, so a thread switch in this
+process between two frames does not look like a gap on the wire.
 """
 from __future__ import annotations
 
@@ -26,6 +29,11 @@ from .profile import Profile
 WrenchSource = Callable[[str, float], Sequence[float]]
 FaultsAt = Callable[[str, float], Iterable[str]]   # (handle, t) -> kinds of the active faults
 GARBAGE_ID = 0x7EF
+
+
+def frame_time(dlc: int, bitrate: float) -> float:
+    """s one classic CAN frame of ``dlc`` bytes occupies the bus (47 overhead bits, ~20 % stuffing)."""
+    return (47 + 8 * dlc) * 1.2 / bitrate
 
 
 class EmulatedDevice:
@@ -142,10 +150,13 @@ class DeviceLoop:
             self._thread.join(2.0)
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
-        extended = self.device.profile.extended_ids
+        profile = self.device.profile
+        stamp = time.time()
         for can_id, data in frames:
+            stamp += frame_time(len(data), profile.bitrate)
             try:
-                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
+                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=profile.extended_ids,
+                                          timestamp=stamp))
                 self.frames_sent += 1
             except Exception:  # noqa: BLE001 - the emulator keeps running whatever the bus does
                 self.send_errors += 1
