@@ -10,7 +10,7 @@
   InvalidProfileKeyError naming a key.
 
 Example counts are fixed (``max_examples``) and derandomized so CI is reproducible; the module
-runs in about 25 s here (the profile mutations load the SRI DBC each time).
+runs in about 12 s here (the profile mutations load the SRI DBC each time).
 """
 from __future__ import annotations
 

@@ -3,8 +3,7 @@
 Import from here: ``Profile``, ``SensorDecoder``, ``BusDecoder``, ``Sample``, ``mounting_matrix``,
 ``SensorEncoder``, ``ClockMapper``, ``Receiver``, ``LogReplayBus``, ``SensorCommander``,
 ``EmulatedDevice``, ``DeviceLoop``, ``CanProfileError``, ``InvalidProfileKeyError``,
-``InvalidCanParameterError``,
-``resolve_config_path``.
+``InvalidCanParameterError``, ``resolve_config_path``.
 """
 from .clock import ClockMapper
 from .commands import SensorCommander, command_message
