@@ -175,6 +175,7 @@ def _with(path: str, value):
     ('extended_ids', 'yes', 'extended_ids'),
     ('assembly_window', 2, 'assembly_window'),
     ('mode', ..., 'mode'),
+    ('status', False, 'status'),                                                  # a falsy non-mapping
 ])
 def test_mistyped_profile_keys_raise_one_error_naming_the_key(path, value, key):
     with pytest.raises(InvalidProfileKeyError) as err:

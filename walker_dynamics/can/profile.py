@@ -142,13 +142,14 @@ class Profile:
                 if sig.name in signals:
                     raise InvalidProfileKeyError(f'frames[{i}].signals[{j}].name', f'duplicate signal {sig.name!r}')
                 signals[sig.name] = sig
-        status = _mapping('status', data.get('status') or {}, ('signal', 'overload_mask', 'error_mask'))
+        status = _mapping('status', _or_empty(data.get('status')), ('signal', 'overload_mask', 'error_mask'))
         status_signal = _role_signal('status', status, signals)
         overload_mask = _int('status.overload_mask', status.get('overload_mask', 0), 0)
         error_mask = _int('status.error_mask', status.get('error_mask', 0), 0)
         if overload_mask & error_mask:
             raise InvalidProfileKeyError('status.error_mask', 'shares bits with overload_mask')
-        counter = _mapping('sample_counter', data.get('sample_counter') or {}, ('signal', 'modulus', 'resync_after'))
+        counter = _mapping('sample_counter', _or_empty(data.get('sample_counter')),
+                           ('signal', 'modulus', 'resync_after'))
         counter_signal = _role_signal('sample_counter', counter, signals)
         modulus = _int('sample_counter.modulus', counter.get('modulus', 0), 0)
         if counter_signal is not None and modulus < 2:
@@ -157,7 +158,7 @@ class Profile:
             raise InvalidProfileKeyError('sample_counter.signal', 'is the status signal')
         axes = _axes(data.get('axes'), signals, {status_signal, counter_signal} - {None})
         mode = _choice('mode', data.get('mode'), MODES)
-        commands_data = _mapping('commands', data.get('commands') or {}, None)
+        commands_data = _mapping('commands', _or_empty(data.get('commands')), None)
         commands = {name: _command(f'commands.{name}', value, max_id) for name, value in commands_data.items()}
         required = ('request',) if mode == 'poll' else ('start', 'stop')
         for key in required:
@@ -223,6 +224,11 @@ def _mapping(key: str, value: Any, allowed: tuple[str, ...] | None) -> Mapping:
         if allowed is not None and name not in allowed:
             raise InvalidProfileKeyError(path, f'unknown key (a typo?); one of {", ".join(allowed)}')
     return value
+
+
+def _or_empty(value: Any) -> Any:
+    """An optional section: absent or null is an empty mapping (``false``, ``[]``, ``0`` are still wrong)."""
+    return {} if value is None else value
 
 
 def _list(key: str, value: Any) -> list:
