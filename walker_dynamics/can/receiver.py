@@ -147,6 +147,8 @@ class Receiver:
                 continue
             try:
                 msg = self.bus.recv(timeout=self._recv_timeout)
+                if msg is not None:
+                    self.handle(msg)            # first: the watchdog then sees this frame counted
                 if self._on_tick is not None:
                     self._on_tick(self.bus)
             except Exception as exc:  # noqa: BLE001 - survive everything, python-can #1667
@@ -154,12 +156,9 @@ class Receiver:
                 self._fail(exc)
                 self._stop.wait(backoff)
                 continue
-            if msg is None:
-                if getattr(self.bus, 'finished', False):
-                    self.state = 'finished'
-                    return
-                continue
-            self.handle(msg)
+            if msg is None and getattr(self.bus, 'finished', False):
+                self.state = 'finished'
+                return
 
     def _try_open(self) -> bool:
         try:
