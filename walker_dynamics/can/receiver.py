@@ -2,17 +2,21 @@
 
 python-can's Notifier thread dies on the first exception from ``recv`` (python-can #1667), so
 this module runs its own thread. A bus that raises is shut down and reopened with exponential
-backoff (``backoff_min`` .. ``backoff_max`` s); every failure is counted. Samples are stamped at
+backoff (``backoff_min`` .. ``backoff_max`` s); every failure is counted. ``on_tick(bus)`` runs
+after every ``recv`` (the commander's watchdog; an exception there counts as a bus failure too).
+Frames with a non-finite receive time never get here as samples (the decoder drops and counts
+them), so every stamp is finite. Samples are stamped at
 receive with the node clock (via ClockMapper) and handed over through a bounded deque (appends and
 pops are thread-safe); when the consumer falls behind, the oldest samples are dropped and counted.
 """
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import can
 
@@ -22,14 +26,30 @@ from .decoder import BusDecoder, Sample
 OpenBus = Callable[[], can.BusABC]
 
 
+def recorded_pace(messages: Iterable[can.Message], skip: float = 3600.0) -> Iterator[can.Message]:
+    """Yield ``messages`` with their recorded gaps (as ``can.MessageSync``, which sleeps forever on an Inf
+    timestamp): messages with a non-finite time pass at once; a gap backwards or longer than ``skip`` s
+    restarts the pacing."""
+    anchor = last = None
+    for msg in messages:
+        t = msg.timestamp
+        if math.isfinite(t):
+            if last is None or not 0.0 <= t - last <= skip:
+                anchor = time.monotonic() - t
+            delay = t + anchor - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            last = t
+        yield msg
+
+
 class LogReplayBus(can.BusABC):
     """A python-can log file (.asc/.blf/.log/...) as a read-only bus, at recorded speed or at once."""
 
     def __init__(self, path: str, realtime: bool = True, **kwargs) -> None:
         self.channel_info = f'log file {path}'
         reader = can.LogReader(path)
-        self._messages: Iterator[can.Message] = iter(
-            can.MessageSync(reader, timestamps=True, skip=3600.0) if realtime else reader)
+        self._messages: Iterator[can.Message] = iter(recorded_pace(reader) if realtime else reader)
         self.finished = False
         super().__init__(channel=path, **kwargs)
 
@@ -63,6 +83,7 @@ class Receiver:
 
     def __init__(self, open_bus: OpenBus, decoder: BusDecoder, node_now: Callable[[], float],
                  on_open: Callable[[can.BusABC], None] | None = None,
+                 on_tick: Callable[[can.BusABC], None] | None = None,
                  backoff_min: float = 0.1, backoff_max: float = 2.0, queue_size: int = 10000,
                  recv_timeout: float = 0.05) -> None:
         self.decoder = decoder
@@ -74,6 +95,7 @@ class Receiver:
         self.bus: can.BusABC | None = None
         self._open_bus = open_bus
         self._on_open = on_open
+        self._on_tick = on_tick
         self._node_now = node_now
         self._backoff_min, self._backoff_max = backoff_min, backoff_max
         self._recv_timeout = recv_timeout
@@ -125,17 +147,18 @@ class Receiver:
                 continue
             try:
                 msg = self.bus.recv(timeout=self._recv_timeout)
+                if msg is not None:
+                    self.handle(msg)            # first: the watchdog then sees this frame counted
+                if self._on_tick is not None:
+                    self._on_tick(self.bus)
             except Exception as exc:  # noqa: BLE001 - survive everything, python-can #1667
                 self.counters.recv_errors += 1
                 self._fail(exc)
                 self._stop.wait(backoff)
                 continue
-            if msg is None:
-                if getattr(self.bus, 'finished', False):
-                    self.state = 'finished'
-                    return
-                continue
-            self._handle(msg)
+            if msg is None and getattr(self.bus, 'finished', False):
+                self.state = 'finished'
+                return
 
     def _try_open(self) -> bool:
         try:
@@ -157,7 +180,8 @@ class Receiver:
         self.state = 'reopening'
         self._close()
 
-    def _handle(self, msg: can.Message) -> None:
+    def handle(self, msg: can.Message) -> None:
+        """Decode one received message; queue its sample, if it closes one, with the node-clock stamp (s)."""
         try:
             sample = self.decoder.feed_message(msg)
         except Exception as exc:  # noqa: BLE001
