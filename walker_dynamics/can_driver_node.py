@@ -426,7 +426,7 @@ class CanDriverNode(ManagedNode):
             for name in {p.name for p in parameters} & LIVE_PARAMETERS:
                 handle = name.partition('.')[0]
                 if handle in self.sensors:
-                    self._sensor(handle, values, self.profile, self.sensors[handle].base_id)
+                    self._sensor(handle, values, self.profile, self.sensors[handle].base_id, self.commander.rate_hz)
             _positive(values, 'timeout')
             _tare_samples(values)
         except (TypeError, ValueError) as error:  # InvalidCanParameterError is a ValueError
@@ -442,7 +442,7 @@ class CanDriverNode(ManagedNode):
         for handle in {name.partition('.')[0] for name in changes} & set(self.sensors):
             old_sensor = self.sensors[handle]
             if changes.keys() & {f'{handle}.{key}' for key in SENSOR_KEYS[:3]}:
-                sensor = self._sensor(handle, self._values, self.profile, old_sensor.base_id)
+                sensor = self._sensor(handle, self._values, self.profile, old_sensor.base_id, self.commander.rate_hz)
                 sensor.counters = old_sensor.counters
                 self.sensors[handle] = sensor
                 decoder = BusDecoder(self.sensors.values())
