@@ -31,14 +31,14 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'simulate = walker_dynamics.simulate:main',
-            'model_node = walker_dynamics.model_node:main',
-            'can_driver_node = walker_dynamics.can_driver_node:main',
-            'can_driver_with_emulator = walker_dynamics.emulated_driver:main',
-            'loadcell_emulator = walker_dynamics.loadcell_emulator:main',
-            'replay = walker_dynamics.replay:main',
-            'offline = walker_dynamics.offline:main',
-            'demo = walker_dynamics.demo:main',
+            'simulate = walker_dynamics.tools.simulate:main',
+            'model_node = walker_dynamics.nodes.model_node:main',
+            'can_driver_node = walker_dynamics.nodes.can_driver_node:main',
+            'can_driver_with_emulator = walker_dynamics.nodes.emulated_driver:main',
+            'loadcell_emulator = walker_dynamics.nodes.loadcell_emulator:main',
+            'replay = walker_dynamics.tools.replay:main',
+            'offline = walker_dynamics.tools.offline:main',
+            'demo = walker_dynamics.tools.demo:main',
         ],
     },
 )

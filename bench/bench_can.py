@@ -98,7 +98,7 @@ def run_baseline(profile: Profile, bases, seconds: float) -> tuple[float, int, i
 def run_driver(profile_file: str, profile: Profile, bases, seconds: float) -> dict:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
-    from walker_dynamics.can_driver_node import CanDriverNode
+    from walker_dynamics.nodes.can_driver_node import CanDriverNode
 
     channel = f'bench_drv_{profile.name}'
     device, loop, ebus = start_emulator(profile, bases, channel)

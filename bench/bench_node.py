@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from walker_dynamics import processes
-from walker_dynamics.messages import ODOMETRY_TOPIC
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
 
 REPO = Path(__file__).absolute().parent.parent
 CONFIG = REPO / 'config' / 'walker.yaml'
@@ -83,7 +83,7 @@ class Probe:
         from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from std_srvs.srv import Trigger
 
-        from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench
+        from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
         self._array_to_wrench, self._trigger = array_to_wrench, Trigger
         self.node = rclpy.create_node('bench_probe')
         self.executor = SingleThreadedExecutor()
@@ -161,7 +161,7 @@ def launch(args: list[str]) -> subprocess.Popen:
 
 def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', noop: bool = False) -> subprocess.Popen:
     """model_node as a child on ``executor``; ``noop``: its model step returns the state unchanged."""
-    program = [__file__, '--noop-model-node'] if noop else ['-m', 'walker_dynamics.model_node']
+    program = [__file__, '--noop-model-node'] if noop else ['-m', 'walker_dynamics.nodes.model_node']
     return launch([*program, '--executor', executor, '--ros-args', '--params-file', str(CONFIG),
                    '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0'])
 

@@ -4,7 +4,7 @@
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved):
-- ``offline``: walker_dynamics.offline.run with the output bag written, plus the CSV (the command's
+- ``offline``: walker_dynamics.tools.offline.run with the output bag written, plus the CSV (the command's
   work without plots; the plots are timed separately);
 - its stages: reading + decoding the wrenches (``offline.wrench_samples``), the loop kernel
   (``engine.loop.run_loop``: the model steps and the runner's rules), selecting and evaluating the
@@ -29,12 +29,12 @@ sys.path.insert(0, str(REPO))
 from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 
-from walker_dynamics import offline  # noqa: E402
+from walker_dynamics.tools import offline  # noqa: E402
 from walker_dynamics.bags import BagReader, BagWriter  # noqa: E402
-from walker_dynamics.demo import DEFAULT_PARAMS  # noqa: E402
+from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
 from walker_dynamics.engine import HANDLES, ModelRunner  # noqa: E402
 from walker_dynamics.engine.loop import run_loop  # noqa: E402
-from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
+from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
 
@@ -113,14 +113,14 @@ def time_start_up(bag: Path, out: Path, cache: str | None) -> float:
     if cache is not None:
         env['WALKER_DYNAMICS_CACHE'] = cache
     started = time.perf_counter()
-    subprocess.run([sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', str(out), '--overwrite',
+    subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', str(out), '--overwrite',
                     '--no-plots', '--quiet', '--params', *[str(REPO / 'config' / n) for n in DEFAULT_PARAMS]],
                    check=True, capture_output=True, env=env)
     return time.perf_counter() - started
 
 
 def time_plots(result, settings, out: Path) -> float:
-    from walker_dynamics.plots import plot_all
+    from walker_dynamics.tools.plots import plot_all
     started = time.perf_counter()
     plot_all(result.table, settings.params, out, period=settings.runner.period)
     return time.perf_counter() - started

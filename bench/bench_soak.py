@@ -68,9 +68,9 @@ class Soak:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.parameter import Parameter
 
-        from walker_dynamics.can_driver_node import CanDriverNode
-        from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
-        from walker_dynamics.model_node import ModelNode
+        from walker_dynamics.nodes.can_driver_node import CanDriverNode
+        from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
+        from walker_dynamics.nodes.model_node import ModelNode
         from walker_dynamics.scenario import Scenario
 
         self.args = args

@@ -23,7 +23,7 @@ from nav_msgs.msg import Odometry
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from walker_dynamics.messages import ODOMETRY_TOPIC  # noqa: E402
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC  # noqa: E402
 
 TARGET = 2.0
 
@@ -33,7 +33,7 @@ def first_tick(node, env: dict[str, str], timeout: float = 120.0) -> float:
     received = []
     subscription = node.create_subscription(Odometry, ODOMETRY_TOPIC, received.append, 10)
     started = time.perf_counter()
-    process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.model_node'], env=env,
+    process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.nodes.model_node'], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         while not received and time.perf_counter() - started < timeout:
@@ -61,18 +61,18 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         warm = dict(os.environ)
-        whole([sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', f'{tmp}/o', '--no-plots',
+        whole([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', f'{tmp}/o', '--no-plots',
                '--quiet', '--overwrite'], warm)                 # the cache is warm from here on
 
         def cold(k: int) -> dict[str, str]:
             return {**os.environ, 'WALKER_DYNAMICS_CACHE': f'{tmp}/cache{k}'}
 
         for label, run in (
-                ('model_node --help', lambda env: whole([sys.executable, '-m', 'walker_dynamics.model_node',
+                ('model_node --help', lambda env: whole([sys.executable, '-m', 'walker_dynamics.nodes.model_node',
                                                          '--help'], env)),
                 ('model_node to its first tick', lambda env: first_tick(node, env)),
                 ('offline, sample bag (16 s), no plots', lambda env: whole(
-                    [sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', f'{tmp}/o', '--no-plots',
+                    [sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', f'{tmp}/o', '--no-plots',
                      '--quiet', '--overwrite'], env))):
             warm_times = [run(warm) for _ in range(args.repeat)]
             cold_times = [run(cold(len(rows) * 100 + k)) for k in range(min(args.repeat, 2))]

@@ -28,8 +28,8 @@ from std_srvs.srv import Trigger
 
 from ros_fixtures import colcon_install, spin_until  # noqa: F401 - colcon_install is a fixture
 from walker_dynamics.can import Profile
-from walker_dynamics.can_driver_node import CanDriverNode
-from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
+from walker_dynamics.nodes.can_driver_node import CanDriverNode
+from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
 from walker_dynamics.scenario import Scenario
 
 pytestmark = pytest.mark.ros
@@ -339,7 +339,7 @@ def test_invalid_parameters_stop_the_node_with_one_line_naming_them(tmp_path, no
     params_file = tmp_path / 'bad.yaml'
     params_file.write_text(yaml.safe_dump({node: {'ros__parameters': {
         'channel': unique_channel(), **nested}}}))
-    done = run_module(f'walker_dynamics.{node}', '--ros-args', '--params-file', str(params_file))
+    done = run_module(f'walker_dynamics.nodes.{node}', '--ros-args', '--params-file', str(params_file))
     output = done.stdout + done.stderr
     assert done.returncode == 2, output
     lines = [line for line in output.splitlines() if name in line]
@@ -456,7 +456,7 @@ def test_a_malformed_profile_stops_the_node_with_one_line_naming_the_key(tmp_pat
     params_file = tmp_path / 'params.yaml'
     params_file.write_text(yaml.safe_dump({'can_driver_node': {'ros__parameters': {
         'channel': unique_channel(), 'profile': str(profile), 'left': {'base_id': 32}, 'right': {'base_id': 48}}}}))
-    done = run_module('walker_dynamics.can_driver_node', '--ros-args', '--params-file', str(params_file))
+    done = run_module('walker_dynamics.nodes.can_driver_node', '--ros-args', '--params-file', str(params_file))
     output = done.stdout + done.stderr
     assert done.returncode == 2, output
     lines = [line for line in output.splitlines() if key in line]

@@ -1,4 +1,4 @@
-"""The fast CDR paths (walker_dynamics.cdr) against rclpy's own (de)serialization.
+"""The fast CDR paths (walker_dynamics.bags.cdr) against rclpy's own (de)serialization.
 
 Decoding: random WrenchStamped messages serialized by rclpy (and the same bytes in big-endian CDR)
 decode to exactly what ``rclpy.serialization.deserialize_message`` gives; bytes that are not the
@@ -18,8 +18,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 
-from walker_dynamics.cdr import header_stamp_ns, unpack_wrench_stamped
-from walker_dynamics.messages import (
+from walker_dynamics.bags.cdr import header_stamp_ns, unpack_wrench_stamped
+from walker_dynamics.nodes.messages import (
     OutputConfig, TickEncoder, message_sample, tick_messages, tick_outputs, wrench_sample)
 
 from test_engine import make_runner

@@ -13,8 +13,8 @@ import pytest
 
 from walker_dynamics import processes
 from walker_dynamics.bags import BagReader
-from walker_dynamics.demo import DEFAULT_PARAMS
-from walker_dynamics.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+from walker_dynamics.tools.demo import DEFAULT_PARAMS
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
@@ -43,7 +43,7 @@ def processes_mentioning(text: str) -> list[str]:
 
 
 def demo_command(tmp_path: Path, *extra: str) -> list[str]:
-    return [sys.executable, '-m', 'walker_dynamics.demo', '--out', str(tmp_path / 'out'), '--quiet',
+    return [sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', str(tmp_path / 'out'), '--quiet',
             '--params', *own_params(tmp_path), *extra]
 
 
@@ -104,7 +104,7 @@ def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
                                            ('--scenario', 'no_such_scenario.yaml'),
                                            ('--sensor-rate', '0')])
 def test_a_bad_option_is_one_line_naming_it_and_exit_2(tmp_path, option, value):
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--out', str(tmp_path / 'out'),
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', str(tmp_path / 'out'),
                            option, value], capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 2, done.stdout + done.stderr
     assert 'Traceback' not in done.stderr
@@ -112,6 +112,6 @@ def test_a_bad_option_is_one_line_naming_it_and_exit_2(tmp_path, option, value):
 
 
 def test_demo_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--help'], capture_output=True,
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--out' in done.stdout and '--scenario' in done.stdout

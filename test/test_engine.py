@@ -11,7 +11,7 @@ import pytest
 from walker_dynamics.engine import (
     IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
     UnknownHandleError)
-from walker_dynamics.messages import (
+from walker_dynamics.nodes.messages import (
     NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
     stamp_to_seconds, tick_messages, wrench_to_array)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState

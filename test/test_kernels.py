@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from walker_dynamics import offline
+from walker_dynamics.tools import offline
 from walker_dynamics.bags import BagReader
 from walker_dynamics.engine import HANDLES, ModelRunner, RunnerCounters
 from walker_dynamics.engine.loop import run_loop
@@ -28,7 +28,7 @@ REFERENCE_SECONDS = 6.0
 SCENARIO = textwrap.dedent('''
     import sys
     import numpy as np
-    from walker_dynamics import offline
+    from walker_dynamics.tools import offline
     from walker_dynamics.bags import BagReader
     from walker_dynamics.engine.loop import run_loop
     from walker_dynamics.model import WalkerModel, jit

@@ -14,7 +14,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
-from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
 LAUNCH_FILE = REPO / 'launch' / 'walker.launch.py'
 DOCUMENTS = (REPO / 'README.md', REPO / 'docs' / 'model_node.md')

@@ -18,9 +18,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from graph_clients import NodeClient
 from ros_fixtures import REPO, colcon_install, running  # noqa: F401 (fixture)
 from walker_dynamics.can import InvalidCanParameterError
-from walker_dynamics.can_driver_node import CanDriverNode
-from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
-from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.nodes.can_driver_node import CanDriverNode
+from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.scenario import Scenario
 
 pytestmark = pytest.mark.ros

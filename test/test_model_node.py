@@ -20,7 +20,7 @@ from std_srvs.srv import Trigger
 
 from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
 from walker_dynamics.engine import HANDLES, ModelRunner, RunnerConfig
-from walker_dynamics.messages import (
+from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench, seconds_to_stamp,
     slip_mode_byte, stamp_to_seconds)
@@ -381,7 +381,7 @@ def test_an_invalid_node_parameter_without_a_params_file_is_named(colcon_install
 
 
 def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  # noqa: F811
-    from walker_dynamics.model_node import NODE_PARAMETERS, model_parameters
+    from walker_dynamics.nodes.model_node import NODE_PARAMETERS, model_parameters
     done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
                           env=colcon_install.env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr

@@ -1,4 +1,4 @@
-"""The nodes' shared main (walker_dynamics.node_main) on the colcon-installed executables: Ctrl-C at
+"""The nodes' shared main (walker_dynamics.nodes.node_main) on the colcon-installed executables: Ctrl-C at
 any moment of a running node exits 0 without a traceback, and a parameter the node does not know
 stops it with one FATAL line naming it and exit code 2.
 
@@ -22,7 +22,7 @@ from rclpy.qos import qos_profile_sensor_data
 
 from ros_fixtures import REPO, colcon_install, spin_until  # noqa: F401 (fixture)
 from walker_dynamics import processes
-from walker_dynamics.messages import WRENCH_TOPICS, array_to_wrench
+from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
 
 pytestmark = pytest.mark.ros
 

@@ -14,11 +14,11 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
-from walker_dynamics import offline
+from walker_dynamics.tools import offline
 from walker_dynamics.bags import BagReader, BagWriter
-from walker_dynamics.demo import DEFAULT_PARAMS
-from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
-from walker_dynamics.offline import (
+from walker_dynamics.tools.demo import DEFAULT_PARAMS
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.tools.offline import (
     EXIT_INTERRUPTED, INTEGER_COLUMNS, load_settings, main, read_csv, run, summarize)
 from walker_dynamics.processes import start, stop
 
@@ -298,7 +298,7 @@ def looped_copy(path: Path, times: int) -> Path:
 def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
     bag = looped_copy(tmp_path / 'long_bag', 4)  # 4 x 16 s: several seconds of work
     out = tmp_path / 'out'
-    process = start([sys.executable, '-m', 'walker_dynamics.offline', str(bag), '--out', str(out),
+    process = start([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', str(out),
                      '--no-plots', *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE,
                     stderr=subprocess.PIPE, text=True)
     try:
@@ -315,6 +315,6 @@ def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
 
 
 def test_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.offline', '--help'],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', '--help'],
                           capture_output=True, text=True, timeout=60, cwd=REPO)
     assert done.returncode == 0 and '--out' in done.stdout and '--params' in done.stdout

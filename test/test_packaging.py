@@ -49,7 +49,7 @@ def test_the_installed_model_node_runs_the_installed_code(colcon_install):  # no
                           env=colcon_install.env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith('usage: model_node') and '--params-file' in done.stdout
-    where = subprocess.run([sys.executable, '-c', 'import walker_dynamics.model_node as m; print(m.__file__)'],
+    where = subprocess.run([sys.executable, '-c', 'import walker_dynamics.nodes.model_node as m; print(m.__file__)'],
                            env=colcon_install.env, capture_output=True, text=True, timeout=60, cwd='/')
     assert where.stdout.strip().startswith(str(colcon_install.prefix)), where.stdout + where.stderr
 

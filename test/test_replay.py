@@ -17,9 +17,9 @@ from rosgraph_msgs.msg import Clock
 from ros_fixtures import running, spin_until
 from walker_dynamics import processes
 from walker_dynamics.bags import BagWriter
-from walker_dynamics.demo import DEFAULT_PARAMS
-from walker_dynamics.messages import ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
-from walker_dynamics.offline import load_settings, params_file_args, run
+from walker_dynamics.tools.demo import DEFAULT_PARAMS
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
+from walker_dynamics.tools.offline import load_settings, params_file_args, run
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
@@ -43,7 +43,7 @@ def probe():
 
 
 def replay_command(bag, *extra):
-    return [sys.executable, '-m', 'walker_dynamics.replay', str(bag), '--quiet', *extra]
+    return [sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet', *extra]
 
 
 def wait(process: subprocess.Popen, node, timeout: float) -> int:
@@ -103,7 +103,7 @@ def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
     probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, QoSProfile(depth=10))
     # max_catchup_ticks: a tick delayed by the machine integrates every period it missed instead of
     # dropping them (the default 10 drops lag beyond 50 ms, which a busy CI machine can cause)
-    model_node = [sys.executable, '-m', 'walker_dynamics.model_node', '--ros-args',
+    model_node = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
                   *params_file_args(PARAMS), '-p', 'use_sim_time:=true', '-p', 'max_catchup_ticks:=10000']
     with running(model_node, ENV, tmp_path / 'model_node.log') as model:
         assert spin_until(probe, lambda: probe.count_publishers(ODOMETRY_TOPIC) > 0, 60), \
@@ -129,7 +129,7 @@ def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
 
 
 def test_replay_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.replay', '--help'], capture_output=True,
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.replay', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--rate' in done.stdout and '--loop' in done.stdout
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import yaml
 
-from walker_dynamics import simulate
+from walker_dynamics.tools import simulate
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.scenario import Scenario
 
@@ -26,13 +26,13 @@ def test_demo_scenario_on_the_wet_floor_walks_turns_slides_and_lifts():
 
 
 def test_cli_prints_a_table_and_rejects_a_bad_parameter(tmp_path):
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.simulate', '--every', '0.5'],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--every', '0.5'],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and 'lifted' in done.stdout
     data = yaml.safe_load((CONFIG / 'walker.yaml').read_text())
     data['model_node']['ros__parameters']['model']['L_c'] = -0.04
     bad = tmp_path / 'bad.yaml'
     bad.write_text(yaml.safe_dump(data))
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.simulate', '--params', str(bad)],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--params', str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "'L_c'" in done.stderr

@@ -1,5 +1,13 @@
 """walker_dynamics: constrained planar dynamics of an assistive rolling walker.
 
-Subpackages: ``model`` (the ROS-free physics core) and ``can`` (ROS-free load-cell frame decoding);
-the ``*_node`` modules and tools are thin ROS 2 shells around them.
+The folders are the layers, every import pointing down:
+
+- ``model``: the physics core (params, terms, contacts, linalg, integrator, frames, jit), no ROS, no CAN;
+- ``engine``: the runner's input and timing rules and the whole-bag loop, on top of the model (no ROS);
+- ``can``: the CAN layer (profiles, decoding as a pure function of frames, receiver, device), no ROS;
+- ``bags``: rosbag2 reading and writing, the CDR fast paths, bulk codecs, the recorder (no nodes);
+- ``nodes``: the ROS shell (model_node, can_driver_node, loadcell_emulator, node_main, messages);
+- ``tools``: the command-line tools (offline, replay, demo, simulate, plots);
+- small shared helpers: ``parameters`` (handle names, the parameter error), ``scenario``, ``exit_codes``,
+  ``progress``, ``processes``, ``optional``.
 """

@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from walker_dynamics.parameters import HANDLES
+
 FAULT_KINDS = ('garbage', 'dropout', 'overload')
-HANDLES = ('left', 'right')
 
 
 class ScenarioError(ValueError):

@@ -21,8 +21,8 @@ DATA = Path(__file__).resolve().parent
 REPO = DATA.parent.parent
 sys.path.insert(0, str(REPO))
 
-from walker_dynamics.demo import DEFAULT_PARAMS  # noqa: E402
-from walker_dynamics.offline import load_settings, run, write_csv  # noqa: E402
+from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
+from walker_dynamics.tools.offline import load_settings, run, write_csv  # noqa: E402
 
 SAMPLE_PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]
 
@@ -37,7 +37,7 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             if sample.exists():
                 shutil.rmtree(sample)
-            subprocess.run([sys.executable, '-m', 'walker_dynamics.demo', '--out', tmp, '--quiet',
+            subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', tmp, '--quiet',
                             '--sample-out', str(sample)], cwd=REPO, check=True)
     result = run(sample, load_settings(SAMPLE_PARAMS))
     write_csv(result.table, DATA / 'sample_golden.csv', GOLDEN_COLUMNS, GOLDEN_EVERY)

@@ -1,4 +1,5 @@
 """Exceptions of the CAN decoding layer (python-can style: specific classes, ValueError based)."""
+from walker_dynamics.parameters import ParameterError
 
 
 class CanProfileError(ValueError):
@@ -13,13 +14,8 @@ class CanProfileError(ValueError):
         self.reason = reason
 
 
-class InvalidCanParameterError(ValueError):
+class InvalidCanParameterError(ParameterError):
     """A node parameter is invalid; ``name`` is the parameter (for example ``left.base_id``)."""
-
-    def __init__(self, name: str, reason: str) -> None:
-        super().__init__(f"invalid parameter '{name}': {reason}")
-        self.name = name
-        self.reason = reason
 
 
 class InvalidProfileKeyError(CanProfileError):

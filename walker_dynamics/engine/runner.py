@@ -35,20 +35,17 @@ from walker_dynamics.model import WalkerModel, WalkerState
 from walker_dynamics.model.frames import tick_values
 from walker_dynamics.model.integrator import STATE_SIZE
 
+from walker_dynamics.parameters import HANDLES, ParameterError
+
 from . import rules
 
-HANDLES = ('left', 'right')
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 ROTATION_TOLERANCE = 1e-6
 _ZERO_WRENCH = (0.0,) * 6
 
 
-class InvalidRunnerParameterError(ValueError):
+class InvalidRunnerParameterError(ParameterError):
     """A runner setting is out of range; ``name`` is the parameter's name as in the YAML file."""
-
-    def __init__(self, name: str, message: str):
-        super().__init__(f'invalid parameter {name!r}: {message}')
-        self.name = name
 
 
 class UnknownHandleError(KeyError):

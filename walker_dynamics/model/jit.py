@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover - numba is a runtime dependency; this ke
     numba = None
 
 _PACKAGE = Path(__file__).resolve().parent.parent
-KERNEL_SOURCES = ('model', 'engine', 'bulk.py')
+KERNEL_SOURCES = ('model', 'engine', 'bags')
 """Where the kernels live, relative to the package: the cache key hashes every .py file there."""
 
 

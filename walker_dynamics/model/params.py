@@ -13,16 +13,14 @@ from typing import Any, Mapping
 
 import yaml
 
+from walker_dynamics.parameters import ParameterError
 
-class InvalidParameterError(ValueError):
+
+class InvalidParameterError(ParameterError):
     """A walker parameter is missing, unknown, non-finite or out of its physical range.
 
     ``name`` is the parameter's name, as in the YAML file and WalkerParams.
     """
-
-    def __init__(self, name: str, message: str):
-        super().__init__(f'invalid parameter {name!r}: {message}')
-        self.name = name
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,11 +14,11 @@ import math
 import sys
 from typing import Iterator
 
-from .can.paths import resolve_config_path
-from .exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
-from .model import InvalidParameterError, WalkerModel, WalkerParams, slip_mode_byte
-from .model.frames import odometry_from_state
-from .scenario import Scenario, ScenarioError
+from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
+from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams, slip_mode_byte
+from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.scenario import Scenario, ScenarioError
 
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = 'walker.yaml'

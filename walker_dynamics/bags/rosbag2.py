@@ -32,7 +32,7 @@ from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderE
                              Writer, WriterError)
 from rosbags.typesys import Stores, get_typestore
 
-from walker_dynamics.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
+from walker_dynamics.bags.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
 
 STORAGE_FORMATS = ('sqlite3', 'mcap')
 """Storage identifiers accepted by :class:`BagWriter` (the two a ROS 2 Jazzy user meets)."""
@@ -111,7 +111,7 @@ class BagMessage:
         """Return the rclpy message; raises :class:`BagDecodeError` if the bytes are not valid.
 
         ``decoder`` (bytes → value, raising on bytes that are not a message of this type) stands in
-        for rclpy's deserialization, e.g. ``walker_dynamics.messages.wrench_sample``; its result
+        for rclpy's deserialization, e.g. ``walker_dynamics.nodes.messages.wrench_sample``; its result
         is not cached.
         """
         if decoder is None and self._msg is not None:

@@ -1,7 +1,7 @@
 """offline: run the walker model over a bag's handle wrenches, as fast as possible, deterministically.
 
 The run goes through the same code as ``model_node`` (walker_dynamics.engine.ModelRunner for the
-physics and input handling, walker_dynamics.messages for the output messages, model_node's parameter
+physics and input handling, walker_dynamics.nodes.messages for the output messages, model_node's parameter
 reading for the parameters file), on the bag's receive times instead of the node clock:
 
 - every wrench message is handed to the runner as the node's subscription would, its arrival time
@@ -43,25 +43,24 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 
 from walker_dynamics.bags import BagMessage, BagOpenError, BagReader, BagWriter
-from walker_dynamics.bulk import decode_wrench_stamped
-from walker_dynamics.cdr import unpack_wrench_stamped
+from walker_dynamics.bags.bulk import decode_wrench_stamped
+from walker_dynamics.bags.cdr import unpack_wrench_stamped
 from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, \
     INFO_TIME_RESET, LoopResult, run_loop, tick_values_of
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
-from walker_dynamics.engine import HANDLES, InvalidRunnerParameterError, RunnerCounters, TickResult
-from walker_dynamics.messages import (
+from walker_dynamics.engine import RunnerCounters, TickResult
+from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, TickEncoder, wrench_sample)
-from walker_dynamics.model import InvalidParameterError, Mode, WalkerModel, WalkerState
+from walker_dynamics.model import Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, InvalidNodeParameterError, read_settings
+from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
 from walker_dynamics.optional import MissingOptionalLibraryError, require
+from walker_dynamics.parameters import HANDLES, ParameterError
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = DEFAULT_PARAMS_FILE
-INVALID_PARAMETER_ERRORS = (InvalidNodeParameterError, InvalidRunnerParameterError, InvalidParameterError)
-"""What reading a parameters file raises for a bad value (each names the parameter)."""
 
 COLUMNS = (
     't', 'stamp_ns',
@@ -436,7 +435,7 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
         bar.finish(result.bag_duration)
         write_csv(result.table, staging / 'model_output.csv')
         if plots and len(result.table['t']):
-            from walker_dynamics.plots import plot_all
+            from walker_dynamics.tools.plots import plot_all
             plot_all(result.table, settings.params, staging, period=settings.runner.period)
         (staging / 'summary.txt').write_text(summary_text(result, str(bag), out) + '\n', encoding='utf-8')
         _commit(staging, out)
@@ -524,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('\noffline: interrupted', file=sys.stderr)
         return EXIT_INTERRUPTED
-    except INVALID_PARAMETER_ERRORS as error:
+    except ParameterError as error:    # a bad value in a parameters file: it names the parameter
         print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
         return EXIT_INVALID
     print(summary_text(result, args.bag, out))

@@ -37,6 +37,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
+from walker_dynamics.parameters import ParameterError
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_TIMEOUT = 0.1
@@ -57,12 +58,11 @@ AUTOSTART = ('autostart', True, 'configure and activate at start-up (false: wait
 """The ``autostart`` parameter of the managed nodes, as (name, default, description)."""
 
 
-class UnknownParameterError(ValueError):
+class UnknownParameterError(ParameterError):
     """A parameter was given (params file, ``-p``, overrides) that the node does not declare."""
 
     def __init__(self, name: str, node_name: str):
-        super().__init__(f'invalid parameter {name!r}: unknown parameter of {node_name} (a typo?)')
-        self.name = name
+        super().__init__(name, f'unknown parameter of {node_name} (a typo?)')
 
 
 def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: ParameterTable,

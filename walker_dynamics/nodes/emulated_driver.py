@@ -11,11 +11,11 @@ import sys
 
 from rclpy.node import Node
 
-from walker_dynamics.can_driver_node import PARAMETERS as DRIVER_PARAMETERS
-from walker_dynamics.can_driver_node import CanDriverNode
-from walker_dynamics.loadcell_emulator import PARAMETERS as EMULATOR_PARAMETERS
-from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
-from walker_dynamics.node_main import parse_cli, run_node
+from walker_dynamics.nodes.can_driver_node import PARAMETERS as DRIVER_PARAMETERS
+from walker_dynamics.nodes.can_driver_node import CanDriverNode
+from walker_dynamics.nodes.loadcell_emulator import PARAMETERS as EMULATOR_PARAMETERS
+from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
+from walker_dynamics.nodes.node_main import parse_cli, run_node
 
 NAME = 'can_driver_with_emulator'
 

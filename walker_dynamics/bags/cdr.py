@@ -16,7 +16,7 @@ offset field
 :func:`unpack_wrench_stamped` returns None for anything it is not sure about (another
 encapsulation, a string without its NUL or with an embedded one, invalid UTF-8, a frame_id longer
 than 4 kB, too few bytes):
-the caller then lets rclpy decide (``walker_dynamics.messages.wrench_sample``), so the fast path
+the caller then lets rclpy decide (``walker_dynamics.nodes.messages.wrench_sample``), so the fast path
 never accepts bytes that rclpy would read differently.
 """
 from __future__ import annotations
@@ -86,7 +86,7 @@ def unpack_wrench_stamped(data: bytes) -> Optional[WrenchSample]:
 def header_stamp_ns(data: bytes) -> int:
     """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header
     (``bulk.header_stamps_ns`` for one message)."""
-    from walker_dynamics.bulk import header_stamps_ns
+    from walker_dynamics.bags.bulk import header_stamps_ns
     return int(header_stamps_ns(np.frombuffer(data, dtype=np.uint8), np.zeros(1, np.int64))[0])
 
 

@@ -15,9 +15,10 @@ import can
 from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
-from walker_dynamics.can_driver_node import (BUS_PARAMETERS, HANDLES, bus_kwargs, check_base_ids,
-                                             declare_parameters, load_profile)
-from walker_dynamics.node_main import parse_cli, reject_undeclared, run_node
+from walker_dynamics.nodes.can_driver_node import (BUS_PARAMETERS, bus_kwargs, check_base_ids, declare_parameters,
+                                                   load_profile)
+from walker_dynamics.nodes.node_main import parse_cli, reject_undeclared, run_node
+from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 NODE_NAME = 'loadcell_emulator'

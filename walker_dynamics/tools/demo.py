@@ -65,8 +65,8 @@ def _positive_rate(text: str) -> float:
 
 def model_node_command(params: list[Path]) -> list[str]:
     """model_node as its own process, from this interpreter (works in a venv and a colcon install)."""
-    from walker_dynamics.offline import params_file_args
-    return [sys.executable, '-m', 'walker_dynamics.model_node', '--ros-args', *params_file_args(params)]
+    from walker_dynamics.tools.offline import params_file_args
+    return [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(params)]
 
 
 def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, bag: Path,
@@ -82,12 +82,12 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.can_driver_node import CanDriverNode
-    from walker_dynamics.loadcell_emulator import LoadCellEmulatorNode
-    from walker_dynamics.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
-    from walker_dynamics.offline import OUTPUT_TOPICS
+    from walker_dynamics.nodes.can_driver_node import CanDriverNode
+    from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
+    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+    from walker_dynamics.tools.offline import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
-    from walker_dynamics.recorder import BagRecorder
+    from walker_dynamics.bags.recorder import BagRecorder
     from walker_dynamics.scenario import Scenario
 
     scenario = Scenario.from_yaml(scenario_path)
@@ -155,7 +155,7 @@ def _on_ctrl_c(signum: int, frame) -> None:
 
 
 def _wait_for_model(executor, recorder, model: subprocess.Popen, model_log: Path) -> None:
-    from walker_dynamics.messages import ODOMETRY_TOPIC
+    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
     deadline = time.monotonic() + MODEL_START_TIMEOUT
     while recorder.count_publishers(ODOMETRY_TOPIC) == 0:
         if model.poll() is not None:
@@ -192,8 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.bags import copy_topics
     from walker_dynamics.can import InvalidCanParameterError
     from walker_dynamics.can.paths import resolve_config_path
-    from walker_dynamics.messages import WRENCH_TOPICS
-    from walker_dynamics.offline import process, summarize
+    from walker_dynamics.nodes.messages import WRENCH_TOPICS
+    from walker_dynamics.tools.offline import process, summarize
     from walker_dynamics.scenario import ScenarioError
 
     params = [resolve_config_path(name) for name in args.params]

@@ -6,7 +6,7 @@ model at a fixed ``rate_hz`` on the node clock (sim time works), publishes odome
 normal and constraint forces and the slip mode (reliable, keep last), /diagnostics at about 1 Hz
 and offers ``~/reset``. Live parameters (model.*, input limits, timeout, covariances, ...) are
 applied from the next tick on; the others are read-only. All behaviour lives in
-walker_dynamics.engine and walker_dynamics.messages; this module only wires ROS to them.
+walker_dynamics.engine and walker_dynamics.nodes.messages; this module only wires ROS to them.
 """
 from __future__ import annotations
 
@@ -35,12 +35,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import (
     HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig)
-from walker_dynamics.messages import (
+from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
     OutputConfig, empty_tick_messages, tick_messages, wrench_sample)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
-from walker_dynamics.node_main import (
+from walker_dynamics.parameters import ParameterError
+from walker_dynamics.nodes.node_main import (
     AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
 
 NODE_NAME = 'model_node'
@@ -49,12 +50,8 @@ DEFAULT_PARAMS_FILE = 'walker.yaml'
 """Parameters file used, from the installed share/walker_dynamics/config, when no ``model.*`` is given."""
 
 
-class InvalidNodeParameterError(ValueError):
+class InvalidNodeParameterError(ParameterError):
     """A parameter of model_node is missing, of the wrong type or out of range; ``name`` names it."""
-
-    def __init__(self, name: str, message: str):
-        super().__init__(f'invalid parameter {name!r}: {message}')
-        self.name = name
 
 
 @dataclass(frozen=True)

@@ -34,11 +34,11 @@ from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParamete
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
 from walker_dynamics.can.profile import MAX_EXTENDED_ID, MAX_STANDARD_ID
-from walker_dynamics.cdr import stamp_parts
-from walker_dynamics.node_main import (
+from walker_dynamics.bags.cdr import stamp_parts
+from walker_dynamics.nodes.node_main import (
     AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
+from walker_dynamics.parameters import HANDLES
 
-HANDLES = ('left', 'right')
 NODE_NAME = 'can_driver_node'
 
 #: bus parameters shared with the load-cell emulator: name -> (default, description)

@@ -19,8 +19,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header, UInt8
 
-from walker_dynamics.bulk import pack_records
-from walker_dynamics.cdr import (
+from walker_dynamics.bags.bulk import pack_records
+from walker_dynamics.bags.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
     unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
@@ -91,7 +91,7 @@ def message_sample(msg: WrenchStamped) -> WrenchSample:
 def wrench_sample(data: bytes) -> WrenchSample:
     """The serialized bytes of a WrenchStamped as a WrenchSample, equal to rclpy's decoding.
 
-    The plain CDR layout is read directly (walker_dynamics.cdr, ~1 µs); anything else goes through
+    The plain CDR layout is read directly (walker_dynamics.bags.cdr, ~1 µs); anything else goes through
     ``rclpy.serialization.deserialize_message`` and raises what it raises.
     """
     sample = unpack_wrench_stamped(data)
