@@ -24,6 +24,8 @@ model_node:
       mu: 0.03       # rolling-resistance coefficient (all three wheels)
       mu_n: 0.6      # lateral (sideways sliding) friction coefficient
       k: 0.01        # N*m*s/rad, viscous damping of the caster swivel
+      z1: 0.45       # m, body-1 COM height above the floor (load transfer; 0 with z2 = 0: quasi-static N)
+      z2: 0.08       # m, caster COM height above the floor
     # model_node settings (see docs/model_node.md), next to the model's parameters above.
     rate_hz: 200.0             # Hz, tick and output rate, (0, 1000]
     substeps: 2                # model steps per tick: dt = 1/(rate_hz*substeps) = 2.5 ms

@@ -16,12 +16,14 @@ def shipped_mapping():
 
 def test_shipped_yaml_is_a_ros_parameters_file_with_every_physical_parameter():
     params = WalkerParams.from_yaml(CONFIG)
-    assert set(shipped_mapping()) == set(WalkerParams.required_names())
+    # z1, z2 (load transfer) default to 0, so that parameter files written before them keep their meaning
+    assert set(shipped_mapping()) == set(WalkerParams.required_names()) | {'z1', 'z2'}
     assert params.m == pytest.approx(params.m1 + params.m2)
     assert WalkerParams.from_mapping(shipped_mapping()) == params
 
 
 INVALID = [
+    ('z1', -0.1), ('z2', -0.01),
     ('m1', 0.0), ('m1', -9.0), ('m2', 0.0), ('L', 0.0), ('L_c', 0.0), ('L_c', -0.01), ('g', 0.0),
     ('mu', -0.01), ('mu_n', -0.5), ('k', -1.0), ('h', -0.1), ('x_lc', -0.2),
     ('I1', 0.3), ('I2', 1e-5), ('y_c', 0.03), ('regularization', 0.0), ('breakaway_margin', -1.0),

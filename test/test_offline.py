@@ -26,15 +26,17 @@ REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 GOLDEN = REPO / 'test' / 'data' / 'sample_golden.csv'
 PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample was recorded
+GOLDEN_PARAMS = [*PARAMS, REPO / 'config' / 'quasi_static.yaml']
+"""The golden output is the model without load transfer (z1 = z2 = 0), bit for bit the model before z1, z2."""
 LEFT = WRENCH_TOPICS['left']
-PARAM_ARGS = ['--params', *map(str, PARAMS)]
+PARAM_ARGS = ['--params', *map(str, GOLDEN_PARAMS)]
 # Same inputs, same code, same machine type: only floating-point summation order could differ.
 RTOL, ATOL = 1e-9, 1e-9
 
 
 @pytest.fixture(scope='module')
 def settings():
-    return load_settings(PARAMS)
+    return load_settings(GOLDEN_PARAMS)
 
 
 @pytest.fixture(scope='module')
@@ -189,7 +191,7 @@ def test_truncated_bag_is_processed_up_to_the_damage(tmp_path, settings, sample_
 
 def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, sample_run):
     out = tmp_path / 'out'
-    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--params', *map(str, PARAMS)]) == 0
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--params', *map(str, GOLDEN_PARAMS)]) == 0
     printed = capsys.readouterr().out
     assert 'distance' in printed and 'lift-off events' in printed and 'min N' in printed
     assert (out / 'summary.txt').read_text().strip() == printed.strip()

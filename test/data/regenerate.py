@@ -4,7 +4,7 @@
 
 1. ``demo`` plays config/scenarios/demo.yaml through the emulator → CAN driver chain and keeps the
    two wrench topics as test/data/sample_bag (mcap, zstd chunks);
-2. ``offline`` runs on that bag with the demo's parameters files (SAMPLE_PARAMS); every
+2. ``offline`` runs on that bag with the demo's parameters files and the quasi-static overlay (GOLDEN_PARAMS); every
    GOLDEN_EVERY-th tick of GOLDEN_COLUMNS goes to test/data/sample_golden.csv, which
    test_offline.py compares against.
 
@@ -25,6 +25,7 @@ from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
 from walker_dynamics.tools.offline import load_settings, run, write_csv  # noqa: E402
 
 SAMPLE_PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]
+GOLDEN_PARAMS = [*SAMPLE_PARAMS, REPO / 'config' / 'quasi_static.yaml']   # no load transfer: z1 = z2 = 0
 
 GOLDEN_COLUMNS = ('t', 'stamp_ns', 'x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c',
                   'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'slip_mode')
@@ -39,7 +40,7 @@ def main() -> int:
                 shutil.rmtree(sample)
             subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', tmp, '--quiet',
                             '--sample-out', str(sample)], cwd=REPO, check=True)
-    result = run(sample, load_settings(SAMPLE_PARAMS))
+    result = run(sample, load_settings(GOLDEN_PARAMS))
     write_csv(result.table, DATA / 'sample_golden.csv', GOLDEN_COLUMNS, GOLDEN_EVERY)
     print(f'wrote {sample} and {DATA / "sample_golden.csv"} ({len(result.table["t"])} ticks)')
     return 0

@@ -24,7 +24,7 @@ import math
 from .contacts import limits
 from .jit import kernel
 from .linalg import constrained_solve, dot4, factor4, project_velocity
-from .terms import constants, loads, terms
+from .terms import constants, load_transfer, loads, terms
 
 OK = 0
 """Status of a step: done."""
@@ -39,6 +39,10 @@ ERROR_ATOL = 3e-6
 """m/s or rad/s: absolute velocity error per step above which a step is split."""
 MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (then accepted as it is)."""
+LOAD_TOLERANCE = 1e-7
+"""N: normal forces and accelerations agree to this (load transfer, z1 or z2 > 0); the balance then holds to 1e-6 N."""
+LOAD_ITERATIONS = 60
+"""fixed-point iterations at most between normal forces and accelerations."""
 MAX_SHORTENINGS = 6
 """secant steps at most towards a slip reversal inside one sub-step."""
 
@@ -138,6 +142,31 @@ def fixed_forces(limit, directions) -> tuple:
 
 
 @kernel
+def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
+    """(q̈, contact forces, normal forces, limits): ``solve`` with the slipping contacts at the friction
+    limits of normal forces that agree with the accelerations (to LOAD_TOLERANCE).
+
+    Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load`` and
+    this is one solve. With it, N depends on q̈ (``terms.load_transfer``) and q̈ on N through the
+    friction limits: a fixed-point iteration, which contracts by about μ·z/L per round.
+    """
+    normal = load.normal
+    limit = limits(c.mu, c.mu_n, normal)
+    qdd, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
+    if c.z1 == 0.0 and c.z2 == 0.0:
+        return qdd, forces, normal, limit
+    for _ in range(LOAD_ITERATIONS):
+        moved = load_transfer(c, q, qd, qdd, load.normal)
+        change = max(abs(moved[0] - normal[0]), max(abs(moved[1] - normal[1]), abs(moved[2] - normal[2])))
+        normal = moved
+        limit = limits(c.mu, c.mu_n, normal)
+        qdd, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
+        if not change > LOAD_TOLERANCE:
+            break
+    return qdd, forces, normal, limit
+
+
+@kernel
 def project(c, t, sticking, qd) -> tuple:
     """q̇ minus its M-orthogonal component that violates the sticking constraints (0 if they lock all)."""
     if spans_all_coordinates(t.rows, sticking):
@@ -184,17 +213,17 @@ def worst_breakaway(forces, sticking, limit, margin: float) -> int:
 
 
 @kernel
-def settle(c, t, handle, qd, limit, sticking, directions) -> tuple:
+def settle(c, q, t, load, qd, sticking, directions) -> tuple:
     """Release sticking contacts that need more than their break-away force, worst first.
 
-    Returns (q̈, forces, sticking, directions) of the settled configuration.
+    Returns (q̈, forces, sticking, directions, normal forces) of the settled configuration.
     """
     margin = 1.0 + c.breakaway_margin
     while True:
-        qdd, forces = solve(c, t, handle, qd, sticking, fixed_forces(limit, directions))
+        qdd, forces, normal, limit = solve_loaded(c, q, qd, t, load, sticking, directions)
         worst = worst_breakaway(forces, sticking, limit, margin)
         if worst < 0:
-            return qdd, forces, sticking, directions
+            return qdd, forces, sticking, directions, normal
         sticking = with_item(sticking, worst, False)
         directions = with_item(directions, worst, sign(forces[worst]))
 
@@ -224,9 +253,7 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 @kernel
 def rate(c, q, qd, left, right, sticking, directions) -> tuple:
     """q̈ at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their limits)."""
-    stage = loads(c, q, left, right)
-    fixed = fixed_forces(limits(c.mu, c.mu_n, stage.normal), directions)
-    return solve(c, terms(c, q, qd), stage.handle, qd, sticking, fixed)[0]
+    return solve_loaded(c, q, qd, terms(c, q, qd), loads(c, q, left, right), sticking, directions)[0]
 
 
 @kernel
@@ -307,7 +334,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                 if substeps == 0:
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
-        qdd, step_forces, sticking, directions = settle(c, t, load.handle, v, limit, sticking, directions)
+        qdd, step_forces, sticking, directions, step_normal = settle(c, q, t, load, v, sticking, directions)
         q_new, v_new, error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
         if not error <= 1.0 and h > h_min:              # too coarse (or not finite): halve and retry
             h *= 0.5
@@ -326,7 +353,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                 v_new = project(c, t_new, sticking, v_new)
                 break
         if substeps == 0:
-            normal, forces = load.normal, step_forces
+            normal, forces = step_normal, step_forces
         substeps += 1
         done += h
         q, qd = q_new, v_new
@@ -416,8 +443,8 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     limit = limits(c.mu, c.mu_n, load.normal)
     t = terms(c, pose, qd)
     sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
-    _, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
-    pack(pose, qd, load.normal, forces, sticking, directions, out)
+    _, forces, normal, _ = solve_loaded(c, pose, qd, t, load, sticking, directions)
+    pack(pose, qd, normal, forces, sticking, directions, out)
     out[26] = 0.0
 
 

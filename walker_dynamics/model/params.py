@@ -65,6 +65,10 @@ class WalkerParams:
     """lateral friction coefficient: a wheel slides sideways once it needs more than mu_n·N."""
     k: float
     """N·m·s/rad, viscous damping of the caster swivel."""
+    z1: float = 0.0
+    """m, height of body 1's centre of mass above the floor (load transfer; 0 with z2 = 0: quasi-static N)."""
+    z2: float = 0.0
+    """m, height of the caster's centre of mass above the floor (load transfer)."""
     breakaway_margin: float = 1e-3
     """relative: a contact at rest breaks away above (1 + margin)·limit (stick-slip hysteresis)."""
     stick_velocity: float = 1e-6
@@ -123,7 +127,7 @@ class WalkerParams:
         for name in ('m1', 'm2', 'L', 'L_c', 'g'):
             if getattr(self, name) <= 0.0:
                 raise InvalidParameterError(name, f'must be > 0, got {getattr(self, name)!r}')
-        for name in ('mu', 'mu_n', 'k', 'h', 'x_lc', 'breakaway_margin', 'stick_velocity'):
+        for name in ('mu', 'mu_n', 'k', 'h', 'x_lc', 'z1', 'z2', 'breakaway_margin', 'stick_velocity'):
             if getattr(self, name) < 0.0:
                 raise InvalidParameterError(name, f'must be >= 0, got {getattr(self, name)!r}')
         if self.I1 <= self.m1 * (self.u1 ** 2 + self.v1 ** 2):

@@ -66,6 +66,8 @@ class Constants(NamedTuple):
     breakaway_margin: float
     stick_velocity: float
     regularization: float
+    z1: float
+    z2: float
 
     @classmethod
     def of(cls, p: WalkerParams) -> 'Constants':
@@ -82,7 +84,7 @@ class Constants(NamedTuple):
 def constants(p) -> Constants:
     """Constants from their array (``Constants.array``)."""
     return Constants(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12],
-                     p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21])
+                     p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21], p[22], p[23])
 
 
 @kernel
@@ -171,3 +173,44 @@ def loads(c: Constants, q: Sequence[float], left: Sequence[float], right: Sequen
     rear_sum = (m1 + m2) * g - fz1 - fz2 - n1
     rear_diff = (2.0 / track) * (x_p * n1 - moment_y - gx)      # N2 − N3
     return Loads(handle, (n1, 0.5 * (rear_sum + rear_diff), 0.5 * (rear_sum - rear_diff)))
+
+
+@kernel
+def load_transfer(c: Constants, q: Sequence[float], qd: Sequence[float], qdd: Sequence[float],
+                  normal: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The normal forces ``normal`` (quasi-static, from ``loads``) with the d'Alembert forces −m_i·a_Gi of
+    both bodies added at their heights z1, z2 (N): the same vertical-force and tipping-moment balances
+    as ``loads`` (eq. 31), a_Gi the accelerations of the centres of mass at (q, q̇, q̈), in frame-1 axes.
+
+    Horizontal forces change no vertical balance: N1 + N2 + N3 stays. A forward acceleration takes
+    load off the caster onto the rear wheels, a turn moves it to the outer rear wheel.
+    """
+    _, _, th_w, th_c = q
+    _, _, thd_w, thd_c = qd
+    xdd, ydd, thdd_w, thdd_c = qdd
+    sw, cw = math.sin(th_w), math.cos(th_w)
+    sc, cc = math.sin(th_c), math.cos(th_c)
+    sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
+    cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
+    u1, v1, u2, v2, xc, yc, lc = c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
+    # global COM accelerations: J·q̈ + J̇·q̇ (the same Jacobians as ``terms``)
+    g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
+    hx, hy = -xc * sw - yc * cw, xc * cw - yc * sw
+    ex, ey = -u2 * cd - v2 * sd, u2 * sd - v2 * cd
+    w2 = thd_w * thd_w
+    rel_w = thd_w - thd_c
+    a2 = rel_w * rel_w
+    a1x = xdd + g1x * thdd_w - w2 * (u1 * cw - v1 * sw)
+    a1y = ydd + g1y * thdd_w - w2 * (u1 * sw + v1 * cw)
+    b2x = xdd + (hx + ex) * thdd_w - ex * thdd_c - w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
+    b2y = ydd + (hy + ey) * thdd_w - ey * thdd_c - w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
+    # into frame-1 axes (x along the axle, y forward)
+    f1x, f1y = c.m1 * (cw * a1x + sw * a1y), c.m1 * (-sw * a1x + cw * a1y)
+    f2x, f2y = c.m2 * (cw * b2x + sw * b2y), c.m2 * (-sw * b2x + cw * b2y)
+    # moments of the inertial forces −m·a at height z about the rear axle (x) and about frame-1 y
+    moment_x = c.z1 * f1y + c.z2 * f2y
+    moment_y = -(c.z1 * f1x + c.z2 * f2x)
+    x_p, y_p = xc + lc * sc, yc + lc * cc
+    dn1 = -moment_x / y_p
+    ddiff = (2.0 / c.L) * (x_p * dn1 - moment_y)       # change of N2 − N3
+    return (normal[0] + dn1, normal[1] + 0.5 * (-dn1 + ddiff), normal[2] + 0.5 * (-dn1 - ddiff))

@@ -148,10 +148,20 @@ class WalkerModel:
         """All five contact rows, 5×4, ordered as ``Contact`` (lateral rows, then rolling rows)."""
         return np.array(terms.terms(self._c, _vec(q, 4, 'q'), (0.0,) * 4).rows)
 
-    def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float],
-                      wrench_right: Sequence[float]) -> np.ndarray:
-        """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 with errata 1 and 2)."""
-        return np.array(self._loads(_vec(q, 4, 'q'), wrench_left, wrench_right).normal)
+    def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float], wrench_right: Sequence[float],
+                      qd: Sequence[float] | None = None, qdd: Sequence[float] | None = None) -> np.ndarray:
+        """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 with errata 1 and 2).
+
+        Quasi-static, as in the document; given the velocities and accelerations (q̇, q̈), with the
+        load transfer of the bodies' inertia at heights z1, z2 (``terms.load_transfer``).
+        """
+        q = _vec(q, 4, 'q')
+        normal = self._loads(q, wrench_left, wrench_right).normal
+        if qd is not None or qdd is not None:
+            zero = (0.0,) * 4
+            normal = terms.load_transfer(self._c, q, zero if qd is None else _vec(qd, 4, 'qd'),
+                                         zero if qdd is None else _vec(qdd, 4, 'qdd'), normal)
+        return np.array(normal)
 
     def generalized_forces(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                            wrench_right: Sequence[float]) -> np.ndarray:
@@ -174,12 +184,10 @@ class WalkerModel:
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
         loads = self._loads(q, wrench_left, wrench_right)
         t = terms.terms(self._c, q, qd)
-        limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
         directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in t.rows)
-        qdd, forces = integrator.solve(self._c, t, loads.handle, qd, sticking,
-                                       integrator.fixed_forces(limit, directions))
+        qdd, forces, _, _ = integrator.solve_loaded(self._c, q, qd, t, loads, sticking, directions)
         if not math.isfinite(sum(qdd) + sum(forces)):
             raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
         return np.array(qdd), np.array(forces[:2])
