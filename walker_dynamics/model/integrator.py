@@ -5,11 +5,13 @@ crossings of the slip velocity, break-away when a sticking force exceeds (1 + br
 integrates Kutta's third-order Runge-Kutta step with that configuration frozen, and projects q̇ onto
 the sticking constraints at the end (the constraints are nonholonomic: positions need no correction).
 
-Two checks make the step safe at every force the runner admits:
+Three checks make the step safe at every force the runner admits:
 
 - **its own error**: Kutta's RK3 carries the midpoint rule (second order) in its first two stages;
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
   ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL`` is done as two halves (recursively, down to dt/2^MAX_HALVINGS);
+- **its contact configuration**: a sticking contact that would need more than its break-away force at
+  the step's midpoint or end splits the step the same way, so it breaks away near where it must;
 - **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
   step is integrated only up to the (interpolated) reversal, where it sticks again; the rest of the
   step starts from there with the contacts settled anew.
@@ -252,28 +254,35 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 
 @kernel
 def rate(c, q, qd, left, right, sticking, directions) -> tuple:
-    """q̈ at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their limits)."""
-    return solve_loaded(c, q, qd, terms(c, q, qd), loads(c, q, left, right), sticking, directions)[0]
+    """(q̈, holds) at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their
+    limits); ``holds``: no sticking contact needs more than its break-away force there."""
+    qdd, forces, _, limit = solve_loaded(c, q, qd, terms(c, q, qd), loads(c, q, left, right), sticking, directions)
+    return qdd, worst_breakaway(forces, sticking, limit, 1.0 + c.breakaway_margin) < 0
 
 
 @kernel
 def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
-    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, velocity error ratio)."""
+    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio).
+
+    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate, or infinite when a sticking
+    contact would need more than its break-away force at the midpoint or the end: the configuration
+    frozen at the start does not hold for the whole step.
+    """
     half = 0.5 * h
     q2 = (q[0] + half * qd[0], q[1] + half * qd[1], q[2] + half * qd[2], q[3] + half * qd[3])
     v2 = (qd[0] + half * qdd[0], qd[1] + half * qdd[1], qd[2] + half * qdd[2], qd[3] + half * qdd[3])
-    a2 = rate(c, q2, v2, left, right, sticking, directions)
+    a2, holds2 = rate(c, q2, v2, left, right, sticking, directions)
     q3 = (q[0] + h * (2.0 * v2[0] - qd[0]), q[1] + h * (2.0 * v2[1] - qd[1]),
           q[2] + h * (2.0 * v2[2] - qd[2]), q[3] + h * (2.0 * v2[3] - qd[3]))
     v3 = (qd[0] + h * (2.0 * a2[0] - qdd[0]), qd[1] + h * (2.0 * a2[1] - qdd[1]),
           qd[2] + h * (2.0 * a2[2] - qdd[2]), qd[3] + h * (2.0 * a2[3] - qdd[3]))
-    a3 = rate(c, q3, v3, left, right, sticking, directions)
+    a3, holds3 = rate(c, q3, v3, left, right, sticking, directions)
     w = h / 6.0
     q_new = (q[0] + w * (qd[0] + 4.0 * v2[0] + v3[0]), q[1] + w * (qd[1] + 4.0 * v2[1] + v3[1]),
              q[2] + w * (qd[2] + 4.0 * v2[2] + v3[2]), q[3] + w * (qd[3] + 4.0 * v2[3] + v3[3]))
     qd_new = (qd[0] + w * (qdd[0] + 4.0 * a2[0] + a3[0]), qd[1] + w * (qdd[1] + 4.0 * a2[1] + a3[1]),
               qd[2] + w * (qdd[2] + 4.0 * a2[2] + a3[2]), qd[3] + w * (qdd[3] + 4.0 * a2[3] + a3[3]))
-    ratio = 0.0      # |RK3 − midpoint rule| over its tolerance, worst coordinate
+    ratio = 0.0 if holds2 and holds3 else math.inf
     for i in range(4):
         error = abs(w * (qdd[i] - 2.0 * a2[i] + a3[i]))
         bound = ERROR_ATOL + ERROR_RTOL * max(abs(qd[i]), abs(qd_new[i]))
@@ -285,7 +294,9 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
 def reversal(t_start, qd_start, t_end, qd_end, sticking, directions) -> tuple:
     """(fraction, contact): where in the step the first slipping contact's slip speed reverses (1, −1: none).
 
-    The reversal is interpolated linearly between the slip speeds at the step's start and end.
+    A slip that ends along its friction force (friction would do positive work) reversed inside the
+    step: where, interpolated linearly between the slip speeds at the step's start and end; at once
+    (fraction 0) for a contact that just broke away with no slip and slips the wrong way.
     """
     first, contact = 1.0, -1
     for i in range(5):
@@ -293,8 +304,8 @@ def reversal(t_start, qd_start, t_end, qd_end, sticking, directions) -> tuple:
             continue
         before = dot4(t_start.rows[i], qd_start)
         after = dot4(t_end.rows[i], qd_end)
-        if after * directions[i] > 0.0 and before * directions[i] < 0.0:   # friction would now push along
-            fraction = before / (before - after)
+        if after * directions[i] > 0.0:                   # friction would now push along the slip
+            fraction = before / (before - after) if before * directions[i] < 0.0 else 0.0
             if fraction < first:
                 first, contact = fraction, i
     return first, contact
@@ -343,8 +354,8 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             continue
         t_new = terms(c, q_new, v_new)
         fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
-        if contact >= 0 and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
-            h *= fraction           # stop where the slip reverses (secant steps from the late side); it sticks there
+        if contact >= 0 and h > h_min and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
+            h = max(h * fraction, h_min)   # stop where the slip reverses (secant steps from the late side)
             reversing = contact
             shortenings += 1
             continue
