@@ -1,4 +1,5 @@
-"""Faults found by fuzzing the model (issue 12, faults 7–10), each kept fixed by a test that says "never".
+"""Faults found by fuzzing the model (issue 12, faults 7–10), each kept fixed by a test that says "never"
+(hypothesis, derandomized so that CI is reproducible; bench/bench_fuzz_model.py runs the same properties longer).
 
 7. violent handling (600–1500 N per handle in odd directions, large torques) at dt = 2.5 ms used to
    return finite but exploded states (caster rate −110 rad/s where 100 sub-steps give −3.5 rad/s);
@@ -46,7 +47,8 @@ def reference(model, state, left, right, dt):
     return state
 
 
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(start=moving_state, push_steps=st.integers(0, 40), left=handle_wrench, right=handle_wrench)
 def test_a_step_is_within_one_percent_of_its_sub_stepped_reference_at_every_admitted_force(
         start, push_steps, left, right):
@@ -87,7 +89,8 @@ passive = st.fixed_dictionaries({
     'tz': st.floats(-10.0, 10.0), 'shove_steps': st.integers(1, 60)})
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(case=passive)
 def test_friction_never_does_positive_work_on_a_passive_walker(case):
     """Fault 9: with μ = k = 0 and the hands off, no 5 ms step ever gains more than 1e-6 J (slides

@@ -79,7 +79,7 @@ def test_the_balance_holds_at_a_steps_own_accelerations():
     for _ in range(60):
         before = state
         state = model.step(before, shove, shove, DT)
-        if state.mode != before.mode or any(before.sticking[2:]) or state.substeps != 1:
+        if state.mode != before.mode or any(before.sticking[2:]):
             continue
         qdd, _ = model.accelerations(before.q, before.qd, shove, shove, before.mode)
         np.testing.assert_allclose(state.normal_forces, model.normal_forces(before.q, shove, shove, before.qd, qdd),

@@ -38,7 +38,7 @@ def test_a_stamp_from_the_future_costs_two_samples_not_the_handle():
 bad_stamp = st.sampled_from([math.nan, math.inf, -math.inf, 1e9, 1e6, -1e6, -5.0, 1e300])
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
 @given(rate_hz=st.floats(10.0, 2000.0), good_before=st.integers(1, 50), bad=st.lists(bad_stamp, min_size=1,
        max_size=5), resync_after=st.integers(1, 4))
 def test_a_handle_recovers_within_half_a_second_of_good_input_after_any_bad_stamps(

@@ -9,7 +9,8 @@ Three checks make the step safe at every force the runner admits:
 
 - **its own error**: Kutta's RK3 carries the midpoint rule (second order) in its first two stages;
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
-  ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL`` is done as two halves (recursively, down to dt/2^MAX_HALVINGS);
+  ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL``, or would change the kinetic energy by more than
+  ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE|, is done as two halves (recursively, down to dt/2^MAX_HALVINGS);
 - **its contact configuration**: a sticking contact that would need more than its break-away force at
   the step's midpoint or end splits the step the same way, so it breaks away near where it must;
 - **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
@@ -39,6 +40,9 @@ ERROR_RTOL = 3e-5
 """relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
 ERROR_ATOL = 3e-6
 """m/s or rad/s: absolute velocity error per step above which a step is split."""
+ENERGY_TOLERANCE = 1e-7
+"""J: a step whose velocity error would change the kinetic energy by more (plus ERROR_RTOL of the step's
+own energy change) is split: a passive walker must not gain 1e-6 J in a step."""
 MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (then accepted as it is)."""
 LOAD_TOLERANCE = 1e-7
@@ -283,11 +287,12 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
     qd_new = (qd[0] + w * (qdd[0] + 4.0 * a2[0] + a3[0]), qd[1] + w * (qdd[1] + 4.0 * a2[1] + a3[1]),
               qd[2] + w * (qdd[2] + 4.0 * a2[2] + a3[2]), qd[3] + w * (qdd[3] + 4.0 * a2[3] + a3[3]))
     ratio = 0.0 if holds2 and holds3 else math.inf
+    error = (w * (qdd[0] - 2.0 * a2[0] + a3[0]), w * (qdd[1] - 2.0 * a2[1] + a3[1]),
+             w * (qdd[2] - 2.0 * a2[2] + a3[2]), w * (qdd[3] - 2.0 * a2[3] + a3[3]))
     for i in range(4):
-        error = abs(w * (qdd[i] - 2.0 * a2[i] + a3[i]))
         bound = ERROR_ATOL + ERROR_RTOL * max(abs(qd[i]), abs(qd_new[i]))
-        ratio = max(ratio, error / bound)
-    return q_new, qd_new, ratio
+        ratio = max(ratio, abs(error[i]) / bound)
+    return q_new, qd_new, ratio, error
 
 
 @kernel
@@ -346,13 +351,18 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
         qdd, step_forces, sticking, directions, step_normal = settle(c, q, t, load, v, sticking, directions)
-        q_new, v_new, error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
-        if not error <= 1.0 and h > h_min:              # too coarse (or not finite): halve and retry
-            h *= 0.5
+        q_new, v_new, error, velocity_error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
+        t_new = terms(c, q_new, v_new)
+        energy_error, energy_change = 0.0, 0.0         # q̇ᵀ·M·δq̇: what the velocity error does to the energy, J
+        for i in range(4):
+            energy_error += v_new[i] * dot4(t_new.mass[i], velocity_error)
+            energy_change += 0.5 * (v_new[i] * dot4(t_new.mass[i], v_new) - v[i] * dot4(t.mass[i], v))
+        energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy_change)
+        if not (error <= 1.0 and abs(energy_error) <= energy_bound) and h > h_min:
+            h *= 0.5                                    # too coarse (or not finite): halve and retry
             reversing = -1
             shortenings = 0
             continue
-        t_new = terms(c, q_new, v_new)
         fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
         if contact >= 0 and h > h_min and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
             h = max(h * fraction, h_min)   # stop where the slip reverses (secant steps from the late side)
