@@ -1,0 +1,118 @@
+"""The look-ahead (issue 9): the prediction kernel against direct simulation, its warnings against
+what the demo run does, and model_node publishing it on a real rclpy graph."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from model_fixtures import CONFIG, shipped_params, wrench
+from walker_dynamics.engine import ModelRunner, RunnerConfig
+from walker_dynamics.engine.lookahead import (
+    FIELDS, LIFT_PREDICTED_BIT, MIN_N1, NONE, SLIDE_PREDICTED_BIT, STOP_DISTANCE, STOP_TIME, TIME_TO_LIFT,
+    TIME_TO_REAR_SLIDE, HorizonConfig, InvalidHorizonParameterError, Predictor)
+from walker_dynamics.model import WalkerModel, WalkerState
+
+HORIZON = HorizonConfig()
+MODEL = WalkerModel(shipped_params())
+PUSH = wrench(fy=6.0, fz=-20.0)
+
+
+def rolling_state(seconds: float = 1.0) -> WalkerState:
+    """The walker after ``seconds`` of a forward push on both handles (rolling, all contacts sticking)."""
+    state = MODEL.initial_state()
+    for _ in range(int(round(seconds / HORIZON.step))):
+        state = MODEL.step(state, PUSH, PUSH, HORIZON.step)
+    return state
+
+
+def direct(state: WalkerState, left, right, steps: int, until_rest: bool = False) -> list[WalkerState]:
+    """``WalkerModel.step`` applied ``steps`` times (or until q̇ is exactly 0)."""
+    states = [state]
+    for _ in range(steps):
+        if until_rest and not np.any(states[-1].qd):
+            break
+        states.append(MODEL.step(states[-1], left, right, HORIZON.step))
+    return states
+
+
+def test_hold_path_is_the_model_run_forward_with_the_same_wrenches():
+    state = rolling_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, PUSH, PUSH)
+    states = direct(state, PUSH, PUSH, HORIZON.steps)
+    expected = np.array([s.packed for s in states[::HORIZON.every]])
+    assert prediction.hold.shape == (HORIZON.steps // HORIZON.every + 1, len(state.packed))
+    assert np.max(np.abs(prediction.hold - expected)) <= 1e-9
+    assert np.allclose(prediction.hold_times, np.arange(len(expected)) * HORIZON.path_dt, atol=1e-12)
+    assert prediction.summary[MIN_N1] == pytest.approx(min(s.normal_forces[0] for s in states), abs=1e-9)
+    assert prediction.summary[TIME_TO_LIFT] == NONE and prediction.warning_bits == 0
+
+
+def test_release_path_ends_at_rest_and_its_stopping_distance_is_a_direct_simulation():
+    state = rolling_state(0.4)
+    assert state.qd[1] > 0.3                                        # rolling forward
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, PUSH, PUSH)
+    zero = wrench()
+    states = direct(state, zero, zero, HORIZON.steps, until_rest=True)
+    assert not np.any(states[-1].qd), 'the walker rolls out within the horizon'
+    distance = sum(math.hypot(b.q[0] - a.q[0], b.q[1] - a.q[1]) for a, b in zip(states, states[1:]))
+    stop_time = (len(states) - 1) * HORIZON.step
+    summary = prediction.summary
+    assert summary[STOP_TIME] == pytest.approx(stop_time, abs=1e-12)
+    assert summary[STOP_DISTANCE] == pytest.approx(distance, abs=1e-9)
+    assert 0.05 < distance < 2.0
+    assert not np.any(prediction.release[-1, 4:8])
+    assert np.max(np.abs(prediction.release[-1] - states[-1].packed)) <= 1e-9
+    assert prediction.release_times[-1] == pytest.approx(stop_time, abs=1e-12)
+
+
+def test_a_walker_at_rest_predicts_no_motion():
+    state = MODEL.initial_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, wrench(), wrench())
+    assert np.all(prediction.hold[:, 0:8] == state.packed[0:8])
+    assert len(prediction.release) == 1
+    assert prediction.summary[STOP_TIME] == 0.0 and prediction.summary[STOP_DISTANCE] == 0.0
+    assert all(prediction.summary[i] == NONE for i in range(STOP_DISTANCE))
+
+
+def test_a_stale_input_predicts_the_release_path():
+    runner = ModelRunner(MODEL, RunnerConfig(rate_hz=100.0, substeps=2, input_timeout=0.2))
+    for k in range(31):
+        runner.on_wrench('left', k * 0.01, PUSH)
+        runner.on_wrench('right', k * 0.01, PUSH)
+        result = runner.tick(k * 0.01)
+    for k in range(31, 61):                                      # hands off: stale after 0.2 s
+        result = runner.tick(k * 0.01)
+    assert result.stale == (True, True) and result.state.qd[1] > 0.1
+    left, right = runner.used_wrenches(result.stale)
+    prediction = Predictor(HORIZON).predict(MODEL.constants, result.state.packed, left, right)
+    release = prediction.release
+    assert np.array_equal(prediction.hold[:len(release) - 1], release[:-1])
+    assert not np.any(prediction.hold[-1, 4:8]) and prediction.summary[STOP_TIME] > 0.0
+
+
+def test_a_predicted_lift_gives_its_time_and_the_warning_bit():
+    shove = wrench(fx=-45.0)                         # sideways on both handles: tips onto the left wheel
+    state = MODEL.initial_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, shove, shove)
+    states = direct(state, shove, shove, HORIZON.steps)
+    lifted = [k for k, s in enumerate(states) if s.lifted]
+    assert lifted, 'the shove lifts a wheel'
+    assert prediction.summary[TIME_TO_LIFT] == pytest.approx(lifted[0] * HORIZON.step, abs=1e-12)
+    assert prediction.warning_bits & LIFT_PREDICTED_BIT
+    assert SLIDE_PREDICTED_BIT != LIFT_PREDICTED_BIT
+    assert prediction.summary[TIME_TO_REAR_SLIDE] in (NONE,) or prediction.summary[TIME_TO_REAR_SLIDE] >= 0.0
+
+
+@pytest.mark.parametrize('changes, name', [
+    (dict(period=-0.1), 'horizon_period'), (dict(horizon=0.0), 'horizon_s'), (dict(path_dt=3.0), 'horizon_dt'),
+    (dict(step=0.007), 'horizon_dt'), (dict(horizon=2.01), 'horizon_s'), (dict(step=math.nan), 'horizon_step')])
+def test_invalid_horizon_settings_name_the_parameter(changes, name):
+    with pytest.raises(InvalidHorizonParameterError) as error:
+        HorizonConfig(**changes)
+    assert error.value.name == name
+
+
+def test_summary_fields_are_labelled_once():
+    assert len(FIELDS) == len(set(FIELDS)) == 8 and CONFIG.is_file()

@@ -1,0 +1,216 @@
+"""Look-ahead: the model run forward from the current state, as one compiled call (ROS-free).
+
+Two roll-outs from a packed state (``integrator.STATE_SIZE``), with the model's own contact rules
+(``integrator.step_packed``) at a fixed step ``dt``:
+
+- **hold**: the wrenches the next tick would integrate (left 0:6, right 6:12, frame 1, N and N·m),
+  kept constant for ``steps`` steps;
+- **release**: both wrenches zero (the user lets go) until the walker is at rest (q̇ exactly 0: the
+  model holds a walker at rest exactly) or ``steps`` steps have passed.
+
+Each writes a path of packed states every ``every`` steps (the release path also its rest state) and
+its times (s from now). The summary (``FIELDS``) is what a controller reads; every value is finite:
+a time is −1 (``NONE``) when the event does not happen within the horizon, 0 when it is the case now.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from walker_dynamics.model import integrator
+from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
+from walker_dynamics.model.jit import kernel
+from walker_dynamics.parameters import ParameterError
+
+FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
+          'min_n1', 'min_n2', 'min_n3')
+"""The summary of a prediction, in order: s from now to the rear axle sliding, the caster sliding, a
+wheel lifting (N_i <= 0) on the hold path; m travelled by the rear-axle midpoint and s until at rest
+on the release path; N, the least N1 (caster), N2 (left rear), N3 (right rear) over the hold path."""
+UNITS = ('s', 's', 's', 'm', 's', 'N', 'N', 'N')
+"""Units of FIELDS."""
+(TIME_TO_REAR_SLIDE, TIME_TO_CASTER_SLIDE, TIME_TO_LIFT, STOP_DISTANCE, STOP_TIME,
+ MIN_N1, MIN_N2, MIN_N3) = range(len(FIELDS))
+NONE = -1.0
+"""A time of FIELDS whose event does not happen within the horizon (and stop_time of a walker still
+moving when the horizon ends; stop_distance is then the distance within the horizon)."""
+SLIDE_PREDICTED_BIT = 8
+"""/walker/slip_mode bit 3: the hold path slides an axle (rear or caster) within the horizon."""
+LIFT_PREDICTED_BIT = 16
+"""/walker/slip_mode bit 4: the hold path lifts a wheel within the horizon."""
+_REAR, _CASTER, _LIFTED = 1, 2, 4
+
+
+class InvalidHorizonParameterError(ParameterError):
+    """A horizon setting is out of range; ``name`` is the parameter's name as in the YAML file."""
+
+
+@dataclass(frozen=True)
+class HorizonConfig:
+    """The look-ahead settings: ``period`` s between predictions (0: off), ``horizon`` s predicted,
+    one path pose every ``path_dt`` s, model steps of ``step`` s (both multiples of the next)."""
+
+    period: float = 0.05
+    horizon: float = 2.0
+    path_dt: float = 0.05
+    step: float = 0.005
+
+    def __post_init__(self) -> None:
+        """Raise InvalidHorizonParameterError naming the first bad setting."""
+        _check('horizon_period', self.period, 0.0 <= self.period <= 60.0, 'must lie in [0, 60] s (0: off)')
+        _check('horizon_s', self.horizon, 0.0 < self.horizon <= 10.0, 'must lie in (0, 10] s')
+        _check('horizon_dt', self.path_dt, 0.0 < self.path_dt <= self.horizon, 'must lie in (0, horizon_s] s')
+        _check('horizon_step', self.step, 1e-4 <= self.step <= self.path_dt, 'must lie in [1e-4 s, horizon_dt]')
+        _check('horizon_dt', self.path_dt, _multiple(self.path_dt, self.step), 'must be a multiple of horizon_step')
+        _check('horizon_s', self.horizon, _multiple(self.horizon, self.path_dt), 'must be a multiple of horizon_dt')
+
+    @property
+    def enabled(self) -> bool:
+        """Whether predictions are made at all."""
+        return self.period > 0.0
+
+    @property
+    def steps(self) -> int:
+        """Model steps of one roll-out."""
+        return int(round(self.horizon / self.step))
+
+    @property
+    def every(self) -> int:
+        """Model steps between two path poses."""
+        return int(round(self.path_dt / self.step))
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One look-ahead: ``hold`` and ``release`` paths (rows of packed states) with their ``*_times``
+    (s from now, the first row is the current state at 0) and ``summary`` (FIELDS, all finite)."""
+
+    hold: np.ndarray
+    hold_times: np.ndarray
+    release: np.ndarray
+    release_times: np.ndarray
+    summary: np.ndarray
+
+    @property
+    def warning_bits(self) -> int:
+        """SLIDE_PREDICTED_BIT and LIFT_PREDICTED_BIT as the summary says, for the slip_mode byte."""
+        return warning_bits(self.summary)
+
+
+class Predictor:
+    """Buffers and settings of the look-ahead kernel for one model (``constants``: WalkerModel.constants)."""
+
+    def __init__(self, config: HorizonConfig):
+        self.config = config
+        rows = config.steps // config.every + 2
+        self._hold = np.zeros((rows, STATE_SIZE))
+        self._release = np.zeros((rows, STATE_SIZE))
+        self._hold_times = np.zeros(rows)
+        self._release_times = np.zeros(rows)
+        self._summary = np.zeros(len(FIELDS))
+        self._wrenches = np.zeros(12)
+
+    def predict(self, constants: np.ndarray, state: np.ndarray, left, right) -> Prediction:
+        """Both roll-outs from packed ``state`` with (left, right) wrenches held (frame 1, N, N·m);
+        the arrays returned are copies."""
+        self._wrenches[0:6] = left
+        self._wrenches[6:12] = right
+        n_hold, n_release = predict(constants, state, self._wrenches, self.config.step, self.config.steps,
+                                    self.config.every, self._hold, self._hold_times, self._release,
+                                    self._release_times, self._summary)
+        return Prediction(self._hold[:n_hold].copy(), self._hold_times[:n_hold].copy(),
+                          self._release[:n_release].copy(), self._release_times[:n_release].copy(),
+                          self._summary.copy())
+
+
+def warning_bits(summary) -> int:
+    """The predicted-slide and predicted-lift bits of a summary (FIELDS)."""
+    slide = summary[TIME_TO_REAR_SLIDE] >= 0.0 or summary[TIME_TO_CASTER_SLIDE] >= 0.0
+    return (SLIDE_PREDICTED_BIT if slide else 0) | (LIFT_PREDICTED_BIT if summary[TIME_TO_LIFT] >= 0.0 else 0)
+
+
+@kernel
+def roll_out(p, state, wrenches, dt: float, steps: int, every: int, until_rest: bool, path, times,
+             events) -> int:
+    """Step packed ``state`` under ``wrenches`` ``steps`` times (``until_rest``: stop once q̇ is 0).
+
+    Writes the state every ``every`` steps into ``path`` rows (row 0: ``state``; a last row for the
+    rest or a failed step when it falls between) and their times (s from now) into ``times``;
+    ``events`` gets the time to the rear sliding, the caster sliding, a wheel lifting (NONE if never),
+    the distance travelled (m, rear-axle midpoint), the time at rest (NONE if still moving) and the
+    least N1, N2, N3. Returns the rows written. A step that fails ends the roll-out there.
+    """
+    current = state.copy()
+    after = np.empty(STATE_SIZE)
+    for k in range(5):
+        events[k] = NONE
+    events[3] = 0.0
+    for i in range(3):
+        events[5 + i] = current[8 + i]
+    path[0, :] = current
+    times[0] = 0.0
+    rows = 1
+    n = 0
+    while True:
+        bits = slip_mode_bits(current)
+        t = n * dt
+        if bits & _REAR and events[0] < 0.0:
+            events[0] = t
+        if bits & _CASTER and events[1] < 0.0:
+            events[1] = t
+        if bits & _LIFTED and events[2] < 0.0:
+            events[2] = t
+        for i in range(3):
+            events[5 + i] = min(events[5 + i], current[8 + i])
+        at_rest = current[4] == 0.0 and current[5] == 0.0 and current[6] == 0.0 and current[7] == 0.0
+        if until_rest and at_rest:
+            events[4] = t
+        if (until_rest and at_rest) or n == steps:
+            break
+        if integrator.step_packed(p, current, wrenches, dt, after) != integrator.OK:
+            break
+        events[3] += math.hypot(after[0] - current[0], after[1] - current[1])
+        current[:] = after
+        n += 1
+        if n % every == 0:
+            path[rows, :] = current
+            times[rows] = n * dt
+            rows += 1
+    if times[rows - 1] != n * dt:
+        path[rows, :] = current
+        times[rows] = n * dt
+        rows += 1
+    return rows
+
+
+@kernel
+def predict(p, state, wrenches, dt: float, steps: int, every: int, hold, hold_times, release, release_times,
+            summary) -> tuple:
+    """The hold and release roll-outs (see the module doc) and their summary (FIELDS) into the given
+    arrays (rows: steps // every + 2); returns the rows of each path."""
+    events = np.empty(8)
+    n_release = roll_out(p, state, np.zeros(12), dt, steps, every, True, release, release_times, events)
+    summary[STOP_DISTANCE] = events[3]
+    summary[STOP_TIME] = events[4]
+    n_hold = roll_out(p, state, wrenches, dt, steps, every, False, hold, hold_times, events)
+    summary[TIME_TO_REAR_SLIDE] = events[0]
+    summary[TIME_TO_CASTER_SLIDE] = events[1]
+    summary[TIME_TO_LIFT] = events[2]
+    for i in range(3):
+        summary[MIN_N1 + i] = events[5 + i]
+    return n_hold, n_release
+
+
+def _multiple(value: float, unit: float) -> bool:
+    """Whether ``value`` is a whole multiple of ``unit`` (to 1e-9 relative)."""
+    ratio = value / unit if unit > 0.0 else math.nan
+    return math.isfinite(ratio) and abs(ratio - round(ratio)) <= 1e-9 * max(1.0, ratio)
+
+
+def _check(name: str, value: float, condition: bool, message: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InvalidHorizonParameterError(name, f'must be a finite number, got {value!r}')
+    if not condition:
+        raise InvalidHorizonParameterError(name, f'{message}, got {value!r}')
