@@ -116,3 +116,74 @@ def test_invalid_horizon_settings_name_the_parameter(changes, name):
 
 def test_summary_fields_are_labelled_once():
     assert len(FIELDS) == len(set(FIELDS)) == 8 and CONFIG.is_file()
+
+
+@pytest.mark.ros
+def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
+    """model_node in-process on a real rclpy graph with the horizon on (shipped YAML): a probe pushes both
+    handles, the paths, the summary and the markers arrive, finite, and the ticks continue at rate."""
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry, Path
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from std_msgs.msg import Float64MultiArray, UInt8
+    from visualization_msgs.msg import MarkerArray
+
+    from ros_fixtures import spin_until
+    from walker_dynamics.nodes.messages import (
+        LOOKAHEAD_TOPIC, MARKERS_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC,
+        WRENCH_TOPICS, array_to_wrench, stamp_to_seconds)
+    from walker_dynamics.nodes.model_node import ModelNode
+
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(CONFIG)], context=context)
+    executor = SingleThreadedExecutor(context=context)
+    node = probe = None
+    try:
+        node = ModelNode(context=context)
+        probe = rclpy.create_node('lookahead_probe', context=context)
+        executor.add_node(node)
+        executor.add_node(probe)
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        received = {topic: [] for topic in (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
+                                            ODOMETRY_TOPIC, SLIP_MODE_TOPIC)}
+        for topic, msg_type in ((PREDICTED_PATH_TOPIC, Path), (STOP_PATH_TOPIC, Path),
+                                (LOOKAHEAD_TOPIC, Float64MultiArray), (MARKERS_TOPIC, MarkerArray),
+                                (ODOMETRY_TOPIC, Odometry), (SLIP_MODE_TOPIC, UInt8)):
+            probe.create_subscription(msg_type, topic, received[topic].append, reliable)
+        pubs = [probe.create_publisher(WrenchStamped, WRENCH_TOPICS[h], qos_profile_sensor_data)
+                for h in ('left', 'right')]
+        assert spin_until(probe, lambda: len(received[ODOMETRY_TOPIC]) >= 5, 20.0, executor)
+        received[ODOMETRY_TOPIC].clear()
+        push_s = 2.0
+        for _ in range(int(push_s * 50)):
+            now = probe.get_clock().now().nanoseconds * 1e-9
+            for pub, handle in zip(pubs, ('left', 'right')):
+                pub.publish(array_to_wrench(PUSH, now, f'{handle}_load_cell'))
+            spin_until(probe, lambda: False, 0.02, executor)
+        ticks, paths = len(received[ODOMETRY_TOPIC]), received[PREDICTED_PATH_TOPIC]
+    finally:
+        for n in (probe, node):
+            if n is not None:
+                n.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    assert ticks >= 0.5 * 200.0 * push_s, f'{ticks} ticks in {push_s} s at 200 Hz'
+    assert len(paths) >= 0.3 * push_s / HORIZON.period and len(received[STOP_PATH_TOPIC]) == len(paths)
+    for msg in paths:
+        assert len(msg.poses) == HORIZON.steps // HORIZON.every + 1
+        times = [stamp_to_seconds(p.header.stamp) - stamp_to_seconds(msg.header.stamp) for p in msg.poses]
+        assert np.allclose(times, np.arange(len(times)) * HORIZON.path_dt, atol=1e-6)
+    numbers = [v for topic in (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC) for msg in received[topic] for p in msg.poses
+               for v in (p.pose.position.x, p.pose.position.y, p.pose.orientation.z, p.pose.orientation.w)]
+    assert numbers and all(map(math.isfinite, numbers))
+    summary = received[LOOKAHEAD_TOPIC][-1]
+    assert [d.label for d in summary.layout.dim] == list(FIELDS) and all(map(math.isfinite, summary.data))
+    assert summary.data[STOP_DISTANCE] > 1.0 and summary.data[STOP_TIME] == NONE  # fast: rolls on past 2 s
+    last_path = paths[-1].poses
+    assert last_path[-1].pose.position.x > last_path[0].pose.position.x + 0.1      # and keeps going forward
+    markers = received[MARKERS_TOPIC][-1].markers
+    assert {m.ns for m in markers} >= {'footprint', 'wheels', 'handle_forces', 'normal_forces', 'predicted_path',
+                                       'stop_path'}
+    assert all(math.isfinite(v) for m in markers for p in m.points for v in (p.x, p.y, p.z))

@@ -125,6 +125,12 @@ class Predictor:
                           self._summary.copy())
 
 
+def next_prediction(stamp: float, period: float) -> float:
+    """s: the first multiple of ``period`` after ``stamp`` (s, the tick's model time; phase anchored at
+    time 0 like a timer): a prediction is due at the first tick at or past it."""
+    return (math.floor(stamp / period + 1e-9) + 1.0) * period
+
+
 def warning_bits(summary) -> int:
     """The predicted-slide and predicted-lift bits of a summary (FIELDS)."""
     slide = summary[TIME_TO_REAR_SLIDE] >= 0.0 or summary[TIME_TO_CASTER_SLIDE] >= 0.0

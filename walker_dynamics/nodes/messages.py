@@ -13,19 +13,22 @@ from typing import Mapping, NamedTuple, Sequence
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from nav_msgs.msg import Odometry
+from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
+from nav_msgs.msg import Odometry, Path
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Header, UInt8
+from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, UInt8
+from visualization_msgs.msg import Marker, MarkerArray
 
 from walker_dynamics.bags.bulk import pack_records
 from walker_dynamics.bags.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
     unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
-from walker_dynamics.model import LIFTED_BIT, slip_mode_byte  # noqa: F401 (LIFTED_BIT re-exported)
-from walker_dynamics.model.frames import tick_values
+from walker_dynamics.engine.lookahead import FIELDS, Prediction
+from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams, slip_mode_byte  # noqa: F401 (re-exported)
+from walker_dynamics.model.frames import odometry_from_state, tick_values
+from walker_dynamics.model.integrator import slip_mode_bits
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
 ODOMETRY_TOPIC = '/walker/predicted_odom'
@@ -34,6 +37,10 @@ NORMAL_FORCES_TOPIC = '/walker/normal_forces'
 CONSTRAINT_FORCES_TOPIC = '/walker/constraint_forces'
 SLIP_MODE_TOPIC = '/walker/slip_mode'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+PREDICTED_PATH_TOPIC = '/walker/predicted_path'
+STOP_PATH_TOPIC = '/walker/stop_path'
+LOOKAHEAD_TOPIC = '/walker/lookahead'
+MARKERS_TOPIC = '/walker/markers'
 CASTER_JOINT_NAME = 'caster_swivel'
 
 
@@ -241,6 +248,112 @@ class TickEncoder:
             pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
             pack_records(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
         )
+
+
+def path_message(states: np.ndarray, times: np.ndarray, stamp_s: float, frame_id: str) -> Path:
+    """A predicted path (rows of packed states, ``times`` s after ``stamp_s``) as nav_msgs/Path: the
+    base_link pose of each row in ``frame_id`` (odom, REP 105), each stamped with its future time;
+    raises NonFiniteOutputError rather than carry NaN/Inf."""
+    header = Header(stamp=seconds_to_stamp(stamp_s), frame_id=frame_id)
+    poses = []
+    for state, t in zip(states, times.tolist()):
+        x, y, yaw = _finite('predicted pose', odometry_from_state(state[0:4], state[4:8])[0:3])
+        pose = PoseStamped(header=Header(stamp=seconds_to_stamp(stamp_s + t), frame_id=frame_id))
+        pose.pose.position.x, pose.pose.position.y = x, y
+        pose.pose.orientation.z, pose.pose.orientation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+        poses.append(pose)
+    return Path(header=header, poses=poses)
+
+
+def lookahead_message(summary: Sequence[float]) -> Float64MultiArray:
+    """The look-ahead summary for a controller: one layout dimension per field of
+    ``lookahead.FIELDS`` (its label the field's name, size 1), data in that order; −1 for a time
+    whose event is not predicted within the horizon. Raises NonFiniteOutputError on NaN/Inf."""
+    data = [float(v) for v in _finite('look-ahead', summary)]
+    msg = Float64MultiArray(data=data)
+    msg.layout.dim = [MultiArrayDimension(label=name, size=1, stride=1) for name in FIELDS]
+    return msg
+
+
+MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
+                  'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
+                  'force': (0.1, 0.1, 0.1)}
+"""RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
+FORCE_SCALE = 0.01
+"""m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
+
+
+def markers_message(state: np.ndarray, wrenches: Sequence[float], prediction: Prediction, params: WalkerParams,
+                    stamp_s: float, frame_id: str) -> MarkerArray:
+    """The walker and its look-ahead in ``frame_id`` (odom) for RViz/Foxglove: the footprint (rear
+    axle, frame to the swivel, caster arm at its swivel angle), a sphere per wheel contact coloured by
+    its contact mode, the handle forces (``wrenches``: left 0:3, right 6:9, frame 1, N) as arrows at
+    the load cells, the normal forces as vertical arrows at the wheels, the predicted path coloured
+    by contact mode and the stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
+    _finite('marker state', state[0:11])
+    _finite('handle wrenches', wrenches)
+    header = Header(stamp=seconds_to_stamp(stamp_s), frame_id=frame_id)
+    q = state[0:4]
+    half = params.L / 2.0
+    caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
+    contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
+    hinge = _point(q, params.x_c, params.y_c)
+    bits = slip_mode_bits(state)
+    markers = [_marker(header, 'footprint', 0, Marker.LINE_LIST, 0.02, MARKER_COLOURS['force'],
+                       [contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]])]
+    for i, contact in enumerate(contacts):
+        sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
+        colour = 'lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear') if sliding else 'rolling'
+        wheel = _marker(header, 'wheels', i, Marker.SPHERE, 0.08, MARKER_COLOURS[colour], [])
+        wheel.pose.position = contact
+        markers.append(wheel)
+        markers.append(_marker(header, 'normal_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS[colour], [
+            contact, Point(x=contact.x, y=contact.y, z=FORCE_SCALE * max(float(state[8 + i]), 0.0))]))
+    for i, sign in enumerate((-1.0, 1.0)):
+        at = _point(q, sign * params.x_lc, params.y_lc, params.h)
+        force = wrenches[6 * i:6 * i + 3]
+        tip = _point(q, sign * params.x_lc + FORCE_SCALE * force[0], params.y_lc + FORCE_SCALE * force[1],
+                     params.h + FORCE_SCALE * force[2])
+        markers.append(_marker(header, 'handle_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS['force'], [at, tip]))
+    hold = _marker(header, 'predicted_path', 0, Marker.LINE_STRIP, 0.03, MARKER_COLOURS['rolling'],
+                   [_point(row[0:4], 0.0, 0.0) for row in prediction.hold])
+    hold.colors = [_colour(MARKER_COLOURS[_mode_name(slip_mode_bits(row))]) for row in prediction.hold]
+    release = [_point(row[0:4], 0.0, 0.0) for row in prediction.release]
+    stop = _marker(header, 'stop_path', 0, Marker.LINE_STRIP, 0.02, MARKER_COLOURS['stop'], release)
+    end = _marker(header, 'stop_path', 1, Marker.SPHERE, 0.1, MARKER_COLOURS['stop'], [])
+    end.pose.position = release[-1]
+    return MarkerArray(markers=[*markers, hold, stop, end])
+
+
+def _mode_name(bits: int) -> str:
+    """The MARKER_COLOURS key of a slip-mode byte."""
+    if bits & LIFTED_BIT:
+        return 'lifted'
+    lateral = bits & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
+    return {0: 'rolling', int(Mode.REAR_SLIDING): 'rear', int(Mode.CASTER_SLIDING): 'caster'}.get(lateral, 'both')
+
+
+def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> Point:
+    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (frame 0 → odom by frames.odometry_from_state)."""
+    c, s = math.cos(q[2]), math.sin(q[2])
+    x, y = odometry_from_state((q[0] + c * a - s * b, q[1] + s * a + c * b, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))[0:2]
+    return Point(x=float(x), y=float(y), z=float(z))
+
+
+def _colour(rgb: tuple[float, float, float]) -> ColorRGBA:
+    return ColorRGBA(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
+
+
+def _marker(header: Header, ns: str, marker_id: int, kind: int, width: float, rgb: tuple[float, float, float],
+            points: list[Point]) -> Marker:
+    """One marker of /walker/markers: ``width`` m line width (spheres: diameter; arrows: shaft)."""
+    marker = Marker(header=header, ns=ns, id=marker_id, type=kind, action=Marker.ADD, points=points,
+                    color=_colour(rgb), frame_locked=False)
+    marker.pose.orientation.w = 1.0
+    marker.scale.x = marker.scale.y = marker.scale.z = width
+    if kind == Marker.ARROW:
+        marker.scale.y, marker.scale.z = 2.0 * width, 3.0 * width   # shaft, head diameters; head length
+    return marker
 
 
 class DiagnosticsWindow:

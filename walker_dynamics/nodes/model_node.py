@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
@@ -28,17 +28,20 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
 from sensor_msgs.msg import JointState
-from std_msgs.msg import UInt8
+from std_msgs.msg import Float64MultiArray, UInt8
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 from diagnostic_msgs.msg import DiagnosticArray
 
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import (
-    HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig)
+    HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
+from walker_dynamics.engine.lookahead import HorizonConfig, Predictor, next_prediction
 from walker_dynamics.nodes.messages import (
-    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
-    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, NonFiniteOutputError,
-    OutputConfig, empty_tick_messages, tick_messages, wrench_sample)
+    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
+    NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
+    DiagnosticsWindow, NonFiniteOutputError, OutputConfig, empty_tick_messages, lookahead_message,
+    markers_message, path_message, tick_messages, wrench_sample)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
 from walker_dynamics.parameters import ParameterError
 from walker_dynamics.nodes.node_main import (
@@ -68,6 +71,8 @@ class Param:
 
 _DEFAULTS = RunnerConfig()
 _OUTPUT_DEFAULTS = OutputConfig()
+_HORIZON_DEFAULTS = HorizonConfig()
+_ZERO = (0.0,) * 6
 
 NODE_PARAMETERS = (
     Param('rate_hz', _DEFAULTS.rate_hz, 'float', 'Hz, output and tick rate, (0, 1000]'),
@@ -100,6 +105,13 @@ NODE_PARAMETERS = (
     Param('input_qos_depth', 5, 'int', 'keep-last depth of the wrench subscriptions (best effort)'),
     Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
     Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
+    Param('horizon_period', _HORIZON_DEFAULTS.period, 'float',
+          's, look-ahead every this long on the tick grid (paths, /walker/lookahead, markers), [0, 60] (0: off)'),
+    Param('horizon_s', _HORIZON_DEFAULTS.horizon, 'float', 's, how far ahead the look-ahead predicts, (0, 10]'),
+    Param('horizon_dt', _HORIZON_DEFAULTS.path_dt, 'float',
+          's, one predicted pose every this long, (0, horizon_s], horizon_s a multiple of it'),
+    Param('horizon_step', _HORIZON_DEFAULTS.step, 'float',
+          's, model step of the look-ahead, [1e-4, horizon_dt], horizon_dt a multiple of it'),
     Param(AUTOSTART[0], AUTOSTART[1], 'bool', AUTOSTART[2]),
 )
 
@@ -161,6 +173,7 @@ class NodeSettings:
     input_qos_depth: int
     output_qos_depth: int
     diagnostics_period: float
+    horizon: HorizonConfig = _HORIZON_DEFAULTS
 
 
 def declare_parameters(node: Node) -> dict[str, Any]:
@@ -199,8 +212,10 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
             raise InvalidNodeParameterError(name, f'must be >= 1, got {values[name]!r}')
     if not values['diagnostics_period'] > 0.0:
         raise InvalidNodeParameterError('diagnostics_period', f'must be > 0 s, got {values["diagnostics_period"]!r}')
+    horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
+                            path_dt=values['horizon_dt'], step=values['horizon_step'])
     return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
-                        values['diagnostics_period'])
+                        values['diagnostics_period'], horizon)
 
 
 def read_settings(node: Node) -> NodeSettings:
@@ -242,6 +257,14 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
+        self._predictor = Predictor(settings.horizon) if settings.horizon.enabled else None
+        if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
+            self._predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
+        self._publishers_of_horizon = [  # paths, summary, markers: see _predict
+            self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
+                (PathMsg, PREDICTED_PATH_TOPIC), (PathMsg, STOP_PATH_TOPIC), (Float64MultiArray, LOOKAHEAD_TOPIC),
+                (MarkerArray, MARKERS_TOPIC))] if self._predictor is not None else []
+        self._forget_prediction()
         self._reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
         return super().on_configure(state)
 
@@ -249,6 +272,7 @@ class ModelNode(ManagedNode):
         """Start at the initial pose: subscriptions, tick and diagnostics timers, publishing."""
         settings = self._settings
         self._runner.reset()
+        self._forget_prediction()
         input_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.input_qos_depth,
                                reliability=qos_profile_sensor_data.reliability,
                                durability=qos_profile_sensor_data.durability)
@@ -289,7 +313,7 @@ class ModelNode(ManagedNode):
     def _destroy_configured_entities(self) -> None:
         if self._settings is None:
             return
-        for publisher in (*self._publishers_of_tick, self._diagnostics_pub):
+        for publisher in (*self._publishers_of_tick, *self._publishers_of_horizon, self._diagnostics_pub):
             self.destroy_lifecycle_publisher(publisher)
         self.destroy_service(self._reset_service)
         self._settings = None
@@ -329,6 +353,7 @@ class ModelNode(ManagedNode):
         result = self._runner.tick(self._now())
         if result.time_reset:
             self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
+            self._forget_prediction()
         self._log_stale_changes(result.stale)
         self._diagnostics.add(result)
         if result.steps == 0:
@@ -339,7 +364,37 @@ class ModelNode(ManagedNode):
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
+        messages.slip_mode.data |= self._warning_bits   # the latest prediction's bits 3 and 4
         for publisher, msg in zip(self._publishers_of_tick, messages):
+            publisher.publish(msg)
+        if self._predictor is not None and result.stamp >= self._next_prediction:
+            self._predict(result)
+
+    def _forget_prediction(self) -> None:
+        """No prediction yet: no warning bits, the next tick predicts."""
+        self._warning_bits = 0
+        self._next_prediction = -math.inf
+
+    def _predict(self, result: TickResult) -> None:
+        """Look ahead from this tick's state with the wrenches the next tick integrates; publish the
+        paths, the summary and the markers (all stamped with the tick's stamp; poses at future times)."""
+        settings = self._settings
+        self._next_prediction = next_prediction(result.stamp, settings.horizon.period)
+        left, right = self._runner.used_wrenches(result.stale)
+        packed = result.state.packed
+        prediction = self._predictor.predict(self._runner.model.constants, packed, left, right)
+        frame = settings.output.odom_frame_id
+        try:
+            messages = (path_message(prediction.hold, prediction.hold_times, result.stamp, frame),
+                        path_message(prediction.release, prediction.release_times, result.stamp, frame),
+                        lookahead_message(prediction.summary),
+                        markers_message(packed, (*left, *right), prediction, settings.params, result.stamp, frame))
+        except NonFiniteOutputError as error:
+            self._warning_bits = 0
+            self.get_logger().error(f'look-ahead not published: {error}', throttle_duration_sec=1.0)
+            return
+        self._warning_bits = prediction.warning_bits
+        for publisher, msg in zip(self._publishers_of_horizon, messages):
             publisher.publish(msg)
 
     def _log_stale_changes(self, stale: tuple[bool, bool]) -> None:
@@ -359,6 +414,7 @@ class ModelNode(ManagedNode):
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._runner.reset()
+        self._forget_prediction()
         response.success = True
         response.message = 'reset to the initial pose, caster trailing, at rest'
         self.get_logger().info(response.message)
@@ -378,6 +434,7 @@ def main(argv: list[str] | None = None) -> int:
                f'Example: {NODE_NAME} --ros-args --params-file config/walker.yaml -p use_sim_time:=true\n'
                'Topics: ' + ', '.join([*WRENCH_TOPICS.values(), ODOMETRY_TOPIC, CASTER_JOINT_TOPIC,
                                       NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC, SLIP_MODE_TOPIC,
+                                      PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
                                       DIAGNOSTICS_TOPIC]) + '\nSee docs/model_node.md.')
     return run_node(ModelNode, NODE_NAME, ros_args)
 
