@@ -187,3 +187,92 @@ def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
     assert {m.ns for m in markers} >= {'footprint', 'wheels', 'handle_forces', 'normal_forces', 'predicted_path',
                                        'stop_path'}
     assert all(math.isfinite(v) for m in markers for p in m.points for v in (p.x, p.y, p.z))
+
+
+SAMPLE = CONFIG.parents[1] / 'test' / 'data' / 'sample_bag'
+SAMPLE_PARAMS = [CONFIG, CONFIG.parent / 'wet_floor.yaml']     # as the sample (the demo run) was recorded
+
+
+@pytest.fixture(scope='module')
+def sample_settings():
+    from walker_dynamics.tools.offline import load_settings
+    return load_settings(SAMPLE_PARAMS)
+
+
+@pytest.fixture(scope='module')
+def sample_lookahead(sample_settings):
+    from walker_dynamics.tools.offline import run
+    return run(SAMPLE, sample_settings, horizon=True).table
+
+
+def onsets(table, bit: int) -> np.ndarray:
+    """Times (s) where ``bit`` of the published slip_mode rises."""
+    on = (table['slip_mode'] & bit) != 0
+    return table['t'][np.flatnonzero(on & ~np.concatenate(([False], on[:-1])))]
+
+
+def warning_before(table, bit: int, event_t: float) -> float:
+    """When the warning ``bit`` rose last before ``event_t`` and stayed up until it (s; NaN: it did not)."""
+    t, on = table['t'], (table['slip_mode'] & bit) != 0
+    before = np.flatnonzero(t < event_t + 1e-9)
+    off = before[~on[before]]
+    first = off[-1] + 1 if len(off) else 0
+    return float(t[first]) if first <= before[-1] else math.nan
+
+
+def predicted_at(table, field: str, event_t: float) -> tuple[float, float]:
+    """(time it was made, predicted time of the event) of the last prediction made before ``event_t``."""
+    rows = np.flatnonzero(table['lookahead_t'] < event_t - 1e-9)
+    row = rows[-1]
+    return float(table['lookahead_t'][row]), float(table['lookahead_t'][row] + table[field][row])
+
+
+def test_lift_is_predicted_before_the_lean_lifts_a_wheel(sample_lookahead):
+    """Demo lean (13.0–13.4 s ramp): "lift predicted" is up before the lift-off and stays up until
+    it; the last prediction before it gives the lift-off time within 0.1 s."""
+    from walker_dynamics.nodes.messages import LIFTED_BIT
+    lifts = onsets(sample_lookahead, LIFTED_BIT)
+    assert len(lifts) == 1 and 13.0 < lifts[0] < 14.4
+    warned = warning_before(sample_lookahead, LIFT_PREDICTED_BIT, lifts[0])
+    lead = lifts[0] - warned
+    assert HORIZON.period - 0.01 <= lead <= HORIZON.horizon, f'lift at {lifts[0]:.3f} s, warned {lead:.3f} s before'
+    made, predicted = predicted_at(sample_lookahead, 'time_to_lift', lifts[0])
+    assert predicted > made and abs(predicted - lifts[0]) <= 0.1, (made, predicted, lifts[0])
+
+
+def test_slide_on_the_wet_floor_is_predicted_when_the_shove_breaks_the_rear_wheels_away(sample_lookahead):
+    """Demo shove on the wet floor (ramp 10.5–10.8 s): the held wrench of a tick is what the tick
+    itself integrated, so a slide that the growing shove causes is in the prediction of its own tick
+    (time 0, exactly when it happens) and the warning follows in the next tick, not before; no earlier
+    prediction of the ramp predicts a slide (the hold path keeps the shove at its current value)."""
+    rear = onsets(sample_lookahead, 1)
+    assert 10.5 < rear[0] < 10.8
+    t, table = sample_lookahead['t'], sample_lookahead
+    at = np.flatnonzero(table['lookahead_t'] >= rear[0] - 1e-9)[0]
+    assert abs(table['lookahead_t'][at] + table['time_to_rear_slide'][at] - rear[0]) <= 0.1
+    assert table['time_to_rear_slide'][at] == 0.0
+    assert np.all(table['time_to_rear_slide'][t < rear[0] - 1e-9] == NONE)
+    assert table['slip_mode'][at + 1] & SLIDE_PREDICTED_BIT
+
+
+def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_settings, tmp_path):
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
+    from walker_dynamics.tools.offline import COLUMNS, LOOKAHEAD_COLUMNS, process, read_csv, run
+    plain = run(SAMPLE, sample_settings).table
+    result = process(SAMPLE, tmp_path / 'out', SAMPLE_PARAMS, show_progress=False, horizon=True)
+    table = read_csv(tmp_path / 'out' / 'model_output.csv')
+    assert tuple(table) == COLUMNS + LOOKAHEAD_COLUMNS
+    for name in COLUMNS:                                    # the model's outputs are unchanged
+        if name != 'slip_mode':
+            assert np.array_equal(table[name], plain[name]), name
+    assert np.array_equal(table['slip_mode'] & 7, plain['slip_mode'])
+    assert all(np.all(np.isfinite(table[name])) for name in LOOKAHEAD_COLUMNS)
+    predictions = len(np.unique(table['lookahead_t']))
+    duration = table['t'][-1] - table['t'][0]
+    assert abs(predictions - duration / HORIZON.period) <= 2
+    with BagReader(tmp_path / 'out' / 'model_output') as bag:
+        topics = (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC)
+        counts = {topic: bag.topics[topic].count for topic in topics}
+    assert set(counts.values()) == {predictions}
+    assert np.array_equal(result.table['slip_mode'], table['slip_mode'])

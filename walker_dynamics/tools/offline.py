@@ -20,6 +20,7 @@ import argparse
 import bisect
 import contextlib
 import csv
+import dataclasses
 import math
 import os
 import shutil
@@ -34,13 +35,14 @@ from typing import Callable, Iterator, Optional, Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path as PathMsg
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import UInt8
+from std_msgs.msg import Float64MultiArray, UInt8
+from visualization_msgs.msg import MarkerArray
 
 from walker_dynamics.bags import BagMessage, BagOpenError, BagReader, BagWriter
 from walker_dynamics.bags.bulk import decode_wrench_stamped
@@ -50,9 +52,11 @@ from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STA
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import RunnerCounters, TickResult
+from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
 from walker_dynamics.nodes.messages import (
-    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, NORMAL_FORCES_TOPIC,
-    ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, DiagnosticsWindow, TickEncoder, wrench_sample)
+    CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
+    NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
+    DiagnosticsWindow, TickEncoder, lookahead_message, markers_message, path_message, wrench_sample)
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
@@ -74,6 +78,10 @@ COLUMNS = (
 stamp; metres, radians, m/s, rad/s, newtons, N·m."""
 INTEGER_COLUMNS = ('stamp_ns', 'slip_mode', 'stale_left', 'stale_right')
 """Columns held as int64 and written as integers (ns, the slip-mode byte, 0/1 flags)."""
+LOOKAHEAD_COLUMNS = ('lookahead_t', *FIELDS)
+"""CSV columns added by ``--horizon``: the latest look-ahead made at or before the row (lookahead_t: the
+time, s as ``t``, of the state it started from; then ``lookahead.FIELDS``: s, m, N, −1 for "none within
+the horizon"); slip_mode then also carries bits 3/4 of the prediction before the row's own, as published."""
 OUTPUTS = ('model_output', 'model_output.csv', 'trajectory.png', 'timeline.png', 'summary.txt')
 """What a run writes into ``--out DIR`` (a bag directory, then files)."""
 
@@ -82,6 +90,9 @@ OUTPUT_TOPICS = (
     (NORMAL_FORCES_TOPIC, Vector3Stamped), (CONSTRAINT_FORCES_TOPIC, Vector3Stamped),
     (SLIP_MODE_TOPIC, UInt8), (DIAGNOSTICS_TOPIC, DiagnosticArray),
 )
+LOOKAHEAD_TOPICS = ((PREDICTED_PATH_TOPIC, PathMsg), (STOP_PATH_TOPIC, PathMsg), (LOOKAHEAD_TOPIC, Float64MultiArray),
+                    (MARKERS_TOPIC, MarkerArray))
+"""What ``--horizon`` adds to the output bag, in model_node's order."""
 
 
 class OutputExistsError(FileExistsError):
@@ -129,7 +140,7 @@ def params_file_args(files: Sequence[str | Path]) -> list[str]:
 
 
 def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter] = None,
-        progress: Optional[Callable[[float, float], None]] = None) -> OfflineResult:
+        progress: Optional[Callable[[float, float], None]] = None, horizon: bool = False) -> OfflineResult:
     """Run the model over the wrench topics of ``bag``; write model_node's topics to ``output_bag``.
 
     ``bag`` is a path, or a BagReader opened by the caller (who closes it). ``progress(position_s,
@@ -138,7 +149,8 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
 
     The bag is read and decoded in bulk (``wrench_samples``), the model and the runner's rules run
     over all samples in one compiled call (``engine.loop.run_loop``), and the outputs are encoded
-    and written in bulk.
+    and written in bulk. ``horizon``: also the look-ahead of model_node (``settings.horizon``) at every
+    horizon period of the bag clock, as model_node makes it (``lookahead_of``).
     """
     started = time.perf_counter()
     opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
@@ -154,13 +166,17 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     model = WalkerModel(settings.params)
     loop = run_loop(model, settings.runner, *samples)
     ticks = Ticks.of(loop, time.perf_counter() - started)
+    looks = lookahead_of(ticks, model, settings.horizon) if horizon else None
+    if looks is not None:
+        ticks = looks.ticks
     if output_bag is not None:
-        write_outputs(output_bag, ticks, settings)
+        write_outputs(output_bag, ticks, settings, looks)
     counters = RunnerCounters.of(loop.counts[-1]) if len(loop) else RunnerCounters()
     bag_duration = (loop.clock_ns[-1] - loop.clock_ns[0]) / 1e9 if len(loop) else 0.0
     if progress is not None:
         progress(bag_duration, bag_duration)
-    return OfflineResult(ticks.table(), issues, counters, ticks.unpublishable, bag_duration,
+    table = ticks.table() if looks is None else {**ticks.table(), **looks.columns()}
+    return OfflineResult(table, issues, counters, ticks.unpublishable, bag_duration,
                          time.perf_counter() - started, settings, foreign)
 
 
@@ -242,8 +258,61 @@ class Ticks:
         return {name: np.asarray(table[name], dtype=_dtype(name)) for name in COLUMNS}
 
 
-def write_outputs(output_bag: BagWriter, ticks: Ticks, settings) -> None:
-    """model_node's topics of every published tick and /diagnostics, at the ticks' bag times, in bulk."""
+@dataclass(frozen=True)
+class Lookahead:
+    """The look-ahead of a run: ``ticks`` with slip_mode bits 3/4 as published, the published rows
+    (indices into ``ticks.published``) that predicted, their predictions, and per published row the
+    index of the latest prediction at or before it."""
+
+    ticks: Ticks
+    rows: np.ndarray
+    predictions: list[Prediction]
+    latest: np.ndarray
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """LOOKAHEAD_COLUMNS → arrays, one row per published tick."""
+        t = self.ticks.table()['t']
+        summaries = np.array([p.summary for p in self.predictions]).reshape(-1, len(FIELDS))
+        columns = {'lookahead_t': t[self.rows][self.latest]}
+        columns.update({name: summaries[self.latest, i] for i, name in enumerate(FIELDS)})
+        return columns
+
+
+def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lookahead:
+    """model_node's look-ahead over a run: at the first published tick at or past each multiple of
+    ``horizon.period`` (HorizonConfig's default when the parameters turn it off) of the model time,
+    from that tick's state with the wrenches it integrated; its warning bits go into the slip_mode of
+    the ticks after it (the node predicts after publishing). A clock jumping back forgets it."""
+    if not horizon.enabled:
+        horizon = HorizonConfig(horizon=horizon.horizon, path_dt=horizon.path_dt, step=horizon.step)
+    loop, predictor = ticks.loop, Predictor(horizon)
+    published = np.full(len(loop), -1, np.int64)
+    published[ticks.published] = np.arange(len(ticks.published))
+    values = ticks.values.copy()
+    mode = TICK_VALUES.index('slip_mode')
+    rows, predictions, latest = [], [], np.zeros(len(ticks.published), np.int64)
+    bits, due = 0, -math.inf
+    for k in range(len(loop)):
+        if loop.info[k, INFO_TIME_RESET]:
+            bits, due = 0, -math.inf
+        row = published[k]
+        if row < 0:
+            continue
+        values[row, mode] = int(values[row, mode]) | bits
+        stamp = loop.info[k, INFO_STAMP]
+        if stamp >= due:
+            due = next_prediction(stamp, horizon.period)
+            prediction = predictor.predict(model.constants, loop.states[k], loop.used[k, 0:6], loop.used[k, 6:12])
+            bits = prediction.warning_bits
+            rows.append(row)
+            predictions.append(prediction)
+        latest[row] = len(predictions) - 1
+    return Lookahead(dataclasses.replace(ticks, values=values), np.array(rows, np.int64), predictions, latest)
+
+
+def write_outputs(output_bag: BagWriter, ticks: Ticks, settings, looks: Optional[Lookahead] = None) -> None:
+    """model_node's topics of every published tick and /diagnostics, at the ticks' bag times, in bulk;
+    with ``looks`` also the look-ahead topics after the outputs of each tick that predicted."""
     qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
     for topic, msg_type in OUTPUT_TOPICS:
         output_bag.add_topic(topic, msg_type, qos)
@@ -262,7 +331,30 @@ def write_outputs(output_bag: BagWriter, ticks: Ticks, settings) -> None:
         topics.insert(at, DIAGNOSTICS_TOPIC)
         stamps.insert(at, clock)
         datas.insert(at, serialize_message(array))
+    if looks is not None:
+        for topic, msg_type in LOOKAHEAD_TOPICS:
+            output_bag.add_topic(topic, msg_type, qos)
+        for clock, (topic, data) in lookahead_messages(looks, settings):
+            at = bisect.bisect_right(stamps, clock)   # after the outputs of that tick, as model_node
+            topics.insert(at, topic)
+            stamps.insert(at, clock)
+            datas.insert(at, data)
     output_bag.write_many(topics, stamps, datas)
+
+
+def lookahead_messages(looks: Lookahead, settings) -> Iterator[tuple[int, tuple[str, bytes]]]:
+    """(bag time ns, (topic, serialized message)) of model_node's look-ahead topics, in LOOKAHEAD_TOPICS order."""
+    ticks, frame = looks.ticks, settings.output.odom_frame_id
+    for row, prediction in zip(looks.rows.tolist(), looks.predictions):
+        k = ticks.published[row]
+        state, used, stamp = ticks.loop.states[k], ticks.loop.used[k], float(ticks.loop.info[k, INFO_STAMP])
+        clock = int(ticks.loop.clock_ns[k])
+        messages = (path_message(prediction.hold, prediction.hold_times, stamp, frame),
+                    path_message(prediction.release, prediction.release_times, stamp, frame),
+                    lookahead_message(prediction.summary),
+                    markers_message(state, used, prediction, settings.params, stamp, frame))
+        for (topic, _), msg in zip(LOOKAHEAD_TOPICS, messages):
+            yield clock, (topic, serialize_message(msg))
 
 
 def diagnostics_messages(ticks: Ticks, settings) -> list[tuple[int, DiagnosticArray]]:
@@ -405,14 +497,15 @@ def existing_outputs(out_dir: str | Path) -> list[str]:
 
 def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
             storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
-            overwrite: bool = False) -> OfflineResult:
+            overwrite: bool = False, horizon: bool = False) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
 
     Nothing is written before the parameters are valid and the bag is open. The outputs are made in
     a hidden staging directory on the same file system and moved into ``out_dir`` (created with its
     parents if needed) only once all are complete, so an error or Ctrl-C leaves no partial output
     and earlier outputs as they were. OUTPUTS already in ``out_dir`` raise OutputExistsError unless
-    ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone.
+    ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone. ``horizon``: the
+    look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -430,10 +523,10 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
 
     with BagReader(bag, gap_s=settings.runner.input_timeout) as reader, _staging(out) as staging:
         with BagWriter(staging / 'model_output', storage=storage) as writer:
-            result = run(reader, settings, output_bag=writer, progress=progress)
+            result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
         bar.total = max(result.bag_duration, 1e-9)
         bar.finish(result.bag_duration)
-        write_csv(result.table, staging / 'model_output.csv')
+        write_csv(result.table, staging / 'model_output.csv', COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()))
         if plots and len(result.table['t']):
             from walker_dynamics.tools.plots import plot_all
             plot_all(result.table, settings.params, staging, period=settings.runner.period)
@@ -496,6 +589,9 @@ def main(argv: list[str] | None = None) -> int:
                              '(default: the package config/walker.yaml)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='storage format of the output bag (default mcap)')
+    parser.add_argument('--horizon', action='store_true',
+                        help="also model_node's look-ahead every horizon_period of the bag clock: its topics in the "
+                             'bag, its fields in the CSV, stop points and predicted-lift warnings in the plots')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -513,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
-                         show_progress=not args.quiet, overwrite=args.overwrite)
+                         show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
     except OutputExistsError as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
