@@ -211,15 +211,6 @@ def onsets(table, bit: int) -> np.ndarray:
     return table['t'][np.flatnonzero(on & ~np.concatenate(([False], on[:-1])))]
 
 
-def warning_before(table, bit: int, event_t: float) -> float:
-    """When the warning ``bit`` rose last before ``event_t`` and stayed up until it (s; NaN: it did not)."""
-    t, on = table['t'], (table['slip_mode'] & bit) != 0
-    before = np.flatnonzero(t < event_t + 1e-9)
-    off = before[~on[before]]
-    first = off[-1] + 1 if len(off) else 0
-    return float(t[first]) if first <= before[-1] else math.nan
-
-
 def predicted_at(table, field: str, event_t: float) -> tuple[float, float]:
     """(time it was made, predicted time of the event) of the last prediction made before ``event_t``."""
     rows = np.flatnonzero(table['lookahead_t'] < event_t - 1e-9)
@@ -231,10 +222,12 @@ def test_lift_is_predicted_before_the_lean_lifts_a_wheel(sample_lookahead):
     """Demo lean (13.0–13.4 s ramp): "lift predicted" is up before the lift-off and stays up until
     it; the last prediction before it gives the lift-off time within 0.1 s."""
     from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.tools.offline import warnings_ahead
     lifts = onsets(sample_lookahead, LIFTED_BIT)
     assert len(lifts) == 1 and 13.0 < lifts[0] < 14.4
-    warned = warning_before(sample_lookahead, LIFT_PREDICTED_BIT, lifts[0])
-    lead = lifts[0] - warned
+    [(onset, first)] = warnings_ahead(sample_lookahead['slip_mode'], LIFTED_BIT, LIFT_PREDICTED_BIT)
+    assert first >= 0, 'lift predicted was not up at the lift-off'
+    lead = lifts[0] - sample_lookahead['t'][first]
     assert HORIZON.period - 0.01 <= lead <= HORIZON.horizon, f'lift at {lifts[0]:.3f} s, warned {lead:.3f} s before'
     made, predicted = predicted_at(sample_lookahead, 'time_to_lift', lifts[0])
     assert predicted > made and abs(predicted - lifts[0]) <= 0.1, (made, predicted, lifts[0])

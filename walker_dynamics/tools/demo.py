@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             sample = copy_topics(bag, args.sample_out, list(WRENCH_TOPICS.values()), storage='mcap',
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
-        result = process(bag, offline_dir, params, show_progress=not args.quiet)
+        result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True)
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)
         return EXIT_INVALID

@@ -52,13 +52,14 @@ from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STA
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import RunnerCounters, TickResult
-from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
+from walker_dynamics.engine.lookahead import (
+    FIELDS, LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT, HorizonConfig, Prediction, Predictor, next_prediction)
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
     DiagnosticsWindow, TickEncoder, lookahead_message, markers_message, path_message, wrench_sample)
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
-from walker_dynamics.model.frames import TICK_VALUES
+from walker_dynamics.model.frames import TICK_VALUES, odometry_from_state
 from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import HANDLES, ParameterError
@@ -78,10 +79,11 @@ COLUMNS = (
 stamp; metres, radians, m/s, rad/s, newtons, N·m."""
 INTEGER_COLUMNS = ('stamp_ns', 'slip_mode', 'stale_left', 'stale_right')
 """Columns held as int64 and written as integers (ns, the slip-mode byte, 0/1 flags)."""
-LOOKAHEAD_COLUMNS = ('lookahead_t', *FIELDS)
+LOOKAHEAD_COLUMNS = ('lookahead_t', *FIELDS, 'stop_x', 'stop_y')
 """CSV columns added by ``--horizon``: the latest look-ahead made at or before the row (lookahead_t: the
 time, s as ``t``, of the state it started from; then ``lookahead.FIELDS``: s, m, N, −1 for "none within
-the horizon"); slip_mode then also carries bits 3/4 of the prediction before the row's own, as published."""
+the horizon"; the end of its stop path in odom, m); slip_mode then also carries bits 3/4 of the
+prediction before the row's own, as published."""
 OUTPUTS = ('model_output', 'model_output.csv', 'trajectory.png', 'timeline.png', 'summary.txt')
 """What a run writes into ``--out DIR`` (a bag directory, then files)."""
 
@@ -275,6 +277,9 @@ class Lookahead:
         summaries = np.array([p.summary for p in self.predictions]).reshape(-1, len(FIELDS))
         columns = {'lookahead_t': t[self.rows][self.latest]}
         columns.update({name: summaries[self.latest, i] for i, name in enumerate(FIELDS)})
+        stops = np.array([odometry_from_state(p.release[-1, 0:4], p.release[-1, 4:8])[0:2]
+                          for p in self.predictions]).reshape(-1, 2)
+        columns['stop_x'], columns['stop_y'] = stops[self.latest, 0], stops[self.latest, 1]
         return columns
 
 
@@ -437,6 +442,34 @@ def lift_off_onsets(slip_mode: np.ndarray) -> np.ndarray:
     return np.flatnonzero(lifted & ~np.concatenate(([False], lifted[:-1])))
 
 
+def warnings_ahead(slip_mode: np.ndarray, event_bit: int, warning_bit: int) -> list[tuple[int, int]]:
+    """(row where ``event_bit`` rises, row where the run of ``warning_bit`` that holds up to it began;
+    −1 when the warning was not up at the event) for each rise of the event in ``slip_mode``."""
+    mode = slip_mode.astype(int)
+    warned = (mode & warning_bit) != 0
+    out = []
+    for onset in np.flatnonzero(((mode & event_bit) != 0) & ~np.concatenate(([False], (mode[:-1] & event_bit) != 0))):
+        off = np.flatnonzero(~warned[:onset + 1])
+        first = int(off[-1]) + 1 if len(off) else 0
+        out.append((int(onset), first if first <= onset else -1))
+    return out
+
+
+def lookahead_summary(table: dict[str, np.ndarray]) -> str:
+    """One line on the look-ahead of a ``--horizon`` run: predictions, warning lead times, stopping."""
+    t, mode = table['t'], table['slip_mode']
+    leads = []
+    for name, event, warning in (('lift', LIFTED_BIT, LIFT_PREDICTED_BIT),
+                                 ('rear slide', int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT)):
+        events = warnings_ahead(mode, event, warning)
+        if events:
+            leads.append(f'{name} warned ' + ', '.join(f'{t[a] - t[b]:.2f}' if b >= 0 else 'not' for a, b in events)
+                         + ' s ahead')
+    return (f'  look-ahead      {len(np.unique(table["lookahead_t"]))} predictions; '
+            + '; '.join(leads or ['no slide or lift'])
+            + f'; stopping distance up to {np.max(table["stop_distance"]):.2f} m')
+
+
 def summarize(table: dict[str, np.ndarray], period: float) -> Summary:
     """Distance along the path, top speed, time each axle slid, lift-off onsets, minimum N per wheel."""
     if len(table['t']) == 0:
@@ -478,6 +511,8 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
         c = result.counters.handles[handle]
         lines.append(f'  {handle:5s} wrenches {c.received:8d} received, {c.accepted} used, dropped: '
                      f'{c.non_finite} non-finite, {c.absurd} absurd, {c.out_of_order} out of order')
+    if 'lookahead_t' in result.table and len(result.table['t']):
+        lines.append(lookahead_summary(result.table))
     if result.unpublishable:
         lines.append(f'  {result.unpublishable} ticks not published (non-finite outputs)')
     lines += [f'  bag problem: {line}' for line in result.issues] or ['  bag problems: none']

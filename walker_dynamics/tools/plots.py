@@ -2,8 +2,11 @@
 
 ``trajectory.png``: the walker's path in the odom plane (REP 103: x forward at the start, y left),
 coloured by slip mode, heading arrows, the caster wheel's track and the walker's footprint now and
-then. ``timeline.png``: handle forces, normal forces N1–N3, λ1 and λ2 with their friction limits
-±μ_n·N, and the slip-mode / lift-off bands, on one time axis.
+then; with the look-ahead columns (``offline --horizon``) also where the walker would stop if let go
+(every STOP_EVERY s) and where a lift was first predicted ahead of each actual lift-off.
+``timeline.png``: handle forces, normal forces N1–N3, λ1 and λ2 with their friction limits ±μ_n·N,
+and the slip-mode / lift-off bands (with the look-ahead: the predicted-slide and -lift bands too),
+on one time axis.
 """
 from __future__ import annotations
 
@@ -18,9 +21,10 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from walker_dynamics.engine.lookahead import LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT  # noqa: E402
 from walker_dynamics.nodes.messages import LIFTED_BIT  # noqa: E402
 from walker_dynamics.model import Mode, WalkerParams  # noqa: E402
-from walker_dynamics.tools.offline import lift_off_onsets  # noqa: E402
+from walker_dynamics.tools.offline import lift_off_onsets, warnings_ahead  # noqa: E402
 
 MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
                 int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}
@@ -30,6 +34,9 @@ MODE_NAMES = {0: 'rolling', int(Mode.REAR_SLIDING): 'rear axle sliding',
 LIFT_COLOUR = '#e377c2'
 SLIDE_BAND = '#ffbb78'
 OUTSIDE = {'loc': 'upper left', 'bbox_to_anchor': (1.005, 1.0), 'borderaxespad': 0.0}
+STOP_COLOUR = '#2ca02c'
+STOP_EVERY = 0.5
+"""s between two stop points drawn on the trajectory."""
 
 
 def plot_all(table: dict[str, np.ndarray], params: WalkerParams, out_dir: str | Path, *, period: float) -> list[Path]:
@@ -81,6 +88,8 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
     if onsets.size:
         ax.scatter(x[onsets], y[onsets], s=90, marker='*', color=LIFT_COLOUR, edgecolor='k',
                    zorder=6, label='wheel lifts off')
+    if 'stop_x' in table:
+        _draw_lookahead(ax, table)
     ax.scatter([x[0]], [y[0]], s=60, marker='o', color='g', zorder=6, label=f'start (t={t[0]:.1f} s)')
     ax.scatter([x[-1]], [y[-1]], s=60, marker='s', color='k', zorder=6, label=f'end (t={t[-1]:.1f} s)')
 
@@ -100,6 +109,25 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def _draw_lookahead(ax, table: dict[str, np.ndarray]) -> None:
+    """Stop points of the release path every STOP_EVERY s (thin line from where it was predicted), and
+    for each lift-off the point where "lift predicted" rose before it, with the lead time."""
+    t, x, y = table['t'], table['x'], table['y']
+    made = np.flatnonzero(np.isclose(table['lookahead_t'], t, atol=1e-9))
+    shown = made[np.unique(np.floor((t[made] - t[0]) / STOP_EVERY), return_index=True)[1]]
+    for i in shown:
+        ax.plot([x[i], table['stop_x'][i]], [y[i], table['stop_y'][i]], color=STOP_COLOUR, lw=0.5, alpha=0.6,
+                zorder=2)
+    ax.scatter(table['stop_x'][shown], table['stop_y'][shown], s=22, marker='x', color=STOP_COLOUR, zorder=5,
+               label=f'stop point if let go (every {STOP_EVERY:g} s)')
+    for n, (onset, first) in enumerate(warnings_ahead(table['slip_mode'], LIFTED_BIT, LIFT_PREDICTED_BIT)):
+        if first >= 0:
+            ax.scatter([x[first]], [y[first]], s=70, marker='^', color=LIFT_COLOUR, edgecolor='k', zorder=6,
+                       label='lift predicted' if n == 0 else None)
+            ax.annotate(f'lift predicted {t[onset] - t[first]:.2f} s ahead', (x[first], y[first]), fontsize=7,
+                        xytext=(6, -12), textcoords='offset points')
 
 
 def _evenly_along_path(x: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
@@ -185,13 +213,17 @@ def plot_timeline(table: dict[str, np.ndarray], params: WalkerParams, path: Path
         ax.set_ylabel(f'{label.split()[0]} (N)')
         ax.legend(fontsize=8, **OUTSIDE)
 
-    for row, (bit, label, colour) in enumerate(((int(Mode.REAR_SLIDING), 'rear sliding', '#ff7f0e'),
-                                                (int(Mode.CASTER_SLIDING), 'caster sliding', '#9467bd'),
-                                                (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR))):
+    bands = [(int(Mode.REAR_SLIDING), 'rear sliding', '#ff7f0e'),
+             (int(Mode.CASTER_SLIDING), 'caster sliding', '#9467bd'), (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR)]
+    if 'lookahead_t' in table:
+        bands += [(SLIDE_PREDICTED_BIT, 'slide predicted', SLIDE_BAND),
+                  (LIFT_PREDICTED_BIT, 'lift predicted', '#f7b6d2')]
+    top = len(bands) - 1
+    for row, (bit, label, colour) in enumerate(bands):
         runs = [(t[a], max(t[b - 1] - t[a], period)) for a, b in _runs((mode & bit) != 0)]
-        mode_ax.broken_barh(runs, (2 - row - 0.4, 0.8), color=colour)
-    mode_ax.set_yticks([2, 1, 0], ['rear sliding', 'caster sliding', 'wheel lifted'], fontsize=8)
-    mode_ax.set_ylim(-0.6, 2.6)
+        mode_ax.broken_barh(runs, (top - row - 0.4, 0.8), color=colour)
+    mode_ax.set_yticks(list(range(top, -1, -1)), [label for _, label, _ in bands], fontsize=8)
+    mode_ax.set_ylim(-0.6, top + 0.6)
     mode_ax.set_xlabel('time (s from the first wrench)')
 
     for ax in axes[:-1]:
