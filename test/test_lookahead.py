@@ -269,3 +269,25 @@ def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_s
         counts = {topic: bag.topics[topic].count for topic in topics}
     assert set(counts.values()) == {predictions}
     assert np.array_equal(result.table['slip_mode'], table['slip_mode'])
+
+
+def test_shipped_views_show_the_look_ahead_topics_and_only_published_ones():
+    import json
+    import re
+
+    import yaml
+
+    from walker_dynamics.nodes import messages
+    published = {value for name, value in vars(messages).items() if name.endswith('_TOPIC')}
+    rviz = yaml.safe_load((CONFIG.parent / 'walker.rviz').read_text())
+    rviz_topics = {d['Topic']['Value'] for d in rviz['Visualization Manager']['Displays'] if 'Topic' in d}
+    foxglove = (CONFIG.parent / 'walker_foxglove.json').read_text()
+    foxglove_topics = set(json.loads(foxglove)['configById']['3D!walker']['topics'])
+    foxglove_topics |= set(re.findall(r'"(/walker/[a-z_]+)[.\[]', foxglove))
+    shown = {messages.PREDICTED_PATH_TOPIC, messages.STOP_PATH_TOPIC, messages.MARKERS_TOPIC}
+    assert shown <= rviz_topics <= published
+    assert rviz['Visualization Manager']['Global Options']['Fixed Frame'] == 'odom'
+    assert shown | {messages.LOOKAHEAD_TOPIC} <= foxglove_topics <= published
+    fields = re.findall(r'/walker/lookahead\.data\[(\d)\]", "enabled": true, "timestampMethod": "receiveTime", '
+                        r'"label": "([a-z_]+)"', foxglove)
+    assert fields and all(FIELDS[int(i)] == label for i, label in fields)
