@@ -1,8 +1,9 @@
 """Benchmark of the look-ahead (issue 9), figures printed, never asserted (≤ ~30 s).
 
 1. One prediction (``engine.lookahead.Predictor.predict``: hold and release roll-outs, 2 s at 5 ms,
-   i.e. 400 steps each) from a walker rolling at walking pace under a forward push, compiled; then the
-   node's translation of it (two nav_msgs/Path, the summary, the MarkerArray). Target ≤ 1 ms a prediction.
+   i.e. 400 steps each) from a walker rolling at walking pace under a forward push, compiled; then
+   the node's translation of it (two nav_msgs/Path filled in place, the summary, the MarkerArray).
+   Target ≤ 1 ms a prediction.
 2. model_node CPU (% of one core, from /proc, as bench/bench_node.py measures it) at 200 Hz × 2
    substeps with the look-ahead at 20 Hz (horizon_period 0.05) and with it off (0), in the same run:
    without input (at rest) and with both handles pushing forward at 100 Hz (rolling: full roll-outs).
@@ -33,7 +34,7 @@ def prediction_figures(repeats: int) -> tuple[list[float], list[float], int, int
     """(µs per prediction, µs per translation into messages, hold steps, release steps)."""
     from walker_dynamics.engine.lookahead import HorizonConfig, Predictor
     from walker_dynamics.model import WalkerModel, WalkerParams
-    from walker_dynamics.nodes.messages import lookahead_message, markers_message, path_message
+    from walker_dynamics.nodes.messages import PathBuilder, lookahead_message, markers_message
     params = WalkerParams.from_yaml(CONFIG)
     model, config = WalkerModel(params), HorizonConfig()
     state, push = model.initial_state(), np.array(WALK)
@@ -41,13 +42,13 @@ def prediction_figures(repeats: int) -> tuple[list[float], list[float], int, int
         state = model.step(state, push, push, config.step)
     predictor = Predictor(config)
     prediction = predictor.predict(model.constants, state.packed, push, push)       # compile / load
-    kernel, shell = [], []
+    kernel, shell, paths = [], [], (PathBuilder('odom'), PathBuilder('odom'))
     for _ in range(repeats):
         started = time.perf_counter()
         prediction = predictor.predict(model.constants, state.packed, push, push)
         middle = time.perf_counter()
-        path_message(prediction.hold, prediction.hold_times, 0.0, 'odom')
-        path_message(prediction.release, prediction.release_times, 0.0, 'odom')
+        paths[0].build(prediction.hold_poses, prediction.hold_times, 0.0)
+        paths[1].build(prediction.release_poses, prediction.release_times, 0.0)
         lookahead_message(prediction.summary)
         markers_message(state.packed, (*push, *push), prediction, params, 0.0, 'odom')
         kernel.append(1e6 * (middle - started))

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from walker_dynamics.model import integrator
+from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
 from walker_dynamics.model.jit import kernel
 from walker_dynamics.parameters import ParameterError
@@ -31,6 +32,9 @@ wheel lifting (N_i <= 0) on the hold path; m travelled by the rear-axle midpoint
 on the release path; N, the least N1 (caster), N2 (left rear), N3 (right rear) over the hold path."""
 UNITS = ('s', 's', 's', 'm', 's', 'N', 'N', 'N')
 """Units of FIELDS."""
+POSE_X, POSE_Y, POSE_QZ, POSE_QW, POSE_MODE = range(5)
+"""Columns of ``Prediction.hold_poses`` / ``release_poses``: base_link x, y (m) and the yaw quaternion's
+z, w in odom (REP 105, by frames.odometry_from_state), and the slip-mode byte of the state."""
 (TIME_TO_REAR_SLIDE, TIME_TO_CASTER_SLIDE, TIME_TO_LIFT, STOP_DISTANCE, STOP_TIME,
  MIN_N1, MIN_N2, MIN_N3) = range(len(FIELDS))
 NONE = -1.0
@@ -85,12 +89,15 @@ class HorizonConfig:
 @dataclass(frozen=True)
 class Prediction:
     """One look-ahead: ``hold`` and ``release`` paths (rows of packed states) with their ``*_times``
-    (s from now, the first row is the current state at 0) and ``summary`` (FIELDS, all finite)."""
+    (s from now, the first row is the current state at 0), their ``*_poses`` (POSE_* columns) and
+    ``summary`` (FIELDS, all finite)."""
 
     hold: np.ndarray
     hold_times: np.ndarray
+    hold_poses: np.ndarray
     release: np.ndarray
     release_times: np.ndarray
+    release_poses: np.ndarray
     summary: np.ndarray
 
     @property
@@ -120,9 +127,9 @@ class Predictor:
         n_hold, n_release = predict(constants, state, self._wrenches, self.config.step, self.config.steps,
                                     self.config.every, self._hold, self._hold_times, self._release,
                                     self._release_times, self._summary)
-        return Prediction(self._hold[:n_hold].copy(), self._hold_times[:n_hold].copy(),
-                          self._release[:n_release].copy(), self._release_times[:n_release].copy(),
-                          self._summary.copy())
+        hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
+        return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
+                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy())
 
 
 def next_prediction(stamp: float, period: float) -> float:
@@ -135,6 +142,20 @@ def warning_bits(summary) -> int:
     """The predicted-slide and predicted-lift bits of a summary (FIELDS)."""
     slide = summary[TIME_TO_REAR_SLIDE] >= 0.0 or summary[TIME_TO_CASTER_SLIDE] >= 0.0
     return (SLIDE_PREDICTED_BIT if slide else 0) | (LIFT_PREDICTED_BIT if summary[TIME_TO_LIFT] >= 0.0 else 0)
+
+
+@kernel
+def poses_of(states):
+    """The POSE_* columns of rows of packed states (odom, REP 105)."""
+    out = np.empty((len(states), 5))
+    for k in range(len(states)):
+        x, y, yaw, _, _, _ = odometry_from_state(states[k, 0:4], states[k, 4:8])
+        out[k, POSE_X] = x
+        out[k, POSE_Y] = y
+        out[k, POSE_QZ] = math.sin(yaw / 2.0)
+        out[k, POSE_QW] = math.cos(yaw / 2.0)
+        out[k, POSE_MODE] = slip_mode_bits(states[k])
+    return out
 
 
 @kernel

@@ -250,19 +250,31 @@ class TickEncoder:
         )
 
 
-def path_message(states: np.ndarray, times: np.ndarray, stamp_s: float, frame_id: str) -> Path:
-    """A predicted path (rows of packed states, ``times`` s after ``stamp_s``) as nav_msgs/Path: the
-    base_link pose of each row in ``frame_id`` (odom, REP 105), each stamped with its future time;
-    raises NonFiniteOutputError rather than carry NaN/Inf."""
-    header = Header(stamp=seconds_to_stamp(stamp_s), frame_id=frame_id)
-    poses = []
-    for state, t in zip(states, times.tolist()):
-        x, y, yaw = _finite('predicted pose', odometry_from_state(state[0:4], state[4:8])[0:3])
-        pose = PoseStamped(header=Header(stamp=seconds_to_stamp(stamp_s + t), frame_id=frame_id))
-        pose.pose.position.x, pose.pose.position.y = x, y
-        pose.pose.orientation.z, pose.pose.orientation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
-        poses.append(pose)
-    return Path(header=header, poses=poses)
+class PathBuilder:
+    """nav_msgs/Path of predicted poses in ``frame_id`` (odom), filled in place for each prediction
+    (its PoseStamped are reused: building rclpy messages anew costs more than the look-ahead itself)."""
+
+    def __init__(self, frame_id: str):
+        self.frame_id = frame_id
+        self.msg = Path(header=Header(frame_id=frame_id))
+        self._pool: list[PoseStamped] = []
+
+    def build(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> Path:
+        """The path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``, each
+        pose stamped with its future time; raises NonFiniteOutputError rather than carry NaN/Inf."""
+        if not np.all(np.isfinite(poses)) or not np.all(np.isfinite(times)) or not math.isfinite(stamp_s):
+            raise NonFiniteOutputError(f'predicted path not finite at {stamp_s!r}')
+        while len(self._pool) < len(poses):
+            pose = PoseStamped(header=Header(frame_id=self.frame_id))
+            self._pool.append(pose)
+        msg = self.msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp_s)
+        for pose, (x, y, qz, qw, _), t in zip(self._pool, poses.tolist(), times.tolist()):
+            pose.header.stamp.sec, pose.header.stamp.nanosec = stamp_parts(stamp_s + t)
+            position, orientation = pose.pose.position, pose.pose.orientation
+            position.x, position.y, orientation.z, orientation.w = x, y, qz, qw
+        msg.poses = self._pool[:len(poses)]
+        return msg
 
 
 def lookahead_message(summary: Sequence[float]) -> Float64MultiArray:
@@ -291,6 +303,7 @@ def markers_message(state: np.ndarray, wrenches: Sequence[float], prediction: Pr
     the load cells, the normal forces as vertical arrows at the wheels, the predicted path coloured
     by contact mode and the stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
     _finite('marker state', state[0:11])
+    _finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
     _finite('handle wrenches', wrenches)
     header = Header(stamp=seconds_to_stamp(stamp_s), frame_id=frame_id)
     q = state[0:4]
@@ -316,9 +329,9 @@ def markers_message(state: np.ndarray, wrenches: Sequence[float], prediction: Pr
                      params.h + FORCE_SCALE * force[2])
         markers.append(_marker(header, 'handle_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS['force'], [at, tip]))
     hold = _marker(header, 'predicted_path', 0, Marker.LINE_STRIP, 0.03, MARKER_COLOURS['rolling'],
-                   [_point(row[0:4], 0.0, 0.0) for row in prediction.hold])
-    hold.colors = [_colour(MARKER_COLOURS[_mode_name(slip_mode_bits(row))]) for row in prediction.hold]
-    release = [_point(row[0:4], 0.0, 0.0) for row in prediction.release]
+                   [Point(x=x, y=y) for x, y in prediction.hold_poses[:, 0:2].tolist()])
+    hold.colors = [_colour(MARKER_COLOURS[_mode_name(int(bits))]) for bits in prediction.hold_poses[:, 4].tolist()]
+    release = [Point(x=x, y=y) for x, y in prediction.release_poses[:, 0:2].tolist()]
     stop = _marker(header, 'stop_path', 0, Marker.LINE_STRIP, 0.02, MARKER_COLOURS['stop'], release)
     end = _marker(header, 'stop_path', 1, Marker.SPHERE, 0.1, MARKER_COLOURS['stop'], [])
     end.pose.position = release[-1]

@@ -41,7 +41,7 @@ from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
     DiagnosticsWindow, NonFiniteOutputError, OutputConfig, empty_tick_messages, lookahead_message,
-    markers_message, path_message, tick_messages, wrench_sample)
+    PathBuilder, markers_message, tick_messages, wrench_sample)
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
 from walker_dynamics.parameters import ParameterError
 from walker_dynamics.nodes.node_main import (
@@ -258,6 +258,7 @@ class ModelNode(ManagedNode):
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
         self._predictor = Predictor(settings.horizon) if settings.horizon.enabled else None
+        self._paths = (PathBuilder(settings.output.odom_frame_id), PathBuilder(settings.output.odom_frame_id))
         if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
             self._predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
@@ -338,6 +339,7 @@ class ModelNode(ManagedNode):
                             config=settings.runner if settings.runner != self._settings.runner else None)
         if settings.output != self._settings.output:
             self._messages = empty_tick_messages(settings.output)
+            self._paths = (PathBuilder(settings.output.odom_frame_id), PathBuilder(settings.output.odom_frame_id))
         self._settings = settings
 
     def _now(self) -> float:
@@ -383,12 +385,13 @@ class ModelNode(ManagedNode):
         left, right = self._runner.used_wrenches(result.stale)
         packed = result.state.packed
         prediction = self._predictor.predict(self._runner.model.constants, packed, left, right)
-        frame = settings.output.odom_frame_id
+        hold, release = self._paths
         try:
-            messages = (path_message(prediction.hold, prediction.hold_times, result.stamp, frame),
-                        path_message(prediction.release, prediction.release_times, result.stamp, frame),
+            messages = (hold.build(prediction.hold_poses, prediction.hold_times, result.stamp),
+                        release.build(prediction.release_poses, prediction.release_times, result.stamp),
                         lookahead_message(prediction.summary),
-                        markers_message(packed, (*left, *right), prediction, settings.params, result.stamp, frame))
+                        markers_message(packed, (*left, *right), prediction, settings.params, result.stamp,
+                                        hold.frame_id))
         except NonFiniteOutputError as error:
             self._warning_bits = 0
             self.get_logger().error(f'look-ahead not published: {error}', throttle_duration_sec=1.0)

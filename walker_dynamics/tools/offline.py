@@ -53,13 +53,14 @@ from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import RunnerCounters, TickResult
 from walker_dynamics.engine.lookahead import (
-    FIELDS, LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT, HorizonConfig, Prediction, Predictor, next_prediction)
+    FIELDS, LIFT_PREDICTED_BIT, POSE_X, POSE_Y, SLIDE_PREDICTED_BIT, HorizonConfig, Prediction, Predictor,
+    next_prediction)
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, TickEncoder, lookahead_message, markers_message, path_message, wrench_sample)
+    DiagnosticsWindow, PathBuilder, TickEncoder, lookahead_message, markers_message, wrench_sample)
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
-from walker_dynamics.model.frames import TICK_VALUES, odometry_from_state
+from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import HANDLES, ParameterError
@@ -277,8 +278,7 @@ class Lookahead:
         summaries = np.array([p.summary for p in self.predictions]).reshape(-1, len(FIELDS))
         columns = {'lookahead_t': t[self.rows][self.latest]}
         columns.update({name: summaries[self.latest, i] for i, name in enumerate(FIELDS)})
-        stops = np.array([odometry_from_state(p.release[-1, 0:4], p.release[-1, 4:8])[0:2]
-                          for p in self.predictions]).reshape(-1, 2)
+        stops = np.array([p.release_poses[-1, POSE_X:POSE_Y + 1] for p in self.predictions]).reshape(-1, 2)
         columns['stop_x'], columns['stop_y'] = stops[self.latest, 0], stops[self.latest, 1]
         return columns
 
@@ -350,12 +350,13 @@ def write_outputs(output_bag: BagWriter, ticks: Ticks, settings, looks: Optional
 def lookahead_messages(looks: Lookahead, settings) -> Iterator[tuple[int, tuple[str, bytes]]]:
     """(bag time ns, (topic, serialized message)) of model_node's look-ahead topics, in LOOKAHEAD_TOPICS order."""
     ticks, frame = looks.ticks, settings.output.odom_frame_id
+    hold, release = PathBuilder(frame), PathBuilder(frame)
     for row, prediction in zip(looks.rows.tolist(), looks.predictions):
         k = ticks.published[row]
         state, used, stamp = ticks.loop.states[k], ticks.loop.used[k], float(ticks.loop.info[k, INFO_STAMP])
         clock = int(ticks.loop.clock_ns[k])
-        messages = (path_message(prediction.hold, prediction.hold_times, stamp, frame),
-                    path_message(prediction.release, prediction.release_times, stamp, frame),
+        messages = (hold.build(prediction.hold_poses, prediction.hold_times, stamp),
+                    release.build(prediction.release_poses, prediction.release_times, stamp),
                     lookahead_message(prediction.summary),
                     markers_message(state, used, prediction, settings.params, stamp, frame))
         for (topic, _), msg in zip(LOOKAHEAD_TOPICS, messages):
