@@ -126,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--cpu-window', type=float, default=3.0, help='s per CPU measurement')
     args = parser.parse_args(argv)
     kernel, shell, hold_steps, release_steps = prediction_figures(args.repeats)
-    print(f'one prediction ({hold_steps} hold steps + {release_steps} release steps to rest), compiled: '
+    print(f'one prediction ({hold_steps} hold steps + {release_steps} release steps, to rest or the horizon), '
+          'compiled: '
           f'median {np.median(kernel):.0f} µs, p99 {np.percentile(kernel, 99):.0f} µs; '
           f'its messages (2 Path, summary, MarkerArray): median {np.median(shell):.0f} µs, '
           f'p99 {np.percentile(shell, 99):.0f} µs', flush=True)

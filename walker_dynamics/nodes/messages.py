@@ -330,7 +330,8 @@ def markers_message(state: np.ndarray, wrenches: Sequence[float], prediction: Pr
         markers.append(_marker(header, 'handle_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS['force'], [at, tip]))
     hold = _marker(header, 'predicted_path', 0, Marker.LINE_STRIP, 0.03, MARKER_COLOURS['rolling'],
                    [Point(x=x, y=y) for x, y in prediction.hold_poses[:, 0:2].tolist()])
-    hold.colors = [_colour(MARKER_COLOURS[_mode_name(int(bits))]) for bits in prediction.hold_poses[:, 4].tolist()]
+    colours = {name: _colour(rgb) for name, rgb in MARKER_COLOURS.items()}   # shared: the list only refers to them
+    hold.colors = [colours[_mode_name(int(bits))] for bits in prediction.hold_poses[:, 4].tolist()]
     release = [Point(x=x, y=y) for x, y in prediction.release_poses[:, 0:2].tolist()]
     stop = _marker(header, 'stop_path', 0, Marker.LINE_STRIP, 0.02, MARKER_COLOURS['stop'], release)
     end = _marker(header, 'stop_path', 1, Marker.SPHERE, 0.1, MARKER_COLOURS['stop'], [])
