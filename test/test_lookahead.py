@@ -1,0 +1,293 @@
+"""The look-ahead (issue 9): the prediction kernel against direct simulation, its warnings against
+what the demo run does, and model_node publishing it on a real rclpy graph."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from model_fixtures import CONFIG, shipped_params, wrench
+from walker_dynamics.engine import ModelRunner, RunnerConfig
+from walker_dynamics.engine.lookahead import (
+    FIELDS, LIFT_PREDICTED_BIT, MIN_N1, NONE, SLIDE_PREDICTED_BIT, STOP_DISTANCE, STOP_TIME, TIME_TO_LIFT,
+    TIME_TO_REAR_SLIDE, HorizonConfig, InvalidHorizonParameterError, Predictor)
+from walker_dynamics.model import WalkerModel, WalkerState
+
+HORIZON = HorizonConfig()
+MODEL = WalkerModel(shipped_params())
+PUSH = wrench(fy=6.0, fz=-20.0)
+
+
+def rolling_state(seconds: float = 1.0) -> WalkerState:
+    """The walker after ``seconds`` of a forward push on both handles (rolling, all contacts sticking)."""
+    state = MODEL.initial_state()
+    for _ in range(int(round(seconds / HORIZON.step))):
+        state = MODEL.step(state, PUSH, PUSH, HORIZON.step)
+    return state
+
+
+def direct(state: WalkerState, left, right, steps: int, until_rest: bool = False) -> list[WalkerState]:
+    """``WalkerModel.step`` applied ``steps`` times (or until q̇ is exactly 0)."""
+    states = [state]
+    for _ in range(steps):
+        if until_rest and not np.any(states[-1].qd):
+            break
+        states.append(MODEL.step(states[-1], left, right, HORIZON.step))
+    return states
+
+
+def test_hold_path_is_the_model_run_forward_with_the_same_wrenches():
+    state = rolling_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, PUSH, PUSH)
+    states = direct(state, PUSH, PUSH, HORIZON.steps)
+    expected = np.array([s.packed for s in states[::HORIZON.every]])
+    assert prediction.hold.shape == (HORIZON.steps // HORIZON.every + 1, len(state.packed))
+    assert np.max(np.abs(prediction.hold - expected)) <= 1e-9
+    assert np.allclose(prediction.hold_times, np.arange(len(expected)) * HORIZON.path_dt, atol=1e-12)
+    assert prediction.summary[MIN_N1] == pytest.approx(min(s.normal_forces[0] for s in states), abs=1e-9)
+    assert prediction.summary[TIME_TO_LIFT] == NONE and prediction.warning_bits == 0
+
+
+def test_release_path_ends_at_rest_and_its_stopping_distance_is_a_direct_simulation():
+    state = rolling_state(0.4)
+    assert state.qd[1] > 0.3                                        # rolling forward
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, PUSH, PUSH)
+    zero = wrench()
+    states = direct(state, zero, zero, HORIZON.steps, until_rest=True)
+    assert not np.any(states[-1].qd), 'the walker rolls out within the horizon'
+    distance = sum(math.hypot(b.q[0] - a.q[0], b.q[1] - a.q[1]) for a, b in zip(states, states[1:]))
+    stop_time = (len(states) - 1) * HORIZON.step
+    summary = prediction.summary
+    assert summary[STOP_TIME] == pytest.approx(stop_time, abs=1e-12)
+    assert summary[STOP_DISTANCE] == pytest.approx(distance, abs=1e-9)
+    assert 0.05 < distance < 2.0
+    assert not np.any(prediction.release[-1, 4:8])
+    assert np.max(np.abs(prediction.release[-1] - states[-1].packed)) <= 1e-9
+    assert prediction.release_times[-1] == pytest.approx(stop_time, abs=1e-12)
+
+
+def test_a_walker_at_rest_predicts_no_motion():
+    state = MODEL.initial_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, wrench(), wrench())
+    assert np.all(prediction.hold[:, 0:8] == state.packed[0:8])
+    assert len(prediction.release) == 1
+    assert prediction.summary[STOP_TIME] == 0.0 and prediction.summary[STOP_DISTANCE] == 0.0
+    assert all(prediction.summary[i] == NONE for i in range(STOP_DISTANCE))
+
+
+def test_a_stale_input_predicts_the_release_path():
+    runner = ModelRunner(MODEL, RunnerConfig(rate_hz=100.0, substeps=2, input_timeout=0.2))
+    for k in range(31):
+        runner.on_wrench('left', k * 0.01, PUSH)
+        runner.on_wrench('right', k * 0.01, PUSH)
+        result = runner.tick(k * 0.01)
+    for k in range(31, 61):                                      # hands off: stale after 0.2 s
+        result = runner.tick(k * 0.01)
+    assert result.stale == (True, True) and result.state.qd[1] > 0.1
+    left, right = runner.used_wrenches(result.stale)
+    prediction = Predictor(HORIZON).predict(MODEL.constants, result.state.packed, left, right)
+    release = prediction.release
+    assert np.array_equal(prediction.hold[:len(release) - 1], release[:-1])
+    assert not np.any(prediction.hold[-1, 4:8]) and prediction.summary[STOP_TIME] > 0.0
+
+
+def test_a_predicted_lift_gives_its_time_and_the_warning_bit():
+    shove = wrench(fx=-45.0)                         # sideways on both handles: tips onto the left wheel
+    state = MODEL.initial_state()
+    prediction = Predictor(HORIZON).predict(MODEL.constants, state.packed, shove, shove)
+    states = direct(state, shove, shove, HORIZON.steps)
+    lifted = [k for k, s in enumerate(states) if s.lifted]
+    assert lifted, 'the shove lifts a wheel'
+    assert prediction.summary[TIME_TO_LIFT] == pytest.approx(lifted[0] * HORIZON.step, abs=1e-12)
+    assert prediction.warning_bits & LIFT_PREDICTED_BIT
+    assert SLIDE_PREDICTED_BIT != LIFT_PREDICTED_BIT
+    assert prediction.summary[TIME_TO_REAR_SLIDE] in (NONE,) or prediction.summary[TIME_TO_REAR_SLIDE] >= 0.0
+
+
+@pytest.mark.parametrize('changes, name', [
+    (dict(period=-0.1), 'horizon_period'), (dict(horizon=0.0), 'horizon_s'), (dict(path_dt=3.0), 'horizon_dt'),
+    (dict(step=0.007), 'horizon_dt'), (dict(horizon=2.01), 'horizon_s'), (dict(step=math.nan), 'horizon_step')])
+def test_invalid_horizon_settings_name_the_parameter(changes, name):
+    with pytest.raises(InvalidHorizonParameterError) as error:
+        HorizonConfig(**changes)
+    assert error.value.name == name
+
+
+def test_summary_fields_are_labelled_once():
+    assert len(FIELDS) == len(set(FIELDS)) == 8 and CONFIG.is_file()
+
+
+@pytest.mark.ros
+def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
+    """model_node in-process on a real rclpy graph with the horizon on (shipped YAML): a probe pushes both
+    handles, the paths, the summary and the markers arrive, finite, and the ticks continue at rate."""
+    import rclpy
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry, Path
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from std_msgs.msg import Float64MultiArray, UInt8
+    from visualization_msgs.msg import MarkerArray
+
+    from ros_fixtures import spin_until
+    from walker_dynamics.nodes.messages import (
+        LOOKAHEAD_TOPIC, MARKERS_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC,
+        WRENCH_TOPICS, array_to_wrench, stamp_to_seconds)
+    from walker_dynamics.nodes.model_node import ModelNode
+
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(CONFIG)], context=context)
+    executor = SingleThreadedExecutor(context=context)
+    node = probe = None
+    try:
+        node = ModelNode(context=context)
+        probe = rclpy.create_node('lookahead_probe', context=context)
+        executor.add_node(node)
+        executor.add_node(probe)
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        received = {topic: [] for topic in (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
+                                            ODOMETRY_TOPIC, SLIP_MODE_TOPIC)}
+        for topic, msg_type in ((PREDICTED_PATH_TOPIC, Path), (STOP_PATH_TOPIC, Path),
+                                (LOOKAHEAD_TOPIC, Float64MultiArray), (MARKERS_TOPIC, MarkerArray),
+                                (ODOMETRY_TOPIC, Odometry), (SLIP_MODE_TOPIC, UInt8)):
+            probe.create_subscription(msg_type, topic, received[topic].append, reliable)
+        pubs = [probe.create_publisher(WrenchStamped, WRENCH_TOPICS[h], qos_profile_sensor_data)
+                for h in ('left', 'right')]
+        assert spin_until(probe, lambda: len(received[ODOMETRY_TOPIC]) >= 5, 20.0, executor)
+        received[ODOMETRY_TOPIC].clear()
+        push_s = 2.0
+        for _ in range(int(push_s * 50)):
+            now = probe.get_clock().now().nanoseconds * 1e-9
+            for pub, handle in zip(pubs, ('left', 'right')):
+                pub.publish(array_to_wrench(PUSH, now, f'{handle}_load_cell'))
+            spin_until(probe, lambda: False, 0.02, executor)
+        ticks, paths = len(received[ODOMETRY_TOPIC]), received[PREDICTED_PATH_TOPIC]
+    finally:
+        for n in (probe, node):
+            if n is not None:
+                n.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+    assert ticks >= 0.5 * 200.0 * push_s, f'{ticks} ticks in {push_s} s at 200 Hz'
+    assert len(paths) >= 0.3 * push_s / HORIZON.period and len(received[STOP_PATH_TOPIC]) == len(paths)
+    for msg in paths:
+        assert len(msg.poses) == HORIZON.steps // HORIZON.every + 1
+        times = [stamp_to_seconds(p.header.stamp) - stamp_to_seconds(msg.header.stamp) for p in msg.poses]
+        assert np.allclose(times, np.arange(len(times)) * HORIZON.path_dt, atol=1e-6)
+    numbers = [v for topic in (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC) for msg in received[topic] for p in msg.poses
+               for v in (p.pose.position.x, p.pose.position.y, p.pose.orientation.z, p.pose.orientation.w)]
+    assert numbers and all(map(math.isfinite, numbers))
+    summary = received[LOOKAHEAD_TOPIC][-1]
+    assert [d.label for d in summary.layout.dim] == list(FIELDS) and all(map(math.isfinite, summary.data))
+    assert summary.data[STOP_DISTANCE] > 1.0 and summary.data[STOP_TIME] == NONE  # fast: rolls on past 2 s
+    last_path = paths[-1].poses
+    assert last_path[-1].pose.position.x > last_path[0].pose.position.x + 0.1      # and keeps going forward
+    markers = received[MARKERS_TOPIC][-1].markers
+    assert {m.ns for m in markers} >= {'footprint', 'wheels', 'handle_forces', 'normal_forces', 'predicted_path',
+                                       'stop_path'}
+    assert all(math.isfinite(v) for m in markers for p in m.points for v in (p.x, p.y, p.z))
+
+
+SAMPLE = CONFIG.parents[1] / 'test' / 'data' / 'sample_bag'
+SAMPLE_PARAMS = [CONFIG, CONFIG.parent / 'wet_floor.yaml']     # as the sample (the demo run) was recorded
+
+
+@pytest.fixture(scope='module')
+def sample_settings():
+    from walker_dynamics.tools.offline import load_settings
+    return load_settings(SAMPLE_PARAMS)
+
+
+@pytest.fixture(scope='module')
+def sample_lookahead(sample_settings):
+    from walker_dynamics.tools.offline import run
+    return run(SAMPLE, sample_settings, horizon=True).table
+
+
+def onsets(table, bit: int) -> np.ndarray:
+    """Times (s) where ``bit`` of the published slip_mode rises."""
+    on = (table['slip_mode'] & bit) != 0
+    return table['t'][np.flatnonzero(on & ~np.concatenate(([False], on[:-1])))]
+
+
+def predicted_at(table, field: str, event_t: float) -> tuple[float, float]:
+    """(time it was made, predicted time of the event) of the last prediction made before ``event_t``."""
+    rows = np.flatnonzero(table['lookahead_t'] < event_t - 1e-9)
+    row = rows[-1]
+    return float(table['lookahead_t'][row]), float(table['lookahead_t'][row] + table[field][row])
+
+
+def test_lift_is_predicted_before_the_lean_lifts_a_wheel(sample_lookahead):
+    """Demo lean (13.0–13.4 s ramp): "lift predicted" is up before the lift-off and stays up until
+    it; the last prediction before it gives the lift-off time within 0.1 s."""
+    from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.tools.offline import warnings_ahead
+    lifts = onsets(sample_lookahead, LIFTED_BIT)
+    assert len(lifts) == 1 and 13.0 < lifts[0] < 14.4
+    [(onset, first)] = warnings_ahead(sample_lookahead['slip_mode'], LIFTED_BIT, LIFT_PREDICTED_BIT)
+    assert first >= 0, 'lift predicted was not up at the lift-off'
+    lead = lifts[0] - sample_lookahead['t'][first]
+    assert HORIZON.period - 0.01 <= lead <= HORIZON.horizon, f'lift at {lifts[0]:.3f} s, warned {lead:.3f} s before'
+    made, predicted = predicted_at(sample_lookahead, 'time_to_lift', lifts[0])
+    assert predicted > made and abs(predicted - lifts[0]) <= 0.1, (made, predicted, lifts[0])
+
+
+def test_slide_on_the_wet_floor_is_predicted_when_the_shove_breaks_the_rear_wheels_away(sample_lookahead):
+    """Demo shove on the wet floor (ramp 10.5–10.8 s): the held wrench of a tick is what the tick
+    itself integrated, so a slide that the growing shove causes is in the prediction of its own tick
+    (time 0, exactly when it happens) and the warning follows in the next tick, not before; no earlier
+    prediction of the ramp predicts a slide (the hold path keeps the shove at its current value)."""
+    rear = onsets(sample_lookahead, 1)
+    assert 10.5 < rear[0] < 10.8
+    t, table = sample_lookahead['t'], sample_lookahead
+    at = np.flatnonzero(table['lookahead_t'] >= rear[0] - 1e-9)[0]
+    assert abs(table['lookahead_t'][at] + table['time_to_rear_slide'][at] - rear[0]) <= 0.1
+    assert table['time_to_rear_slide'][at] == 0.0
+    assert np.all(table['time_to_rear_slide'][t < rear[0] - 1e-9] == NONE)
+    assert table['slip_mode'][at + 1] & SLIDE_PREDICTED_BIT
+
+
+def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_settings, tmp_path):
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
+    from walker_dynamics.tools.offline import COLUMNS, LOOKAHEAD_COLUMNS, process, read_csv, run
+    plain = run(SAMPLE, sample_settings).table
+    result = process(SAMPLE, tmp_path / 'out', SAMPLE_PARAMS, show_progress=False, horizon=True)
+    table = read_csv(tmp_path / 'out' / 'model_output.csv')
+    assert tuple(table) == COLUMNS + LOOKAHEAD_COLUMNS
+    for name in COLUMNS:                                    # the model's outputs are unchanged
+        if name != 'slip_mode':
+            assert np.array_equal(table[name], plain[name]), name
+    assert np.array_equal(table['slip_mode'] & 7, plain['slip_mode'])
+    assert all(np.all(np.isfinite(table[name])) for name in LOOKAHEAD_COLUMNS)
+    predictions = len(np.unique(table['lookahead_t']))
+    duration = table['t'][-1] - table['t'][0]
+    assert abs(predictions - duration / HORIZON.period) <= 2
+    with BagReader(tmp_path / 'out' / 'model_output') as bag:
+        topics = (PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC)
+        counts = {topic: bag.topics[topic].count for topic in topics}
+    assert set(counts.values()) == {predictions}
+    assert np.array_equal(result.table['slip_mode'], table['slip_mode'])
+
+
+def test_shipped_views_show_the_look_ahead_topics_and_only_published_ones():
+    import json
+    import re
+
+    import yaml
+
+    from walker_dynamics.nodes import messages
+    published = {value for name, value in vars(messages).items() if name.endswith('_TOPIC')}
+    rviz = yaml.safe_load((CONFIG.parent / 'walker.rviz').read_text())
+    rviz_topics = {d['Topic']['Value'] for d in rviz['Visualization Manager']['Displays'] if 'Topic' in d}
+    foxglove = (CONFIG.parent / 'walker_foxglove.json').read_text()
+    foxglove_topics = set(json.loads(foxglove)['configById']['3D!walker']['topics'])
+    foxglove_topics |= set(re.findall(r'"(/walker/[a-z_]+)[.\[]', foxglove))
+    shown = {messages.PREDICTED_PATH_TOPIC, messages.STOP_PATH_TOPIC, messages.MARKERS_TOPIC}
+    assert shown <= rviz_topics <= published
+    assert rviz['Visualization Manager']['Global Options']['Fixed Frame'] == 'odom'
+    assert shown | {messages.LOOKAHEAD_TOPIC} <= foxglove_topics <= published
+    fields = re.findall(r'/walker/lookahead\.data\[(\d)\]", "enabled": true, "timestampMethod": "receiveTime", '
+                        r'"label": "([a-z_]+)"', foxglove)
+    assert fields and all(FIELDS[int(i)] == label for i, label in fields)
