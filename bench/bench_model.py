@@ -36,14 +36,18 @@ SAMPLE_DT = 0.001
 
 
 def wrench_stream(seconds: float, seed: int = 3) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Measured-looking 1 kHz handle wrenches: a weaving push plus sensor noise (N, N·m)."""
+    """Measured-looking 1 kHz handle wrenches: a weaving push at walking pace plus sensor noise (N, N·m).
+
+    (Until the kernels were compiled the push was 9 N a handle for good, which took the walker to 15 m/s;
+    there the caster's swivel mode, about v/L_c = 375 rad/s, rightly makes 5 ms steps split.)"""
     rng = np.random.default_rng(seed)
     stream = []
     for n in range(int(round(seconds / SAMPLE_DT))):
         t = n * SAMPLE_DT
         swing = 3.0 * math.sin(0.6 * t)
-        left = np.array([0.5, 9.0 - swing, -20.0, 0.0, 0.0, 0.0]) + rng.normal(size=6) * [.3, .3, .5, .02, .02, .01]
-        right = np.array([0.0, 9.0 + swing, -20.0, 0.0, 0.0, 0.1]) + rng.normal(size=6) * [.3, .3, .5, .02, .02, .01]
+        push = 1.6 + 2.0 * math.sin(0.8 * t)          # about the rolling resistance: 0.5–2 m/s, walking pace
+        left = np.array([0.5, push - swing, -20.0, 0.0, 0.0, 0.0]) + rng.normal(size=6) * [.3, .3, .5, .02, .02, .01]
+        right = np.array([0.0, push + swing, -20.0, 0.0, 0.0, 0.1]) + rng.normal(size=6) * [.3, .3, .5, .02, .02, .01]
         stream.append((left, right))
     return stream
 

@@ -22,8 +22,8 @@ from ros_fixtures import REPO
 
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 PARAMS = [REPO / 'config' / name for name in ('walker.yaml', 'wet_floor.yaml')]
-REFERENCE_SECONDS = 6.0
-"""Bag seconds of the sample run compared with the interpreted kernels (the push-off, the walk, a turn)."""
+REFERENCE_SECONDS = 11.2
+"""Bag seconds of the sample run compared with the interpreted kernels (push-off, walk, turns, the shove)."""
 
 SCENARIO = textwrap.dedent('''
     import sys

@@ -10,7 +10,8 @@ Three checks make the step safe at every force the runner admits:
 - **its own error**: Kutta's RK3 carries the midpoint rule (second order) in its first two stages;
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
   ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL``, or would change the kinetic energy by more than
-  ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE|, is done as two halves (recursively, down to dt/2^MAX_HALVINGS);
+  ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE| + ``ENERGY_RTOL``·E, is done as two halves (recursively,
+  down to dt/2^MAX_HALVINGS);
 - **its contact configuration**: a sticking contact that would need more than its break-away force at
   the step's midpoint or end splits the step the same way, so it breaks away near where it must;
 - **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
@@ -36,13 +37,15 @@ BAD_INPUT = 1
 DIVERGED = 2
 """Status of a step: the result is not finite (absurd input or a singular system); nothing changed."""
 
-ERROR_RTOL = 3e-5
+ERROR_RTOL = 1e-3
 """relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
-ERROR_ATOL = 3e-6
+ERROR_ATOL = 1e-4
 """m/s or rad/s: absolute velocity error per step above which a step is split."""
 ENERGY_TOLERANCE = 1e-7
 """J: a step whose velocity error would change the kinetic energy by more (plus ERROR_RTOL of the step's
-own energy change) is split: a passive walker must not gain 1e-6 J in a step."""
+own energy change and ENERGY_RTOL of the energy) is split: a passive walker must not gain 1e-6 J a step."""
+ENERGY_RTOL = 1e-8
+"""relative to the kinetic energy: the energy check's share that grows with the walker's speed."""
 MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (then accepted as it is)."""
 LOAD_TOLERANCE = 1e-7
@@ -353,11 +356,12 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
         qdd, step_forces, sticking, directions, step_normal = settle(c, q, t, load, v, sticking, directions)
         q_new, v_new, error, velocity_error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
         t_new = terms(c, q_new, v_new)
-        energy_error, energy_change = 0.0, 0.0         # q̇ᵀ·M·δq̇: what the velocity error does to the energy, J
+        energy_error, energy, energy_before = 0.0, 0.0, 0.0   # q̇ᵀ·M·δq̇: what the velocity error does to E, J
         for i in range(4):
             energy_error += v_new[i] * dot4(t_new.mass[i], velocity_error)
-            energy_change += 0.5 * (v_new[i] * dot4(t_new.mass[i], v_new) - v[i] * dot4(t.mass[i], v))
-        energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy_change)
+            energy += 0.5 * v_new[i] * dot4(t_new.mass[i], v_new)
+            energy_before += 0.5 * v[i] * dot4(t.mass[i], v)
+        energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy - energy_before) + ENERGY_RTOL * energy
         if not (error <= 1.0 and abs(energy_error) <= energy_bound) and h > h_min:
             h *= 0.5                                    # too coarse (or not finite): halve and retry
             reversing = -1
