@@ -174,3 +174,25 @@ def test_topic_of_wrong_type_is_reported_not_decoded(tmp_path):
         assert list(bag.messages({LEFT: WrenchStamped})) == []
         assert [i.kind for i in bag.issues] == ['wrong_type']
         assert 'std_msgs/msg/String instead of geometry_msgs/msg/WrenchStamped' in bag.issues[0].detail
+
+
+def test_write_many_fills_chunks_as_rosbags_does_also_to_exactly_one_mebibyte(tmp_path):
+    """A chunk that fills to exactly 2**20 bytes takes one more message, as rosbags' own write does
+    (it once stopped there with an empty slice: the demo's output bag hit it)."""
+    bags = {}
+    for name, bulk in (('bulk', True), ('single', False)):
+        with BagWriter(tmp_path / name, storage='mcap') as bag:
+            bag.add_topic(LEFT, WrenchStamped)
+            start = bag._writer.storage.chunk.bio.tell()        # schema and channel records come first
+            record = 9 + 22                                       # opcode, length, message header
+            first = 2**20 - start - 999 * (record + 969) - record    # 1000 records end at exactly 1 MiB
+            data = [b'\x00\x01\x00\x00' + bytes(first - 4)] + [b'\x00\x01\x00\x00' + bytes(965)] * 2000
+            times = [1_000 + i for i in range(len(data))]
+            if bulk:
+                bag.write_many([LEFT] * len(data), times, data)
+            else:
+                for t, d in zip(times, data):
+                    bag.write(LEFT, d, t)
+        with BagReader(tmp_path / name) as reader:
+            bags[name] = [(m.time_ns, m.data) for m in reader.messages()]
+    assert bags['bulk'] == bags['single'] and len(bags['bulk']) == 2001

@@ -315,7 +315,7 @@ def _mcap_write_many(storage, ids: list[int], times: list[int], datas: Sequence[
         chunk = storage.chunk
         offset = chunk.bio.tell()
         end, records = start, []
-        while end < len(ids) and offset < _MCAP_CHUNK_SIZE:
+        while end < len(ids) and offset <= _MCAP_CHUNK_SIZE:      # rosbags closes a chunk once it is > 2**20
             cid, time_ns, data = ids[end], times[end], datas[end]
             chunk.msgs[cid].append((time_ns, offset))
             record = pack(0x05, 22 + len(data), cid, 0, time_ns, time_ns) + data
