@@ -31,6 +31,7 @@ setup(
             'replay = walker_dynamics.replay:main',
             'offline = walker_dynamics.offline:main',
             'demo = walker_dynamics.demo:main',
+            'identify = walker_dynamics.identify_cli:main',
         ],
     },
 )

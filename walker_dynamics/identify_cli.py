@@ -1,0 +1,106 @@
+"""identify: fit the walker's parameters so that the model, driven by the recorded handle wrenches,
+reproduces the measured motion of the bags (wheel odometry or motion capture).
+
+The shell around ``walker_dynamics.identify``: reads the parameters files with model_node's own code
+(``offline.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
+(a parameters overlay with the fitted values), ``report.md`` and one ``fit_*.png`` per bag.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+
+DEFAULT_TRUTH = '/walker/truth_odom'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``identify``."""
+    from walker_dynamics.identify import BOUNDS, DEFAULT_FIT
+    parser = argparse.ArgumentParser(
+        prog='identify', description=__doc__.splitlines()[0],
+        epilog='Example: identify bag1 bag2 --truth /odom --params config/walker.yaml --out calib  '
+               '(see docs/identify.md)')
+    parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 directories of one walker (sqlite3 or mcap)')
+    parser.add_argument('--truth', required=True, metavar='TOPIC',
+                        help='measured motion: nav_msgs/Odometry (REP 105) or geometry_msgs/PoseStamped')
+    parser.add_argument('--fit', metavar='NAMES',
+                        help=f'comma-separated parameters to fit (default {",".join(DEFAULT_FIT)}, plus mu_n when '
+                             f'the bags slide sideways; fittable: {",".join(BOUNDS)})')
+    parser.add_argument('--params', nargs='+', metavar='FILE', default=None,
+                        help='start parameters: model_node parameters file(s), later ones override earlier ones '
+                             '(default: the package config/walker.yaml)')
+    parser.add_argument('--out', required=True, help='output directory (created if needed; its outputs replaced)')
+    parser.add_argument('--jobs', type=_positive_int, default=1, help='worker processes (default 1)')
+    parser.add_argument('--segment', type=float, default=2.0,
+                        help='s, the model restarts from the measured state this often (default 2)')
+    parser.add_argument('--max-evaluations', type=_positive_int, default=30,
+                        help='least-squares iterations at most (default 30); a fit that stops there says so')
+    parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    return parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be >= 1, got {text}')
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run walker_dynamics identify BAG... --truth TOPIC --out DIR``.
+
+    Exit codes: 0 fitted, 1 a bag unreadable or the fit did not converge (the report is still
+    written), 2 invalid arguments, parameters or bags that cannot be fitted, 130 interrupted.
+    """
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    from walker_dynamics import identify as core
+    from walker_dynamics.bags import BagOpenError
+    from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.offline import DEFAULT_PARAMS, INVALID_PARAMETER_ERRORS, load_settings
+
+    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
+    missing = [str(path) for path in params if not path.is_file()]
+    if missing:
+        return _fail(f'no parameters file {", ".join(missing)}', EXIT_INVALID)
+    if not args.segment > 0.0:
+        return _fail(f'--segment must be > 0 s, got {args.segment}', EXIT_INVALID)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return _fail(f'--out {out} is a file, not a directory', EXIT_INVALID)
+    try:
+        settings = load_settings(params)
+        bags = [core.load_bag(bag, args.truth, settings.params, settings.runner, args.segment) for bag in args.bags]
+        names = tuple(n.strip() for n in args.fit.split(',')) if args.fit else core.default_fit(bags)
+        result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations)
+    except INVALID_PARAMETER_ERRORS as error:
+        return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
+    except core.IdentifyInputError as error:
+        return _fail(str(error), EXIT_INVALID)
+    except BagOpenError as error:
+        return _fail(str(error), EXIT_FAILED)
+    except KeyboardInterrupt:
+        return _fail('interrupted', EXIT_INTERRUPTED)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'identified.yaml').write_text(core.overlay_yaml(result), encoding='utf-8')
+    report = core.report_text(result, args.truth, params, args.segment)
+    (out / 'report.md').write_text(report, encoding='utf-8')
+    if not args.no_plots:
+        core.plot_fit(result, out)
+    print(report)
+    print(f'identify: wrote {out}/identified.yaml (load it after {" ".join(map(str, params))}), report.md'
+          + ('' if args.no_plots else ', fit_*.png'))
+    if not result.converged:
+        return _fail(f'the fit did not converge ({result.message}); see {out}/report.md', EXIT_FAILED)
+    return 0
+
+
+def _fail(message: str, code: int) -> int:
+    print(f'identify: {message}', file=sys.stderr)
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
