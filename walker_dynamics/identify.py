@@ -351,14 +351,27 @@ class Parametrisation:
         if len(set(names)) != len(names) or not names:
             raise IdentifyInputError('--fit: name each parameter once, at least one')
         self.base, self.names = base, tuple(names)
+        bounds = {name: BOUNDS[name] for name in self.names}
+        for body in ('1', '2'):
+            inertia, mass, offsets = f'I{body}', f'm{body}', (f'u{body}', f'v{body}')
+            if inertia in bounds:
+                continue
+            moved = [name for name in offsets if name in bounds]
+            if moved:
+                raise IdentifyInputError(f'--fit: fit {inertia} together with {moved[0]}: {inertia} is about the body '
+                                         f'origin and must exceed {mass}·({offsets[0]}² + {offsets[1]}²)')
+            if mass in bounds:      # keep I > m·(u² + v²) at every mass the fit may try
+                arm = getattr(base, offsets[0]) ** 2 + getattr(base, offsets[1]) ** 2
+                limit = getattr(base, inertia) / arm * (1.0 - 1e-6) if arm > 0.0 else math.inf
+                bounds[mass] = (bounds[mass][0], min(bounds[mass][1], limit))
         start = np.array([self._variable(base, name) for name in self.names])
         self.unit = np.maximum(np.abs(start), [SCALE_FLOORS.get(name, 1e-6) for name in self.names])
         self.z0 = start / self.unit
-        self.lower = np.array([BOUNDS[name][0] for name in self.names]) / self.unit
-        self.upper = np.array([BOUNDS[name][1] for name in self.names]) / self.unit
+        self.lower = np.array([bounds[name][0] for name in self.names]) / self.unit
+        self.upper = np.array([bounds[name][1] for name in self.names]) / self.unit
         for name, z, low, high in zip(self.names, self.z0, self.lower, self.upper):
             if not low <= z <= high:
-                raise IdentifyInputError(f'start value of {name!r} lies outside the fitted range {BOUNDS[name]} '
+                raise IdentifyInputError(f'start value of {name!r} lies outside the fitted range {bounds[name]} '
                                          '(for I1/I2: of the inertia about the COM)')
 
     @staticmethod
