@@ -128,12 +128,14 @@ class BagData:
 
 @dataclass(frozen=True)
 class Fitted:
-    """One fitted parameter: start and fitted value, standard error (inf: undetermined), verdict."""
+    """One fitted parameter: start and fitted value, standard errors (classic and segment-clustered; inf:
+    undetermined), verdict (determined, poorly determined, undetermined)."""
 
     name: str
     start: float
     value: float
     se: float
+    se_segments: float
     status: str
 
 
@@ -433,6 +435,10 @@ class Evaluator:
                       for b, bag in enumerate(bags) for k in range(0, len(bag.segments), per_unit)]
         self.evaluations = 0
         self.segment_runs = 0
+        rows = [(segment[3] - segment[2]) * len(columns)
+                for bag, columns in zip(bags, self.columns) for segment in bag.segments]
+        self.clusters = np.repeat(np.arange(len(rows)), rows)
+        """the segment (numbered over all bags) of each residual"""
         self._pool = None
         _init_worker(bags, parametrisation.base, parametrisation.names)
         if jobs > 1:
@@ -509,57 +515,68 @@ def identify(bags: list[BagData], base: WalkerParams, names: Sequence[str], *, j
         evaluator.close()
     fitted = parametrisation.params(result.x)
     after = [full_errors(WalkerModel(fitted), bag) for bag in bags]
-    params, correlation, notes = _statistics(parametrisation, result)
+    params, correlation, notes = _statistics(parametrisation, result, evaluator.clusters)
     converged = result.status > 0
     return FitResult(params, correlation, converged, result.message, evaluator.evaluations, evaluator.segment_runs,
                      notes, bags, before, after, base, fitted)
 
 
-def _statistics(parametrisation: Parametrisation, result) -> tuple[list[Fitted], np.ndarray, list[str]]:
-    """Standard errors, correlations and the verdict on each parameter (see the module constants)."""
+def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray
+                ) -> tuple[list[Fitted], np.ndarray, list[str]]:
+    """Standard errors, correlations and the verdict on each parameter (see the module constants).
+
+    ``result.jac`` is scipy's Jacobian scaled for the robust loss; the residuals are scaled alike
+    (soft_l1: f·(1 + (f/F_SCALE)²)^(-1/4)). The classic covariance is s²·(JᵀJ)⁻¹ with s² the residual
+    variance; the segment-clustered one (a sandwich over the segments, ``clusters`` holds each residual's
+    segment) allows for the correlation of the errors inside a segment.
+    """
     names, jac, z = parametrisation.names, np.asarray(result.jac), result.x
+    residuals = result.fun * (1.0 + (result.fun / F_SCALE) ** 2) ** -0.25
     m, n = jac.shape
     norms = np.linalg.norm(jac, axis=0)
     determined = norms > UNDETERMINED * max(norms.max(), 1e-300)
     notes = []
-    cov_z = np.full((n, n), np.nan)
+    classic, clustered = np.zeros((n, n)), np.zeros((n, n))
     if np.any(determined) and m > n:
         sub = jac[:, determined] / norms[determined]
         singular, vt = np.linalg.svd(sub, full_matrices=False)[1:]
         condition = singular[0] / singular[-1] if singular[-1] > 0 else math.inf
         if condition > ILL_CONDITIONED:
-            weak = vt[-1]
-            involved = [name for name, w in zip(np.array(names)[determined], weak) if abs(w) > 0.3]
+            involved = [name for name, w in zip(np.array(names)[determined], vt[-1]) if abs(w) > 0.3]
             notes.append(f'the Jacobian is ill-conditioned (condition number {condition:.3g}): the bags determine '
                          f'only a combination of {", ".join(involved)}, not each of them')
-        variance = 2.0 * result.cost / (m - n)
-        inverse = np.linalg.pinv(sub.T @ sub) / np.outer(norms[determined], norms[determined])
-        cov_z[np.ix_(determined, determined)] = variance * inverse
+        bread = np.linalg.pinv(sub.T @ sub) / np.outer(norms[determined], norms[determined])
+        block = np.ix_(determined, determined)
+        classic[block] = residuals @ residuals / (m - n) * bread
+        scores = np.zeros((int(clusters.max()) + 1, int(determined.sum())))
+        np.add.at(scores, clusters, jac[:, determined] * residuals[:, None])
+        groups = len(scores)
+        clustered[block] = bread @ (scores.T @ scores) @ bread * (groups / max(groups - 1, 1))
     transform = parametrisation.value_jacobian(z)
-    values = parametrisation.values(z)
-    starts = parametrisation.values(parametrisation.z0)
-    cov = transform @ np.where(np.isnan(cov_z), 0.0, cov_z) @ transform.T
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    undetermined_any = np.abs(transform[:, ~determined]).sum(axis=1) > 0 if np.any(~determined) else np.zeros(n, bool)
-    se = np.where(undetermined_any, math.inf, se)
+    values, starts = parametrisation.values(z), parametrisation.values(parametrisation.z0)
+    cov = transform @ classic @ transform.T
+    unknown = np.abs(transform[:, ~determined]).sum(axis=1) > 0
+    se = np.where(unknown, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    se_segments = np.where(unknown, math.inf, np.sqrt(np.maximum(np.diag(transform @ clustered @ transform.T), 0.0)))
     with np.errstate(invalid='ignore', divide='ignore'):
         correlation = cov / np.outer(se, se)
-    correlation[undetermined_any, :] = np.nan
-    correlation[:, undetermined_any] = np.nan
+    correlation[unknown, :] = np.nan
+    correlation[:, unknown] = np.nan
     fitted = []
     for i, name in enumerate(names):
+        worst = max(se[i], se_segments[i])
         if not determined[i]:
             status = 'undetermined'
             notes.append(f'{name} has no effect on the residuals: the bags cannot determine it '
                          '(kept at its start value, not written to the overlay)'
                          + (' -- mu_n needs bags in which the wheels slide sideways' if name == 'mu_n' else ''))
-        elif not se[i] <= POORLY_DETERMINED * abs(values[i]):
+        elif not worst <= POORLY_DETERMINED * abs(values[i]):
             status = 'poorly determined'
-            notes.append(f'{name} is poorly determined: standard error {se[i]:.3g} is more than '
+            notes.append(f'{name} is poorly determined: its standard error {worst:.3g} is more than '
                          f'{POORLY_DETERMINED:.0%} of its value; the bags barely excite it')
         else:
             status = 'determined'
-        fitted.append(Fitted(name, float(starts[i]), float(values[i]), float(se[i]), status))
+        fitted.append(Fitted(name, float(starts[i]), float(values[i]), float(se[i]), float(se_segments[i]), status))
     return fitted, correlation, notes
 
 
@@ -595,10 +612,12 @@ def report_text(result: FitResult, truth_topic: str, params_files: Sequence[str]
     verdict = 'converged' if result.converged else '**did NOT converge**'
     lines += ['', f'Fit: {verdict} ({result.message}); {result.evaluations} parameter sets evaluated, '
               f'{result.segment_runs} segment runs of the model.', '',
-              '| parameter | start | fitted | ± standard error | relative | verdict |', '|---|---|---|---|---|---|']
+              '| parameter | start | fitted | ± standard error | relative | ± segment-clustered | verdict |',
+              '|---|---|---|---|---|---|---|']
     for p in result.params:
         relative = p.se / abs(p.value) if p.value else math.inf
-        lines.append(f'| {p.name} | {p.start:.6g} | {p.value:.6g} | {p.se:.3g} | {relative:.1%} | {p.status} |')
+        lines.append(f'| {p.name} | {p.start:.6g} | {p.value:.6g} | {p.se:.3g} | {relative:.1%} | {p.se_segments:.3g} '
+                     f'| {p.status} |')
     lines += ['', 'Correlation matrix (NaN: undetermined):', '', '| | ' + ' | '.join(p.name for p in result.params)
               + ' |', '|---' * (len(result.params) + 1) + '|']
     for p, row in zip(result.params, result.correlation):
@@ -610,8 +629,9 @@ def report_text(result: FitResult, truth_topic: str, params_files: Sequence[str]
               f'| speed | {before["speed"]:.4f} m/s | {after["speed"]:.4f} m/s |', '']
     notes = result.notes or ['every fitted parameter is determined']
     lines += ['What the bags determine:', ''] + [f'- {note}' for note in notes]
-    lines += ['', 'Standard errors assume independent residuals; errors inside a segment are correlated '
-              '(open-loop drift), so read them as lower bounds.']
+    lines += ['', 'Standard errors: (JᵀJ)⁻¹ scaled by the residual variance assumes independent residuals, but the '
+              'errors inside a segment are correlated (open-loop drift), so it is a lower bound; the segment-clustered '
+              'one treats each segment as one independent observation. Verdicts use the larger.']
     return '\n'.join(lines) + '\n'
 
 
