@@ -80,12 +80,20 @@ MIN_WRENCH_SAMPLES = 50
 MIN_TRUTH_SAMPLES = 20
 MIN_MOTION = (0.05, 0.05)
 """A truth that moves less than 0.05 m and turns less than 0.05 rad never moves."""
+START_STEPS = (0.005, 0.005, 0.005, 0.01, 0.01)
+"""Steps of a start state's x_w, y_w (m), θ_w (rad), speed (m/s) and yaw rate (rad/s) whose effect on its
+segment the fit projects out of the residuals: the measured start state is noisy, and the parameters must
+not be bent to explain its errors (computed once, with the start parameters)."""
 UNDETERMINED = 1e-9
 """A Jacobian column below this fraction of the largest has no effect: the bags cannot determine it."""
 ILL_CONDITIONED = 1e4
 """Condition number of the column-normalised Jacobian above which the fit is ill-conditioned."""
 POORLY_DETERMINED = 0.1
 """Relative standard error above which a value is called poorly determined."""
+WEAK_EFFECT = 0.1
+"""A value is also poorly determined when changing it by 10 % changes the residual norm by less than this
+fraction of the misfit left after the fit: the standard errors then say little, since any small model
+error (not noise) can pull it far."""
 
 
 class IdentifyInputError(ValueError):
@@ -129,13 +137,15 @@ class BagData:
 @dataclass(frozen=True)
 class Fitted:
     """One fitted parameter: start and fitted value, standard errors (classic and segment-clustered; inf:
-    undetermined), verdict (determined, poorly determined, undetermined)."""
+    undetermined), effect (residual change of a 10 % change, relative to the misfit), verdict
+    (determined, poorly determined, undetermined)."""
 
     name: str
     start: float
     value: float
     se: float
     se_segments: float
+    effect: float
     status: str
 
 
@@ -302,10 +312,13 @@ def start_state(truth: Truth, t0: float, params: WalkerParams) -> Optional[tuple
     return (-y, x, yaw, theta_c, v_forward, yaw_rate)
 
 
-def segment_errors(model: WalkerModel, bag: BagData, segment: int) -> np.ndarray:
+def segment_errors(model: WalkerModel, bag: BagData, segment: int, start: Optional[Sequence[float]] = None
+                   ) -> np.ndarray:
     """truth − model (rows of ERROR_COLUMNS) at the truth samples of one segment, the model started from
-    the segment's start state and stepped on the bag's tick grid with the wrenches each tick used."""
-    a, b, i0, i1, start = bag.segments[segment]
+    the segment's start state (or ``start``) and stepped on the bag's tick grid with the wrenches each
+    tick used."""
+    a, b, i0, i1, measured = bag.segments[segment]
+    start = measured if start is None else start
     state = model.initial_state(*start).packed.copy()
     after = np.empty(STATE_SIZE)
     states = np.empty((b - a + 1, STATE_SIZE))
@@ -325,6 +338,20 @@ def segment_errors(model: WalkerModel, bag: BagData, segment: int) -> np.ndarray
     errors = np.column_stack((bag.truth.pose[i0:i1], bag.truth.twist[i0:i1])) - model_at
     errors[:, 2] = (errors[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
     return errors
+
+
+def start_sensitivity(model: WalkerModel, bag: BagData, segment: int, columns: Sequence[int]) -> np.ndarray:
+    """An orthonormal basis (rows × ≤ 5) of the ways the segment's scaled residuals move when its start
+    state moves by START_STEPS (forward differences)."""
+    start = bag.segments[segment][4]
+    reference = (segment_errors(model, bag, segment) / SCALES)[:, columns].ravel()
+    moves = []
+    for index, step in zip((0, 1, 2, 4, 5), START_STEPS):
+        moved = list(start)
+        moved[index] += step
+        moves.append(((segment_errors(model, bag, segment, moved) / SCALES)[:, columns].ravel() - reference) / step)
+    u, singular, _ = np.linalg.svd(np.column_stack(moves), full_matrices=False)
+    return u[:, singular > 1e-6 * max(singular.max(), 1e-300)]
 
 
 def bag_errors(model: WalkerModel, bag: BagData, segments: Sequence[int]) -> np.ndarray:
@@ -439,6 +466,11 @@ class Evaluator:
                 for bag, columns in zip(bags, self.columns) for segment in bag.segments]
         self.clusters = np.repeat(np.arange(len(rows)), rows)
         """the segment (numbered over all bags) of each residual"""
+        model = WalkerModel(parametrisation.base)
+        self.starts = [start_sensitivity(model, bag, k, columns)
+                       for bag, columns in zip(bags, self.columns) for k in range(len(bag.segments))]
+        """per segment, the residual directions of its start state (projected out)"""
+        self._bounds = np.concatenate(([0], np.cumsum(rows)))
         self._pool = None
         _init_worker(bags, parametrisation.base, parametrisation.names)
         if jobs > 1:
@@ -461,9 +493,15 @@ class Evaluator:
         return out
 
     def residuals(self, vectors: list[np.ndarray]) -> list[np.ndarray]:
-        """The scaled residual vector of each parameter vector."""
-        return [np.concatenate([(e / SCALES)[:, columns].ravel() for e, columns in zip(per_bag, self.columns)])
-                for per_bag in self.errors(vectors)]
+        """The scaled residual vector of each parameter vector, each segment's start-state directions
+        projected out."""
+        out = []
+        for per_bag in self.errors(vectors):
+            r = np.concatenate([(e / SCALES)[:, columns].ravel() for e, columns in zip(per_bag, self.columns)])
+            for lo, hi, basis in zip(self._bounds[:-1], self._bounds[1:], self.starts):
+                r[lo:hi] -= basis @ (basis.T @ r[lo:hi])
+            out.append(r)
+        return out
 
     @property
     def columns(self) -> list[list[int]]:
@@ -515,20 +553,22 @@ def identify(bags: list[BagData], base: WalkerParams, names: Sequence[str], *, j
         evaluator.close()
     fitted = parametrisation.params(result.x)
     after = [full_errors(WalkerModel(fitted), bag) for bag in bags]
-    params, correlation, notes = _statistics(parametrisation, result, evaluator.clusters)
+    nuisance = sum(basis.shape[1] for basis in evaluator.starts)
+    params, correlation, notes = _statistics(parametrisation, result, evaluator.clusters, nuisance)
     converged = result.status > 0
     return FitResult(params, correlation, converged, result.message, evaluator.evaluations, evaluator.segment_runs,
                      notes, bags, before, after, base, fitted)
 
 
-def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray
+def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray, nuisance: int
                 ) -> tuple[list[Fitted], np.ndarray, list[str]]:
     """Standard errors, correlations and the verdict on each parameter (see the module constants).
 
     ``result.jac`` is scipy's Jacobian scaled for the robust loss; the residuals are scaled alike
     (soft_l1: f·(1 + (f/F_SCALE)²)^(-1/4)). The classic covariance is s²·(JᵀJ)⁻¹ with s² the residual
     variance; the segment-clustered one (a sandwich over the segments, ``clusters`` holds each residual's
-    segment) allows for the correlation of the errors inside a segment.
+    segment) allows for the correlation of the errors inside a segment. ``nuisance`` degrees of freedom
+    went into the start states.
     """
     names, jac, z = parametrisation.names, np.asarray(result.jac), result.x
     residuals = result.fun * (1.0 + (result.fun / F_SCALE) ** 2) ** -0.25
@@ -547,7 +587,7 @@ def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray
                          f'only a combination of {", ".join(involved)}, not each of them')
         bread = np.linalg.pinv(sub.T @ sub) / np.outer(norms[determined], norms[determined])
         block = np.ix_(determined, determined)
-        classic[block] = residuals @ residuals / (m - n) * bread
+        classic[block] = residuals @ residuals / max(m - n - nuisance, 1) * bread
         scores = np.zeros((int(clusters.max()) + 1, int(determined.sum())))
         np.add.at(scores, clusters, jac[:, determined] * residuals[:, None])
         groups = len(scores)
@@ -562,6 +602,9 @@ def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray
         correlation = cov / np.outer(se, se)
     correlation[unknown, :] = np.nan
     correlation[:, unknown] = np.nan
+    floors = np.array([SCALE_FLOORS.get(name, 0.0) for name in names])
+    steps = np.linalg.solve(transform, np.diag(0.1 * np.maximum(np.abs(values), floors)))
+    effect = np.linalg.norm(jac @ steps, axis=0) / max(np.linalg.norm(residuals), 1e-300)
     fitted = []
     for i, name in enumerate(names):
         worst = max(se[i], se_segments[i])
@@ -574,9 +617,15 @@ def _statistics(parametrisation: Parametrisation, result, clusters: np.ndarray
             status = 'poorly determined'
             notes.append(f'{name} is poorly determined: its standard error {worst:.3g} is more than '
                          f'{POORLY_DETERMINED:.0%} of its value; the bags barely excite it')
+        elif effect[i] < WEAK_EFFECT:
+            status = 'poorly determined'
+            notes.append(f'{name} is poorly determined: changing it by 10 % changes the residuals by only '
+                         f'{effect[i]:.1%} of the misfit left after the fit, so small model errors (the start '
+                         'states, unmodelled effects) can move it far; the bags barely excite it')
         else:
             status = 'determined'
-        fitted.append(Fitted(name, float(starts[i]), float(values[i]), float(se[i]), float(se_segments[i]), status))
+        fitted.append(Fitted(name, float(starts[i]), float(values[i]), float(se[i]), float(se_segments[i]),
+                             float(effect[i]), status))
     return fitted, correlation, notes
 
 
@@ -612,12 +661,12 @@ def report_text(result: FitResult, truth_topic: str, params_files: Sequence[str]
     verdict = 'converged' if result.converged else '**did NOT converge**'
     lines += ['', f'Fit: {verdict} ({result.message}); {result.evaluations} parameter sets evaluated, '
               f'{result.segment_runs} segment runs of the model.', '',
-              '| parameter | start | fitted | ± standard error | relative | ± segment-clustered | verdict |',
-              '|---|---|---|---|---|---|---|']
+              '| parameter | start | fitted | ± standard error | relative | ± segment-clustered | effect of 10 % '
+              '| verdict |', '|---|---|---|---|---|---|---|---|']
     for p in result.params:
         relative = p.se / abs(p.value) if p.value else math.inf
         lines.append(f'| {p.name} | {p.start:.6g} | {p.value:.6g} | {p.se:.3g} | {relative:.1%} | {p.se_segments:.3g} '
-                     f'| {p.status} |')
+                     f'| {p.effect:.1%} | {p.status} |')
     lines += ['', 'Correlation matrix (NaN: undetermined):', '', '| | ' + ' | '.join(p.name for p in result.params)
               + ' |', '|---' * (len(result.params) + 1) + '|']
     for p, row in zip(result.params, result.correlation):
@@ -631,7 +680,10 @@ def report_text(result: FitResult, truth_topic: str, params_files: Sequence[str]
     lines += ['What the bags determine:', ''] + [f'- {note}' for note in notes]
     lines += ['', 'Standard errors: (JᵀJ)⁻¹ scaled by the residual variance assumes independent residuals, but the '
               'errors inside a segment are correlated (open-loop drift), so it is a lower bound; the segment-clustered '
-              'one treats each segment as one independent observation. Verdicts use the larger.']
+              'one treats each segment as one independent observation. Verdicts use the larger. "Effect of 10 %": '
+              'how much a 10 % change of the value changes the residual norm, relative to the misfit left after the '
+              f'fit; below {WEAK_EFFECT:.0%} a value is called poorly determined whatever its standard error. Neither '
+              'covers a bias from model errors.']
     return '\n'.join(lines) + '\n'
 
 
