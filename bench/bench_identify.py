@@ -5,7 +5,8 @@
 Writes bags of a 60 s walk (push off, walks, turns of three strengths both ways, brakes, rests; both
 handles at 250 Hz) with the truth odometry of the model with known parameters (+30 % m1, −27 % mu, ...,
 2 mm / 0.005 rad / 0.01 m/s noise) in a temporary directory, then times, from the start parameters
-config/walker.yaml: loading + fitting one bag with one process, and N bags with ``--jobs``. Prints
+config/walker.yaml: loading + fitting one bag with one process, N bags with ``--jobs`` and, for
+comparison, N bags with one process. Prints
 the wall times, the parameter sets evaluated and the segment runs of the model, and the fitted values
 against the true ones. The issue's target: one bag in ≤ 30 s. Never asserts.
 """
@@ -73,7 +74,8 @@ def main() -> None:
                                 settings.runner, seed=100 + index)
         print(f'wrote {args.bags} bags of {args.seconds:g} s in {time.perf_counter() - started:.1f} s')
         for label, chosen, jobs in (('1 bag, 1 process', paths[:1], 1),
-                                    (f'{args.bags} bags, --jobs {args.jobs}', paths, args.jobs)):
+                                    (f'{args.bags} bags, --jobs {args.jobs}', paths, args.jobs),
+                                    (f'{args.bags} bags, 1 process', paths, 1)):
             wall, result = fit_time(chosen, settings, jobs)
             target = (f'target {TARGET_S:g} s: {"met" if wall <= TARGET_S else "NOT met"}' if len(chosen) == 1
                       else f'{wall / len(chosen):.1f} s per bag')

@@ -361,9 +361,16 @@ def bag_errors(model: WalkerModel, bag: BagData, segments: Sequence[int]) -> np.
 
 def full_errors(model: WalkerModel, bag: BagData) -> np.ndarray:
     """truth − model at every truth sample of a bag (NaN rows outside the segments), for reports and plots."""
+    return spread(bag, bag_errors(model, bag, range(len(bag.segments))))
+
+
+def spread(bag: BagData, stacked: np.ndarray) -> np.ndarray:
+    """The stacked errors of all a bag's segments on the rows of its truth samples (NaN outside)."""
     out = np.full((len(bag.truth.t), 6), np.nan)
-    for k, (_, _, i0, i1, _) in enumerate(bag.segments):
-        out[i0:i1] = segment_errors(model, bag, k)
+    at = 0
+    for _, _, i0, i1, _ in bag.segments:
+        out[i0:i1] = stacked[at:at + i1 - i0]
+        at += i1 - i0
     return out
 
 
@@ -450,6 +457,17 @@ def _unit_errors(task: tuple[np.ndarray, int, tuple[int, ...]]) -> np.ndarray:
     return bag_errors(model, _WORKER['bags'][bag], segments)
 
 
+def _unit_starts(task: tuple[int, tuple[int, ...]]) -> list[np.ndarray]:
+    bag, segments = task
+    model, data = WalkerModel(_WORKER['parametrisation'].base), _WORKER['bags'][bag]
+    return [start_sensitivity(model, data, k, residual_columns(data)) for k in segments]
+
+
+def residual_columns(bag: BagData) -> list[int]:
+    """Error columns that count: the pose, and the twist where it is measured."""
+    return [0, 1, 2, 3, 4, 5] if bag.truth.has_twist else [0, 1, 2]
+
+
 class Evaluator:
     """truth − model of all bags for many parameter vectors at once, in a process pool of ``jobs``
     workers (spawned; each holds the bags and computes the blocks of a few segments) or in this process."""
@@ -462,25 +480,27 @@ class Evaluator:
                       for b, bag in enumerate(bags) for k in range(0, len(bag.segments), per_unit)]
         self.evaluations = 0
         self.segment_runs = 0
+        self.columns = [residual_columns(bag) for bag in bags]
         rows = [(segment[3] - segment[2]) * len(columns)
                 for bag, columns in zip(bags, self.columns) for segment in bag.segments]
         self.clusters = np.repeat(np.arange(len(rows)), rows)
         """the segment (numbered over all bags) of each residual"""
-        model = WalkerModel(parametrisation.base)
-        self.starts = [start_sensitivity(model, bag, k, columns)
-                       for bag, columns in zip(bags, self.columns) for k in range(len(bag.segments))]
-        """per segment, the residual directions of its start state (projected out)"""
         self._bounds = np.concatenate(([0], np.cumsum(rows)))
         self._pool = None
         _init_worker(bags, parametrisation.base, parametrisation.names)
         if jobs > 1:
             self._pool = multiprocessing.get_context('spawn').Pool(
                 jobs, initializer=_init_worker, initargs=(bags, parametrisation.base, parametrisation.names))
+        self.starts = [basis for block in self._map(_unit_starts, self.units) for basis in block]
+        """per segment, the residual directions of its start state (projected out)"""
+
+    def _map(self, function, tasks: list) -> list:
+        return self._pool.map(function, tasks, chunksize=1) if self._pool else list(map(function, tasks))
 
     def errors(self, vectors: list[np.ndarray]) -> list[list[np.ndarray]]:
         """Per vector, per bag: the stacked errors of its segments (rows of ERROR_COLUMNS)."""
         tasks = [(np.asarray(z, float), bag, segments) for z in vectors for bag, segments in self.units]
-        blocks = self._pool.map(_unit_errors, tasks, chunksize=1) if self._pool else list(map(_unit_errors, tasks))
+        blocks = self._map(_unit_errors, tasks)
         self.evaluations += len(vectors)
         self.segment_runs += len(vectors) * sum(len(bag.segments) for bag in self.bags)
         out, at = [], 0
@@ -502,11 +522,6 @@ class Evaluator:
                 r[lo:hi] -= basis @ (basis.T @ r[lo:hi])
             out.append(r)
         return out
-
-    @property
-    def columns(self) -> list[list[int]]:
-        """Error columns that count, per bag: the pose, and the twist where it is measured."""
-        return [[0, 1, 2, 3, 4, 5] if bag.truth.has_twist else [0, 1, 2] for bag in self.bags]
 
     def close(self) -> None:
         """Stop the workers."""
@@ -545,14 +560,14 @@ def identify(bags: list[BagData], base: WalkerParams, names: Sequence[str], *, j
         return np.column_stack([(f - f0) / h[i] for i, f in enumerate(evaluator.residuals(vectors))])
 
     try:
-        before = [full_errors(WalkerModel(base), bag) for bag in bags]
         result = least_squares(fun, parametrisation.z0, jac=jac, bounds=(parametrisation.lower, parametrisation.upper),
                                loss='soft_l1', f_scale=F_SCALE, method='trf', x_scale=1.0, xtol=1e-5, ftol=1e-6,
                                max_nfev=max_evaluations)
+        before, after = ([spread(bag, stacked) for bag, stacked in zip(bags, per_bag)]
+                         for per_bag in evaluator.errors([parametrisation.z0, result.x]))
     finally:
         evaluator.close()
     fitted = parametrisation.params(result.x)
-    after = [full_errors(WalkerModel(fitted), bag) for bag in bags]
     nuisance = sum(basis.shape[1] for basis in evaluator.starts)
     params, correlation, notes = _statistics(parametrisation, result, evaluator.clusters, nuisance)
     converged = result.status > 0
