@@ -10,7 +10,8 @@ Open-loop drift must not dominate the residuals, so the bag is cut into segments
 started from the measured state (pose and speed from a local linear fit of the truth around its start,
 the caster trailing the last measured direction of travel). Residuals are the differences truth −
 model at every truth sample of a segment, in pose (x, y, yaw) and, where the truth has a twist, in
-velocity (v_forward, v_left, yaw_rate), each divided by its SCALES entry.
+velocity (v_forward, v_left, yaw_rate), each divided by its SCALES entry; the directions in which a
+segment's residuals move with its (noisy) start state are projected out (START_STEPS).
 
 Frames: the truth (nav_msgs/Odometry or geometry_msgs/PoseStamped, REP 105: odom x = y_w, y = −x_w,
 yaw = θ_w, twist in base_link) is aligned so that its first pose is the origin of the model's odom
