@@ -474,7 +474,7 @@ class Evaluator:
     workers (spawned; each holds the bags and computes the blocks of a few segments) or in this process."""
 
     def __init__(self, bags: list[BagData], parametrisation: Parametrisation, jobs: int):
-        self.bags, self.parametrisation, self.jobs = bags, parametrisation, jobs
+        self.bags = bags
         total = sum(len(bag.segments) for bag in bags)
         per_unit = max(1, math.ceil(total / (4 * jobs))) if jobs > 1 else total
         self.units = [(b, tuple(range(k, min(k + per_unit, len(bag.segments)))))
@@ -492,8 +492,12 @@ class Evaluator:
         if jobs > 1:
             self._pool = multiprocessing.get_context('spawn').Pool(
                 jobs, initializer=_init_worker, initargs=(bags, parametrisation.base, parametrisation.names))
-        self.starts = [basis for block in self._map(_unit_starts, self.units) for basis in block]
-        """per segment, the residual directions of its start state (projected out)"""
+        try:
+            self.starts = [basis for block in self._map(_unit_starts, self.units) for basis in block]
+            """per segment, the residual directions of its start state (projected out)"""
+        except BaseException:
+            self.close()
+            raise
 
     def _map(self, function, tasks: list) -> list:
         return self._pool.map(function, tasks, chunksize=1) if self._pool else list(map(function, tasks))
@@ -525,9 +529,9 @@ class Evaluator:
         return out
 
     def close(self) -> None:
-        """Stop the workers."""
+        """Stop the workers (at once: no task of theirs is pending once a call has returned or raised)."""
         if self._pool is not None:
-            self._pool.close()
+            self._pool.terminate()
             self._pool.join()
             self._pool = None
 
