@@ -1,5 +1,7 @@
-"""identify: fit the walker's parameters so that the model, driven by the recorded handle wrenches,
-reproduces the measured motion of the bags (wheel odometry or motion capture).
+"""identify: fit the walker's parameters to bags of its handle wrenches and its measured motion.
+
+The model, driven by the recorded wrenches, is made to reproduce the measured motion (wheel odometry
+or motion capture).
 
 The shell around ``walker_dynamics.identify``: reads the parameters files with model_node's own code
 (``offline.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
