@@ -663,8 +663,13 @@ def overlay_yaml(result: FitResult, node_name: str = 'model_node') -> str:
     values = {name: float(f'{value:.6g}') for name, value in result.determined.items()}
     skipped = [p.name for p in result.params if p.status == 'undetermined']
     header = '# Walker parameters identified from bags (walker_dynamics identify); load after the start files.\n'
+    weak = [p.name for p in result.params if p.status == 'poorly determined']
     if skipped:
         header += f'# Not determined by the bags, left out: {", ".join(skipped)}\n'
+    if weak:
+        header += f'# Poorly determined (see report.md): {", ".join(weak)}\n'
+    if not result.converged:
+        header += '# The fit did NOT converge (see report.md)\n'
     return header + yaml.safe_dump({node_name: {'ros__parameters': {'model': values}}}, sort_keys=False)
 
 
