@@ -40,6 +40,7 @@ setup(
             'replay = walker_dynamics.tools.replay:main',
             'offline = walker_dynamics.tools.offline:main',
             'demo = walker_dynamics.tools.demo:main',
+            'identify = walker_dynamics.tools.identify_cli:main',
         ],
     },
 )
