@@ -25,7 +25,10 @@ from walker_dynamics.tools.offline import load_settings, wrench_samples
 from walker_dynamics.scenario import Scenario
 
 REPO = Path(__file__).resolve().parent.parent
-START_FILES = [REPO / 'config' / 'walker.yaml', REPO / 'config' / 'wet_floor.yaml']
+START_FILES = [REPO / 'config' / name for name in ('walker.yaml', 'wet_floor.yaml', 'quasi_static.yaml')]
+# The walker of these bags and of the fit has no load transfer (z1 = z2 = 0): with it (the shipped 0.45/0.08 m) the
+# same fit still recovers m1, mu, I1 within 5 % and mu_n within 10 %, but leaves 21 mm RMS instead of 5 mm (the
+# segments' start states carry no swivel rate or slide; see the closing note of issue 10).
 """What the team starts from: the placeholders, on their slippery floor."""
 TRUE = {'m1': 11.5, 'mu': 0.022, 'v1': 0.25, 'I1': 1.05, 'k': 0.013, 'mu_n': 0.12}
 """The walker the bags come from: +28 %, −27 %, +25 %, +28 %, +30 %, −20 % off the start values."""
