@@ -44,6 +44,6 @@ model_node:
     base_frame_id: base_link
     pose_covariance_diagonal: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e+6, 1.0e+6, 1.0e-2]    # x y z roll pitch yaw
     twist_covariance_diagonal: [1.0e-3, 1.0e-3, 1.0e+6, 1.0e+6, 1.0e+6, 1.0e-2]
-    input_qos_depth: 5         # wrench subscriptions: best effort, keep last
+    input_qos_depth: 50        # wrench subscriptions: best effort, keep last (50: 25 ms at 2 kHz, a look-ahead's pause)
     output_qos_depth: 10       # outputs: reliable, keep last
     diagnostics_period: 1.0    # s

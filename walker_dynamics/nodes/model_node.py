@@ -102,7 +102,8 @@ NODE_PARAMETERS = (
           'variances of x, y, z (m²), roll, pitch, yaw (rad²) of the odometry pose', live=True),
     Param('twist_covariance_diagonal', list(_OUTPUT_DEFAULTS.twist_covariance_diagonal), 'floats6',
           'variances of the odometry twist (m²/s², rad²/s²)', live=True),
-    Param('input_qos_depth', 5, 'int', 'keep-last depth of the wrench subscriptions (best effort)'),
+    Param('input_qos_depth', 50, 'int', 'keep-last depth of the wrench subscriptions (best effort): holds the samples '
+          'that arrive while a tick and its look-ahead run (25 ms at 2 kHz)'),
     Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
     Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
     Param('horizon_period', _HORIZON_DEFAULTS.period, 'float',
