@@ -163,3 +163,7 @@ def main() -> int:
     print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}); '
           f'model steps {model:.0f}x (target >= 3000x: {"met" if model >= 3000 else "not met"})')
     return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
