@@ -88,22 +88,36 @@ def constants(p) -> Constants:
 
 
 @kernel
-def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
-    """M, C and the contact rows at (q, q̇)."""
+def com_kinematics(c: Constants, q: Sequence[float], qd: Sequence[float]) -> tuple:
+    """The kinematics of the two centres of mass at (q, q̇), global axes: sin/cos of θ_w, θ_c and
+    θ_c − θ_w; ∂(COM 1)/∂θ_w (g1); ∂(COM 2)/∂θ_w (j2, hinge plus caster-COM part) and −∂(COM 2)/∂θ_c (e);
+    the velocity-product accelerations J̇·q̇ of COM 1 (a1) and COM 2 (b2)."""
     _, _, th_w, th_c = q
-    xd, yd, thd_w, thd_c = qd
+    _, _, thd_w, thd_c = qd
     sw, cw = math.sin(th_w), math.cos(th_w)
     sc, cc = math.sin(th_c), math.cos(th_c)
     sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
     cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
-    m1, m2, u1, v1, u2, v2, xc, yc, lc = c.m1, c.m2, c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
-    inertia1, inertia2, track = c.I1, c.I2, c.L
-
-    # ∂(COM 1)/∂θ_w, and the parts of ∂(COM 2)/∂(θ_w, θ_c): hinge (h) and caster-COM (e) terms.
+    u1, v1, u2, v2, xc, yc = c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c
     g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
     hx, hy = -xc * sw - yc * cw, xc * cw - yc * sw
     ex, ey = -u2 * cd - v2 * sd, u2 * sd - v2 * cd
-    j2x, j2y = hx + ex, hy + ey
+    w2 = thd_w * thd_w
+    rel_w = thd_w - thd_c
+    a2 = rel_w * rel_w
+    a1x, a1y = -w2 * (u1 * cw - v1 * sw), -w2 * (u1 * sw + v1 * cw)
+    b2x = -w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
+    b2y = -w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
+    return sw, cw, sc, cc, sd, cd, g1x, g1y, hx + ex, hy + ey, ex, ey, a1x, a1y, b2x, b2y
+
+
+@kernel
+def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
+    """M, C and the contact rows at (q, q̇)."""
+    xd, yd, thd_w, thd_c = qd
+    sw, cw, sc, cc, sd, cd, g1x, g1y, j2x, j2y, ex, ey, a1x, a1y, b2x, b2y = com_kinematics(c, q, qd)
+    m1, m2, u2, v2, xc, yc, lc = c.m1, c.m2, c.u2, c.v2, c.x_c, c.y_c, c.L_c
+    inertia1, inertia2, track = c.I1, c.I2, c.L
     i2_com = inertia2 - m2 * (u2 * u2 + v2 * v2)
 
     m = m1 + m2
@@ -116,13 +130,7 @@ def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     m44 = m2 * (ex * ex + ey * ey) + i2_com
     mass = ((m, 0.0, m13, m14), (0.0, m, m23, m24), (m13, m23, m33, m34), (m14, m24, m34, m44))
 
-    # C = Σ m Jᵀ (J̇ q̇): centripetal accelerations of the two centres of mass.
-    w2 = thd_w * thd_w
-    rel_w = thd_w - thd_c
-    a2 = rel_w * rel_w
-    a1x, a1y = -w2 * (u1 * cw - v1 * sw), -w2 * (u1 * sw + v1 * cw)
-    b2x = -w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
-    b2y = -w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
+    # C = Σ m Jᵀ (J̇ q̇): the centripetal accelerations (a1, b2) of the two centres of mass.
     coupling = (m1 * a1x + m2 * b2x,
                 m1 * a1y + m2 * b2y,
                 m1 * (g1x * a1x + g1y * a1y) + m2 * (j2x * b2x + j2y * b2y),
@@ -185,32 +193,20 @@ def load_transfer(c: Constants, q: Sequence[float], qd: Sequence[float], qdd: Se
     Horizontal forces change no vertical balance: N1 + N2 + N3 stays. A forward acceleration takes
     load off the caster onto the rear wheels, a turn moves it to the outer rear wheel.
     """
-    _, _, th_w, th_c = q
-    _, _, thd_w, thd_c = qd
     xdd, ydd, thdd_w, thdd_c = qdd
-    sw, cw = math.sin(th_w), math.cos(th_w)
-    sc, cc = math.sin(th_c), math.cos(th_c)
-    sd = sc * cw - cc * sw          # sin(θ_c − θ_w)
-    cd = cc * cw + sc * sw          # cos(θ_c − θ_w)
-    u1, v1, u2, v2, xc, yc, lc = c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
-    # global COM accelerations: J·q̈ + J̇·q̇ (the same Jacobians as ``terms``)
-    g1x, g1y = -u1 * sw - v1 * cw, u1 * cw - v1 * sw
-    hx, hy = -xc * sw - yc * cw, xc * cw - yc * sw
-    ex, ey = -u2 * cd - v2 * sd, u2 * sd - v2 * cd
-    w2 = thd_w * thd_w
-    rel_w = thd_w - thd_c
-    a2 = rel_w * rel_w
-    a1x = xdd + g1x * thdd_w - w2 * (u1 * cw - v1 * sw)
-    a1y = ydd + g1y * thdd_w - w2 * (u1 * sw + v1 * cw)
-    b2x = xdd + (hx + ex) * thdd_w - ex * thdd_c - w2 * (xc * cw - yc * sw) - a2 * (u2 * sd - v2 * cd)
-    b2y = ydd + (hy + ey) * thdd_w - ey * thdd_c - w2 * (xc * sw + yc * cw) - a2 * (u2 * cd + v2 * sd)
+    sw, cw, sc, cc, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = com_kinematics(c, q, qd)
+    # global COM accelerations: J·q̈ + J̇·q̇ (the Jacobians of ``terms``)
+    a1x = xdd + g1x * thdd_w + c1x
+    a1y = ydd + g1y * thdd_w + c1y
+    b2x = xdd + j2x * thdd_w - ex * thdd_c + c2x
+    b2y = ydd + j2y * thdd_w - ey * thdd_c + c2y
     # into frame-1 axes (x along the axle, y forward)
     f1x, f1y = c.m1 * (cw * a1x + sw * a1y), c.m1 * (-sw * a1x + cw * a1y)
     f2x, f2y = c.m2 * (cw * b2x + sw * b2y), c.m2 * (-sw * b2x + cw * b2y)
     # moments of the inertial forces −m·a at height z about the rear axle (x) and about frame-1 y
     moment_x = c.z1 * f1y + c.z2 * f2y
     moment_y = -(c.z1 * f1x + c.z2 * f2x)
-    x_p, y_p = xc + lc * sc, yc + lc * cc
+    x_p, y_p = c.x_c + c.L_c * sc, c.y_c + c.L_c * cc
     dn1 = -moment_x / y_p
     ddiff = (2.0 / c.L) * (x_p * dn1 - moment_y)       # change of N2 − N3
     return (normal[0] + dn1, normal[1] + 0.5 * (-dn1 + ddiff), normal[2] + 0.5 * (-dn1 - ddiff))
