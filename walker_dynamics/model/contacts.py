@@ -40,16 +40,6 @@ ROLLING = (Contact.CASTER_ROLL, Contact.LEFT_ROLL, Contact.RIGHT_ROLL)
 ALL = tuple(Contact)
 
 
-def mode_from_sticking(sticking: tuple[bool, ...]) -> Mode:
-    """The slip-mode flags of a contact configuration (a lateral contact that does not stick slides)."""
-    mode = Mode(0)
-    if not sticking[Contact.REAR_LATERAL]:
-        mode |= Mode.REAR_SLIDING
-    if not sticking[Contact.CASTER_LATERAL]:
-        mode |= Mode.CASTER_SLIDING
-    return mode
-
-
 @kernel
 def limits(mu: float, mu_n: float, normal: tuple[float, float, float]) -> tuple[float, ...]:
     """Friction limit of each contact in N from the normal forces (N1, N2, N3); a lifted wheel gives 0."""
