@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
+import rclpy
 
 from walker_dynamics import processes
 
@@ -71,6 +72,16 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> ColconInstall:
     return _BUILDS['install']
 
 
+@pytest.fixture
+def ros():
+    """rclpy initialised (default context) for one test, shut down after it."""
+    rclpy.init()
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
 @contextlib.contextmanager
 def running(command: list[str], env: dict[str, str], log_path: Path) -> Iterator[subprocess.Popen]:
     """Run ``command`` (output to ``log_path``) for the block; SIGINT, then kill, on the way out.
@@ -88,7 +99,6 @@ def running(command: list[str], env: dict[str, str], log_path: Path) -> Iterator
 
 def spin_until(node, predicate: Callable[[], bool], timeout: float, executor=None) -> bool:
     """Spin ``node`` until ``predicate()`` holds or ``timeout`` s passed; returns predicate()."""
-    import rclpy
     deadline = time.monotonic() + timeout
     while not predicate():
         if time.monotonic() > deadline:

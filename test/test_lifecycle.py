@@ -16,7 +16,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from graph_clients import NodeClient
-from ros_fixtures import REPO, colcon_install, running  # noqa: F401 (fixture)
+from ros_fixtures import REPO, colcon_install, ros, running  # noqa: F401 (fixtures)
 from walker_dynamics.can import InvalidCanParameterError
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
@@ -28,15 +28,6 @@ pytestmark = pytest.mark.ros
 CONFIG = REPO / 'config' / 'walker.yaml'
 QUIET = 0.5
 """s of spinning in which an inactive node must publish nothing (a behaviour check, not a timing one)."""
-
-
-@pytest.fixture
-def ros():
-    rclpy.init()
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
 
 
 def test_model_node_goes_through_every_transition_and_publishes_only_while_active(
@@ -125,7 +116,7 @@ class DriverGraph:
             node.destroy_node()
 
 
-def test_can_driver_goes_through_every_transition_and_publishes_only_while_active(ros):
+def test_can_driver_goes_through_every_transition_and_publishes_only_while_active(ros):  # noqa: F811 (fixture)
     graph = DriverGraph(autostart=False)
     client, wrenches = graph.client, graph.wrenches
     try:
@@ -152,7 +143,7 @@ def test_can_driver_goes_through_every_transition_and_publishes_only_while_activ
         graph.destroy()
 
 
-def test_autostart_gives_an_active_driver(ros):
+def test_autostart_gives_an_active_driver(ros):  # noqa: F811 (fixture)
     graph = DriverGraph()
     try:
         assert graph.client.state() == 'active'
@@ -162,7 +153,7 @@ def test_autostart_gives_an_active_driver(ros):
 
 
 @pytest.mark.parametrize('interface', ['socketcan', 'no_such_interface'])
-def test_a_bus_that_cannot_open_fails_configure_and_the_node_stays_unconfigured(ros, interface):
+def test_a_bus_that_cannot_open_fails_configure_and_the_node_stays_unconfigured(ros, interface):  # noqa: F811 (fixture)
     driver = CanDriverNode(parameter_overrides=[Parameter('interface', value=interface),
                                                 Parameter('channel', value='nonexistent_can9'),
                                                 Parameter('autostart', value=False)])
@@ -181,7 +172,7 @@ def test_a_bus_that_cannot_open_fails_configure_and_the_node_stays_unconfigured(
         probe.destroy_node()
 
 
-def test_a_bus_that_cannot_open_with_autostart_raises_naming_the_interface(ros):
+def test_a_bus_that_cannot_open_with_autostart_raises_naming_the_interface(ros):  # noqa: F811 (fixture)
     with pytest.raises(InvalidCanParameterError, match="'interface': cannot open socketcan:nonexistent_can9"):
         CanDriverNode(parameter_overrides=[Parameter('interface', value='socketcan'),
                                            Parameter('channel', value='nonexistent_can9')])

@@ -20,7 +20,7 @@ from std_msgs.msg import UInt8
 from std_srvs.srv import Trigger
 
 from graph_clients import NodeClient
-from ros_fixtures import REPO, colcon_install, running  # noqa: F401 (fixture)
+from ros_fixtures import REPO, colcon_install, ros, running  # noqa: F401 (fixtures)
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
 from walker_dynamics.engine import HANDLES, DropReason, ModelRunner, RunnerConfig
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
@@ -37,15 +37,6 @@ WET_MU_N = yaml.safe_load((REPO / 'config' / 'wet_floor.yaml').read_text(encodin
 SHOVE = np.array([6.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 """N on each handle to the right: below tipping, beyond the wet floor's lateral grip, within the dry one's."""
 REAR_SLIDING = 0b001
-
-
-@pytest.fixture
-def ros():
-    rclpy.init()
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
 
 
 def test_model_runner_update_keeps_the_state_and_changes_the_outcome():
@@ -152,7 +143,7 @@ def test_model_node_refuses_a_live_value_that_breaks_a_model_rule(colcon_install
             node.destroy_node()
 
 
-def test_can_driver_bias_and_sign_changes_show_in_the_published_wrench(ros):
+def test_can_driver_bias_and_sign_changes_show_in_the_published_wrench(ros):  # noqa: F811 (fixture)
     left = [10.0, -4.0, 2.0, 0.5, -0.25, 0.125]
     channel = 'live' + ''.join(random.choices(string.ascii_lowercase, k=10))
     bus = [Parameter('channel', value=channel)]
