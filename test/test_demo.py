@@ -100,6 +100,25 @@ def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
     assert processes_mentioning(str(tmp_path)) == []
 
 
+def test_a_ctrl_c_lost_inside_a_finalizer_still_stops_the_demo(monkeypatch):
+    """The CI failure of stop 14: SIGINT landed in rclpy's ``Future.__del__``, Python dropped the
+    KeyboardInterrupt, and the demo ran to the end with exit 0. The flag the loops check survives."""
+    from walker_dynamics.tools import demo
+
+    class Finalized:
+        def __del__(self):
+            demo._on_ctrl_c(signal.SIGINT, None)
+
+    lost = []
+    monkeypatch.setattr(sys, 'unraisablehook', lambda unraisable: lost.append(unraisable.exc_type))
+    monkeypatch.setattr(demo._CtrlC, 'seen', False)
+    demo._CtrlC.check()  # no Ctrl-C yet: nothing happens
+    Finalized()          # Ctrl-C inside a finalizer: Python drops its KeyboardInterrupt
+    assert lost == [KeyboardInterrupt]
+    with pytest.raises(KeyboardInterrupt):
+        demo._CtrlC.check()
+
+
 @pytest.mark.parametrize('option, value', [('--profile', 'no_such_profile.yaml'),
                                            ('--scenario', 'no_such_scenario.yaml'),
                                            ('--sensor-rate', '0')])

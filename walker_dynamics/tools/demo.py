@@ -123,6 +123,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
             start = time.monotonic()
             while (elapsed := time.monotonic() - start) < scenario.duration + 0.3:
                 executor.spin_once(timeout_sec=0.01)
+                _CtrlC.check()
                 if model.poll() is not None:
                     raise RuntimeError(f'model_node exited with {model.returncode}; see {model_log}')
                 progress.update(min(elapsed, scenario.duration), _status(latest))
@@ -133,6 +134,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
             end = time.monotonic() + 0.3
             while time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.02)
+                _CtrlC.check()
             return dict(recorder.counts)
     finally:
         processes.stop(model, STOP_TIMEOUT)
@@ -142,10 +144,18 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
 
 
 class _CtrlC:
-    """Whether Ctrl-C came: a KeyboardInterrupt raised inside an rclpy callback can reach main as
-    another exception (pybind11 turns it into "RuntimeError: Unable to convert call argument")."""
+    """Whether Ctrl-C came. The KeyboardInterrupt the handler raises can be lost: raised inside an
+    rclpy callback it reaches main as another exception (pybind11: "RuntimeError: Unable to convert
+    call argument"), raised inside a ``__del__`` Python prints and drops it. So every loop and every
+    stage also checks the flag (``check``)."""
 
     seen = False
+
+    @classmethod
+    def check(cls) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came, even if its first KeyboardInterrupt was lost."""
+        if cls.seen:
+            raise KeyboardInterrupt
 
 
 def _on_ctrl_c(signum: int, frame) -> None:
@@ -165,6 +175,7 @@ def _wait_for_model(executor, recorder, model: subprocess.Popen, model_log: Path
             raise RuntimeError(f'model_node did not come up within {MODEL_START_TIMEOUT:g} s; '
                                f'see {model_log}')
         executor.spin_once(timeout_sec=0.05)
+        _CtrlC.check()
 
 
 def _status(latest: dict) -> str:
@@ -214,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
           f'outputs in {out}', flush=True)
     try:
         counts = record(args, params, scenario, bag, out / 'model_node.log')
+        _CtrlC.check()
         print('demo: recorded ' + ', '.join(f'{topic} {n}' for topic, n in sorted(counts.items())),
               flush=True)
         if args.sample_out:
@@ -221,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
         result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True)
+        _CtrlC.check()
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)
         return EXIT_INVALID
