@@ -27,8 +27,8 @@ import math
 
 from .contacts import limits
 from .jit import kernel
-from .linalg import constrained_solve, dot4, factor4, project_velocity
-from .terms import constants, load_transfer, loads, terms
+from .linalg import columns5, constrained_solve, dot4, factor4, project_velocity
+from .terms import com_kinematics, constants, loads, terms, transferred
 
 OK = 0
 """Status of a step: done."""
@@ -131,12 +131,19 @@ def applied(c, t, handle, qd, sticking, fixed) -> tuple:
 @kernel
 def solve(c, t, handle, qd, sticking, fixed) -> tuple:
     """(q̈, five contact forces) with the sticking contacts as constraints, the others at ``fixed``."""
+    mass_factor = factor4(t.mass)
+    return factored(c, t, mass_factor, columns5(mass_factor, t.rows, sticking), handle, qd, sticking, fixed)
+
+
+@kernel
+def factored(c, t, mass_factor, columns, handle, qd, sticking, fixed) -> tuple:
+    """``solve`` with M factored and the columns M⁻¹·aᵢ of the sticking rows given (linalg.columns5)."""
     r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed)
     cp = t.coupling
     rhs = (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3])
     rd = t.rows_dot_qd
     targets = (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
-    qdd, multipliers = constrained_solve(factor4(t.mass), rhs, t.rows, sticking, targets, c.regularization)
+    qdd, multipliers = constrained_solve(mass_factor, columns, rhs, t.rows, sticking, targets, c.regularization)
     forces = (multipliers[0] if sticking[0] else fixed[0], multipliers[1] if sticking[1] else fixed[1],
               multipliers[2] if sticking[2] else fixed[2], multipliers[3] if sticking[3] else fixed[3],
               multipliers[4] if sticking[4] else fixed[4])
@@ -157,21 +164,26 @@ def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
 
     Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load`` and
     this is one solve. With it, N depends on q̈ (``terms.load_transfer``) and q̈ on N through the
-    friction limits: a fixed-point iteration, which contracts by about μ·z/L per round.
+    friction limits: a fixed-point iteration, which contracts by about μ·z/L per round. It stops
+    at the first N whose q̈ moves it by LOAD_TOLERANCE or less (rolling: two solves).
     """
     normal = load.normal
     limit = limits(c.mu, c.mu_n, normal)
-    qdd, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
+    mass_factor = factor4(t.mass)
+    columns = columns5(mass_factor, t.rows, sticking)
+    qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
     if c.z1 == 0.0 and c.z2 == 0.0:
         return qdd, forces, normal, limit
+    kinematics = com_kinematics(c, q, qd)
     for _ in range(LOAD_ITERATIONS):
-        moved = load_transfer(c, q, qd, qdd, load.normal)
+        moved = transferred(c, kinematics, qdd, load.normal)
         change = max(abs(moved[0] - normal[0]), max(abs(moved[1] - normal[1]), abs(moved[2] - normal[2])))
-        normal = moved
-        limit = limits(c.mu, c.mu_n, normal)
-        qdd, forces = solve(c, t, load.handle, qd, sticking, fixed_forces(limit, directions))
         if not change > LOAD_TOLERANCE:
             break
+        normal = moved
+        limit = limits(c.mu, c.mu_n, normal)
+        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking,
+                               fixed_forces(limit, directions))
     return qdd, forces, normal, limit
 
 

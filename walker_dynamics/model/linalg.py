@@ -82,17 +82,17 @@ def columns5(mass_factor, rows, active) -> tuple:
 
 
 @kernel
-def constrained_solve(mass_factor, rhs, rows, active, targets, regularization: float) -> tuple:
+def constrained_solve(mass_factor, columns, rhs, rows, active, targets, regularization: float) -> tuple:
     """(x, f): the KKT system  M·x = rhs + Σ_active rᵢ·fᵢ,  rᵢ·x = targetsᵢ (i active).
 
-    ``mass_factor`` is ``factor4(M)``; ``rows`` the five contact rows, ``active`` five flags,
-    ``targets`` five values (those of inactive rows unused); f holds 0 for the inactive rows.
-    ``regularization`` (relative to the mean diagonal of R·M⁻¹·Rᵀ) mixes a little compliance into
-    the constraints, which keeps redundant ones solvable and changes independent ones by that
-    relative amount only.
+    ``mass_factor`` is ``factor4(M)``, ``columns`` the M⁻¹·rᵢ of the active rows (``columns5``): a
+    system solved for several right-hand sides (the load-transfer fixed point) factors once.
+    ``rows`` are the five contact rows, ``active`` five flags, ``targets`` five values (those of
+    inactive rows unused); f holds 0 for the inactive rows. ``regularization`` (relative to the mean
+    diagonal of R·M⁻¹·Rᵀ) mixes a little compliance into the constraints, which keeps redundant ones
+    solvable and changes independent ones by that relative amount only.
     """
     x = solve4(mass_factor, rhs)
-    columns = columns5(mass_factor, rows, active)
     forces = _schur_solve(rows, columns, active, targets, x, regularization)
     for i in range(5):
         if active[i]:

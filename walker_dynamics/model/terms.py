@@ -193,8 +193,16 @@ def load_transfer(c: Constants, q: Sequence[float], qd: Sequence[float], qdd: Se
     Horizontal forces change no vertical balance: N1 + N2 + N3 stays. A forward acceleration takes
     load off the caster onto the rear wheels, a turn moves it to the outer rear wheel.
     """
+    return transferred(c, com_kinematics(c, q, qd), qdd, normal)
+
+
+@kernel
+def transferred(c: Constants, kinematics: tuple, qdd: Sequence[float],
+                normal: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``load_transfer`` with ``kinematics = com_kinematics(c, q, q̇)`` given (the fixed point of
+    ``integrator.solve_loaded`` evaluates it at one (q, q̇) for several q̈)."""
     xdd, ydd, thdd_w, thdd_c = qdd
-    sw, cw, sc, cc, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = com_kinematics(c, q, qd)
+    sw, cw, sc, cc, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = kinematics
     # global COM accelerations: J·q̈ + J̇·q̇ (the Jacobians of ``terms``)
     a1x = xdd + g1x * thdd_w + c1x
     a1y = ydd + g1y * thdd_w + c1y
