@@ -107,7 +107,9 @@ def test_a_predicted_lift_gives_its_time_and_the_warning_bit():
 
 @pytest.mark.parametrize('changes, name', [
     (dict(period=-0.1), 'horizon_period'), (dict(horizon=0.0), 'horizon_s'), (dict(path_dt=3.0), 'horizon_dt'),
-    (dict(step=0.007), 'horizon_dt'), (dict(horizon=2.01), 'horizon_s'), (dict(step=math.nan), 'horizon_step')])
+    (dict(step=0.007), 'horizon_dt'), (dict(horizon=2.01), 'horizon_s'), (dict(step=math.nan), 'horizon_step'),
+    (dict(trend=-0.1), 'horizon_trend_s'), (dict(trend=2.5), 'horizon_trend_s'),
+    (dict(trend_window=0.0), 'horizon_trend_window')])
 def test_invalid_horizon_settings_name_the_parameter(changes, name):
     with pytest.raises(InvalidHorizonParameterError) as error:
         HorizonConfig(**changes)
@@ -218,37 +220,108 @@ def predicted_at(table, field: str, event_t: float) -> tuple[float, float]:
     return float(table['lookahead_t'][row]), float(table['lookahead_t'][row] + table[field][row])
 
 
-@pytest.mark.xfail(strict=True, reason='issue 9 target not met with load transfer (z1, z2 > 0): on the ramped lean the '
-                   'last hold prediction, 0.03 s before the lift, is 0.11 s late (target 0.1 s); the hold path '
-                   'keeps the still-growing wrench constant')
+def assert_warned_ahead(table, event_bit: int, warning_bit: int, field: str) -> float:
+    """The one rise of ``event_bit``: ``warning_bit`` is up at least one horizon period before it and
+    stays up until it; the last prediction made before it gives its time within 0.1 s. Returns the lead."""
+    from walker_dynamics.tools.offline import warnings_ahead
+    [(onset, first)] = warnings_ahead(table['slip_mode'], event_bit, warning_bit)
+    assert first >= 0, 'the warning was not up at the event'
+    event = table['t'][onset]
+    lead = event - table['t'][first]
+    assert HORIZON.period - 0.01 <= lead <= HORIZON.horizon, f'event at {event:.3f} s, warned {lead:.3f} s before'
+    made, predicted = predicted_at(table, field, event)
+    assert predicted > made and abs(predicted - event) <= 0.1, (made, predicted, event)
+    return lead
+
+
 def test_lift_is_predicted_before_the_lean_lifts_a_wheel(sample_lookahead):
     """Demo lean (13.0–13.4 s ramp): "lift predicted" is up before the lift-off and stays up until
-    it; the last prediction before it gives the lift-off time within 0.1 s."""
+    it; the last prediction before it gives the lift-off time within 0.1 s. With the shipped load
+    transfer the held lean alone is 0.11 s late: the trend roll-out makes it (test below)."""
     from walker_dynamics.nodes.messages import LIFTED_BIT
-    from walker_dynamics.tools.offline import warnings_ahead
     lifts = onsets(sample_lookahead, LIFTED_BIT)
     assert len(lifts) == 1 and 13.0 < lifts[0] < 14.4
-    [(onset, first)] = warnings_ahead(sample_lookahead['slip_mode'], LIFTED_BIT, LIFT_PREDICTED_BIT)
-    assert first >= 0, 'lift predicted was not up at the lift-off'
-    lead = lifts[0] - sample_lookahead['t'][first]
-    assert HORIZON.period - 0.01 <= lead <= HORIZON.horizon, f'lift at {lifts[0]:.3f} s, warned {lead:.3f} s before'
-    made, predicted = predicted_at(sample_lookahead, 'time_to_lift', lifts[0])
-    assert predicted > made and abs(predicted - lifts[0]) <= 0.1, (made, predicted, lifts[0])
+    assert_warned_ahead(sample_lookahead, LIFTED_BIT, LIFT_PREDICTED_BIT, 'time_to_lift')
 
 
-def test_slide_on_the_wet_floor_is_predicted_when_the_shove_breaks_the_rear_wheels_away(sample_lookahead):
-    """Demo shove on the wet floor (ramp 10.5–10.8 s): the held wrench of a tick is what the tick
-    itself integrated, so a slide that the growing shove causes is in the prediction of its own tick
-    (time 0, exactly when it happens) and the warning follows in the next tick, not before; no earlier
-    prediction of the ramp predicts a slide (the hold path keeps the shove at its current value)."""
+def test_slide_on_the_wet_floor_is_predicted_before_the_shove_breaks_the_rear_wheels_away(sample_lookahead):
+    """Demo shove on the wet floor (ramp 10.5–10.8 s): the held shove is below the break-away force
+    until the tick that slides, but it is still growing; the trend roll-out runs it on and warns
+    ahead, with the slide time within 0.1 s."""
     rear = onsets(sample_lookahead, 1)
-    assert 10.5 < rear[0] < 10.8
-    t, table = sample_lookahead['t'], sample_lookahead
-    at = np.flatnonzero(table['lookahead_t'] >= rear[0] - 1e-9)[0]
-    assert abs(table['lookahead_t'][at] + table['time_to_rear_slide'][at] - rear[0]) <= 0.1
-    assert table['time_to_rear_slide'][at] == 0.0
-    assert np.all(table['time_to_rear_slide'][t < rear[0] - 1e-9] == NONE)
-    assert table['slip_mode'][at + 1] & SLIDE_PREDICTED_BIT
+    assert len(rear) == 1 and 10.5 < rear[0] < 10.8
+    assert_warned_ahead(sample_lookahead, 1, SLIDE_PREDICTED_BIT, 'time_to_rear_slide')
+
+
+def test_without_the_trend_neither_warning_comes_ahead(sample_settings):
+    """What the trend roll-out adds: the same run with ``trend`` 0 warns of the slide only at the
+    tick that slides (lead 0) and gives the lift-off time more than 0.1 s late."""
+    import dataclasses
+
+    from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.tools.offline import run, warnings_ahead
+    settings = dataclasses.replace(sample_settings, horizon=dataclasses.replace(sample_settings.horizon, trend=0.0))
+    table = run(SAMPLE, settings, horizon=True).table
+    [(onset, first)] = warnings_ahead(table['slip_mode'], 1, SLIDE_PREDICTED_BIT)
+    assert first < 0 or table['t'][onset] - table['t'][first] < HORIZON.period - 0.01
+    lift = onsets(table, LIFTED_BIT)[0]
+    made, predicted = predicted_at(table, 'time_to_lift', lift)
+    assert predicted < made or abs(predicted - lift) > 0.1
+
+
+def test_warnings_are_followed_by_their_event_on_the_demo_run(sample_lookahead):
+    """Never crying wolf for long: of the 3,200 ticks of the demo run, under 1 % carry a slide (lift)
+    warning with no slide (lift) within the horizon after it (the trend extrapolates the end of a ramp)."""
+    from walker_dynamics.nodes.messages import LIFTED_BIT
+    t, mode = sample_lookahead['t'], sample_lookahead['slip_mode'].astype(int)
+    for warning, event in ((SLIDE_PREDICTED_BIT, 3), (LIFT_PREDICTED_BIT, LIFTED_BIT)):
+        happens = (mode & event) != 0
+        false = [k for k in np.flatnonzero(mode & warning)
+                 if not happens[(t >= t[k] - 1e-9) & (t <= t[k] + HORIZON.horizon)].any()]
+        assert len(false) < 0.01 * len(t), (warning, len(false), t[false][:5])
+
+
+def test_the_trend_roll_out_is_the_model_run_forward_with_the_ramped_wrenches():
+    """A sideways push growing at 40 N/s per handle: the predicted lift time equals stepping the model with
+    the wrenches ramped at each step's midpoint (``trended``); the held push does not lift at all."""
+    from walker_dynamics.engine.lookahead import trended
+    start, growth = wrench(fx=-4.0), wrench(fx=-40.0)
+    predictor = Predictor(HORIZON)
+    state = MODEL.initial_state()
+    predictor.predict(MODEL.constants, state.packed, start - growth * HORIZON.period, start - growth * HORIZON.period,
+                      stamp=1.0 - HORIZON.period)
+    prediction = predictor.predict(MODEL.constants, state.packed, start, start, stamp=1.0)
+    wrenches, applied = np.concatenate([start, start]), np.empty(12)
+    rate = np.concatenate([growth, growth])
+    lifted_at = NONE
+    for n in range(HORIZON.trend_steps):
+        if state.lifted:
+            lifted_at = n * HORIZON.step
+            break
+        trended(wrenches, rate, (n + 0.5) * HORIZON.step, applied)
+        state = MODEL.step(state, applied[0:6], applied[6:12], HORIZON.step)
+    assert 0.0 < lifted_at < HORIZON.trend, 'the growing push lifts a wheel within the trend'
+    assert prediction.summary[TIME_TO_LIFT] == pytest.approx(lifted_at, abs=1e-12)
+    assert prediction.warning_bits & LIFT_PREDICTED_BIT
+    held = Predictor(HORIZON).predict(MODEL.constants, MODEL.initial_state().packed, start, start)
+    assert held.summary[TIME_TO_LIFT] == NONE
+
+
+def test_an_easing_push_trends_to_zero_never_to_a_pull():
+    from walker_dynamics.engine.lookahead import trended
+    wrenches = np.array([10.0, -4.0, -20.0, 0.0, 0.5, 0.0] * 2)
+    rate = np.array([-100.0, 100.0, 10.0, 3.0, 0.0, 0.0] * 2)
+    out = np.empty(12)
+    trended(wrenches, rate, 0.3, out)
+    assert list(out[0:6]) == [0.0, 0.0, -17.0, pytest.approx(0.9), 0.5, 0.0]
+
+
+def test_a_steady_push_has_no_trend_and_predicts_as_held():
+    state = rolling_state()
+    trending, plain = Predictor(HORIZON), Predictor(HORIZON)
+    for k in range(4):
+        with_stamps = trending.predict(MODEL.constants, state.packed, PUSH, PUSH, stamp=k * HORIZON.period)
+    assert np.array_equal(with_stamps.summary, plain.predict(MODEL.constants, state.packed, PUSH, PUSH).summary)
 
 
 def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_settings, tmp_path):

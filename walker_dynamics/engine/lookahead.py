@@ -11,6 +11,12 @@ Two roll-outs from a packed state (``integrator.STATE_SIZE``), with the model's 
 Each writes a path of packed states every ``every`` steps (the release path also its rest state) and
 its times (s from now). The summary (``FIELDS``) is what a controller reads; every value is finite:
 a time is −1 (``NONE``) when the event does not happen within the horizon, 0 when it is the case now.
+
+A third, shorter roll-out only warns: **trend**, the wrenches going on changing at the rate they
+changed over the last ``trend_window`` s of predictions (a least-squares line), for ``trend`` s; a
+component on its way to zero stops there (a push that eases off is a release, not a pull). A shove or
+a lean that is still growing slides or lifts the walker before the held wrench would: the times to
+slide and to lift are the earliest of the hold and the trend roll-outs. The paths are not changed.
 """
 from __future__ import annotations
 
@@ -28,8 +34,8 @@ from walker_dynamics.parameters import ParameterError
 FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
           'min_n1', 'min_n2', 'min_n3')
 """The summary of a prediction, in order: s from now to the rear axle sliding, the caster sliding, a
-wheel lifting (N_i <= 0) on the hold path; m travelled by the rear-axle midpoint and s until at rest
-on the release path; N, the least N1 (caster), N2 (left rear), N3 (right rear) over the hold path."""
+wheel lifting (N_i <= 0), the earlier of the hold path and the trend roll-out; m travelled by the
+rear-axle midpoint and s until at rest on the release path; N, the least N1 (caster), N2 (left rear), N3 (right rear) over the hold path."""
 UNITS = ('s', 's', 's', 'm', 's', 'N', 'N', 'N')
 """Units of FIELDS."""
 POSE_X, POSE_Y, POSE_QZ, POSE_QW, POSE_MODE = range(5)
@@ -41,9 +47,9 @@ NONE = -1.0
 """A time of FIELDS whose event does not happen within the horizon (and stop_time of a walker still
 moving when the horizon ends; stop_distance is then the distance within the horizon)."""
 SLIDE_PREDICTED_BIT = 8
-"""/walker/slip_mode bit 3: the hold path slides an axle (rear or caster) within the horizon."""
+"""/walker/slip_mode bit 3: the hold path (or the trend roll-out) slides an axle, rear or caster."""
 LIFT_PREDICTED_BIT = 16
-"""/walker/slip_mode bit 4: the hold path lifts a wheel within the horizon."""
+"""/walker/slip_mode bit 4: the hold path (or the trend roll-out) lifts a wheel."""
 _REAR, _CASTER, _LIFTED = 1, 2, 4
 
 
@@ -54,12 +60,16 @@ class InvalidHorizonParameterError(ParameterError):
 @dataclass(frozen=True)
 class HorizonConfig:
     """The look-ahead settings: ``period`` s between predictions (0: off), ``horizon`` s predicted,
-    one path pose every ``path_dt`` s, model steps of ``step`` s (both multiples of the next)."""
+    one path pose every ``path_dt`` s, model steps of ``step`` s (both multiples of the next); the
+    trend roll-out ``trend`` s long (0: none), its rate from the predictions of the last
+    ``trend_window`` s."""
 
     period: float = 0.05
     horizon: float = 2.0
     path_dt: float = 0.05
     step: float = 0.005
+    trend: float = 0.3
+    trend_window: float = 0.15
 
     def __post_init__(self) -> None:
         """Raise InvalidHorizonParameterError naming the first bad setting."""
@@ -69,6 +79,8 @@ class HorizonConfig:
         _check('horizon_step', self.step, 1e-4 <= self.step <= self.path_dt, 'must lie in [1e-4 s, horizon_dt]')
         _check('horizon_dt', self.path_dt, _multiple(self.path_dt, self.step), 'must be a multiple of horizon_step')
         _check('horizon_s', self.horizon, _multiple(self.horizon, self.path_dt), 'must be a multiple of horizon_dt')
+        _check('horizon_trend_s', self.trend, 0.0 <= self.trend <= self.horizon, 'must lie in [0, horizon_s] (0: off)')
+        _check('horizon_trend_window', self.trend_window, 0.0 < self.trend_window <= 2.0, 'must lie in (0, 2] s')
 
     @property
     def enabled(self) -> bool:
@@ -84,6 +96,11 @@ class HorizonConfig:
     def every(self) -> int:
         """Model steps between two path poses."""
         return int(round(self.path_dt / self.step))
+
+    @property
+    def trend_steps(self) -> int:
+        """Model steps of the trend roll-out (0: none)."""
+        return int(round(self.trend / self.step))
 
 
 @dataclass(frozen=True)
@@ -107,29 +124,57 @@ class Prediction:
 
 
 class Predictor:
-    """Buffers and settings of the look-ahead kernel for one model (``constants``: WalkerModel.constants)."""
+    """Buffers and settings of the look-ahead kernel for one model (``constants``: WalkerModel.constants),
+    and the recent wrenches of its predictions that the trend roll-out extrapolates."""
 
     def __init__(self, config: HorizonConfig):
         self.config = config
-        rows = config.steps // config.every + 2
+        rows = max(config.steps, config.trend_steps) // config.every + 2
         self._hold = np.zeros((rows, STATE_SIZE))
         self._release = np.zeros((rows, STATE_SIZE))
         self._hold_times = np.zeros(rows)
         self._release_times = np.zeros(rows)
         self._summary = np.zeros(len(FIELDS))
         self._wrenches = np.zeros(12)
+        self._history: list[tuple[float, np.ndarray]] = []
 
-    def predict(self, constants: np.ndarray, state: np.ndarray, left, right) -> Prediction:
-        """Both roll-outs from packed ``state`` with (left, right) wrenches held (frame 1, N, N·m);
-        the arrays returned are copies."""
+    def forget(self) -> None:
+        """No trend until two predictions again (a reset, a clock that jumped back)."""
+        self._history.clear()
+
+    def predict(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float | None = None
+                ) -> Prediction:
+        """The roll-outs from packed ``state`` with (left, right) wrenches held (frame 1, N, N·m); with
+        ``stamp`` (s, the model time of ``state``) also the trend of the wrenches of the predictions
+        since ``stamp − trend_window``. The arrays returned are copies."""
         self._wrenches[0:6] = left
         self._wrenches[6:12] = right
-        n_hold, n_release = predict(constants, state, self._wrenches, self.config.step, self.config.steps,
-                                    self.config.every, self._hold, self._hold_times, self._release,
-                                    self._release_times, self._summary)
+        rate = self._rate(stamp)
+        n_hold, n_release = predict(constants, state, self._wrenches, rate,
+                                    self.config.trend_steps if rate.any() else 0, self.config.step,
+                                    self.config.steps, self.config.every, self._hold, self._hold_times,
+                                    self._release, self._release_times, self._summary)
         hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
         return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
                           release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy())
+
+    def _rate(self, stamp: float | None) -> np.ndarray:
+        """N/s (12): the least-squares slope of the wrenches over the predictions of the last
+        ``trend_window`` s and this one; zeros without a stamp, the trend off or a single point."""
+        if stamp is None or self.config.trend_steps == 0:
+            return np.zeros(12)
+        history = self._history
+        if history and history[-1][0] >= stamp:        # the clock went back or stood still
+            history.clear()
+        history.append((stamp, self._wrenches.copy()))
+        while history[0][0] < stamp - self.config.trend_window - 1e-9:
+            history.pop(0)
+        if len(history) < 2:
+            return np.zeros(12)
+        times = np.array([t for t, _ in history])
+        times -= times.mean()
+        values = np.array([w for _, w in history])
+        return times @ (values - values.mean(axis=0)) / (times @ times)
 
 
 def next_prediction(stamp: float, period: float) -> float:
@@ -159,9 +204,18 @@ def poses_of(states):
 
 
 @kernel
-def roll_out(p, state, wrenches, dt: float, steps: int, every: int, until_rest: bool, path, times,
+def trended(wrenches, rate, t: float, out) -> None:
+    """``out`` = wrenches + rate·t (N, N·m), a component that passes zero on its way there held at 0."""
+    for i in range(12):
+        value = wrenches[i] + rate[i] * t
+        out[i] = 0.0 if value * wrenches[i] < 0.0 else value
+
+
+@kernel
+def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_rest: bool, path, times,
              events) -> int:
-    """Step packed ``state`` under ``wrenches`` ``steps`` times (``until_rest``: stop once q̇ is 0).
+    """Step packed ``state`` ``steps`` times (``until_rest``: stop once q̇ is 0) under ``wrenches``
+    changing at ``rate`` (per s, ``trended`` at each step's midpoint; zeros: held).
 
     Writes the state every ``every`` steps into ``path`` rows (row 0: ``state``; a last row for the
     rest or a failed step when it falls between) and their times (s from now) into ``times``;
@@ -171,6 +225,7 @@ def roll_out(p, state, wrenches, dt: float, steps: int, every: int, until_rest: 
     """
     current = state.copy()
     after = np.empty(STATE_SIZE)
+    applied = wrenches.copy()
     for k in range(5):
         events[k] = NONE
     events[3] = 0.0
@@ -196,7 +251,8 @@ def roll_out(p, state, wrenches, dt: float, steps: int, every: int, until_rest: 
             events[4] = t
         if (until_rest and at_rest) or n == steps:
             break
-        if integrator.step_packed(p, current, wrenches, dt, after) != integrator.OK:
+        trended(wrenches, rate, (n + 0.5) * dt, applied)
+        if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
             break
         events[3] += math.hypot(after[0] - current[0], after[1] - current[1])
         current[:] = after
@@ -213,19 +269,24 @@ def roll_out(p, state, wrenches, dt: float, steps: int, every: int, until_rest: 
 
 
 @kernel
-def predict(p, state, wrenches, dt: float, steps: int, every: int, hold, hold_times, release, release_times,
-            summary) -> tuple:
-    """The hold and release roll-outs (see the module doc) and their summary (FIELDS) into the given
-    arrays (rows: steps // every + 2); returns the rows of each path."""
+def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, every: int, hold, hold_times,
+            release, release_times, summary) -> tuple:
+    """The release, trend (``trend_steps`` > 0, the wrenches changing at ``rate``) and hold roll-outs
+    (see the module doc) and their summary (FIELDS) into the given arrays (rows:
+    max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths."""
     events = np.empty(8)
-    n_release = roll_out(p, state, np.zeros(12), dt, steps, every, True, release, release_times, events)
+    zero = np.zeros(12)
+    n_release = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
     summary[STOP_DISTANCE] = events[3]
     summary[STOP_TIME] = events[4]
-    n_hold = roll_out(p, state, wrenches, dt, steps, every, False, hold, hold_times, events)
-    summary[TIME_TO_REAR_SLIDE] = events[0]
-    summary[TIME_TO_CASTER_SLIDE] = events[1]
-    summary[TIME_TO_LIFT] = events[2]
-    for i in range(3):
+    trend = np.full(3, NONE)
+    if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
+        roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
+        trend[:] = events[0:3]
+    n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
+    for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
+        held, trending = events[i], trend[i]
+        summary[TIME_TO_REAR_SLIDE + i] = held if trending < 0.0 or (0.0 <= held < trending) else trending
         summary[MIN_N1 + i] = events[5 + i]
     return n_hold, n_release
 

@@ -113,6 +113,11 @@ NODE_PARAMETERS = (
           's, one predicted pose every this long, (0, horizon_s], horizon_s a multiple of it'),
     Param('horizon_step', _HORIZON_DEFAULTS.step, 'float',
           's, model step of the look-ahead, [1e-4, horizon_dt], horizon_dt a multiple of it'),
+    Param('horizon_trend_s', _HORIZON_DEFAULTS.trend, 'float',
+          's, the look-ahead also runs the wrenches on at their recent rate of change this long, for the '
+          'slide and lift warnings, [0, horizon_s] (0: off)'),
+    Param('horizon_trend_window', _HORIZON_DEFAULTS.trend_window, 'float',
+          's, that rate is the slope of the wrenches of the predictions within this long, (0, 2]'),
     Param(AUTOSTART[0], AUTOSTART[1], 'bool', AUTOSTART[2]),
 )
 
@@ -214,7 +219,8 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
     if not values['diagnostics_period'] > 0.0:
         raise InvalidNodeParameterError('diagnostics_period', f'must be > 0 s, got {values["diagnostics_period"]!r}')
     horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
-                            path_dt=values['horizon_dt'], step=values['horizon_step'])
+                            path_dt=values['horizon_dt'], step=values['horizon_step'],
+                            trend=values['horizon_trend_s'], trend_window=values['horizon_trend_window'])
     return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
                         values['diagnostics_period'], horizon)
 
@@ -377,6 +383,8 @@ class ModelNode(ManagedNode):
         """No prediction yet: no warning bits, the next tick predicts."""
         self._warning_bits = 0
         self._next_prediction = -math.inf
+        if self._predictor is not None:
+            self._predictor.forget()
 
     def _predict(self, result: TickResult) -> None:
         """Look ahead from this tick's state with the wrenches the next tick integrates; publish the
@@ -385,7 +393,7 @@ class ModelNode(ManagedNode):
         self._next_prediction = next_prediction(result.stamp, settings.horizon.period)
         left, right = self._runner.used_wrenches(result.stale)
         packed = result.state.packed
-        prediction = self._predictor.predict(self._runner.model.constants, packed, left, right)
+        prediction = self._predictor.predict(self._runner.model.constants, packed, left, right, result.stamp)
         hold, release = self._paths
         try:
             messages = (hold.build(prediction.hold_poses, prediction.hold_times, result.stamp),

@@ -289,7 +289,7 @@ def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lo
     from that tick's state with the wrenches it integrated; its warning bits go into the slip_mode of
     the ticks after it (the node predicts after publishing). A clock jumping back forgets it."""
     if not horizon.enabled:
-        horizon = HorizonConfig(horizon=horizon.horizon, path_dt=horizon.path_dt, step=horizon.step)
+        horizon = dataclasses.replace(horizon, period=HorizonConfig.period)
     loop, predictor = ticks.loop, Predictor(horizon)
     published = np.full(len(loop), -1, np.int64)
     published[ticks.published] = np.arange(len(ticks.published))
@@ -300,6 +300,7 @@ def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lo
     for k in range(len(loop)):
         if loop.info[k, INFO_TIME_RESET]:
             bits, due = 0, -math.inf
+            predictor.forget()
         row = published[k]
         if row < 0:
             continue
@@ -307,7 +308,8 @@ def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lo
         stamp = loop.info[k, INFO_STAMP]
         if stamp >= due:
             due = next_prediction(stamp, horizon.period)
-            prediction = predictor.predict(model.constants, loop.states[k], loop.used[k, 0:6], loop.used[k, 6:12])
+            prediction = predictor.predict(model.constants, loop.states[k], loop.used[k, 0:6], loop.used[k, 6:12],
+                                           stamp)
             bits = prediction.warning_bits
             rows.append(row)
             predictions.append(prediction)
@@ -464,8 +466,8 @@ def lookahead_summary(table: dict[str, np.ndarray]) -> str:
                                  ('rear slide', int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT)):
         events = warnings_ahead(mode, event, warning)
         if events:
-            leads.append(f'{name} warned ' + ', '.join(f'{t[a] - t[b]:.2f}' if b >= 0 else 'not' for a, b in events)
-                         + ' s ahead')
+            leads.append(f'{name} ' + ', '.join(f'warned {t[a] - t[b]:.2f} s ahead' if b >= 0 else 'not warned'
+                                                for a, b in events))
     return (f'  look-ahead      {len(np.unique(table["lookahead_t"]))} predictions; '
             + '; '.join(leads or ['no slide or lift'])
             + f'; stopping distance up to {np.max(table["stop_distance"]):.2f} m')
