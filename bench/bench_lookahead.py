@@ -1,9 +1,10 @@
 """Benchmark of the look-ahead (issue 9), figures printed, never asserted (≤ ~30 s).
 
 1. One prediction (``engine.lookahead.Predictor.predict``: hold and release roll-outs, 2 s at 5 ms,
-   i.e. 400 steps each) from a walker rolling at walking pace under a forward push, compiled; then
-   the node's translation of it (two nav_msgs/Path filled in place, the summary, the MarkerArray).
-   Target ≤ 1 ms a prediction.
+   i.e. 400 steps each, plus the trend roll-out of the wrenches' recent rate, 60 steps) from a walker
+   rolling at walking pace under a forward push that varies, compiled; then its four messages as CDR
+   bytes (two nav_msgs/Path, the summary, the MarkerArray: nodes/lookahead_messages.py), as model_node
+   publishes them. Target ≤ 1 ms a prediction.
 2. model_node CPU (% of one core, from /proc, as bench/bench_node.py measures it) at 200 Hz × 2
    substeps with the look-ahead at 20 Hz (horizon_period 0.05) and with it off (0), in the same run:
    without input (at rest) and with both handles pushing forward at 100 Hz (rolling: full roll-outs).
@@ -31,30 +32,29 @@ INPUT_RATE_HZ = 100.0
 
 
 def prediction_figures(repeats: int) -> tuple[list[float], list[float], int, int]:
-    """(µs per prediction, µs per translation into messages, hold steps, release steps)."""
+    """(µs per prediction, µs per translation into messages, hold steps, release steps, trend steps)."""
     from walker_dynamics.engine.lookahead import HorizonConfig, Predictor
     from walker_dynamics.model import WalkerModel, WalkerParams
-    from walker_dynamics.nodes.messages import PathBuilder, lookahead_message, markers_message
+    from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
     params = WalkerParams.from_yaml(CONFIG)
     model, config = WalkerModel(params), HorizonConfig()
     state, push = model.initial_state(), np.array(WALK)
     for _ in range(400):
         state = model.step(state, push, push, config.step)
-    predictor = Predictor(config)
+    predictor, encoder = Predictor(config), LookaheadEncoder('odom')
     prediction = predictor.predict(model.constants, state.packed, push, push)       # compile / load
-    kernel, shell, paths = [], [], (PathBuilder('odom'), PathBuilder('odom'))
-    for _ in range(repeats):
+    kernel, shell = [], []
+    for k in range(repeats):
+        stamp = k * config.period
+        varying = push * (1.0 + 0.01 * (k % 2))              # a trend on every prediction (its worst case)
         started = time.perf_counter()
-        prediction = predictor.predict(model.constants, state.packed, push, push)
+        prediction = predictor.predict(model.constants, state.packed, varying, varying, stamp)
         middle = time.perf_counter()
-        paths[0].build(prediction.hold_poses, prediction.hold_times, 0.0)
-        paths[1].build(prediction.release_poses, prediction.release_times, 0.0)
-        lookahead_message(prediction.summary)
-        markers_message(state.packed, (*push, *push), prediction, params, 0.0, 'odom')
+        encoder.encode(prediction, state.packed, (*varying, *varying), params, stamp)
         kernel.append(1e6 * (middle - started))
         shell.append(1e6 * (time.perf_counter() - middle))
     release_steps = int(round(prediction.release_times[-1] / config.step))
-    return kernel, shell, config.steps, release_steps
+    return kernel, shell, config.steps, release_steps, config.trend_steps
 
 
 def cpu_seconds(pid: int) -> float:
@@ -125,11 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--repeats', type=int, default=300, help='predictions timed')
     parser.add_argument('--cpu-window', type=float, default=3.0, help='s per CPU measurement')
     args = parser.parse_args(argv)
-    kernel, shell, hold_steps, release_steps = prediction_figures(args.repeats)
-    print(f'one prediction ({hold_steps} hold steps + {release_steps} release steps, to rest or the horizon), '
-          'compiled: '
+    kernel, shell, hold_steps, release_steps, trend_steps = prediction_figures(args.repeats)
+    print(f'one prediction ({hold_steps} hold + {release_steps} release steps, to rest or the horizon, + '
+          f'{trend_steps} trend steps), compiled: '
           f'median {np.median(kernel):.0f} µs, p99 {np.percentile(kernel, 99):.0f} µs; '
-          f'its messages (2 Path, summary, MarkerArray): median {np.median(shell):.0f} µs, '
+          f'its messages as CDR (2 Path, summary, MarkerArray): median {np.median(shell):.0f} µs, '
           f'p99 {np.percentile(shell, 99):.0f} µs', flush=True)
     import rclpy
     rclpy.init()

@@ -3,7 +3,7 @@
 Decoding: random WrenchStamped messages serialized by rclpy (and the same bytes in big-endian CDR)
 decode to exactly what ``rclpy.serialization.deserialize_message`` gives; bytes that are not the
 plain layout go to rclpy, which decides (same value, or the same error). Encoding: TickEncoder's
-bytes deserialize into the messages that tick_messages builds for model_node.
+bytes deserialize into the messages model_node stands for, built here with rclpy's message classes.
 """
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 
 from walker_dynamics.bags.cdr import header_stamp_ns, unpack_wrench_stamped
+from std_msgs.msg import Header
 from walker_dynamics.nodes.messages import (
-    OutputConfig, TickEncoder, message_sample, tick_messages, tick_outputs, wrench_sample)
+    CASTER_JOINT_NAME, OutputConfig, TickEncoder, message_sample, tick_outputs, wrench_sample)
 
 from test_engine import make_runner
 
@@ -146,16 +147,39 @@ def test_encoded_tick_messages_deserialize_into_the_messages_model_node_publishe
     encoder = TickEncoder(config)
     for k in range(1, 61):
         result = runner.tick(1.0 + k / 200.0)
-        messages = tick_messages(result, config)
+        messages = expected_messages(tick_outputs(result), config)
         encoded = dict(zip(TickEncoder.TOPICS, encoder.encode(tick_outputs(result))))
         expected = {
-            '/walker/predicted_odom': (messages.odometry, Odometry),
-            '/walker/caster_joint': (messages.caster_joint, JointState),
-            '/walker/normal_forces': (messages.normal_forces, Vector3Stamped),
-            '/walker/constraint_forces': (messages.constraint_forces, Vector3Stamped),
-            '/walker/slip_mode': (messages.slip_mode, UInt8),
+            '/walker/predicted_odom': (messages[0], Odometry),
+            '/walker/caster_joint': (messages[1], JointState),
+            '/walker/normal_forces': (messages[2], Vector3Stamped),
+            '/walker/constraint_forces': (messages[3], Vector3Stamped),
+            '/walker/slip_mode': (messages[4], UInt8),
         }
         assert set(encoded) == set(expected)
         for topic, (message, msg_type) in expected.items():
             assert deserialize_message(encoded[topic], msg_type) == message, topic
-    assert messages.odometry.pose.pose.position.x != 0.0 and messages.caster_joint.velocity[0] != 0.0
+    assert messages[0].pose.pose.position.x != 0.0 and messages[1].velocity[0] != 0.0
+
+
+def expected_messages(out, config: OutputConfig) -> tuple:
+    """The five messages of a tick's outputs, built field by field with rclpy's classes."""
+    def header(frame: str) -> Header:
+        h = Header(frame_id=frame)
+        h.stamp.sec, h.stamp.nanosec = out.sec, out.nanosec
+        return h
+    odometry = Odometry(header=header(config.odom_frame_id), child_frame_id=config.base_frame_id)
+    for covariance, diagonal in ((odometry.pose.covariance, config.pose_covariance_diagonal),
+                                 (odometry.twist.covariance, config.twist_covariance_diagonal)):
+        for i, variance in enumerate(diagonal):
+            covariance[7 * i] = variance
+    pose, twist = odometry.pose.pose, odometry.twist.twist
+    pose.position.x, pose.position.y, pose.orientation.z, pose.orientation.w = out.x, out.y, out.qz, out.qw
+    twist.linear.x, twist.linear.y, twist.angular.z = out.v_forward, out.v_left, out.yaw_rate
+    joint = JointState(header=header(config.base_frame_id), name=[CASTER_JOINT_NAME], position=[out.theta_c],
+                       velocity=[out.theta_c_rate])
+    normal = Vector3Stamped(header=header(config.base_frame_id))
+    normal.vector.x, normal.vector.y, normal.vector.z = out.n1, out.n2, out.n3
+    constraint = Vector3Stamped(header=header(config.base_frame_id))
+    constraint.vector.x, constraint.vector.y = out.lam1, out.lam2
+    return odometry, joint, normal, constraint, UInt8(data=out.slip_mode)

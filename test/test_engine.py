@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 
 import numpy as np
 import pytest
@@ -12,8 +13,8 @@ from walker_dynamics.engine import (
     IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
     UnknownHandleError)
 from walker_dynamics.nodes.messages import (
-    NonFiniteOutputError, OutputConfig, array_to_wrench, seconds_to_stamp, slip_mode_byte,
-    stamp_to_seconds, tick_messages, wrench_to_array)
+    NonFiniteOutputError, OutputConfig, TickEncoder, array_to_wrench, seconds_to_stamp, slip_mode_byte,
+    stamp_to_seconds, tick_outputs, wrench_to_array)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState
 from walker_dynamics.model.frames import odometry_from_state
 
@@ -27,6 +28,26 @@ QUARTER_TURN = (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
 def make_runner(**config) -> ModelRunner:
     return ModelRunner(WalkerModel(PARAMS), RunnerConfig(**config))
+
+
+class TickMessages(typing.NamedTuple):
+    odometry: object
+    caster_joint: object
+    normal_forces: object
+    constraint_forces: object
+    slip_mode: object
+
+
+def tick_messages(result, config: OutputConfig) -> TickMessages:
+    """The five messages model_node publishes for a tick: TickEncoder's bytes, read back by rclpy."""
+    from geometry_msgs.msg import Vector3Stamped
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import UInt8
+    types = (Odometry, JointState, Vector3Stamped, Vector3Stamped, UInt8)
+    return TickMessages(*(deserialize_message(data, msg_type)
+                          for data, msg_type in zip(TickEncoder(config).encode(tick_outputs(result)), types)))
 
 
 def run_core(model: WalkerModel, left, right, steps: int, dt: float, state=None):

@@ -35,7 +35,8 @@ FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_di
           'min_n1', 'min_n2', 'min_n3')
 """The summary of a prediction, in order: s from now to the rear axle sliding, the caster sliding, a
 wheel lifting (N_i <= 0), the earlier of the hold path and the trend roll-out; m travelled by the
-rear-axle midpoint and s until at rest on the release path; N, the least N1 (caster), N2 (left rear), N3 (right rear) over the hold path."""
+rear-axle midpoint and s until at rest on the release path; N, the least N1 (caster), N2 (left rear),
+N3 (right rear) over the hold path."""
 UNITS = ('s', 's', 's', 'm', 's', 'N', 'N', 'N')
 """Units of FIELDS."""
 POSE_X, POSE_Y, POSE_QZ, POSE_QW, POSE_MODE = range(5)

@@ -13,22 +13,17 @@ from typing import Mapping, NamedTuple, Sequence
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
-from nav_msgs.msg import Odometry, Path
+from geometry_msgs.msg import WrenchStamped
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import JointState
-from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, UInt8
-from visualization_msgs.msg import Marker, MarkerArray
+from std_msgs.msg import Header
 
 from walker_dynamics.bags.bulk import pack_records
 from walker_dynamics.bags.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
     unpack_wrench_stamped)
 from walker_dynamics.engine import HANDLES, TickResult
-from walker_dynamics.engine.lookahead import FIELDS, Prediction
-from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams, slip_mode_byte  # noqa: F401 (re-exported)
-from walker_dynamics.model.frames import odometry_from_state, tick_values
-from walker_dynamics.model.integrator import slip_mode_bits
+from walker_dynamics.model import LIFTED_BIT, Mode, slip_mode_byte  # noqa: F401 (re-exported)
+from walker_dynamics.model.frames import tick_values
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
 ODOMETRY_TOPIC = '/walker/predicted_odom'
@@ -56,16 +51,6 @@ class OutputConfig:
     base_frame_id: str = 'base_link'
     pose_covariance_diagonal: tuple[float, ...] = (1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-2)
     twist_covariance_diagonal: tuple[float, ...] = (1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-2)
-
-
-class TickMessages(NamedTuple):
-    """The five messages of one tick, all with the same header stamp, in publishing order."""
-
-    odometry: Odometry
-    caster_joint: JointState
-    normal_forces: Vector3Stamped
-    constraint_forces: Vector3Stamped
-    slip_mode: UInt8
 
 
 def stamp_to_seconds(stamp: Time) -> float:
@@ -144,51 +129,12 @@ def tick_outputs(result: TickResult) -> TickOutputs:
     """What one tick publishes; raises NonFiniteOutputError rather than carry NaN/Inf."""
     values = tick_values(result.state.packed)
     if not math.isfinite(sum(values)):
-        _finite('odometry', values[0:8])
-        _finite('caster joint', values[8:10])
-        _finite('normal forces', values[10:13])
-        _finite('constraint forces', values[13:15])
+        require_finite('odometry', values[0:8])
+        require_finite('caster joint', values[8:10])
+        require_finite('normal forces', values[10:13])
+        require_finite('constraint forces', values[13:15])
     sec, nanosec = stamp_parts(result.stamp)
     return TickOutputs(sec, nanosec, *values[:15], int(values[15]))
-
-
-def empty_tick_messages(config: OutputConfig) -> TickMessages:
-    """The five messages of a tick with what never changes filled in (frame ids, joint name,
-    covariances); the four headers share one stamp object. Build once per node, fill per tick."""
-    stamp = Time()
-    odometry = Odometry(header=Header(stamp=stamp, frame_id=config.odom_frame_id),
-                        child_frame_id=config.base_frame_id)
-    odometry.pose.covariance = _diagonal_covariance(config.pose_covariance_diagonal)
-    odometry.twist.covariance = _diagonal_covariance(config.twist_covariance_diagonal)
-    caster_joint = JointState(header=Header(stamp=stamp, frame_id=config.base_frame_id),
-                              name=[CASTER_JOINT_NAME], position=[0.0], velocity=[0.0])
-    return TickMessages(odometry, caster_joint,
-                        Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id)),
-                        Vector3Stamped(header=Header(stamp=stamp, frame_id=config.base_frame_id)),
-                        UInt8())
-
-
-def tick_messages(result: TickResult, config: OutputConfig, into: TickMessages | None = None) -> TickMessages:
-    """The output messages of one tick, filled into ``into`` (from empty_tick_messages(config), reused
-    tick after tick) or into new ones; raises NonFiniteOutputError rather than carry NaN/Inf."""
-    out = tick_outputs(result)
-    messages = empty_tick_messages(config) if into is None else into
-    odometry = messages.odometry
-    stamp = odometry.header.stamp
-    stamp.sec, stamp.nanosec = out.sec, out.nanosec
-    pose = odometry.pose.pose
-    pose.position.x, pose.position.y = out.x, out.y
-    pose.orientation.z, pose.orientation.w = out.qz, out.qw
-    twist = odometry.twist.twist
-    twist.linear.x, twist.linear.y, twist.angular.z = out.v_forward, out.v_left, out.yaw_rate
-    joint = messages.caster_joint
-    joint.position[0], joint.velocity[0] = out.theta_c, out.theta_c_rate
-    normal = messages.normal_forces.vector
-    normal.x, normal.y, normal.z = out.n1, out.n2, out.n3
-    constraint = messages.constraint_forces.vector
-    constraint.x, constraint.y = out.lam1, out.lam2
-    messages.slip_mode.data = out.slip_mode
-    return messages
 
 
 class TickEncoder:
@@ -248,126 +194,6 @@ class TickEncoder:
             pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
             pack_records(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
         )
-
-
-class PathBuilder:
-    """nav_msgs/Path of predicted poses in ``frame_id`` (odom), filled in place for each prediction
-    (its PoseStamped are reused: building rclpy messages anew costs more than the look-ahead itself)."""
-
-    def __init__(self, frame_id: str):
-        self.frame_id = frame_id
-        self.msg = Path(header=Header(frame_id=frame_id))
-        self._pool: list[PoseStamped] = []
-
-    def build(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> Path:
-        """The path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``, each
-        pose stamped with its future time; raises NonFiniteOutputError rather than carry NaN/Inf."""
-        if not np.all(np.isfinite(poses)) or not np.all(np.isfinite(times)) or not math.isfinite(stamp_s):
-            raise NonFiniteOutputError(f'predicted path not finite at {stamp_s!r}')
-        while len(self._pool) < len(poses):
-            pose = PoseStamped(header=Header(frame_id=self.frame_id))
-            self._pool.append(pose)
-        msg = self.msg
-        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_parts(stamp_s)
-        for pose, (x, y, qz, qw, _), t in zip(self._pool, poses.tolist(), times.tolist()):
-            pose.header.stamp.sec, pose.header.stamp.nanosec = stamp_parts(stamp_s + t)
-            position, orientation = pose.pose.position, pose.pose.orientation
-            position.x, position.y, orientation.z, orientation.w = x, y, qz, qw
-        msg.poses = self._pool[:len(poses)]
-        return msg
-
-
-def lookahead_message(summary: Sequence[float]) -> Float64MultiArray:
-    """The look-ahead summary for a controller: one layout dimension per field of
-    ``lookahead.FIELDS`` (its label the field's name, size 1), data in that order; −1 for a time
-    whose event is not predicted within the horizon. Raises NonFiniteOutputError on NaN/Inf."""
-    data = [float(v) for v in _finite('look-ahead', summary)]
-    msg = Float64MultiArray(data=data)
-    msg.layout.dim = [MultiArrayDimension(label=name, size=1, stride=1) for name in FIELDS]
-    return msg
-
-
-MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
-                  'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
-                  'force': (0.1, 0.1, 0.1)}
-"""RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
-FORCE_SCALE = 0.01
-"""m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
-
-
-def markers_message(state: np.ndarray, wrenches: Sequence[float], prediction: Prediction, params: WalkerParams,
-                    stamp_s: float, frame_id: str) -> MarkerArray:
-    """The walker and its look-ahead in ``frame_id`` (odom) for RViz/Foxglove: the footprint (rear
-    axle, frame to the swivel, caster arm at its swivel angle), a sphere per wheel contact coloured by
-    its contact mode, the handle forces (``wrenches``: left 0:3, right 6:9, frame 1, N) as arrows at
-    the load cells, the normal forces as vertical arrows at the wheels, the predicted path coloured
-    by contact mode and the stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
-    _finite('marker state', state[0:11])
-    _finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
-    _finite('handle wrenches', wrenches)
-    header = Header(stamp=seconds_to_stamp(stamp_s), frame_id=frame_id)
-    q = state[0:4]
-    half = params.L / 2.0
-    caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
-    contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
-    hinge = _point(q, params.x_c, params.y_c)
-    bits = slip_mode_bits(state)
-    markers = [_marker(header, 'footprint', 0, Marker.LINE_LIST, 0.02, MARKER_COLOURS['force'],
-                       [contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]])]
-    for i, contact in enumerate(contacts):
-        sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
-        colour = 'lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear') if sliding else 'rolling'
-        wheel = _marker(header, 'wheels', i, Marker.SPHERE, 0.08, MARKER_COLOURS[colour], [])
-        wheel.pose.position = contact
-        markers.append(wheel)
-        markers.append(_marker(header, 'normal_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS[colour], [
-            contact, Point(x=contact.x, y=contact.y, z=FORCE_SCALE * max(float(state[8 + i]), 0.0))]))
-    for i, sign in enumerate((-1.0, 1.0)):
-        at = _point(q, sign * params.x_lc, params.y_lc, params.h)
-        force = wrenches[6 * i:6 * i + 3]
-        tip = _point(q, sign * params.x_lc + FORCE_SCALE * force[0], params.y_lc + FORCE_SCALE * force[1],
-                     params.h + FORCE_SCALE * force[2])
-        markers.append(_marker(header, 'handle_forces', i, Marker.ARROW, 0.02, MARKER_COLOURS['force'], [at, tip]))
-    hold = _marker(header, 'predicted_path', 0, Marker.LINE_STRIP, 0.03, MARKER_COLOURS['rolling'],
-                   [Point(x=x, y=y) for x, y in prediction.hold_poses[:, 0:2].tolist()])
-    colours = {name: _colour(rgb) for name, rgb in MARKER_COLOURS.items()}   # shared: the list only refers to them
-    hold.colors = [colours[_mode_name(int(bits))] for bits in prediction.hold_poses[:, 4].tolist()]
-    release = [Point(x=x, y=y) for x, y in prediction.release_poses[:, 0:2].tolist()]
-    stop = _marker(header, 'stop_path', 0, Marker.LINE_STRIP, 0.02, MARKER_COLOURS['stop'], release)
-    end = _marker(header, 'stop_path', 1, Marker.SPHERE, 0.1, MARKER_COLOURS['stop'], [])
-    end.pose.position = release[-1]
-    return MarkerArray(markers=[*markers, hold, stop, end])
-
-
-def _mode_name(bits: int) -> str:
-    """The MARKER_COLOURS key of a slip-mode byte."""
-    if bits & LIFTED_BIT:
-        return 'lifted'
-    lateral = bits & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
-    return {0: 'rolling', int(Mode.REAR_SLIDING): 'rear', int(Mode.CASTER_SLIDING): 'caster'}.get(lateral, 'both')
-
-
-def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> Point:
-    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (frame 0 → odom by frames.odometry_from_state)."""
-    c, s = math.cos(q[2]), math.sin(q[2])
-    x, y = odometry_from_state((q[0] + c * a - s * b, q[1] + s * a + c * b, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))[0:2]
-    return Point(x=float(x), y=float(y), z=float(z))
-
-
-def _colour(rgb: tuple[float, float, float]) -> ColorRGBA:
-    return ColorRGBA(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
-
-
-def _marker(header: Header, ns: str, marker_id: int, kind: int, width: float, rgb: tuple[float, float, float],
-            points: list[Point]) -> Marker:
-    """One marker of /walker/markers: ``width`` m line width (spheres: diameter; arrows: shaft)."""
-    marker = Marker(header=header, ns=ns, id=marker_id, type=kind, action=Marker.ADD, points=points,
-                    color=_colour(rgb), frame_locked=False)
-    marker.pose.orientation.w = 1.0
-    marker.scale.x = marker.scale.y = marker.scale.z = width
-    if kind == Marker.ARROW:
-        marker.scale.y, marker.scale.z = 2.0 * width, 3.0 * width   # shaft, head diameters; head length
-    return marker
 
 
 class DiagnosticsWindow:
@@ -467,7 +293,8 @@ def _status(level: bytes, name: str, message: str, values: dict[str, str]) -> Di
                             values=[KeyValue(key=key, value=value) for key, value in values.items()])
 
 
-def _finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
+def require_finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
+    """``numbers``, or NonFiniteOutputError naming ``what`` if one is NaN or Inf."""
     if not all(map(math.isfinite, numbers)):
         raise NonFiniteOutputError(f'{what} not finite: {tuple(numbers)}')
     return numbers

@@ -40,8 +40,8 @@ from walker_dynamics.engine.lookahead import HorizonConfig, Predictor, next_pred
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, NonFiniteOutputError, OutputConfig, empty_tick_messages, lookahead_message,
-    PathBuilder, markers_message, tick_messages, wrench_sample)
+    DiagnosticsWindow, NonFiniteOutputError, OutputConfig, TickEncoder, tick_outputs, wrench_sample)
+from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
 from walker_dynamics.parameters import ParameterError
 from walker_dynamics.nodes.node_main import (
@@ -254,7 +254,7 @@ class ModelNode(ManagedNode):
             return self.configure_failed(error)
         self._settings = settings
         self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
-        self._messages = empty_tick_messages(settings.output)
+        self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.output_qos_depth,
@@ -265,7 +265,7 @@ class ModelNode(ManagedNode):
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
         self._predictor = Predictor(settings.horizon) if settings.horizon.enabled else None
-        self._paths = (PathBuilder(settings.output.odom_frame_id), PathBuilder(settings.output.odom_frame_id))
+        self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
             self._predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
@@ -345,8 +345,8 @@ class ModelNode(ManagedNode):
         self._runner.update(model=WalkerModel(settings.params) if settings.params != self._settings.params else None,
                             config=settings.runner if settings.runner != self._settings.runner else None)
         if settings.output != self._settings.output:
-            self._messages = empty_tick_messages(settings.output)
-            self._paths = (PathBuilder(settings.output.odom_frame_id), PathBuilder(settings.output.odom_frame_id))
+            self._encoder = TickEncoder(settings.output)
+            self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         self._settings = settings
 
     def _now(self) -> float:
@@ -368,14 +368,14 @@ class ModelNode(ManagedNode):
         if result.steps == 0:
             return
         try:
-            messages = tick_messages(result, self._settings.output, into=self._messages)
+            outputs = tick_outputs(result)
         except NonFiniteOutputError as error:
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
-        messages.slip_mode.data |= self._warning_bits   # the latest prediction's bits 3 and 4
-        for publisher, msg in zip(self._publishers_of_tick, messages):
-            publisher.publish(msg)
+        outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
+        for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
+            publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
         if self._predictor is not None and result.stamp >= self._next_prediction:
             self._predict(result)
 
@@ -394,20 +394,16 @@ class ModelNode(ManagedNode):
         left, right = self._runner.used_wrenches(result.stale)
         packed = result.state.packed
         prediction = self._predictor.predict(self._runner.model.constants, packed, left, right, result.stamp)
-        hold, release = self._paths
         try:
-            messages = (hold.build(prediction.hold_poses, prediction.hold_times, result.stamp),
-                        release.build(prediction.release_poses, prediction.release_times, result.stamp),
-                        lookahead_message(prediction.summary),
-                        markers_message(packed, (*left, *right), prediction, settings.params, result.stamp,
-                                        hold.frame_id))
+            messages = self._lookahead_encoder.encode(prediction, packed, (*left, *right), settings.params,
+                                                      result.stamp)
         except NonFiniteOutputError as error:
             self._warning_bits = 0
             self.get_logger().error(f'look-ahead not published: {error}', throttle_duration_sec=1.0)
             return
         self._warning_bits = prediction.warning_bits
-        for publisher, msg in zip(self._publishers_of_horizon, messages):
-            publisher.publish(msg)
+        for publisher, data in zip(self._publishers_of_horizon, messages):
+            publisher.publish(data)
 
     def _log_stale_changes(self, stale: tuple[bool, bool]) -> None:
         for handle, was, now in zip(HANDLES, self._stale, stale):

@@ -58,7 +58,8 @@ from walker_dynamics.engine.lookahead import (
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LIFTED_BIT, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, PathBuilder, TickEncoder, lookahead_message, markers_message, wrench_sample)
+    DiagnosticsWindow, TickEncoder, wrench_sample)
+from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
@@ -351,18 +352,13 @@ def write_outputs(output_bag: BagWriter, ticks: Ticks, settings, looks: Optional
 
 def lookahead_messages(looks: Lookahead, settings) -> Iterator[tuple[int, tuple[str, bytes]]]:
     """(bag time ns, (topic, serialized message)) of model_node's look-ahead topics, in LOOKAHEAD_TOPICS order."""
-    ticks, frame = looks.ticks, settings.output.odom_frame_id
-    hold, release = PathBuilder(frame), PathBuilder(frame)
+    ticks, encoder = looks.ticks, LookaheadEncoder(settings.output.odom_frame_id)
     for row, prediction in zip(looks.rows.tolist(), looks.predictions):
         k = ticks.published[row]
         state, used, stamp = ticks.loop.states[k], ticks.loop.used[k], float(ticks.loop.info[k, INFO_STAMP])
         clock = int(ticks.loop.clock_ns[k])
-        messages = (hold.build(prediction.hold_poses, prediction.hold_times, stamp),
-                    release.build(prediction.release_poses, prediction.release_times, stamp),
-                    lookahead_message(prediction.summary),
-                    markers_message(state, used, prediction, settings.params, stamp, frame))
-        for (topic, _), msg in zip(LOOKAHEAD_TOPICS, messages):
-            yield clock, (topic, serialize_message(msg))
+        for (topic, _), data in zip(LOOKAHEAD_TOPICS, encoder.encode(prediction, state, used, settings.params, stamp)):
+            yield clock, (topic, data)
 
 
 def diagnostics_messages(ticks: Ticks, settings) -> list[tuple[int, DiagnosticArray]]:

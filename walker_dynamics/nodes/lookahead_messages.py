@@ -1,0 +1,213 @@
+"""The look-ahead topics as CDR bytes: /walker/predicted_path, /walker/stop_path (nav_msgs/Path),
+/walker/lookahead (std_msgs/Float64MultiArray) and /walker/markers (visualization_msgs/MarkerArray).
+
+model_node publishes these bytes (``Publisher.publish`` takes serialized messages) and ``offline
+--horizon`` writes them into the output bag: one encoder for both. Packing them from the numbers with
+``bags.cdr.CdrLayout`` (one ``struct`` per message shape, cached) costs about a tenth of building the
+rclpy messages and having rclpy convert and serialize them (≈ 1.3 ms a prediction, measured by
+bench/bench_lookahead.py). ``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back
+as the messages they stand for.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
+from walker_dynamics.engine.lookahead import FIELDS, POSE_MODE, POSE_X, POSE_Y, Prediction
+from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams
+from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.integrator import slip_mode_bits
+from walker_dynamics.nodes.messages import require_finite
+
+MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
+                  'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
+                  'force': (0.1, 0.1, 0.1)}
+"""RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
+FORCE_SCALE = 0.01
+"""m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
+ARROW, SPHERE, LINE_STRIP, LINE_LIST = 0, 2, 4, 5
+"""visualization_msgs/Marker types used here (the message's constants)."""
+
+
+class MarkerSpec(NamedTuple):
+    """What one visualization_msgs/Marker of /walker/markers holds (action ADD, identity orientation,
+    no lifetime): namespace, id, type, position (m, odom), scale (m), RGB, points (m, odom) and
+    per-point RGB (empty: the marker's colour)."""
+
+    ns: str
+    id: int
+    type: int
+    position: tuple[float, float, float]
+    scale: tuple[float, float, float]
+    rgb: tuple[float, float, float]
+    points: tuple[tuple[float, float, float], ...] = ()
+    colours: tuple[tuple[float, float, float], ...] = ()
+
+
+class LookaheadEncoder:
+    """The four look-ahead messages of one prediction as CDR bytes, in ``frame_id`` (odom)."""
+
+    def __init__(self, frame_id: str):
+        self.frame_id = frame_id
+        self._frame = cdr_string(frame_id)
+        self._empty = cdr_string('')
+        self._layouts: dict[tuple, object] = {}
+
+    def encode(self, prediction: Prediction, state: np.ndarray, wrenches: Sequence[float], params: WalkerParams,
+               stamp_s: float) -> tuple[bytes, bytes, bytes, bytes]:
+        """(predicted path, stop path, summary, markers) of ``prediction`` made from packed ``state``
+        with ``wrenches`` (left 0:6, right 6:12, frame 1) at ``stamp_s`` (s), the walker's geometry
+        from ``params``; raises NonFiniteOutputError rather than carry NaN/Inf."""
+        require_finite('look-ahead stamp', [stamp_s])
+        return (self.path(prediction.hold_poses, prediction.hold_times, stamp_s),
+                self.path(prediction.release_poses, prediction.release_times, stamp_s),
+                self.summary(prediction.summary),
+                self.markers(marker_specs(state, wrenches, prediction, params), stamp_s))
+
+    def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> bytes:
+        """nav_msgs/Path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``,
+        each pose stamped with its future time."""
+        require_finite('predicted path', [*poses[:, 0:4].ravel().tolist(), *times.tolist()])
+        count = len(poses)
+        layout = self._layouts.get(('path', count))
+        if layout is None:
+            shape = CdrLayout().header(self.frame_id).primitive('I')
+            for _ in range(count):
+                shape.header(self.frame_id).primitive('d', 7)
+            layout = self._layouts['path', count] = shape.compile()
+        frame = self._frame
+        args = [LITTLE_ENDIAN_HEADER, *stamp_parts(stamp_s), *frame, count]
+        for (x, y, qz, qw), t in zip(poses[:, 0:4].tolist(), times.tolist()):
+            args += (*stamp_parts(stamp_s + t), *frame, x, y, 0.0, 0.0, 0.0, qz, qw)
+        return layout.pack(*args)
+
+    def summary(self, summary: Sequence[float]) -> bytes:
+        """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
+        field's name, size 1, stride 1), data in that order."""
+        values = [float(v) for v in require_finite('look-ahead', summary)]
+        layout = self._layouts.get('summary')
+        if layout is None:
+            shape = CdrLayout().primitive('I')
+            for name in FIELDS:
+                shape.string(name).primitive('I', 2)
+            shape.primitive('I').primitive('I').primitive('d', len(FIELDS))     # data_offset, data
+            layout = self._layouts['summary'] = shape.compile()
+        args = [LITTLE_ENDIAN_HEADER, len(FIELDS)]
+        for name in FIELDS:
+            args += (*cdr_string(name), 1, 1)
+        return layout.pack(*args, 0, len(values), *values)
+
+    def markers(self, specs: Sequence[MarkerSpec], stamp_s: float) -> bytes:
+        """visualization_msgs/MarkerArray of ``specs``, every marker stamped ``stamp_s`` in frame_id."""
+        key = ('markers', *((s.ns, len(s.points), len(s.colours)) for s in specs))
+        layout = self._layouts.get(key)
+        if layout is None:
+            shape = CdrLayout().primitive('I')
+            for spec in specs:
+                _marker_layout(shape, self.frame_id, spec)
+            layout = self._layouts[key] = shape.compile()
+        sec, nanosec = stamp_parts(stamp_s)
+        frame, empty = self._frame, self._empty
+        args = [LITTLE_ENDIAN_HEADER, len(specs)]
+        for s in specs:
+            args += (sec, nanosec, *frame, *cdr_string(s.ns), s.id, s.type, 0, *s.position, 0.0, 0.0, 0.0, 1.0,
+                     *s.scale, *s.rgb, 1.0, 0, 0, 0, len(s.points))
+            for point in s.points:
+                args += point
+            args.append(len(s.colours))
+            for rgb in s.colours:
+                args += (*rgb, 1.0)
+            args += (*empty, 0, 0, *empty, *empty, 0, 0, *empty, *empty, *empty, 0, 0)
+        return layout.pack(*args)
+
+
+def _marker_layout(shape: CdrLayout, frame_id: str, spec: MarkerSpec) -> None:
+    """Append one visualization_msgs/Marker (ROS 2 Jazzy fields, in order) to ``shape``; an empty
+    sequence has no elements and so no alignment."""
+    shape.header(frame_id).string(spec.ns).primitive('i', 3)      # header, ns, id, type, action
+    shape.primitive('d', 7 + 3).primitive('f', 4)                 # pose, scale, color
+    shape.primitive('i').primitive('I').primitive('B')            # lifetime, frame_locked
+    shape.primitive('I')
+    if spec.points:
+        shape.primitive('d', 3 * len(spec.points))
+    shape.primitive('I')
+    if spec.colours:
+        shape.primitive('f', 4 * len(spec.colours))
+    shape.string('').header('').string('').primitive('I')         # texture_resource, texture
+    shape.primitive('I').string('').string('')                     # uv_coordinates, text, mesh_resource
+    shape.string('').primitive('I').primitive('B')                 # mesh_file, mesh_use_embedded_materials
+
+
+def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Prediction,
+                 params: WalkerParams) -> list[MarkerSpec]:
+    """The walker and its look-ahead for RViz/Foxglove, in odom: the footprint (rear axle, frame to the
+    swivel, caster arm at its swivel angle), a sphere per wheel contact coloured by its contact mode,
+    the handle forces (``wrenches``: left 0:3, right 6:9, frame 1, N) as arrows at the load cells, the
+    normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
+    stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
+    require_finite('marker state', state[0:11])
+    require_finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
+    require_finite('handle wrenches', wrenches)
+    q = state[0:4]
+    half = params.L / 2.0
+    caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
+    contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
+    hinge = _point(q, params.x_c, params.y_c)
+    bits = slip_mode_bits(state)
+    force = MARKER_COLOURS['force']
+    specs = [MarkerSpec('footprint', 0, LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
+                        (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
+    for i, contact in enumerate(contacts):
+        sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
+        colour = MARKER_COLOURS['lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear')
+                                if sliding else 'rolling']
+        specs.append(MarkerSpec('wheels', i, SPHERE, contact, _line(0.08), colour))
+        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[8 + i]), 0.0))
+        specs.append(MarkerSpec('normal_forces', i, ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour, (contact, top)))
+    for i, sign in enumerate((-1.0, 1.0)):
+        at = _point(q, sign * params.x_lc, params.y_lc, params.h)
+        fx, fy, fz = (float(v) for v in wrenches[6 * i:6 * i + 3])
+        tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
+                     params.h + FORCE_SCALE * fz)
+        specs.append(MarkerSpec('handle_forces', i, ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (at, tip)))
+    hold = tuple((x, y, 0.0) for x, y in prediction.hold_poses[:, POSE_X:POSE_Y + 1].tolist())
+    modes = tuple(_MODE_COLOURS[int(b) & 7] for b in prediction.hold_poses[:, POSE_MODE].tolist())
+    release = tuple((x, y, 0.0) for x, y in prediction.release_poses[:, POSE_X:POSE_Y + 1].tolist())
+    stop = MARKER_COLOURS['stop']
+    specs += [MarkerSpec('predicted_path', 0, LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03), MARKER_COLOURS['rolling'],
+                         hold, modes),
+              MarkerSpec('stop_path', 0, LINE_STRIP, (0.0, 0.0, 0.0), _line(0.02), stop, release),
+              MarkerSpec('stop_path', 1, SPHERE, release[-1], _line(0.1), stop)]
+    return specs
+
+
+def mode_name(bits: int) -> str:
+    """The MARKER_COLOURS key of a slip-mode byte."""
+    if bits & LIFTED_BIT:
+        return 'lifted'
+    lateral = bits & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
+    return {0: 'rolling', int(Mode.REAR_SLIDING): 'rear', int(Mode.CASTER_SLIDING): 'caster'}.get(lateral, 'both')
+
+
+_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(8))
+"""RGB by the slip-mode bits 0–2 of a state (integrator.slip_mode_bits)."""
+
+
+def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
+    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (frame 0 → odom by frames.odometry_from_state)."""
+    c, s = math.cos(q[2]), math.sin(q[2])
+    x, y = odometry_from_state((q[0] + c * a - s * b, q[1] + s * a + c * b, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))[0:2]
+    return float(x), float(y), float(z)
+
+
+def _line(width: float) -> tuple[float, float, float]:
+    """Scale of a line, list or sphere marker: ``width`` m line width (spheres: diameter)."""
+    return width, width, width
+
+
+def _arrow(width: float) -> tuple[float, float, float]:
+    """Scale of an arrow given by two points: shaft diameter ``width``, head diameter, head length (m)."""
+    return width, 2.0 * width, 3.0 * width
