@@ -159,11 +159,14 @@ def launch(args: list[str]) -> subprocess.Popen:
     return processes.start([sys.executable, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', noop: bool = False) -> subprocess.Popen:
-    """model_node as a child on ``executor``; ``noop``: its model step returns the state unchanged."""
+def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', noop: bool = False,
+                      horizon_period: float | None = None) -> subprocess.Popen:
+    """model_node as a child on ``executor``; ``noop``: its model step returns the state unchanged;
+    ``horizon_period``: the look-ahead's (None: the YAML's, 20 Hz; 0: off)."""
     program = [__file__, '--noop-model-node'] if noop else ['-m', 'walker_dynamics.nodes.model_node']
+    horizon = [] if horizon_period is None else ['-p', f'horizon_period:={horizon_period}']
     return launch([*program, '--executor', executor, '--ros-args', '--params-file', str(CONFIG),
-                   '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0'])
+                   '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0', *horizon])
 
 
 def run_noop_model_node(argv: list[str]) -> int:
@@ -200,13 +203,13 @@ def cpu_percent(probe: 'Probe', pid: int, seconds: float, with_input: bool) -> f
     return 100.0 * (cpu_seconds(pid) - start_cpu) / (time.monotonic() - start)
 
 
-def cpu_figures(executor: str, noop: bool, window: float) -> tuple[float, float, float]:
+def cpu_figures(executor: str, noop: bool, window: float, horizon_period: float | None) -> tuple[float, float, float]:
     """(CPU % at 200 Hz × 2 without input, CPU % with 2 × 1 kHz input, late-tick % at 1000 Hz × 2)."""
-    process = launch_model_node(200.0, 2, executor, noop)
+    process = launch_model_node(200.0, 2, executor, noop, horizon_period)
     idle, loaded = with_probe(process, ODOMETRY_TOPIC, lambda p: (
         cpu_percent(p, process.pid, window, with_input=False),
         cpu_percent(p, process.pid, window, with_input=True)))
-    seen, late = with_probe(launch_model_node(1000.0, 2, executor, noop), ODOMETRY_TOPIC,
+    seen, late = with_probe(launch_model_node(1000.0, 2, executor, noop, horizon_period), ODOMETRY_TOPIC,
                             lambda p: p.overrun_ticks(1000.0, window))
     return idle, loaded, 100.0 * late / max(seen, 1)
 
@@ -266,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--sections', nargs='+', choices=['latency', 'rate', 'cpu'],
                         default=['latency', 'rate', 'cpu'], help='what to measure (default: all)')
     parser.add_argument('--cpu-window', type=float, default=3.0, help='s per CPU measurement')
+    parser.add_argument('--horizon-period', type=float,
+                        help="s, the look-ahead's period in the CPU section (default: the YAML's 0.05; 0: off)")
     parser.add_argument('--floor', choices=['echo', 'timer'], help=argparse.SUPPRESS)
     parser.add_argument('--floor-rate', type=float, default=1000.0, help=argparse.SUPPRESS)
     argv = sys.argv[1:] if argv is None else argv
@@ -285,11 +290,12 @@ def main(argv: list[str] | None = None) -> int:
         if 'rate' in args.sections:
             rate_section(args)
         if 'cpu' in args.sections:
-            print(f'model_node CPU, % of one core ({args.cpu_window:g} s each): 200 Hz x2 without input | '
-                  'with both handles at 1 kHz | late ticks at 1000 Hz x2 (1 kHz input)')
+            horizon = 'the YAML\'s' if args.horizon_period is None else f'{args.horizon_period:g} s'
+            print(f'model_node CPU, % of one core ({args.cpu_window:g} s each), horizon_period {horizon}: 200 Hz x2 '
+                  'without input | with both handles at 1 kHz | late ticks at 1000 Hz x2 (1 kHz input)')
             for noop in (False, True):
                 for executor in ('events', 'single'):
-                    idle, loaded, late = cpu_figures(executor, noop, args.cpu_window)
+                    idle, loaded, late = cpu_figures(executor, noop, args.cpu_window, args.horizon_period)
                     model = 'no-op model step' if noop else 'real model      '
                     print(f'  {model} {executor:6s}: {idle:5.1f} % | {loaded:5.1f} % | {late:5.1f} % late')
     finally:

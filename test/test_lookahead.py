@@ -367,3 +367,27 @@ def test_shipped_views_show_the_look_ahead_topics_and_only_published_ones():
     fields = re.findall(r'/walker/lookahead\.data\[(\d)\]", "enabled": true, "timestampMethod": "receiveTime", '
                         r'"label": "([a-z_]+)"', foxglove)
     assert fields and all(FIELDS[int(i)] == label for i, label in fields)
+
+
+def test_the_background_predictor_gives_the_predictors_predictions_in_order():
+    """model_node's look-ahead thread: the same predictions, trend included, as Predictor called inline;
+    ``forget`` drops one under way and the trend's history."""
+    from walker_dynamics.engine.lookahead import BackgroundPredictor
+    state = rolling_state(0.5)
+    inline, background = Predictor(HORIZON), BackgroundPredictor(HORIZON)
+    try:
+        for k in range(4):
+            push = PUSH * (1.0 + 0.2 * k)                       # a growing push: the trend roll-out runs
+            expected = inline.predict(MODEL.constants, state.packed, push, push, stamp=k * HORIZON.period)
+            background.submit(MODEL.constants, state.packed, push, push, k * HORIZON.period)
+            got = background.collect()
+            assert np.array_equal(got.summary, expected.summary) and np.array_equal(got.hold, expected.hold)
+        assert background.collect() is None
+        rest, easy, tipping = MODEL.initial_state().packed, wrench(fx=-2.0), wrench(fx=-4.0)
+        background.submit(MODEL.constants, rest, easy, easy, 1.0)
+        background.forget()
+        assert background.collect() is None
+        after = background.predictor.predict(MODEL.constants, rest, tipping, tipping, stamp=1.05)
+        assert after.summary[TIME_TO_LIFT] == NONE        # remembered, the -40 N/s trend would lift a wheel
+    finally:
+        background.close()

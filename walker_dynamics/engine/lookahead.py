@@ -178,6 +178,39 @@ class Predictor:
         return times @ (values - values.mean(axis=0)) / (times @ times)
 
 
+class BackgroundPredictor:
+    """A Predictor on one worker thread, so that a prediction overlaps the wait for the next tick
+    (the kernels release the GIL): ``submit`` starts one and returns at once, ``collect`` waits for
+    it and returns it. One at a time: ``submit`` collects (and drops) an uncollected one first."""
+
+    def __init__(self, config: HorizonConfig):
+        from concurrent.futures import ThreadPoolExecutor
+        self.predictor = Predictor(config)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='lookahead')
+        self._pending = None
+
+    def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
+        """Start ``Predictor.predict`` on copies of the arguments."""
+        self.collect()
+        self._pending = self._pool.submit(self.predictor.predict, constants.copy(), state.copy(), tuple(left),
+                                          tuple(right), stamp)
+
+    def collect(self) -> Prediction | None:
+        """The prediction last submitted, once it is done (None if there is none); its error, if any."""
+        pending, self._pending = self._pending, None
+        return None if pending is None else pending.result()
+
+    def forget(self) -> None:
+        """Drop a prediction under way and the trend's history (``Predictor.forget``)."""
+        self.collect()
+        self.predictor.forget()
+
+    def close(self) -> None:
+        """Wait for the worker and stop it."""
+        self.collect()
+        self._pool.shutdown()
+
+
 def next_prediction(stamp: float, period: float) -> float:
     """s: the first multiple of ``period`` after ``stamp`` (s, the tick's model time; phase anchored at
     time 0 like a timer): a prediction is due at the first tick at or past it."""

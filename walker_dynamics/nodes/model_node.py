@@ -36,7 +36,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import (
     HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
-from walker_dynamics.engine.lookahead import HorizonConfig, Predictor, next_prediction
+from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig, next_prediction
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
@@ -264,10 +264,11 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
-        self._predictor = Predictor(settings.horizon) if settings.horizon.enabled else None
+        self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
+        self._predicted_from = None   # (packed state, wrenches, params, stamp) of the prediction under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
-            self._predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
+            self._predictor.predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
                 (PathMsg, PREDICTED_PATH_TOPIC), (PathMsg, STOP_PATH_TOPIC), (Float64MultiArray, LOOKAHEAD_TOPIC),
@@ -297,6 +298,7 @@ class ModelNode(ManagedNode):
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         """Stop ticking and listening; the publishers go quiet."""
         self._destroy_active_entities()
+        self._forget_prediction()
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
@@ -321,6 +323,8 @@ class ModelNode(ManagedNode):
     def _destroy_configured_entities(self) -> None:
         if self._settings is None:
             return
+        if self._predictor is not None:
+            self._predictor.close()
         for publisher in (*self._publishers_of_tick, *self._publishers_of_horizon, self._diagnostics_pub):
             self.destroy_lifecycle_publisher(publisher)
         self.destroy_service(self._reset_service)
@@ -373,6 +377,8 @@ class ModelNode(ManagedNode):
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
+        if self._predicted_from is not None:
+            self._publish_prediction()
         outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
         for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
             publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
@@ -380,23 +386,30 @@ class ModelNode(ManagedNode):
             self._predict(result)
 
     def _forget_prediction(self) -> None:
-        """No prediction yet: no warning bits, the next tick predicts."""
+        """No prediction yet: no warning bits, the next tick predicts (one under way is dropped)."""
         self._warning_bits = 0
         self._next_prediction = -math.inf
+        self._predicted_from = None
         if self._predictor is not None:
             self._predictor.forget()
 
     def _predict(self, result: TickResult) -> None:
-        """Look ahead from this tick's state with the wrenches the next tick integrates; publish the
-        paths, the summary and the markers (all stamped with the tick's stamp; poses at future times)."""
-        settings = self._settings
-        self._next_prediction = next_prediction(result.stamp, settings.horizon.period)
+        """Start the look-ahead from this tick's state with the wrenches the next tick integrates; it
+        runs on the predictor's thread while the node waits for the next tick, which publishes it."""
+        self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
         left, right = self._runner.used_wrenches(result.stale)
-        packed = result.state.packed
-        prediction = self._predictor.predict(self._runner.model.constants, packed, left, right, result.stamp)
+        packed = result.state.packed.copy()
+        self._predictor.submit(self._runner.model.constants, packed, left, right, result.stamp)
+        self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
+
+    def _publish_prediction(self) -> None:
+        """Publish the prediction the previous publishing tick started (paths, summary, markers, all
+        stamped with that tick's stamp; poses at future times) and take its warning bits."""
+        packed, wrenches, params, stamp = self._predicted_from
+        self._predicted_from = None
+        prediction = self._predictor.collect()
         try:
-            messages = self._lookahead_encoder.encode(prediction, packed, (*left, *right), settings.params,
-                                                      result.stamp)
+            messages = self._lookahead_encoder.encode(prediction, packed, wrenches, params, stamp)
         except NonFiniteOutputError as error:
             self._warning_bits = 0
             self.get_logger().error(f'look-ahead not published: {error}', throttle_duration_sec=1.0)
