@@ -148,13 +148,21 @@ class Predictor:
         """The roll-outs from packed ``state`` with (left, right) wrenches held (frame 1, N, N·m); with
         ``stamp`` (s, the model time of ``state``) also the trend of the wrenches of the predictions
         since ``stamp − trend_window``. The arrays returned are copies."""
+        return self.prediction(predict(*self.kernel_args(constants, state, left, right, stamp)))
+
+    def kernel_args(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float | None = None
+                    ) -> tuple:
+        """The arguments of the ``predict`` kernel for these inputs (it writes into this predictor's buffers)."""
         self._wrenches[0:6] = left
         self._wrenches[6:12] = right
         rate = self._rate(stamp)
-        n_hold, n_release = predict(constants, state, self._wrenches, rate,
-                                    self.config.trend_steps if rate.any() else 0, self.config.step,
-                                    self.config.steps, self.config.every, self._hold, self._hold_times,
-                                    self._release, self._release_times, self._summary)
+        return (constants, state, self._wrenches, rate, self.config.trend_steps if rate.any() else 0,
+                self.config.step, self.config.steps, self.config.every, self._hold, self._hold_times,
+                self._release, self._release_times, self._summary)
+
+    def prediction(self, rows: tuple[int, int]) -> Prediction:
+        """The Prediction in the buffers, ``rows`` = what the ``predict`` kernel returned (copies)."""
+        n_hold, n_release = rows
         hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
         return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
                           release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy())
@@ -179,9 +187,12 @@ class Predictor:
 
 
 class BackgroundPredictor:
-    """A Predictor on one worker thread, so that a prediction overlaps the wait for the next tick
-    (the kernels release the GIL): ``submit`` starts one and returns at once, ``collect`` waits for
-    it and returns it. One at a time: ``submit`` collects (and drops) an uncollected one first."""
+    """A Predictor whose kernel runs on one worker thread, so that a prediction overlaps the wait for
+    the next ticks: ``submit`` starts one and returns at once, ``ready`` says whether it is done,
+    ``collect`` waits for it and returns it. One at a time: ``submit`` collects (and drops) an
+    uncollected one first. The worker runs only the compiled kernel, which releases the GIL: the
+    Python around it stays on the caller's thread, so the worker never holds the GIL long enough to
+    hold up a tick (Python hands the GIL between threads every 5 ms only)."""
 
     def __init__(self, config: HorizonConfig):
         from concurrent.futures import ThreadPoolExecutor
@@ -192,13 +203,17 @@ class BackgroundPredictor:
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
         """Start ``Predictor.predict`` on copies of the arguments."""
         self.collect()
-        self._pending = self._pool.submit(self.predictor.predict, constants.copy(), state.copy(), tuple(left),
-                                          tuple(right), stamp)
+        args = self.predictor.kernel_args(constants.copy(), state.copy(), left, right, stamp)
+        self._pending = self._pool.submit(predict, *args)
+
+    def ready(self) -> bool:
+        """Whether ``collect`` returns at once: the prediction is done, or there is none."""
+        return self._pending is None or self._pending.done()
 
     def collect(self) -> Prediction | None:
         """The prediction last submitted, once it is done (None if there is none); its error, if any."""
         pending, self._pending = self._pending, None
-        return None if pending is None else pending.result()
+        return None if pending is None else self.predictor.prediction(pending.result())
 
     def forget(self) -> None:
         """Drop a prediction under way and the trend's history (``Predictor.forget``)."""

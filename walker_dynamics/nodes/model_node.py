@@ -268,7 +268,8 @@ class ModelNode(ManagedNode):
         self._predicted_from = None   # (packed state, wrenches, params, stamp) of the prediction under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
-            self._predictor.predictor.predict(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO)
+            self._predictor.submit(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO, 0.0)
+            self._predictor.forget()
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
                 (PathMsg, PREDICTED_PATH_TOPIC), (PathMsg, STOP_PATH_TOPIC), (Float64MultiArray, LOOKAHEAD_TOPIC),
@@ -377,12 +378,12 @@ class ModelNode(ManagedNode):
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
-        if self._predicted_from is not None:
+        if self._predicted_from is not None and self._predictor.ready():
             self._publish_prediction()
         outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
         for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
             publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
-        if self._predictor is not None and result.stamp >= self._next_prediction:
+        if self._predictor is not None and result.stamp >= self._next_prediction and self._predicted_from is None:
             self._predict(result)
 
     def _forget_prediction(self) -> None:
@@ -395,7 +396,9 @@ class ModelNode(ManagedNode):
 
     def _predict(self, result: TickResult) -> None:
         """Start the look-ahead from this tick's state with the wrenches the next tick integrates; it
-        runs on the predictor's thread while the node waits for the next tick, which publishes it."""
+        runs on the predictor's thread while the node waits for the next ticks: the first one after it
+        is done publishes it (at 200 Hz the next one, as offline; a prediction due while one is still
+        under way waits for the tick after it is published)."""
         self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
         left, right = self._runner.used_wrenches(result.stale)
         packed = result.state.packed.copy()
@@ -403,8 +406,8 @@ class ModelNode(ManagedNode):
         self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
 
     def _publish_prediction(self) -> None:
-        """Publish the prediction the previous publishing tick started (paths, summary, markers, all
-        stamped with that tick's stamp; poses at future times) and take its warning bits."""
+        """Publish the prediction under way, done (paths, summary, markers, all stamped with the stamp
+        of the tick it started from; poses at future times) and take its warning bits."""
         packed, wrenches, params, stamp = self._predicted_from
         self._predicted_from = None
         prediction = self._predictor.collect()
