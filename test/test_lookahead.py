@@ -172,7 +172,8 @@ def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
         executor.shutdown()
         rclpy.shutdown(context=context)
     assert ticks >= 0.5 * 200.0 * push_s, f'{ticks} ticks in {push_s} s at 200 Hz'
-    assert len(paths) >= 0.3 * push_s / HORIZON.period and len(received[STOP_PATH_TOPIC]) == len(paths)
+    assert len(paths) >= 0.3 * push_s / HORIZON.period
+    assert abs(len(received[STOP_PATH_TOPIC]) - len(paths)) <= 1    # both per prediction (the last may be in flight)
     for msg in paths:
         assert len(msg.poses) == HORIZON.steps // HORIZON.every + 1
         times = [stamp_to_seconds(p.header.stamp) - stamp_to_seconds(msg.header.stamp) for p in msg.poses]
