@@ -104,8 +104,7 @@ def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
     # max_catchup_ticks: a tick delayed by the machine integrates every period it missed instead of
     # dropping them (the default 10 drops lag beyond 50 ms, which a busy CI machine can cause)
     model_node = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
-                  *params_file_args(PARAMS), '-p', 'use_sim_time:=true', '-p', 'max_catchup_ticks:=10000',
-                  '-p', 'horizon_period:=0.0']
+                  *params_file_args(PARAMS), '-p', 'use_sim_time:=true', '-p', 'max_catchup_ticks:=10000']
     with running(model_node, ENV, tmp_path / 'model_node.log') as model:
         assert spin_until(probe, lambda: probe.count_publishers(ODOMETRY_TOPIC) > 0, 60), \
             (tmp_path / 'model_node.log').read_text()
