@@ -462,8 +462,11 @@ def lookahead_summary(table: dict[str, np.ndarray]) -> str:
                                  ('rear slide', int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT)):
         events = warnings_ahead(mode, event, warning)
         if events:
-            leads.append(f'{name} ' + ', '.join(f'warned {t[a] - t[b]:.2f} s ahead' if b >= 0 else 'not warned'
-                                                for a, b in events))
+            if all(b >= 0 for _, b in events):
+                leads.append(f'{name} warned ' + ', '.join(f'{t[a] - t[b]:.2f}' for a, b in events) + ' s ahead')
+            else:
+                leads.append(f'{name} ' + ', '.join(f'warned {t[a] - t[b]:.2f} s ahead' if b >= 0 else 'not warned'
+                                                    for a, b in events))
     return (f'  look-ahead      {len(np.unique(table["lookahead_t"]))} predictions; '
             + '; '.join(leads or ['no slide or lift'])
             + f'; stopping distance up to {np.max(table["stop_distance"]):.2f} m')

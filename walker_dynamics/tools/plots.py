@@ -113,7 +113,8 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
 
 def _draw_lookahead(ax, table: dict[str, np.ndarray]) -> None:
     """Stop points of the release path every STOP_EVERY s (thin line from where it was predicted), and
-    for each lift-off the point where "lift predicted" rose before it, with the lead time."""
+    for each lift-off (rear-axle slide) the point where "lift predicted" ("slide predicted") rose before
+    it, with the lead time."""
     t, x, y = table['t'], table['x'], table['y']
     made = np.flatnonzero(np.isclose(table['lookahead_t'], t, atol=1e-9))
     shown = made[np.unique(np.floor((t[made] - t[0]) / STOP_EVERY), return_index=True)[1]]
@@ -122,12 +123,19 @@ def _draw_lookahead(ax, table: dict[str, np.ndarray]) -> None:
                 zorder=2)
     ax.scatter(table['stop_x'][shown], table['stop_y'][shown], s=22, marker='x', color=STOP_COLOUR, zorder=5,
                label=f'stop point if let go (every {STOP_EVERY:g} s)')
-    for n, (onset, first) in enumerate(warnings_ahead(table['slip_mode'], LIFTED_BIT, LIFT_PREDICTED_BIT)):
-        if first >= 0:
-            ax.scatter([x[first]], [y[first]], s=70, marker='^', color=LIFT_COLOUR, edgecolor='k', zorder=6,
-                       label='lift predicted' if n == 0 else None)
-            ax.annotate(f'lift predicted {t[onset] - t[first]:.2f} s ahead', (x[first], y[first]), fontsize=7,
-                        xytext=(6, -12), textcoords='offset points')
+    for event, warning, name, marker, colour, offset in (
+            (LIFTED_BIT, LIFT_PREDICTED_BIT, 'lift', '^', LIFT_COLOUR, (6, -12)),
+            (int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT, 'slide', 'v', MODE_COLOURS[int(Mode.REAR_SLIDING)], (6, 6))):
+        annotated = -np.inf
+        for n, (onset, first) in enumerate(warnings_ahead(table['slip_mode'], event, warning)):
+            if first < 0:
+                continue
+            ax.scatter([x[first]], [y[first]], s=70, marker=marker, color=colour, edgecolor='k', zorder=6,
+                       label=f'{name} predicted' if n == 0 else None)
+            if t[onset] - annotated > 0.5:             # one label for events close together
+                ax.annotate(f'{name} predicted {t[onset] - t[first]:.2f} s ahead', (x[first], y[first]),
+                            fontsize=7, xytext=offset, textcoords='offset points')
+                annotated = t[onset]
 
 
 def _evenly_along_path(x: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
