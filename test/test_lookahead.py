@@ -392,3 +392,19 @@ def test_the_background_predictor_gives_the_predictors_predictions_in_order():
         assert after.summary[TIME_TO_LIFT] == NONE        # remembered, the -40 N/s trend would lift a wheel
     finally:
         background.close()
+
+
+@pytest.mark.parametrize('name, value', [('horizon_trend_s', -0.1), ('horizon_trend_s', 3.0),
+                                         ('horizon_trend_window', 0.0), ('horizon_period', -1.0)])
+def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):
+    """What configure (and ``ros2 param set``) checks: the look-ahead's parameters with model_node's others."""
+    import dataclasses
+
+    from walker_dynamics.model import WalkerParams
+    from walker_dynamics.nodes.model_node import MODEL_PREFIX, NODE_PARAMETERS, model_parameters, settings_from
+    values = {param.name: param.default for param in NODE_PARAMETERS + model_parameters()}
+    values.update({MODEL_PREFIX + key: v for key, v in dataclasses.asdict(WalkerParams.from_yaml(CONFIG)).items()})
+    assert settings_from(values).horizon == HORIZON
+    with pytest.raises(ValueError) as error:
+        settings_from({**values, name: value})
+    assert error.value.name == name
