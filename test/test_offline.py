@@ -53,14 +53,26 @@ def test_sample_bag_is_small_and_has_both_handles():
         assert min(bag.topics[t].count for t in WRENCH_TOPICS.values()) > 5 * bag.duration_ns / 1e9
 
 
-def test_offline_equals_the_golden_output(sample_run):
+def test_offline_equals_the_golden_output(sample_run, settings):
     golden = read_csv(GOLDEN)  # every few ticks of the reference run
     rows = np.isin(sample_run.table['stamp_ns'], golden['stamp_ns'])
     table = {name: values[rows] for name, values in sample_run.table.items()}
     assert len(table['t']) == len(golden['t']) > 0.15 * len(sample_run.table['t'])
+    # A walker held at rest is statically indeterminate (five contacts, four coordinates): its λ are
+    # fixed only through the regularization (1e-10), i.e. by a system of condition ~1/regularization,
+    # so a change in the last bits of the linear algebra moves them by up to eps/regularization times
+    # the forces involved (the weight): 2e-4 N. The golden run predates storing the factor's diagonal
+    # inverted; moving rows agree to 3e-13, held rows' λ1 by 6.6e-7 N.
+    p = settings.params
+    held = (golden['v_forward'] == 0.0) & (golden['v_left'] == 0.0) & (golden['yaw_rate'] == 0.0)
+    held_atol = np.finfo(float).eps / p.regularization * (p.m1 + p.m2) * p.g
+    assert 0 < held.sum() < 0.3 * len(held)
     for name, expected in golden.items():
         if name in INTEGER_COLUMNS:
             np.testing.assert_array_equal(table[name], expected, err_msg=name)
+        elif name in ('lambda1', 'lambda2'):
+            np.testing.assert_allclose(table[name][~held], expected[~held], rtol=RTOL, atol=ATOL, err_msg=name)
+            np.testing.assert_allclose(table[name][held], expected[held], rtol=0.0, atol=held_atol, err_msg=name)
         else:
             np.testing.assert_allclose(table[name], expected, rtol=RTOL, atol=ATOL, err_msg=name)
 

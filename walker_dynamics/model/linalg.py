@@ -24,7 +24,8 @@ class SingularSystemError(ArithmeticError):
 
 @kernel
 def factor4(a) -> tuple:
-    """Cholesky factor of a symmetric positive definite 4×4 matrix, unrolled (the mass matrix); NaNs if not PD."""
+    """Cholesky factor L of a symmetric positive definite 4×4 matrix, unrolled (the mass matrix), with
+    its diagonal stored inverted (1/l_ii: ``solve4`` multiplies instead of dividing); NaNs if not PD."""
     a00, a01, a02, a03 = a[0]
     a11, a12, a13 = a[1][1], a[1][2], a[1][3]
     a22, a23, a33 = a[2][2], a[2][3], a[3][3]
@@ -42,22 +43,22 @@ def factor4(a) -> tuple:
                 l32 = (a23 - l30 * l20 - l31 * l21) / l22
                 d3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
                 if d3 > 0.0:
-                    return (l00, l10, l11, l20, l21, l22, l30, l31, l32, math.sqrt(d3))
+                    return (1.0 / l00, l10, 1.0 / l11, l20, l21, 1.0 / l22, l30, l31, l32, 1.0 / math.sqrt(d3))
     return _NAN10
 
 
 @kernel
 def solve4(f, b) -> tuple:
-    """x with a·x = b, for ``f = factor4(a)``."""
-    l00, l10, l11, l20, l21, l22, l30, l31, l32, l33 = f
-    y0 = b[0] / l00
-    y1 = (b[1] - l10 * y0) / l11
-    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
-    y3 = (b[3] - l30 * y0 - l31 * y1 - l32 * y2) / l33
-    x3 = y3 / l33
-    x2 = (y2 - l32 * x3) / l22
-    x1 = (y1 - l21 * x2 - l31 * x3) / l11
-    return ((y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00, x1, x2, x3)
+    """x with a·x = b, for ``f = factor4(a)`` (two triangular solves, L·y = b and Lᵀ·x = y)."""
+    i00, l10, i11, l20, l21, i22, l30, l31, l32, i33 = f
+    y0 = b[0] * i00
+    y1 = (b[1] - l10 * y0) * i11
+    y2 = (b[2] - l20 * y0 - l21 * y1) * i22
+    y3 = (b[3] - l30 * y0 - l31 * y1 - l32 * y2) * i33
+    x3 = y3 * i33
+    x2 = (y2 - l32 * x3) * i22
+    x1 = (y1 - l21 * x2 - l31 * x3) * i11
+    return ((y0 - l10 * x1 - l20 * x2 - l30 * x3) * i00, x1, x2, x3)
 
 
 @kernel
