@@ -5,8 +5,10 @@ the ticks at the initial pose. Subscribes to the two handle wrenches (sensor-dat
 model at a fixed ``rate_hz`` on the node clock (sim time works), publishes odometry, caster joint,
 normal and constraint forces and the slip mode (reliable, keep last), /diagnostics at about 1 Hz
 and offers ``~/reset``. Live parameters (model.*, input limits, timeout, covariances, ...) are
-applied from the next tick on; the others are read-only. All behaviour lives in
-walker_dynamics.engine and walker_dynamics.nodes.messages; this module only wires ROS to them.
+applied from the next tick on; the others are read-only. Every ``horizon_period`` a look-ahead
+(walker_dynamics.engine.lookahead, on a worker thread) adds the predicted and stop paths, its summary
+and markers. All behaviour lives in walker_dynamics.engine, walker_dynamics.nodes.messages and
+walker_dynamics.nodes.lookahead_messages (the outputs as CDR bytes); this module only wires ROS to them.
 """
 from __future__ import annotations
 
