@@ -332,3 +332,26 @@ def test_help_needs_no_ros():
     done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', '--help'],
                           capture_output=True, text=True, timeout=60, cwd=REPO)
     assert done.returncode == 0 and '--out' in done.stdout and '--params' in done.stdout
+
+
+def test_the_csv_is_what_the_csv_module_writes_and_reads_back_exactly(tmp_path):
+    """write_csv joins the fields itself (a quarter faster): the same bytes as csv.writer, every float
+    back bit for bit, NaN, ±Inf and −0.0 included."""
+    import io
+
+    from walker_dynamics.tools.offline import write_csv
+    values = np.random.default_rng(3).normal(size=(50, 3)) * 10.0 ** np.arange(-150, 150, 100)
+    values[[1, 2, 3, 4], 0] = [np.nan, np.inf, -np.inf, -0.0]
+    table = {'t': values[:, 0], 'x': values[:, 1], 'y': values[:, 2], 'slip_mode': np.arange(50) % 8,
+             'stamp_ns': np.arange(50, dtype=np.int64) * 5_000_000 + 10**18}
+    columns = ('t', 'stamp_ns', 'x', 'y', 'slip_mode')
+    write_csv(table, tmp_path / 'out.csv', columns)
+    expected = io.StringIO(newline='')
+    writer = csv.writer(expected)
+    writer.writerow(columns)
+    writer.writerows(zip(*(list(map(repr, table[name].tolist())) for name in columns)))
+    assert (tmp_path / 'out.csv').read_bytes() == expected.getvalue().encode('utf-8')
+    with open(tmp_path / 'out.csv', newline='', encoding='utf-8') as stream:
+        rows = list(csv.reader(stream))[1:]
+    back = np.array([[float(row[0]), float(row[2]), float(row[3])] for row in rows])
+    assert np.array_equal(back.view(np.int64), values.view(np.int64))

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
-import csv
 import dataclasses
 import math
 import os
@@ -407,11 +406,12 @@ def _dtype(name: str) -> type:
 def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,
               every: int = 1) -> None:
     """The table as CSV (header = ``columns``, every ``every``-th row), full float precision."""
+    # tolist(): Python ints and floats, whose repr is exact (shortest round-trip for floats); numbers
+    # need no CSV quoting, so the lines are joined directly (what csv.writer writes, a quarter faster)
+    rows = zip(*(list(map(repr, table[name][::every].tolist())) for name in columns))
     with open(path, 'w', newline='', encoding='utf-8') as stream:
-        writer = csv.writer(stream)
-        writer.writerow(columns)
-        # tolist(): Python ints and floats, whose repr is exact (shortest round-trip for floats)
-        writer.writerows(zip(*(list(map(repr, table[name][::every].tolist())) for name in columns)))
+        stream.write(','.join(columns) + '\r\n')
+        stream.writelines(line + '\r\n' for line in map(','.join, rows))
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
