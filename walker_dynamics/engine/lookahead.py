@@ -17,10 +17,14 @@ changed over the last ``trend_window`` s of predictions (a least-squares line), 
 component on its way to zero stops there (a push that eases off is a release, not a pull). A shove or
 a lean that is still growing slides or lifts the walker before the held wrench would: the times to
 slide and to lift are the earliest of the hold and the trend roll-outs. The paths are not changed.
+
+``Predictor`` holds the buffers and the trend's history; ``BackgroundPredictor`` runs its kernel on a
+worker thread (model_node), ``offline --horizon`` calls it inline: the same predictions.
 """
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,10 +196,9 @@ class BackgroundPredictor:
     ``collect`` waits for it and returns it. One at a time: ``submit`` collects (and drops) an
     uncollected one first. The worker runs only the compiled kernel, which releases the GIL: the
     Python around it stays on the caller's thread, so the worker never holds the GIL long enough to
-    hold up a tick (Python hands the GIL between threads every 5 ms only)."""
+    hold up a tick (Python hands the GIL from a busy thread to a waiting one only every 5 ms)."""
 
     def __init__(self, config: HorizonConfig):
-        from concurrent.futures import ThreadPoolExecutor
         self.predictor = Predictor(config)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='lookahead')
         self._pending = None
