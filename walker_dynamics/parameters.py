@@ -1,6 +1,8 @@
 """What every layer says about its parameters the same way: the handle names, and the error of a bad parameter."""
 from __future__ import annotations
 
+import math
+
 HANDLES = ('left', 'right')
 """The two handles (load cells), in the order of every pair the package keeps."""
 
@@ -16,3 +18,12 @@ class ParameterError(ValueError):
         super().__init__(f'invalid parameter {name!r}: {reason}')
         self.name = name
         self.reason = reason
+
+
+def check_number(error: type[ParameterError], name: str, value, condition: bool, message: str) -> None:
+    """Raise ``error(name, …)`` unless ``value`` is a finite real number (a bool is not one) for which
+    ``condition`` holds; ``message`` says what it must be."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise error(name, f'must be a finite number, got {value!r}')
+    if not condition:
+        raise error(name, f'{message}, got {value!r}')

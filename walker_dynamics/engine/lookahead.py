@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
 from walker_dynamics.model.jit import kernel
-from walker_dynamics.parameters import ParameterError
+from walker_dynamics.parameters import ParameterError, check_number
 
 FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
           'min_n1', 'min_n2', 'min_n3')
@@ -60,6 +61,9 @@ _REAR, _CASTER, _LIFTED = 1, 2, 4
 
 class InvalidHorizonParameterError(ParameterError):
     """A horizon setting is out of range; ``name`` is the parameter's name as in the YAML file."""
+
+
+_check = partial(check_number, InvalidHorizonParameterError)
 
 
 @dataclass(frozen=True)
@@ -347,10 +351,3 @@ def _multiple(value: float, unit: float) -> bool:
     """Whether ``value`` is a whole multiple of ``unit`` (to 1e-9 relative)."""
     ratio = value / unit if unit > 0.0 else math.nan
     return math.isfinite(ratio) and abs(ratio - round(ratio)) <= 1e-9 * max(1.0, ratio)
-
-
-def _check(name: str, value: float, condition: bool, message: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InvalidHorizonParameterError(name, f'must be a finite number, got {value!r}')
-    if not condition:
-        raise InvalidHorizonParameterError(name, f'{message}, got {value!r}')

@@ -27,6 +27,7 @@ import enum
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Sequence
 
 import numpy as np
@@ -35,7 +36,7 @@ from walker_dynamics.model import WalkerModel, WalkerState
 from walker_dynamics.model.frames import tick_values
 from walker_dynamics.model.integrator import STATE_SIZE
 
-from walker_dynamics.parameters import HANDLES, ParameterError
+from walker_dynamics.parameters import HANDLES, ParameterError, check_number
 
 from . import rules
 
@@ -83,21 +84,21 @@ class RunnerConfig:
 
     def __post_init__(self) -> None:
         """Raise InvalidRunnerParameterError naming the first bad setting."""
-        _require(self.rate_hz, 'rate_hz', 0.0 < self.rate_hz <= 1000.0, 'must lie in (0, 1000] Hz')
+        _require('rate_hz', self.rate_hz, 0.0 < self.rate_hz <= 1000.0, 'must lie in (0, 1000] Hz')
         _require_int(self.substeps, 'substeps', 1, 1000)
-        _require(self.input_timeout, 'input_timeout', self.input_timeout > 0.0, 'must be > 0 s')
-        _require(self.max_force, 'max_force', self.max_force > 0.0, 'must be > 0 N')
-        _require(self.max_torque, 'max_torque', self.max_torque > 0.0, 'must be > 0 N·m')
+        _require('input_timeout', self.input_timeout, self.input_timeout > 0.0, 'must be > 0 s')
+        _require('max_force', self.max_force, self.max_force > 0.0, 'must be > 0 N')
+        _require('max_torque', self.max_torque, self.max_torque > 0.0, 'must be > 0 N·m')
         _require_int(self.max_catchup_ticks, 'max_catchup_ticks', 1, 10000)
         _require_int(self.resync_after, 'resync_after', 1, 1000)
-        _require(self.input_rate_hz, 'input_rate_hz', 0.0 <= self.input_rate_hz <= 100000.0,
+        _require('input_rate_hz', self.input_rate_hz, 0.0 <= self.input_rate_hz <= 100000.0,
                  'must lie in [0, 100000] Hz (0: not known)')
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
         if len(self.initial_pose) != 3:
             raise InvalidRunnerParameterError('initial_pose', 'needs x_w, y_w, theta_w')
         for name, value in zip(('x_w', 'y_w', 'theta_w'), self.initial_pose):
-            _require(value, f'initial_pose.{name}', True, '')
+            _require(f'initial_pose.{name}', value, True, '')
 
     @property
     def period(self) -> float:
@@ -282,15 +283,9 @@ class ModelRunner:
         )
 
 
+_require = partial(check_number, InvalidRunnerParameterError)
 _HANDLE_INDEX = {handle: index for index, handle in enumerate(HANDLES)}
 _DROP_REASONS = (None, DropReason.NON_FINITE, DropReason.ABSURD, DropReason.OUT_OF_ORDER)
-
-
-def _require(value: float, name: str, condition: bool, message: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InvalidRunnerParameterError(name, f'must be a finite number, got {value!r}')
-    if not condition:
-        raise InvalidRunnerParameterError(name, f'{message}, got {value!r}')
 
 
 def _require_int(value: int, name: str, low: int, high: int) -> None:

@@ -45,7 +45,7 @@ from walker_dynamics.nodes.messages import (
     DiagnosticsWindow, NonFiniteOutputError, OutputConfig, TickEncoder, tick_outputs, wrench_sample)
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
-from walker_dynamics.parameters import ParameterError
+from walker_dynamics.parameters import ParameterError, check_number
 from walker_dynamics.nodes.node_main import (
     AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
 
@@ -470,8 +470,7 @@ def _convert(param: Param, value: Any) -> Any:
     if value is None:
         return None
     if param.kind == 'float':
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise InvalidNodeParameterError(param.name, f'must be a finite number, got {value!r}')
+        check_number(InvalidNodeParameterError, param.name, value, True, '')
         return float(value)
     if param.kind == 'int':
         if isinstance(value, bool) or not isinstance(value, int):
