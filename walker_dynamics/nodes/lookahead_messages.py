@@ -14,6 +14,7 @@ import math
 from typing import NamedTuple, Sequence
 
 import numpy as np
+from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
 from walker_dynamics.engine.lookahead import FIELDS, POSE_MODE, POSE_X, POSE_Y, Prediction
@@ -28,8 +29,6 @@ MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'cast
 """RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
-ARROW, SPHERE, LINE_STRIP, LINE_LIST = 0, 2, 4, 5
-"""visualization_msgs/Marker types used here (the message's constants)."""
 
 
 class MarkerSpec(NamedTuple):
@@ -158,29 +157,30 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     hinge = _point(q, params.x_c, params.y_c)
     bits = slip_mode_bits(state)
     force = MARKER_COLOURS['force']
-    specs = [MarkerSpec('footprint', 0, LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
+    specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
                         (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
     for i, contact in enumerate(contacts):
         sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
         colour = MARKER_COLOURS['lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear')
                                 if sliding else 'rolling']
-        specs.append(MarkerSpec('wheels', i, SPHERE, contact, _line(0.08), colour))
+        specs.append(MarkerSpec('wheels', i, Marker.SPHERE, contact, _line(0.08), colour))
         top = (contact[0], contact[1], FORCE_SCALE * max(float(state[8 + i]), 0.0))
-        specs.append(MarkerSpec('normal_forces', i, ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour, (contact, top)))
+        specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
+                                (contact, top)))
     for i, sign in enumerate((-1.0, 1.0)):
         at = _point(q, sign * params.x_lc, params.y_lc, params.h)
         fx, fy, fz = (float(v) for v in wrenches[6 * i:6 * i + 3])
         tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
-        specs.append(MarkerSpec('handle_forces', i, ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (at, tip)))
+        specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (at, tip)))
     hold = tuple((x, y, 0.0) for x, y in prediction.hold_poses[:, POSE_X:POSE_Y + 1].tolist())
     modes = tuple(_MODE_COLOURS[int(b) & 7] for b in prediction.hold_poses[:, POSE_MODE].tolist())
     release = tuple((x, y, 0.0) for x, y in prediction.release_poses[:, POSE_X:POSE_Y + 1].tolist())
     stop = MARKER_COLOURS['stop']
-    specs += [MarkerSpec('predicted_path', 0, LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03), MARKER_COLOURS['rolling'],
-                         hold, modes),
-              MarkerSpec('stop_path', 0, LINE_STRIP, (0.0, 0.0, 0.0), _line(0.02), stop, release),
-              MarkerSpec('stop_path', 1, SPHERE, release[-1], _line(0.1), stop)]
+    specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
+                         MARKER_COLOURS['rolling'], hold, modes),
+              MarkerSpec('stop_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.02), stop, release),
+              MarkerSpec('stop_path', 1, Marker.SPHERE, release[-1], _line(0.1), stop)]
     return specs
 
 
