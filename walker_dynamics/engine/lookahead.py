@@ -197,8 +197,8 @@ class Predictor:
 class BackgroundPredictor:
     """A Predictor whose kernel runs on one worker thread, so that a prediction overlaps the wait for
     the next ticks: ``submit`` starts one and returns at once, ``ready`` says whether it is done,
-    ``collect`` waits for it and returns it. One at a time: ``submit`` collects (and drops) an
-    uncollected one first. The worker runs only the compiled kernel, which releases the GIL: the
+    ``collect`` waits for it and returns it. One at a time: ``submit`` drops an uncollected one
+    first. The worker runs only the compiled kernel, which releases the GIL: the
     Python around it stays on the caller's thread, so the worker never holds the GIL long enough to
     hold up a tick (Python hands the GIL from a busy thread to a waiting one only every 5 ms)."""
 
@@ -209,7 +209,7 @@ class BackgroundPredictor:
 
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
         """Start ``Predictor.predict`` on copies of the arguments."""
-        self.collect()
+        self._drop()
         args = self.predictor.kernel_args(constants.copy(), state.copy(), left, right, stamp)
         self._pending = self._pool.submit(predict, *args)
 
@@ -224,13 +224,19 @@ class BackgroundPredictor:
 
     def forget(self) -> None:
         """Drop a prediction under way and the trend's history (``Predictor.forget``)."""
-        self.collect()
+        self._drop()
         self.predictor.forget()
 
     def close(self) -> None:
         """Wait for the worker and stop it."""
-        self.collect()
+        self._drop()
         self._pool.shutdown()
+
+    def _drop(self) -> None:
+        """Wait for the kernel under way (it writes the buffers) without making a Prediction of it."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
 
 def next_prediction(stamp: float, period: float) -> float:
