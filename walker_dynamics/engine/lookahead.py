@@ -59,6 +59,15 @@ LIFT_PREDICTED_BIT = 16
 _REAR, _CASTER, _LIFTED = 1, 2, 4
 
 
+STEP_BUDGET = 50_000.0
+"""Model steps per second (wall time) the look-ahead may take at most, every roll-out run to the
+horizon: (2·horizon_s + horizon_trend_s) / horizon_step steps every horizon_period. About a fifth of
+one core at the cost of a compiled step measured by bench/bench_lookahead.py; settings over it are refused."""
+MAX_PATH_POSES = 200
+"""Poses of one predicted path at most (horizon_s / horizon_dt): the tick thread packs each prediction
+into messages, and a long path costs there what the worker thread saved."""
+
+
 class InvalidHorizonParameterError(ParameterError):
     """A horizon setting is out of range; ``name`` is the parameter's name as in the YAML file."""
 
@@ -82,19 +91,32 @@ class HorizonConfig:
 
     def __post_init__(self) -> None:
         """Raise InvalidHorizonParameterError naming the first bad setting."""
-        _check('horizon_period', self.period, 0.0 <= self.period <= 60.0, 'must lie in [0, 60] s (0: off)')
-        _check('horizon_s', self.horizon, 0.0 < self.horizon <= 10.0, 'must lie in (0, 10] s')
-        _check('horizon_dt', self.path_dt, 0.0 < self.path_dt <= self.horizon, 'must lie in (0, horizon_s] s')
-        _check('horizon_step', self.step, 1e-4 <= self.step <= self.path_dt, 'must lie in [1e-4 s, horizon_dt]')
-        _check('horizon_dt', self.path_dt, _multiple(self.path_dt, self.step), 'must be a multiple of horizon_step')
-        _check('horizon_s', self.horizon, _multiple(self.horizon, self.path_dt), 'must be a multiple of horizon_dt')
-        _check('horizon_trend_s', self.trend, 0.0 <= self.trend <= self.horizon, 'must lie in [0, horizon_s] (0: off)')
-        _check('horizon_trend_window', self.trend_window, 0.0 < self.trend_window <= 2.0, 'must lie in (0, 2] s')
+        _check('horizon_period', self.period, lambda v: 0.0 <= v <= 60.0, 'must lie in [0, 60] s (0: off)')
+        _check('horizon_s', self.horizon, lambda v: 0.0 < v <= 10.0, 'must lie in (0, 10] s')
+        _check('horizon_dt', self.path_dt, lambda v: 0.0 < v <= self.horizon, 'must lie in (0, horizon_s] s')
+        _check('horizon_step', self.step, lambda v: 1e-4 <= v <= self.path_dt, 'must lie in [1e-4 s, horizon_dt]')
+        _check('horizon_dt', self.path_dt, lambda v: _multiple(v, self.step), 'must be a multiple of horizon_step')
+        _check('horizon_s', self.horizon, lambda v: _multiple(v, self.path_dt), 'must be a multiple of horizon_dt')
+        _check('horizon_trend_s', self.trend, lambda v: 0.0 <= v <= self.horizon, 'must lie in [0, horizon_s] (0: off)')
+        _check('horizon_trend_window', self.trend_window, lambda v: 0.0 < v <= 2.0, 'must lie in (0, 2] s')
+        if self.enabled:
+            _check('horizon_dt', self.path_dt, lambda v: self.horizon / v <= MAX_PATH_POSES + 1e-6,
+                   f'gives {self.horizon / self.path_dt:.0f} poses a path (horizon_s / horizon_dt), over the '
+                   f'budget of {MAX_PATH_POSES} that a tick can pack into messages')
+            _check('horizon_step', self.step, lambda v: self.step_rate <= STEP_BUDGET,
+                   f'needs up to {self.step_rate:.3g} model steps/s ((2·horizon_s + horizon_trend_s) / horizon_step '
+                   f'every horizon_period), over the budget of {STEP_BUDGET:.3g} steps/s: raise horizon_step or '
+                   'horizon_period, or shorten horizon_s')
 
     @property
     def enabled(self) -> bool:
         """Whether predictions are made at all."""
         return self.period > 0.0
+
+    @property
+    def step_rate(self) -> float:
+        """Model steps per second the look-ahead takes at most (every roll-out to its end); 0 when off."""
+        return (2 * self.steps + self.trend_steps) / self.period if self.enabled else 0.0
 
     @property
     def steps(self) -> int:
@@ -241,8 +263,12 @@ class BackgroundPredictor:
 
 def next_prediction(stamp: float, period: float) -> float:
     """s: the first multiple of ``period`` after ``stamp`` (s, the tick's model time; phase anchored at
-    time 0 like a timer): a prediction is due at the first tick at or past it."""
-    return (math.floor(stamp / period + 1e-9) + 1.0) * period
+    time 0 like a timer): a prediction is due at the first tick at or past it. A grid finer than a
+    float resolves at ``stamp`` (no overflow) gives the next float after it."""
+    periods = stamp / period + 1e-9
+    if not abs(periods) < 2.0 ** 52:
+        return math.nextafter(stamp, math.inf)
+    return max((math.floor(periods) + 1.0) * period, math.nextafter(stamp, math.inf))
 
 
 def warning_bits(summary) -> int:

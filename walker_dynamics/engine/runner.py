@@ -84,21 +84,21 @@ class RunnerConfig:
 
     def __post_init__(self) -> None:
         """Raise InvalidRunnerParameterError naming the first bad setting."""
-        _require('rate_hz', self.rate_hz, 0.0 < self.rate_hz <= 1000.0, 'must lie in (0, 1000] Hz')
+        _require('rate_hz', self.rate_hz, lambda v: 0.0 < v <= 1000.0, 'must lie in (0, 1000] Hz')
         _require_int(self.substeps, 'substeps', 1, 1000)
-        _require('input_timeout', self.input_timeout, self.input_timeout > 0.0, 'must be > 0 s')
-        _require('max_force', self.max_force, self.max_force > 0.0, 'must be > 0 N')
-        _require('max_torque', self.max_torque, self.max_torque > 0.0, 'must be > 0 N·m')
+        _require('input_timeout', self.input_timeout, lambda v: v > 0.0, 'must be > 0 s')
+        _require('max_force', self.max_force, lambda v: v > 0.0, 'must be > 0 N')
+        _require('max_torque', self.max_torque, lambda v: v > 0.0, 'must be > 0 N·m')
         _require_int(self.max_catchup_ticks, 'max_catchup_ticks', 1, 10000)
         _require_int(self.resync_after, 'resync_after', 1, 1000)
-        _require('input_rate_hz', self.input_rate_hz, 0.0 <= self.input_rate_hz <= 100000.0,
+        _require('input_rate_hz', self.input_rate_hz, lambda v: 0.0 <= v <= 100000.0,
                  'must lie in [0, 100000] Hz (0: not known)')
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
         if len(self.initial_pose) != 3:
             raise InvalidRunnerParameterError('initial_pose', 'needs x_w, y_w, theta_w')
         for name, value in zip(('x_w', 'y_w', 'theta_w'), self.initial_pose):
-            _require(f'initial_pose.{name}', value, True, '')
+            _require(f'initial_pose.{name}', value)
 
     @property
     def period(self) -> float:

@@ -5,13 +5,17 @@ model_node publishes these bytes (``Publisher.publish`` takes serialized message
 --horizon`` writes them into the output bag: one encoder for both. Packing them from the numbers with
 ``bags.cdr.CdrLayout`` (one ``struct`` per message shape, cached) costs about a tenth of building the
 rclpy messages and having rclpy convert and serialize them (≈ 1.3 ms a prediction, measured by
-bench/bench_lookahead.py). ``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back
+bench/bench_lookahead.py). Path lengths vary from one prediction to the next (the stop path ends at
+rest), so the layouts are kept in a small least-recently-used cache (LAYOUT_CACHE_SIZE): memory stays
+bounded however long the node runs. ``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back
 as the messages they stand for.
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Sequence
+import struct
+from collections import OrderedDict
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from visualization_msgs.msg import Marker
@@ -29,6 +33,8 @@ MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'cast
 """RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
+LAYOUT_CACHE_SIZE = 16
+"""Compiled message layouts a LookaheadEncoder keeps (least recently used dropped first)."""
 
 
 class MarkerSpec(NamedTuple):
@@ -53,7 +59,7 @@ class LookaheadEncoder:
         self.frame_id = frame_id
         self._frame = cdr_string(frame_id)
         self._empty = cdr_string('')
-        self._layouts: dict[tuple, object] = {}
+        self._layouts: OrderedDict[object, struct.Struct] = OrderedDict()
 
     def encode(self, prediction: Prediction, state: np.ndarray, wrenches: Sequence[float], params: WalkerParams,
                stamp_s: float) -> tuple[bytes, bytes, bytes, bytes]:
@@ -71,12 +77,7 @@ class LookaheadEncoder:
         each pose stamped with its future time."""
         require_finite('predicted path', [*poses[:, 0:4].ravel().tolist(), *times.tolist()])
         count = len(poses)
-        layout = self._layouts.get(('path', count))
-        if layout is None:
-            shape = CdrLayout().header(self.frame_id).primitive('I')
-            for _ in range(count):
-                shape.header(self.frame_id).primitive('d', 7)
-            layout = self._layouts['path', count] = shape.compile()
+        layout = self._layout(('path', count), lambda: self._path_layout(count))
         frame = self._frame
         args = [LITTLE_ENDIAN_HEADER, *stamp_parts(stamp_s), *frame, count]
         for (x, y, qz, qw), t in zip(poses[:, 0:4].tolist(), times.tolist()):
@@ -87,13 +88,7 @@ class LookaheadEncoder:
         """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
         field's name, size 1, stride 1), data in that order."""
         values = [float(v) for v in require_finite('look-ahead', summary)]
-        layout = self._layouts.get('summary')
-        if layout is None:
-            shape = CdrLayout().primitive('I')
-            for name in FIELDS:
-                shape.string(name).primitive('I', 2)
-            shape.primitive('I').primitive('I').primitive('d', len(FIELDS))     # data_offset, data
-            layout = self._layouts['summary'] = shape.compile()
+        layout = self._layout('summary', _summary_layout)
         args = [LITTLE_ENDIAN_HEADER, len(FIELDS)]
         for name in FIELDS:
             args += (*cdr_string(name), 1, 1)
@@ -102,12 +97,7 @@ class LookaheadEncoder:
     def markers(self, specs: Sequence[MarkerSpec], stamp_s: float) -> bytes:
         """visualization_msgs/MarkerArray of ``specs``, every marker stamped ``stamp_s`` in frame_id."""
         key = ('markers', *((s.ns, len(s.points), len(s.colours)) for s in specs))
-        layout = self._layouts.get(key)
-        if layout is None:
-            shape = CdrLayout().primitive('I')
-            for spec in specs:
-                _marker_layout(shape, self.frame_id, spec)
-            layout = self._layouts[key] = shape.compile()
+        layout = self._layout(key, lambda: self._markers_layout(specs))
         sec, nanosec = stamp_parts(stamp_s)
         frame, empty = self._frame, self._empty
         args = [LITTLE_ENDIAN_HEADER, len(specs)]
@@ -121,6 +111,37 @@ class LookaheadEncoder:
                 args += (*rgb, 1.0)
             args += (*empty, 0, 0, *empty, *empty, 0, 0, *empty, *empty, *empty, 0, 0)
         return layout.pack(*args)
+
+    def _layout(self, key: object, make: Callable[[], CdrLayout]) -> struct.Struct:
+        """The compiled layout of ``key`` (``make()`` compiled when not cached; the cache is LRU-bounded)."""
+        layout = self._layouts.get(key)
+        if layout is None:
+            layout = self._layouts[key] = make().compile()
+            if len(self._layouts) > LAYOUT_CACHE_SIZE:
+                self._layouts.popitem(last=False)
+        else:
+            self._layouts.move_to_end(key)
+        return layout
+
+    def _path_layout(self, count: int) -> CdrLayout:
+        shape = CdrLayout().header(self.frame_id).primitive('I')
+        for _ in range(count):
+            shape.header(self.frame_id).primitive('d', 7)
+        return shape
+
+    def _markers_layout(self, specs: Sequence[MarkerSpec]) -> CdrLayout:
+        shape = CdrLayout().primitive('I')
+        for spec in specs:
+            _marker_layout(shape, self.frame_id, spec)
+        return shape
+
+
+def _summary_layout() -> CdrLayout:
+    """std_msgs/Float64MultiArray with one dimension per lookahead.FIELDS."""
+    shape = CdrLayout().primitive('I')
+    for name in FIELDS:
+        shape.string(name).primitive('I', 2)
+    return shape.primitive('I').primitive('I').primitive('d', len(FIELDS))     # data_offset, data
 
 
 def _marker_layout(shape: CdrLayout, frame_id: str, spec: MarkerSpec) -> None:

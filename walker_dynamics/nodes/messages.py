@@ -267,10 +267,11 @@ class DiagnosticsWindow:
 
     def _dynamics_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
         counters, before = last.counters, first.counters
-        if (counters.overruns > before.overruns or counters.time_resets > before.time_resets
-                or counters.failed_steps > before.failed_steps
+        if counters.failed_steps > before.failed_steps:
+            level, message = DiagnosticStatus.ERROR, 'model steps failed (the model diverges): state not advancing'
+        elif (counters.overruns > before.overruns or counters.time_resets > before.time_resets
                 or self._unpublishable > self._unpublishable_before):
-            level, message = DiagnosticStatus.WARN, 'overruns, time resets, failed steps or unpublishable ticks'
+            level, message = DiagnosticStatus.WARN, 'overruns, time resets or unpublishable ticks'
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         step_times = self._step_times or [0.0]

@@ -18,14 +18,14 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
-from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
@@ -38,16 +38,19 @@ from diagnostic_msgs.msg import DiagnosticArray
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import (
     HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
-from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig, next_prediction
+from walker_dynamics.engine.lookahead import (
+    MAX_PATH_POSES, STEP_BUDGET, BackgroundPredictor, HorizonConfig, next_prediction)
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
     DiagnosticsWindow, NonFiniteOutputError, OutputConfig, TickEncoder, tick_outputs, wrench_sample)
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams
-from walker_dynamics.parameters import ParameterError, check_number
+from walker_dynamics.model import (
+    InvalidParameterError, NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerParams)
+from walker_dynamics.parameters import ParameterError, check_number, read_params_file
 from walker_dynamics.nodes.node_main import (
-    AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
+    AUTOSTART, PARAMETER_PREFIXES_OF_ROS, ManagedNode, UnknownParameterError, descriptor, parse_cli, plain_value,
+    reject_undeclared, run_node)
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'
@@ -109,10 +112,13 @@ NODE_PARAMETERS = (
     Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
     Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
     Param('horizon_period', _HORIZON_DEFAULTS.period, 'float',
-          's, look-ahead every this long on the tick grid (paths, /walker/lookahead, markers), [0, 60] (0: off)'),
+          's, look-ahead every this long on the tick grid (paths, /walker/lookahead, markers), 0 (off) or '
+          '[1/rate_hz, 60]; (2·horizon_s + horizon_trend_s)/horizon_step model steps every period, at most '
+          f'{STEP_BUDGET:g} a second'),
     Param('horizon_s', _HORIZON_DEFAULTS.horizon, 'float', 's, how far ahead the look-ahead predicts, (0, 10]'),
     Param('horizon_dt', _HORIZON_DEFAULTS.path_dt, 'float',
-          's, one predicted pose every this long, (0, horizon_s], horizon_s a multiple of it'),
+          f's, one predicted pose every this long, (0, horizon_s], horizon_s a multiple of it, at most '
+          f'{MAX_PATH_POSES} poses a path'),
     Param('horizon_step', _HORIZON_DEFAULTS.step, 'float',
           's, model step of the look-ahead, [1e-4, horizon_dt], horizon_dt a multiple of it'),
     Param('horizon_trend_s', _HORIZON_DEFAULTS.trend, 'float',
@@ -146,19 +152,33 @@ def _field_descriptions(cls: type) -> dict[str, str]:
             and isinstance(text.value.value, str)}
 
 
-def shipped_defaults(node: Node) -> dict[str, Any]:
-    """Without any ``model.*`` parameter given, the shipped config/walker.yaml supplies the defaults
-    (as if ``--params-file .../config/walker.yaml`` came first; given parameters still win)."""
-    if any(name.startswith(MODEL_PREFIX) for name in node._parameter_overrides):  # noqa: SLF001
-        return {}
+def shipped_defaults(given: Iterable[str]) -> tuple[Path | None, dict[str, Any]]:
+    """Without any ``model.*`` parameter in ``given`` (the names given), the shipped config/walker.yaml
+    supplies the defaults (as if ``--params-file .../config/walker.yaml`` came first; given parameters
+    still win): (its path, its values); (None, {}) when a model.* is given."""
+    if any(name.startswith(MODEL_PREFIX) for name in given):
+        return None, {}
     path, values = shipped_parameters()
     if path is None:
         raise InvalidNodeParameterError(
             MODEL_PREFIX + WalkerParams.required_names()[0],
             f'no model.* parameters given and no installed {DEFAULT_PARAMS_FILE}: pass '
             f'--ros-args --params-file <prefix>/share/walker_dynamics/config/{DEFAULT_PARAMS_FILE}')
-    node.get_logger().info(f'no model.* parameters given: defaults from {path}')
-    return values
+    return path, values
+
+
+def values_from_files(paths: Sequence[str | Path]) -> dict[str, Any]:
+    """name -> value of every parameter as model_node declares them when started with these
+    parameters files (later ones override earlier ones), read without rclpy; raises ParamsFileError,
+    UnknownParameterError for a name model_node does not declare."""
+    given: dict[str, Any] = {}
+    for path in paths:
+        given.update(read_params_file(path, NODE_NAME))
+    for name in given:
+        if name not in _PARAMETERS and name != 'use_sim_time' and not name.startswith(PARAMETER_PREFIXES_OF_ROS):
+            raise UnknownParameterError(name, NODE_NAME)
+    _, shipped = shipped_defaults(given)
+    return {name: plain_value(given.get(name, shipped.get(name, param.default))) for name, param in _PARAMETERS.items()}
 
 
 def shipped_parameters() -> tuple[Path | None, dict[str, Any]]:
@@ -167,8 +187,7 @@ def shipped_parameters() -> tuple[Path | None, dict[str, Any]]:
     path = resolve_config_path(DEFAULT_PARAMS_FILE)
     if not path.is_file():
         return None, {}
-    messages = parameter_dict_from_yaml_file(str(path), target_nodes=[NODE_NAME])
-    return path, {name: Parameter.from_parameter_msg(msg).value for name, msg in messages.items()}
+    return path, read_params_file(path, NODE_NAME)
 
 
 @dataclass(frozen=True)
@@ -186,7 +205,9 @@ class NodeSettings:
 
 def declare_parameters(node: Node) -> dict[str, Any]:
     """Declare every parameter (one place; read-only unless live); returns name -> value."""
-    shipped = shipped_defaults(node)
+    path, shipped = shipped_defaults(node._parameter_overrides)  # noqa: SLF001 (rclpy keeps the given values only here)
+    if path is not None:
+        node.get_logger().info(f'no model.* parameters given: defaults from {path}')
     for param in NODE_PARAMETERS + model_parameters():
         node.declare_parameter(param.name, shipped.get(param.name, param.default),
                                descriptor(param.description, param.live, dynamic_typing=True))
@@ -198,8 +219,7 @@ def declare_parameters(node: Node) -> dict[str, Any]:
 def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
     """Validate parameter values (name -> value); raises a ValueError naming the parameter."""
     values = {param.name: _convert(param, raw[param.name]) for param in NODE_PARAMETERS + model_parameters()}
-    model = {name[len(MODEL_PREFIX):]: value for name, value in values.items()
-             if name.startswith(MODEL_PREFIX) and value is not None}
+    model = {name[len(MODEL_PREFIX):]: value for name, value in values.items() if name.startswith(MODEL_PREFIX)}
     try:
         params = WalkerParams.from_mapping(model)
     except InvalidParameterError as error:
@@ -223,13 +243,11 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
     horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
                             path_dt=values['horizon_dt'], step=values['horizon_step'],
                             trend=values['horizon_trend_s'], trend_window=values['horizon_trend_window'])
+    if horizon.enabled and horizon.period < runner.period * (1.0 - 1e-9):
+        raise InvalidNodeParameterError('horizon_period', f'must be 0 (off) or at least one tick period '
+                                        f'(1/rate_hz = {runner.period:g} s), got {horizon.period!r}')
     return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
                         values['diagnostics_period'], horizon)
-
-
-def read_settings(node: Node) -> NodeSettings:
-    """Declare every parameter and validate them at once (offline runs); raises an error naming the parameter."""
-    return settings_from(declare_parameters(node))
 
 
 class ModelNode(ManagedNode):
@@ -252,13 +270,16 @@ class ModelNode(ManagedNode):
         """Check the parameters, build the model and runner, publishers, ~/reset."""
         try:
             settings = settings_from(self._values)
-        except ValueError as error:  # InvalidNodeParameterError, InvalidRunnerParameterError
+        except ParameterError as error:  # InvalidNodeParameterError, InvalidRunnerParameterError, ...
             return self.configure_failed(error)
+        except Exception as error:  # noqa: BLE001 - rclpy would swallow it: the transition fails, with the reason
+            return self.configure_failed(ValueError(f'{type(error).__name__}: {error}'))
         self._settings = settings
         self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
         self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
+        self._failed_steps, self._failing = 0, False   # the runner's failed_steps at the last tick; logged
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.output_qos_depth,
                                 reliability=ReliabilityPolicy.RELIABLE)
         self._publishers_of_tick = [  # in the order of TickMessages
@@ -334,14 +355,40 @@ class ModelNode(ManagedNode):
         self._settings = None
 
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        """Refuse a change that makes the settings invalid, with the reason (unconfigured: configure checks)."""
-        if self._settings is None:
-            return SetParametersResult(successful=True)
+        """Refuse a change (set or delete, live or unconfigured) that the settings as a whole refuse,
+        with the reason; whatever goes wrong in checking refuses it rather than kill the node."""
         try:
-            settings_from({**self._values, **{p.name: p.value for p in parameters if p.name in self._values}})
-        except ValueError as error:
-            return SetParametersResult(successful=False, reason=str(error))
-        return SetParametersResult(successful=True)
+            reason = self._refusal(parameters)
+        except Exception as error:  # noqa: BLE001 - an exception here would end the executor's spin
+            reason = f'cannot check the change: {type(error).__name__}: {error}'
+        return SetParametersResult(successful=reason is None, reason=reason or '')
+
+    def _refusal(self, parameters: list[Parameter]) -> str | None:
+        """Why the change is refused (None: accepted). A declared parameter cannot be deleted; live, every
+        rule holds and the model can step with new model.* values; unconfigured, a rule that fails on a
+        parameter not in the change was broken before (configure reports it), so only the changed ones
+        are checked then, so that bad values can be mended one at a time."""
+        deleted = [p.name for p in parameters if p.type_ == Parameter.Type.NOT_SET and self.has_parameter(p.name)]
+        if deleted:
+            return f'{deleted[0]!r} is declared by {NODE_NAME}: it cannot be deleted, only set to a valid value'
+        changed = {p.name: plain_value(p.value) for p in parameters if p.name in self._values}
+        try:
+            settings = settings_from({**self._values, **changed})
+        except ParameterError as error:
+            if self._settings is not None or error.name in changed:
+                return str(error)
+            try:
+                for name, value in changed.items():
+                    _convert(_PARAMETERS[name], value)
+            except ParameterError as error:
+                return str(error)
+            return None
+        if self._settings is not None and settings.params != self._settings.params:
+            failure = trial_steps(WalkerModel(settings.params), self._runner, self._stale)
+            if failure:
+                names = ', '.join(repr(name) for name in changed if name.startswith(MODEL_PREFIX))
+                return f'invalid parameter {names}: {failure}'
+        return None
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Use accepted changes from the next tick on; logged and counted."""
@@ -371,6 +418,7 @@ class ModelNode(ManagedNode):
             self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
             self._forget_prediction()
         self._log_stale_changes(result.stale)
+        self._log_failed_steps(result)
         self._diagnostics.add(result)
         if result.steps == 0:
             return
@@ -432,6 +480,19 @@ class ModelNode(ManagedNode):
                 self.get_logger().info(f'{handle} handle wrench back')
         self._stale = stale
 
+    def _log_failed_steps(self, result: TickResult) -> None:
+        """ERROR once when model steps start failing (the model diverges: the state stands still), INFO
+        when a tick steps without a failure again; /diagnostics counts them (failed_steps, ERROR)."""
+        failed = result.counters.failed_steps
+        if failed > self._failed_steps and not self._failing:
+            self.get_logger().error(f'model steps fail ({failed} so far): the state is not advancing; '
+                                    'check the model.* parameters and the wrenches')
+            self._failing = True
+        elif failed == self._failed_steps and result.steps > 0 and self._failing:
+            self.get_logger().info('model steps succeed again')
+            self._failing = False
+        self._failed_steps = failed
+
     def _on_diagnostics(self) -> None:
         array = self._diagnostics.build(self._now(), {'parameter_changes': str(self.parameter_changes),
                                                       'last_parameter_change': self.last_parameter_change})
@@ -465,12 +526,28 @@ def main(argv: list[str] | None = None) -> int:
     return run_node(ModelNode, NODE_NAME, ros_args)
 
 
+def trial_steps(model: WalkerModel, runner: ModelRunner, stale: tuple[bool, bool]) -> str | None:
+    """Why ``model`` (new parameters) cannot run (None: it can): one tick of steps from the runner's
+    state with the wrenches it integrates, and one from rest at the initial pose with no hands."""
+    config = runner.config
+    starts = (('from the current state', runner.state, runner.used_wrenches(stale)),
+              ('from rest', model.initial_state(*config.initial_pose), (_ZERO, _ZERO)))
+    for where, state, (left, right) in starts:
+        try:
+            for _ in range(config.substeps):
+                state = model.step(state, left, right, config.dt)
+        except (NonFiniteStateError, NonFiniteInputError) as error:
+            return f'the model cannot step {where} with it ({error})'
+    return None
+
+
 def _convert(param: Param, value: Any) -> Any:
-    """Check a parameter value's type (ints are fine for floats); None stays None (missing)."""
+    """Check a parameter value's type (ints are fine for floats); None (not set) is refused."""
     if value is None:
-        return None
+        hint = ' (no default: give it in the parameters file)' if param.default is None else ''
+        raise InvalidNodeParameterError(param.name, f'is not set{hint}')
     if param.kind == 'float':
-        check_number(InvalidNodeParameterError, param.name, value, True, '')
+        check_number(InvalidNodeParameterError, param.name, value)
         return float(value)
     if param.kind == 'int':
         if isinstance(value, bool) or not isinstance(value, int):
@@ -497,6 +574,9 @@ def _variances(name: str, values: dict[str, Any]) -> tuple[float, ...]:
         raise InvalidNodeParameterError(name, f'variances must be >= 0, got {values[name]!r}')
     return tuple(values[name])
 
+
+_PARAMETERS = {param.name: param for param in NODE_PARAMETERS + model_parameters()}
+"""Every declared parameter by name."""
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -20,6 +20,7 @@ frame at heading 0. Times are seconds on the bag's clock (wrench receive times, 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import multiprocessing
 from dataclasses import dataclass
@@ -43,6 +44,8 @@ from walker_dynamics.model.integrator import OK, STATE_SIZE, step_packed
 from walker_dynamics.tools.offline import Ticks, wrench_samples
 from walker_dynamics.scenario import Scenario
 
+LOG = logging.getLogger('identify')
+"""Warnings about the bags (stderr, without a logging configuration)."""
 TRUTH_TYPES = ('nav_msgs/msg/Odometry', 'geometry_msgs/msg/PoseStamped')
 """Message types a truth topic may have."""
 DEFAULT_FIT = ('m1', 'mu', 'I1', 'v1', 'k')
@@ -196,6 +199,10 @@ def read_truth(reader: BagReader, topic: str) -> Truth:
     data = np.array(rows, dtype=float).reshape(len(rows), 7 if odometry else 4)
     if not np.all(np.isfinite(data)):
         raise IdentifyInputError(f'{reader.path}: truth topic {topic} holds non-finite values')
+    backwards = int(np.count_nonzero(np.diff(data[:, 0]) < 0.0))
+    if backwards:
+        LOG.warning(f'{reader.path}: {backwards} truth stamps on {topic} go back in time: the samples are sorted '
+                    'by header stamp (a sensor clock that jumped?)')
     data = data[np.argsort(data[:, 0], kind='stable')]
     data = data[np.concatenate(([True], np.diff(data[:, 0]) > 0.0))] if len(data) else data
     if len(data) < MIN_TRUTH_SAMPLES:
@@ -206,10 +213,11 @@ def read_truth(reader: BagReader, topic: str) -> Truth:
     c, s = math.cos(yaw[0]), math.sin(yaw[0])
     dx, dy = data[:, 1] - data[0, 1], data[:, 2] - data[0, 2]
     pose = np.column_stack((c * dx + s * dy, -s * dx + c * dy, yaw - yaw[0]))
-    path = float(np.sum(np.hypot(np.diff(pose[:, 0]), np.diff(pose[:, 1]))))
-    if np.ptp(np.hypot(pose[:, 0], pose[:, 1])) < MIN_MOTION[0] and np.ptp(pose[:, 2]) < MIN_MOTION[1]:
-        raise IdentifyInputError(f'{reader.path}: the truth on {topic} never moves ({path:.3f} m, '
-                                 f'{np.ptp(pose[:, 2]):.3f} rad)')
+    displacement = float(np.ptp(np.hypot(pose[:, 0], pose[:, 1])))
+    if displacement < MIN_MOTION[0] and np.ptp(pose[:, 2]) < MIN_MOTION[1]:
+        raise IdentifyInputError(f'{reader.path}: the truth on {topic} never moves ({displacement:.3f} m from '
+                                 f'its start at most, {np.ptp(pose[:, 2]):.3f} rad of heading; needs '
+                                 f'{MIN_MOTION[0]:g} m or {MIN_MOTION[1]:g} rad)')
     if odometry:
         twist = data[:, 4:7]
     else:

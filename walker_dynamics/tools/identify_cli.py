@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.tools import identify as core
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import resolve_config_path
-    from walker_dynamics.parameters import ParameterError
-    from walker_dynamics.tools.offline import DEFAULT_PARAMS, load_settings
+    from walker_dynamics.parameters import ParameterError, ParamsFileError
+    from walker_dynamics.tools.offline import DEFAULT_PARAMS, OutputDirError, check_output_dir, load_settings
 
     params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
     missing = [str(path) for path in params if not path.is_file()]
@@ -70,14 +70,18 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f'no parameters file {", ".join(missing)}', EXIT_INVALID)
     if not args.segment > 0.0:
         return _fail(f'--segment must be > 0 s, got {args.segment}', EXIT_INVALID)
+    if args.fit is not None and not args.fit.strip(' ,'):
+        return _fail('--fit names no parameter: give a comma-separated list, or leave --fit out for the '
+                     'default set', EXIT_INVALID)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        return _fail(f'--out {out} is a file, not a directory', EXIT_INVALID)
     try:
+        check_output_dir(out)
         settings = load_settings(params)
         bags = [core.load_bag(bag, args.truth, settings.params, settings.runner, args.segment) for bag in args.bags]
-        names = tuple(n.strip() for n in args.fit.split(',')) if args.fit else core.default_fit(bags)
+        names = tuple(n.strip() for n in args.fit.split(',')) if args.fit is not None else core.default_fit(bags)
         result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations)
+    except (OutputDirError, ParamsFileError) as error:
+        return _fail(str(error), EXIT_INVALID)
     except ParameterError as error:
         return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
     except core.IdentifyInputError as error:

@@ -35,8 +35,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
-import rclpy
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
@@ -61,9 +59,9 @@ from walker_dynamics.nodes.messages import (
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, NODE_NAME, read_settings
+from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, settings_from, values_from_files
 from walker_dynamics.optional import MissingOptionalLibraryError, require
-from walker_dynamics.parameters import HANDLES, ParameterError
+from walker_dynamics.parameters import HANDLES, ParameterError, ParamsFileError
 from walker_dynamics.progress import ProgressLine
 
 DEFAULT_PARAMS = DEFAULT_PARAMS_FILE
@@ -102,6 +100,10 @@ class OutputExistsError(FileExistsError):
     """``--out`` already holds outputs of a run (or is a file); replacing them needs ``overwrite``."""
 
 
+class OutputDirError(OSError):
+    """``--out`` cannot be made or written (a parent is a file, no permission, a read-only file system)."""
+
+
 @dataclass
 class OfflineResult:
     """What a run produced: the table (COLUMNS → arrays), bag problems (readable lines), runner
@@ -118,23 +120,11 @@ class OfflineResult:
 
 
 def load_settings(params_files: str | Path | Sequence[str | Path]):
-    """model_node's settings from parameters files (later files override earlier ones), read by
-    model_node's own parameter code.
-
-    A throw-away rclpy context holds a node named ``model_node`` (no topics, no services) that
-    declares and validates the parameters exactly as the live node does.
-    """
+    """model_node's settings from parameters files (later files override earlier ones), read and
+    validated by model_node's own parameter code without rclpy (``model_node.values_from_files``);
+    raises ParamsFileError or a ParameterError naming the parameter."""
     files = [params_files] if isinstance(params_files, (str, Path)) else list(params_files)
-    context = rclpy.Context()
-    rclpy.init(args=['offline', '--ros-args', *params_file_args(files)], context=context)
-    node = None
-    try:
-        node = Node(NODE_NAME, context=context, start_parameter_services=False, enable_rosout=False)
-        return read_settings(node)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.shutdown(context=context)
+    return settings_from(values_from_files(files))
 
 
 def params_file_args(files: Sequence[str | Path]) -> list[str]:
@@ -526,6 +516,22 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
     return '\n'.join(lines)
 
 
+def check_output_dir(out_dir: str | Path) -> None:
+    """Raise OutputDirError unless ``out_dir`` is a directory that can be written, or can be created:
+    tried by making (and removing) a directory in it or in its nearest existing parent, before any work."""
+    out = Path(out_dir)
+    base = out
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        what = 'is a file' if base == out else f'cannot be created: {base} is a file'
+        raise OutputDirError(f'--out {out} {what}, not a directory; choose another --out')
+    try:
+        Path(tempfile.mkdtemp(prefix='.write-test-', dir=base)).rmdir()
+    except OSError as error:
+        raise OutputDirError(f'--out {out} cannot be written: {base}: {error.strerror}') from None
+
+
 def existing_outputs(out_dir: str | Path) -> list[str]:
     """The OUTPUTS an earlier run left in ``out_dir`` (none if it does not exist)."""
     out = Path(out_dir)
@@ -545,8 +551,7 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
     look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
     """
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f'--out {out} is a file, not a directory; choose another --out')
+    check_output_dir(out)
     existing = existing_outputs(out)
     if existing and not overwrite:
         raise OutputExistsError(f'--out {out} holds the outputs of an earlier run ({", ".join(existing)}); '
@@ -647,7 +652,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
                          show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
-    except OutputExistsError as error:
+    except (OutputExistsError, OutputDirError, ParamsFileError) as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
     except BagOpenError as error:
