@@ -7,8 +7,8 @@ from typing import Any
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from rcl_interfaces.msg import SetParametersResult
-from rcl_interfaces.srv import SetParameters
+from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue, SetParametersResult
+from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
@@ -34,6 +34,7 @@ class NodeClient:
         self._change = node.create_client(ChangeState, f'{target}/change_state')
         self._get = node.create_client(GetState, f'{target}/get_state')
         self._set = node.create_client(SetParameters, f'{target}/set_parameters')
+        self._set_atomically = node.create_client(SetParametersAtomically, f'{target}/set_parameters_atomically')
 
     def spin_until(self, predicate, timeout: float = TIMEOUT) -> bool:
         deadline = time.monotonic() + timeout
@@ -72,3 +73,19 @@ class NodeClient:
         """Set one parameter through the node's ~/set_parameters service."""
         request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
         return self._call(self._set, request).results[0]
+
+    def delete(self, name: str) -> SetParametersResult:
+        """What ``ros2 param delete`` sends: the parameter with no value (PARAMETER_NOT_SET)."""
+        return self.set_messages([not_set(name)])[0]
+
+    def set_messages(self, parameters: list[ParameterMsg], atomically: bool = False) -> list[SetParametersResult]:
+        """Send rcl_interfaces/Parameter messages through ~/set_parameters (one result each) or
+        ~/set_parameters_atomically (one result for all)."""
+        if atomically:
+            return [self._call(self._set_atomically, SetParametersAtomically.Request(parameters=parameters)).result]
+        return list(self._call(self._set, SetParameters.Request(parameters=parameters)).results)
+
+
+def not_set(name: str) -> ParameterMsg:
+    """A parameter message without a value (a delete)."""
+    return ParameterMsg(name=name, value=ParameterValue(type=ParameterType.PARAMETER_NOT_SET))

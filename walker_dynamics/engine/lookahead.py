@@ -59,6 +59,8 @@ LIFT_PREDICTED_BIT = 16
 _REAR, _CASTER, _LIFTED = 1, 2, 4
 
 
+MIN_PERIOD = 1e-3
+"""s, the shortest horizon_period: one tick at the fastest rate_hz (model_node also wants one of its own ticks)."""
 STEP_BUDGET = 50_000.0
 """Model steps per second (wall time) the look-ahead may take at most, every roll-out run to the
 horizon: (2·horizon_s + horizon_trend_s) / horizon_step steps every horizon_period. About a fifth of
@@ -91,7 +93,8 @@ class HorizonConfig:
 
     def __post_init__(self) -> None:
         """Raise InvalidHorizonParameterError naming the first bad setting."""
-        _check('horizon_period', self.period, lambda v: 0.0 <= v <= 60.0, 'must lie in [0, 60] s (0: off)')
+        _check('horizon_period', self.period, lambda v: v == 0.0 or MIN_PERIOD <= v <= 60.0,
+               f'must be 0 (off) or lie in [{MIN_PERIOD:g}, 60] s')
         _check('horizon_s', self.horizon, lambda v: 0.0 < v <= 10.0, 'must lie in (0, 10] s')
         _check('horizon_dt', self.path_dt, lambda v: 0.0 < v <= self.horizon, 'must lie in (0, horizon_s] s')
         _check('horizon_step', self.step, lambda v: 1e-4 <= v <= self.path_dt, 'must lie in [1e-4 s, horizon_dt]')
@@ -104,8 +107,8 @@ class HorizonConfig:
                    f'gives {self.horizon / self.path_dt:.0f} poses a path (horizon_s / horizon_dt), over the '
                    f'budget of {MAX_PATH_POSES} that a tick can pack into messages')
             _check('horizon_step', self.step, lambda v: self.step_rate <= STEP_BUDGET,
-                   f'needs up to {self.step_rate:.3g} model steps/s ((2·horizon_s + horizon_trend_s) / horizon_step '
-                   f'every horizon_period), over the budget of {STEP_BUDGET:.3g} steps/s: raise horizon_step or '
+                   f'needs up to {self.step_rate:,.0f} model steps/s ((2·horizon_s + horizon_trend_s) / horizon_step '
+                   f'every horizon_period), over the budget of {STEP_BUDGET:,.0f} steps/s: raise horizon_step or '
                    'horizon_period, or shorten horizon_s')
 
     @property

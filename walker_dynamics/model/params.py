@@ -60,13 +60,13 @@ class WalkerParams:
     g: float
     """m/s², gravitational acceleration."""
     mu: float
-    """rolling-resistance coefficient of all three wheels (force = mu·N along the rolling direction)."""
+    """rolling-resistance coefficient of all three wheels (force = mu·N along the rolling direction), [0, 1]."""
     mu_n: float
     """lateral friction coefficient: a wheel slides sideways once it needs more than mu_n·N."""
     k: float
     """N·m·s/rad, viscous damping of the caster swivel."""
     z1: float = 0.0
-    """m, height of body 1's centre of mass above the floor (load transfer; 0 with z2 = 0: quasi-static N)."""
+    """m, height of body 1's centre of mass above the floor, [0, h] (load transfer; 0 with z2 = 0: quasi-static N)."""
     z2: float = 0.0
     """m, height of the caster's centre of mass above the floor (load transfer)."""
     breakaway_margin: float = 1e-3
@@ -138,6 +138,12 @@ class WalkerParams:
             raise InvalidParameterError(
                 'I2', f'must exceed m2·(u2²+v2²) = {self.m2 * (self.u2 ** 2 + self.v2 ** 2):.6g} '
                       '(it is the inertia about the swivel axis, not about the COM)')
+        for name in ('z1', 'z2'):
+            if getattr(self, name) > self.h:
+                raise InvalidParameterError(name, f'must not exceed h = {self.h!r} (a centre of mass above the '
+                                                  f'handles), got {getattr(self, name)!r}')
+        if self.mu > 1.0:
+            raise InvalidParameterError('mu', f'must be <= 1 (a rolling resistance, not a brake), got {self.mu!r}')
         if self.y_c <= self.L_c:
             raise InvalidParameterError(
                 'y_c', f'must exceed L_c = {self.L_c!r} so the caster contact stays ahead of the rear axle')

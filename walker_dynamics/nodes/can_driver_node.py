@@ -4,7 +4,8 @@ Topics: ``<handle>.topic`` (default ``/walker/left_handle/wrench``, ``/walker/ri
 sensor-data QoS, ``frame_id`` = ``<handle>.frame_id``, stamp = CAN receive time mapped onto the node
 clock (walker_dynamics.can.clock). ``/diagnostics``: per-sensor rate, drops, errors, overload and
 the bus state. Services ``~/tare``, ``~/tare_left``, ``~/tare_right`` (std_srvs/Trigger) average
-``tare_samples`` samples into a bias. A dedicated receive thread decodes frames (never dies on an
+``tare_samples`` samples into a bias; they answer once the samples are in, without holding up the
+executor (``DeferredTrigger``). A dedicated receive thread decodes frames (never dies on an
 exception, reopens the bus with backoff); a timer publishes the decoded samples.
 A managed (lifecycle) node: configure checks the parameters and opens the bus (a bus that cannot
 open fails it), activate starts the sensors, the receive thread and publishing, deactivate stops
@@ -27,7 +28,10 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.qos import qos_profile_sensor_data, qos_profile_services_default
+from rclpy.service import Service
+from rclpy.type_support import check_is_valid_srv_type
 from std_srvs.srv import Trigger
 
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
@@ -59,7 +63,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     'rate_hz': (0.0, 'sample rate, Hz: the poll rate of polled profiles; the frames of one sample must arrive '
                      'within assembly_window / rate_hz s (0: the profile rate)'),
     'timeout': (0.5, 's without a valid sample before a sensor is reported ERROR'),
-    'tare_samples': (100, 'samples averaged by the tare services'),
+    'tare_samples': (100, 'samples averaged by the tare services, [1, 10000]'),
     'tare_on_start': (False, 'tare both sensors with the first tare_samples samples'),
     'publish_period': (0.002, 's between publishing timer runs'),
     'diagnostics_period': (0.25, 's between /diagnostics messages'),
@@ -150,11 +154,45 @@ def set_stamp(stamp: Time, seconds: float) -> None:
     stamp.sec, stamp.nanosec = (sec, nanosec) if sec >= 0 else (0, 0)
 
 
+MAX_TARE_SAMPLES = 10_000
+"""Upper bound of ``tare_samples`` (10 s of a 1 kHz sensor)."""
+TARE_POLL_PERIOD = 0.01
+"""s between two looks of the tare services for requests and for tares that are done."""
+
+
 def _tare_samples(values: dict[str, Any]) -> int:
     count = int(values['tare_samples'])
-    if count < 1:
-        raise InvalidCanParameterError('tare_samples', f'must be >= 1, got {count}')
+    if not 1 <= count <= MAX_TARE_SAMPLES:
+        raise InvalidCanParameterError('tare_samples', f'must lie in [1, {MAX_TARE_SAMPLES}], got {count}')
     return count
+
+
+class DeferredTrigger:
+    """A std_srvs/Trigger service that the node serves from a timer, not from an executor callback:
+    ``take`` returns the header of a waiting request (None: none), ``answer`` responds to it at any
+    later time. So a request that needs time (a tare) never holds up the executor. It is made as
+    ``Node.create_service`` makes one, but not handed to the node, so no executor takes its requests."""
+
+    def __init__(self, node: Node, name: str):
+        check_is_valid_srv_type(Trigger)   # loads the type support
+        with node.handle:
+            handle = rclpy_implementation.Service(node.handle, Trigger, name,
+                                                  qos_profile_services_default.get_c_qos_profile())
+        self._service = Service(handle, Trigger, name, None, None, qos_profile_services_default)
+
+    def take(self) -> Any:
+        """The header of the next request waiting (None when there is none)."""
+        with self._service.handle:
+            taken = self._service.handle.service_take_request(Trigger.Request)
+        return None if taken is None or taken[0] is None else taken[1]
+
+    def answer(self, header: Any, success: bool, message: str) -> None:
+        """Send the response to the request of ``header``."""
+        self._service.send_response(Trigger.Response(success=success, message=message), header)
+
+    def destroy(self) -> None:
+        """Destroy the service (requests not answered are dropped)."""
+        self._service.destroy()
 
 
 class CanDriverNode(ManagedNode):
@@ -224,8 +262,9 @@ class CanDriverNode(ManagedNode):
             return
         for publisher in (*self._wrench_publishers.values(), self._diagnostics):
             self.destroy_lifecycle_publisher(publisher)
-        for service in self._tare_services:
-            self.destroy_service(service)
+        self.destroy_timer(self._tare_timer)
+        for service, _ in self._tare_services:
+            service.destroy()
         self.receiver = None
 
     def _release_bus(self) -> None:
@@ -292,10 +331,10 @@ class CanDriverNode(ManagedNode):
         self._rates = {h: 0.0 for h in handles}
         self._cpu_share = 0.0
         self._reported = {h: (0, 0) for h in handles}
-        self._tare_services = [
-            *(self.create_service(Trigger, f'~/tare_{handle}', lambda req, resp, h=handle: self._tare(resp, [h]))
-              for handle in handles),
-            self.create_service(Trigger, '~/tare', lambda req, resp: self._tare(resp, list(self.sensors)))]
+        self._tare_services = [(DeferredTrigger(self, f'~/tare_{handle}'), [handle]) for handle in handles]
+        self._tare_services.append((DeferredTrigger(self, '~/tare'), list(handles)))
+        self._tares: list[tuple[DeferredTrigger, Any, list[str], float]] = []   # (service, header, handles, deadline)
+        self._tare_timer = self.create_timer(TARE_POLL_PERIOD, self._serve_tares)
         if values['tare_on_start']:
             for sensor in self.sensors.values():
                 sensor.request_tare(self.tare_samples)
@@ -340,27 +379,33 @@ class CanDriverNode(ManagedNode):
             count += 1
         return count
 
-    def _tare(self, response: Trigger.Response, handles: list[str]) -> Trigger.Response:
-        """Average the next tare_samples samples of ``handles`` into their bias (publishing meanwhile)."""
-        sensors = [self.sensors[h] for h in handles]
-        for sensor in sensors:
-            sensor.request_tare(self.tare_samples)
-        deadline = time.monotonic() + self.tare_samples / self.commander.rate_hz * 2.0 + self.timeout
-        while any(s.tare_pending for s in sensors) and time.monotonic() < deadline:
-            self.publish_samples()
-            time.sleep(0.001)
-        failed = [s.handle for s in sensors if s.tare_pending]
-        for sensor in sensors:
-            if sensor.tare_pending:
-                sensor.cancel_tare()
-        response.success = not failed
-        if failed:
-            response.message = f'tare failed: no {self.tare_samples} valid samples from {", ".join(failed)}'
-        else:
-            response.message = '; '.join(
-                f'{s.handle} bias ' + ' '.join(f'{b:.4g}' for b in s.bias) for s in sensors)
-        self.get_logger().info(response.message)
-        return response
+    def _serve_tares(self) -> None:
+        """Start a tare for each new request (the next tare_samples samples of its sensors), answer
+        those whose samples are in, and fail those past their deadline (2·tare_samples/rate + timeout s)."""
+        for service, handles in self._tare_services:
+            header = service.take()
+            if header is not None:
+                for handle in handles:
+                    self.sensors[handle].request_tare(self.tare_samples)
+                deadline = time.monotonic() + self.tare_samples / self.commander.rate_hz * 2.0 + self.timeout
+                self._tares.append((service, header, handles, deadline))
+        waiting = []
+        for service, header, handles, deadline in self._tares:
+            sensors = [self.sensors[h] for h in handles]
+            if any(s.tare_pending for s in sensors) and time.monotonic() < deadline:
+                waiting.append((service, header, handles, deadline))
+                continue
+            failed = [s.handle for s in sensors if s.tare_pending]
+            for sensor in sensors:
+                if sensor.tare_pending:
+                    sensor.cancel_tare()
+            if failed:
+                message = f'tare failed: no {self.tare_samples} valid samples from {", ".join(failed)}'
+            else:
+                message = '; '.join(f'{s.handle} bias ' + ' '.join(f'{b:.4g}' for b in s.bias) for s in sensors)
+            service.answer(header, not failed, message)
+            self.get_logger().info(message)
+        self._tares = waiting
 
     def sensor_status(self, handle: str, now: float) -> DiagnosticStatus:
         """Diagnostics of one sensor: ERROR when stale (> timeout), WARN on overload or new rejects."""

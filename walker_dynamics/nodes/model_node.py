@@ -240,12 +240,12 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
             raise InvalidNodeParameterError(name, f'must be >= 1, got {values[name]!r}')
     if not values['diagnostics_period'] > 0.0:
         raise InvalidNodeParameterError('diagnostics_period', f'must be > 0 s, got {values["diagnostics_period"]!r}')
+    if 0.0 < values['horizon_period'] < runner.period * (1.0 - 1e-9):
+        raise InvalidNodeParameterError('horizon_period', f'must be 0 (off) or at least one tick period '
+                                        f'(1/rate_hz = {runner.period:g} s), got {values["horizon_period"]!r}')
     horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
                             path_dt=values['horizon_dt'], step=values['horizon_step'],
                             trend=values['horizon_trend_s'], trend_window=values['horizon_trend_window'])
-    if horizon.enabled and horizon.period < runner.period * (1.0 - 1e-9):
-        raise InvalidNodeParameterError('horizon_period', f'must be 0 (off) or at least one tick period '
-                                        f'(1/rate_hz = {runner.period:g} s), got {horizon.period!r}')
     return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
                         values['diagnostics_period'], horizon)
 
@@ -526,12 +526,19 @@ def main(argv: list[str] | None = None) -> int:
     return run_node(ModelNode, NODE_NAME, ros_args)
 
 
+TRIAL_SPEED = 1.0
+"""m/s, walking pace: a live model.* change must also step a walker rolling this fast (``trial_steps``)."""
+
+
 def trial_steps(model: WalkerModel, runner: ModelRunner, stale: tuple[bool, bool]) -> str | None:
     """Why ``model`` (new parameters) cannot run (None: it can): one tick of steps from the runner's
-    state with the wrenches it integrates, and one from rest at the initial pose with no hands."""
+    state with the wrenches it integrates, and hands off from rest and rolling at TRIAL_SPEED at the
+    initial pose (a value that only fails once the walker moves is refused at rest too)."""
     config = runner.config
     starts = (('from the current state', runner.state, runner.used_wrenches(stale)),
-              ('from rest', model.initial_state(*config.initial_pose), (_ZERO, _ZERO)))
+              ('from rest', model.initial_state(*config.initial_pose), (_ZERO, _ZERO)),
+              (f'rolling at {TRIAL_SPEED:g} m/s', model.initial_state(*config.initial_pose, speed=TRIAL_SPEED),
+               (_ZERO, _ZERO)))
     for where, state, (left, right) in starts:
         try:
             for _ in range(config.substeps):
