@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from nav_msgs.msg import Odometry
 
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.tools.identify import (
@@ -211,3 +212,67 @@ def test_wrenches_from_the_emulator_chain_identify_too(settings, true_params, tm
     for name in ('m1', 'mu'):
         assert fitted[name] == pytest.approx(TRUE[name], rel=0.05), name
     assert fitted['mu_n'] == pytest.approx(TRUE['mu_n'], rel=0.10)
+
+
+BROKEN_FILES = {'broken.yaml': 'model_node:\n  ros__parameters: {model: [1, 2\n',
+                'string.yaml': 'just a string\n',
+                'can_driver.yaml': (REPO / 'config' / 'can_driver.yaml').read_text()}
+
+
+@pytest.mark.parametrize('case, message', [
+    ('out under a file', 'cannot be created: '),
+    ('out not writable', 'cannot be written'),
+    ('broken.yaml', 'not valid YAML (line 3)'),
+    ('string.yaml', 'holds str, not a parameters file'),
+    ('can_driver.yaml', 'has no model_node section (its sections: can_driver_node, '),
+    ('empty fit', '--fit names no parameter'),
+])
+def test_an_unusable_out_params_file_or_fit_is_one_line_and_exit_2_before_any_fit(
+        bags, tmp_path, capsys, monkeypatch, case, message):
+    """Issue 17 rows 3-5 and ``--fit ''``: found after the whole fit (a traceback, the fit lost), read as
+    "use the defaults", an rclpy traceback, or the default set fitted instead."""
+    import walker_dynamics.tools.identify as core
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError('the fit started')
+    monkeypatch.setattr(core, 'identify', no_fit)
+    (tmp_path / 'a_file').write_text('')
+    out = {'out under a file': tmp_path / 'a_file' / 'out', 'out not writable': Path('/proc/identify_out')}.get(
+        case, tmp_path / 'out')
+    params = [tmp_path / case] if case in BROKEN_FILES else START_FILES
+    for name, text in BROKEN_FILES.items():
+        (tmp_path / name).write_text(text)
+    fit = ['--fit', ''] if case == 'empty fit' else []
+    assert main([str(bags['A']), '--truth', TRUTH, '--out', str(out), '--params', *map(str, params), *fit]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and err.startswith('identify: ') and '\n' not in err, err
+    assert not out.exists()
+
+
+def test_a_truth_that_never_moves_is_told_by_the_displacement_it_is_tested_on(bags, tmp_path, capsys):
+    argv = [str(bags['rest']), '--truth', TRUTH, '--params', *map(str, START_FILES)]
+    assert main(argv + ['--out', str(tmp_path / 'out')]) == 2
+    err = capsys.readouterr().err
+    moved = float(err.split('never moves (')[1].split(' m from its start at most')[0])
+    assert moved < 0.05, err       # the test's bound; the noisy path length is longer (0.1 m and more)
+
+
+def test_truth_stamps_that_go_back_are_warned_about(bags, settings, tmp_path, caplog):
+    target = tmp_path / 'shuffled'
+    with BagReader(bags['A']) as reader, BagWriter(target, storage='mcap') as writer:
+        for topic in WRENCH_TOPICS.values():
+            writer.add_topic(topic, WrenchStamped)
+        writer.add_topic(TRUTH, Odometry)
+        truth = 0
+        for message in reader.messages():
+            if message.topic == TRUTH:
+                truth += 1
+                if truth == 50:
+                    held = message
+                    continue
+            writer.write(message.topic, message.data, message.time_ns)
+            if message.topic == TRUTH and truth == 51:
+                writer.write(TRUTH, held.data, message.time_ns)    # sample 50 after 51
+    with caplog.at_level('WARNING', logger='identify'):
+        load_bag(target, TRUTH, settings.params, settings.runner, 2.0)
+    assert '1 truth stamps on /walker/truth_odom go back in time' in caplog.text

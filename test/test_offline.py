@@ -2,6 +2,7 @@
 reported and the rest is processed; the command writes bag, CSV, plots and summary, or nothing at all
 (failure, Ctrl-C)."""
 import csv
+import dataclasses
 import re
 import struct
 import subprocess
@@ -355,3 +356,43 @@ def test_the_csv_is_what_the_csv_module_writes_and_reads_back_exactly(tmp_path):
         rows = list(csv.reader(stream))[1:]
     back = np.array([[float(row[0]), float(row[2]), float(row[3])] for row in rows])
     assert np.array_equal(back.view(np.int64), values.view(np.int64))
+
+
+@pytest.mark.parametrize('case, message', [
+    ('out under a file', 'cannot be created: '),
+    ('out not writable', 'cannot be written'),
+    ('broken.yaml', 'not valid YAML'),
+    ('string.yaml', 'holds str, not a parameters file'),
+    ('can_driver.yaml', 'has no model_node section (its sections: can_driver_node, '),
+])
+def test_an_unusable_out_or_params_file_is_one_line_and_exit_2_before_the_run(tmp_path, capsys, monkeypatch, case,
+                                                                              message):
+    """Issue 17 rows 3-5: a staging-directory traceback, an rclpy RCLError traceback, or a params file
+    without a model_node section silently read as "use walker.yaml" (exit 0)."""
+    def no_run(*args, **kwargs):
+        raise AssertionError('the run started')
+    monkeypatch.setattr(offline, 'run', no_run)
+    files = {'broken.yaml': 'model_node:\n  ros__parameters: {rate_hz: [1, \n', 'string.yaml': '"walker"\n',
+             'can_driver.yaml': (REPO / 'config' / 'can_driver.yaml').read_text()}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    (tmp_path / 'a_file').write_text('')
+    out = {'out under a file': tmp_path / 'a_file' / 'sub' / 'out', 'out not writable': Path('/proc/offline_out')}.get(
+        case, tmp_path / 'out')
+    params = [str(tmp_path / case)] if case in files else list(PARAM_ARGS[1:])
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', '--params', *params]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and err.startswith('offline: ') and '\n' not in err, err
+    assert not out.exists()
+
+
+def test_params_files_are_read_as_rcl_reads_them_without_rclpy(tmp_path, settings):
+    """``/**`` and ``/model_node`` sections, in file order, nested names joined with dots."""
+    overlay = tmp_path / 'overlay.yaml'
+    overlay.write_text('/**:\n  ros__parameters: {max_force: 900.0}\n'
+                       '/model_node:\n  ros__parameters:\n    model: {mu_n: 0.3}\n    left_handle:\n'
+                       '      mounting_rotation: [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]\n')
+    read = load_settings([*GOLDEN_PARAMS, overlay])
+    assert read.runner.max_force == 900.0 and read.params.mu_n == 0.3
+    assert read.runner.mounting['left'] == (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    assert dataclasses.replace(read.params, mu_n=settings.params.mu_n) == settings.params

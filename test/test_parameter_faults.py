@@ -138,7 +138,8 @@ def test_a_look_ahead_over_the_budget_is_refused_at_configure_naming_the_budget(
                    horizon_trend_s=10.0)
     with pytest.raises(ValueError, match="'horizon_dt'.*budget of 200"):
         graphs(**extreme)
-    with pytest.raises(ValueError, match=f"'horizon_step'.*600,000 model steps/s.*budget of {STEP_BUDGET:,.0f} steps/s"):
+    over = f"'horizon_step'.*600,000 model steps/s.*budget of {STEP_BUDGET:,.0f} steps/s"
+    with pytest.raises(ValueError, match=over):
         graphs(**{**extreme, 'horizon_dt': 0.05})
 
 
