@@ -24,6 +24,7 @@ from rclpy.clock import Clock
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from lifecycle_msgs.srv import GetState
 from std_srvs.srv import Trigger
 
 from ros_fixtures import colcon_install, spin_until  # noqa: F401 - colcon_install is a fixture
@@ -177,6 +178,31 @@ def test_sri_emulator_streams_only_after_the_start_command(graphs):
     finally:
         listener.shutdown()
     assert graph.wrenches['left'] == []
+
+
+@pytest.mark.parametrize('profile', [SRI, ATI])
+def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_in(graphs, profile):
+    """Issue 17 row 9: ~/tare busy-waited in its callback: for tare_samples 20,000 the executor sat
+    there 18-19 s (Ctrl-C, parameters, lifecycle, /diagnostics unserved). Now the tare collects while
+    the executor serves the rest: the lifecycle state is answered and wrenches and /diagnostics go
+    out meanwhile; the tare answers when its samples are in. tare_samples has an upper bound."""
+    graph = graphs(profile, driver=[Parameter('tare_samples', value=1500)])
+    assert graph.spin_for_samples(20)
+    refused = graph.driver.set_parameters([Parameter('tare_samples', value=20000)])[0]
+    assert not refused.successful and "'tare_samples'" in refused.reason, refused.reason
+    tare = graph.probe.create_client(Trigger, '/can_driver_node/tare')
+    get_state = graph.probe.create_client(GetState, '/can_driver_node/get_state')
+    assert graph.spin_until(lambda: tare.service_is_ready() and get_state.service_is_ready())
+    tared = tare.call_async(Trigger.Request())
+    assert graph.spin_until(lambda: graph.driver.sensors['left'].tare_pending or tared.done(), 30.0)
+    assert not tared.done(), 'the tare answered only after holding the executor until it was over'
+    published, diagnostics = len(graph.wrenches['left']), len(graph.diagnostics)
+    state = get_state.call_async(GetState.Request())
+    assert graph.spin_until(lambda: state.done() or tared.done(), 30.0)
+    assert state.done() and state.result().current_state.label == 'active'
+    assert graph.spin_until(tared.done, 30.0)
+    assert tared.result().success, tared.result().message
+    assert len(graph.wrenches['left']) > published and len(graph.diagnostics) > diagnostics
 
 
 def test_tare_services_remove_the_bias(graphs):

@@ -11,7 +11,7 @@ from model_fixtures import CONFIG, shipped_params, wrench
 from walker_dynamics.engine import ModelRunner, RunnerConfig
 from walker_dynamics.engine.lookahead import (
     FIELDS, LIFT_PREDICTED_BIT, MIN_N1, NONE, SLIDE_PREDICTED_BIT, STOP_DISTANCE, STOP_TIME, TIME_TO_LIFT,
-    TIME_TO_REAR_SLIDE, HorizonConfig, InvalidHorizonParameterError, Predictor)
+    TIME_TO_REAR_SLIDE, HorizonConfig, InvalidHorizonParameterError, Predictor, next_prediction)
 from walker_dynamics.model import WalkerModel, WalkerState
 
 HORIZON = HorizonConfig()
@@ -408,3 +408,13 @@ def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):
     with pytest.raises(ValueError) as error:
         settings_from({**values, name: value})
     assert error.value.name == name
+
+
+def test_the_next_prediction_time_never_overflows():
+    """Issue 17 row 7: floor(stamp / period) of a wall-clock stamp and a period of 1e-300 s overflowed
+    (OverflowError on the first tick); a grid finer than a float at ``stamp`` gives the next float."""
+    stamp = 1.8e9
+    for period in (1e-300, 1e-9, 0.05):
+        due = next_prediction(stamp, period)
+        assert math.isfinite(due) and stamp < due <= stamp + max(period, 1e-6) + 1e-6
+    assert next_prediction(1.02, 0.05) == pytest.approx(1.05)

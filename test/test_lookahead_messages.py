@@ -117,3 +117,39 @@ def test_nothing_non_finite_is_encoded():
     bad[1] = math.nan
     with pytest.raises(NonFiniteOutputError):
         encoder.encode(prediction, state, bad, PARAMS, 1.0)
+
+
+def test_the_encoder_memory_stays_bounded_however_the_path_lengths_vary():
+    """Issue 17 row 6: one compiled layout per path length and marker point count, never evicted
+    (390 layouts, 476 MB over a long offline run). Paths of every length up to 200 poses: encoding a
+    second set of lengths holds no more memory than the first did."""
+    import dataclasses
+    import random
+    import tracemalloc
+
+    long = HorizonConfig(horizon=10.0, path_dt=0.05, step=0.01, trend=0.0, period=0.5)
+    push = wrench(fy=6.0, fz=-20.0)
+    state = MODEL.initial_state(speed=1.0).packed
+    full = Predictor(long).predict(MODEL.constants, state, push, push)
+    assert len(full.hold_poses) > 200
+    encoder = LookaheadEncoder('odom')
+
+    def encode(lengths):
+        for n in lengths:
+            cut = dataclasses.replace(full, hold_poses=full.hold_poses[:n], hold_times=full.hold_times[:n],
+                                      release_poses=full.release_poses[:n + 1],
+                                      release_times=full.release_times[:n + 1])
+            encoder.encode(cut, state, np.concatenate([push, push]), PARAMS, 1.0)
+    odd, even = list(range(1, 201, 2)), list(range(2, 201, 2))
+    random.Random(3).shuffle(odd)
+    random.Random(4).shuffle(even)
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        encode(odd)
+        held = tracemalloc.get_traced_memory()[0] - base
+        encode(even)
+        grown = tracemalloc.get_traced_memory()[0] - base - held
+    finally:
+        tracemalloc.stop()
+    assert grown < held / 2, (held, grown)

@@ -5,15 +5,22 @@ through its parameter and lifecycle services (what the ``ros2 param`` / ``ros2 l
 """
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import WrenchStamped
 from hypothesis import HealthCheck, given, settings, strategies as st
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
 
 from graph_clients import NodeClient, not_set
 from walker_dynamics.engine.lookahead import STEP_BUDGET, HorizonConfig
+from walker_dynamics.model import WalkerModel
+from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
 from walker_dynamics.nodes.model_node import (
     NODE_PARAMETERS, ModelNode, model_parameters, settings_from, shipped_parameters)
 
@@ -181,3 +188,28 @@ def test_random_parameter_requests_never_kill_the_node_nor_leave_it_unconfigurab
         settings_from(graph.node._values)   # noqa: SLF001 - what configure validates
     requests_are_survived()
     assert graph.cycle()
+
+
+def test_steps_that_fail_anyway_are_an_error_once_in_the_log_and_on_diagnostics(graphs, capfd):
+    """Row 8, the rest: when every step fails (here a model slipped past the checks), the node said
+    nothing (only failed_steps counted); now one ERROR line and an ERROR dynamics status."""
+    graph = graphs(diagnostics_period=0.2)
+    node = graph.node
+    node._runner.update(model=WalkerModel(dataclasses.replace(node._settings.params, k=1e9)))  # noqa: SLF001
+    push = graph.probe.create_publisher(WrenchStamped, WRENCH_TOPICS['left'], qos_profile_sensor_data)
+    other = graph.probe.create_publisher(WrenchStamped, WRENCH_TOPICS['right'], qos_profile_sensor_data)
+    statuses = []
+    graph.probe.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda a: statuses.extend(
+        s for s in a.status if s.name.endswith('dynamics')), 10)
+    message = WrenchStamped()
+    message.wrench.force.y, message.wrench.force.z = 4.0, -20.0
+
+    def pushed() -> bool:
+        message.header.stamp = node.get_clock().now().to_msg()
+        push.publish(message)
+        other.publish(message)
+        return any(s.level == DiagnosticStatus.ERROR for s in statuses) and node._runner.counters.failed_steps > 40
+    assert graph.client.spin_until(pushed, 20.0)
+    errors = capfd.readouterr().err.count('model steps fail')
+    assert errors == 1, errors
+    assert 'failed' in next(s.message for s in statuses if s.level == DiagnosticStatus.ERROR)
