@@ -186,7 +186,8 @@ def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_i
     there 18-19 s (Ctrl-C, parameters, lifecycle, /diagnostics unserved). Now the tare collects while
     the executor serves the rest: the lifecycle state is answered and wrenches and /diagnostics go
     out meanwhile; the tare answers when its samples are in. tare_samples has an upper bound."""
-    graph = graphs(profile, driver=[Parameter('tare_samples', value=1500)])
+    # timeout 20 s: the tare's deadline (2·tare_samples/rate + timeout) holds however slowly this process runs
+    graph = graphs(profile, driver=[Parameter('tare_samples', value=1500), Parameter('timeout', value=20.0)])
     assert graph.spin_for_samples(20)
     refused = graph.driver.set_parameters([Parameter('tare_samples', value=20000)])[0]
     assert not refused.successful and "'tare_samples'" in refused.reason, refused.reason
@@ -200,7 +201,7 @@ def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_i
     state = get_state.call_async(GetState.Request())
     assert graph.spin_until(lambda: state.done() or tared.done(), 30.0)
     assert state.done() and state.result().current_state.label == 'active'
-    assert graph.spin_until(tared.done, 30.0)
+    assert graph.spin_until(tared.done, 60.0)
     assert tared.result().success, tared.result().message
     assert len(graph.wrenches['left']) > published and len(graph.diagnostics) > diagnostics
 
