@@ -156,7 +156,7 @@ def set_stamp(stamp: Time, seconds: float) -> None:
 
 MAX_TARE_SAMPLES = 10_000
 """Upper bound of ``tare_samples`` (10 s of a 1 kHz sensor)."""
-TARE_POLL_PERIOD = 0.01
+TARE_POLL_PERIOD = 0.05
 """s between two looks of the tare services for requests and for tares that are done."""
 
 
