@@ -35,16 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help='start parameters: model_node parameters file(s), later ones override earlier ones '
                              '(default: the package config/walker.yaml)')
     parser.add_argument('--out', required=True, help='output directory (created if needed; its outputs replaced)')
-    parser.add_argument('--jobs', type=_positive_int, default=1, help='worker processes (default 1)')
+    parser.add_argument('--jobs', type=positive_int, default=1, help='worker processes (default 1)')
     parser.add_argument('--segment', type=float, default=2.0,
                         help='s, the model restarts from the measured state this often (default 2)')
-    parser.add_argument('--max-evaluations', type=_positive_int, default=30,
+    parser.add_argument('--max-evaluations', type=positive_int, default=30,
                         help='least-squares iterations at most (default 30); a fit that stops there says so')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     return parser
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f'must be >= 1, got {text}')

@@ -534,7 +534,7 @@ def existing_outputs(out_dir: str | Path) -> list[str]:
 
 def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
             storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
-            overwrite: bool = False, horizon: bool = False) -> OfflineResult:
+            overwrite: bool = False, horizon: bool = False, settings=None) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
 
     Nothing is written before the parameters are valid and the bag is open. The outputs are made in
@@ -543,6 +543,7 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
     and earlier outputs as they were. OUTPUTS already in ``out_dir`` raise OutputExistsError unless
     ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone. ``horizon``: the
     look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
+    ``settings``: model_node's settings already read (``load_settings``; then ``params_files`` is unused).
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -551,7 +552,7 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
     if existing and not overwrite:
         raise OutputExistsError(f'--out {out} holds the outputs of an earlier run ({", ".join(existing)}); '
                                 'pass --overwrite to replace them, or choose another --out')
-    settings = load_settings(params_files)
+    settings = load_settings(params_files) if settings is None else settings
     bar = ProgressLine('offline', 1.0, enabled=show_progress)
 
     def progress(position: float, duration: float) -> None:
@@ -616,9 +617,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog='offline', description=__doc__.splitlines()[0],
         epilog='Example: offline test/data/sample_bag --out /tmp/walker_run  (see docs/bags.md)')
-    parser.add_argument('bag', help='rosbag2 directory (sqlite3 or mcap) or a bare .db3/.mcap file')
+    parser.add_argument('bags', nargs='+', metavar='BAG_OR_DIR',
+                        help='rosbag2 directory (sqlite3 or mcap), a bare .db3/.mcap file, or a folder of bags '
+                             '(searched recursively); more than one bag: a batch (see docs/bags.md)')
     parser.add_argument('--out', required=True,
-                        help='output directory (created if needed); other files in it are left alone')
+                        help='output directory (created if needed); other files in it are left alone; a batch '
+                             'writes each bag into its own subfolder and the fleet report')
     parser.add_argument('--overwrite', action='store_true',
                         help='replace the outputs of an earlier run in --out (default: refuse, exit 2)')
     parser.add_argument('--params', nargs='+', default=[DEFAULT_PARAMS], metavar='FILE',
@@ -631,6 +635,8 @@ def main(argv: list[str] | None = None) -> int:
                              'bag, its fields in the CSV, stop points and predicted-lift warnings in the plots')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    from walker_dynamics.tools import batch     # not at the top: batch builds on this module
+    batch.add_arguments(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     params = [resolve_config_path(name) for name in args.params]
     missing = [str(path) for path in params if not path.is_file()]
@@ -644,8 +650,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f'offline: {error}', file=sys.stderr)
             return EXIT_INVALID
     out = Path(args.out)
+    if len(args.bags) > 1 or Path(args.bags[0]).exists() and not batch.is_bag(Path(args.bags[0])):
+        return batch.main(args, params)
     try:
-        result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
+        result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
                          show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
     except OutputExistsError as error:
         print(f'offline: {error}', file=sys.stderr)
@@ -659,7 +667,7 @@ def main(argv: list[str] | None = None) -> int:
     except ParameterError as error:    # a bad value in a parameters file: it names the parameter
         print(f'offline: {" + ".join(map(str, params))}: {error}', file=sys.stderr)
         return EXIT_INVALID
-    print(summary_text(result, args.bag, out))
+    print(summary_text(result, args.bags[0], out))
     return 0
 
 

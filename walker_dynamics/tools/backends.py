@@ -1,0 +1,135 @@
+"""Where the per-bag (``offline``) and per-evaluation (``identify``) tasks run: this process, local
+worker processes, or a Dask distributed cluster; the same task functions and the same results in all.
+
+- ``serial()``: in this process, in order;
+- ``local(jobs)``: ``jobs`` spawned worker processes (``concurrent.futures.ProcessPoolExecutor``;
+  spawned, not forked: the parent has had an rclpy context and its DDS threads);
+- ``dask(address)``: the workers of the Dask scheduler at ``address`` (``dask.distributed.Client``,
+  the optional extra ``pip install .[fleet]``); they must import walker_dynamics and see the paths
+  the tasks name (a shared file system).
+
+``backend.map(function, tasks, shared=None)`` yields ``(index, result)`` as tasks finish (any order);
+``function(task)`` or, with ``shared``, ``function(shared, task)``: a value each worker gets once (Dask
+scatters it to every worker, a local pool hands it to each worker process as it starts).
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+from typing import Any, Callable, Iterator, Optional, Sequence
+
+from walker_dynamics.optional import require
+
+FLEET_EXTRA = "walker_dynamics[fleet] (pip install '.[fleet]', i.e. dask[distributed])"
+"""How to get the Dask backend, for its missing-library error."""
+
+
+def default_jobs() -> int:
+    """The cores this process may run on (at least 1)."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1)
+
+
+_SHARED: dict[int, Any] = {}
+
+
+def _set_shared(key: int, value: Any) -> None:
+    _SHARED[key] = value
+
+
+def _call_shared(function: Callable, key: int, task: Any) -> Any:
+    """``function(shared, task)`` in a local worker, the shared value being the one set at its start."""
+    return function(_SHARED[key], task)
+
+
+def _call(function: Callable, shared: Any, task: Any) -> Any:
+    return function(task) if shared is None else function(shared, task)
+
+
+class SerialBackend:
+    """Tasks in this process, in order."""
+
+    workers = 1
+
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
+        for index, task in enumerate(tasks):
+            yield index, _call(function, shared, task)
+
+    def close(self) -> None:
+        """Nothing to stop."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalBackend(SerialBackend):
+    """Tasks in ``jobs`` spawned worker processes of this machine; a new pool for each ``shared``."""
+
+    def __init__(self, jobs: int) -> None:
+        self.workers = jobs
+        self._pool: Optional[concurrent.futures.ProcessPoolExecutor] = None
+        self._shared_id: Optional[int] = None
+
+    def _pool_for(self, shared: Any) -> concurrent.futures.ProcessPoolExecutor:
+        if self._pool is None or self._shared_id != id(shared):
+            self.close()
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context('spawn'),
+                initializer=_set_shared, initargs=(id(shared), shared))
+            self._shared_id = id(shared)
+        return self._pool
+
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
+        pool = self._pool_for(shared)
+        if shared is None:
+            futures = {pool.submit(function, task): index for index, task in enumerate(tasks)}
+        else:
+            futures = {pool.submit(_call_shared, function, id(shared), task): index for index, task in enumerate(tasks)}
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                yield futures[future], future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+    def close(self) -> None:
+        """Stop the workers (pending tasks are cancelled)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+class DaskBackend(SerialBackend):
+    """Tasks on the workers of a Dask distributed scheduler (``tcp://host:8786``)."""
+
+    def __init__(self, address: str) -> None:
+        require('distributed', '--scheduler', package=FLEET_EXTRA)
+        from distributed import Client
+        self.client = Client(address, set_as_default=False)
+        self.workers = max(1, len(self.client.scheduler_info().get('workers', {})))
+
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
+        from distributed import as_completed
+        held = self.client.scatter(shared, broadcast=True) if shared is not None else None
+        futures = [self.client.submit(_call, function, held, task, pure=False) for task in tasks]
+        index = {future.key: k for k, future in enumerate(futures)}
+        try:
+            for future in as_completed(futures, loop=self.client.loop):
+                yield index[future.key], future.result()
+        finally:
+            self.client.cancel(futures)
+
+    def close(self) -> None:
+        """Disconnect from the scheduler (the cluster keeps running)."""
+        self.client.close()
+
+
+def backend(jobs: Optional[int] = None, scheduler: Optional[str] = None) -> SerialBackend:
+    """The backend of ``--jobs N`` (default: the cores; 1 = this process) or ``--scheduler ADDRESS``."""
+    if scheduler:
+        return DaskBackend(scheduler)
+    jobs = default_jobs() if jobs is None else jobs
+    return SerialBackend() if jobs <= 1 else LocalBackend(jobs)

@@ -1,0 +1,205 @@
+"""offline over many bags: find them, run each as a single-bag ``offline`` run into its own subfolder
+on a backend (``tools.backends``), and collect one fleet-report row per bag (``tools.report``).
+
+A bag is a directory holding ``metadata.yaml`` or a bare ``.mcap``/``.db3`` file; a folder given on
+the command line is searched recursively (hidden folders and ``--out`` itself skipped). A bag's
+subfolder in ``--out`` is its path relative to the deepest folder that contains every bag found, so
+two bags of the same name in different folders do not collide.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Optional, Sequence
+
+from walker_dynamics.bags import BagReader
+from walker_dynamics.nodes.messages import WRENCH_TOPICS
+from walker_dynamics.tools import offline
+from walker_dynamics.tools.backends import SerialBackend
+from walker_dynamics.tools.identify_cli import positive_int
+from walker_dynamics.tools.report import Row, failed_row, row_of
+
+STORAGE_SUFFIXES = ('.mcap', '.db3')
+
+
+class BatchInputError(ValueError):
+    """A command-line input that is neither a bag nor a folder of bags (exit 2)."""
+
+
+@dataclass(frozen=True)
+class BagJob:
+    """One bag of a batch: its path and its subfolder of ``--out`` (a relative POSIX path)."""
+
+    path: str
+    name: str
+
+
+@dataclass(frozen=True)
+class BatchOptions:
+    """What every per-bag run of a batch shares: model_node's settings and the offline options."""
+
+    settings: object
+    out: str
+    storage: str = 'mcap'
+    plots: bool = True
+    overwrite: bool = False
+    horizon: bool = False
+
+
+def is_bag(path: Path) -> bool:
+    """A rosbag2 directory (it holds metadata.yaml, or one storage file and no folder), or a bare
+    storage file; a folder of several storage files holds that many bare-file bags."""
+    if not path.is_dir():
+        return path.suffix in STORAGE_SUFFIXES
+    if (path / 'metadata.yaml').is_file():
+        return True
+    entries = list(path.iterdir())
+    return not any(e.is_dir() for e in entries) and sum(e.suffix in STORAGE_SUFFIXES for e in entries) == 1
+
+
+def find_bags(inputs: Sequence[str | Path], exclude: Optional[str | Path] = None) -> list[BagJob]:
+    """The bags of ``inputs`` (bags, or folders searched recursively), in path order, named for --out."""
+    skip = Path(exclude).resolve() if exclude is not None else None
+    found: list[Path] = []
+    for given in map(Path, inputs):
+        if not given.exists():
+            raise BatchInputError(f'{given}: no such bag or folder')
+        if is_bag(given):
+            found.append(given.resolve())
+        elif given.is_dir():
+            found += _search(given.resolve(), skip)
+        else:
+            raise BatchInputError(f'{given}: not a bag (a rosbag2 directory, .mcap or .db3) nor a folder')
+    bags = sorted(dict.fromkeys(found))
+    if not bags:
+        return []
+    root = Path(os.path.commonpath([str(p.parent) for p in bags]))
+    return [BagJob(str(p), p.relative_to(root).as_posix()) for p in bags]
+
+
+def _search(folder: Path, skip: Optional[Path]) -> list[Path]:
+    """The bags under ``folder`` (a bag directory is not searched further)."""
+    out = []
+    for entry in sorted(folder.iterdir()):
+        if entry.name.startswith('.') or entry == skip:
+            continue
+        if is_bag(entry):
+            out.append(entry)
+        elif entry.is_dir() and not entry.is_symlink():
+            out += _search(entry, skip)
+    return out
+
+
+def existing_outputs(jobs: Iterable[BagJob], out: str | Path) -> list[str]:
+    """The bag subfolders of ``out`` that already hold outputs of a run."""
+    return [job.name for job in jobs if offline.existing_outputs(Path(out) / job.name)]
+
+
+def run_bag(options: BatchOptions, job: BagJob) -> Row:
+    """One bag as ``offline BAG --out OUT/NAME`` does it; a bag that cannot be run is a failed row."""
+    try:
+        with BagReader(job.path, gap_s=options.settings.runner.input_timeout) as reader:
+            start_ns = reader.start_ns
+            wrenches = sum(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics)
+        if not wrenches:
+            return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
+        result = offline.process(job.path, Path(options.out) / job.name, (), settings=options.settings,
+                                 storage=options.storage, plots=options.plots, show_progress=False,
+                                 overwrite=options.overwrite, horizon=options.horizon)
+    except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
+        return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
+    return row_of(job.name, result, start_ns)
+
+
+def run_batch(jobs: Sequence[BagJob], options: BatchOptions, backend=None,
+              progress: Optional[Callable[[int, int, float], None]] = None) -> list[Row]:
+    """Every bag of ``jobs`` on ``backend`` (default: this process); rows in ``jobs`` order.
+    ``progress(done, total, elapsed_s)`` after each bag."""
+    backend = backend or SerialBackend()
+    rows: list[Optional[Row]] = [None] * len(jobs)
+    started = time.monotonic()
+    for done, (index, row) in enumerate(backend.map(run_bag, list(jobs), shared=options), start=1):
+        rows[index] = row
+        if progress is not None:
+            progress(done, len(jobs), time.monotonic() - started)
+    return rows
+
+
+def add_arguments(parser) -> None:
+    """The batch options of the ``offline`` command line."""
+    parser.add_argument('--jobs', type=positive_int, default=None, metavar='N',
+                        help='a batch: bags run in N local worker processes (default: the cores; 1: this process)')
+    parser.add_argument('--scheduler', metavar='ADDRESS',
+                        help='a batch: bags run on the Dask cluster whose scheduler is at ADDRESS '
+                             "(tcp://host:8786; needs pip install '.[fleet]'; its workers must see the bags and --out)")
+    parser.add_argument('--compare', metavar='DIR',
+                        help="a batch: an earlier batch's --out; the report says what changed, changed bags first")
+
+
+def main(args, params: Sequence[Path]) -> int:
+    """``offline BAG_OR_DIR... --out DIR``: every bag, then the fleet report. Exit 0 if every bag ran,
+    1 if one failed (its row says why), 2 for invalid inputs or options, 130 on Ctrl-C."""
+    from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+    from walker_dynamics.optional import MissingOptionalLibraryError
+    from walker_dynamics.parameters import ParameterError
+    from walker_dynamics.progress import ProgressLine
+    from walker_dynamics.tools import backends, report
+
+    def fail(message: str, code: int) -> int:
+        print(f'offline: {message}', file=sys.stderr)
+        return code
+
+    out = Path(args.out).resolve()
+    reference = Path(args.compare) / report.REPORT_CSV if args.compare else None
+    if reference is not None and not reference.is_file():
+        return fail(f'--compare {args.compare}: no {report.REPORT_CSV} of an earlier batch there', EXIT_INVALID)
+    try:
+        jobs = find_bags(args.bags, exclude=out)
+    except BatchInputError as error:
+        return fail(str(error), EXIT_INVALID)
+    if not jobs:
+        return fail(f'no bags in {" ".join(args.bags)}', EXIT_INVALID)
+    earlier = existing_outputs(jobs, out) + [n for n in report.OUTPUTS if (out / n).exists()]
+    if earlier and not args.overwrite:
+        listed = ', '.join(earlier[:3]) + (', ...' if len(earlier) > 3 else '')
+        return fail(f'--out {out} holds the outputs of an earlier run ({listed}); pass --overwrite to replace '
+                    'them, or choose another --out', EXIT_INVALID)
+    try:
+        settings = offline.load_settings(params)
+    except ParameterError as error:
+        return fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
+    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, args.overwrite, args.horizon)
+    try:
+        runner = backends.backend(args.jobs, args.scheduler)
+    except MissingOptionalLibraryError as error:
+        return fail(str(error), EXIT_INVALID)
+    except OSError as error:
+        return fail(f'--scheduler {args.scheduler}: {error}', EXIT_FAILED)
+    bar = ProgressLine('offline', len(jobs), unit='bags', enabled=not args.quiet)
+    started = time.monotonic()
+
+    def progress(done: int, total: int, elapsed: float) -> None:
+        bar.update(done, f'ETA {elapsed / done * (total - done):.0f} s')
+
+    try:
+        with runner:
+            rows = run_batch(jobs, options, runner, progress)
+        bar.finish(len(jobs), f'in {time.monotonic() - started:.1f} s')
+        if reference is not None:
+            rows = report.compare(rows, report.read_csv(reference))
+        out.mkdir(parents=True, exist_ok=True)
+        report.write_csv(rows, out / report.REPORT_CSV)
+        text = report.markdown(rows, compared=reference is not None)
+        (out / report.REPORT_MD).write_text(text, encoding='utf-8')
+        if options.plots and any(not row.failed for row in rows):
+            report.plot_overview(rows, out / report.OVERVIEW_PNG)
+    except KeyboardInterrupt:
+        return fail('interrupted', EXIT_INTERRUPTED)
+    print(text)
+    print(f'offline: wrote {len(rows)} bags into {out}/, {report.REPORT_CSV}, {report.REPORT_MD}'
+          + ('' if not options.plots else f', {report.OVERVIEW_PNG}'))
+    failed = [row.bag for row in rows if row.failed]
+    return fail(f'{len(failed)} of {len(rows)} bags failed: {", ".join(failed)}', EXIT_FAILED) if failed else 0
