@@ -176,23 +176,53 @@ def test_topic_of_wrong_type_is_reported_not_decoded(tmp_path):
         assert 'std_msgs/msg/String instead of geometry_msgs/msg/WrenchStamped' in bag.issues[0].detail
 
 
-def test_write_many_fills_chunks_as_rosbags_does_also_to_exactly_one_mebibyte(tmp_path):
-    """A chunk that fills to exactly 2**20 bytes takes one more message, as rosbags' own write does
-    (it once stopped there with an empty slice: the demo's output bag hit it)."""
-    bags = {}
+def rosbags_reference(path, topics, times, datas):
+    """The same messages written one by one by rosbags' own Writer (the writer this package used before)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from walker_dynamics.bags.rosbag2 import _typestore, qos_to_rosbags
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, 'geometry_msgs/msg/WrenchStamped', typestore=_typestore(),
+                                                    offered_qos_profiles=[qos_to_rosbags(qos_profile_sensor_data)])
+                       for topic in dict.fromkeys(topics)}
+        for topic, t, data in zip(topics, times, datas):
+            writer.write(connections[topic], t, data)
+
+
+@pytest.mark.parametrize('compress', [False, True])
+def test_the_mcap_writer_reads_back_as_rosbags_own_writer_and_passes_the_mcap_reader(tmp_path, compress):
+    """Bulk and one-by-one writes, across chunk boundaries (the first chunk fills to exactly 1 MiB, then
+    takes one more message, as rosbags' chunks do): the same messages, topics, types, QoS and metadata
+    as rosbags' Writer one by one; the mcap library's reader checks every record and CRC."""
+    from mcap.reader import make_reader
+    record = 9 + 22                                       # opcode, length, message header
+    first = 2**20 - 999 * (record + 969) - record         # 1000 records end at exactly 1 MiB
+    datas = [b'\x00\x01\x00\x00' + bytes(first - 4)] + [b'\x00\x01\x00\x00' + bytes(965)] * 2000
+    datas += [b'\x00\x01\x00\x00' + bytes([i % 251]) * (i % 700) for i in range(3000)]   # sizes vary
+    topics = [LEFT if i % 3 else ODOM for i in range(len(datas))]
+    times = [T0 + 1_000 * i for i in range(len(datas))]
     for name, bulk in (('bulk', True), ('single', False)):
-        with BagWriter(tmp_path / name, storage='mcap') as bag:
-            bag.add_topic(LEFT, WrenchStamped)
-            start = bag._writer.storage.chunk.bio.tell()        # schema and channel records come first
-            record = 9 + 22                                       # opcode, length, message header
-            first = 2**20 - start - 999 * (record + 969) - record    # 1000 records end at exactly 1 MiB
-            data = [b'\x00\x01\x00\x00' + bytes(first - 4)] + [b'\x00\x01\x00\x00' + bytes(965)] * 2000
-            times = [1_000 + i for i in range(len(data))]
+        with BagWriter(tmp_path / name, storage='mcap', compress=compress) as bag:
+            for topic in dict.fromkeys(topics):
+                bag.add_topic(topic, WrenchStamped, qos_profile_sensor_data)
             if bulk:
-                bag.write_many([LEFT] * len(data), times, data)
+                bag.write_many(topics, times, datas)
             else:
-                for t, d in zip(times, data):
-                    bag.write(LEFT, d, t)
+                for topic, t, d in zip(topics, times, datas):
+                    bag.write(topic, d, t)
+    rosbags_reference(tmp_path / 'rosbags', topics, times, datas)
+    seen = {}
+    for name in ('bulk', 'single', 'rosbags'):
         with BagReader(tmp_path / name) as reader:
-            bags[name] = [(m.time_ns, m.data) for m in reader.messages()]
-    assert bags['bulk'] == bags['single'] and len(bags['bulk']) == 2001
+            assert reader.issues == []
+            seen[name] = ([(m.topic, m.time_ns, m.data) for m in reader.messages()],
+                          {t: (i.msgtype, i.count, i.qos) for t, i in reader.topics.items()},
+                          (reader.start_ns, reader.end_ns))
+        with open(next((tmp_path / name).glob('*.mcap')), 'rb') as stream:
+            mcap = make_reader(stream, validate_crcs=True)
+            summary = mcap.get_summary()
+            assert summary.statistics.message_count == len(datas) and len(summary.chunk_indexes) > 2
+            assert [m.log_time for _, _, m in mcap.iter_messages(log_time_order=False)] == times
+        meta = yaml.safe_load((tmp_path / name / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        seen[name] += ({k: meta[k] for k in ('version', 'storage_identifier', 'duration', 'starting_time',
+                                              'message_count', 'topics_with_message_count')},)
+    assert seen['bulk'] == seen['single'] == seen['rosbags'] and len(seen['bulk'][0]) == 5001

@@ -28,17 +28,15 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSPro
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
-from rosbags.rosbag2 import (CompressionFormat, CompressionMode, Reader, ReaderError, StoragePlugin,
-                             Writer, WriterError)
+from rosbags.rosbag2 import CompressionMode, Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.typesys import Stores, get_typestore
 
 from walker_dynamics.bags.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
+from walker_dynamics.bags.mcap_writer import BAG_VERSION, McapBag
 
 STORAGE_FORMATS = ('sqlite3', 'mcap')
 """Storage identifiers accepted by :class:`BagWriter` (the two a ROS 2 Jazzy user meets)."""
-
-BAG_VERSION = 9
-"""rosbag2 metadata version written (the one ROS 2 Jazzy writes)."""
 
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
 _MCAP_FOOTER = b'\x02' + struct.pack('<Q', 20) + struct.pack('<QQI', 0, 0, 0) + _MCAP_MAGIC
@@ -208,8 +206,9 @@ def qos_from_rosbags(offered: Sequence[Qos]) -> QoSProfile:
 class BagWriter:
     """Write rclpy messages to a new rosbag2 directory (``metadata.yaml`` + one storage file).
 
-    ``compress`` (mcap only) zstd-compresses the mcap chunks, as ``ros2 bag record
-    --storage-preset-profile zstd_fast`` does; every mcap reader decompresses them itself.
+    mcap bags are written by ``mcap_writer.McapBag`` (the ``mcap`` library's records, chunks packed in
+    bulk); sqlite3 ones by rosbags' Writer. ``compress`` (mcap only) zstd-compresses the mcap chunks,
+    as ``ros2 bag record --storage-preset-profile zstd_fast`` does; every mcap reader decompresses them.
 
     Use as a context manager::
 
@@ -223,30 +222,44 @@ class BagWriter:
             raise BagWriteError(f'storage must be one of {STORAGE_FORMATS}, got {storage!r}')
         if compress and storage != 'mcap':
             raise BagWriteError('compress needs storage mcap (zstd-compressed mcap chunks)')
-        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        try:
-            self._writer = Writer(Path(path), version=BAG_VERSION, storage_plugin=plugin)
-            if compress:
-                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        except WriterError as err:
-            raise BagWriteError(str(err)) from None
         self.path = Path(path)
+        self._compress = compress
+        self._mcap: Optional[McapBag] = None
+        self._writer = None
+        if storage == 'sqlite3':
+            try:
+                self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.SQLITE3)
+            except WriterError as err:
+                raise BagWriteError(str(err)) from None
+        elif self.path.exists():
+            raise BagWriteError(f'{self.path} exists already, not overwriting.')
         self._connections: dict[str, Any] = {}
 
     def open(self) -> BagWriter:
         """Create the directory and the storage file."""
         try:
-            self._writer.open()
-        except WriterError as err:
+            if self._writer is not None:
+                self._writer.open()
+            else:
+                self._mcap = McapBag(self.path, compress=self._compress)
+        except (WriterError, FileExistsError) as err:
             raise BagWriteError(str(err)) from None
         return self
 
     def add_topic(self, topic: str, msg_type: type, qos: Optional[QoSProfile] = None) -> None:
         """Register a topic with its rclpy message class and the QoS its publisher offers."""
         offered = [qos_to_rosbags(qos)] if qos is not None else []
+        name = type_name(msg_type)
         try:
-            self._connections[topic] = self._writer.add_connection(
-                topic, type_name(msg_type), typestore=_typestore(), offered_qos_profiles=offered)
+            if self._mcap is None:
+                self._connections[topic] = self._writer.add_connection(
+                    topic, name, typestore=_typestore(), offered_qos_profiles=offered)
+                return
+            if topic in self._connections:
+                raise BagWriteError(f'topic {topic} was added twice to {self.path}')
+            msgdef, _ = _typestore().generate_msgdef(name, ros_version=2)
+            self._connections[topic] = self._mcap.add_topic(topic, name, msgdef, _typestore().hash_rihs01(name),
+                                                            dump_qos_v9(offered))
         except (WriterError, KeyError) as err:
             raise BagWriteError(f'cannot add topic {topic}: {err}') from None
 
@@ -256,82 +269,49 @@ class BagWriter:
         if connection is None:
             raise BagWriteError(f'topic {topic} was not added to {self.path}')
         data = msg if isinstance(msg, (bytes, bytearray, memoryview)) else serialize_message(msg)
-        self._writer.write(connection, int(time_ns), data)
+        if self._mcap is not None:
+            self._mcap.write(connection, int(time_ns), bytes(data))
+        else:
+            self._writer.write(connection, int(time_ns), data)
 
     def write_many(self, topics: Sequence[str], times_ns: Sequence[int], datas: Sequence[bytes]) -> None:
         """Write serialized messages in bag-time order: message i on ``topics[i]`` at ``times_ns[i]``.
 
-        The same bag as ``write`` for each message; mcap and sqlite3 storages are fed in bulk
-        (mcap: message records built and indexed a chunk at a time; sqlite3: one executemany).
+        The same bag as ``write`` for each message, in bulk (mcap: chunks packed at once; sqlite3:
+        one executemany).
         """
-        connections = [self._connections.get(topic) for topic in dict.fromkeys(topics)]
-        if None in connections:
-            missing = [t for t in dict.fromkeys(topics) if self._connections.get(t) is None]
+        missing = [t for t in dict.fromkeys(topics) if self._connections.get(t) is None]
+        if missing:
             raise BagWriteError(f'topic {missing[0]} was not added to {self.path}')
+        connections = [self._connections[topic] for topic in topics]
+        if self._mcap is not None:
+            self._mcap.write_many(connections, times_ns, datas)
+            return
         times = [int(t) for t in times_ns]
-        ids = [self._connections[topic].id for topic in topics]
-        writer, storage = self._writer, self._writer.storage
-        if times and writer.compression_mode == CompressionMode.NONE and _bulk_storage(storage):
-            for connection in connections:
-                writer.counts[connection.id] += ids.count(connection.id)
+        writer = self._writer
+        if times and writer.compression_mode == CompressionMode.NONE and hasattr(writer.storage, 'cursor'):
+            for connection in {c.id: c for c in connections}.values():
+                writer.counts[connection.id] += sum(c.id == connection.id for c in connections)
             writer.min_timestamp = min(writer.min_timestamp, min(times))
             writer.max_timestamp = max(writer.max_timestamp, max(times))
-            if hasattr(storage, 'cursor'):
-                storage.cursor.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)',
-                                           zip(ids, times, datas))
-            else:
-                _mcap_write_many(storage, ids, times, datas)
+            writer.storage.cursor.executemany('INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)',
+                                              zip((c.id for c in connections), times, datas))
             return
-        by_id = {self._connections[topic].id: self._connections[topic] for topic in topics}
-        for cid, time_ns, data in zip(ids, times, datas):
-            writer.write(by_id[cid], time_ns, data)
+        for connection, time_ns, data in zip(connections, times, datas):
+            writer.write(connection, time_ns, data)
 
     def close(self) -> None:
         """Finish the storage file and write ``metadata.yaml``."""
-        self._writer.close()
+        if self._mcap is not None:
+            self._mcap.close()
+        else:
+            self._writer.close()
 
     def __enter__(self) -> BagWriter:
         return self.open()
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
-
-
-_MCAP_MESSAGE = struct.Struct('<BQHIQQ')
-_MCAP_CHUNK_SIZE = 2**20
-
-
-def _bulk_storage(storage) -> bool:
-    """The rosbags storage writers whose state ``write_many`` knows (else it writes message by message)."""
-    if hasattr(storage, 'cursor'):
-        return True
-    return all(hasattr(storage, name) for name in ('chunk', 'channel_stats', 'close_chunk', 'message_start_time'))
-
-
-def _mcap_write_many(storage, ids: list[int], times: list[int], datas: Sequence[bytes]) -> None:
-    """Append message records to rosbags' pending mcap chunk as its ``write`` does, a chunk at a time."""
-    pack, start = _MCAP_MESSAGE.pack, 0
-    while start < len(ids):
-        chunk = storage.chunk
-        offset = chunk.bio.tell()
-        end, records = start, []
-        while end < len(ids) and offset <= _MCAP_CHUNK_SIZE:      # rosbags closes a chunk once it is > 2**20
-            cid, time_ns, data = ids[end], times[end], datas[end]
-            chunk.msgs[cid].append((time_ns, offset))
-            record = pack(0x05, 22 + len(data), cid, 0, time_ns, time_ns) + data
-            records.append(record)
-            offset += len(record)
-            storage.channel_stats[cid] += 1
-            end += 1
-        chunk.bio.write(b''.join(records))
-        first, last = min(times[start:end]), max(times[start:end])
-        chunk.message_start_time = min(chunk.message_start_time, first)
-        chunk.message_end_time = max(chunk.message_end_time, last)
-        storage.message_start_time = min(storage.message_start_time, first)
-        storage.message_end_time = max(storage.message_end_time, last)
-        if chunk.bio.tell() > _MCAP_CHUNK_SIZE:
-            storage.close_chunk()
-        start = end
 
 
 class BagReader:
