@@ -1,6 +1,7 @@
-"""Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz, stage by stage.
+"""Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz, stage by stage,
+then batches of bags on one and two cores and on a Dask LocalCluster.
 
-    python bench/bench_offline.py [--seconds 10] [--repeat 3]
+    python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 20] [--no-batch]
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved):
@@ -11,12 +12,20 @@ then times, in the same run (best of ``--repeat``, interleaved):
   published ticks, encoding + writing the output bag, writing the CSV;
 - ``per-message path``: the same run through ModelRunner, one Python call per sample and per tick
   (what model_node does live), for comparison;
+- ``rosbags Writer``: the same output messages written one by one through rosbags' public Writer (what
+  the output bag costs without the bulk mcap writer of ``bags.mcap_writer``), for comparison;
+- a batch (``tools.batch.run_batch``) of ``--bags`` copies of the bag, no plots: in this process, in
+  2 local worker processes (``--jobs 2``) and on a Dask LocalCluster of 2 worker processes (when
+  dask.distributed is installed); bags/s and × real time of the median of ``--repeat`` batches, the
+  workers warm (their start-up, timed once, is printed apart), with the machine's load average;
 - start-up: the ``offline`` command as a whole process on a 1 s bag, with the kernel cache warm and
   with an empty cache (a fresh WALKER_DYNAMICS_CACHE), best of 2.
-The issue's targets: model steps ≥ 3000× and ``offline`` ≥ 300× real time.
+The issue's targets: ``offline`` ≥ 300× real time end to end; a batch on 2 cores ≥ 1.7× one process.
 """
 import argparse
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -39,6 +48,7 @@ from walker_dynamics.model import WalkerModel  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
 
 TARGET = 300.0
+PARALLEL_TARGET = 1.7
 START_NS = 1_800_000_000_000_000_000
 
 
@@ -79,14 +89,52 @@ def time_stages(bag: Path, out: Path, settings) -> dict[str, float]:
         offline.write_outputs(writer, ticks, settings)
     times['encode + write output bag'] = time.perf_counter() - mark
     mark = time.perf_counter()
+    with Recorded() as recorded:
+        offline.write_outputs(recorded, ticks, settings)
+    write_with_rosbags(out / 'rosbags', recorded)
+    times['same bag, rosbags Writer (compare)'] = time.perf_counter() - mark
+    mark = time.perf_counter()
     offline.write_csv(table, out / 'stages.csv')
     times['CSV'] = time.perf_counter() - mark
     mark = time.perf_counter()
     with BagWriter(out / 'whole', storage='mcap') as writer:
         result = offline.run(bag, settings, output_bag=writer)
+    times['offline, --no-csv (bag)'] = time.perf_counter() - mark
     offline.write_csv(result.table, out / 'whole.csv')
     times['offline (bag + CSV)'] = time.perf_counter() - mark
     return times, result, samples
+
+
+class Recorded:
+    """A stand-in output bag that keeps what write_outputs writes (topic → class, QoS; the messages)."""
+
+    def __init__(self):
+        self.topics, self.messages = {}, ([], [], [])
+
+    def add_topic(self, topic, msg_type, qos=None):
+        self.topics[topic] = (msg_type, qos)
+
+    def write_many(self, topics, times, datas):
+        for column, values in zip(self.messages, (topics, times, datas)):
+            column.extend(values)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+
+def write_with_rosbags(path: Path, recorded: Recorded) -> None:
+    """The recorded messages through rosbags' public Writer, one ``write`` call each."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from walker_dynamics.bags.rosbag2 import _typestore, qos_to_rosbags, type_name
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, type_name(msg_type), typestore=_typestore(),
+                                                    offered_qos_profiles=[qos_to_rosbags(qos)] if qos else [])
+                       for topic, (msg_type, qos) in recorded.topics.items()}
+        for topic, time_ns, data in zip(*recorded.messages):
+            writer.write(connections[topic], time_ns, data)
 
 
 def time_per_message(samples, settings) -> float:
@@ -126,10 +174,53 @@ def time_plots(result, settings, out: Path) -> float:
     return time.perf_counter() - started
 
 
+def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dict[str, tuple[float, float]]:
+    """(median s of a batch of ``count`` copies of ``bag``, worker start-up s) serial, --jobs 2 and on Dask."""
+    from walker_dynamics.tools import backends, batch
+    archive = tmp / 'archive'
+    for k in range(count):
+        shutil.copytree(bag, archive / f'walker{k % 4}' / f'walk{k:03d}')
+    jobs = batch.find_bags([archive])
+    runs = 0
+
+    def one(runner) -> float:
+        nonlocal runs
+        runs += 1
+        options = batch.BatchOptions(settings, str(tmp / f'batch{runs}'), plots=False)
+        started = time.perf_counter()
+        rows = batch.run_batch(jobs, options, runner)
+        assert not any(row.failed for row in rows), [row.error for row in rows if row.failed]
+        return time.perf_counter() - started
+
+    out = {}
+    backends_of = [('serial (one process)', lambda: backends.SerialBackend()),
+                   ('--jobs 2 (local processes)', lambda: backends.LocalBackend(2))]
+    cluster = None
+    try:
+        import distributed
+        cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                           silence_logs=40)
+        backends_of.append(('Dask LocalCluster, 2 workers', lambda: backends.DaskBackend(cluster.scheduler_address)))
+    except ImportError:
+        print('  (dask.distributed not installed: no Dask batch)')
+    try:
+        for label, make in backends_of:
+            with make() as runner:
+                first = one(runner)                       # starts the workers, loads the kernels
+                times = [one(runner) for _ in range(repeat)]
+            out[label] = (statistics.median(times), first - statistics.median(times))
+    finally:
+        if cluster is not None:
+            cluster.close()
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=10.0, help='bag length, s (default 10)')
     parser.add_argument('--repeat', type=int, default=3, help='timed runs, best kept (default 3)')
+    parser.add_argument('--bags', type=int, default=20, help='bags in a batch (default 20)')
+    parser.add_argument('--no-batch', action='store_true', help='single-bag figures only')
     args = parser.parse_args()
     settings = offline.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
     with tempfile.TemporaryDirectory() as tmp:
@@ -148,6 +239,7 @@ def main() -> int:
         plots = time_plots(result, settings, tmp)
         warm = min(time_start_up(short, tmp / 'warm', None) for _ in range(2))
         cold = min(time_start_up(short, tmp / f'cold{k}', str(tmp / f'cache{k}')) for k in range(2))
+        batches = {} if args.no_batch else time_batches(bag, tmp, settings, args.bags, args.repeat)
     duration = result.bag_duration
     steps = int(result.counters.steps)
     print(f'bag: {duration:.2f} s, {messages} wrench messages (2 handles x 1 kHz), {len(result.table["t"])} ticks '
@@ -160,8 +252,19 @@ def main() -> int:
     print(f'  offline command, 1 s bag, whole process: {warm:.2f} s with the kernel cache warm, {cold:.1f} s cold')
     speed = duration / best['offline (bag + CSV)']
     model = duration / best['loop kernel (model + rules)']
-    print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}); '
-          f'model steps {model:.0f}x (target >= 3000x: {"met" if model >= 3000 else "not met"})')
+    print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}), '
+          f'{duration / best["offline, --no-csv (bag)"]:.0f}x without the CSV; model steps {model:.0f}x')
+    if batches:
+        print(f'batch of {args.bags} bags of {duration:.1f} s, no plots, median of {args.repeat} '
+              f'(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores):')
+        serial = batches['serial (one process)'][0]
+        for label, (seconds, start_up) in batches.items():
+            print(f'  {label:30s} {seconds:6.2f} s  {args.bags / seconds:6.1f} bags/s  '
+                  f'{args.bags * duration / seconds:6.0f}x real time  {serial / seconds:4.2f}x serial  '
+                  f'(worker start-up {max(start_up, 0.0):.1f} s)')
+        parallel = serial / batches['--jobs 2 (local processes)'][0]
+        print(f'--jobs 2: {parallel:.2f}x one process (target >= {PARALLEL_TARGET}x: '
+              f'{"met" if parallel >= PARALLEL_TARGET else "not met"})')
     return 0
 
 

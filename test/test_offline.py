@@ -310,7 +310,7 @@ def looped_copy(path: Path, times: int) -> Path:
 
 
 def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
-    bag = looped_copy(tmp_path / 'long_bag', 4)  # 4 x 16 s: several seconds of work
+    bag = looped_copy(tmp_path / 'long_bag', 16)  # 16 x 16 s: seconds of work (offline runs ~150x real time)
     out = tmp_path / 'out'
     process = start([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', str(out),
                      '--no-plots', *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE,

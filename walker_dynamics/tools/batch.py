@@ -47,6 +47,7 @@ class BatchOptions:
     plots: bool = True
     overwrite: bool = False
     horizon: bool = False
+    csv: bool = True
 
 
 def is_bag(path: Path) -> bool:
@@ -108,7 +109,7 @@ def run_bag(options: BatchOptions, job: BagJob) -> Row:
             return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
         result = offline.process(job.path, Path(options.out) / job.name, (), settings=options.settings,
                                  storage=options.storage, plots=options.plots, show_progress=False,
-                                 overwrite=options.overwrite, horizon=options.horizon)
+                                 overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
     except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
         return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
     return row_of(job.name, result, start_ns)
@@ -171,7 +172,8 @@ def main(args, params: Sequence[Path]) -> int:
         settings = offline.load_settings(params)
     except ParameterError as error:
         return fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
-    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, args.overwrite, args.horizon)
+    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, args.overwrite, args.horizon,
+                           not args.no_csv)
     try:
         runner = backends.backend(args.jobs, args.scheduler)
     except MissingOptionalLibraryError as error:

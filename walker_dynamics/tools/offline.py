@@ -534,7 +534,7 @@ def existing_outputs(out_dir: str | Path) -> list[str]:
 
 def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
             storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
-            overwrite: bool = False, horizon: bool = False, settings=None) -> OfflineResult:
+            overwrite: bool = False, horizon: bool = False, settings=None, csv: bool = True) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
 
     Nothing is written before the parameters are valid and the bag is open. The outputs are made in
@@ -544,6 +544,7 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
     ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone. ``horizon``: the
     look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
     ``settings``: model_node's settings already read (``load_settings``; then ``params_files`` is unused).
+    ``csv``: False leaves out model_output.csv (a third of the command's time; the bag holds the same values).
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -564,7 +565,8 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
             result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
         bar.total = max(result.bag_duration, 1e-9)
         bar.finish(result.bag_duration)
-        write_csv(result.table, staging / 'model_output.csv', COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()))
+        if csv:
+            write_csv(result.table, staging / 'model_output.csv', COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()))
         if plots and len(result.table['t']):
             from walker_dynamics.tools.plots import plot_all
             plot_all(result.table, settings.params, staging, period=settings.runner.period)
@@ -634,6 +636,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also model_node's look-ahead every horizon_period of the bag clock: its topics in the "
                              'bag, its fields in the CSV, stop points and predicted-lift warnings in the plots')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    parser.add_argument('--no-csv', action='store_true',
+                        help='skip model_output.csv (the bag and summary.txt hold the results; the CSV costs a third '
+                             'of the run)')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     from walker_dynamics.tools import batch     # not at the top: batch builds on this module
     batch.add_arguments(parser)
@@ -654,7 +659,8 @@ def main(argv: list[str] | None = None) -> int:
         return batch.main(args, params)
     try:
         result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
-                         show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
+                         show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
+                         csv=not args.no_csv)
     except OutputExistsError as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
