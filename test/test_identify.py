@@ -211,3 +211,16 @@ def test_wrenches_from_the_emulator_chain_identify_too(settings, true_params, tm
     for name in ('m1', 'mu'):
         assert fitted[name] == pytest.approx(TRUE[name], rel=0.05), name
     assert fitted['mu_n'] == pytest.approx(TRUE['mu_n'], rel=0.10)
+
+
+def test_a_dask_cluster_evaluates_the_same_fit_as_local_workers(bags, settings):
+    """identify --scheduler: the same units of segments on two Dask worker processes as on two local ones."""
+    distributed = pytest.importorskip('distributed')
+    loaded = load(bags, settings, 'A', 'B')
+    local = identify(loaded, settings.params, ['m1', 'mu'], jobs=2, max_evaluations=4)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as cluster:
+        remote = identify(loaded, settings.params, ['m1', 'mu'], max_evaluations=4,
+                          scheduler=cluster.scheduler_address)
+    assert [(p.name, p.value, p.se) for p in remote.params] == [(p.name, p.value, p.se) for p in local.params]
+    assert remote.evaluations == local.evaluations > 1

@@ -71,15 +71,15 @@ class LocalBackend(SerialBackend):
     def __init__(self, jobs: int) -> None:
         self.workers = jobs
         self._pool: Optional[concurrent.futures.ProcessPoolExecutor] = None
-        self._shared_id: Optional[int] = None
+        self._shared: Any = None
 
     def _pool_for(self, shared: Any) -> concurrent.futures.ProcessPoolExecutor:
-        if self._pool is None or self._shared_id != id(shared):
+        if self._pool is None or self._shared is not shared:
             self.close()
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 self.workers, mp_context=multiprocessing.get_context('spawn'),
                 initializer=_set_shared, initargs=(id(shared), shared))
-            self._shared_id = id(shared)
+            self._shared = shared
         return self._pool
 
     def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
@@ -110,10 +110,15 @@ class DaskBackend(SerialBackend):
         from distributed import Client
         self.client = Client(address, set_as_default=False)
         self.workers = max(1, len(self.client.scheduler_info().get('workers', {})))
+        self._held: dict[int, Any] = {}
 
     def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
         from distributed import as_completed
-        held = self.client.scatter(shared, broadcast=True) if shared is not None else None
+        held = None
+        if shared is not None:      # scattered once per value: identify maps over the same bags many times
+            if id(shared) not in self._held:     # the value is kept with it: its id is not reused
+                self._held = {id(shared): (shared, self.client.scatter(shared, broadcast=True))}
+            held = self._held[id(shared)][1]
         futures = [self.client.submit(_call, function, held, task, pure=False) for task in tasks]
         index = {future.key: k for k, future in enumerate(futures)}
         try:

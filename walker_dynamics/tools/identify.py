@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -40,6 +39,7 @@ from walker_dynamics.nodes.messages import WRENCH_TOPICS, OutputConfig, TickEnco
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.model.integrator import OK, STATE_SIZE, step_packed
+from walker_dynamics.tools import backends
 from walker_dynamics.tools.offline import Ticks, wrench_samples
 from walker_dynamics.scenario import Scenario
 
@@ -445,22 +445,16 @@ class Parametrisation:
         return np.column_stack(columns)
 
 
-_WORKER: dict = {}
+def _unit_errors(shared: tuple[list[BagData], Parametrisation], task: tuple[np.ndarray, int, tuple[int, ...]]
+                 ) -> np.ndarray:
+    (bags, parametrisation), (z, bag, segments) = shared, task
+    return bag_errors(WalkerModel(parametrisation.params(z)), bags[bag], segments)
 
 
-def _init_worker(bags: list[BagData], base: WalkerParams, names: tuple[str, ...]) -> None:
-    _WORKER['bags'], _WORKER['parametrisation'] = bags, Parametrisation(base, names)
-
-
-def _unit_errors(task: tuple[np.ndarray, int, tuple[int, ...]]) -> np.ndarray:
-    z, bag, segments = task
-    model = WalkerModel(_WORKER['parametrisation'].params(z))
-    return bag_errors(model, _WORKER['bags'][bag], segments)
-
-
-def _unit_starts(task: tuple[int, tuple[int, ...]]) -> list[np.ndarray]:
-    bag, segments = task
-    model, data = WalkerModel(_WORKER['parametrisation'].base), _WORKER['bags'][bag]
+def _unit_starts(shared: tuple[list[BagData], Parametrisation], task: tuple[int, tuple[int, ...]]
+                 ) -> list[np.ndarray]:
+    (bags, parametrisation), (bag, segments) = shared, task
+    model, data = WalkerModel(parametrisation.base), bags[bag]
     return [start_sensitivity(model, data, k, residual_columns(data)) for k in segments]
 
 
@@ -470,13 +464,18 @@ def residual_columns(bag: BagData) -> list[int]:
 
 
 class Evaluator:
-    """truth − model of all bags for many parameter vectors at once, in a process pool of ``jobs``
-    workers (spawned; each holds the bags and computes the blocks of a few segments) or in this process."""
+    """truth − model of all bags for many parameter vectors at once, on a ``tools.backends`` backend
+    (``jobs`` local processes or the Dask cluster at ``scheduler``; each worker holds the bags and
+    computes the blocks of a few segments) or in this process."""
 
-    def __init__(self, bags: list[BagData], parametrisation: Parametrisation, jobs: int):
+    def __init__(self, bags: list[BagData], parametrisation: Parametrisation, jobs: int,
+                 scheduler: Optional[str] = None):
         self.bags = bags
+        self._backend = backends.backend(jobs, scheduler)
+        self._shared = (bags, parametrisation)
+        workers = self._backend.workers
         total = sum(len(bag.segments) for bag in bags)
-        per_unit = max(1, math.ceil(total / (4 * jobs))) if jobs > 1 else total
+        per_unit = max(1, math.ceil(total / (4 * workers))) if workers > 1 else total
         self.units = [(b, tuple(range(k, min(k + per_unit, len(bag.segments)))))
                       for b, bag in enumerate(bags) for k in range(0, len(bag.segments), per_unit)]
         self.evaluations = 0
@@ -487,11 +486,6 @@ class Evaluator:
         self.clusters = np.repeat(np.arange(len(rows)), rows)
         """the segment (numbered over all bags) of each residual"""
         self._bounds = np.concatenate(([0], np.cumsum(rows)))
-        self._pool = None
-        _init_worker(bags, parametrisation.base, parametrisation.names)
-        if jobs > 1:
-            self._pool = multiprocessing.get_context('spawn').Pool(
-                jobs, initializer=_init_worker, initargs=(bags, parametrisation.base, parametrisation.names))
         try:
             self.starts = [basis for block in self._map(_unit_starts, self.units) for basis in block]
             """per segment, the residual directions of its start state (projected out)"""
@@ -500,7 +494,10 @@ class Evaluator:
             raise
 
     def _map(self, function, tasks: list) -> list:
-        return self._pool.map(function, tasks, chunksize=1) if self._pool else list(map(function, tasks))
+        out = [None] * len(tasks)
+        for index, result in self._backend.map(function, tasks, shared=self._shared):
+            out[index] = result
+        return out
 
     def errors(self, vectors: list[np.ndarray]) -> list[list[np.ndarray]]:
         """Per vector, per bag: the stacked errors of its segments (rows of ERROR_COLUMNS)."""
@@ -529,11 +526,8 @@ class Evaluator:
         return out
 
     def close(self) -> None:
-        """Stop the workers (at once: no task of theirs is pending once a call has returned or raised)."""
-        if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
-            self._pool = None
+        """Stop the local workers, or disconnect from the cluster."""
+        self._backend.close()
 
 
 def default_fit(bags: Sequence[BagData]) -> tuple[str, ...]:
@@ -542,12 +536,12 @@ def default_fit(bags: Sequence[BagData]) -> tuple[str, ...]:
 
 
 def identify(bags: list[BagData], base: WalkerParams, names: Sequence[str], *, jobs: int = 1,
-             max_evaluations: int = 30) -> FitResult:
+             max_evaluations: int = 30, scheduler: Optional[str] = None) -> FitResult:
     """Fit ``names`` (from ``base``) to the bags: scipy least_squares (trf, bounds, soft_l1 loss) on the
     segment residuals, forward-difference Jacobian evaluated in parallel; then standard errors
     ((JᵀJ)⁻¹ scaled by the residual variance, through the parametrisation), correlations and verdicts."""
     parametrisation = Parametrisation(base, names)
-    evaluator = Evaluator(bags, parametrisation, jobs)
+    evaluator = Evaluator(bags, parametrisation, jobs, scheduler)
     memo: dict[bytes, np.ndarray] = {}
 
     def fun(z):

@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                              '(default: the package config/walker.yaml)')
     parser.add_argument('--out', required=True, help='output directory (created if needed; its outputs replaced)')
     parser.add_argument('--jobs', type=positive_int, default=1, help='worker processes (default 1)')
+    parser.add_argument('--scheduler', metavar='ADDRESS',
+                        help="evaluate on the Dask cluster whose scheduler is at ADDRESS (tcp://host:8786; pip install "
+                             "'.[fleet]'), as offline --scheduler")
     parser.add_argument('--segment', type=float, default=2.0,
                         help='s, the model restarts from the measured state this often (default 2)')
     parser.add_argument('--max-evaluations', type=positive_int, default=30,
@@ -61,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.tools import identify as core
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError
     from walker_dynamics.tools.offline import DEFAULT_PARAMS, load_settings
 
@@ -77,10 +81,11 @@ def main(argv: list[str] | None = None) -> int:
         settings = load_settings(params)
         bags = [core.load_bag(bag, args.truth, settings.params, settings.runner, args.segment) for bag in args.bags]
         names = tuple(n.strip() for n in args.fit.split(',')) if args.fit else core.default_fit(bags)
-        result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations)
+        result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations,
+                               scheduler=args.scheduler)
     except ParameterError as error:
         return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
-    except core.IdentifyInputError as error:
+    except (core.IdentifyInputError, MissingOptionalLibraryError) as error:
         return _fail(str(error), EXIT_INVALID)
     except BagOpenError as error:
         return _fail(str(error), EXIT_FAILED)

@@ -138,6 +138,8 @@ def changes(row: Row, old: Optional[Row]) -> str:
     if row.failed or old.failed:
         return '' if row.failed and old.failed else f'status {old.status} -> {row.status}'
     out = []
+    if math.isnan(row.end_x) and math.isnan(old.end_x):     # neither run published a tick
+        return ''
     moved = math.hypot(row.end_x - old.end_x, row.end_y - old.end_y)
     if not moved <= POSE_TOLERANCE:
         out.append(f'end moved {moved:.3f} m')
@@ -163,7 +165,7 @@ def markdown(rows: Sequence[Row], compared: bool = False) -> str:
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for row in rows:
         if row.failed:
-            cells = [row.bag, f'**failed**: {row.error}'] + [''] * (len(COLUMNS_MD) - 2)
+            cells = [row.bag, '**failed**: ' + row.error.replace('|', '\\|')] + [''] * (len(COLUMNS_MD) - 2)
         else:
             cells = [_cell(fmt, getattr(row, name)) for _, name, fmt in COLUMNS_MD]
         lines.append('| ' + ' | '.join(cells + ([row.changed] if compared else [])) + ' |')
