@@ -223,6 +223,7 @@ def test_the_mcap_writer_reads_back_as_rosbags_own_writer_and_passes_the_mcap_re
             assert summary.statistics.message_count == len(datas) and len(summary.chunk_indexes) > 2
             assert [m.log_time for _, _, m in mcap.iter_messages(log_time_order=False)] == times
         meta = yaml.safe_load((tmp_path / name / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-        seen[name] += ({k: meta[k] for k in ('version', 'storage_identifier', 'duration', 'starting_time',
-                                              'message_count', 'topics_with_message_count')},)
+        keys = ('version', 'storage_identifier', 'duration', 'starting_time', 'message_count',
+                'topics_with_message_count')
+        seen[name] += ({k: meta[k] for k in keys},)
     assert seen['bulk'] == seen['single'] == seen['rosbags'] and len(seen['bulk'][0]) == 5001

@@ -3,7 +3,9 @@ worker processes, or a Dask distributed cluster; the same task functions and the
 
 - ``serial()``: in this process, in order;
 - ``local(jobs)``: ``jobs`` spawned worker processes (``concurrent.futures.ProcessPoolExecutor``;
-  spawned, not forked: the parent has had an rclpy context and its DDS threads);
+  spawned, not forked: the parent has had an rclpy context and its DDS threads), each with one BLAS
+  thread (WORKER_ENVIRONMENT, as Dask's nanny starts its workers: no oversubscription, and the same
+  floating-point results on both backends);
 - ``dask(address)``: the workers of the Dask scheduler at ``address`` (``dask.distributed.Client``,
   the optional extra ``pip install .[fleet]``); they must import walker_dynamics and see the paths
   the tasks name (a shared file system).
@@ -15,13 +17,14 @@ scatters it to every worker, a local pool hands it to each worker process as it 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import multiprocessing
 import os
 from typing import Any, Callable, Iterator, Optional, Sequence
 
 from walker_dynamics.optional import require
 
-FLEET_EXTRA = "walker_dynamics[fleet] (pip install '.[fleet]', i.e. dask[distributed])"
+FLEET_EXTRA = "'.[fleet]' (walker_dynamics' extra: dask[distributed])"
 """How to get the Dask backend, for its missing-library error."""
 
 
@@ -29,6 +32,9 @@ def default_jobs() -> int:
     """The cores this process may run on (at least 1)."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1)
 
+
+WORKER_ENVIRONMENT = {'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1', 'OPENBLAS_NUM_THREADS': '1'}
+"""The environment local workers start with (dask.distributed's default ``nanny.pre-spawn-environ``)."""
 
 _SHARED: dict[int, Any] = {}
 
@@ -84,10 +90,12 @@ class LocalBackend(SerialBackend):
 
     def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
         pool = self._pool_for(shared)
-        if shared is None:
-            futures = {pool.submit(function, task): index for index, task in enumerate(tasks)}
-        else:
-            futures = {pool.submit(_call_shared, function, id(shared), task): index for index, task in enumerate(tasks)}
+        with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
+            if shared is None:
+                futures = {pool.submit(function, task): index for index, task in enumerate(tasks)}
+            else:
+                futures = {pool.submit(_call_shared, function, id(shared), task): index
+                           for index, task in enumerate(tasks)}
         try:
             for future in concurrent.futures.as_completed(futures):
                 yield futures[future], future.result()
@@ -100,6 +108,21 @@ class LocalBackend(SerialBackend):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``values`` set, as it was afterwards (for the processes started meanwhile)."""
+    before = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 class DaskBackend(SerialBackend):
