@@ -208,10 +208,16 @@ class BackgroundPredictor:
         self._pending = None
 
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
-        """Start ``Predictor.predict`` on copies of the arguments."""
+        """Start ``Predictor.predict`` on copies of the arguments; that of ``constants`` read-only as
+        the runner's and offline's are (the kernels are compiled for one kind of array, not both)."""
         self._drop()
-        args = self.predictor.kernel_args(constants.copy(), state.copy(), left, right, stamp)
+        args = self.predictor.kernel_args(_frozen(constants), state.copy(), left, right, stamp)
         self._pending = self._pool.submit(predict, *args)
+
+    def warm_up(self, constants: np.ndarray, state: np.ndarray) -> None:
+        """Compile (or load from the cache) the kernel of a prediction now, not on a tick; nothing is kept."""
+        self.submit(constants, state, _ZERO_WRENCH, _ZERO_WRENCH, 0.0)
+        self.forget()
 
     def ready(self) -> bool:
         """Whether ``collect`` returns at once: the prediction is done, or there is none."""
@@ -249,6 +255,16 @@ def warning_bits(summary) -> int:
     """The predicted-slide and predicted-lift bits of a summary (FIELDS)."""
     slide = summary[TIME_TO_REAR_SLIDE] >= 0.0 or summary[TIME_TO_CASTER_SLIDE] >= 0.0
     return (SLIDE_PREDICTED_BIT if slide else 0) | (LIFT_PREDICTED_BIT if summary[TIME_TO_LIFT] >= 0.0 else 0)
+
+
+_ZERO_WRENCH = (0.0,) * 6
+
+
+def _frozen(values: np.ndarray) -> np.ndarray:
+    """A read-only copy of ``values``."""
+    copy = values.copy()
+    copy.flags.writeable = False
+    return copy
 
 
 @kernel

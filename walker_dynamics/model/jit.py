@@ -103,11 +103,27 @@ if numba is not None:
 COMPILED = numba is not None and not numba.config.DISABLE_JIT
 """True when the kernels run as machine code (numba present and NUMBA_DISABLE_JIT unset)."""
 
+if COMPILED:
+    from numba.core import types
+    from numba.core.registry import CPUDispatcher
+
+    class _Kernel(CPUDispatcher):
+        """numba's dispatcher, except that a kernel called from another one is compiled for the plain
+        types of its arguments: numba would compile one specialisation per literal argument (``-1``,
+        ``0``, ``True``, a tuple of ``False``), the same machine code several times over."""
+
+        def get_call_template(self, args, kws):
+            return super().get_call_template(tuple(types.unliteral(a) for a in args),
+                                             {k: types.unliteral(v) for k, v in kws.items()})
+
 
 def kernel(function):
     """Compile ``function`` with numba (nopython, cached, GIL released), or return it unchanged."""
-    if numba is None:
+    if not COMPILED:
         return function
     # error_model='numpy': a float division by zero gives ±inf/NaN (caught as a non-finite result)
     # instead of a branch per division; every division of the kernels has a guarded denominator.
-    return numba.njit(cache=True, nogil=True, error_model='numpy')(function)
+    dispatcher = _Kernel(py_func=function, locals={}, targetoptions={
+        'nopython': True, 'boundscheck': None, 'nogil': True, 'error_model': 'numpy'})
+    dispatcher.enable_caching()
+    return dispatcher
