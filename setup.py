@@ -2,12 +2,45 @@
 
 ``pip install .`` pulls the pure-Python dependencies; ``pip install .[ros]`` also the ROS 2 Jazzy
 wheels of rclpy and the message packages (a colcon/ROS install has its own, so they are an extra).
+
+The install step (``colcon build``, ``setup.py install``) ends by compiling the kernels into the
+user's kernel cache (``compile_kernels``) where numba and rclpy are importable, so that the installed
+nodes start without compiling; pip's isolated wheel build has neither and only says so.
+numba and rosbags are pinned to the minor versions tested: the kernel cache subclasses a private
+numba class and the bulk bag writer reaches into rosbags' writer (contract tests: test_contracts.py).
 """
+import os
+import subprocess
+import sys
 from glob import glob
+from importlib.util import find_spec
+from pathlib import Path
 
 from setuptools import find_packages, setup
+from setuptools.command.install import install
 
 PACKAGE = 'walker_dynamics'
+HERE = Path(__file__).resolve().parent
+TESTED = ['numba>=0.68.1,<0.69', 'rosbags>=0.11.9,<0.12']
+"""The version ranges of numba and rosbags that the contract tests pass with."""
+
+
+class InstallAndCompile(install):
+    """``install``, then ``compile_kernels`` (from these sources: every copy shares one cache)."""
+
+    def run(self):
+        install.run(self)
+        if not all(find_spec(name) for name in ('numba', 'rclpy')):
+            print(f'{PACKAGE}: numba or rclpy not importable here: kernels not compiled; '
+                  'run compile_kernels once after installing', file=sys.stderr)
+            return
+        done = subprocess.run([sys.executable, '-m', f'{PACKAGE}.tools.compile_kernels'], cwd=HERE,
+                              env={**os.environ, 'PYTHONPATH': os.pathsep.join(filter(None, [
+                                  str(HERE), os.environ.get('PYTHONPATH')]))})
+        if done.returncode != 0:
+            print(f'{PACKAGE}: compile_kernels failed (exit {done.returncode}); the nodes compile at their '
+                  'first start instead', file=sys.stderr)
+
 
 setup(
     name=PACKAGE,
@@ -21,10 +54,10 @@ setup(
         ('share/' + PACKAGE + '/config/scenarios', glob('config/scenarios/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
-    install_requires=['setuptools', 'numpy', 'pyyaml', 'python-can', 'cantools', 'rosbags', 'matplotlib',
-                      'scipy', 'numba'],
+    install_requires=['setuptools', 'numpy', 'pyyaml', 'python-can', 'cantools', 'matplotlib', 'scipy', *TESTED],
     extras_require={'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
                     'test': ['pytest', 'pytest-timeout', 'sympy', 'colcon-common-extensions', 'flake8']},
+    cmdclass={'install': InstallAndCompile},
     zip_safe=True,
     maintainer='walker_dynamics developers',
     maintainer_email='walker-dynamics@example.com',
@@ -40,6 +73,7 @@ setup(
             'replay = walker_dynamics.tools.replay:main',
             'offline = walker_dynamics.tools.offline:main',
             'demo = walker_dynamics.tools.demo:main',
+            'compile_kernels = walker_dynamics.tools.compile_kernels:main',
             'identify = walker_dynamics.tools.identify_cli:main',
         ],
     },

@@ -1,11 +1,13 @@
 """launch/walker.launch.py: what can be checked without ``launch``/``launch_ros`` (not on PyPI) always;
-a real launch only where launch_ros is importable (a ROS 2 installation)."""
+a real ``ros2 launch`` where ../shared/vendor/ros2-jazzy provides them (CI, the developers' machines)."""
 from __future__ import annotations
 
 import ast
-import asyncio
 import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import rclpy
@@ -13,10 +15,14 @@ from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
+from graph_clients import NodeClient
 from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
+from walker_dynamics import processes
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
 LAUNCH_FILE = REPO / 'launch' / 'walker.launch.py'
+VENDOR = REPO.parent / 'shared' / 'vendor' / 'ros2-jazzy'
+"""The ros2 CLI and launch from their sources (scripts/venv.sh installs them from here when present)."""
 DOCUMENTS = (REPO / 'README.md', REPO / 'docs' / 'model_node.md')
 
 
@@ -81,34 +87,50 @@ def test_the_emulated_chain_of_use_emulator_publishes_wrenches_and_the_model_mov
         rclpy.try_shutdown()
 
 
-@pytest.mark.ros
-def test_ros2_launch_with_use_emulator_brings_up_the_chain(colcon_install):  # noqa: F811
-    pytest.importorskip('launch_ros', reason='launch and launch_ros are not on PyPI: needs a ROS 2 installation')
-    from launch import LaunchDescription, LaunchService
-    from launch.actions import IncludeLaunchDescription
-    from launch.launch_description_sources import PythonLaunchDescriptionSource
+def processes_under(prefix: str) -> list[str]:
+    """Command lines of the running processes that mention ``prefix`` (this process excluded)."""
+    found = []
+    for entry in Path('/proc').iterdir():
+        try:
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+        except (OSError, ValueError):
+            continue
+        if prefix in cmdline and entry.name != str(os.getpid()):
+            found.append(f'{entry.name}: {cmdline}')
+    return found
 
-    os.environ['AMENT_PREFIX_PATH'] = colcon_install.env['AMENT_PREFIX_PATH']
-    service = LaunchService()
-    service.include_launch_description(LaunchDescription([IncludeLaunchDescription(
-        PythonLaunchDescriptionSource(str(LAUNCH_FILE)), launch_arguments={'use_emulator': 'true'}.items())]))
-    loop = asyncio.new_event_loop()
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_ros2_launch_with_use_emulator_brings_up_the_chain_and_ctrl_c_ends_every_node(
+        colcon_install, tmp_path):  # noqa: F811
+    """``ros2 launch walker_dynamics walker.launch.py use_emulator:=true`` from the colcon install: the
+    chain starts, the odometry moves, model_node is active; SIGINT (Ctrl-C) ends every node."""
+    if not VENDOR.is_dir():
+        pytest.skip(f'{VENDOR} is absent (a clone without ../shared): no ros2 CLI or launch to run')
+    ros2 = Path(sys.executable).parent / 'ros2'
+    assert ros2.is_file(), f'scripts/venv.sh installs the ros2 CLI from {VENDOR}: run it again'
+    env = {**colcon_install.env, 'ROS_HOME': str(tmp_path / 'ros_home'), 'PYTHONUNBUFFERED': '1'}
+    log_path = tmp_path / 'launch.log'
+    with open(log_path, 'w', encoding='utf-8') as log:
+        launch = processes.start([str(ros2), 'launch', 'walker_dynamics', 'walker.launch.py', 'use_emulator:=true',
+                                  'channel:=launch_test'], env=env, stdout=log, stderr=subprocess.STDOUT)
     rclpy.init()
     try:
         node = rclpy.create_node('ros2_launch_probe')
         odometry = []
-        node.create_subscription(Odometry, ODOMETRY_TOPIC, odometry.append, 10)
-        launched = loop.create_task(service.run_async())
-        moved = False
-        for _ in range(600):  # up to 60 s
-            loop.run_until_complete(asyncio.sleep(0.05))
-            rclpy.spin_once(node, timeout_sec=0.05)
-            moved = bool(odometry) and odometry[-1].pose.pose.position.x > 0.01
-            if moved:
-                break
-        service.shutdown()
-        loop.run_until_complete(launched)
-        assert moved, 'no moving odometry from the launched chain'
+        node.create_subscription(Odometry, ODOMETRY_TOPIC, odometry.append,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        moved = spin_until(node, lambda: launch.poll() is not None or (
+            odometry and odometry[-1].pose.pose.position.x > 0.01), 180.0) and launch.poll() is None
+        assert moved, log_path.read_text(encoding='utf-8')
+        assert NodeClient(node, '/model_node').state() == 'active'
+        node.destroy_node()
     finally:
-        loop.close()
         rclpy.try_shutdown()
+        code = processes.stop(launch, 30.0)
+    output = log_path.read_text(encoding='utf-8')
+    assert code == 0, output
+    assert processes_under(str(colcon_install.prefix)) == [], output
+    for name in ('model_node', 'can_driver_with_emulator'):
+        assert re.search(rf'\[{name}-\d+\]: process has finished cleanly', output), output

@@ -36,6 +36,7 @@ from visualization_msgs.msg import MarkerArray
 from diagnostic_msgs.msg import DiagnosticArray
 
 from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.compiling import announced
 from walker_dynamics.engine import (
     HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
 from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig, next_prediction
@@ -74,7 +75,6 @@ class Param:
 _DEFAULTS = RunnerConfig()
 _OUTPUT_DEFAULTS = OutputConfig()
 _HORIZON_DEFAULTS = HorizonConfig()
-_ZERO = (0.0,) * 6
 
 NODE_PARAMETERS = (
     Param('rate_hz', _DEFAULTS.rate_hz, 'float', 'Hz, output and tick rate, (0, 1000]'),
@@ -255,7 +255,11 @@ class ModelNode(ManagedNode):
         except ValueError as error:  # InvalidNodeParameterError, InvalidRunnerParameterError
             return self.configure_failed(error)
         self._settings = settings
-        self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+        self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
+        with announced(NODE_NAME, self.get_logger().info):  # compile (or load) every kernel now, not on a tick
+            self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+            if self._predictor is not None:
+                self._predictor.warm_up(self._runner.model.constants, self._runner.state.packed)
         self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
@@ -266,12 +270,8 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
-        self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
         self._predicted_from = None   # (packed state, wrenches, params, stamp) of the prediction under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
-        if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
-            self._predictor.submit(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO, 0.0)
-            self._predictor.forget()
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
                 (PathMsg, PREDICTED_PATH_TOPIC), (PathMsg, STOP_PATH_TOPIC), (Float64MultiArray, LOOKAHEAD_TOPIC),

@@ -1,13 +1,16 @@
 """demo: the whole chain without hardware, in one command (the README's main command).
 
-1. ``model_node`` starts as its own process with the parameters file;
-2. in this process, on one single-threaded executor: the load-cell emulator plays the scenario as
-   CAN frames on python-can's ``virtual`` bus (it only links buses inside one process), the CAN
-   driver decodes them into the two handle wrenches, and a recorder writes the wrenches, the model's
-   outputs and /diagnostics into a bag (walker_dynamics.bags);
-3. ``offline`` runs on the recorded bag and writes the plots and the summary.
+1. ``model_node`` starts as its own process with the parameters file; the demo waits while it
+   starts, however long a first compile of its kernels takes (as long as it reports progress);
+2. ``can_driver_with_emulator`` starts as another process: the load-cell emulator plays the scenario
+   as CAN frames on python-can's ``virtual`` bus (it only links buses inside one process) and the CAN
+   driver decodes them into the two handle wrenches; in this process a recorder (EventsExecutor)
+   writes the wrenches, the model's outputs and /diagnostics into a bag (walker_dynamics.bags). Three
+   processes, so that neither the model's ticks nor the recording takes CPU from the load cells;
+3. ``offline`` runs on the recorded bag and writes the plots and the summary; the demo reports the
+   share of the load cells' samples that reached the bag.
 
-Nothing is left running: model_node is stopped in every case (also on Ctrl-C).
+Nothing is left running: both processes are stopped in every case (also on Ctrl-C).
 """
 from __future__ import annotations
 
@@ -25,8 +28,11 @@ from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVAL
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
 CAN_CHANNEL = 'walker_demo'
-MODEL_START_TIMEOUT = 30.0
+START_SILENCE = 30.0
+"""s a starting process may stay silent: model_node logs its compile's progress every few seconds."""
 STOP_TIMEOUT = 5.0
+WRENCH_DEPTH = 500
+"""The recorder's queue of each wrench topic (best effort, as published): 1 s of samples at 500 Hz."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,21 +75,30 @@ def model_node_command(params: list[Path]) -> list[str]:
     return [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(params)]
 
 
+def chain_command(args: argparse.Namespace, scenario_path: Path, params_file: Path) -> list[str]:
+    """can_driver_with_emulator as its own process, its parameters written to ``params_file``."""
+    import yaml
+    bus = {'interface': 'virtual', 'channel': CAN_CHANNEL, 'profile': args.profile}
+    params_file.write_text(yaml.safe_dump({
+        'loadcell_emulator': {'ros__parameters': {**bus, 'scenario': str(scenario_path),
+                                                  'rate_hz': float(args.sensor_rate)}},
+        'can_driver_node': {'ros__parameters': bus}}), encoding='utf-8')
+    return [sys.executable, '-m', 'walker_dynamics.nodes.emulated_driver', '--ros-args', '--params-file',
+            str(params_file)]
+
+
 def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, bag: Path,
-           model_log: Path) -> dict[str, int]:
+           out: Path) -> dict[str, int]:
     """Steps 1 and 2: run the live chain for the scenario's duration; returns messages per topic."""
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
+    from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.nodes.can_driver_node import CanDriverNode
-    from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
     from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
     from walker_dynamics.tools.offline import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
@@ -92,55 +107,101 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
 
     scenario = Scenario.from_yaml(scenario_path)
     reliable = QoSProfile(depth=100)
-    topics = {**{topic: (WrenchStamped, qos_profile_sensor_data) for topic in WRENCH_TOPICS.values()},
+    sensor = QoSProfile(depth=WRENCH_DEPTH, reliability=qos_profile_sensor_data.reliability,
+                        durability=qos_profile_sensor_data.durability)
+    topics = {**{topic: (WrenchStamped, sensor) for topic in WRENCH_TOPICS.values()},
               **{topic: (msg_type, reliable) for topic, msg_type in OUTPUT_TOPICS}}
-    bus = [Parameter('interface', value='virtual'), Parameter('channel', value=CAN_CHANNEL),
-           Parameter('profile', value=args.profile)]
-    with open(model_log, 'w', encoding='utf-8') as log:  # dies with the demo, even on SIGKILL
-        model = processes.start(model_node_command(params), stdout=log, stderr=subprocess.STDOUT)
+    logs = {name: out / f'{name}.log' for name in ('model_node', 'can_driver_with_emulator')}
+    started = []
     signal.signal(signal.SIGINT, _on_ctrl_c)  # Ctrl-C = KeyboardInterrupt, also when started with SIGINT ignored
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    nodes = []
-    executor = SingleThreadedExecutor()
+    recorder = None
+    executor = EventsExecutor()
     try:
         with BagWriter(bag, storage=args.storage) as writer:
             recorder = BagRecorder(writer, topics)
-            nodes.append(recorder)
             latest = {}
             recorder.create_subscription(Odometry, ODOMETRY_TOPIC,
                                          lambda m: latest.__setitem__('odom', m), reliable)
             recorder.create_subscription(UInt8, SLIP_MODE_TOPIC,
                                          lambda m: latest.__setitem__('mode', m.data), reliable)
             executor.add_node(recorder)
-            _wait_for_model(executor, recorder, model, model_log)
-            # the emulator listens before the driver opens the bus and sends its start command
-            nodes.append(LoadCellEmulatorNode(scenario=scenario, parameter_overrides=[
-                *bus, Parameter('rate_hz', value=float(args.sensor_rate))]))
-            nodes.append(CanDriverNode(parameter_overrides=bus))
-            for node in nodes[1:]:
-                executor.add_node(node)
+            started.append(_start(model_node_command(params), logs['model_node']))
+            _wait_until(executor, lambda: recorder.count_publishers(ODOMETRY_TOPIC) > 0, started, logs)
+            started.append(_start(chain_command(args, scenario_path, out / 'chain_params.yaml'),
+                                  logs['can_driver_with_emulator']))
+            _wait_until(executor, lambda: any(recorder.counts[t] for t in WRENCH_TOPICS.values()), started, logs)
             progress = ProgressLine('demo', scenario.duration, enabled=not args.quiet)
             start = time.monotonic()
             while (elapsed := time.monotonic() - start) < scenario.duration + 0.3:
                 executor.spin_once(timeout_sec=0.01)
-                _CtrlC.check()
-                if model.poll() is not None:
-                    raise RuntimeError(f'model_node exited with {model.returncode}; see {model_log}')
+                _check(started, logs)
                 progress.update(min(elapsed, scenario.duration), _status(latest))
             progress.finish(scenario.duration, _status(latest))
-            for node in (nodes.pop(), nodes.pop()):  # driver, emulator; the recorder drains the rest
-                executor.remove_node(node)
-                node.destroy_node()
+            processes.stop(started.pop(), STOP_TIMEOUT)  # the load cells; the recorder drains the rest
             end = time.monotonic() + 0.3
             while time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.02)
                 _CtrlC.check()
             return dict(recorder.counts)
     finally:
-        processes.stop(model, STOP_TIMEOUT)
-        for node in nodes:
-            node.destroy_node()
+        for process in reversed(started):
+            processes.stop(process, STOP_TIMEOUT)
+        if recorder is not None:
+            executor.remove_node(recorder)
+            recorder.destroy_node()
+        executor.shutdown()
         rclpy.try_shutdown()
+
+
+def _start(command: list[str], log_path: Path) -> subprocess.Popen:
+    with open(log_path, 'w', encoding='utf-8') as log:  # dies with the demo, even on SIGKILL
+        return processes.start(command, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _check(started: list[subprocess.Popen], logs: dict[str, Path]) -> None:
+    """Raise if Ctrl-C came or a started process exited."""
+    _CtrlC.check()
+    for process, (name, log) in zip(started, logs.items()):
+        if process.poll() is not None:
+            raise RuntimeError(f'{name} exited with {process.returncode}:\n' + log.read_text(encoding='utf-8'))
+
+
+def _wait_until(executor, condition, started: list[subprocess.Popen], logs: dict[str, Path]) -> None:
+    """Spin until ``condition()``; the process started last may take as long as it keeps logging
+    (a first compile), at most START_SILENCE s in silence. Its compile lines are shown here."""
+    name, log = list(logs.items())[len(started) - 1]
+    size, shown, quiet_since = 0, 0, time.monotonic()
+    while not condition():
+        _check(started, logs)
+        now_size = log.stat().st_size
+        if now_size != size:
+            size, quiet_since = now_size, time.monotonic()
+            lines = log.read_text(encoding='utf-8', errors='replace').splitlines()
+            for line in lines[shown:]:
+                if 'compil' in line:
+                    print(f'demo: {line.rsplit("]: ", 1)[-1]}', flush=True)
+            shown = len(lines)
+        elif time.monotonic() - quiet_since > START_SILENCE:
+            raise RuntimeError(f'{name} did not come up: silent for {START_SILENCE:g} s; see {log}')
+        executor.spin_once(timeout_sec=0.05)
+
+
+def sample_shares(bag: Path, rate_hz: float) -> dict[str, tuple[int, int]]:
+    """handle -> (wrench samples in ``bag``, samples the load cell sent at ``rate_hz`` over the span
+    of their stamps): how many of the load cells' samples reached the bag."""
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.parameters import HANDLES
+    from walker_dynamics.tools.offline import wrench_samples
+
+    with BagReader(bag) as reader:
+        _, handles, stamps, _ = wrench_samples(reader)
+    shares = {}
+    for index, handle in enumerate(HANDLES):
+        mine = stamps[handles == index]
+        sent = int(round((mine.max() - mine.min()) * rate_hz)) + 1 if len(mine) else 0
+        shares[handle] = (len(mine), sent)
+    return shares
 
 
 class _CtrlC:
@@ -162,20 +223,6 @@ def _on_ctrl_c(signum: int, frame) -> None:
     """SIGINT handler: remember it, then raise KeyboardInterrupt as Python's default handler does."""
     _CtrlC.seen = True
     raise KeyboardInterrupt
-
-
-def _wait_for_model(executor, recorder, model: subprocess.Popen, model_log: Path) -> None:
-    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
-    deadline = time.monotonic() + MODEL_START_TIMEOUT
-    while recorder.count_publishers(ODOMETRY_TOPIC) == 0:
-        if model.poll() is not None:
-            raise RuntimeError(f'model_node exited with {model.returncode} at start-up:\n'
-                               + model_log.read_text(encoding='utf-8'))
-        if time.monotonic() > deadline:
-            raise RuntimeError(f'model_node did not come up within {MODEL_START_TIMEOUT:g} s; '
-                               f'see {model_log}')
-        executor.spin_once(timeout_sec=0.05)
-        _CtrlC.check()
 
 
 def _status(latest: dict) -> str:
@@ -202,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from walker_dynamics.bags import copy_topics
     from walker_dynamics.can import InvalidCanParameterError
+    from walker_dynamics.compiling import announced
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
     from walker_dynamics.tools.offline import process, summarize
@@ -224,15 +272,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f'demo: scenario {scenario.name}, parameters {" + ".join(p.name for p in params)}, '
           f'outputs in {out}', flush=True)
     try:
-        counts = record(args, params, scenario, bag, out / 'model_node.log')
+        counts = record(args, params, scenario, bag, out)
         _CtrlC.check()
         print('demo: recorded ' + ', '.join(f'{topic} {n}' for topic, n in sorted(counts.items())),
               flush=True)
+        print('demo: load cells: ' + ', '.join(
+            f'{handle} {got:,} of {sent:,} samples ({100.0 * got / max(sent, 1):.1f} %)'
+            for handle, (got, sent) in sample_shares(bag, args.sensor_rate).items()) + ' reached the bag',
+            flush=True)
         if args.sample_out:
             sample = copy_topics(bag, args.sample_out, list(WRENCH_TOPICS.values()), storage='mcap',
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
-        result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True)
+        with announced('offline', lambda text: print(f'demo: {text}', flush=True)):
+            result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True)
         _CtrlC.check()
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)

@@ -49,6 +49,7 @@ from walker_dynamics.bags.cdr import unpack_wrench_stamped
 from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, \
     INFO_TIME_RESET, LoopResult, run_loop, tick_values_of
 from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import RunnerCounters, TickResult
 from walker_dynamics.engine.lookahead import (
@@ -645,8 +646,9 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INVALID
     out = Path(args.out)
     try:
-        result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
-                         show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
+        with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)):
+            result = process(args.bag, out, params, storage=args.storage, plots=not args.no_plots,
+                             show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon)
     except OutputExistsError as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID

@@ -1,0 +1,91 @@
+"""The kernels' build step (``compile_kernels``, run by the set-up and by colcon build) and the
+announcement of a compile: an installed model_node with an empty kernel cache says at once that it
+compiles (before any kernel is compiled: numba's NUMBA_DEBUG_CACHE lines come after it), where the
+cache is and how long it takes; after ``compile_kernels`` it compiles nothing; ``--help`` never compiles.
+How fast the announcement comes is bench/bench_startup.py's figure, not a test's."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ros_fixtures import colcon_install  # noqa: F401 (fixture)
+from walker_dynamics import processes
+from walker_dynamics.model import jit
+
+pytestmark = pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+ANNOUNCEMENT = 'compiling the kernels of model_node: about'
+
+
+def empty_home(colcon_install, tmp_path: Path) -> dict[str, str]:  # noqa: F811
+    """The installed package's environment with an empty HOME and an empty kernel cache."""
+    (tmp_path / 'home').mkdir()
+    return {**colcon_install.env, 'HOME': str(tmp_path / 'home'), 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache'),
+            'PYTHONUNBUFFERED': '1', 'NUMBA_DEBUG_CACHE': '1'}
+
+
+def compiled_files(cache: Path) -> list[Path]:
+    return [p for p in cache.rglob('*') if p.suffix in ('.nbi', '.nbc')] if cache.exists() else []
+
+
+def output_until(process: subprocess.Popen, marker: str) -> list[str]:
+    """The lines ``process`` writes up to the first holding ``marker`` (all of them if it never does)."""
+    lines = []
+    for line in process.stdout:
+        lines.append(line.rstrip('\n'))
+        if marker in line:
+            break
+    return lines
+
+
+def test_model_node_help_compiles_nothing(colcon_install, tmp_path):  # noqa: F811
+    env = empty_home(colcon_install, tmp_path)
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--help'], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and 'compiling' not in done.stdout + done.stderr
+    assert compiled_files(tmp_path / 'cache') == []
+
+
+@pytest.mark.ros
+def test_an_installed_model_node_with_an_empty_cache_announces_the_compile_before_compiling(
+        colcon_install, tmp_path):  # noqa: F811
+    env = empty_home(colcon_install, tmp_path)
+    node = processes.start([str(colcon_install.executable('model_node'))], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = output_until(node, ANNOUNCEMENT)
+    finally:
+        node.kill()
+        node.communicate()
+    assert lines and ANNOUNCEMENT in lines[-1], '\n'.join(lines)
+    assert not any(line.startswith('[cache]') for line in lines[:-1]), 'a kernel was compiled before it said so'
+    assert str(tmp_path / 'cache') in lines[-1] and '`compile_kernels`' in lines[-1]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_after_compile_kernels_the_installed_model_node_starts_without_compiling(
+        colcon_install, tmp_path):  # noqa: F811
+    env = empty_home(colcon_install, tmp_path)
+    built = subprocess.run([str(colcon_install.executable('compile_kernels')), 'model_node'], env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert built.returncode == 0, built.stdout + built.stderr
+    assert 'compiled the kernels of model_node' in built.stderr and str(tmp_path / 'cache') in built.stderr
+    assert compiled_files(tmp_path / 'cache')
+    node = processes.start([str(colcon_install.executable('model_node'))], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = output_until(node, 'running at')
+    finally:
+        processes.stop(node)
+        node.communicate()
+    assert 'running at' in lines[-1], '\n'.join(lines)
+    assert not [line for line in lines if 'compil' in line or 'saved to' in line], '\n'.join(lines)
+
+
+def test_a_bad_target_is_one_line_naming_it_and_exit_2():
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.compile_kernels', 'model_nod'],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "'model_nod'" in done.stderr and 'Traceback' not in done.stderr

@@ -1,0 +1,97 @@
+"""compile_kernels: compile and cache every kernel of model_node and offline now (the build step).
+
+The README's set-up (scripts/venv.sh) and ``colcon build`` run it, so that a node's first start loads
+its kernels from the cache instead of compiling them. The kernels are compiled exactly as the tools
+compile them, by running what they run at start-up: model_node's ``ModelRunner`` and look-ahead
+warm-up, and ``offline`` (bulk read, whole-bag loop, look-ahead, bulk write) on a tiny bag of its own.
+They are cached in ``jit.CACHE_DIR`` (``$WALKER_DYNAMICS_CACHE``, else ``~/.cache/walker_dynamics``),
+in a folder named after a hash of the kernel sources: a changed source compiles anew.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from walker_dynamics.compiling import announced
+from walker_dynamics.exit_codes import EXIT_OK
+
+TARGETS = ('model_node', 'offline')
+DEFAULT_PARAMS = 'walker.yaml'
+BAG_RATE_HZ = 100.0
+BAG_SECONDS = 0.5
+
+
+def model_node_kernels() -> None:
+    """What model_node compiles while it configures: the runner's warm-up and the look-ahead's."""
+    from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.engine import ModelRunner, RunnerConfig
+    from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig
+    from walker_dynamics.model import WalkerModel, WalkerParams
+
+    runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS))), RunnerConfig())
+    predictor = BackgroundPredictor(HorizonConfig())
+    try:
+        predictor.warm_up(runner.model.constants, runner.state.packed)
+    finally:
+        predictor.close()
+
+
+def offline_kernels() -> None:
+    """What ``offline --horizon`` compiles, on a bag of BAG_SECONDS of both handles (each storage)."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.serialization import serialize_message
+
+    from walker_dynamics.bags import BagWriter
+    from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+    from walker_dynamics.tools.offline import process
+
+    with tempfile.TemporaryDirectory(prefix='compile_kernels-') as tmp:
+        for storage in ('mcap', 'sqlite3'):
+            bag = Path(tmp) / f'bag_{storage}'
+            with BagWriter(bag, storage=storage) as writer:
+                for topic in WRENCH_TOPICS.values():
+                    writer.add_topic(topic, WrenchStamped, qos_profile_sensor_data)
+                for k in range(int(BAG_SECONDS * BAG_RATE_HZ)):
+                    t = 1.0 + k / BAG_RATE_HZ
+                    for handle, topic in WRENCH_TOPICS.items():
+                        data = serialize_message(array_to_wrench([10.0, 0.0, 20.0, 0.0, 0.0, 0.0], t, handle))
+                        writer.write(topic, data, int(t * 1e9))
+            process(bag, Path(tmp) / f'out_{storage}', [resolve_config_path(DEFAULT_PARAMS)], storage=storage,
+                    plots=False, show_progress=False, horizon=True)
+
+
+KERNELS = {'model_node': model_node_kernels, 'offline': offline_kernels}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``compile_kernels`` (``ros2 run walker_dynamics compile_kernels``)."""
+    parser = argparse.ArgumentParser(prog='compile_kernels', description=__doc__.splitlines()[0],
+                                     epilog='See README.md, "Compiled kernels".')
+    parser.add_argument('targets', nargs='*', metavar='TARGET',
+                        help=f'whose kernels: {", ".join(TARGETS)} (default: all)')
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    targets = list(dict.fromkeys(args.targets)) or list(TARGETS)
+    for target in targets:
+        if target not in KERNELS:
+            parser.error(f'TARGET: {target!r} is not one of {", ".join(TARGETS)}')
+    from walker_dynamics.model import jit
+
+    def say(text: str) -> None:
+        print(f'compile_kernels: {text}', file=sys.stderr, flush=True)
+
+    started = time.monotonic()
+    for target in targets:
+        with announced(target, say):
+            KERNELS[target]()
+    say(f'{", ".join(targets)}: kernels ready in {jit.CACHE_DIR} '
+        f'({time.monotonic() - started:.1f} s)')
+    return EXIT_OK
+
+
+if __name__ == '__main__':
+    sys.exit(main())
