@@ -13,8 +13,8 @@ import pytest
 
 from walker_dynamics import processes
 from walker_dynamics.bags import BagReader
-from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+from walker_dynamics.tools.demo import DEFAULT_PARAMS, sample_shares
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
@@ -47,12 +47,25 @@ def demo_command(tmp_path: Path, *extra: str) -> list[str]:
             '--params', *own_params(tmp_path), *extra]
 
 
+def empty_home(tmp_path: Path) -> dict[str, str]:
+    """ENV with an empty HOME: no kernel cache (nor any other cache) from earlier runs."""
+    (tmp_path / 'home').mkdir()
+    env = {key: value for key, value in ENV.items() if key not in ('WALKER_DYNAMICS_CACHE', 'XDG_CACHE_HOME')}
+    return {**env, 'HOME': str(tmp_path / 'home')}
+
+
 @pytest.mark.ros
 @pytest.mark.slow
-def test_demo_runs_the_whole_chain_and_leaves_nothing_behind(tmp_path):
-    done = subprocess.run(demo_command(tmp_path), cwd=tmp_path, env=ENV, capture_output=True, text=True,
-                          timeout=180)
+def test_the_first_demo_on_an_empty_home_runs_the_whole_chain_at_the_load_cells_rate(tmp_path):
+    """./run-demo.sh, the README's command, with an empty HOME (no compiled kernels): it waits while
+    model_node compiles, records ≥ 98 % of the samples the load cells (500 Hz each) sent over the
+    whole run, writes the plots and leaves nothing running."""
+    done = subprocess.run([str(REPO / 'run-demo.sh'), '--out', str(tmp_path / 'out'), '--quiet', '--params',
+                           *own_params(tmp_path)], cwd=tmp_path, env=empty_home(tmp_path), capture_output=True,
+                          text=True, timeout=900)
     assert done.returncode == 0, done.stdout + done.stderr
+    assert 'demo: compiling the kernels of model_node: about' in done.stdout    # it said why it waits
+    assert str(tmp_path / 'home' / '.cache' / 'walker_dynamics') in done.stdout
     out = tmp_path / 'out'
     for png in ('trajectory.png', 'timeline.png'):
         assert (out / 'offline' / png).stat().st_size > 20_000
@@ -62,8 +75,10 @@ def test_demo_runs_the_whole_chain_and_leaves_nothing_behind(tmp_path):
     with BagReader(out / 'demo_bag') as bag:
         counts = {name: info.count for name, info in bag.topics.items()}
         duration = bag.duration_ns / 1e9
-    for topic in WRENCH_TOPICS.values():  # the emulator → CAN → driver chain delivered
-        assert counts[topic] > 100 * duration
+    shares = sample_shares(out / 'demo_bag', out / 'can_driver_with_emulator.log')
+    for handle, (got, sent, span) in shares.items():  # the emulator → CAN → driver → bag chain kept up
+        assert got >= 0.98 * sent and span > 15.0, (handle, got, sent, span)
+        assert f'{handle} {got:,} of the {sent:,} samples sent' in done.stdout
     assert counts[ODOMETRY_TOPIC] > 100 * duration and counts[SLIP_MODE_TOPIC] > 100 * duration
     assert counts['/diagnostics'] > duration  # driver and model_node both report
     summary = (out / 'offline' / 'summary.txt').read_text()

@@ -22,8 +22,8 @@ if jit.COMPILED:
 else:
     Listener = object
 
-EXPECTED_S = {'model_node': 20.0, 'offline': 30.0}
-"""s, the compile time assumed before one was measured on this machine (2-core x86 with load)."""
+EXPECTED_S = {'model_node': 45.0, 'offline': 25.0}
+"""s, the compile time assumed before one was measured on this machine (measured on a 2-core x86 machine)."""
 PROGRESS_EVERY = 3.0
 """s between two progress lines while compiling."""
 RECORD = jit.CACHE_DIR.parent / 'compile-times.json'

@@ -33,7 +33,7 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
-from walker_dynamics.model.jit import kernel
+from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.parameters import ParameterError, check_number
 
 FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
@@ -309,7 +309,7 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     events[3] = 0.0
     for i in range(3):
         events[5 + i] = current[8 + i]
-    path[0, :] = current
+    copy_into(path[0], current)
     times[0] = 0.0
     rows = 1
     n = 0
@@ -333,14 +333,14 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
         if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
             break
         events[3] += math.hypot(after[0] - current[0], after[1] - current[1])
-        current[:] = after
+        copy_into(current, after)
         n += 1
         if n % every == 0:
-            path[rows, :] = current
+            copy_into(path[rows], current)
             times[rows] = n * dt
             rows += 1
     if times[rows - 1] != n * dt:
-        path[rows, :] = current
+        copy_into(path[rows], current)
         times[rows] = n * dt
         rows += 1
     return rows
@@ -360,7 +360,7 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
     trend = np.full(3, NONE)
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
         roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
-        trend[:] = events[0:3]
+        copy_into(trend, events[0:3])
     n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
     for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
         held, trending = events[i], trend[i]

@@ -25,7 +25,7 @@ import numpy as np
 
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import rotate_into
-from walker_dynamics.model.jit import kernel
+from walker_dynamics.model.jit import copy_into, kernel
 
 ACCEPTED, NON_FINITE, ABSURD, OUT_OF_ORDER = 0, 1, 2, 3
 """Verdicts of ``take_sample``."""
@@ -144,7 +144,7 @@ def tick(p, settings, memory, counts, state, now: float, used) -> tuple:
         if integrator.step_packed(p, state, used, settings[1], after) != integrator.OK:
             counts[FAILED_STEPS] += 1
             break
-        state[:] = after
+        copy_into(state, after)
         steps += 1
     counts[TICKS] += 1
     counts[STEPS] += steps

@@ -127,3 +127,11 @@ def kernel(function):
         'nopython': True, 'boundscheck': None, 'nogil': True, 'error_model': 'numpy'})
     dispatcher.enable_caching()
     return dispatcher
+
+
+@kernel
+def copy_into(out, values) -> None:
+    """``out[i] = values[i]`` for every i of ``values`` (1-D arrays): a kernel's ``out[:] = values``
+    compiles numba's shape-mismatch message, string formatting (~4 s CPU, once a process); this does not."""
+    for i in range(len(values)):
+        out[i] = values[i]

@@ -22,6 +22,8 @@ from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 NODE_NAME = 'loadcell_emulator'
+SENT_LINE = 'samples sent: '
+"""How the log line at the end starts: then ``handle count`` per sensor (the demo reads it)."""
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     **BUS_PARAMETERS,
@@ -83,9 +85,10 @@ class LoadCellEmulatorNode(Node):
         return left if handle == HANDLES[0] else right
 
     def destroy_node(self) -> None:
-        """Stop the device thread and close the bus, then destroy the node."""
+        """Stop the device thread and close the bus, log the samples sent (SENT_LINE), destroy the node."""
         self.loop.stop()
         self.bus.shutdown()
+        self.get_logger().info(SENT_LINE + ', '.join(f'{h} {n}' for h, n in self.device.sample_numbers.items()))
         super().destroy_node()
 
 

@@ -187,20 +187,24 @@ def _wait_until(executor, condition, started: list[subprocess.Popen], logs: dict
         executor.spin_once(timeout_sec=0.05)
 
 
-def sample_shares(bag: Path, rate_hz: float) -> dict[str, tuple[int, int]]:
-    """handle -> (wrench samples in ``bag``, samples the load cell sent at ``rate_hz`` over the span
-    of their stamps): how many of the load cells' samples reached the bag."""
+def sample_shares(bag: Path, chain_log: Path) -> dict[str, tuple[int, int, float]]:
+    """handle -> (its wrench samples in ``bag``, the samples its emulated load cell sent (from its
+    log), the span of their stamps in s): how many of the load cells' samples reached the bag."""
+    import re
+
     from walker_dynamics.bags import BagReader
+    from walker_dynamics.nodes.loadcell_emulator import SENT_LINE
     from walker_dynamics.parameters import HANDLES
     from walker_dynamics.tools.offline import wrench_samples
 
+    found = re.search(re.escape(SENT_LINE) + r'(.*)', chain_log.read_text(encoding='utf-8', errors='replace'))
+    sent = {name: int(n) for name, n in re.findall(r'(\w+) (\d+)', found.group(1))} if found else {}
     with BagReader(bag) as reader:
         _, handles, stamps, _ = wrench_samples(reader)
     shares = {}
     for index, handle in enumerate(HANDLES):
         mine = stamps[handles == index]
-        sent = int(round((mine.max() - mine.min()) * rate_hz)) + 1 if len(mine) else 0
-        shares[handle] = (len(mine), sent)
+        shares[handle] = (len(mine), sent.get(handle, 0), float(mine.max() - mine.min()) if len(mine) else 0.0)
     return shares
 
 
@@ -276,10 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         _CtrlC.check()
         print('demo: recorded ' + ', '.join(f'{topic} {n}' for topic, n in sorted(counts.items())),
               flush=True)
+        shares = sample_shares(bag, out / 'can_driver_with_emulator.log')
         print('demo: load cells: ' + ', '.join(
-            f'{handle} {got:,} of {sent:,} samples ({100.0 * got / max(sent, 1):.1f} %)'
-            for handle, (got, sent) in sample_shares(bag, args.sensor_rate).items()) + ' reached the bag',
-            flush=True)
+            f'{handle} {got:,} of the {sent:,} samples sent ({100.0 * got / max(sent, 1):.1f} %)'
+            for handle, (got, sent, _) in shares.items()) + ' reached the bag; they sent '
+            + ', '.join(f'{sent / max(span, 1e-9):.0f} Hz' for _, sent, span in shares.values())
+            + f' (--sensor-rate {args.sensor_rate:g})', flush=True)
         if args.sample_out:
             sample = copy_topics(bag, args.sample_out, list(WRENCH_TOPICS.values()), storage='mcap',
                                  compress=True)
