@@ -68,27 +68,31 @@ print(json.dumps({'wall': time.perf_counter() - wall, 'cpu': time.process_time()
 '''
 
 
-def first_tick(node, env: dict[str, str], timeout: float = 600.0) -> tuple[float, float]:
+def first_tick(node, env: dict[str, str], timeout: float = 900.0) -> tuple[float, float]:
     """s from starting model_node (a new process) to its compile announcement (nan: none) and until
-    the probe receives its first odometry."""
+    the probe receives its first odometry (nan: none within ``timeout``)."""
     received = []
     subscription = node.create_subscription(Odometry, ODOMETRY_TOPIC, received.append, 10)
-    started = time.perf_counter()
     announced = float('nan')
-    with tempfile.TemporaryFile('w+') as log:
-        process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.nodes.model_node'], env=env,
-                                   stdout=log, stderr=subprocess.STDOUT)
+    with tempfile.TemporaryDirectory() as tmp:
+        log_path = Path(tmp) / 'model_node.log'
+        with open(log_path, 'w', encoding='utf-8') as log:
+            started = time.perf_counter()
+            process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.nodes.model_node'], env=env,
+                                       stdout=log, stderr=subprocess.STDOUT)
         try:
             while not received and time.perf_counter() - started < timeout:
                 rclpy.spin_once(node, timeout_sec=0.01)
-                if announced != announced:
-                    log.seek(0)
-                    if ANNOUNCEMENT in log.read():
-                        announced = time.perf_counter() - started
+                if announced != announced and ANNOUNCEMENT in log_path.read_text(encoding='utf-8'):
+                    announced = time.perf_counter() - started
             return announced, time.perf_counter() - started if received else float('nan')
         finally:
             process.terminate()
-            process.wait(10)
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:   # still compiling: it stops only between kernels
+                process.kill()
+                process.wait()
             node.destroy_subscription(subscription)
 
 
