@@ -30,12 +30,12 @@ def compiled_files(cache: Path) -> list[Path]:
     return [p for p in cache.rglob('*') if p.suffix in ('.nbi', '.nbc')] if cache.exists() else []
 
 
-def output_until(process: subprocess.Popen, marker: str) -> list[str]:
-    """The lines ``process`` writes up to the first holding ``marker`` (all of them if it never does)."""
+def output_until(process: subprocess.Popen, *markers: str) -> list[str]:
+    """The lines ``process`` writes up to the first holding one of ``markers`` (all if none does)."""
     lines = []
     for line in process.stdout:
         lines.append(line.rstrip('\n'))
-        if marker in line:
+        if any(marker in line for marker in markers):
             break
     return lines
 
@@ -55,7 +55,7 @@ def test_an_installed_model_node_with_an_empty_cache_announces_the_compile_befor
     node = processes.start([str(colcon_install.executable('model_node'))], env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
     try:
-        lines = output_until(node, ANNOUNCEMENT)
+        lines = output_until(node, ANNOUNCEMENT, 'running at')   # a node that says nothing ticks at last
     finally:
         node.kill()
         node.communicate()
