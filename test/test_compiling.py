@@ -66,11 +66,12 @@ def test_an_installed_model_node_with_an_empty_cache_announces_the_compile_befor
 
 @pytest.mark.ros
 @pytest.mark.slow
+@pytest.mark.timeout(1200)   # a cold compile: ~1 min on an idle 2-core machine, far more on a shared one
 def test_after_compile_kernels_the_installed_model_node_starts_without_compiling(
         colcon_install, tmp_path):  # noqa: F811
     env = empty_home(colcon_install, tmp_path)
     built = subprocess.run([str(colcon_install.executable('compile_kernels')), 'model_node'], env=env,
-                           capture_output=True, text=True, timeout=900)
+                           capture_output=True, text=True, timeout=1100)
     assert built.returncode == 0, built.stdout + built.stderr
     assert 'compiled the kernels of model_node' in built.stderr and str(tmp_path / 'cache') in built.stderr
     assert compiled_files(tmp_path / 'cache')

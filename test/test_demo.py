@@ -56,6 +56,7 @@ def empty_home(tmp_path: Path) -> dict[str, str]:
 
 @pytest.mark.ros
 @pytest.mark.slow
+@pytest.mark.timeout(1200)   # a cold compile: ~1 min on an idle 2-core machine, far more on a shared one
 def test_the_first_demo_on_an_empty_home_runs_the_whole_chain_at_the_load_cells_rate(tmp_path):
     """./run-demo.sh, the README's command, with an empty HOME (no compiled kernels): it waits while
     model_node compiles, records ≥ 98 % of the samples the load cells (500 Hz each) sent over the
