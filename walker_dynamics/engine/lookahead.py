@@ -33,7 +33,7 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
-from walker_dynamics.model.jit import kernel
+from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.parameters import ParameterError, check_number
 
 FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
@@ -233,10 +233,16 @@ class BackgroundPredictor:
         self._pending = None
 
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
-        """Start ``Predictor.predict`` on copies of the arguments."""
+        """Start ``Predictor.predict`` on copies of the arguments; that of ``constants`` read-only as
+        the runner's and offline's are (the kernels are compiled for one kind of array, not both)."""
         self._drop()
-        args = self.predictor.kernel_args(constants.copy(), state.copy(), left, right, stamp)
+        args = self.predictor.kernel_args(_frozen(constants), state.copy(), left, right, stamp)
         self._pending = self._pool.submit(predict, *args)
+
+    def warm_up(self, constants: np.ndarray, state: np.ndarray) -> None:
+        """Compile (or load from the cache) the kernel of a prediction now, not on a tick; nothing is kept."""
+        self.submit(constants, state, _ZERO_WRENCH, _ZERO_WRENCH, 0.0)
+        self.forget()
 
     def ready(self) -> bool:
         """Whether ``collect`` returns at once: the prediction is done, or there is none."""
@@ -278,6 +284,16 @@ def warning_bits(summary) -> int:
     """The predicted-slide and predicted-lift bits of a summary (FIELDS)."""
     slide = summary[TIME_TO_REAR_SLIDE] >= 0.0 or summary[TIME_TO_CASTER_SLIDE] >= 0.0
     return (SLIDE_PREDICTED_BIT if slide else 0) | (LIFT_PREDICTED_BIT if summary[TIME_TO_LIFT] >= 0.0 else 0)
+
+
+_ZERO_WRENCH = (0.0,) * 6
+
+
+def _frozen(values: np.ndarray) -> np.ndarray:
+    """A read-only copy of ``values``."""
+    copy = values.copy()
+    copy.flags.writeable = False
+    return copy
 
 
 @kernel
@@ -322,7 +338,7 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     events[3] = 0.0
     for i in range(3):
         events[5 + i] = current[8 + i]
-    path[0, :] = current
+    copy_into(path[0], current)
     times[0] = 0.0
     rows = 1
     n = 0
@@ -346,14 +362,14 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
         if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
             break
         events[3] += math.hypot(after[0] - current[0], after[1] - current[1])
-        current[:] = after
+        copy_into(current, after)
         n += 1
         if n % every == 0:
-            path[rows, :] = current
+            copy_into(path[rows], current)
             times[rows] = n * dt
             rows += 1
     if times[rows - 1] != n * dt:
-        path[rows, :] = current
+        copy_into(path[rows], current)
         times[rows] = n * dt
         rows += 1
     return rows
@@ -373,7 +389,7 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
     trend = np.full(3, NONE)
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
         roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
-        trend[:] = events[0:3]
+        copy_into(trend, events[0:3])
     n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
     for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
         held, trending = events[i], trend[i]

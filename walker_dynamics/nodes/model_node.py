@@ -36,6 +36,7 @@ from visualization_msgs.msg import MarkerArray
 from diagnostic_msgs.msg import DiagnosticArray
 
 from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.compiling import announced
 from walker_dynamics.engine import (
     HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
 from walker_dynamics.engine.lookahead import (
@@ -275,7 +276,11 @@ class ModelNode(ManagedNode):
         except Exception as error:  # noqa: BLE001 - rclpy would swallow it: the transition fails, with the reason
             return self.configure_failed(ValueError(f'{type(error).__name__}: {error}'))
         self._settings = settings
-        self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+        self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
+        with announced(NODE_NAME, self.get_logger().info):  # compile (or load) every kernel now, not on a tick
+            self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+            if self._predictor is not None:
+                self._predictor.warm_up(self._runner.model.constants, self._runner.state.packed)
         self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
@@ -287,12 +292,8 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
-        self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
         self._predicted_from = None   # (packed state, wrenches, params, stamp) of the prediction under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
-        if self._predictor is not None:   # compile (or load) the look-ahead kernel now, not on a tick
-            self._predictor.submit(self._runner.model.constants, self._runner.state.packed, _ZERO, _ZERO, 0.0)
-            self._predictor.forget()
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
                 (PathMsg, PREDICTED_PATH_TOPIC), (PathMsg, STOP_PATH_TOPIC), (Float64MultiArray, LOOKAHEAD_TOPIC),

@@ -47,6 +47,7 @@ from walker_dynamics.bags.cdr import unpack_wrench_stamped
 from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, \
     INFO_TIME_RESET, LoopResult, run_loop, tick_values_of
 from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.engine import RunnerCounters, TickResult
 from walker_dynamics.engine.lookahead import (
@@ -663,9 +664,10 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.bags) > 1 or Path(args.bags[0]).exists() and not batch.is_bag(Path(args.bags[0])):
         return batch.main(args, params)
     try:
-        result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
-                         show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
-                         csv=not args.no_csv)
+        with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)):
+            result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
+                             show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
+                             csv=not args.no_csv)
     except (OutputExistsError, OutputDirError, ParamsFileError) as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
