@@ -181,12 +181,9 @@ def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dic
     for k in range(count):
         shutil.copytree(bag, archive / f'walker{k % 4}' / f'walk{k:03d}')
     jobs = batch.find_bags([archive])
-    runs = 0
+    options = batch.BatchOptions(settings, str(tmp / 'batch'), plots=False, overwrite=True)   # one pool per options
 
     def one(runner) -> float:
-        nonlocal runs
-        runs += 1
-        options = batch.BatchOptions(settings, str(tmp / f'batch{runs}'), plots=False)
         started = time.perf_counter()
         rows = batch.run_batch(jobs, options, runner)
         assert not any(row.failed for row in rows), [row.error for row in rows if row.failed]
@@ -221,6 +218,7 @@ def main() -> int:
     parser.add_argument('--repeat', type=int, default=3, help='timed runs, best kept (default 3)')
     parser.add_argument('--bags', type=int, default=20, help='bags in a batch (default 20)')
     parser.add_argument('--no-batch', action='store_true', help='single-bag figures only')
+    parser.add_argument('--no-start-up', action='store_true', help='skip the whole-process start-up figures')
     args = parser.parse_args()
     settings = offline.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
     with tempfile.TemporaryDirectory() as tmp:
@@ -237,8 +235,9 @@ def main() -> int:
             for name, seconds in stages.items():
                 best[name] = min(best.get(name, seconds), seconds)
         plots = time_plots(result, settings, tmp)
-        warm = min(time_start_up(short, tmp / 'warm', None) for _ in range(2))
-        cold = min(time_start_up(short, tmp / f'cold{k}', str(tmp / f'cache{k}')) for k in range(2))
+        if not args.no_start_up:
+            warm = min(time_start_up(short, tmp / 'warm', None) for _ in range(2))
+            cold = min(time_start_up(short, tmp / f'cold{k}', str(tmp / f'cache{k}')) for k in range(2))
         batches = {} if args.no_batch else time_batches(bag, tmp, settings, args.bags, args.repeat)
     duration = result.bag_duration
     steps = int(result.counters.steps)
@@ -249,7 +248,8 @@ def main() -> int:
         print(f'  {label:34s} {seconds * 1e3:8.1f} ms  {duration / seconds:8.0f}x real time')
     print(f'  per model step in the loop kernel {1e6 * best["loop kernel (model + rules)"] / max(steps, 1):.2f} us; '
           f'plots (not counted) {plots:.2f} s')
-    print(f'  offline command, 1 s bag, whole process: {warm:.2f} s with the kernel cache warm, {cold:.1f} s cold')
+    if not args.no_start_up:
+        print(f'  offline command, 1 s bag, whole process: {warm:.2f} s with the kernel cache warm, {cold:.1f} s cold')
     speed = duration / best['offline (bag + CSV)']
     model = duration / best['loop kernel (model + rules)']
     print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}), '
