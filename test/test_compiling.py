@@ -83,7 +83,8 @@ def test_after_compile_kernels_the_installed_model_node_starts_without_compiling
         processes.stop(node)
         node.communicate()
     assert 'running at' in lines[-1], '\n'.join(lines)
-    assert not [line for line in lines if 'compil' in line or 'saved to' in line], '\n'.join(lines)
+    assert not [line for line in lines if 'compiling the kernels' in line or 'saved to' in line], '\n'.join(lines)
+    assert any(line.startswith('[cache] data loaded from') for line in lines)   # it loaded them instead
 
 
 def test_a_bad_target_is_one_line_naming_it_and_exit_2():
