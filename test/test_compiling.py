@@ -91,3 +91,19 @@ def test_a_bad_target_is_one_line_naming_it_and_exit_2():
     done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.compile_kernels', 'model_nod'],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "'model_nod'" in done.stderr and 'Traceback' not in done.stderr
+
+
+def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_ready(tmp_path, monkeypatch):
+    """offline's batch path: before its workers start, it compiles (announced) in its own process unless
+    the kernels of these sources were marked ready; compile_kernels always compiles (or loads) anew."""
+    from walker_dynamics.tools import compile_kernels
+
+    runs, said = [], []
+    monkeypatch.setattr(jit, 'CACHE_DIR', tmp_path / 'kernels-x')
+    monkeypatch.setitem(compile_kernels.KERNELS, 'offline', lambda: runs.append('offline'))
+    compile_kernels.ensure('offline', said.append)
+    assert runs == ['offline'] and compile_kernels.ready_mark('offline').is_file()
+    compile_kernels.ensure('offline', said.append)
+    assert runs == ['offline']                              # marked ready: nothing to do
+    assert compile_kernels.main(['offline']) == 0
+    assert runs == ['offline', 'offline']

@@ -147,7 +147,7 @@ def main(args, params: Sequence[Path]) -> int:
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
     from walker_dynamics.progress import ProgressLine
-    from walker_dynamics.tools import backends, report
+    from walker_dynamics.tools import backends, compile_kernels, report
 
     def fail(message: str, code: int) -> int:
         print(f'offline: {message}', file=sys.stderr)
@@ -183,6 +183,8 @@ def main(args, params: Sequence[Path]) -> int:
         return fail(str(error), EXIT_INVALID)
     except OSError as error:
         return fail(f'--scheduler {args.scheduler}: {error}', EXIT_FAILED)
+    if not args.scheduler:    # local workers load what this process compiled (a cluster's have caches of their own)
+        compile_kernels.ensure('offline', lambda text: print(f'offline: {text}', file=sys.stderr, flush=True))
     bar = ProgressLine('offline', len(jobs), unit='bags', enabled=not args.quiet)
     started = time.monotonic()
 

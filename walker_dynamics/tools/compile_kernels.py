@@ -10,10 +10,12 @@ in a folder named after a hash of the kernel sources: a changed source compiles 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_OK
@@ -68,6 +70,25 @@ def offline_kernels() -> None:
 KERNELS = {'model_node': model_node_kernels, 'offline': offline_kernels}
 
 
+def ready_mark(target: str) -> Path:
+    """The file that says ``target``'s kernels are compiled for these sources (jit.CACHE_DIR is per source hash)."""
+    from walker_dynamics.model import jit
+    return jit.CACHE_DIR / f'{target}.ready'
+
+
+def ensure(target: str, say: Callable[[str], None]) -> None:
+    """Compile ``target``'s kernels here unless compiled before (announced; then marked ready): a batch
+    compiles once in its own process before its workers start, instead of silently in each of them."""
+    mark = ready_mark(target)
+    if mark.exists():
+        return
+    with announced(target, say):
+        KERNELS[target]()
+    with contextlib.suppress(OSError):
+        mark.parent.mkdir(parents=True, exist_ok=True)
+        mark.touch()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``compile_kernels`` (``ros2 run walker_dynamics compile_kernels``)."""
     parser = argparse.ArgumentParser(prog='compile_kernels', description=__doc__.splitlines()[0],
@@ -86,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
 
     started = time.monotonic()
     for target in targets:
-        with announced(target, say):
-            KERNELS[target]()
+        with contextlib.suppress(FileNotFoundError):
+            ready_mark(target).unlink()          # compile_kernels always compiles (or loads) anew
+        ensure(target, say)
     say(f'{", ".join(targets)}: kernels ready in {jit.CACHE_DIR} '
         f'({time.monotonic() - started:.1f} s)')
     return EXIT_OK
