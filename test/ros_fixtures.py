@@ -108,3 +108,16 @@ def spin_until(node, predicate: Callable[[], bool], timeout: float, executor=Non
         else:
             executor.spin_once(timeout_sec=0.01)
     return True
+
+
+def processes_mentioning(text: str) -> list[str]:
+    """Command lines of the running processes that mention ``text`` (this process excluded)."""
+    found = []
+    for entry in Path('/proc').iterdir():
+        try:
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+        except (OSError, ValueError):
+            continue
+        if text in cmdline and entry.name != str(os.getpid()):
+            found.append(f'{entry.name}: {cmdline}')
+    return found

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ros_fixtures import processes_mentioning
 from walker_dynamics import processes
 from walker_dynamics.bags import BagReader
 from walker_dynamics.tools.demo import DEFAULT_PARAMS, sample_shares
@@ -28,18 +29,6 @@ def own_params(tmp_path: Path) -> list[str]:
         shutil.copy(REPO / 'config' / name, tmp_path / name)
         copies.append(str(tmp_path / name))
     return copies
-
-
-def processes_mentioning(text: str) -> list[str]:
-    found = []
-    for entry in Path('/proc').iterdir():
-        try:
-            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
-        except (OSError, ValueError):
-            continue
-        if text in cmdline and entry.name != str(os.getpid()):
-            found.append(f'{entry.name}: {cmdline}')
-    return found
 
 
 def demo_command(tmp_path: Path, *extra: str) -> list[str]:

@@ -3,7 +3,6 @@ a real ``ros2 launch`` where ../shared/vendor/ros2-jazzy provides them (CI, the 
 from __future__ import annotations
 
 import ast
-import os
 import re
 import subprocess
 import sys
@@ -16,7 +15,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from graph_clients import NodeClient
-from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
+from ros_fixtures import REPO, colcon_install, processes_mentioning, running, spin_until  # noqa: F401 (fixture)
 from walker_dynamics import processes
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
@@ -87,19 +86,6 @@ def test_the_emulated_chain_of_use_emulator_publishes_wrenches_and_the_model_mov
         rclpy.try_shutdown()
 
 
-def processes_under(prefix: str) -> list[str]:
-    """Command lines of the running processes that mention ``prefix`` (this process excluded)."""
-    found = []
-    for entry in Path('/proc').iterdir():
-        try:
-            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
-        except (OSError, ValueError):
-            continue
-        if prefix in cmdline and entry.name != str(os.getpid()):
-            found.append(f'{entry.name}: {cmdline}')
-    return found
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 def test_ros2_launch_with_use_emulator_brings_up_the_chain_and_ctrl_c_ends_every_node(
@@ -131,6 +117,6 @@ def test_ros2_launch_with_use_emulator_brings_up_the_chain_and_ctrl_c_ends_every
         code = processes.stop(launch, 30.0)
     output = log_path.read_text(encoding='utf-8')
     assert code == 0, output
-    assert processes_under(str(colcon_install.prefix)) == [], output
+    assert processes_mentioning(str(colcon_install.prefix)) == [], output
     for name in ('model_node', 'can_driver_with_emulator'):
         assert re.search(rf'\[{name}-\d+\]: process has finished cleanly', output), output
