@@ -170,21 +170,20 @@ def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', n
 
 
 def run_noop_model_node(argv: list[str]) -> int:
-    """model_node whose ticks make no model step (the rules' tick with 0 substeps, the periods still
-    counted as steps so that every tick publishes): what the node costs around the model."""
+    """model_node whose ticks make no model step (the rules' period with 0 substeps, counted as its
+    steps so that every period publishes): what the node costs around the model."""
     import types
 
     from walker_dynamics.engine import rules, runner
     from walker_dynamics.nodes import model_node
 
-    def tick_without_steps(p, settings, memory, counts, state, now, used):
-        periods = memory[rules.PERIODS]
+    def period_without_steps(p, settings, memory, counts, state, used):
         idle = settings.copy()
         idle[2] = 0.0
-        stamp, _, stale_left, stale_right, reset = rules.tick(p, idle, memory, counts, state, now, used)
-        return stamp, int(memory[rules.PERIODS] - periods) * int(settings[2]), stale_left, stale_right, reset
+        stamp, _, stale_left, stale_right = rules.period(p, idle, memory, counts, state, used)
+        return stamp, int(settings[2]), stale_left, stale_right
 
-    runner.rules = types.SimpleNamespace(**{**vars(rules), 'tick': tick_without_steps})
+    runner.rules = types.SimpleNamespace(**{**vars(rules), 'period': period_without_steps})
     return model_node.main(argv)
 
 

@@ -99,7 +99,7 @@ def time_per_message(samples, settings) -> float:
     runner.tick(clock * 1e-9)
     next_fire = (clock // period_ns + 1) * period_ns
     for time_ns, handle, stamp, wrench in zip(times.tolist(), handles.tolist(), stamps.tolist(), wrenches):
-        runner.on_wrench(HANDLES[handle], stamp, wrench, clock * 1e-9)
+        runner.on_wrench(HANDLES[handle], stamp, wrench)
         clock = max(clock, time_ns)
         if clock >= next_fire:
             runner.tick(clock * 1e-9)

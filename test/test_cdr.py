@@ -146,7 +146,7 @@ def test_encoded_tick_messages_deserialize_into_the_messages_model_node_publishe
                           pose_covariance_diagonal=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0))
     encoder = TickEncoder(config)
     for k in range(1, 61):
-        result = runner.tick(1.0 + k / 200.0)
+        result, = runner.tick(1.0 + k / 200.0)
         messages = expected_messages(tick_outputs(result), config)
         encoded = dict(zip(TickEncoder.TOPICS, encoder.encode(tick_outputs(result))))
         expected = {

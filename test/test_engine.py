@@ -1,5 +1,6 @@
 """ModelRunner (pure): mounting rotation, zero-order hold, stale inputs, dropped samples, time jumps,
-bounded catch-up, determinism, and the translation of its results into ROS messages."""
+bounded catch-up, one result per period, wrenches chosen by stamps (input_delay, late samples),
+determinism, and the translation of its results into ROS messages."""
 from __future__ import annotations
 
 import dataclasses
@@ -78,7 +79,7 @@ def test_ticks_equal_the_core_steps_with_the_held_wrench():
     runner.on_wrench('left', 0.0, PUSH)
     runner.on_wrench('right', 0.0, 0.5 * PUSH)
     for k in range(1, 31):
-        result = runner.tick(k / 200.0)
+        result, = runner.tick(k / 200.0)
     assert result.steps == 4 and result.stamp == pytest.approx(30 / 200.0)
     expected = run_core(runner.model, PUSH, 0.5 * PUSH, 30 * 4, 1.0 / 800.0)
     assert_same_state(result.state, expected)
@@ -116,7 +117,7 @@ def test_zero_order_hold_keeps_the_last_sample_between_samples():
     for k in range(1, 21):
         dense.on_wrench('left', k / 200.0, PUSH)
         dense.on_wrench('right', k / 200.0, PUSH)
-        a, b = sparse.tick(k / 200.0), dense.tick(k / 200.0)
+        (a,), (b,) = sparse.tick(k / 200.0), dense.tick(k / 200.0)
         assert_same_state(a.state, b.state)
     assert a.stale == (False, False)
     # the held push acted on every step: the core's steps with the same wrenches, and F = m·a
@@ -134,21 +135,20 @@ def test_a_silent_handle_goes_stale_and_counts_as_zero():
     states = {}
     for k in range(1, 21):
         runner.on_wrench('right', k / 200.0, PUSH)
-        result = runner.tick(k / 200.0)
-        states[k] = result
+        states[k], = runner.tick(k / 200.0)
     assert states[10].stale == (False, False)  # 0.05 s: not yet longer than the timeout
     assert states[11].stale == (True, False)
     held = run_core(runner.model, PUSH, PUSH, 10 * 2, 1.0 / 400.0)
     expected = run_core(runner.model, np.zeros(6), PUSH, 10 * 2, 1.0 / 400.0, state=held)
     assert_same_state(states[20].state, expected)
     runner.on_wrench('left', 0.101, PUSH)
-    assert runner.tick(21 / 200.0).stale == (False, False)
+    assert runner.tick(21 / 200.0)[0].stale == (False, False)
 
 
 def test_handles_never_heard_of_go_stale_after_the_timeout_from_the_first_tick():
     runner = make_runner(input_timeout=0.1)
-    assert runner.tick(5.0).stale == (False, False)
-    assert runner.tick(5.2).stale == (True, True)
+    assert runner.tick(5.0)[0].stale == (False, False)
+    assert [r.stale for r in runner.tick(5.2)] == [(True, True)] * 10
 
 
 @pytest.mark.parametrize('wrench, reason', [
@@ -187,7 +187,7 @@ def test_sums_that_overflow_are_still_told_apart_from_non_finite_values():
     runner = make_runner()
     assert runner.on_wrench('left', 0.0, [1e308, 1e308, 0.0, 0.0, 0.0, 0.0]) is DropReason.ABSURD
     assert runner.on_wrench('left', 0.0, [1e308, 0.0, 0.0, 0.0, 0.0, -math.inf]) is DropReason.NON_FINITE
-    assert runner.on_wrench('left', 0.0, PUSH, arrival=math.inf) is DropReason.NON_FINITE
+    assert runner.on_wrench('left', math.inf, PUSH) is DropReason.NON_FINITE
     counts = runner.counters.handles['left']
     assert (counts.absurd, counts.non_finite, counts.accepted, counts.received) == (1, 2, 0, 3)
 
@@ -214,7 +214,7 @@ def test_samples_may_be_lists_tuples_or_arrays_and_give_the_same_state():
         runner.on_wrench('left', 0.0, kind(left))
         runner.on_wrench('right', 0.0, kind(right))
         for k in range(1, 11):
-            result = runner.tick(k / 200.0)
+            result, = runner.tick(k / 200.0)
         states.append(result.state)
     for state in states[1:]:
         assert_same_state(state, states[0])
@@ -229,21 +229,24 @@ def test_samples_may_be_lists_tuples_or_arrays_and_give_the_same_state():
         make_runner().on_wrench('left', 0.0, [1.0, 2.0])
 
 
-def test_used_wrenches_are_the_held_ones_or_zero_while_stale():
-    runner = make_runner(mounting={'left': QUARTER_TURN, 'right': IDENTITY_ROTATION})
-    runner.on_wrench('left', 0.0, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+def test_a_result_carries_the_wrenches_its_period_integrated_zero_while_stale():
+    runner = make_runner(mounting={'left': QUARTER_TURN, 'right': IDENTITY_ROTATION}, input_timeout=0.05)
+    runner.tick(0.0)
     runner.on_wrench('right', 0.0, PUSH)
-    left, right = runner.used_wrenches((False, True))
-    assert left == (-2.0, 1.0, 3.0, -5.0, 4.0, 6.0) and right == (0.0,) * 6
-    assert runner.used_wrenches((False, False))[1] == tuple(PUSH)
+    for k in range(1, 12):
+        runner.on_wrench('left', k / 200.0, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+        result, = runner.tick(k / 200.0)
+    assert result.stale == (False, True)           # right: its sample is 0.055 s old at the period's end
+    assert result.used == ((-2.0, 1.0, 3.0, -5.0, 4.0, 6.0), (0.0,) * 6)
+    assert runner.tick(0.0)[0].used == ((0.0,) * 6, (0.0,) * 6)    # the clock jumped back: nothing integrated
 
 
 def test_counter_snapshots_are_independent_copies():
     runner = make_runner()
     runner.on_wrench('left', 0.0, PUSH)
-    first = runner.tick(0.0).counters
+    first = runner.tick(0.0)[-1].counters
     runner.on_wrench('left', 0.01, [math.nan] * 6)
-    second = runner.tick(0.01).counters
+    second = runner.tick(0.01)[-1].counters
     assert (first.handles['left'].received, first.handles['left'].non_finite, first.ticks) == (1, 0, 1)
     assert (second.handles['left'].received, second.handles['left'].non_finite, second.ticks) == (2, 1, 2)
     assert runner.counters.handles['left'] is not second.handles['left']
@@ -262,14 +265,14 @@ def test_a_jump_back_in_time_resets_to_the_initial_pose():
         runner.on_wrench('right', 10.0 + k / 200.0, PUSH)
         runner.tick(10.0 + k / 200.0)
     moved = runner.state.q.copy()
-    result = runner.tick(2.0)  # the bag looped
+    result, = runner.tick(2.0)  # the bag looped
     assert result.time_reset and result.steps == 0
     assert result.counters.time_resets == 1
     np.testing.assert_array_equal(result.state.q, [0.1, 0.2, 0.3, math.pi])
     np.testing.assert_array_equal(result.state.qd, np.zeros(4))
     assert not np.array_equal(moved, result.state.q)
     assert runner.on_wrench('left', 2.0, PUSH) is None  # the old stamps are forgotten too
-    later = runner.tick(2.005)
+    later, = runner.tick(2.005)
     assert not later.time_reset and later.steps == runner.config.substeps
 
 
@@ -278,21 +281,108 @@ def test_a_late_tick_catches_up_at_most_max_catchup_ticks_and_drops_the_rest():
     runner.tick(0.0)
     runner.on_wrench('left', 0.0, PUSH)
     runner.on_wrench('right', 0.0, PUSH)
-    result = runner.tick(0.5)  # 50 periods late
-    assert result.steps == 3 * 2
+    results = runner.tick(0.5)  # 50 periods late: the last three, each its own result with its own stamp
+    assert [r.steps for r in results] == [2, 2, 2]
+    assert [r.stamp for r in results] == pytest.approx([0.48, 0.49, 0.5])
+    result = results[-1]
     assert result.counters.overruns == 1 and result.counters.skipped_periods == 47
-    assert result.stamp == pytest.approx(0.5)
     assert_same_state(result.state, run_core(runner.model, PUSH, PUSH, 6, 1.0 / 200.0))
-    following = runner.tick(0.51)
+    following, = runner.tick(0.51)
     assert following.steps == 2 and following.stamp == pytest.approx(0.51)
     assert following.counters.overruns == 1
+
+
+def test_a_late_tick_gives_each_period_its_own_result_with_the_wrench_stamped_in_it():
+    """Four periods at once, 2 ms late, with a sample of the next period already taken: the same
+    results, bit for bit, as a runner ticked on time (stamps, states, wrenches used)."""
+    rng = np.random.default_rng(5)
+    wrenches = [PUSH + rng.normal(0.0, 5.0, 6) for _ in range(42)]
+    on_time, late = make_runner(), make_runner()
+    for runner in (on_time, late):
+        runner.tick(0.0)
+    expected, got = [], []
+    for k in range(1, 42):
+        for handle in ('left', 'right'):
+            on_time.on_wrench(handle, (k - 0.5) / 200.0, wrenches[k])
+            late.on_wrench(handle, (k - 0.5) / 200.0, wrenches[k])
+            if k < 41:
+                late.on_wrench(handle, (k + 0.5) / 200.0, wrenches[k + 1])
+        expected += on_time.tick(k / 200.0)
+        if k % 4 == 0:
+            got += late.tick(k / 200.0 + 0.002)
+    late.on_wrench('left', 0.0, PUSH)     # stamped in a period integrated long ago: counted late
+    expected = [r for r in expected if r.stamp <= got[-1].stamp]
+    assert [r.stamp for r in got] == [r.stamp for r in expected] and len(got) == 40
+    for a, b in zip(got, expected):
+        assert a.used == b.used and a.steps == b.steps == 2
+        assert_same_state(a.state, b.state)
+    assert late.counters.overruns == 10 and late.counters.handles['left'].late == 0
+
+
+def test_the_wrench_of_a_period_does_not_depend_on_whether_the_tick_or_the_sample_came_first():
+    sample_first, tick_first = make_runner(), make_runner()
+    for runner in (sample_first, tick_first):
+        runner.tick(0.0)
+        runner.on_wrench('left', 0.004, PUSH)
+        runner.on_wrench('right', 0.004, PUSH)
+    sample_first.on_wrench('left', 0.006, 3 * PUSH)   # stamped in the next period, taken before the tick
+    (a,), (b,) = sample_first.tick(0.0055), tick_first.tick(0.005)
+    tick_first.on_wrench('left', 0.006, 3 * PUSH)
+    assert a.used == b.used == (tuple(PUSH), tuple(PUSH)) and a.stamp == b.stamp
+    assert_same_state(a.state, b.state)
+    (a,), (b,) = sample_first.tick(0.010), tick_first.tick(0.010)
+    assert a.used == b.used == (tuple(3 * PUSH), tuple(PUSH))
+    assert_same_state(a.state, b.state)
+
+
+def test_a_sample_within_input_delay_is_integrated_in_its_period_and_a_later_one_counted_late():
+    """input_delay 10 ms at 200 Hz: the period ending at 15 ms is integrated by the tick at 25 ms. A
+    sample stamped 12.5 ms that comes after the tick at 20 ms changes nothing; after the one at 25 ms
+    it is late: counted, held from the next period on, and the run goes on."""
+    runners = {name: make_runner(input_delay=0.01) for name in ('on_time', 'delayed', 'too_late')}
+    for runner in runners.values():
+        runner.tick(0.0)
+        runner.on_wrench('left', 0.0, PUSH)
+        runner.on_wrench('right', 0.0, PUSH)
+    arrives = {'on_time': 3, 'delayed': 5, 'too_late': 6}   # taken before the tick at this many periods
+    results = {name: [] for name in runners}
+    for k in range(1, 41):
+        for name, runner in runners.items():
+            if arrives[name] == k:
+                assert runner.on_wrench('left', 0.0125, 2 * PUSH) is None
+            results[name] += runner.tick(k / 200.0)
+    published = {name: [r for r in rows if r.steps] for name, rows in results.items()}
+    assert [r.stamp for r in published['on_time']] == pytest.approx([k / 200.0 for k in range(1, 39)])
+    for a, b in zip(published['delayed'], published['on_time']):
+        assert a.stamp == b.stamp and a.used == b.used
+        assert_same_state(a.state, b.state)
+    on_time, too_late = published['on_time'], published['too_late']
+    assert on_time[2].used[0] == tuple(2 * PUSH) and too_late[2].used[0] == tuple(PUSH)   # period 3 (15 ms)
+    assert too_late[3].used[0] == tuple(2 * PUSH)
+    assert [r.counters.handles['left'].late for r in (on_time[-1], published['delayed'][-1], too_late[-1])] \
+        == [0, 0, 1]
+    assert np.all(np.isfinite(too_late[-1].state.packed)) and too_late[-1].stamp == on_time[-1].stamp
+
+
+def test_a_stamp_far_ahead_waits_in_the_buffer_and_overflows_into_the_hold_counted():
+    runner = make_runner()
+    runner.tick(0.0)
+    runner.on_wrench('left', 10.0, PUSH)             # 2000 periods ahead: waits for its period
+    for k in range(1, 21):
+        result, = runner.tick(k / 200.0)
+    assert result.used[0] == (0.0,) * 6
+    for k in range(1, 200):                           # more periods ahead than the buffer holds
+        runner.on_wrench('left', 10.0 + k / 200.0, (k % 7) * PUSH)
+    assert runner.counters.handles['left'].late > 0
+    result, = runner.tick(21 / 200.0)
+    assert result.used[0] != (0.0,) * 6 and np.all(np.isfinite(result.state.packed))
 
 
 def test_timer_jitter_below_half_a_period_neither_skips_nor_doubles_a_tick():
     runner = make_runner(rate_hz=200.0, substeps=1)
     runner.tick(1.0)
     jitter = np.random.default_rng(7).uniform(-0.4, 0.4, 200) / 200.0
-    results = [runner.tick(1.0 + (k + 1) / 200.0 + jitter[k]) for k in range(200)]
+    results = [result for k in range(200) for result in runner.tick(1.0 + (k + 1) / 200.0 + jitter[k])]
     assert [r.steps for r in results] == [1] * 200
     assert results[-1].counters.overruns == 0
     np.testing.assert_allclose(np.diff([r.stamp for r in results]), 1.0 / 200.0, atol=1e-9)
@@ -310,8 +400,7 @@ def test_same_inputs_give_the_same_outputs():
         for index, (handle, stamp, wrench) in enumerate(samples):
             runner.on_wrench(handle, stamp, wrench)
             if index % 10 == 9:
-                result = runner.tick(stamp)
-                trace.append((result.stamp, result.steps, *result.state.q, *result.state.qd))
+                trace += [(r.stamp, r.steps, *r.state.q, *r.state.qd) for r in runner.tick(stamp)]
         outputs.append(np.array(trace))
     np.testing.assert_array_equal(outputs[0], outputs[1])
     assert outputs[0][-1, 3] != 0.0
@@ -322,6 +411,7 @@ def test_same_inputs_give_the_same_outputs():
     ({'substeps': 0}, 'substeps'), ({'substeps': 2.5}, 'substeps'),
     ({'input_timeout': -1.0}, 'input_timeout'), ({'max_force': 0.0}, 'max_force'),
     ({'max_catchup_ticks': 0}, 'max_catchup_ticks'),
+    ({'input_delay': -0.001}, 'input_delay'), ({'input_delay': 0.7}, 'input_delay'),  # > 124 periods of 5 ms
     ({'mounting': {'left': (2.0, 0, 0, 0, 1, 0, 0, 0, 1), 'right': IDENTITY_ROTATION}},
      'left_handle.mounting_rotation'),
     ({'mounting': {'left': IDENTITY_ROTATION, 'right': (-1.0, 0, 0, 0, 1, 0, 0, 0, 1)}},
@@ -344,7 +434,7 @@ def moved_result():
     runner.on_wrench('left', 3.0, PUSH)
     runner.on_wrench('right', 3.0, 1.5 * PUSH)
     for k in range(1, 81):
-        result = runner.tick(3.0 + k / 200.0)
+        result, = runner.tick(3.0 + k / 200.0)
     return result
 
 

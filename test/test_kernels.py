@@ -80,20 +80,21 @@ def test_the_loop_kernel_gives_model_nodes_ticks_one_for_one(settings, samples):
     runner = ModelRunner(WalkerModel(settings.params), settings.runner)
     period_ns = int(round(1e9 / settings.runner.rate_hz))
     clock = int(times[0])
-    results = [runner.tick(clock * 1e-9)]
+    results = runner.tick(clock * 1e-9)
     next_fire = (clock // period_ns + 1) * period_ns
     for time_ns, handle, stamp, wrench in zip(times.tolist(), handles.tolist(), stamps.tolist(), wrenches):
         if handle >= 0:
-            runner.on_wrench(HANDLES[handle], stamp, wrench, clock * 1e-9)
+            runner.on_wrench(HANDLES[handle], stamp, wrench)
         clock = max(clock, time_ns)
         if clock >= next_fire:
-            results.append(runner.tick(clock * 1e-9))
+            results += runner.tick(clock * 1e-9)
             next_fire = (clock // period_ns + 1) * period_ns
     assert len(results) == len(loop) > 3000
     np.testing.assert_array_equal(np.array([r.state.packed for r in results]), loop.states)
     np.testing.assert_array_equal([r.stamp for r in results], loop.info[:, 0])
     np.testing.assert_array_equal([r.steps for r in results], loop.info[:, 1])
     np.testing.assert_array_equal([r.stale for r in results], loop.info[:, 2:4].astype(bool))
+    np.testing.assert_array_equal([(*r.used[0], *r.used[1]) for r in results], loop.used)
     assert results[-1].counters == RunnerCounters.of(loop.counts[-1])
 
 

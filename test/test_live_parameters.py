@@ -49,7 +49,7 @@ def test_model_runner_update_keeps_the_state_and_changes_the_outcome():
         for k in ticks:
             for handle in HANDLES:
                 runner.on_wrench(handle, k / 200, SHOVE)
-            modes.add(slip_mode_byte(runner.tick(k / 200).state))
+            modes.add(slip_mode_byte(runner.tick(k / 200)[-1].state))
         return modes
     assert not any(mode & REAR_SLIDING for mode in shove(range(1, 41)))
     before = runner.state

@@ -81,11 +81,11 @@ def test_a_stale_input_predicts_the_release_path():
     for k in range(31):
         runner.on_wrench('left', k * 0.01, PUSH)
         runner.on_wrench('right', k * 0.01, PUSH)
-        result = runner.tick(k * 0.01)
+        result, = runner.tick(k * 0.01)
     for k in range(31, 61):                                      # hands off: stale after 0.2 s
-        result = runner.tick(k * 0.01)
+        result, = runner.tick(k * 0.01)
     assert result.stale == (True, True) and result.state.qd[1] > 0.1
-    left, right = runner.used_wrenches(result.stale)
+    left, right = result.used
     prediction = Predictor(HORIZON).predict(MODEL.constants, result.state.packed, left, right)
     release = prediction.release
     assert np.array_equal(prediction.hold[:len(release) - 1], release[:-1])

@@ -208,7 +208,7 @@ class TestLiveNode:
         for k in range(1, 121):
             offline.on_wrench('left', k / 200, left)
             offline.on_wrench('right', k / 200, right)
-            expected_yaw = odometry_from_state(offline.tick(k / 200).state.q, offline.state.qd)[2]
+            expected_yaw = odometry_from_state(offline.tick(k / 200)[-1].state.q, offline.state.qd)[2]
         assert expected_yaw > 0.0, 'the model itself should turn left'
         probe.reset()
         probe.push(left, right, 0.6)
@@ -229,7 +229,7 @@ class TestLiveNode:
         for k in range(1, 61):
             offline.on_wrench('left', k / 200, left)
             offline.on_wrench('right', k / 200, right)
-            predicted.add(slip_mode_byte(offline.tick(k / 200).state))
+            predicted.add(slip_mode_byte(offline.tick(k / 200)[-1].state))
         assert any(mode & bit for mode in predicted), predicted
         probe, _ = live_node
         probe.reset()
@@ -320,7 +320,7 @@ def test_outputs_equal_the_core_steps_under_sim_time(colcon_install, tmp_path, r
     offline.on_wrench('left', start, FORWARD)
     offline.on_wrench('right', start, FORWARD)
     for k in range(1, ticks + 1):
-        result = offline.tick(start + k * period)
+        result, = offline.tick(start + k * period)
         msg = got[k]
         assert stamp_to_seconds(msg.header.stamp) == pytest.approx(result.stamp, abs=1e-9)
         x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(result.state.q, result.state.qd)

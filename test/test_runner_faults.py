@@ -26,9 +26,9 @@ def test_a_stamp_from_the_future_costs_two_samples_not_the_handle():
     runner = ModelRunner(MODEL, RunnerConfig())
     runner.tick(0.0)
     for k in range(10):
-        assert runner.on_wrench('left', k * 0.01, wrench(k), arrival=k * 0.01) is None
-    assert runner.on_wrench('left', 1e6, wrench(10), arrival=0.1) is None     # the glitch (its force is fine)
-    verdicts = [runner.on_wrench('left', k * 0.01, wrench(k), arrival=k * 0.01) for k in range(11, 20)]
+        assert runner.on_wrench('left', k * 0.01, wrench(k)) is None
+    assert runner.on_wrench('left', 1e6, wrench(10)) is None     # the glitch (its force is fine)
+    verdicts = [runner.on_wrench('left', k * 0.01, wrench(k)) for k in range(11, 20)]
     assert [v is None for v in verdicts] == [False, False] + [True] * 7
     np.testing.assert_array_equal(runner.held_wrench('left'), wrench(19))
     counts = runner.counters.handles['left']
@@ -50,20 +50,20 @@ def test_a_handle_recovers_within_half_a_second_of_good_input_after_any_bad_stam
     runner.tick(0.0)
     k = 0
     for _ in range(good_before):
-        runner.on_wrench('right', k * period, wrench(k), arrival=k * period)
+        runner.on_wrench('right', k * period, wrench(k))
         k += 1
     for stamp in bad:
-        runner.on_wrench('right', stamp, wrench(k), arrival=k * period)
+        runner.on_wrench('right', stamp, wrench(k))
         k += 1
     first_good = k * period
     while True:
-        runner.on_wrench('right', k * period, wrench(k), arrival=k * period)
+        runner.on_wrench('right', k * period, wrench(k))
         if np.array_equal(runner.held_wrench('right'), wrench(k)):
             break
         k += 1
         assert k * period - first_good <= RECOVERY
     assert k * period - first_good <= min(RECOVERY, resync_after * period + 1e-12)
-    assert not runner.tick(k * period).stale[1]
+    assert not runner.tick(k * period + runner.config.period)[-1].stale[1]   # once its period is integrated
 
 
 def test_samples_a_full_queue_dropped_are_counted_as_lost_from_the_stamps():
@@ -74,11 +74,11 @@ def test_samples_a_full_queue_dropped_are_counted_as_lost_from_the_stamps():
     rng = np.random.default_rng(5)
     kept = np.sort(rng.choice(5000, size=1800, replace=False))
     for k in kept:
-        runner.on_wrench('left', k / rate + rng.normal(0.0, 1e-5), wrench(int(k)), arrival=k / rate)
+        runner.on_wrench('left', k / rate + rng.normal(0.0, 1e-5), wrench(int(k)))
     counts = runner.counters.handles['left']
     assert counts.accepted == 1800
     assert counts.lost == kept[-1] - kept[0] + 1 - 1800
     unknown = ModelRunner(MODEL, RunnerConfig())
     for k in kept[:10]:
-        unknown.on_wrench('left', k / rate, wrench(int(k)), arrival=k / rate)
+        unknown.on_wrench('left', k / rate, wrench(int(k)))
     assert unknown.counters.handles['left'].lost == 0                 # no nominal rate: nothing claimed

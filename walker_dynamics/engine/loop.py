@@ -5,12 +5,13 @@ a message that only advances the clock, e.g. one that could not be decoded), hea
 wrench in the load cell's axes (N, N·m). The bag clock drives a tick timer of period ``period_ns`` as
 it drives model_node's timer on sim time (``replay`` publishes a message, then ``/clock``):
 
-- a sample arrives at the clock before it; the first message starts the grid with a tick;
-- later ticks fire at the first clock value at or past each multiple of the period (the rules round
-  onto the grid and catch up after gaps).
+- a sample comes before the clock moves to its time; the first message starts the grid with a tick;
+- later ticks fire at the first clock value at or past each multiple of the period and integrate the
+  periods due then (``rules.clock``), one row each (a tick with none due: one row with 0 steps).
 
-Each tick calls ``rules.tick`` exactly as ``runner.ModelRunner.tick`` does, so a bag gives tick for
-tick what model_node gives when the bag is replayed into it.
+Each tick calls ``rules.clock`` and ``rules.period`` exactly as ``runner.ModelRunner.tick`` does, and
+what a period integrates depends on the samples' stamps only, so a bag gives tick for tick what
+model_node gives when the bag is replayed into it (every sample within ``input_delay``).
 """
 from __future__ import annotations
 
@@ -32,9 +33,9 @@ INFO_STAMP, INFO_STEPS, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_TIME_RESET, INFO
 
 @dataclass(frozen=True)
 class LoopResult:
-    """One row per tick: the bag clock (ns), ``info`` (INFO_* columns), the packed state after the
-    tick (``integrator.STATE_SIZE``), the wrenches it integrated (left, right in frame 1) and the
-    runner's counts (``rules.COUNTS_SIZE``, cumulative)."""
+    """One row per period integrated (and per tick with none due): the bag clock of its tick (ns),
+    ``info`` (INFO_* columns), the packed state after it (``integrator.STATE_SIZE``), the wrenches it
+    integrated (left, right in frame 1) and the runner's counts (``rules.COUNTS_SIZE``, cumulative)."""
 
     clock_ns: np.ndarray
     info: np.ndarray
@@ -52,7 +53,7 @@ def run_loop(model: WalkerModel, config: RunnerConfig, times_ns: np.ndarray, han
     times_ns = np.ascontiguousarray(times_ns, dtype=np.int64)
     count = len(times_ns)
     period_ns = int(round(1e9 / config.rate_hz))
-    ticks = 0 if count == 0 else int(times_ns.max() // period_ns - times_ns[0] // period_ns + 2)
+    ticks = 0 if count == 0 else 2 * int(times_ns.max() // period_ns - times_ns[0] // period_ns + 3)
     out = LoopResult(np.zeros(ticks, np.int64), np.zeros((ticks, 6)), np.zeros((ticks, STATE_SIZE)),
                      np.zeros((ticks, 12)), np.zeros((ticks, rules.COUNTS_SIZE), np.int64))
     if count == 0:
@@ -80,7 +81,7 @@ def _loop(p, settings, memory, counts, state, times_ns, handles, stamps, wrenche
     next_fire = (clock // period_ns + 1) * period_ns
     for k in range(len(times_ns)):
         if handles[k] >= 0:
-            rules.take_sample(settings, memory, counts, handles[k], stamps[k], clock * 1e-9, wrenches[k])
+            rules.take_sample(settings, memory, counts, handles[k], stamps[k], wrenches[k])
         if times_ns[k] > clock:
             clock = times_ns[k]
         if clock >= next_fire:    # a timer on the bag clock, phase anchored at time 0 like rcl's
@@ -93,10 +94,25 @@ def _loop(p, settings, memory, counts, state, times_ns, handles, stamps, wrenche
 @kernel
 def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, states_out, used_out,
           counts_out) -> int:
-    """One tick at bag time ``clock`` (ns), recorded in row ``row``; returns the next row."""
-    used = np.empty(12)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
-    stamp, steps, stale_left, stale_right, time_reset = rules.tick(
-        p, settings, memory, counts, state, clock * 1e-9, used)
+    """One tick at bag time ``clock`` (ns): its periods recorded from row ``row`` on; returns the next row."""
+    used = np.zeros(12)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
+    due, time_reset = rules.clock(p, settings, memory, counts, state, clock * 1e-9)
+    if due == 0:
+        stamp = rules.grid_stamp(settings, memory)
+        stale_left, stale_right = rules.stale(settings, memory, stamp)
+        return _record(p, state, counts, clock, row, stamp, 0, stale_left, stale_right, time_reset, used,
+                       clock_out, info_out, states_out, used_out, counts_out)
+    for k in range(due):
+        stamp, steps, stale_left, stale_right = rules.period(p, settings, memory, counts, state, used)
+        row = _record(p, state, counts, clock, row, stamp, steps, stale_left, stale_right, time_reset and k == 0,
+                      used, clock_out, info_out, states_out, used_out, counts_out)
+    return row
+
+
+@kernel
+def _record(p, state, counts, clock, row, stamp, steps, stale_left, stale_right, time_reset, used, clock_out,
+            info_out, states_out, used_out, counts_out) -> int:
+    """Row ``row`` of the outputs; returns the next row."""
     used_out[row, :] = used
     clock_out[row] = clock
     info_out[row, INFO_STAMP] = stamp

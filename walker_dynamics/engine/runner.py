@@ -7,19 +7,24 @@ Times are seconds on one clock: the node clock live (sim time when replaying), t
 offline. Wrenches arrive in each load cell's own axes, are rotated into frame-1 axes (x right along
 the axle, y forward, z up) by the handle's mounting rotation, checked, and held (zero-order hold)
 until the next accepted sample. ``tick(now)`` then advances the model on a fixed grid of periods
-1/rate_hz, each made of ``substeps`` model steps.
+1/rate_hz, each made of ``substeps`` model steps, one TickResult per period. Which wrench a period
+integrates depends on the samples' header stamps alone (``engine.rules``): the same samples give the
+same ticks whenever the ticks run, as long as each sample comes within ``input_delay``.
 
 Input handling (also in docs/model_node.md):
 - non-finite, absurd (|F| > max_force N or |T| > max_torque N·m) and out-of-order samples (header
   stamp older than the last accepted one of that handle) are dropped and counted, never integrated;
   ``resync_after`` out-of-order samples in a row re-anchor the order (a stamp from the future, a
   sensor clock that jumped back), so a handle is never locked out;
-- a handle with no accepted sample for more than ``input_timeout`` s is *stale*: its wrench counts
-  as zero (the user let go) until a good sample arrives again;
+- a period ending at t integrates, per handle, the latest sample stamped up to t; it is integrated by
+  the first tick at or past t + ``input_delay`` (to half a period); a sample stamped in a period
+  already integrated is *late*: held from the next period on and counted;
+- a handle whose held sample is stamped more than ``input_timeout`` s before a period's end is
+  *stale* in that period: its wrench counts as zero (the user let go) until a good sample comes;
 - a clock that jumps backwards (a bag looping) resets the model to the initial pose;
 - a model step that fails (diverges) keeps the state of before it, ends the tick early and is counted;
-- a tick that finds more than ``max_catchup_ticks`` periods elapsed integrates only that many and
-  drops the rest of the lag (counted), so lag never accumulates.
+- a tick that finds more than ``max_catchup_ticks`` periods due integrates only that many (each its
+  own TickResult) and drops the rest of the lag (counted), so lag never accumulates.
 """
 from __future__ import annotations
 
@@ -41,6 +46,8 @@ from walker_dynamics.parameters import HANDLES, ParameterError, check_number
 from . import rules
 
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+MAX_INPUT_DELAY_PERIODS = rules.BUFFER_SLOTS - 4
+"""input_delay at most this many periods: the samples waiting for their period fit the rules' buffer."""
 ROTATION_TOLERANCE = 1e-6
 _ZERO_WRENCH = (0.0,) * 6
 
@@ -78,6 +85,7 @@ class RunnerConfig:
     max_catchup_ticks: int = 10
     resync_after: int = 3
     input_rate_hz: float = 0.0
+    input_delay: float = 0.0
     mounting: dict[str, tuple[float, ...]] = field(
         default_factory=lambda: {handle: IDENTITY_ROTATION for handle in HANDLES})
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -93,6 +101,9 @@ class RunnerConfig:
         _require_int(self.resync_after, 'resync_after', 1, 1000)
         _require('input_rate_hz', self.input_rate_hz, 0.0 <= self.input_rate_hz <= 100000.0,
                  'must lie in [0, 100000] Hz (0: not known)')
+        limit = MAX_INPUT_DELAY_PERIODS * self.period
+        _require('input_delay', self.input_delay, 0.0 <= self.input_delay <= limit,
+                 f'must lie in [0, {limit:g}] s ({MAX_INPUT_DELAY_PERIODS} periods)')
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
         if len(self.initial_pose) != 3:
@@ -114,7 +125,7 @@ class RunnerConfig:
         """The settings array of the rule kernels (``rules.SETTINGS_SIZE``)."""
         values = [self.period, self.dt, self.substeps, self.input_timeout, self.max_force, self.max_torque,
                   self.max_catchup_ticks, self.resync_after, *self.initial_pose,
-                  *self.mounting['left'], *self.mounting['right'], self.input_rate_hz]
+                  *self.mounting['left'], *self.mounting['right'], self.input_rate_hz, self.input_delay]
         return np.array(values, dtype=np.float64)
 
 
@@ -131,6 +142,8 @@ class HandleCounters:
     """out-of-order runs that re-anchored the order (the sample is counted as accepted)."""
     lost: int = 0
     """samples missing between accepted ones by their stamps at input_rate_hz (a full queue dropped them)."""
+    late: int = 0
+    """accepted samples not integrated in the period of their stamp (they came after it; see ``engine.rules``)."""
 
     @property
     def dropped(self) -> int:
@@ -164,16 +177,19 @@ class RunnerCounters:
 class TickResult:
     """What one tick produced.
 
-    ``stamp`` (s) is the model time of ``state``, on the fixed grid; ``steps`` the model steps done in
-    this tick (0: nothing new, e.g. the first tick or right after a reset); ``stale`` one flag per
-    handle of HANDLES; ``time_reset`` whether the clock jumped back and the model was reset;
-    ``constraint_residual`` in m/s; ``step_time`` the wall time (s) the tick's computation took.
+    ``stamp`` (s) is the model time of ``state``, on the fixed grid (the end of the period); ``steps``
+    the model steps done in this period (0: nothing new, e.g. the first tick, right after a reset or
+    a tick with no period due); ``stale`` one flag per handle of HANDLES; ``used`` the wrenches the
+    period integrated (left, right; frame 1, N and N·m, zero while stale); ``time_reset`` whether the
+    clock jumped back and the model was reset; ``constraint_residual`` in m/s; ``step_time`` the wall
+    time (s) the computation took.
     """
 
     stamp: float
     state: WalkerState
     steps: int
     stale: tuple[bool, bool]
+    used: tuple[tuple[float, ...], tuple[float, ...]]
     time_reset: bool
     counters: RunnerCounters
     constraint_residual: float
@@ -201,9 +217,11 @@ class ModelRunner:
         """Compile (or load from the cache) every kernel of a sample and of a tick, on scratch copies,
         so that the first real tick does not pay for it; the runner's state is untouched."""
         memory, counts, packed = self._memory.copy(), self._counts.copy(), self._state.packed.copy()
-        rules.take_sample(self._settings, memory, counts, 0, 0.0, 0.0, np.zeros(6))
-        for now in (0.0, self.config.period):
-            rules.tick(self.model.constants, self._settings, memory, counts, packed, now, np.zeros(12))
+        for now in (0.0, self.config.period + self.config.input_delay):
+            rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(6))
+            rules.clock(self.model.constants, self._settings, memory, counts, packed, now)
+        rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(12))
+        rules.stale(self._settings, memory, 0.0)
         self.model.constraint_residual(WalkerState(packed))
         tick_values(packed)
 
@@ -233,13 +251,12 @@ class ModelRunner:
             self.config = config
             self._settings = config.settings()
 
-    def on_wrench(self, handle: str, stamp: float, wrench: Sequence[float],
-                  arrival: float | None = None) -> DropReason | None:
+    def on_wrench(self, handle: str, stamp: float, wrench: Sequence[float]) -> DropReason | None:
         """Take one sample: (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m in the load cell's axes.
 
-        ``stamp`` (s) orders the samples of one handle; ``arrival`` (s, on the tick clock, default
-        ``stamp``) tells when it came, for the stale timeout. Returns None if the sample is held,
-        else why it was dropped.
+        ``stamp`` (s, the header stamp on the tick clock's time base) orders the samples of one
+        handle and decides the period that integrates it. Returns None if the sample is kept, else
+        why it was dropped.
         """
         index = _HANDLE_INDEX.get(handle)
         if index is None:
@@ -247,40 +264,48 @@ class ModelRunner:
         values = np.asarray(wrench, dtype=np.float64)
         if values.shape != (6,):
             raise ValueError(f'a wrench needs 6 numbers (Fx, Fy, Fz, Tx, Ty, Tz), got {wrench!r}')
-        verdict = rules.take_sample(self._settings, self._memory, self._counts, index, float(stamp),
-                                    float(stamp if arrival is None else arrival), values)
+        verdict = rules.take_sample(self._settings, self._memory, self._counts, index, float(stamp), values)
         return _DROP_REASONS[verdict]
 
     def held_wrench(self, handle: str) -> np.ndarray:
-        """The latest accepted wrench of ``handle`` in frame-1 axes (N, N·m), staleness ignored."""
-        at = 10 * _HANDLE_INDEX[handle]
+        """The wrench of the newest sample ``handle`` kept, in frame-1 axes (N, N·m): held, or waiting
+        for its period; staleness ignored."""
+        at = rules.newest(self._memory, _HANDLE_INDEX[handle])
         return self._memory[at:at + 6].copy()
 
-    def used_wrenches(self, stale: tuple[bool, bool]) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """The wrenches a tick with these stale flags integrates: held, or zero while stale (frame 1)."""
-        memory = self._memory
-        return (_ZERO_WRENCH if stale[0] else tuple(memory[0:6].tolist()),
-                _ZERO_WRENCH if stale[1] else tuple(memory[10:16].tolist()))
-
-    def tick(self, now: float) -> TickResult:
-        """Advance the model from the last tick to ``now`` (s) in whole periods; see the module doc."""
+    def tick(self, now: float) -> list[TickResult]:
+        """Advance the model by every period due at ``now`` (s), see the module doc: one TickResult per
+        period in order, or a single one with ``steps`` 0 when none is due."""
         started = time.perf_counter()
         if not math.isfinite(now):
             raise ValueError(f'tick time must be finite, got {now!r}')
         packed = self._state.packed.copy()
-        stamp, steps, stale_left, stale_right, time_reset = rules.tick(
-            self.model.constants, self._settings, self._memory, self._counts, packed, float(now), self._used)
-        self._state = state = WalkerState(packed)
-        return TickResult(
-            stamp=stamp,
-            state=state,
-            steps=steps,
-            stale=(stale_left, stale_right),
-            time_reset=time_reset,
-            counters=RunnerCounters.of(self._counts),
-            constraint_residual=self.model.constraint_residual(state),
-            step_time=time.perf_counter() - started,
-        )
+        constants, settings, memory, counts = self.model.constants, self._settings, self._memory, self._counts
+        due, time_reset = rules.clock(constants, settings, memory, counts, packed, float(now))
+        if due == 0:
+            stamp = rules.grid_stamp(settings, memory)
+            self._state = WalkerState(packed)
+            return [self._result(stamp, 0, rules.stale(settings, memory, stamp), (_ZERO_WRENCH, _ZERO_WRENCH),
+                                 time_reset, started)]
+        results = []
+        for _ in range(due):
+            packed = packed.copy()
+            stamp, steps, stale_left, stale_right = rules.period(constants, settings, memory, counts, packed,
+                                                                 self._used)
+            self._state = WalkerState(packed)
+            used = self._used.tolist()
+            results.append(self._result(stamp, steps, (stale_left, stale_right), (tuple(used[:6]), tuple(used[6:])),
+                                        time_reset and not results, started))
+            started = time.perf_counter()
+        return results
+
+    def _result(self, stamp: float, steps: int, stale: tuple[bool, bool],
+                used: tuple[tuple[float, ...], tuple[float, ...]], time_reset: bool, started: float) -> TickResult:
+        state = self._state
+        return TickResult(stamp=stamp, state=state, steps=steps, stale=(bool(stale[0]), bool(stale[1])), used=used,
+                          time_reset=time_reset, counters=RunnerCounters.of(self._counts),
+                          constraint_residual=self.model.constraint_residual(state),
+                          step_time=time.perf_counter() - started)
 
 
 _require = partial(check_number, InvalidRunnerParameterError)

@@ -83,6 +83,10 @@ NODE_PARAMETERS = (
           'periods integrated at most in one late tick; older lag is dropped and counted', live=True),
     Param('input_timeout', _DEFAULTS.input_timeout, 'float',
           's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero', live=True),
+    Param('input_delay', _DEFAULTS.input_delay, 'float',
+          's, a period waits this long past its end for samples stamped in it before it is integrated: '
+          'replays give the offline result tick for tick when every sample comes within it (0: no added '
+          'latency)', live=True),
     Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped', live=True),
     Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped', live=True),
     Param('resync_after', _DEFAULTS.resync_after, 'int',
@@ -209,6 +213,7 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
         input_timeout=values['input_timeout'], max_force=values['max_force'],
         max_torque=values['max_torque'], max_catchup_ticks=values['max_catchup_ticks'],
         resync_after=values['resync_after'], input_rate_hz=values['input_rate_hz'],
+        input_delay=values['input_delay'],
         mounting={handle: tuple(values[f'{handle}_handle.mounting_rotation']) for handle in HANDLES},
         initial_pose=(values['initial_pose.x_w'], values['initial_pose.y_w'], values['initial_pose.theta_w']))
     output = OutputConfig(
@@ -295,7 +300,8 @@ class ModelNode(ManagedNode):
             self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
         self.get_logger().info(
             f'running at {settings.runner.rate_hz:g} Hz × {settings.runner.substeps} substeps '
-            f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s')
+            f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s, '
+            f'input_delay {settings.runner.input_delay:g} s')
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
@@ -362,14 +368,18 @@ class ModelNode(ManagedNode):
     def _wrench_callback(self, handle: str) -> Callable[[bytes], None]:
         def on_wrench(data: bytes) -> None:  # serialized: ~1 µs to decode instead of rclpy's message
             sample = wrench_sample(data)
-            self._runner.on_wrench(handle, sample.stamp, sample.wrench, arrival=self._now())
+            self._runner.on_wrench(handle, sample.stamp, sample.wrench)
         return on_wrench
 
     def _on_tick(self) -> None:
-        result = self._runner.tick(self._now())
-        if result.time_reset:
+        results = self._runner.tick(self._now())
+        if results[0].time_reset:
             self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
             self._forget_prediction()
+        for result in results:   # every period due, each its own tick with its own stamp
+            self._publish_tick(result)
+
+    def _publish_tick(self, result: TickResult) -> None:
         self._log_stale_changes(result.stale)
         self._diagnostics.add(result)
         if result.steps == 0:
@@ -380,12 +390,12 @@ class ModelNode(ManagedNode):
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
-        if self._predicted_from is not None and self._predictor.ready():
+        if self._predicted_from is not None:
             self._publish_prediction()
         outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
         for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
             publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
-        if self._predictor is not None and result.stamp >= self._next_prediction and self._predicted_from is None:
+        if self._predictor is not None and result.stamp >= self._next_prediction:
             self._predict(result)
 
     def _forget_prediction(self) -> None:
@@ -397,19 +407,19 @@ class ModelNode(ManagedNode):
             self._predictor.forget()
 
     def _predict(self, result: TickResult) -> None:
-        """Start the look-ahead from this tick's state with the wrenches the next tick integrates; it
-        runs on the predictor's thread while the node waits for the next ticks: the first one after it
-        is done publishes it (at 200 Hz the next one, as offline; a prediction due while one is still
-        under way waits for the tick after it is published)."""
+        """Start the look-ahead from this tick's state with the wrenches it integrated (as offline's
+        ``--horizon``); it runs on the predictor's thread while the node waits for the next tick, which
+        publishes it and takes its warning bits, waiting for it if it is not done yet: which tick
+        carries which prediction is fixed by the stamps, not by the machine's speed."""
         self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
-        left, right = self._runner.used_wrenches(result.stale)
+        left, right = result.used
         packed = result.state.packed.copy()
         self._predictor.submit(self._runner.model.constants, packed, left, right, result.stamp)
         self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
 
     def _publish_prediction(self) -> None:
-        """Publish the prediction under way, done (paths, summary, markers, all stamped with the stamp
-        of the tick it started from; poses at future times) and take its warning bits."""
+        """Publish the prediction under way once done (paths, summary, markers, all stamped with the
+        stamp of the tick it started from; poses at future times) and take its warning bits."""
         packed, wrenches, params, stamp = self._predicted_from
         self._predicted_from = None
         prediction = self._predictor.collect()

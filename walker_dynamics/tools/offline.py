@@ -4,11 +4,11 @@ The run goes through the same code as ``model_node`` (walker_dynamics.engine.Mod
 physics and input handling, walker_dynamics.nodes.messages for the output messages, model_node's parameter
 reading for the parameters file), on the bag's receive times instead of the node clock:
 
-- every wrench message is handed to the runner as the node's subscription would, its arrival time
-  being the clock before it (``replay`` publishes a message, then ``/clock`` at its bag time);
+- every wrench message is handed to the runner as the node's subscription would, before the clock
+  moves to its time (``replay`` publishes a message, then ``/clock`` at its bag time);
 - the bag clock drives a tick timer of period 1/rate_hz as it drives the node's timer on sim time:
   the first message starts the runner's grid, later ticks fire at the first clock value at or past
-  each multiple of the period (the runner rounds onto its grid and catches up after gaps).
+  each multiple of the period and integrate the periods due then (``input_delay``), each its own tick.
 
 Writes to ``--out DIR``: ``model_output/`` (a bag with model_node's topics), ``model_output.csv``,
 PNG plots and ``summary.txt``; the summary is printed too. The outputs are made in a hidden staging
@@ -394,6 +394,7 @@ def _tick_result(loop: LoopResult, k: int, step_time: float, residual: float) ->
     info = loop.info[k]
     return TickResult(stamp=float(info[INFO_STAMP]), state=WalkerState(loop.states[k].copy()),
                       steps=int(info[INFO_STEPS]), stale=(bool(info[INFO_STALE_LEFT]), bool(info[INFO_STALE_RIGHT])),
+                      used=(tuple(loop.used[k, 0:6].tolist()), tuple(loop.used[k, 6:12].tolist())),
                       time_reset=bool(info[INFO_TIME_RESET]), counters=RunnerCounters.of(loop.counts[k]),
                       constraint_residual=float(residual), step_time=step_time)
 
