@@ -39,6 +39,7 @@ setup(
             'loadcell_emulator = walker_dynamics.nodes.loadcell_emulator:main',
             'replay = walker_dynamics.tools.replay:main',
             'offline = walker_dynamics.tools.offline:main',
+            'compare = walker_dynamics.tools.compare:main',
             'demo = walker_dynamics.tools.demo:main',
             'identify = walker_dynamics.tools.identify_cli:main',
         ],

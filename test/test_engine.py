@@ -411,7 +411,7 @@ def test_same_inputs_give_the_same_outputs():
     ({'substeps': 0}, 'substeps'), ({'substeps': 2.5}, 'substeps'),
     ({'input_timeout': -1.0}, 'input_timeout'), ({'max_force': 0.0}, 'max_force'),
     ({'max_catchup_ticks': 0}, 'max_catchup_ticks'),
-    ({'input_delay': -0.001}, 'input_delay'), ({'input_delay': 0.7}, 'input_delay'),  # > 124 periods of 5 ms
+    ({'input_delay': -0.001}, 'input_delay'), ({'input_delay': 41.0}, 'input_delay'),  # > 8188 periods of 5 ms
     ({'mounting': {'left': (2.0, 0, 0, 0, 1, 0, 0, 0, 1), 'right': IDENTITY_ROTATION}},
      'left_handle.mounting_rotation'),
     ({'mounting': {'left': IDENTITY_ROTATION, 'right': (-1.0, 0, 0, 0, 1, 0, 0, 0, 1)}},

@@ -1,5 +1,6 @@
 """replay: a bag into a real rclpy graph with /clock; a live model_node on sim time agrees with offline."""
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -7,9 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
-from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
@@ -17,20 +16,17 @@ from rosgraph_msgs.msg import Clock
 from ros_fixtures import running, spin_until
 from walker_dynamics import processes
 from walker_dynamics.bags import BagWriter
+from walker_dynamics.parameters import HANDLES
+from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
-from walker_dynamics.tools.offline import load_settings, params_file_args, run
+from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+from walker_dynamics.tools.offline import load_settings, run
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample was recorded
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
-# Live vs offline (docs/bags.md): the node's timer runs late now and then on a loaded machine and
-# then integrates the missed periods with the newest wrench, where offline uses the wrench of each
-# period. Measured over the 16 s sample (9.8 m path): |Δx|, |Δy| ≤ 0.055 m, |Δyaw| ≤ 0.046 rad.
-POSITION_TOLERANCE = 0.25   # m
-YAW_TOLERANCE = 0.10        # rad
-MIN_MATCHED = 0.85          # share of offline ticks also published live with the same stamp
+MIN_IDENTICAL = 0.999   # share of offline's ticks published live with the same stamp and bit-identical values
 
 
 @pytest.fixture
@@ -81,51 +77,101 @@ def test_replay_publishes_every_message_then_clock_at_its_bag_time(tmp_path, pro
     assert in_order >= 0.9 * len(wrenches)
 
 
+@pytest.fixture
+def cpu_hog():
+    """A busy loop on the other core for the test (the verdict must not depend on the machine's load)."""
+    hog = processes.start([sys.executable, '-c', 'while True: pass'])
+    yield hog
+    hog.kill()
+    hog.wait()
+
+
+def compare(bag, tmp_path, *extra) -> tuple[int, str]:
+    """``compare BAG`` (docs/bags.md) with the sample's parameters; (exit code, its report)."""
+    command = [sys.executable, '-m', 'walker_dynamics.tools.compare', str(bag), '--params', *map(str, PARAMS),
+               '--logs', str(tmp_path / 'logs'), *extra]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=REPO, env=ENV)
+    print(done.stdout, done.stderr)
+    return done.returncode, done.stdout
+
+
+def identical_share(report: str, what: str = 'ticks') -> float:
+    """The share of identical reference ticks (or predictions) in a compare report."""
+    match = re.search(rf'^  {what} +(\d+) of (\d+) identical', report, re.MULTILINE)
+    assert match, report
+    identical, total = map(int, match.groups())
+    assert total > 0
+    return identical / total
+
+
+def scenario_bag(path: Path, seconds: float, rate: float = 500.0, seed: int = 20) -> None:
+    """A bag of both handles' wrenches at ``rate`` Hz: config/scenarios/demo.yaml played in a loop with
+    its noise, header stamps on the sensor clock, receive times 0.5 ms to ~20 ms later (as a recorder
+    sees a CAN chain on a busy machine), in order per handle."""
+    scenario = Scenario.from_yaml(REPO / 'config' / 'scenarios' / 'demo.yaml')
+    rng = np.random.default_rng(seed)
+    t0 = 1_800_000_000.0
+    rows = []
+    for index, handle in enumerate(HANDLES):
+        stamps = t0 + np.arange(int(seconds * rate)) / rate + index * 3e-4
+        received = np.maximum.accumulate(stamps + 5e-4 + rng.gamma(2.0, 1e-3, len(stamps)))
+        for stamp, time_s in zip(stamps.tolist(), received.tolist()):
+            wrench = scenario.noisy_wrench_at((stamp - t0) % scenario.duration, rng)[index]
+            rows.append((int(round(time_s * 1e9)), WRENCH_TOPICS[handle], stamp, wrench))
+    rows.sort(key=lambda row: row[0])
+    with BagWriter(path, storage='mcap') as bag:
+        for handle in HANDLES:
+            bag.add_topic(WRENCH_TOPICS[handle], WrenchStamped, qos_profile_sensor_data)
+        for time_ns, topic, stamp, wrench in rows:
+            bag.write(topic, array_to_wrench(wrench, stamp, 'cell'), time_ns)
+
+
 @pytest.mark.ros
 @pytest.mark.slow
-def test_live_model_node_on_replayed_sample_matches_offline(tmp_path, probe):
-    offline = run(SAMPLE, load_settings(PARAMS)).table
-    live = {}
+def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit(tmp_path, cpu_hog):
+    """Issue 20: the sample bag replayed into model_node on sim time (look-ahead on), with a CPU hog on
+    the other core: >= 99.9 % of offline's ticks published live with the same stamp and bit-identical
+    pose, twist, N, λ and slip mode, and the same predictions."""
+    code, report = compare(SAMPLE, tmp_path, '--min-share', str(MIN_IDENTICAL))
+    assert identical_share(report) >= MIN_IDENTICAL and identical_share(report, 'predictions') >= MIN_IDENTICAL
+    assert code == 0
 
-    def on_odometry(msg: Odometry) -> None:
-        q = msg.pose.pose.orientation
-        live[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = (
-            msg.pose.pose.position.x, msg.pose.pose.position.y, 2.0 * np.arctan2(q.z, q.w))
 
-    dynamics = {}
+@pytest.mark.ros
+@pytest.mark.slow
+def test_live_model_node_on_a_replayed_60_s_bag_gives_offlines_ticks_bit_for_bit(tmp_path, cpu_hog):
+    scenario_bag(tmp_path / 'walk', 60.0)
+    code, report = compare(tmp_path / 'walk', tmp_path, '--min-share', str(MIN_IDENTICAL))
+    assert identical_share(report) >= MIN_IDENTICAL and identical_share(report, 'predictions') >= MIN_IDENTICAL
+    assert code == 0
+    assert int(re.search(r'of (\d+) identical', report).group(1)) > 11_000    # the whole minute, 200 Hz
 
-    def on_diagnostics(msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name.endswith('dynamics'):
-                dynamics.update({kv.key: kv.value for kv in status.values})
 
-    probe.create_subscription(Odometry, ODOMETRY_TOPIC, on_odometry, QoSProfile(depth=1000))
-    probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, QoSProfile(depth=10))
-    # max_catchup_ticks: a tick delayed by the machine integrates every period it missed instead of
-    # dropping them (the default 10 drops lag beyond 50 ms, which a busy CI machine can cause)
-    model_node = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
-                  *params_file_args(PARAMS), '-p', 'use_sim_time:=true', '-p', 'max_catchup_ticks:=10000']
-    with running(model_node, ENV, tmp_path / 'model_node.log') as model:
-        assert spin_until(probe, lambda: probe.count_publishers(ODOMETRY_TOPIC) > 0, 60), \
-            (tmp_path / 'model_node.log').read_text()
-        with running(replay_command(SAMPLE, '--wait-for-subscribers', '--topics',
-                                    *WRENCH_TOPICS.values()), ENV, tmp_path / 'replay.log') as replay:
-            assert wait(replay, probe, 120) == 0
-        spin_until(probe, lambda: False, 0.5)
-        assert model.poll() is None
-    stamps = np.array(sorted(live), dtype=np.int64)
-    poses = np.array([live[s] for s in stamps])
-    index = np.clip(np.searchsorted(stamps, offline['stamp_ns']), 0, len(stamps) - 1)
-    matched = np.abs(stamps[index] - offline['stamp_ns']) < 100_000  # same tick (float stamps)
-    expected = np.column_stack((offline['x'], offline['y'], offline['yaw']))
-    error = np.abs(poses[index[matched]] - expected[matched])
-    print(f'live vs offline: {matched.mean():.1%} of {len(matched)} ticks matched, max |dx| '
-          f'{error[:, 0].max():.4f} m, |dy| {error[:, 1].max():.4f} m, |dyaw| {error[:, 2].max():.4f} rad; '
-          f'live overruns {dynamics.get("overruns")}, skipped periods {dynamics.get("skipped_periods")}')
-    assert matched.mean() >= MIN_MATCHED
-    assert error[:, 0].max() <= POSITION_TOLERANCE and error[:, 1].max() <= POSITION_TOLERANCE
-    assert error[:, 2].max() <= YAW_TOLERANCE
-    assert offline['x'][-1] > 1.0  # the comparison is over a real trajectory, not a walker at rest
+@pytest.mark.ros
+def test_a_sample_later_than_the_input_delay_is_counted_late_and_the_run_completes(tmp_path):
+    """The right handle's sample stamped at 1.0 s reaches the recorder (and so model_node) 0.6 s late,
+    beyond input_delay 0.2 s: live and offline both count it late, hold it from then on, and agree."""
+    t0 = 1_800_000_000.0
+    rows = [(t0 + k / 100.0, 'left', t0 + k / 100.0) for k in range(300)]
+    rows += [(t0 + k / 100.0 + 0.002, 'right', t0 + k / 100.0) for k in range(300) if not 100 < k < 160]
+    rows = [(t0 + 1.601, handle, stamp) if (handle, stamp) == ('right', t0 + 1.0) else (time_s, handle, stamp)
+            for time_s, handle, stamp in rows]
+    rows.sort()
+    with BagWriter(tmp_path / 'late', storage='mcap') as bag:
+        for handle in HANDLES:
+            bag.add_topic(WRENCH_TOPICS[handle], WrenchStamped, qos_profile_sensor_data)
+        for time_s, handle, stamp in rows:
+            bag.write(WRENCH_TOPICS[handle], array_to_wrench([0.0, 12.0, 0.0, 0.0, 0.0, 0.0], stamp, 'cell'),
+                      int(round(time_s * 1e9)))
+    settings = load_settings(PARAMS)
+    overlay = tmp_path / 'delay.yaml'
+    overlay.write_text('model_node:\n  ros__parameters:\n    input_delay: 0.2\n', encoding='utf-8')
+    offline = run(tmp_path / 'late', load_settings([*PARAMS, overlay]))
+    assert offline.counters.handles['right'].late == 1 and offline.counters.handles['left'].late == 0
+    assert settings.runner.input_delay == 0.0        # the shipped default: no added latency
+    code, report = compare(tmp_path / 'late', tmp_path, '--input-delay', '0.2')
+    assert re.search(r'left \d+ received, 0 dropped, 0 late; right \d+ received, 0 dropped, 1 late', report)
+    assert code == 0 and identical_share(report) == 1.0
 
 
 def test_replay_help_needs_no_ros():

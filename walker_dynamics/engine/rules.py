@@ -54,8 +54,9 @@ COUNTS_SIZE = 2 * HANDLE_COUNTS + 6
 """Indices of the runner's counts."""
 GRID_START, PERIODS, LAST_NOW = 20, 21, 22
 """Indices of the time grid in ``memory``."""
-BUFFER_SLOTS = 128
-"""Periods ahead a handle's buffer holds (input_delay is at most BUFFER_SLOTS − 4 periods)."""
+BUFFER_SLOTS = 8192
+"""Periods ahead a handle's buffer holds (41 s at 200 Hz): input_delay (at most BUFFER_SLOTS − 4 periods)
+and a node that holds its ticks back for a slow look-ahead meanwhile (model_node)."""
 SLOT = 8
 BUFFER, BUFFER_STRIDE = 23, 2 + SLOT * BUFFER_SLOTS
 MEMORY_SIZE = BUFFER + 2 * BUFFER_STRIDE

@@ -273,9 +273,10 @@ class ModelRunner:
         at = rules.newest(self._memory, _HANDLE_INDEX[handle])
         return self._memory[at:at + 6].copy()
 
-    def tick(self, now: float) -> list[TickResult]:
+    def tick(self, now: float, limit: int | None = None) -> list[TickResult]:
         """Advance the model by every period due at ``now`` (s), see the module doc: one TickResult per
-        period in order, or a single one with ``steps`` 0 when none is due."""
+        period in order, or a single one with ``steps`` 0 when none is due. ``limit``: at most this
+        many periods; the others stay due for the next tick."""
         started = time.perf_counter()
         if not math.isfinite(now):
             raise ValueError(f'tick time must be finite, got {now!r}')
@@ -288,7 +289,7 @@ class ModelRunner:
             return [self._result(stamp, 0, rules.stale(settings, memory, stamp), (_ZERO_WRENCH, _ZERO_WRENCH),
                                  time_reset, started)]
         results = []
-        for _ in range(due):
+        for _ in range(due if limit is None else min(due, limit)):
             packed = packed.copy()
             stamp, steps, stale_left, stale_right = rules.period(constants, settings, memory, counts, packed,
                                                                  self._used)

@@ -247,8 +247,8 @@ class DiagnosticsWindow:
         rate = (now.accepted - before.accepted) / span if span > 0.0 else 0.0
         if last.stale[index]:
             level, message = DiagnosticStatus.ERROR, 'stale: no valid wrench within input_timeout, taken as zero'
-        elif now.dropped > before.dropped or now.lost > before.lost or now.late > before.late:
-            level, message = DiagnosticStatus.WARN, 'samples dropped, lost or late'
+        elif now.dropped > before.dropped or now.lost > before.lost:
+            level, message = DiagnosticStatus.WARN, 'samples dropped or lost'
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         return _status(level, f'{self.name}: {handle} handle wrench', message, {

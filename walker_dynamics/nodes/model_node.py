@@ -372,12 +372,21 @@ class ModelNode(ManagedNode):
         return on_wrench
 
     def _on_tick(self) -> None:
-        results = self._runner.tick(self._now())
-        if results[0].time_reset:
-            self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
-            self._forget_prediction()
-        for result in results:   # every period due, each its own tick with its own stamp
-            self._publish_tick(result)
+        """Publish every period due, each its own tick with its own stamp. With input_delay > 0 and the
+        look-ahead on, the tick after a prediction carries it: a prediction not done yet holds the
+        periods back until a later timer call (the wrench callbacks meanwhile go on filling the
+        runner's buffers; no callback waits)."""
+        now = self._now()
+        wait = self._predictor is not None and self._settings.runner.input_delay > 0.0
+        while not (wait and self._predicted_from is not None and not self._predictor.ready()):
+            results = self._runner.tick(now, limit=1 if wait else None)
+            if results[0].time_reset:
+                self.get_logger().warning('clock jumped back (bag looping?): model reset to the initial pose')
+                self._forget_prediction()
+            for result in results:
+                self._publish_tick(result)
+            if not wait or results[-1].steps == 0:
+                return
 
     def _publish_tick(self, result: TickResult) -> None:
         self._log_stale_changes(result.stale)
@@ -390,12 +399,12 @@ class ModelNode(ManagedNode):
             self._diagnostics.add_unpublishable()
             self.get_logger().error(f'not published: {error}', throttle_duration_sec=1.0)
             return
-        if self._predicted_from is not None:
+        if self._predicted_from is not None and self._predictor.ready():
             self._publish_prediction()
         outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
         for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
             publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
-        if self._predictor is not None and result.stamp >= self._next_prediction:
+        if self._predictor is not None and result.stamp >= self._next_prediction and self._predicted_from is None:
             self._predict(result)
 
     def _forget_prediction(self) -> None:
@@ -408,9 +417,11 @@ class ModelNode(ManagedNode):
 
     def _predict(self, result: TickResult) -> None:
         """Start the look-ahead from this tick's state with the wrenches it integrated (as offline's
-        ``--horizon``); it runs on the predictor's thread while the node waits for the next tick, which
-        publishes it and takes its warning bits, waiting for it if it is not done yet: which tick
-        carries which prediction is fixed by the stamps, not by the machine's speed."""
+        ``--horizon``); it runs on the predictor's thread while the node waits for the next ticks. With
+        ``input_delay`` > 0 the next tick publishes it and takes its warning bits, held back until it is
+        done (``_on_tick``): which tick carries which prediction is fixed by the stamps, as offline.
+        With ``input_delay`` 0 (no added latency) no tick is held back: the first one after it is done
+        publishes it (a prediction due while one is under way waits for the tick after it is published)."""
         self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
         left, right = result.used
         packed = result.state.packed.copy()

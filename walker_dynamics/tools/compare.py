@@ -1,0 +1,447 @@
+"""compare: replay a bag into a live model_node on sim time, record its outputs, compare them tick for tick.
+
+The regression check of docs/bags.md: ``model_node`` (a child process, ``use_sim_time``) gets the bag's
+wrenches from ``replay`` (a child process too); its outputs are recorded here and compared with a
+reference: ``offline`` on the same bag with the same parameters (default), or a stored bag of
+model_node's topics (``--reference``: an earlier ``offline`` output bag or a ``--record``). Both sides
+run with the same parameters files plus an overlay of ``input_delay`` (by default the bag's largest
+receive − stamp latency plus one and a half periods and ``--margin`` for the node's scheduling, in
+whole periods: every sample reaches the node in time), ``max_catchup_ticks`` and the queue depths
+(a node held up, e.g. by a long look-ahead, loses no input and no output).
+
+A tick is identified by its stamp (ns); its values are the fields of the odometry (pose, twist),
+normal and constraint forces and the slip-mode byte, compared bit for bit; with the look-ahead on,
+the predicted and stop paths and the summary of each prediction too. Prints the share of identical
+ticks, the first tick that differs and by how much, and the worst difference. Exit codes: 0 they
+agree (at least ``--min-share`` of the reference ticks published live, identical), 1 they do not
+(or a child failed), 2 bad arguments or parameters, 130 Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+
+from walker_dynamics import processes
+from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+from walker_dynamics.parameters import ParameterError
+
+NODE_NAME = 'walker_compare'
+SILENCE_S = 60.0
+"""s without a new output after replay ended, before the recording gives up waiting for the last tick."""
+START_TIMEOUT_S = 300.0
+"""s for model_node to subscribe (it compiles its kernels first when the cache is empty)."""
+
+
+@dataclass
+class Record:
+    """Outputs of one run per topic in arrival (bag) order: serialized messages and their times (ns)."""
+
+    messages: dict[str, list[bytes]] = field(default_factory=dict)
+    times: dict[str, list[int]] = field(default_factory=dict)
+
+    def add(self, topic: str, data: bytes, time_ns: int) -> None:
+        self.messages.setdefault(topic, []).append(bytes(data))
+        self.times.setdefault(topic, []).append(time_ns)
+
+
+TICK_FIELDS = ('x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'v_x', 'v_y', 'v_z', 'w_x', 'w_y', 'w_z',
+               'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'lambda_z', 'slip_mode')
+"""The values of a tick: odometry pose (m, quaternion) and twist (m/s, rad/s), N (N), λ (N), slip byte."""
+
+
+def tick_table(record: Record) -> dict[int, np.ndarray]:
+    """stamp ns → TICK_FIELDS of every tick in ``record`` (the k-th slip mode is the k-th odometry's)."""
+    from geometry_msgs.msg import Vector3Stamped
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import UInt8
+
+    from walker_dynamics.nodes.messages import CONSTRAINT_FORCES_TOPIC, NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, \
+        SLIP_MODE_TOPIC
+
+    def vectors(topic: str) -> dict[int, tuple[float, ...]]:
+        out = {}
+        for data in record.messages.get(topic, []):
+            msg = deserialize_message(data, Vector3Stamped)
+            out[_ns(msg.header.stamp)] = (msg.vector.x, msg.vector.y, msg.vector.z)
+        return out
+
+    normal, constraint = vectors(NORMAL_FORCES_TOPIC), vectors(CONSTRAINT_FORCES_TOPIC)
+    slips = [deserialize_message(data, UInt8).data for data in record.messages.get(SLIP_MODE_TOPIC, [])]
+    table = {}
+    for k, data in enumerate(record.messages.get(ODOMETRY_TOPIC, [])):
+        msg = deserialize_message(data, Odometry)
+        stamp = _ns(msg.header.stamp)
+        pose, twist = msg.pose.pose, msg.twist.twist
+        table[stamp] = np.array((
+            pose.position.x, pose.position.y, pose.position.z, pose.orientation.x, pose.orientation.y,
+            pose.orientation.z, pose.orientation.w, twist.linear.x, twist.linear.y, twist.linear.z,
+            twist.angular.x, twist.angular.y, twist.angular.z,
+            *normal.get(stamp, (math.nan,) * 3), *constraint.get(stamp, (math.nan,) * 3),
+            slips[k] if k < len(slips) else math.nan))
+    return table
+
+
+def prediction_table(record: Record) -> dict[int, np.ndarray]:
+    """stamp ns → the predicted path's and the stop path's poses and the summary (the k-th summary is
+    the k-th predicted path's) of every look-ahead in ``record``."""
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
+
+    def paths(topic: str) -> list[tuple[int, list[float]]]:
+        out = []
+        for data in record.messages.get(topic, []):
+            msg = deserialize_message(data, PathMsg)
+            out.append((_ns(msg.header.stamp), [v for p in msg.poses for v in (
+                _ns(p.header.stamp), p.pose.position.x, p.pose.position.y, p.pose.orientation.z,
+                p.pose.orientation.w)]))
+        return out
+
+    stops = dict(paths(STOP_PATH_TOPIC))
+    summaries = [list(deserialize_message(data, Float64MultiArray).data)
+                 for data in record.messages.get(LOOKAHEAD_TOPIC, [])]
+    return {stamp: np.array([*poses, *stops.get(stamp, [math.nan]), *(summaries[k] if k < len(summaries)
+                                                                      else [math.nan])])
+            for k, (stamp, poses) in enumerate(paths(PREDICTED_PATH_TOPIC))}
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Live against reference on the reference's ticks (stamp ns → values)."""
+
+    reference: int
+    live: int
+    identical: int
+    missing: int
+    first: Optional[str]
+    worst: float
+    worst_field: str
+
+    @property
+    def share(self) -> float:
+        """Identical ticks / reference ticks (1.0 for an empty reference)."""
+        return self.identical / self.reference if self.reference else 1.0
+
+
+def compare_tables(live: dict[int, np.ndarray], reference: dict[int, np.ndarray],
+                   fields: Optional[Sequence[str]] = None) -> Comparison:
+    """Compare bit for bit (NaN equals NaN: a value absent on both sides); ``fields`` names the columns
+    (None: values of any length, e.g. paths, named by their index)."""
+    identical = missing = 0
+    first, worst, worst_field = None, 0.0, ''
+    start = min(reference) if reference else 0
+    for stamp in sorted(reference):
+        expected, got = reference[stamp], live.get(stamp)
+        if got is None:
+            missing += 1
+            first = first or f'tick at {(stamp - start) * 1e-9:.3f} s (stamp {stamp} ns): not published live'
+            continue
+        if got.shape == expected.shape and np.array_equal(got, expected, equal_nan=True):
+            identical += 1
+            continue
+        if got.shape != expected.shape:
+            difference, name = math.inf, f'{len(got)} values live, {len(expected)} in the reference'
+        else:
+            diff = np.abs(got - expected)
+            diff[np.isnan(got) & np.isnan(expected)] = 0.0
+            diff[np.isnan(diff)] = math.inf
+            index = int(np.argmax(diff))
+            difference = float(diff[index])
+            name = fields[index] if fields is not None else f'value {index}'
+            if first is None:
+                first = (f'tick at {(stamp - start) * 1e-9:.3f} s (stamp {stamp} ns): {name} live {got[index]!r}, '
+                         f'reference {expected[index]!r} (|Δ| {difference:.3g})')
+        if difference > worst:
+            worst, worst_field = difference, name
+    return Comparison(len(reference), len(live), identical, missing, first, worst, worst_field)
+
+
+def bag_latency(bag: str | Path) -> float:
+    """s: the largest bag receive time − header stamp of the bag's wrench messages (0 if none is later)."""
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.tools.offline import wrench_samples
+
+    with BagReader(bag) as reader:
+        times, handles, stamps, _ = wrench_samples(reader)
+    good = (handles >= 0) & np.isfinite(stamps)
+    return float(max(0.0, np.max(times[good] * 1e-9 - stamps[good]))) if np.any(good) else 0.0
+
+
+def auto_delay(latency: float, margin: float, period: float, limit: float) -> float:
+    """s: ``latency`` + ``margin`` + 1.5 periods (a period is integrated half a period early, and one
+    period of rounding), in whole periods, at most ``limit``."""
+    return min(limit, period * math.ceil((latency + margin) / period + 1.5))
+
+
+def overlay_file(directory: Path, input_delay: float, catchup: int, depth: int) -> Path:
+    """A parameters file for model_node with the comparison's settings (``depth``: both queue depths)."""
+    path = directory / 'compare_overlay.yaml'
+    path.write_text(f'model_node:\n  ros__parameters:\n    input_delay: {input_delay!r}\n'
+                    f'    max_catchup_ticks: {catchup}\n    input_qos_depth: {depth}\n'
+                    f'    output_qos_depth: {depth}\n', encoding='utf-8')
+    return path
+
+
+def reference_record(bag: str | Path, topics: Iterable[str]) -> Record:
+    """The messages of ``topics`` in a bag of model_node's outputs, in bag order."""
+    from walker_dynamics.bags import BagReader, message_class
+
+    record = Record()
+    with BagReader(bag) as reader:
+        wanted = {name: message_class(reader.topics[name].msgtype) for name in topics if name in reader.topics}
+        for message in reader.messages(wanted):
+            record.add(message.topic, message.data, message.time_ns)
+    return record
+
+
+def offline_reference(bag: str | Path, settings, directory: Path) -> Path:
+    """``offline``'s output bag of ``bag`` (with the look-ahead when the parameters turn it on)."""
+    from walker_dynamics.bags import BagWriter
+    from walker_dynamics.tools.offline import run
+
+    path = directory / 'offline_output'
+    with BagWriter(path, storage='mcap') as writer:
+        run(bag, settings, output_bag=writer, horizon=settings.horizon.enabled)
+    return path
+
+
+class Recorder:
+    """A node that keeps model_node's outputs (serialized) and the latest /diagnostics values."""
+
+    def __init__(self, node, topics: dict[str, type]):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        self.node = node
+        self.record = Record()
+        self.diagnostics: dict[str, dict[str, str]] = {}
+        self.last_message = time.monotonic()
+        self.last_stamp = -1
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000, reliability=ReliabilityPolicy.RELIABLE)
+        for topic, msg_type in topics.items():
+            node.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, qos)
+
+    def _keeper(self, topic: str):
+        from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
+
+        def keep(data: bytes) -> None:
+            self.record.add(topic, data, time.time_ns())
+            self.last_message = time.monotonic()
+            if topic == ODOMETRY_TOPIC:     # CDR: 4 bytes of encapsulation, then header.stamp sec, nanosec
+                sec, nanosec = struct.unpack_from('<iI', data, 4)
+                self.last_stamp = sec * 1_000_000_000 + nanosec
+        return keep
+
+    def _on_diagnostics(self, msg) -> None:
+        for status in msg.status:
+            self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
+    def counts(self) -> str:
+        """Samples received, dropped and late per handle and the dynamics' skipped periods, from the
+        latest /diagnostics."""
+        handles = [f'{name.split(": ")[-1].split()[0]} {v.get("received")} received, {v.get("dropped")} dropped, '
+                   f'{v.get("late")} late' for name, v in sorted(self.diagnostics.items()) if 'late' in v]
+        dynamics = next((v for n, v in self.diagnostics.items() if n.endswith('dynamics')), {})
+        return (f'{"; ".join(handles) or "no /diagnostics"}; skipped periods {dynamics.get("skipped_periods", "?")}, '
+                f'overruns {dynamics.get("overruns", "?")}')
+
+
+def spin_until(node, predicate, timeout: float) -> bool:
+    """Spin ``node`` until ``predicate()`` or ``timeout`` s; returns predicate()."""
+    import rclpy
+
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        rclpy.spin_once(node, timeout_sec=0.02)
+    return True
+
+
+def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: float, logs: Path,
+                last_stamp: int) -> Recorder:
+    """Start model_node and replay (children), record the outputs until replay is done and the node
+    published the tick stamped ``last_stamp`` (ns; or went silent for SILENCE_S)."""
+    import rclpy
+    from rclpy.node import Node
+
+    from walker_dynamics.nodes.messages import WRENCH_TOPICS
+    from walker_dynamics.tools.offline import params_file_args
+
+    rclpy.init(args=['compare'])
+    node = Node(NODE_NAME)
+    children = []
+    try:
+        recorder = Recorder(node, topics)
+        children.append(_start([sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
+                                *params_file_args(files), '-p', 'use_sim_time:=true'], logs / 'model_node.log'))
+        active = lambda: all(node.count_subscribers(topic) > 0 for topic in WRENCH_TOPICS.values())  # noqa: E731
+        if not spin_until(node, lambda: active() or children[0].poll() is not None, START_TIMEOUT_S) \
+                or children[0].poll() is not None:
+            raise ChildFailedError(f'model_node did not start; see {logs / "model_node.log"}')
+        children.append(_start([sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet',
+                                '--wait-for-subscribers', '--rate', repr(rate), '--topics', *WRENCH_TOPICS.values()],
+                               logs / 'replay.log'))
+        spin_until(node, lambda: children[1].poll() is not None, math.inf)
+        if children[1].returncode != 0:
+            raise ChildFailedError(f'replay exited with {children[1].returncode}; see {logs / "replay.log"}')
+        spin_until(node, lambda: recorder.last_stamp >= last_stamp
+                   or time.monotonic() - recorder.last_message > SILENCE_S, math.inf)
+        if children[0].poll() is not None:
+            raise ChildFailedError(f'model_node exited with {children[0].returncode}; see {logs / "model_node.log"}')
+        return recorder
+    finally:
+        for child in reversed(children):
+            processes.stop(child)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+class ChildFailedError(RuntimeError):
+    """model_node or replay did not start or ended with an error."""
+
+
+def _start(command: list[str], log: Path):
+    with open(log, 'w', encoding='utf-8') as out:
+        return processes.start(command, stdout=out, stderr=subprocess.STDOUT)
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``compare``."""
+    parser = argparse.ArgumentParser(
+        prog='compare', description=__doc__.splitlines()[0],
+        epilog='Example: compare test/data/sample_bag --params walker.yaml wet_floor.yaml  (see docs/bags.md)')
+    parser.add_argument('bag', help='rosbag2 directory (sqlite3 or mcap) or a bare .db3/.mcap file with the wrenches')
+    parser.add_argument('--params', nargs='+', default=['walker.yaml'], metavar='FILE',
+                        help='model_node parameters file(s), later ones override earlier ones (default walker.yaml)')
+    parser.add_argument('--reference', metavar='BAG',
+                        help="a bag of model_node's outputs to compare with (default: run offline on BAG)")
+    parser.add_argument('--input-delay', type=float, metavar='S',
+                        help='input_delay of both runs (default: from the bag\'s latency, see above)')
+    parser.add_argument('--margin', type=float, default=0.25, metavar='S',
+                        help='s added to the bag\'s latency for the automatic input_delay (default 0.25: the '
+                             'node held up by the machine)')
+    parser.add_argument('--catchup', type=int, default=10000, metavar='N',
+                        help='max_catchup_ticks of both runs (default 10000: a stalled node catches up)')
+    parser.add_argument('--rate', type=float, default=1.0, help='replay speed factor (default 1.0)')
+    parser.add_argument('--min-share', type=float, default=1.0, metavar='F',
+                        help='agree when at least this share of the reference ticks is identical (default 1)')
+    parser.add_argument('--record', metavar='DIR', help='also keep the live outputs as a bag in DIR (a reference)')
+    parser.add_argument('--logs', metavar='DIR', help='keep the children\'s logs here (default: a temporary directory)')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run walker_dynamics compare BAG``; exit codes in the module doc."""
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if not (math.isfinite(args.rate) and args.rate > 0.0):
+        parser.error('--rate must be a finite number > 0')
+    if not 0.0 <= args.min_share <= 1.0:
+        parser.error('--min-share must lie in [0, 1]')
+    if not (math.isfinite(args.margin) and args.margin >= 0.0):
+        parser.error('--margin must be a finite number of seconds >= 0')
+    params = [resolve_config_path(name) for name in args.params]
+    missing = [str(path) for path in params if not path.is_file()]
+    if missing:
+        print(f'compare: no parameters file {", ".join(missing)}', file=sys.stderr)
+        return EXIT_INVALID
+    try:
+        return run_comparison(args, params)
+    except ParameterError as error:
+        print(f'compare: {error}', file=sys.stderr)
+        return EXIT_INVALID
+    except ChildFailedError as error:
+        print(f'compare: {error}', file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print('\ncompare: interrupted', file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
+    """The whole command after the arguments are checked; returns the exit code."""
+    from walker_dynamics.bags import BagOpenError
+    from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
+    from walker_dynamics.tools.offline import LOOKAHEAD_TOPICS, OUTPUT_TOPICS, load_settings
+
+    with tempfile.TemporaryDirectory(prefix='walker-compare-') as tmp:
+        directory = Path(tmp)
+        logs = Path(args.logs) if args.logs else directory
+        logs.mkdir(parents=True, exist_ok=True)
+        base = load_settings(params)
+        period = base.runner.period
+        try:
+            latency = bag_latency(args.bag)
+        except BagOpenError as error:
+            print(f'compare: {error}', file=sys.stderr)
+            return EXIT_FAILED
+        delay = (auto_delay(latency, args.margin, period, MAX_INPUT_DELAY_PERIODS * period)
+                 if args.input_delay is None else args.input_delay)
+        files = [*params, overlay_file(directory, delay, args.catchup, 10000)]
+        settings = load_settings(files)
+        topics = dict(OUTPUT_TOPICS[:-1] + (LOOKAHEAD_TOPICS if settings.horizon.enabled else ()))
+        reference_bag = args.reference or offline_reference(args.bag, settings, directory)
+        print(f'compare: {args.bag}, input_delay {delay:g} s (bag latency up to {1e3 * latency:.1f} ms), '
+              f'reference {"offline" if args.reference is None else args.reference}', flush=True)
+        reference = reference_record(reference_bag, topics)
+        expected = tick_table(reference)
+        recorder = record_live(args.bag, files, topics, args.rate, logs, max(expected, default=-1))
+        if args.record:
+            write_record(recorder.record, topics, Path(args.record))
+        results = [('ticks', compare_tables(tick_table(recorder.record), expected, TICK_FIELDS))]
+        if settings.horizon.enabled:
+            results.append(('predictions', compare_tables(prediction_table(recorder.record),
+                                                          prediction_table(reference))))
+    agree = True
+    for name, result in results:
+        print(f'  {name:11s} {result.identical} of {result.reference} identical ({100 * result.share:.2f} %), '
+              f'{result.missing} not published live, {result.live} published live')
+        print(f'  {"":11s} first difference: {result.first or "none"}')
+        worst = f'{result.worst:.3g} ({result.worst_field})' if result.worst else 'none (bit-identical)'
+        print(f'  {"":11s} worst difference: {worst}')
+        agree = agree and result.share >= args.min_share
+    print(f'  live        {recorder.counts()}')
+    print('compare: ' + ('agree' if agree else 'DIFFER'))
+    return 0 if agree else EXIT_FAILED
+
+
+def write_record(record: Record, topics: dict[str, type], out: Path) -> None:
+    """The recorded outputs as a bag (mcap) in ``out``, in their order, to serve as a ``--reference``."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from walker_dynamics.bags import BagWriter
+
+    with BagWriter(out, storage='mcap') as writer:
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        names, times, datas = [], [], []
+        for topic, msg_type in topics.items():
+            writer.add_topic(topic, msg_type, qos)
+            names += [topic] * len(record.messages.get(topic, []))
+            times += record.times.get(topic, [])
+            datas += record.messages.get(topic, [])
+        order = sorted(range(len(names)), key=lambda i: times[i])   # stable: each topic keeps its order
+        writer.write_many([names[i] for i in order], [times[i] for i in order], [datas[i] for i in order])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
