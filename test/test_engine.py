@@ -10,6 +10,7 @@ import typing
 import numpy as np
 import pytest
 
+from walker_dynamics.engine import rules
 from walker_dynamics.engine import (
     IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
     UnknownHandleError)
@@ -371,7 +372,7 @@ def test_a_stamp_far_ahead_waits_in_the_buffer_and_overflows_into_the_hold_count
     for k in range(1, 21):
         result, = runner.tick(k / 200.0)
     assert result.used[0] == (0.0,) * 6
-    for k in range(1, 200):                           # more periods ahead than the buffer holds
+    for k in range(1, rules.BUFFER_SLOTS + 100):      # more periods ahead than the buffer holds
         runner.on_wrench('left', 10.0 + k / 200.0, (k % 7) * PUSH)
     assert runner.counters.handles['left'].late > 0
     result, = runner.tick(21 / 200.0)

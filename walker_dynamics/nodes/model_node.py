@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
@@ -298,6 +299,10 @@ class ModelNode(ManagedNode):
                                        input_qos, raw=True) for handle in HANDLES),
             self.create_timer(settings.runner.period, self._on_tick),
             self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
+        self._held_back = False
+        if self._predictor is not None:   # the ticks held back for a look-ahead go on when it is done (wall time)
+            self._active_entities.append(self.create_timer(settings.runner.period, self._on_held_back,
+                                                           clock=Clock(clock_type=ClockType.STEADY_TIME)))
         self.get_logger().info(
             f'running at {settings.runner.rate_hz:g} Hz × {settings.runner.substeps} substeps '
             f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s, '
@@ -378,6 +383,7 @@ class ModelNode(ManagedNode):
         runner's buffers; no callback waits)."""
         now = self._now()
         wait = self._predictor is not None and self._settings.runner.input_delay > 0.0
+        self._held_back = True
         while not (wait and self._predicted_from is not None and not self._predictor.ready()):
             results = self._runner.tick(now, limit=1 if wait else None)
             if results[0].time_reset:
@@ -386,7 +392,14 @@ class ModelNode(ManagedNode):
             for result in results:
                 self._publish_tick(result)
             if not wait or results[-1].steps == 0:
+                self._held_back = False
                 return
+
+    def _on_held_back(self) -> None:
+        """Periods held back for a look-ahead that is done now: publish them (a replay's /clock may
+        have stopped, so the tick timer would not come again)."""
+        if self._held_back and self._predictor.ready():
+            self._on_tick()
 
     def _publish_tick(self, result: TickResult) -> None:
         self._log_stale_changes(result.stale)
