@@ -35,6 +35,7 @@ model_node:
     max_torque: 300.0          # N*m, samples with a larger |T| are dropped as absurd
     resync_after: 3            # out-of-order samples in a row that re-anchor a handle's stamp order
     input_rate_hz: 0.0         # Hz, the load cells' nominal rate: stamp gaps count lost samples (0: unknown)
+    input_delay: 0.0           # s, a period waits this long for late samples (replays = offline; 0: no added latency)
     left_handle:
       mounting_rotation: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]   # row-major, cell axes -> frame 1
     right_handle:

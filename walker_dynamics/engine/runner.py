@@ -221,7 +221,7 @@ class ModelRunner:
             rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(6))
             rules.clock(self.model.constants, self._settings, memory, counts, packed, now)
         rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(12))
-        rules.stale(self._settings, memory, 0.0)
+        rules.stale(self._settings, memory, rules.grid_stamp(self._settings, memory))
         self.model.constraint_residual(WalkerState(packed))
         tick_values(packed)
 
