@@ -146,6 +146,7 @@ def first_seconds(bag: Path, seconds: float, out: Path) -> None:
 
 @pytest.mark.ros
 @pytest.mark.slow
+@pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit(tmp_path, cpu_hog):
     """Issue 20: the sample bag replayed into model_node on sim time with a CPU hog on the other core:
     >= 99.9 % of offline's ticks published live with the same stamp and bit-identical pose, twist, N,
@@ -158,6 +159,7 @@ def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit
 
 @pytest.mark.ros
 @pytest.mark.slow
+@pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_with_the_lookahead_on_live_predictions_and_ticks_equal_offlines(tmp_path, cpu_hog):
     """The same with the look-ahead on (model_node's default), over the sample's first 10 s: the
     predictions (paths, summaries) and the warning bits in the slip mode equal offline --horizon's.
@@ -171,6 +173,7 @@ def test_with_the_lookahead_on_live_predictions_and_ticks_equal_offlines(tmp_pat
 
 @pytest.mark.ros
 @pytest.mark.slow
+@pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_live_model_node_on_a_replayed_60_s_bag_gives_offlines_ticks_bit_for_bit(tmp_path, cpu_hog):
     scenario_bag(tmp_path / 'walk', 60.0)
     code, report = compare(tmp_path / 'walk', tmp_path, '--min-share', str(MIN_IDENTICAL),

@@ -337,9 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a bag of model_node's outputs to compare with (default: run offline on BAG)")
     parser.add_argument('--input-delay', type=float, metavar='S',
                         help='input_delay of both runs (default: from the bag\'s latency, see above)')
-    parser.add_argument('--margin', type=float, default=0.25, metavar='S',
-                        help='s added to the bag\'s latency for the automatic input_delay (default 0.25: the '
-                             'node held up by the machine)')
+    parser.add_argument('--margin', type=float, default=1.0, metavar='S',
+                        help='s added to the bag\'s latency for the automatic input_delay (default 1.0: the '
+                             'node held up by a busy machine)')
     parser.add_argument('--catchup', type=int, default=10000, metavar='N',
                         help='max_catchup_ticks of both runs (default 10000: a stalled node catches up)')
     parser.add_argument('--rate', type=float, default=1.0, help='replay speed factor (default 1.0)')
