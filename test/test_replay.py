@@ -216,6 +216,15 @@ def test_replay_help_needs_no_ros():
     assert done.returncode == 0 and '--rate' in done.stdout and '--loop' in done.stdout
 
 
+def test_compare_help_needs_no_ros_and_a_missing_parameters_file_exits_2(tmp_path):
+    command = [sys.executable, '-m', 'walker_dynamics.tools.compare']
+    done = subprocess.run([*command, '--help'], capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
+    assert done.returncode == 0 and '--reference' in done.stdout and '--input-delay' in done.stdout
+    done = subprocess.run([*command, str(SAMPLE), '--params', str(tmp_path / 'nope.yaml')], capture_output=True,
+                          text=True, timeout=60, cwd=REPO, env=ENV)
+    assert done.returncode == 2 and 'nope.yaml' in done.stderr
+
+
 @pytest.mark.ros
 def test_ctrl_c_exits_130_like_the_other_tools(tmp_path, probe):
     """Ctrl-C (SIGINT) while playing: exit code 130, as offline, demo and simulate; no traceback."""
