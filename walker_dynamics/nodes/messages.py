@@ -263,6 +263,7 @@ class DiagnosticsWindow:
             'dropped_out_of_order': str(now.out_of_order),
             'resyncs': str(now.resyncs),
             'lost': str(now.lost),
+            'late': str(now.late),
         })
 
     def _dynamics_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
