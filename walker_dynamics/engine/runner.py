@@ -273,6 +273,12 @@ class ModelRunner:
         at = rules.newest(self._memory, _HANDLE_INDEX[handle])
         return self._memory[at:at + 6].copy()
 
+    @property
+    def used(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The wrenches (left, right; frame 1, zero while stale) that the last period integrated."""
+        used = self._used.tolist()
+        return tuple(used[:6]), tuple(used[6:])
+
     def tick(self, now: float, limit: int | None = None) -> list[TickResult]:
         """Advance the model by every period due at ``now`` (s), see the module doc: one TickResult per
         period in order, or a single one with ``steps`` 0 when none is due. ``limit``: at most this

@@ -396,7 +396,7 @@ class ModelNode(ManagedNode):
                 return str(error)
             return None
         if self._settings is not None and settings.params != self._settings.params:
-            failure = trial_steps(WalkerModel(settings.params), self._runner, self._stale)
+            failure = trial_steps(WalkerModel(settings.params), self._runner)
             if failure:
                 names = ', '.join(repr(name) for name in changed if name.startswith(MODEL_PREFIX))
                 return f'invalid parameter {names}: {failure}'
@@ -565,12 +565,12 @@ TRIAL_SPEED = 1.0
 """m/s, walking pace: a live model.* change must also step a walker rolling this fast (``trial_steps``)."""
 
 
-def trial_steps(model: WalkerModel, runner: ModelRunner, stale: tuple[bool, bool]) -> str | None:
+def trial_steps(model: WalkerModel, runner: ModelRunner) -> str | None:
     """Why ``model`` (new parameters) cannot run (None: it can): one tick of steps from the runner's
     state with the wrenches it integrates, and hands off from rest and rolling at TRIAL_SPEED at the
     initial pose (a value that only fails once the walker moves is refused at rest too)."""
     config = runner.config
-    starts = (('from the current state', runner.state, runner.used_wrenches(stale)),
+    starts = (('from the current state', runner.state, runner.used),
               ('from rest', model.initial_state(*config.initial_pose), (_ZERO, _ZERO)),
               (f'rolling at {TRIAL_SPEED:g} m/s', model.initial_state(*config.initial_pose, speed=TRIAL_SPEED),
                (_ZERO, _ZERO)))
