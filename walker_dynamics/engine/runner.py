@@ -102,7 +102,7 @@ class RunnerConfig:
         _require('input_rate_hz', self.input_rate_hz, lambda v: 0.0 <= v <= 100000.0,
                  'must lie in [0, 100000] Hz (0: not known)')
         limit = MAX_INPUT_DELAY_PERIODS * self.period
-        _require('input_delay', self.input_delay, 0.0 <= self.input_delay <= limit,
+        _require('input_delay', self.input_delay, lambda v: 0.0 <= v <= limit,
                  f'must lie in [0, {limit:g}] s ({MAX_INPUT_DELAY_PERIODS} periods)')
         for handle in HANDLES:
             _require_rotation(self.mounting.get(handle), f'{handle}_handle.mounting_rotation')
