@@ -43,5 +43,10 @@ ALL = tuple(Contact)
 @kernel
 def limits(mu: float, mu_n: float, normal: tuple[float, float, float]) -> tuple[float, ...]:
     """Friction limit of each contact in N from the normal forces (N1, N2, N3); a lifted wheel gives 0."""
-    n1, n2, n3 = max(normal[0], 0.0), max(normal[1], 0.0), max(normal[2], 0.0)
+    return wheel_friction(mu, mu_n, max(normal[0], 0.0), max(normal[1], 0.0), max(normal[2], 0.0))
+
+
+@kernel
+def wheel_friction(mu: float, mu_n: float, n1: float, n2: float, n3: float) -> tuple[float, ...]:
+    """Friction limit of each contact in N for wheel loads n1 (caster), n2, n3 (left, right rear), N."""
     return (mu_n * (n2 + n3), mu_n * n1, mu * n1, mu * n2, mu * n3)

@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import math
 
-from .contacts import limits
+from .contacts import limits, wheel_friction
 from .jit import kernel
 from .linalg import columns5, constrained_solve, dot4, factor4, project_velocity
-from .terms import com_kinematics, constants, loads, terms, transferred
+from .terms import com_kinematics, constants, inertia_moments, loads, shifted, terms
 
 OK = 0
 """Status of a step: done."""
@@ -48,10 +48,9 @@ ENERGY_RTOL = 1e-8
 """relative to the kinetic energy: the energy check's share that grows with the walker's speed."""
 MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (then accepted as it is)."""
-LOAD_TOLERANCE = 1e-7
-"""N: normal forces and accelerations agree to this (load transfer, z1 or z2 > 0); the balance then holds to 1e-6 N."""
-LOAD_ITERATIONS = 60
-"""fixed-point iterations at most between normal forces and accelerations."""
+DET_MIN = 0.05
+"""det(I − G) of the load transfer's friction feedback (``coupled``) at or below which the walker has no
+planar state: the normal forces would amplify their own friction by 1/DET_MIN or more (it tips)."""
 MAX_SHORTENINGS = 6
 """secant steps at most towards a slip reversal inside one sub-step."""
 
@@ -62,6 +61,7 @@ sticking flags as 0/1 (16:21), friction directions (21:26), sub-steps of the ste
 _NONE5 = (False, False, False, False, False)
 _ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @kernel
@@ -115,8 +115,13 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 @kernel
 def applied(c, t, handle, qd, sticking, fixed) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    r0, r1, r2, r3 = handle
-    r3 -= c.k * qd[3]
+    return accumulated((handle[0], handle[1], handle[2], handle[3] - c.k * qd[3]), t, sticking, fixed)
+
+
+@kernel
+def accumulated(start, t, sticking, fixed) -> tuple:
+    """``start`` (4) plus the generalized force of the slipping contacts' forces ``fixed``, N / N·m."""
+    r0, r1, r2, r3 = start
     for i in range(5):
         f = fixed[i]
         if not sticking[i] and f != 0.0:
@@ -160,31 +165,113 @@ def fixed_forces(limit, directions) -> tuple:
 @kernel
 def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, limits): ``solve`` with the slipping contacts at the friction
-    limits of normal forces that agree with the accelerations (to LOAD_TOLERANCE).
+    limits of normal forces that agree with the accelerations exactly.
 
-    Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load`` and
-    this is one solve. With it, N depends on q̈ (``terms.load_transfer``) and q̈ on N through the
-    friction limits: a fixed-point iteration, which contracts by about μ·z/L per round. It stops
-    at the first N whose q̈ moves it by LOAD_TOLERANCE or less (rolling: two solves).
+    Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load``: one
+    solve. With it, N is affine in q̈ (``terms.inertia_moments``) and q̈ affine in N (the friction
+    limits of the wheels on the ground): ``coupled`` solves both at once. A wheel whose N comes out
+    <= 0 is lifted and carries no friction: it is dropped and the rest solved again; wheels are only
+    ever dropped, so this ends after four solves at most (``test_model_exact_transfer.py``).
     """
+    qdd, forces, normal, _ = loaded(c, q, qd, t, load, sticking, directions)
+    return qdd, forces, normal, limits(c.mu, c.mu_n, normal)
+
+
+@kernel
+def loaded(c, q, qd, t, load, sticking, directions) -> tuple:
+    """(q̈, contact forces, normal forces, planar) of ``solve_loaded``; ``planar``: see ``transfer_solve``."""
     normal = load.normal
-    limit = limits(c.mu, c.mu_n, normal)
     mass_factor = factor4(t.mass)
     columns = columns5(mass_factor, t.rows, sticking)
-    qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
     if c.z1 == 0.0 and c.z2 == 0.0:
-        return qdd, forces, normal, limit
-    kinematics = com_kinematics(c, q, qd)
-    for _ in range(LOAD_ITERATIONS):
-        moved = transferred(c, kinematics, qdd, load.normal)
-        change = max(abs(moved[0] - normal[0]), max(abs(moved[1] - normal[1]), abs(moved[2] - normal[2])))
-        if not change > LOAD_TOLERANCE:
-            break
-        normal = moved
         limit = limits(c.mu, c.mu_n, normal)
-        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking,
-                               fixed_forces(limit, directions))
-    return qdd, forces, normal, limit
+        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
+        return qdd, forces, normal, True
+    return transfer_solve(c, com_kinematics(c, q, qd), t, mass_factor, columns, load, qd, sticking, directions)
+
+
+@kernel
+def transfer_solve(c, kinematics, t, mass_factor, columns, load, qd, sticking, directions) -> tuple:
+    """(q̈, forces, normal forces, planar) of ``solve_loaded`` with load transfer, by an active set of the
+    wheels on the ground (each round drops the wheels whose N came out <= 0; at most four solves).
+
+    ``planar`` is False where no consistent planar state exists: the walker tips. That is where the
+    transfer's own friction feedback has a gain near or above 1 (det(I − G) <= DET_MIN), or where a
+    dropped wheel, without friction, would press on the ground again. Then q̈ and the forces are
+    those of the friction of the loads before the walker's own acceleration (N at q̈ = 0, clamped at
+    0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
+    was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
+    """
+    kx, ky, k0x, k0y = inertia_moments(c, kinematics)
+    base = shifted(c, kinematics, load.normal, k0x, k0y)           # N at q̈ = 0, N
+    ux = shifted(c, kinematics, _ZERO3, 1.0, 0.0)                  # N per N·m of each inertial moment
+    uy = shifted(c, kinematics, _ZERO3, 0.0, 1.0)
+    on = (True, True, True)
+    lifting = -1
+    for _ in range(4):                                  # the set shrinks every round: four solves at most
+        qdd, forces, normal, det = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
+                                           kx, ky, base, ux, uy, on)
+        kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
+        if not det > DET_MIN or kept == on:
+            break
+        if lifting < 0:
+            lifting = 0 if not kept[0] else (1 if not kept[1] else 2)
+        on = kept
+    planar = det > DET_MIN and kept == on
+    for j in range(3):
+        planar = planar and (on[j] or not normal[j] > 0.0)
+    if planar:
+        return qdd, forces, normal, True
+    if lifting < 0:
+        lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
+    clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
+    qdd, forces, _, _ = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
+                                _ZERO4, _ZERO4, base, ux, uy, clamped)
+    normal = shifted(c, kinematics, base, dot4(kx, qdd), dot4(ky, qdd))
+    normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
+              0.0 if lifting == 2 else normal[2])
+    return qdd, forces, normal, False
+
+
+@kernel
+def wheel_limits(mu: float, mu_n: float, normal, on) -> tuple:
+    """The friction limits (N) with only the wheels ``on`` carrying friction, linear in ``normal``."""
+    return wheel_friction(mu, mu_n, normal[0] if on[0] else 0.0, normal[1] if on[1] else 0.0,
+                          normal[2] if on[2] else 0.0)
+
+
+@kernel
+def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky, base, ux, uy, on) -> tuple:
+    """(q̈, forces, normal forces, det): the KKT system and N = base + ux·δx + uy·δy, δ = (kx·q̈, ky·q̈),
+    solved together with the wheels ``on`` carrying friction (linear in N).
+
+    q̈ = x0 + Yx·δx + Yy·δy (x0: friction at ``base``; Y: the KKT response to the friction that a unit
+    moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
+    right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
+    x0, f0 = factored(c, t, mass_factor, columns, handle, qd, sticking,
+                      fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
+    bx = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, ux, on), directions))
+    by = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, uy, on), directions))
+    yx, lx, yy, ly = _ZERO4, _ZERO5, _ZERO4, _ZERO5
+    if bx != _ZERO4:
+        yx, lx = constrained_solve(mass_factor, columns, bx, t.rows, sticking, _ZERO5, c.regularization)
+    if by != _ZERO4:
+        yy, ly = constrained_solve(mass_factor, columns, by, t.rows, sticking, _ZERO5, c.regularization)
+    a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
+    a10, a11 = -dot4(ky, yx), 1.0 - dot4(ky, yy)
+    det = a00 * a11 - a01 * a10
+    e0, e1 = dot4(kx, x0), dot4(ky, x0)
+    dx, dy = (a11 * e0 - a01 * e1) / det, (a00 * e1 - a10 * e0) / det
+    qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
+           x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
+    normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])
+    slid = fixed_forces(wheel_limits(c.mu, c.mu_n, normal, on), directions)
+    forces = (f0[0] + dx * lx[0] + dy * ly[0] if sticking[0] else slid[0],
+              f0[1] + dx * lx[1] + dy * ly[1] if sticking[1] else slid[1],
+              f0[2] + dx * lx[2] + dy * ly[2] if sticking[2] else slid[2],
+              f0[3] + dx * lx[3] + dy * ly[3] if sticking[3] else slid[3],
+              f0[4] + dx * lx[4] + dy * ly[4] if sticking[4] else slid[4])
+    return qdd, forces, normal, det
 
 
 @kernel

@@ -16,6 +16,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from .jit import kernel
+from .linalg import dot4
 from .params import WalkerParams
 
 
@@ -199,21 +200,35 @@ def load_transfer(c: Constants, q: Sequence[float], qd: Sequence[float], qdd: Se
 @kernel
 def transferred(c: Constants, kinematics: tuple, qdd: Sequence[float],
                 normal: tuple[float, float, float]) -> tuple[float, float, float]:
-    """``load_transfer`` with ``kinematics = com_kinematics(c, q, q̇)`` given (the fixed point of
-    ``integrator.solve_loaded`` evaluates it at one (q, q̇) for several q̈)."""
-    xdd, ydd, thdd_w, thdd_c = qdd
-    sw, cw, sc, cc, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = kinematics
-    # global COM accelerations: J·q̈ + J̇·q̇ (the Jacobians of ``terms``)
-    a1x = xdd + g1x * thdd_w + c1x
-    a1y = ydd + g1y * thdd_w + c1y
-    b2x = xdd + j2x * thdd_w - ex * thdd_c + c2x
-    b2y = ydd + j2y * thdd_w - ey * thdd_c + c2y
-    # into frame-1 axes (x along the axle, y forward)
-    f1x, f1y = c.m1 * (cw * a1x + sw * a1y), c.m1 * (-sw * a1x + cw * a1y)
-    f2x, f2y = c.m2 * (cw * b2x + sw * b2y), c.m2 * (-sw * b2x + cw * b2y)
-    # moments of the inertial forces −m·a at height z about the rear axle (x) and about frame-1 y
-    moment_x = c.z1 * f1y + c.z2 * f2y
-    moment_y = -(c.z1 * f1x + c.z2 * f2x)
+    """``load_transfer`` with ``kinematics = com_kinematics(c, q, q̇)`` given."""
+    kx, ky, k0x, k0y = inertia_moments(c, kinematics)
+    return shifted(c, kinematics, normal, dot4(kx, qdd) + k0x, dot4(ky, qdd) + k0y)
+
+
+@kernel
+def inertia_moments(c: Constants, kinematics: tuple) -> tuple:
+    """(kx, ky, k0x, k0y): the moments of the d'Alembert forces −m_i·a_Gi at heights z_i about the rear
+    axle (frame-1 x) and about frame-1 y through the origin are kx·q̈ + k0x and ky·q̈ + k0y, N·m.
+
+    a_Gi = J_i·q̈ + J̇_i·q̇ (the Jacobians of ``terms``), so both are affine in q̈: kx, ky are 4-vectors,
+    k0x, k0y the velocity-product parts (the centripetal accelerations of ``com_kinematics``)."""
+    sw, cw, _, _, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = kinematics
+    w1, w2 = c.z1 * c.m1, c.z2 * c.m2
+    w = w1 + w2
+    # moment_x = Σ w_i·(forward component of a_Gi), moment_y = −Σ w_i·(axle component of a_Gi)
+    kx = (-sw * w, cw * w, w1 * (cw * g1y - sw * g1x) + w2 * (cw * j2y - sw * j2x), w2 * (sw * ex - cw * ey))
+    ky = (-cw * w, -sw * w, -(w1 * (cw * g1x + sw * g1y) + w2 * (cw * j2x + sw * j2y)), w2 * (cw * ex + sw * ey))
+    k0x = w1 * (cw * c1y - sw * c1x) + w2 * (cw * c2y - sw * c2x)
+    k0y = -(w1 * (cw * c1x + sw * c1y) + w2 * (cw * c2x + sw * c2y))
+    return kx, ky, k0x, k0y
+
+
+@kernel
+def shifted(c: Constants, kinematics: tuple, normal: tuple[float, float, float], moment_x: float,
+            moment_y: float) -> tuple[float, float, float]:
+    """``normal`` (N) with the inertial moments (N·m, ``inertia_moments``) added to both tipping balances:
+    N1 carries moment_x over the caster contact's arm y_p; N2 − N3 the rest about frame-1 y."""
+    sc, cc = kinematics[2], kinematics[3]
     x_p, y_p = c.x_c + c.L_c * sc, c.y_c + c.L_c * cc
     dn1 = -moment_x / y_p
     ddiff = (2.0 / c.L) * (x_p * dn1 - moment_y)       # change of N2 − N3

@@ -181,16 +181,25 @@ class WalkerModel:
         rolling resistance is −μ·N_i·sign(rolling speed), zero at zero speed. ``step`` refines both
         at zero speed (stiction); this is the smooth right-hand side in between.
         """
+        qdd, forces, _, _ = self.contact_solution(q, qd, wrench_left, wrench_right, mode)
+        return qdd, forces[:2]
+
+    def contact_solution(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
+                         wrench_right: Sequence[float], mode: Mode = Mode(0)) -> tuple[np.ndarray, np.ndarray,
+                                                                                       np.ndarray, bool]:
+        """(q̈, the five contact forces (N), [N1, N2, N3] (N), planar) of ``accelerations``: N and q̈ solved
+        together (load transfer). ``planar`` False: no consistent planar state exists (the walker tips;
+        the wheel that lifts reports N = 0, ``integrator.transfer_solve``)."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
         loads = self._loads(q, wrench_left, wrench_right)
         t = terms.terms(self._c, q, qd)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
         directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in t.rows)
-        qdd, forces, _, _ = integrator.solve_loaded(self._c, q, qd, t, loads, sticking, directions)
+        qdd, forces, normal, planar = integrator.loaded(self._c, q, qd, t, loads, sticking, directions)
         if not math.isfinite(sum(qdd) + sum(forces)):
             raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
-        return np.array(qdd), np.array(forces[:2])
+        return np.array(qdd), np.array(forces), np.array(normal), bool(planar)
 
     def kinetic_energy(self, q: Sequence[float], qd: Sequence[float]) -> float:
         """½·q̇ᵀ·M(q)·q̇, J."""
