@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .contacts import limits, wheel_friction
 from .jit import kernel
 from .linalg import columns5, constrained_solve, dot4, factor4, project_velocity
-from .terms import com_kinematics, constants, inertia_moments, loads, shifted, terms
+from .terms import constants, inertia_moments, loads, loads_at, shifted, terms
 
 OK = 0
 """Status of a step: done."""
@@ -163,7 +165,7 @@ def fixed_forces(limit, directions) -> tuple:
 
 
 @kernel
-def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
+def solve_loaded(c, qd, t, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, limits): ``solve`` with the slipping contacts at the friction
     limits of normal forces that agree with the accelerations exactly.
 
@@ -173,12 +175,12 @@ def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
     <= 0 is lifted and carries no friction: it is dropped and the rest solved again; wheels are only
     ever dropped, so this ends after four solves at most (``test_model_exact_transfer.py``).
     """
-    qdd, forces, normal, _ = loaded(c, q, qd, t, load, sticking, directions)
+    qdd, forces, normal, _ = loaded(c, qd, t, load, sticking, directions)
     return qdd, forces, normal, limits(c.mu, c.mu_n, normal)
 
 
 @kernel
-def loaded(c, q, qd, t, load, sticking, directions) -> tuple:
+def loaded(c, qd, t, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, planar) of ``solve_loaded``; ``planar``: see ``transfer_solve``."""
     normal = load.normal
     mass_factor = factor4(t.mass)
@@ -187,11 +189,11 @@ def loaded(c, q, qd, t, load, sticking, directions) -> tuple:
         limit = limits(c.mu, c.mu_n, normal)
         qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
         return qdd, forces, normal, True
-    return transfer_solve(c, com_kinematics(c, q, qd), t, mass_factor, columns, load, qd, sticking, directions)
+    return transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions)
 
 
 @kernel
-def transfer_solve(c, kinematics, t, mass_factor, columns, load, qd, sticking, directions) -> tuple:
+def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -> tuple:
     """(q̈, forces, normal forces, planar) of ``solve_loaded`` with load transfer, by an active set of the
     wheels on the ground (each round drops the wheels whose N came out <= 0; at most four solves).
 
@@ -202,6 +204,7 @@ def transfer_solve(c, kinematics, t, mass_factor, columns, load, qd, sticking, d
     0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
     was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
     """
+    kinematics = t.kinematics
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
     base = shifted(c, kinematics, load.normal, k0x, k0y)           # N at q̈ = 0, N
     ux = shifted(c, kinematics, _ZERO3, 1.0, 0.0)                  # N per N·m of each inertial moment
@@ -321,14 +324,14 @@ def worst_breakaway(forces, sticking, limit, margin: float) -> int:
 
 
 @kernel
-def settle(c, q, t, load, qd, sticking, directions) -> tuple:
+def settle(c, t, load, qd, sticking, directions) -> tuple:
     """Release sticking contacts that need more than their break-away force, worst first.
 
     Returns (q̈, forces, sticking, directions, normal forces) of the settled configuration.
     """
     margin = 1.0 + c.breakaway_margin
     while True:
-        qdd, forces, normal, limit = solve_loaded(c, q, qd, t, load, sticking, directions)
+        qdd, forces, normal, limit = solve_loaded(c, qd, t, load, sticking, directions)
         worst = worst_breakaway(forces, sticking, limit, margin)
         if worst < 0:
             return qdd, forces, sticking, directions, normal
@@ -362,7 +365,8 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 def rate(c, q, qd, left, right, sticking, directions) -> tuple:
     """(q̈, holds) at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their
     limits); ``holds``: no sticking contact needs more than its break-away force there."""
-    qdd, forces, _, limit = solve_loaded(c, q, qd, terms(c, q, qd), loads(c, q, left, right), sticking, directions)
+    t = terms(c, q, qd)
+    qdd, forces, _, limit = solve_loaded(c, qd, t, loads_at(c, t.kinematics, left, right), sticking, directions)
     return qdd, worst_breakaway(forces, sticking, limit, 1.0 + c.breakaway_margin) < 0
 
 
@@ -435,9 +439,9 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
     normal, forces, sticking, directions = (0.0, 0.0, 0.0), _ZERO5, _NONE5, _ZERO5
     while True:
         h = min(h, dt - done)
-        load = loads(c, q, left, right)
-        limit = limits(c.mu, c.mu_n, load.normal)
         t = terms(c, q, qd)
+        load = loads_at(c, t.kinematics, left, right)
+        limit = limits(c.mu, c.mu_n, load.normal)
         sticking, directions = candidates(c, was_sticking, was_direction, must_stick, t.rows, qd, limit)
         v = qd
         newly = False
@@ -452,7 +456,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                 if substeps == 0:
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
-        qdd, step_forces, sticking, directions, step_normal = settle(c, q, t, load, v, sticking, directions)
+        qdd, step_forces, sticking, directions, step_normal = settle(c, t, load, v, sticking, directions)
         q_new, v_new, error, velocity_error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
         t_new = terms(c, q_new, v_new)
         energy_error, energy, energy_before = 0.0, 0.0, 0.0   # q̇ᵀ·M·δq̇: what the velocity error does to E, J
@@ -526,6 +530,16 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
 
 
 @kernel
+def step_pair(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
+    wrenches = np.empty(12)
+    for i in range(6):
+        wrenches[i] = left[i]
+        wrenches[6 + i] = right[i]
+    return step_packed(p, state, wrenches, dt, out)
+
+
+@kernel
 def slip_mode_bits(state) -> int:
     """The /walker/slip_mode byte of a packed state: bit 0 rear axle sliding, bit 1 caster sliding,
     bit 2 a wheel lifted (some N_i <= 0)."""
@@ -567,7 +581,7 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     limit = limits(c.mu, c.mu_n, load.normal)
     t = terms(c, pose, qd)
     sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
-    _, forces, normal, _ = solve_loaded(c, pose, qd, t, load, sticking, directions)
+    _, forces, normal, _ = solve_loaded(c, qd, t, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)
     out[26] = 0.0
 

@@ -31,6 +31,8 @@ class Terms(NamedTuple):
     """a_i(q), 5×4: slip velocity of contact i is a_i·q̇ (m/s)."""
     rows_dot_qd: tuple[float, ...]
     """ȧ_i·q̇, 5, m/s²: the velocity-product part of the contacts' slip acceleration."""
+    kinematics: tuple
+    """``com_kinematics`` at the same (q, q̇): its sines and cosines serve ``loads_at`` and the load transfer."""
 
 
 class Loads(NamedTuple):
@@ -152,15 +154,21 @@ def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
                    rel * (cd * xd - sd * yd) - (xc * sc + yc * cc) * thd_c * thd_w,
                    rear_dot,
                    rear_dot)
-    return Terms(mass, coupling, rows, rows_dot_qd)
+    return Terms(mass, coupling, rows, rows_dot_qd, (sw, cw, sc, cc, sd, cd, g1x, g1y, j2x, j2y, ex, ey,
+                                                     a1x, a1y, b2x, b2y))
 
 
 @kernel
 def loads(c: Constants, q: Sequence[float], left: Sequence[float], right: Sequence[float]) -> Loads:
     """Generalized handle forces and normal forces for the two handle wrenches (frame-1 axes)."""
     th_w, th_c = q[2], q[3]
-    sw, cw = math.sin(th_w), math.cos(th_w)
-    sc, cc = math.sin(th_c), math.cos(th_c)
+    return loads_at(c, (math.sin(th_w), math.cos(th_w), math.sin(th_c), math.cos(th_c)), left, right)
+
+
+@kernel
+def loads_at(c: Constants, kinematics: tuple, left: Sequence[float], right: Sequence[float]) -> Loads:
+    """``loads`` with sin, cos of θ_w and θ_c given (the first four of ``com_kinematics``)."""
+    sw, cw, sc, cc = kinematics[0], kinematics[1], kinematics[2], kinematics[3]
     m1, m2, u1, v1, u2, v2, xc, yc, lc = c.m1, c.m2, c.u1, c.v1, c.u2, c.v2, c.x_c, c.y_c, c.L_c
     track, xl, yl, h, g = c.L, c.x_lc, c.y_lc, c.h, c.g
     fx1, fy1, fz1, tx1, ty1, tz1 = left

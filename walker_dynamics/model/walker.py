@@ -196,7 +196,7 @@ class WalkerModel:
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
         directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in t.rows)
-        qdd, forces, normal, planar = integrator.loaded(self._c, q, qd, t, loads, sticking, directions)
+        qdd, forces, normal, planar = integrator.loaded(self._c, qd, t, loads, sticking, directions)
         if not math.isfinite(sum(qdd) + sum(forces)):
             raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
         return np.array(qdd), np.array(forces), np.array(normal), bool(planar)
@@ -229,17 +229,17 @@ class WalkerModel:
     def step(self, state: WalkerState, wrench_left: Sequence[float], wrench_right: Sequence[float],
              dt: float) -> WalkerState:
         """The state ``dt`` seconds later under constant handle wrenches (N, N·m, frame-1 axes)."""
-        wrenches = np.empty(12)
-        _fill(wrenches, 0, wrench_left, 'wrench_left')
-        _fill(wrenches, 6, wrench_right, 'wrench_right')
-        if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
-            raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
+        left, right = _wrench(wrench_left, 'wrench_left'), _wrench(wrench_right, 'wrench_right')
+        if type(dt) is not float or not 0.0 < dt < math.inf:
+            if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
+                raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
+            dt = float(dt)
         out = np.empty(integrator.STATE_SIZE)
-        status = integrator.step_packed(self.constants, state.packed, wrenches, float(dt), out)
+        status = integrator.step_pair(self.constants, state.packed, left, right, dt, out)
         if status == integrator.OK:
             return WalkerState(out)
         if status == integrator.BAD_INPUT:
-            for name, values in (('wrench_left', wrenches[:6]), ('wrench_right', wrenches[6:])):
+            for name, values in (('wrench_left', left), ('wrench_right', right)):
                 if not np.all(np.isfinite(values)):
                     raise NonFiniteInputError(f'{name} must be finite, got {tuple(values.tolist())!r}')
             raise NonFiniteInputError(f'state must be finite, got {state!r}')
@@ -251,12 +251,16 @@ class WalkerModel:
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
 
-def _fill(out: np.ndarray, offset: int, values: Sequence[float], name: str) -> None:
-    """out[offset:offset + 6] = values, or NonFiniteInputError naming ``name`` (finiteness: the kernel)."""
+def _wrench(values: Sequence[float], name: str) -> np.ndarray:
+    """``values`` as 6 contiguous float64 (itself if it already is), or NonFiniteInputError naming ``name``
+    (finiteness: the kernel)."""
+    if type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (6,) \
+            and values.flags.c_contiguous:
+        return values
     try:
         if len(values) != 6:
             raise NonFiniteInputError(f'{name} must have 6 entries, got {len(values)}')
-        out[offset:offset + 6] = values
+        return np.ascontiguousarray(values, dtype=np.float64).reshape(6)
     except (TypeError, ValueError) as error:
         if isinstance(error, NonFiniteInputError):
             raise
