@@ -111,7 +111,7 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
         from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
         model = WalkerModel(WalkerParams.from_yaml(%r))
         state = model.step(model.initial_state(), [0, 10, 0, 0, 0, 0], [0, 10, 0, 0, 0, 0], 0.005)
-        stats = integrator.step_packed.stats
+        stats = integrator.step_pair.stats
         print(jit.CACHE_DIR, sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))
     ''' % str(REPO / 'config' / 'walker.yaml'))
     env = {**os.environ, 'PYTHONPATH': str(install), 'XDG_CACHE_HOME': str(cache)}
