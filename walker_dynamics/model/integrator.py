@@ -29,8 +29,8 @@ import numpy as np
 
 from .contacts import limits, wheel_friction
 from .jit import kernel
-from .linalg import columns5, constrained_solve, dot4, factor4, project_velocity
-from .terms import constants, inertia_moments, loads, loads_at, shifted, terms
+from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
+from .terms import constants, inertia_moments, loads, loads_at, terms, transfer_columns
 
 OK = 0
 """Status of a step: done."""
@@ -63,7 +63,6 @@ sticking flags as 0/1 (16:21), friction directions (21:26), sub-steps of the ste
 _NONE5 = (False, False, False, False, False)
 _ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @kernel
@@ -206,9 +205,10 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     """
     kinematics = t.kinematics
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
-    base = shifted(c, kinematics, load.normal, k0x, k0y)           # N at q̈ = 0, N
-    ux = shifted(c, kinematics, _ZERO3, 1.0, 0.0)                  # N per N·m of each inertial moment
-    uy = shifted(c, kinematics, _ZERO3, 0.0, 1.0)
+    ux, uy = transfer_columns(c, kinematics)                      # N per N·m of each inertial moment
+    normal = load.normal
+    base = (normal[0] + ux[0] * k0x + uy[0] * k0y, normal[1] + ux[1] * k0x + uy[1] * k0y,
+            normal[2] + ux[2] * k0x + uy[2] * k0y)               # N at q̈ = 0, N
     on = (True, True, True)
     lifting = -1
     for _ in range(4):                                  # the set shrinks every round: four solves at most
@@ -230,7 +230,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
     qdd, forces, _, _ = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
                                 _ZERO4, _ZERO4, base, ux, uy, clamped)
-    normal = shifted(c, kinematics, base, dot4(kx, qdd), dot4(ky, qdd))
+    mx, my = dot4(kx, qdd), dot4(ky, qdd)
+    normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
     normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
               0.0 if lifting == 2 else normal[2])
     return qdd, forces, normal, False
@@ -251,20 +252,19 @@ def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky
     q̈ = x0 + Yx·δx + Yy·δy (x0: friction at ``base``; Y: the KKT response to the friction that a unit
     moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
     right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
-    x0, f0 = factored(c, t, mass_factor, columns, handle, qd, sticking,
-                      fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
+    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
+    cp, rd = t.coupling, t.rows_dot_qd
     bx = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, ux, on), directions))
     by = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, uy, on), directions))
-    yx, lx, yy, ly = _ZERO4, _ZERO5, _ZERO4, _ZERO5
-    if bx != _ZERO4:
-        yx, lx = constrained_solve(mass_factor, columns, bx, t.rows, sticking, _ZERO5, c.regularization)
-    if by != _ZERO4:
-        yy, ly = constrained_solve(mass_factor, columns, by, t.rows, sticking, _ZERO5, c.regularization)
+    x0, f0, yx, lx, yy, ly = constrained_solve3(mass_factor, columns, (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3]),
+                                                bx, by, t.rows, sticking, (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4]),
+                                                c.regularization)
     a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
     a10, a11 = -dot4(ky, yx), 1.0 - dot4(ky, yy)
     det = a00 * a11 - a01 * a10
     e0, e1 = dot4(kx, x0), dot4(ky, x0)
-    dx, dy = (a11 * e0 - a01 * e1) / det, (a00 * e1 - a10 * e0) / det
+    inverse = 1.0 / det
+    dx, dy = (a11 * e0 - a01 * e1) * inverse, (a00 * e1 - a10 * e0) * inverse
     qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
            x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
     normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])

@@ -16,6 +16,7 @@ from .jit import kernel
 
 NAN = math.nan
 _NAN10 = (NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN)
+_ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 class SingularSystemError(ArithmeticError):
@@ -99,6 +100,54 @@ def constrained_solve(mass_factor, columns, rhs, rows, active, targets, regulari
         if active[i]:
             x = axpy4(forces[i], columns[i], x)
     return x, forces
+
+
+@kernel
+def constrained_solve3(mass_factor, columns, rhs, b1, b2, rows, active, targets, regularization: float) -> tuple:
+    """(x, f, y1, g1, y2, g2): ``constrained_solve`` of ``rhs`` (with ``targets``) and of b1, b2 (targets 0)
+    at once; with one or two active rows (a moving walker) they share one Schur complement."""
+    k, first, second = 0, -1, -1
+    for i in range(5):
+        if active[i]:
+            if k == 0:
+                first = i
+            elif k == 1:
+                second = i
+            k += 1
+    if k > 2:
+        x, f = constrained_solve(mass_factor, columns, rhs, rows, active, targets, regularization)
+        y1, g1 = constrained_solve(mass_factor, columns, b1, rows, active, _ZERO5, regularization)
+        y2, g2 = constrained_solve(mass_factor, columns, b2, rows, active, _ZERO5, regularization)
+        return x, f, y1, g1, y2, g2
+    x, y1, y2 = solve4(mass_factor, rhs), solve4(mass_factor, b1), solve4(mass_factor, b2)
+    if k == 0:
+        return x, _ZERO5, y1, _ZERO5, y2, _ZERO5
+    if k == 1:
+        r0, c0 = rows[first], columns[first]
+        s00 = dot4(r0, c0)
+        s00 += regularization * s00
+        inverse = 1.0 / s00 if s00 > 0.0 else NAN
+        f0 = (targets[first] - dot4(r0, x)) * inverse
+        h0, j0 = -dot4(r0, y1) * inverse, -dot4(r0, y2) * inverse
+        return (axpy4(f0, c0, x), _placed(first, f0, -1, 0.0), axpy4(h0, c0, y1), _placed(first, h0, -1, 0.0),
+                axpy4(j0, c0, y2), _placed(first, j0, -1, 0.0))
+    r0, r1 = rows[first], rows[second]
+    c0, c1 = columns[first], columns[second]
+    s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
+    eps = regularization * 0.5 * (s00 + s11)
+    s00 += eps
+    s11 += eps
+    det = s00 * s11 - s01 * s01
+    inverse = 1.0 / det if det > 0.0 else NAN
+    e0, e1 = targets[first] - dot4(r0, x), targets[second] - dot4(r1, x)
+    f0, f1 = (s11 * e0 - s01 * e1) * inverse, (s00 * e1 - s01 * e0) * inverse
+    e0, e1 = -dot4(r0, y1), -dot4(r1, y1)
+    h0, h1 = (s11 * e0 - s01 * e1) * inverse, (s00 * e1 - s01 * e0) * inverse
+    e0, e1 = -dot4(r0, y2), -dot4(r1, y2)
+    j0, j1 = (s11 * e0 - s01 * e1) * inverse, (s00 * e1 - s01 * e0) * inverse
+    return (axpy4(f1, c1, axpy4(f0, c0, x)), _placed(first, f0, second, f1),
+            axpy4(h1, c1, axpy4(h0, c0, y1)), _placed(first, h0, second, h1),
+            axpy4(j1, c1, axpy4(j0, c0, y2)), _placed(first, j0, second, j1))
 
 
 @kernel

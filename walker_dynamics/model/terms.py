@@ -210,7 +210,10 @@ def transferred(c: Constants, kinematics: tuple, qdd: Sequence[float],
                 normal: tuple[float, float, float]) -> tuple[float, float, float]:
     """``load_transfer`` with ``kinematics = com_kinematics(c, q, q̇)`` given."""
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
-    return shifted(c, kinematics, normal, dot4(kx, qdd) + k0x, dot4(ky, qdd) + k0y)
+    ux, uy = transfer_columns(c, kinematics)
+    mx, my = dot4(kx, qdd) + k0x, dot4(ky, qdd) + k0y
+    return (normal[0] + ux[0] * mx + uy[0] * my, normal[1] + ux[1] * mx + uy[1] * my,
+            normal[2] + ux[2] * mx + uy[2] * my)
 
 
 @kernel
@@ -232,12 +235,12 @@ def inertia_moments(c: Constants, kinematics: tuple) -> tuple:
 
 
 @kernel
-def shifted(c: Constants, kinematics: tuple, normal: tuple[float, float, float], moment_x: float,
-            moment_y: float) -> tuple[float, float, float]:
-    """``normal`` (N) with the inertial moments (N·m, ``inertia_moments``) added to both tipping balances:
-    N1 carries moment_x over the caster contact's arm y_p; N2 − N3 the rest about frame-1 y."""
+def transfer_columns(c: Constants, kinematics: tuple) -> tuple:
+    """(ux, uy): the change of (N1, N2, N3) per N·m of the inertial moments about the rear axle (moment_x)
+    and about frame-1 y (moment_y) of ``inertia_moments``, 1/m. N1 carries moment_x over the caster
+    contact's arm y_p; N2 − N3 the rest about frame-1 y (the balances of ``loads``); N1 + N2 + N3 stays."""
     sc, cc = kinematics[2], kinematics[3]
     x_p, y_p = c.x_c + c.L_c * sc, c.y_c + c.L_c * cc
-    dn1 = -moment_x / y_p
-    ddiff = (2.0 / c.L) * (x_p * dn1 - moment_y)       # change of N2 − N3
-    return (normal[0] + dn1, normal[1] + 0.5 * (-dn1 + ddiff), normal[2] + 0.5 * (-dn1 - ddiff))
+    dn1 = -1.0 / y_p
+    across = 1.0 / c.L                      # half of 2/L: N2 and N3 each take half of the change of N2 − N3
+    return ((dn1, -0.5 * dn1 + across * x_p * dn1, -0.5 * dn1 - across * x_p * dn1), (0.0, -across, across))
