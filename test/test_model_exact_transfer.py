@@ -4,14 +4,20 @@ active set of the wheels on the ground, instead of iterating between them (which
 friction fed back on its own normal force faster than it was damped)."""
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState, contacts, integrator, terms
+from walker_dynamics.model import (Mode, NonFiniteStateError, WalkerModel, WalkerParams, WalkerState, contacts,
+                                   integrator, terms)
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
+"""the shipped parameters (z1 = 0.45 m, z2 = 0.08 m)."""
 
 ISSUE_PARAMS = dict(m1=9.995346, u1=0.010261, v1=0.293892, I1=1.037248, m2=0.504365, u2=0.003374,
                     v2=0.00328, I2=0.000433, L=0.354821, x_c=-0.01439, y_c=0.626737, L_c=0.035059,
@@ -70,8 +76,10 @@ PARAMS = st.fixed_dictionaries(dict(
     u2=st.floats(-0.03, 0.03), v2=st.floats(-0.01, 0.01), L=st.floats(0.3, 0.7), x_c=st.floats(-0.05, 0.05),
     y_c=st.floats(0.3, 0.7), L_c=st.floats(0.015, 0.08), x_lc=st.floats(0.1, 0.3), y_lc=st.floats(-0.1, 0.25),
     h=st.floats(0.5, 1.0), mu=st.floats(0.0, 0.1), mu_n=st.floats(0.0, 1.2), k=st.floats(0.0, 0.02),
-    z1=st.floats(0.0, 0.8), z2=st.floats(0.0, 0.8), extra1=st.floats(0.05, 1.5), extra2=st.floats(1e-4, 3e-3)))
-"""Walkers far beyond real ones: COM heights up to 0.8 m, μ_n up to 1.2, narrow tracks, short wheelbases."""
+    z1=st.floats(0.0, 0.8), z2=st.floats(0.0, 0.8), extra1=st.floats(0.05, 1.5),
+    extra2=st.floats(1e-4, 3e-3))).filter(lambda values: max(values['z1'], values['z2']) <= values['h'])
+"""Walkers far beyond real ones: COM heights up to 0.8 m (never above the handles, z <= h), μ_n up to 1.2,
+narrow tracks, short wheelbases."""
 ANGLE = st.floats(-math.pi, math.pi)
 STATE = st.tuples(st.floats(-2, 2), st.floats(-2, 2), ANGLE, ANGLE)
 RATE = st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-2.0, 2.0), st.floats(-6.0, 6.0))
@@ -226,13 +234,15 @@ def test_the_exact_solve_is_the_fixed_point_wherever_that_converges(seed):
     rng = np.random.default_rng(seed)
     compared = 0
     for _ in range(100):
-        p = walker(dict(m1=rng.uniform(4, 16), u1=rng.uniform(-.06, .06), v1=rng.uniform(0, .35),
-                        m2=rng.uniform(.2, 1), u2=rng.uniform(-.03, .03), v2=rng.uniform(-.01, .01),
-                        L=rng.uniform(.3, .7), x_c=rng.uniform(-.05, .05), y_c=rng.uniform(.3, .7),
-                        L_c=rng.uniform(.015, .08), x_lc=rng.uniform(.1, .3), y_lc=rng.uniform(-.1, .25),
-                        h=rng.uniform(.5, 1), mu=rng.uniform(0, .1), mu_n=rng.uniform(0, 1.2), k=rng.uniform(0, .02),
-                        z1=rng.uniform(0, .8), z2=rng.uniform(0, .2), extra1=rng.uniform(.05, 1.5),
-                        extra2=rng.uniform(1e-4, 3e-3)))
+        values = dict(m1=rng.uniform(4, 16), u1=rng.uniform(-.06, .06), v1=rng.uniform(0, .35),
+                      m2=rng.uniform(.2, 1), u2=rng.uniform(-.03, .03), v2=rng.uniform(-.01, .01),
+                      L=rng.uniform(.3, .7), x_c=rng.uniform(-.05, .05), y_c=rng.uniform(.3, .7),
+                      L_c=rng.uniform(.015, .08), x_lc=rng.uniform(.1, .3), y_lc=rng.uniform(-.1, .25),
+                      h=rng.uniform(.5, 1), mu=rng.uniform(0, .1), mu_n=rng.uniform(0, 1.2), k=rng.uniform(0, .02),
+                      z1=rng.uniform(0, .8), z2=rng.uniform(0, .2), extra1=rng.uniform(.05, 1.5),
+                      extra2=rng.uniform(1e-4, 3e-3))
+        values['z1'] *= min(0.8, values['h']) / 0.8                  # uniform in [0, min(0.8, h)]: z <= h
+        p = walker(values)
         q = [*rng.uniform(-2, 2, 2), *rng.uniform(-math.pi, math.pi, 2)]
         qd = list(rng.uniform(-1, 1, 4) * [1.0, 1.0, 1.0, 3.0])
         left, right = (list(rng.uniform(-1, 1, 6) * [30, 30, 30, 2, 2, 2]) for _ in range(2))
@@ -246,3 +256,27 @@ def test_the_exact_solve_is_the_fixed_point_wherever_that_converges(seed):
             np.testing.assert_allclose(new, before, rtol=1e-9, atol=1e-6)
         compared += 1
     assert compared >= 30
+
+
+@pytest.mark.parametrize('k', [1e5, 1e9])
+def test_a_stiff_swivel_damping_diverges_cleanly_instead_of_running_away(k):
+    """The shipped walker (z1 = 0.45, z2 = 0.08 m) with a swivel damping k (N·m·s/rad) far too stiff for
+    RK3 even at dt/4096, pushed for 25 ms: each step raises NonFiniteStateError (the caller keeps its
+    state) or gives a bounded state that the push could reach. Failed before: the sub-steps of dt/4096 were
+    accepted whatever their error; the contacts sticking again reset the runaway velocities while the
+    positions kept it: q ≈ 1e131–1e144 m, finite, with no error."""
+    model = WalkerModel(dataclasses.replace(WalkerParams.from_yaml(CONFIG), k=k))
+    state = model.initial_state()
+    push = [0.0, 4.0, -20.0, 0.0, 0.0, 0.0]
+    dt, steps = 0.0025, 10
+    force = 2.0 * push[1]                                         # N forward, both handles
+    work = (force * dt * steps) ** 2 / (2.0 * model.params.m)     # J: F·s of the free mass, no friction
+    for _ in range(steps):
+        try:
+            after = model.step(state, push, push, dt)
+        except NonFiniteStateError:
+            continue                                              # the state before is the caller's
+        state = after
+        assert np.all(np.isfinite(state.packed))
+        assert np.max(np.abs(state.q[:2])) < 1.0 and np.max(np.abs(state.qd)) < 10.0
+        assert model.kinetic_energy(state.q, state.qd) <= work * (1.0 + 1e-6) + 1e-9

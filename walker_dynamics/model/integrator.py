@@ -11,7 +11,9 @@ Three checks make the step safe at every force the runner admits:
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
   ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL``, or would change the kinetic energy by more than
   ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE| + ``ENERGY_RTOL``·E, is done as two halves (recursively,
-  down to dt/2^MAX_HALVINGS);
+  down to dt/2^MAX_HALVINGS); a sub-step of dt/2^MAX_HALVINGS that still fails these two checks is not
+  resolved (a stiff parameter such as a huge swivel damping k, or an absurd wrench): the step diverged,
+  rather than accepting a wrong sub-step whose garbage positions the contact logic would hide;
 - **its contact configuration**: a sticking contact that would need more than its break-away force at
   the step's midpoint or end splits the step the same way, so it breaks away near where it must;
 - **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
@@ -37,7 +39,8 @@ OK = 0
 BAD_INPUT = 1
 """Status of a step: a wrench, the state or dt is not finite."""
 DIVERGED = 2
-"""Status of a step: the result is not finite (absurd input or a singular system); nothing changed."""
+"""Status of a step: the result is not finite or not resolved at dt/2^MAX_HALVINGS (absurd input, a stiff
+parameter or a singular system); nothing changed."""
 
 ERROR_RTOL = 1e-3
 """relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
@@ -49,7 +52,7 @@ own energy change and ENERGY_RTOL of the energy) is split: a passive walker must
 ENERGY_RTOL = 1e-8
 """relative to the kinetic energy: the energy check's share that grows with the walker's speed."""
 MAX_HALVINGS = 12
-"""a step is split down to dt/2^12 at most (then accepted as it is)."""
+"""a step is split down to dt/2^12 at most (there its error must be within bounds, or the step diverged)."""
 DET_MIN = 0.05
 """det(I − G) of the load transfer's friction feedback (``coupled``) at or below which the walker has no
 planar state: the normal forces would amplify their own friction by 1/DET_MIN or more (it tips)."""
@@ -372,11 +375,12 @@ def rate(c, q, qd, left, right, sticking, directions) -> tuple:
 
 @kernel
 def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
-    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio).
+    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio, velocity
+    error, holds).
 
-    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate, or infinite when a sticking
-    contact would need more than its break-away force at the midpoint or the end: the configuration
-    frozen at the start does not hold for the whole step.
+    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate; ``holds`` is False when a
+    sticking contact would need more than its break-away force at the midpoint or the end: the
+    configuration frozen at the start does not hold for the whole step.
     """
     half = 0.5 * h
     q2 = (q[0] + half * qd[0], q[1] + half * qd[1], q[2] + half * qd[2], q[3] + half * qd[3])
@@ -392,13 +396,13 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
              q[2] + w * (qd[2] + 4.0 * v2[2] + v3[2]), q[3] + w * (qd[3] + 4.0 * v2[3] + v3[3]))
     qd_new = (qd[0] + w * (qdd[0] + 4.0 * a2[0] + a3[0]), qd[1] + w * (qdd[1] + 4.0 * a2[1] + a3[1]),
               qd[2] + w * (qdd[2] + 4.0 * a2[2] + a3[2]), qd[3] + w * (qdd[3] + 4.0 * a2[3] + a3[3]))
-    ratio = 0.0 if holds2 and holds3 else math.inf
+    ratio = 0.0
     error = (w * (qdd[0] - 2.0 * a2[0] + a3[0]), w * (qdd[1] - 2.0 * a2[1] + a3[1]),
              w * (qdd[2] - 2.0 * a2[2] + a3[2]), w * (qdd[3] - 2.0 * a2[3] + a3[3]))
     for i in range(4):
         bound = ERROR_ATOL + ERROR_RTOL * max(abs(qd[i]), abs(qd_new[i]))
         ratio = max(ratio, abs(error[i]) / bound)
-    return q_new, qd_new, ratio, error
+    return q_new, qd_new, ratio, error, holds2 and holds3
 
 
 @kernel
@@ -425,6 +429,9 @@ def reversal(t_start, qd_start, t_end, qd_end, sticking, directions) -> tuple:
 @kernel
 def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tuple:
     """The state dt later: (q, q̇, normal forces, contact forces, sticking, directions, substeps).
+
+    substeps is −1 when a sub-step of dt/2^MAX_HALVINGS still fails the error or energy check: the
+    step is not resolved (the other numbers are those of the last accepted sub-step; do not use them).
 
     The normal and contact forces are those of the step's start (of its first sub-step); the flags
     and directions, the contact memory of the next step, those of the configuration it ended in.
@@ -457,7 +464,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
         qdd, step_forces, sticking, directions, step_normal = settle(c, t, load, v, sticking, directions)
-        q_new, v_new, error, velocity_error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
+        q_new, v_new, error, velocity_error, holds = kutta(c, q, v, qdd, left, right, sticking, directions, h)
         t_new = terms(c, q_new, v_new)
         energy_error, energy, energy_before = 0.0, 0.0, 0.0   # q̇ᵀ·M·δq̇: what the velocity error does to E, J
         for i in range(4):
@@ -465,11 +472,14 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             energy += 0.5 * v_new[i] * dot4(t_new.mass[i], v_new)
             energy_before += 0.5 * v[i] * dot4(t.mass[i], v)
         energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy - energy_before) + ENERGY_RTOL * energy
-        if not (error <= 1.0 and abs(energy_error) <= energy_bound) and h > h_min:
+        resolved = error <= 1.0 and abs(energy_error) <= energy_bound
+        if not (resolved and holds) and h > h_min:
             h *= 0.5                                    # too coarse (or not finite): halve and retry
             reversing = -1
             shortenings = 0
             continue
+        if not resolved:                                # wrong even at h_min: never accept it
+            return q, qd, normal, forces, sticking, directions, -1
         fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
         if contact >= 0 and h > h_min and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
             h = max(h * fraction, h_min)   # stop where the slip reverses (secant steps from the late side)
@@ -517,7 +527,7 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
     q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
                                                                     left, right, dt)
-    check = 0.0
+    check = 0.0 if substeps > 0 else math.nan
     for i in range(4):
         check += q[i] + qd[i]
     for i in range(5):
