@@ -11,7 +11,9 @@ Three checks make the step safe at every force the runner admits:
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
   ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL``, or would change the kinetic energy by more than
   ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE| + ``ENERGY_RTOL``·E, is done as two halves (recursively,
-  down to dt/2^MAX_HALVINGS);
+  down to dt/2^MAX_HALVINGS); a sub-step of dt/2^MAX_HALVINGS that still fails these two checks is not
+  resolved (a stiff parameter such as a huge swivel damping k, or an absurd wrench): the step diverged,
+  rather than accepting a wrong sub-step whose garbage positions the contact logic would hide;
 - **its contact configuration**: a sticking contact that would need more than its break-away force at
   the step's midpoint or end splits the step the same way, so it breaks away near where it must;
 - **friction never does positive work**: a slipping contact whose slip speed would reverse inside the
@@ -25,17 +27,20 @@ from __future__ import annotations
 
 import math
 
-from .contacts import limits
+import numpy as np
+
+from .contacts import limits, wheel_friction
 from .jit import kernel
-from .linalg import columns5, constrained_solve, dot4, factor4, project_velocity
-from .terms import com_kinematics, constants, loads, terms, transferred
+from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
+from .terms import constants, inertia_moments, loads, loads_at, terms, transfer_columns
 
 OK = 0
 """Status of a step: done."""
 BAD_INPUT = 1
 """Status of a step: a wrench, the state or dt is not finite."""
 DIVERGED = 2
-"""Status of a step: the result is not finite (absurd input or a singular system); nothing changed."""
+"""Status of a step: the result is not finite or not resolved at dt/2^MAX_HALVINGS (absurd input, a stiff
+parameter or a singular system); nothing changed."""
 
 ERROR_RTOL = 1e-3
 """relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
@@ -47,11 +52,10 @@ own energy change and ENERGY_RTOL of the energy) is split: a passive walker must
 ENERGY_RTOL = 1e-8
 """relative to the kinetic energy: the energy check's share that grows with the walker's speed."""
 MAX_HALVINGS = 12
-"""a step is split down to dt/2^12 at most (then accepted as it is)."""
-LOAD_TOLERANCE = 1e-7
-"""N: normal forces and accelerations agree to this (load transfer, z1 or z2 > 0); the balance then holds to 1e-6 N."""
-LOAD_ITERATIONS = 60
-"""fixed-point iterations at most between normal forces and accelerations."""
+"""a step is split down to dt/2^12 at most (there its error must be within bounds, or the step diverged)."""
+DET_MIN = 0.05
+"""det(I − G) of the load transfer's friction feedback (``coupled``) at or below which the walker has no
+planar state: the normal forces would amplify their own friction by 1/DET_MIN or more (it tips)."""
 MAX_SHORTENINGS = 6
 """secant steps at most towards a slip reversal inside one sub-step."""
 
@@ -115,8 +119,13 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 @kernel
 def applied(c, t, handle, qd, sticking, fixed) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    r0, r1, r2, r3 = handle
-    r3 -= c.k * qd[3]
+    return accumulated((handle[0], handle[1], handle[2], handle[3] - c.k * qd[3]), t, sticking, fixed)
+
+
+@kernel
+def accumulated(start, t, sticking, fixed) -> tuple:
+    """``start`` (4) plus the generalized force of the slipping contacts' forces ``fixed``, N / N·m."""
+    r0, r1, r2, r3 = start
     for i in range(5):
         f = fixed[i]
         if not sticking[i] and f != 0.0:
@@ -158,33 +167,117 @@ def fixed_forces(limit, directions) -> tuple:
 
 
 @kernel
-def solve_loaded(c, q, qd, t, load, sticking, directions) -> tuple:
+def solve_loaded(c, qd, t, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, limits): ``solve`` with the slipping contacts at the friction
-    limits of normal forces that agree with the accelerations (to LOAD_TOLERANCE).
+    limits of normal forces that agree with the accelerations exactly.
 
-    Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load`` and
-    this is one solve. With it, N depends on q̈ (``terms.load_transfer``) and q̈ on N through the
-    friction limits: a fixed-point iteration, which contracts by about μ·z/L per round. It stops
-    at the first N whose q̈ moves it by LOAD_TOLERANCE or less (rolling: two solves).
+    Without load transfer (z1 = z2 = 0) the normal forces are the quasi-static ones of ``load``: one
+    solve. With it, N is affine in q̈ (``terms.inertia_moments``) and q̈ affine in N (the friction
+    limits of the wheels on the ground): ``coupled`` solves both at once. A wheel whose N comes out
+    <= 0 is lifted and carries no friction: it is dropped and the rest solved again; wheels are only
+    ever dropped, so this ends after four solves at most (``test_model_exact_transfer.py``).
     """
+    qdd, forces, normal, _ = loaded(c, qd, t, load, sticking, directions)
+    return qdd, forces, normal, limits(c.mu, c.mu_n, normal)
+
+
+@kernel
+def loaded(c, qd, t, load, sticking, directions) -> tuple:
+    """(q̈, contact forces, normal forces, planar) of ``solve_loaded``; ``planar``: see ``transfer_solve``."""
     normal = load.normal
-    limit = limits(c.mu, c.mu_n, normal)
     mass_factor = factor4(t.mass)
     columns = columns5(mass_factor, t.rows, sticking)
-    qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
     if c.z1 == 0.0 and c.z2 == 0.0:
-        return qdd, forces, normal, limit
-    kinematics = com_kinematics(c, q, qd)
-    for _ in range(LOAD_ITERATIONS):
-        moved = transferred(c, kinematics, qdd, load.normal)
-        change = max(abs(moved[0] - normal[0]), max(abs(moved[1] - normal[1]), abs(moved[2] - normal[2])))
-        if not change > LOAD_TOLERANCE:
-            break
-        normal = moved
         limit = limits(c.mu, c.mu_n, normal)
-        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking,
-                               fixed_forces(limit, directions))
-    return qdd, forces, normal, limit
+        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
+        return qdd, forces, normal, True
+    return transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions)
+
+
+@kernel
+def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -> tuple:
+    """(q̈, forces, normal forces, planar) of ``solve_loaded`` with load transfer, by an active set of the
+    wheels on the ground (each round drops the wheels whose N came out <= 0; at most four solves).
+
+    ``planar`` is False where no consistent planar state exists: the walker tips. That is where the
+    transfer's own friction feedback has a gain near or above 1 (det(I − G) <= DET_MIN), or where a
+    dropped wheel, without friction, would press on the ground again. Then q̈ and the forces are
+    those of the friction of the loads before the walker's own acceleration (N at q̈ = 0, clamped at
+    0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
+    was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
+    """
+    kinematics = t.kinematics
+    kx, ky, k0x, k0y = inertia_moments(c, kinematics)
+    ux, uy = transfer_columns(c, kinematics)                      # N per N·m of each inertial moment
+    normal = load.normal
+    base = (normal[0] + ux[0] * k0x + uy[0] * k0y, normal[1] + ux[1] * k0x + uy[1] * k0y,
+            normal[2] + ux[2] * k0x + uy[2] * k0y)               # N at q̈ = 0, N
+    on = (True, True, True)
+    lifting = -1
+    for _ in range(4):                                  # the set shrinks every round: four solves at most
+        qdd, forces, normal, det = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
+                                           kx, ky, base, ux, uy, on)
+        kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
+        if not det > DET_MIN or kept == on:
+            break
+        if lifting < 0:
+            lifting = 0 if not kept[0] else (1 if not kept[1] else 2)
+        on = kept
+    planar = det > DET_MIN and kept == on
+    for j in range(3):
+        planar = planar and (on[j] or not normal[j] > 0.0)
+    if planar:
+        return qdd, forces, normal, True
+    if lifting < 0:
+        lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
+    clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
+    qdd, forces, _, _ = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
+                                _ZERO4, _ZERO4, base, ux, uy, clamped)
+    mx, my = dot4(kx, qdd), dot4(ky, qdd)
+    normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
+    normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
+              0.0 if lifting == 2 else normal[2])
+    return qdd, forces, normal, False
+
+
+@kernel
+def wheel_limits(mu: float, mu_n: float, normal, on) -> tuple:
+    """The friction limits (N) with only the wheels ``on`` carrying friction, linear in ``normal``."""
+    return wheel_friction(mu, mu_n, normal[0] if on[0] else 0.0, normal[1] if on[1] else 0.0,
+                          normal[2] if on[2] else 0.0)
+
+
+@kernel
+def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky, base, ux, uy, on) -> tuple:
+    """(q̈, forces, normal forces, det): the KKT system and N = base + ux·δx + uy·δy, δ = (kx·q̈, ky·q̈),
+    solved together with the wheels ``on`` carrying friction (linear in N).
+
+    q̈ = x0 + Yx·δx + Yy·δy (x0: friction at ``base``; Y: the KKT response to the friction that a unit
+    moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
+    right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
+    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
+    cp, rd = t.coupling, t.rows_dot_qd
+    bx = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, ux, on), directions))
+    by = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, uy, on), directions))
+    x0, f0, yx, lx, yy, ly = constrained_solve3(mass_factor, columns, (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3]),
+                                                bx, by, t.rows, sticking, (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4]),
+                                                c.regularization)
+    a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
+    a10, a11 = -dot4(ky, yx), 1.0 - dot4(ky, yy)
+    det = a00 * a11 - a01 * a10
+    e0, e1 = dot4(kx, x0), dot4(ky, x0)
+    inverse = 1.0 / det
+    dx, dy = (a11 * e0 - a01 * e1) * inverse, (a00 * e1 - a10 * e0) * inverse
+    qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
+           x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
+    normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])
+    slid = fixed_forces(wheel_limits(c.mu, c.mu_n, normal, on), directions)
+    forces = (f0[0] + dx * lx[0] + dy * ly[0] if sticking[0] else slid[0],
+              f0[1] + dx * lx[1] + dy * ly[1] if sticking[1] else slid[1],
+              f0[2] + dx * lx[2] + dy * ly[2] if sticking[2] else slid[2],
+              f0[3] + dx * lx[3] + dy * ly[3] if sticking[3] else slid[3],
+              f0[4] + dx * lx[4] + dy * ly[4] if sticking[4] else slid[4])
+    return qdd, forces, normal, det
 
 
 @kernel
@@ -234,14 +327,14 @@ def worst_breakaway(forces, sticking, limit, margin: float) -> int:
 
 
 @kernel
-def settle(c, q, t, load, qd, sticking, directions) -> tuple:
+def settle(c, t, load, qd, sticking, directions) -> tuple:
     """Release sticking contacts that need more than their break-away force, worst first.
 
     Returns (q̈, forces, sticking, directions, normal forces) of the settled configuration.
     """
     margin = 1.0 + c.breakaway_margin
     while True:
-        qdd, forces, normal, limit = solve_loaded(c, q, qd, t, load, sticking, directions)
+        qdd, forces, normal, limit = solve_loaded(c, qd, t, load, sticking, directions)
         worst = worst_breakaway(forces, sticking, limit, margin)
         if worst < 0:
             return qdd, forces, sticking, directions, normal
@@ -275,17 +368,19 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 def rate(c, q, qd, left, right, sticking, directions) -> tuple:
     """(q̈, holds) at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their
     limits); ``holds``: no sticking contact needs more than its break-away force there."""
-    qdd, forces, _, limit = solve_loaded(c, q, qd, terms(c, q, qd), loads(c, q, left, right), sticking, directions)
+    t = terms(c, q, qd)
+    qdd, forces, _, limit = solve_loaded(c, qd, t, loads_at(c, t.kinematics, left, right), sticking, directions)
     return qdd, worst_breakaway(forces, sticking, limit, 1.0 + c.breakaway_margin) < 0
 
 
 @kernel
 def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
-    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio).
+    """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio, velocity
+    error, holds).
 
-    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate, or infinite when a sticking
-    contact would need more than its break-away force at the midpoint or the end: the configuration
-    frozen at the start does not hold for the whole step.
+    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate; ``holds`` is False when a
+    sticking contact would need more than its break-away force at the midpoint or the end: the
+    configuration frozen at the start does not hold for the whole step.
     """
     half = 0.5 * h
     q2 = (q[0] + half * qd[0], q[1] + half * qd[1], q[2] + half * qd[2], q[3] + half * qd[3])
@@ -301,13 +396,13 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
              q[2] + w * (qd[2] + 4.0 * v2[2] + v3[2]), q[3] + w * (qd[3] + 4.0 * v2[3] + v3[3]))
     qd_new = (qd[0] + w * (qdd[0] + 4.0 * a2[0] + a3[0]), qd[1] + w * (qdd[1] + 4.0 * a2[1] + a3[1]),
               qd[2] + w * (qdd[2] + 4.0 * a2[2] + a3[2]), qd[3] + w * (qdd[3] + 4.0 * a2[3] + a3[3]))
-    ratio = 0.0 if holds2 and holds3 else math.inf
+    ratio = 0.0
     error = (w * (qdd[0] - 2.0 * a2[0] + a3[0]), w * (qdd[1] - 2.0 * a2[1] + a3[1]),
              w * (qdd[2] - 2.0 * a2[2] + a3[2]), w * (qdd[3] - 2.0 * a2[3] + a3[3]))
     for i in range(4):
         bound = ERROR_ATOL + ERROR_RTOL * max(abs(qd[i]), abs(qd_new[i]))
         ratio = max(ratio, abs(error[i]) / bound)
-    return q_new, qd_new, ratio, error
+    return q_new, qd_new, ratio, error, holds2 and holds3
 
 
 @kernel
@@ -335,6 +430,9 @@ def reversal(t_start, qd_start, t_end, qd_end, sticking, directions) -> tuple:
 def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tuple:
     """The state dt later: (q, q̇, normal forces, contact forces, sticking, directions, substeps).
 
+    substeps is −1 when a sub-step of dt/2^MAX_HALVINGS still fails the error or energy check: the
+    step is not resolved (the other numbers are those of the last accepted sub-step; do not use them).
+
     The normal and contact forces are those of the step's start (of its first sub-step); the flags
     and directions, the contact memory of the next step, those of the configuration it ended in.
     """
@@ -348,9 +446,9 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
     normal, forces, sticking, directions = (0.0, 0.0, 0.0), _ZERO5, _NONE5, _ZERO5
     while True:
         h = min(h, dt - done)
-        load = loads(c, q, left, right)
-        limit = limits(c.mu, c.mu_n, load.normal)
         t = terms(c, q, qd)
+        load = loads_at(c, t.kinematics, left, right)
+        limit = limits(c.mu, c.mu_n, load.normal)
         sticking, directions = candidates(c, was_sticking, was_direction, must_stick, t.rows, qd, limit)
         v = qd
         newly = False
@@ -365,8 +463,8 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
                 if substeps == 0:
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
-        qdd, step_forces, sticking, directions, step_normal = settle(c, q, t, load, v, sticking, directions)
-        q_new, v_new, error, velocity_error = kutta(c, q, v, qdd, left, right, sticking, directions, h)
+        qdd, step_forces, sticking, directions, step_normal = settle(c, t, load, v, sticking, directions)
+        q_new, v_new, error, velocity_error, holds = kutta(c, q, v, qdd, left, right, sticking, directions, h)
         t_new = terms(c, q_new, v_new)
         energy_error, energy, energy_before = 0.0, 0.0, 0.0   # q̇ᵀ·M·δq̇: what the velocity error does to E, J
         for i in range(4):
@@ -374,11 +472,14 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             energy += 0.5 * v_new[i] * dot4(t_new.mass[i], v_new)
             energy_before += 0.5 * v[i] * dot4(t.mass[i], v)
         energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy - energy_before) + ENERGY_RTOL * energy
-        if not (error <= 1.0 and abs(energy_error) <= energy_bound) and h > h_min:
+        resolved = error <= 1.0 and abs(energy_error) <= energy_bound
+        if not (resolved and holds) and h > h_min:
             h *= 0.5                                    # too coarse (or not finite): halve and retry
             reversing = -1
             shortenings = 0
             continue
+        if not resolved:                                # wrong even at h_min: never accept it
+            return q, qd, normal, forces, sticking, directions, -1
         fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
         if contact >= 0 and h > h_min and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
             h = max(h * fraction, h_min)   # stop where the slip reverses (secant steps from the late side)
@@ -426,7 +527,7 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
     q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
                                                                     left, right, dt)
-    check = 0.0
+    check = 0.0 if substeps > 0 else math.nan
     for i in range(4):
         check += q[i] + qd[i]
     for i in range(5):
@@ -436,6 +537,16 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     pack(q, qd, normal, forces, sticking, directions, out)
     out[26] = substeps
     return OK
+
+
+@kernel
+def step_pair(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
+    wrenches = np.empty(12)
+    for i in range(6):
+        wrenches[i] = left[i]
+        wrenches[6 + i] = right[i]
+    return step_packed(p, state, wrenches, dt, out)
 
 
 @kernel
@@ -480,7 +591,7 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     limit = limits(c.mu, c.mu_n, load.normal)
     t = terms(c, pose, qd)
     sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
-    _, forces, normal, _ = solve_loaded(c, pose, qd, t, load, sticking, directions)
+    _, forces, normal, _ = solve_loaded(c, qd, t, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)
     out[26] = 0.0
 
