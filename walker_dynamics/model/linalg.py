@@ -106,14 +106,7 @@ def constrained_solve(mass_factor, columns, rhs, rows, active, targets, regulari
 def constrained_solve3(mass_factor, columns, rhs, b1, b2, rows, active, targets, regularization: float) -> tuple:
     """(x, f, y1, g1, y2, g2): ``constrained_solve`` of ``rhs`` (with ``targets``) and of b1, b2 (targets 0)
     at once; with one or two active rows (a moving walker) they share one Schur complement."""
-    k, first, second = 0, -1, -1
-    for i in range(5):
-        if active[i]:
-            if k == 0:
-                first = i
-            elif k == 1:
-                second = i
-            k += 1
+    k, first, second = _first_two_active(active)
     if k > 2:
         x, f = constrained_solve(mass_factor, columns, rhs, rows, active, targets, regularization)
         y1, g1 = constrained_solve(mass_factor, columns, b1, rows, active, _ZERO5, regularization)
@@ -170,14 +163,7 @@ def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tu
     One or two active rows (a moving walker) are solved in closed form without allocating; more
     (a walker at rest, statically indeterminate) by a Cholesky solve.
     """
-    k, first, second = 0, -1, -1
-    for i in range(5):
-        if active[i]:
-            if k == 0:
-                first = i
-            elif k == 1:
-                second = i
-            k += 1
+    k, first, second = _first_two_active(active)
     if k == 0:
         return (0.0, 0.0, 0.0, 0.0, 0.0)
     if k == 1:
@@ -227,6 +213,20 @@ def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tu
     for a in range(k):
         out[index[a]] = solution[a]
     return (out[0], out[1], out[2], out[3], out[4])
+
+
+@kernel
+def _first_two_active(active) -> tuple:
+    """(number of active rows, the first, the second; -1 where there is none) of the five ``active`` flags."""
+    k, first, second = 0, -1, -1
+    for i in range(5):
+        if active[i]:
+            if k == 0:
+                first = i
+            elif k == 1:
+                second = i
+            k += 1
+    return k, first, second
 
 
 @kernel
