@@ -53,11 +53,11 @@ def test_the_installed_version_lies_in_the_tested_range_and_requirements_say_the
 def test_the_kernel_cache_locator_in_use_is_jits_under_its_cache_dir():
     from numba.core import caching
     assert caching.CacheImpl._locator_classes[0] is jit._KernelLocator
-    locator = rules.tick._cache._impl.locator
+    locator = rules.period._cache._impl.locator
     assert type(locator) is jit._KernelLocator
     assert Path(locator.get_cache_path()).is_relative_to(jit.CACHE_DIR)
     assert locator.get_source_stamp() == jit.SOURCES_DIGEST
-    assert isinstance(rules.tick, jit._Kernel)   # numba's own dispatcher, subclassed (jit.kernel)
+    assert isinstance(rules.period, jit._Kernel)   # numba's own dispatcher, subclassed (jit.kernel)
 
 
 def messages(count: int) -> list[tuple[str, int, bytes]]:

@@ -28,6 +28,7 @@ from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVAL
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
 CAN_CHANNEL = 'walker_demo'
+DRIVER_NODE = 'can_driver_node'
 START_SILENCE = 30.0
 """s a starting process may stay silent: model_node logs its compile's progress every few seconds."""
 STOP_TIMEOUT = 5.0
@@ -82,7 +83,7 @@ def chain_command(args: argparse.Namespace, scenario_path: Path, params_file: Pa
     params_file.write_text(yaml.safe_dump({
         'loadcell_emulator': {'ros__parameters': {**bus, 'scenario': str(scenario_path),
                                                   'rate_hz': float(args.sensor_rate)}},
-        'can_driver_node': {'ros__parameters': bus}}), encoding='utf-8')
+        'can_driver_node': {'ros__parameters': {**bus, 'autostart': False}}}), encoding='utf-8')
     return [sys.executable, '-m', 'walker_dynamics.nodes.emulated_driver', '--ros-args', '--params-file',
             str(params_file)]
 
@@ -96,6 +97,8 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from rclpy.signals import SignalHandlerOptions
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
@@ -130,6 +133,14 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
             _wait_until(executor, lambda: recorder.count_publishers(ODOMETRY_TOPIC) > 0, started, logs)
             started.append(_start(chain_command(args, scenario_path, out / 'chain_params.yaml'),
                                   logs['can_driver_with_emulator']))
+            # the driver starts its load cells only once the recorder hears its wrench topics: no sample
+            # is published before discovery has matched them (configure, matched, activate)
+            driver = recorder.create_client(ChangeState, f'/{DRIVER_NODE}/change_state')
+            _wait_until(executor, driver.service_is_ready, started, logs)
+            _transition(executor, driver, Transition.TRANSITION_CONFIGURE, started, logs)
+            _wait_until(executor, lambda: all(recorder.count_publishers(t) for t in WRENCH_TOPICS.values()),
+                        started, logs)
+            _transition(executor, driver, Transition.TRANSITION_ACTIVATE, started, logs)
             _wait_until(executor, lambda: any(recorder.counts[t] for t in WRENCH_TOPICS.values()), started, logs)
             progress = ProgressLine('demo', scenario.duration, enabled=not args.quiet)
             start = time.monotonic()
@@ -152,6 +163,17 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
             recorder.destroy_node()
         executor.shutdown()
         rclpy.try_shutdown()
+
+
+def _transition(executor, client, transition: int, started: list[subprocess.Popen], logs: dict[str, Path]) -> None:
+    """Ask the driver (a lifecycle node) for ``transition``; RuntimeError if it refuses."""
+    from lifecycle_msgs.srv import ChangeState
+    request = ChangeState.Request()
+    request.transition.id = transition
+    future = client.call_async(request)
+    _wait_until(executor, future.done, started, logs)
+    if not future.result().success:
+        raise RuntimeError(f'{DRIVER_NODE} refused lifecycle transition {transition}; see {list(logs.values())[-1]}')
 
 
 def _start(command: list[str], log_path: Path) -> subprocess.Popen:
