@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 from walker_dynamics import processes
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
@@ -29,6 +30,8 @@ DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
 CAN_CHANNEL = 'walker_demo'
 DRIVER_NODE = 'can_driver_node'
+RETRY_S = 2.0
+"""s between two requests of one lifecycle transition of the driver (an answer can be lost)."""
 START_SILENCE = 30.0
 """s a starting process may stay silent: model_node logs its compile's progress every few seconds."""
 STOP_TIMEOUT = 5.0
@@ -137,11 +140,10 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
             # is published before discovery has matched them (configure, matched, activate)
             driver = recorder.create_client(ChangeState, f'/{DRIVER_NODE}/change_state')
             _wait_until(executor, driver.service_is_ready, started, logs)
-            _transition(executor, driver, Transition.TRANSITION_CONFIGURE, started, logs)
-            _wait_until(executor, lambda: all(recorder.count_publishers(t) for t in WRENCH_TOPICS.values()),
-                        started, logs)
-            _transition(executor, driver, Transition.TRANSITION_ACTIVATE, started, logs)
-            _wait_until(executor, lambda: any(recorder.counts[t] for t in WRENCH_TOPICS.values()), started, logs)
+            _transition(executor, driver, Transition.TRANSITION_CONFIGURE,
+                        lambda: all(recorder.count_publishers(t) for t in WRENCH_TOPICS.values()), started, logs)
+            _transition(executor, driver, Transition.TRANSITION_ACTIVATE,
+                        lambda: any(recorder.counts[t] for t in WRENCH_TOPICS.values()), started, logs)
             progress = ProgressLine('demo', scenario.duration, enabled=not args.quiet)
             start = time.monotonic()
             while (elapsed := time.monotonic() - start) < scenario.duration + 0.3:
@@ -165,15 +167,22 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
         rclpy.try_shutdown()
 
 
-def _transition(executor, client, transition: int, started: list[subprocess.Popen], logs: dict[str, Path]) -> None:
-    """Ask the driver (a lifecycle node) for ``transition``; RuntimeError if it refuses."""
+def _transition(executor, client, transition: int, reached: Callable[[], bool], started: list[subprocess.Popen],
+                logs: dict[str, Path]) -> None:
+    """Ask the driver (a lifecycle node) for ``transition`` until ``reached()`` (judged by the graph: a
+    service answer can be lost while discovery is one-sided, so the request is sent again every
+    RETRY_S); RuntimeError after START_SILENCE s."""
     from lifecycle_msgs.srv import ChangeState
-    request = ChangeState.Request()
-    request.transition.id = transition
-    future = client.call_async(request)
-    _wait_until(executor, future.done, started, logs)
-    if not future.result().success:
-        raise RuntimeError(f'{DRIVER_NODE} refused lifecycle transition {transition}; see {list(logs.values())[-1]}')
+    given_up = time.monotonic() + START_SILENCE
+    while not reached():
+        if time.monotonic() > given_up:
+            raise RuntimeError(f'{DRIVER_NODE} did not take lifecycle transition {transition} within '
+                               f'{START_SILENCE:g} s; see {list(logs.values())[-1]}')
+        request = ChangeState.Request()
+        request.transition.id = transition
+        client.call_async(request)       # a repeated request for a state reached already is refused: harmless
+        retry = time.monotonic() + RETRY_S
+        _wait_until(executor, lambda: reached() or time.monotonic() > retry, started, logs)
 
 
 def _start(command: list[str], log_path: Path) -> subprocess.Popen:
