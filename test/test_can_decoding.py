@@ -236,6 +236,18 @@ def test_emulated_sri_is_silent_until_started_and_ati_answers_polls():
     assert sample.wrench == pytest.approx((1, 2, 3, 0.1, 0.2, 0.3), abs=1e-12)
 
 
+def test_emulated_scenario_plays_from_the_hosts_first_start_however_late():
+    """Fault found in CI: a driver activated 3 s late skipped the scenario's first 3 s (the walk-off)."""
+    for profile, base, first in ((SRI, 0, (0x80, b'\x02')), (ATI, 0x20, (0x20, b'\x02'))):
+        seen = []
+        device = EmulatedDevice(profile, {'left': base}, lambda h, t: seen.append(t) or [1, 2, 3, 0.1, 0.2, 0.3],
+                                faults_at=lambda h, t: seen.append(t) or ())
+        device.on_frame(*first, 3.0)       # the host starts (or first polls) 3 s after the device came up
+        device.streaming_frames(3.25) if profile is SRI else device.on_frame(*first, 3.25)
+        assert seen[-2:] == [0.25, 0.25]
+        assert device.stream_origin == 3.0
+
+
 def test_emulated_faults_are_rejected_by_the_decoder():
     faults = {'garbage': lambda h, t: ['garbage'], 'overload': lambda h, t: ['overload'],
               'dropout': lambda h, t: ['dropout']}

@@ -1,8 +1,9 @@
 """Emulated load cells: several sensors of one profile on one bus, behaving as the hardware does.
 
 Streaming sensors send nothing until their ``start`` command and stop on ``stop``; polled sensors
-answer each ``request`` with one sample. Forces come from ``wrench_source(handle, t)`` (t in s since
-the device started); ``faults_at(handle, t)`` names the active faults: ``dropout`` (silence),
+answer each ``request`` with one sample. Forces come from ``wrench_source(handle, t)``, t in s since the
+host's first ``start`` or ``request`` (``stream_origin``: a scenario plays from when the host begins to
+read it, however late); ``faults_at(handle, t)`` names the active faults, on the same clock: ``dropout`` (silence),
 ``overload`` (status bit, or 1.5x full scale for profiles without a status field), ``garbage`` (a
 wrong-DLC frame, a NaN frame for float profiles and a frame on an unknown ID before each sample).
 ``power(handle, on)`` switches a sensor off (silent, deaf) and on again as a reboot: a streaming
@@ -52,6 +53,8 @@ class EmulatedDevice:
         self.noise_std = noise_std
         self.faults_at = faults_at or (lambda handle, t: ())
         self._rng = np.random.default_rng(seed)
+        self.stream_origin: float | None = None
+        """Device time (s) of the host's first start or request; None until then."""
         self._commands: dict[tuple[int, bytes], tuple[str, str]] = {}
         for handle, base in base_ids.items():
             for name, command in profile.commands.items():
@@ -71,6 +74,8 @@ class EmulatedDevice:
         if entry is None or not self.powered[entry[0]]:
             return []
         handle, name = entry
+        if name in ('start', 'request') and self.stream_origin is None:
+            self.stream_origin = t
         if name == 'start':
             self.streaming[handle] = True
         elif name == 'stop':
@@ -91,6 +96,7 @@ class EmulatedDevice:
         """The frames of the next sample of ``handle`` at device time ``t`` (faults applied)."""
         if not self.powered[handle]:
             return []
+        t -= t if self.stream_origin is None else self.stream_origin    # scenario time: 0 before any command
         number = self.sample_numbers[handle]
         self.sample_numbers[handle] = number + 1
         faults = set(self.faults_at(handle, t))

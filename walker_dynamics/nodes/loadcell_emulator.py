@@ -2,7 +2,7 @@
 
 Streaming profiles (SRI) stay silent until the host's start command; polled profiles (ATI) answer
 each request. Wrenches come from a scenario file (walker_dynamics.scenario, frame-1 axes = load-cell
-axes with the identity mounting) at the scenario time since the emulator started, plus the
+axes with the identity mounting) at the scenario time since the host first started (or polled) a sensor, plus the
 scenario's noise and faults (garbage frames, drop-outs, overload) when enabled.
 """
 from __future__ import annotations

@@ -31,8 +31,9 @@ DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
 CAN_CHANNEL = 'walker_demo'
 DRIVER_NODE = 'can_driver_node'
 RETRY_S = 0.25
-"""s between two requests of one lifecycle transition of the driver (an answer can be lost); short, because the
-emulated load cells play the scenario from their start, so a late activation skips its beginning."""
+"""s between two requests of one lifecycle transition of the driver (an answer can be lost while discovery is
+one-sided); the emulated load cells play the scenario from the driver's first start command, so a late
+activation only delays the walk."""
 START_SILENCE = 30.0
 """s a starting process may stay silent: model_node logs its compile's progress every few seconds."""
 STOP_TIMEOUT = 5.0
