@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -37,6 +38,8 @@ activation only delays the walk."""
 START_SILENCE = 30.0
 """s a starting process may stay silent: model_node logs its compile's progress every few seconds."""
 STOP_TIMEOUT = 5.0
+LAG_LIMIT = 10.0
+"""s the recording may run past the scenario's duration while the chain's last samples are still on their way."""
 WRENCH_DEPTH = 500
 """The recorder's queue of each wrench topic (best effort, as published): 1 s of samples at 500 Hz."""
 
@@ -108,6 +111,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
 
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+    from walker_dynamics.parameters import HANDLES
     from walker_dynamics.tools.offline import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.bags.recorder import BagRecorder
@@ -133,6 +137,9 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
                                          lambda m: latest.__setitem__('odom', m), reliable)
             recorder.create_subscription(UInt8, SLIP_MODE_TOPIC,
                                          lambda m: latest.__setitem__('mode', m.data), reliable)
+            stamps = []    # (first, newest) header stamp of the left wrenches recorded, s
+            recorder.create_subscription(
+                WrenchStamped, WRENCH_TOPICS[HANDLES[0]], lambda data: _note_stamp(stamps, data), sensor, raw=True)
             executor.add_node(recorder)
             started.append(_start(model_node_command(params), logs['model_node']))
             _wait_until(executor, lambda: recorder.count_publishers(ODOMETRY_TOPIC) > 0, started, logs)
@@ -148,7 +155,9 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
                         lambda: any(recorder.counts[t] for t in WRENCH_TOPICS.values()), started, logs)
             progress = ProgressLine('demo', scenario.duration, enabled=not args.quiet)
             start = time.monotonic()
-            while (elapsed := time.monotonic() - start) < scenario.duration + 0.3:
+            # until the bag holds the whole scenario (by the samples' own stamps: a loaded machine delays
+            # the chain, and the walker's coming to rest is at the scenario's end), at most LAG_LIMIT more
+            while not _recorded(scenario.duration + 0.3, elapsed := time.monotonic() - start, stamps):
                 executor.spin_once(timeout_sec=0.01)
                 _check(started, logs)
                 progress.update(min(elapsed, scenario.duration), _status(latest))
@@ -185,6 +194,19 @@ def _transition(executor, client, transition: int, reached: Callable[[], bool], 
         client.call_async(request)       # a repeated request for a state reached already is refused: harmless
         retry = time.monotonic() + RETRY_S
         _wait_until(executor, lambda: reached() or time.monotonic() > retry, started, logs)
+
+
+def _recorded(duration: float, elapsed: float, stamps: list[float]) -> bool:
+    """True once ``duration`` s have passed and the recorded samples' stamps span it, or LAG_LIMIT s more."""
+    spanned = bool(stamps) and stamps[1] - stamps[0] >= duration
+    return elapsed >= duration + LAG_LIMIT or (elapsed >= duration and spanned)
+
+
+def _note_stamp(stamps: list[float], data: bytes) -> None:
+    """Keep the first and the newest header stamp (s) of raw WrenchStamped CDR bytes in ``stamps``."""
+    sec, nanosec = struct.unpack_from('<iI' if data[1] else '>iI', data, 4)   # after the encapsulation header
+    stamp = sec + 1e-9 * nanosec
+    stamps[:] = [stamps[0] if stamps else stamp, stamp]
 
 
 def _start(command: list[str], log_path: Path) -> subprocess.Popen:
