@@ -259,14 +259,21 @@ class TestLiveNode:
                                     'dropped_non_finite')) == 0
 
     def test_reset_returns_the_pose_to_zero(self, live_node):
+        """Hands off after a push, then ~/reset: the walker is back at rest at the origin (judged by the
+        newest ticks by stamp: on a loaded machine ticks from before the reset may still be in flight)."""
         probe, _ = live_node
         probe.push(FORWARD, FORWARD, 0.3)
         assert pose(probe.odometry[-1])[0] > 0.0
+        hands_off = np.zeros(6)
+        probe.push(hands_off, hands_off, 0.1)
         response = probe.reset()
         assert response.success
+        probe.push(hands_off, hands_off, 0.3)
         probe.wait_for_outputs(3)
-        assert pose(probe.odometry[0]) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
-        assert probe.odometry[0].twist.twist.linear.x == pytest.approx(0.0, abs=1e-9)
+        newest = sorted(probe.odometry, key=lambda m: stamp_to_seconds(m.header.stamp))[-3:]
+        for msg in newest:
+            assert pose(msg) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+            assert msg.twist.twist.linear.x == pytest.approx(0.0, abs=1e-9)
 
     def test_stale_handle_is_an_error_on_diagnostics(self, live_node):
         probe, process = live_node
