@@ -22,7 +22,7 @@ import numpy as np
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES, tick_values
 from walker_dynamics.model.integrator import STATE_SIZE, constraint_residual
-from walker_dynamics.model.jit import kernel
+from walker_dynamics.model.jit import copy_into, kernel
 
 from . import rules
 from .runner import RunnerConfig
@@ -113,7 +113,7 @@ def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, s
 def _record(p, state, counts, clock, row, stamp, steps, stale_left, stale_right, time_reset, used, clock_out,
             info_out, states_out, used_out, counts_out) -> int:
     """Row ``row`` of the outputs; returns the next row."""
-    used_out[row, :] = used
+    copy_into(used_out[row], used)    # not slice assignments: they compile numba's error message
     clock_out[row] = clock
     info_out[row, INFO_STAMP] = stamp
     info_out[row, INFO_STEPS] = steps
@@ -121,8 +121,8 @@ def _record(p, state, counts, clock, row, stamp, steps, stale_left, stale_right,
     info_out[row, INFO_STALE_RIGHT] = 1.0 if stale_right else 0.0
     info_out[row, INFO_TIME_RESET] = 1.0 if time_reset else 0.0
     info_out[row, INFO_RESIDUAL] = constraint_residual(p, state)
-    states_out[row, :] = state
-    counts_out[row, :] = counts
+    copy_into(states_out[row], state)
+    copy_into(counts_out[row], counts)
     return row + 1
 
 

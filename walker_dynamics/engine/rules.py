@@ -157,7 +157,8 @@ def _hold_waiting(memory, handle: int, up_to: float) -> None:
     while used > 0 and memory[buffer + 2 + SLOT * first] <= up_to:
         slot = buffer + 2 + SLOT * first
         memory[at + 7] = memory[slot + 1]
-        memory[at:at + 6] = memory[slot + 2:slot + 8]
+        for i in range(6):            # not a slice assignment: that compiles numba's error message (~4 s)
+            memory[at + i] = memory[slot + 2 + i]
         first = (first + 1) % BUFFER_SLOTS
         used -= 1
     memory[buffer] = first

@@ -12,6 +12,12 @@ kernel source file, which is also the freshness stamp of each entry. So a read-o
 caches; every copy of the same sources (the source tree, a pip or colcon install) shares one compiled
 cache; and a changed kernel is never served from a stale cache (numba itself checks only the calling
 function's own file, by time stamp). ``NUMBA_CACHE_DIR``, when set, wins (numba's own setting).
+
+A cold compile costs what numba does per kernel: it links every callee's module into each caller and
+optimises it and emits machine code for the whole tree there, at every level of the call tree. So a
+kernel called from another kernel is compiled as a *twin* (``kernel``): no Python wrapper, and its
+code only linked into its callers, never optimised or emitted on its own; the kernels that Python
+calls optimise and emit their whole tree once, at numba's default level (bench/bench_startup.py).
 """
 from __future__ import annotations
 
@@ -90,6 +96,7 @@ if numba is not None:
             except ValueError:
                 return None                      # not a kernel of this package: numba's own locators
             self = cls(py_func, relative)
+            self._py_file = py_file              # numba's warning of an uncachable kernel names it
             try:
                 self.ensure_cache_path()
             except OSError:
@@ -104,8 +111,15 @@ COMPILED = numba is not None and not numba.config.DISABLE_JIT
 """True when the kernels run as machine code (numba present and NUMBA_DISABLE_JIT unset)."""
 
 if COMPILED:
+    import functools
+    import types as pytypes
+
     from numba.core import types
-    from numba.core.registry import CPUDispatcher
+    from numba.core.codegen import JITCodeLibrary
+    from numba.core.registry import CPUDispatcher, cpu_target
+
+    IN_KERNELS = '.in_kernels'
+    """Suffix of the qualified name of a kernel's twin: the copy that other kernels call (``kernel``)."""
 
     class _Kernel(CPUDispatcher):
         """numba's dispatcher, except that a kernel called from another one is compiled for the plain
@@ -116,16 +130,89 @@ if COMPILED:
             return super().get_call_template(tuple(types.unliteral(a) for a in args),
                                              {k: types.unliteral(v) for k, v in kws.items()})
 
+    class _PythonKernel(_Kernel):
+        """The dispatcher Python calls; inside a kernel its name stands for ``twin`` (``kernel``)."""
+
+        twin = None
+
+        @property
+        def _numba_type_(self):
+            return types.Dispatcher(self.twin if self.twin is not None else self)
+
+    class _Library(JITCodeLibrary):
+        """numba's code library, except that a twin's (``IN_KERNELS``) is only ever linked into its
+        callers: it is neither optimised as a module nor turned into machine code. numba links every
+        callee's module into each caller and optimises and emits the whole tree again there: doing it
+        at every level too was most of a cold compile. A kernel Python calls optimises and emits its
+        whole tree once, as before."""
+
+        def __init__(self, codegen, name, **kwargs):
+            super().__init__(codegen, name, **kwargs)
+            self.link_only = name.endswith(IN_KERNELS)
+
+        def _optimize_final_module(self):
+            if not self.link_only:
+                super()._optimize_final_module()
+
+        def _finalize_final_module(self):
+            if not self.link_only:
+                super()._finalize_final_module()
+                _set_pending_environments()
+                return
+            self._finalize_dynamic_globals()
+            self._verify_declare_only_symbols()
+            self._finalized = True
+
+        def serialize_using_object_code(self):
+            return self.serialize_using_bitcode() if self.link_only else super().serialize_using_object_code()
+
+    _CODEGEN = cpu_target.target_context.codegen()
+    _CODEGEN._library_class = _Library
+    _SET_ENVIRONMENT = _CODEGEN.set_env
+    _PENDING = {}
+
+    def _set_environment(name, environment) -> None:
+        """numba's ``set_env``, deferred while no machine code holds ``name`` yet (a twin's)."""
+        if _CODEGEN._engine.get_global_value_address(name):
+            _SET_ENVIRONMENT(name, environment)
+        else:
+            _PENDING[name] = environment
+
+    def _set_pending_environments() -> None:
+        for name in [n for n in _PENDING if _CODEGEN._engine.get_global_value_address(n)]:
+            _SET_ENVIRONMENT(name, _PENDING.pop(name))
+
+    _CODEGEN.set_env = _set_environment
+
+    def _twin(function):
+        """A copy of ``function`` (same code and globals) named ``<qualname>IN_KERNELS``."""
+        twin = pytypes.FunctionType(function.__code__, function.__globals__, function.__name__,
+                                    function.__defaults__, function.__closure__)
+        functools.update_wrapper(twin, function)
+        twin.__qualname__ = function.__qualname__ + IN_KERNELS
+        return twin
+
+
+_OPTIONS = {'nopython': True, 'boundscheck': None, 'nogil': True, 'error_model': 'numpy'}
+"""numba.njit's options of every kernel. error_model='numpy': a float division by zero gives ±inf/NaN
+(caught as a non-finite result) instead of a branch per division; every division of the kernels has a
+guarded denominator."""
+
 
 def kernel(function):
-    """Compile ``function`` with numba (nopython, cached, GIL released), or return it unchanged."""
+    """Compile ``function`` with numba (nopython, cached, GIL released), or return it unchanged.
+
+    Compiled, Python calls one dispatcher and other kernels call its twin, a second dispatcher of the
+    same function without a Python wrapper whose code is only linked into its callers (``_Library``);
+    the two are cached apart. A kernel called both ways compiles once each way.
+    """
     if not COMPILED:
         return function
-    # error_model='numpy': a float division by zero gives ±inf/NaN (caught as a non-finite result)
-    # instead of a branch per division; every division of the kernels has a guarded denominator.
-    dispatcher = _Kernel(py_func=function, locals={}, targetoptions={
-        'nopython': True, 'boundscheck': None, 'nogil': True, 'error_model': 'numpy'})
+    dispatcher = _PythonKernel(py_func=function, locals={}, targetoptions=dict(_OPTIONS))
     dispatcher.enable_caching()
+    dispatcher.twin = _Kernel(py_func=_twin(function), locals={}, targetoptions={
+        **_OPTIONS, 'no_cpython_wrapper': True, 'no_cfunc_wrapper': True})
+    dispatcher.twin.enable_caching()
     return dispatcher
 
 
