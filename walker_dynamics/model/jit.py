@@ -14,10 +14,11 @@ cache; and a changed kernel is never served from a stale cache (numba itself che
 function's own file, by time stamp). ``NUMBA_CACHE_DIR``, when set, wins (numba's own setting).
 
 A cold compile costs what numba does per kernel: it links every callee's module into each caller and
-optimises it and emits machine code for the whole tree there, at every level of the call tree. So a
-kernel called from another kernel is compiled as a *twin* (``kernel``): no Python wrapper, and its
-code only linked into its callers, never optimised or emitted on its own; the kernels that Python
-calls optimise and emit their whole tree once, at numba's default level (bench/bench_startup.py).
+emits machine code for the whole tree there, at every level of the call tree, and gives every kernel
+a Python wrapper. So a kernel called from another kernel is compiled as a *twin* (``kernel``): no
+Python wrapper, and no machine code of its own (its optimised code is only linked into its callers);
+the kernels that Python calls emit their whole tree, the same machine code as before
+(bench/bench_startup.py, bench/bench_model_ab.py).
 """
 from __future__ import annotations
 
@@ -141,18 +142,12 @@ if COMPILED:
 
     class _Library(JITCodeLibrary):
         """numba's code library, except that a twin's (``IN_KERNELS``) is only ever linked into its
-        callers: it is neither optimised as a module nor turned into machine code. numba links every
-        callee's module into each caller and optimises and emits the whole tree again there: doing it
-        at every level too was most of a cold compile. A kernel Python calls optimises and emits its
-        whole tree once, as before."""
+        callers: it is optimised as before (so every caller gets the very same code) but never turned
+        into machine code of its own, which numba did for every kernel and every level of the call tree."""
 
         def __init__(self, codegen, name, **kwargs):
             super().__init__(codegen, name, **kwargs)
             self.link_only = name.endswith(IN_KERNELS)
-
-        def _optimize_final_module(self):
-            if not self.link_only:
-                super()._optimize_final_module()
 
         def _finalize_final_module(self):
             if not self.link_only:
