@@ -1,7 +1,9 @@
 """The compiled kernels: the same functions interpreted give the same numbers, the whole-bag loop gives
-model_node's ticks one for one, and the compiled code is cached where a read-only install can use it."""
+model_node's ticks one for one, the compiled code is cached where a read-only install can use it, and
+a kernel that kernels call is compiled as a twin without machine code of its own."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -129,3 +131,37 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
     assert runs[1][1:] == ['1', '0']                    # second process: loaded from the cache
     assert not list(install.rglob('*.nbi'))               # nothing written next to the read-only sources
     assert jit.CACHE_DIR.name.startswith('kernels-')
+
+
+@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+def test_a_kernel_that_kernels_call_is_a_twin_without_machine_code_and_cached_apart(tmp_path):
+    """``rules._hold`` calls ``frames.rotate_into``: the twin compiled for it has no Python wrapper and
+    no machine code of its own (its code is in ``_hold``'s); Python's ``rotate_into``, first called in
+    a second process on the same cache, is a compile of its own (not the twin's entry, which has no
+    entry point) and rotates as the interpreted kernel does."""
+    program = textwrap.dedent('''
+        import json, sys
+        import numpy as np
+        from walker_dynamics.engine import rules
+        from walker_dynamics.model import frames
+        rotation = np.array([0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0] * 2)
+        wrench = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+        out = np.zeros(12)
+        if sys.argv[1] == 'kernel':
+            settings = np.zeros(rules.SETTINGS_SIZE)
+            settings[11:29] = rotation
+            rules._hold(settings, out, 0, 1.0, wrench)
+            twin, caller = (next(iter(d.overloads.values())).library for d in (frames.rotate_into.twin, rules._hold))
+            print(json.dumps([out[:6].tolist(), len(frames.rotate_into.overloads), twin.link_only,
+                              [twin._compiled, caller._compiled]]))          # made into machine code
+        else:
+            frames.rotate_into(rotation, 9, wrench, out, 0)
+            print(json.dumps([out[:6].tolist(), sum(frames.rotate_into.stats.cache_misses.values())]))
+    ''')
+    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
+    env.pop('NUMBA_CACHE_DIR', None)
+    runs = [json.loads(subprocess.run([sys.executable, '-c', program, how], cwd=tmp_path, env=env, capture_output=True,
+                                      text=True, timeout=600, check=True).stdout) for how in ('kernel', 'python')]
+    expected = [-2.0, 1.0, 3.0, -5.0, 4.0, 6.0]          # R·f, R·t with R = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    assert runs[0] == [expected, 0, True, [False, True]]  # only the twin compiled: linked into _hold, not emitted
+    assert runs[1] == [expected, 1]                      # Python's own compile, correct
