@@ -3,6 +3,7 @@ what the demo run does, and model_node publishing it on a real rclpy graph."""
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
@@ -121,13 +122,21 @@ def test_summary_fields_are_labelled_once():
     assert len(FIELDS) == len(set(FIELDS)) == 8 and CONFIG.is_file()
 
 
+def compiled_signatures() -> dict[str, int]:
+    """Signatures compiled (or loaded) so far in this process, per kernel of the package."""
+    from numba.core.registry import CPUDispatcher
+    return {f'{name}.{attr}': len(value.overloads) for name, module in list(sys.modules.items())
+            if name.startswith('walker_dynamics') for attr, value in list(vars(module).items())
+            if isinstance(value, CPUDispatcher)}
+
+
 @pytest.mark.ros
 def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
     """model_node in-process on a real rclpy graph with the horizon on (shipped YAML): a probe pushes both
     handles, the paths, the summary and the markers arrive, finite, and the ticks go on up to the push's end
     (judged by their stamps, not by how many arrive in a wall-time window: on a loaded machine the probe, on
     the node's own executor, drains its reliable depth-10 topics too slowly and DDS drops the oldest; the
-    node's per-period accounting is test_engine's)."""
+    node's per-period accounting is test_engine's). Nothing compiles on a tick or a prediction: configure did it."""
     import rclpy
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry, Path
@@ -148,6 +157,7 @@ def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
     node = probe = None
     try:
         node = ModelNode(context=context)
+        compiled = compiled_signatures()    # everything a tick and a prediction call is compiled by now
         probe = rclpy.create_node('lookahead_probe', context=context)
         executor.add_node(node)
         executor.add_node(probe)
@@ -177,6 +187,7 @@ def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
         newest = lambda topic: stamp_to_seconds(received[topic][-1].header.stamp) if received[topic] else 0.0  # noqa
         push_until(lambda: newest(ODOMETRY_TOPIC) >= ended or time.monotonic() > given_up)   # the ticks up to it
         assert newest(ODOMETRY_TOPIC) >= ended, 'stopped ticking'
+        assert compiled_signatures() == compiled, 'a kernel compiled on a tick, not at configure'
         within = lambda topic: [m for m in received[topic] if began <= stamp_to_seconds(m.header.stamp) < ended]  # noqa
         ticks, paths = len(within(ODOMETRY_TOPIC)), within(PREDICTED_PATH_TOPIC)
     finally:

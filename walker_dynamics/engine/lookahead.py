@@ -239,10 +239,13 @@ class BackgroundPredictor:
         args = self.predictor.kernel_args(_frozen(constants), state.copy(), left, right, stamp)
         self._pending = self._pool.submit(predict, *args)
 
-    def warm_up(self, constants: np.ndarray, state: np.ndarray) -> None:
-        """Compile (or load from the cache) the kernel of a prediction now, not on a tick; nothing is kept."""
+    def warm_up(self, constants: np.ndarray, state: np.ndarray) -> Prediction:
+        """Compile (or load from the cache) the kernels of a prediction now, not on a tick, and return
+        the prediction made (its poses too: for the caller to encode once); the trend forgets it."""
         self.submit(constants, state, _ZERO_WRENCH, _ZERO_WRENCH, 0.0)
+        prediction = self.collect()
         self.forget()
+        return prediction
 
     def ready(self) -> bool:
         """Whether ``collect`` returns at once: the prediction is done, or there is none."""

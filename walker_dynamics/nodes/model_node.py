@@ -285,8 +285,11 @@ class ModelNode(ManagedNode):
         self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
         with announced(NODE_NAME, self.get_logger().info):  # compile (or load) every kernel now, not on a tick
             self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
-            if self._predictor is not None:
-                self._predictor.warm_up(self._runner.model.constants, self._runner.state.packed)
+            if self._predictor is not None:   # and what its messages call (markers, paths) from Python
+                packed = self._runner.state.packed     # read-only, as _predict passes it
+                LookaheadEncoder(settings.output.odom_frame_id).encode(
+                    self._predictor.warm_up(self._runner.model.constants, packed), packed, (0.0,) * 12,
+                    settings.params, 0.0)
         self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())
         self._stale = (False, False)
@@ -487,6 +490,7 @@ class ModelNode(ManagedNode):
         self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
         left, right = result.used
         packed = result.state.packed.copy()
+        packed.flags.writeable = False    # one type for every kernel called on it (compiled at configure)
         self._predictor.submit(self._runner.model.constants, packed, left, right, result.stamp)
         self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
 

@@ -27,16 +27,20 @@ BAG_SECONDS = 0.5
 
 
 def model_node_kernels() -> None:
-    """What model_node compiles while it configures: the runner's warm-up and the look-ahead's."""
+    """What model_node compiles while it configures: the runner's warm-up, the look-ahead's and its messages'."""
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.engine import ModelRunner, RunnerConfig
     from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig
     from walker_dynamics.model import WalkerModel, WalkerParams
+    from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 
-    runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS))), RunnerConfig())
+    params = WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS))
+    runner = ModelRunner(WalkerModel(params), RunnerConfig())
     predictor = BackgroundPredictor(HorizonConfig())
     try:
-        predictor.warm_up(runner.model.constants, runner.state.packed)
+        packed = runner.state.packed     # read-only, as model_node's _predict passes it
+        LookaheadEncoder('odom').encode(predictor.warm_up(runner.model.constants, packed), packed, (0.0,) * 12,
+                                        params, 0.0)
     finally:
         predictor.close()
 
