@@ -314,3 +314,22 @@ def test_receiver_survives_recv_exceptions_and_failed_opens():
     assert receiver.counters.open_failures == 1
     assert 'cable pulled' in receiver.last_error or 'no such device' in receiver.last_error
     assert sensor.counters.incomplete >= 3 and sensor.counters.samples == 0   # 0x293 never arrives
+
+
+def test_receiver_logs_the_tracebacks_of_the_exceptions_it_survives(caplog):
+    """The receive loop survives a decoder bug and a failing bus, and logs each with its traceback
+    (where it was raised), not only a one-line string in ``last_error``."""
+    class BrokenDecoder(BusDecoder):
+        def feed_message(self, msg):
+            raise ZeroDivisionError('a decoder bug')
+
+    receiver = Receiver(FlakyBus, BrokenDecoder([SensorDecoder('left', SRI, 0)]), node_now=lambda: 0.0)
+    with caplog.at_level('DEBUG', logger='walker_dynamics.can.receiver'):
+        for _ in range(3):
+            receiver.handle(can.Message(arbitration_id=0x291, data=bytes(8), timestamp=1.0, is_extended_id=False))
+        assert receiver.counters.decode_errors == 3 and 'a decoder bug' in receiver.last_error
+        receiver._fail(OSError('cable pulled'))   # noqa: SLF001 - what the loop calls on a recv exception
+    decoder_records = [r for r in caplog.records if r.exc_info and r.exc_info[0] is ZeroDivisionError]
+    assert [r.levelname for r in decoder_records] == ['ERROR', 'DEBUG', 'DEBUG'], 'a repeated bug: one ERROR'
+    assert 'feed_message' in caplog.text and 'Traceback' in caplog.text
+    assert any(r.exc_info and r.exc_info[0] is OSError and r.levelname == 'WARNING' for r in caplog.records)

@@ -401,8 +401,8 @@ def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):
     import dataclasses
 
     from walker_dynamics.model import WalkerParams
-    from walker_dynamics.nodes.model_node import MODEL_PREFIX, NODE_PARAMETERS, model_parameters, settings_from
-    values = {param.name: param.default for param in NODE_PARAMETERS + model_parameters()}
+    from walker_dynamics.nodes.model_parameters import MODEL_PREFIX, PARAMETERS, settings_from
+    values = {spec.name: spec.default for spec in PARAMETERS.values()}
     values.update({MODEL_PREFIX + key: v for key, v in dataclasses.asdict(WalkerParams.from_yaml(CONFIG)).items()})
     assert settings_from(values).horizon == HORIZON
     with pytest.raises(ValueError) as error:

@@ -381,12 +381,12 @@ def test_an_invalid_node_parameter_without_a_params_file_is_named(colcon_install
 
 
 def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  # noqa: F811
-    from walker_dynamics.nodes.model_node import NODE_PARAMETERS, model_parameters
+    from walker_dynamics.nodes.model_parameters import PARAMETERS
     done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
                           env=colcon_install.env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     lines = {line.split()[0]: line for line in done.stdout.splitlines() if line.startswith('  ')}
-    for param in NODE_PARAMETERS + model_parameters():
+    for param in PARAMETERS.values():
         assert param.name in lines, param.name
         assert '(default: ' in lines[param.name]
     assert lines['rate_hz'].startswith('  rate_hz') and 'Hz' in lines['rate_hz']

@@ -21,12 +21,12 @@ from graph_clients import NodeClient, not_set
 from walker_dynamics.engine.lookahead import STEP_BUDGET, HorizonConfig
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
-from walker_dynamics.nodes.model_node import (
-    NODE_PARAMETERS, ModelNode, model_parameters, settings_from, shipped_parameters)
+from walker_dynamics.nodes.model_node import ModelNode
+from walker_dynamics.nodes.model_parameters import PARAMETERS, settings_from, shipped_parameters
 
 pytestmark = pytest.mark.ros
 
-DECLARED = [p.name for p in NODE_PARAMETERS + model_parameters()]
+DECLARED = list(PARAMETERS)
 DELETED_BY_THE_ISSUE = ('max_force', 'max_torque', 'input_timeout', 'input_rate_hz', 'pose_covariance_diagonal',
                         'left_handle.mounting_rotation', 'model.regularization', 'model.stick_velocity')
 """Deletes that killed an active node (TypeError) or silently undeclared the parameter."""

@@ -1,10 +1,14 @@
 """What every layer says about its parameters the same way: the handle names, the error of a bad
-parameter, and the reading of a ROS 2 parameters file (without rclpy)."""
+parameter, the one number check, the declarative ``Spec`` of a node parameter (from which the nodes
+declare, validate, print ``--help`` and the docs tables), and the reading of a ROS 2 parameters file
+(without rclpy)."""
 from __future__ import annotations
 
 import math
+import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Sequence
 
 import yaml
 
@@ -33,6 +37,134 @@ def check_number(error: type[ParameterError], name: str, value,
         raise error(name, f'must be a finite number, got {value!r}')
     if condition is not None and not condition(value):
         raise error(name, f'{message}, got {value!r}')
+
+
+KINDS = ('float', 'int', 'bool', 'str', 'floats', 'ints')
+"""Kinds of a Spec: a number (ints are fine for a float), an integer, true/false, a string, or an array
+of numbers/integers (of ``length`` entries)."""
+_RANGE = re.compile(r'^(?:(?P<side>>=|>|<=|<) *(?P<bound>\S+)'
+                    r'|(?P<open>[(\[]) *(?P<low>[^,]+), *(?P<high>[^)\]]+?) *(?P<close>[)\]]))$')
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One parameter of a node, declared, validated, listed by ``--help`` and in the docs from this.
+
+    ``kind`` one of KINDS (arrays: ``length`` entries, None: any); ``default`` None: no default (given in
+    the parameters file, or ``unset`` when ``optional``); ``unit`` SI unit of the value ('' none);
+    ``range`` of each number, ``'(0, 1000]'``, ``'[1, 10000]'``, ``'> 0'``, ``'>= 0'`` ('' any; a rule
+    that needs another parameter is said in ``description`` and checked by the settings it builds);
+    ``live``: a change is applied at run time, else it is read-only; ``empty``: a string may be ''.
+    """
+
+    name: str
+    kind: str
+    default: Any
+    description: str
+    unit: str = ''
+    range: str = ''
+    live: bool = False
+    length: int | None = None
+    optional: bool = False
+    empty: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f'{self.name}: kind {self.kind!r} is not one of {KINDS}')
+        if self.range and not _RANGE.match(self.range):
+            raise ValueError(f'{self.name}: range {self.range!r} is not (a, b], [a, b), > a, >= a, ...')
+
+    def check(self, error: type[ParameterError], value: Any) -> Any:
+        """``value`` checked (kind, length, range) and converted (ints to float for a float; arrays
+        as lists); raises ``error(name, ...)``. None (not set) is refused unless ``optional``."""
+        if value is None:
+            if self.optional:
+                return None
+            hint = ' (no default: give it in the parameters file)' if self.default is None else ''
+            raise error(self.name, f'is not set{hint}')
+        if self.kind in ('float', 'int'):
+            return self._number(error, self.name, value)
+        if self.kind == 'bool':
+            if not isinstance(value, bool):
+                raise error(self.name, f'must be true or false, got {value!r}')
+            return value
+        if self.kind == 'str':
+            if not isinstance(value, str) or not (value or self.empty):
+                raise error(self.name, f'must be a{"" if self.empty else " non-empty"} string, got {value!r}')
+            return value
+        items = list(value) if not isinstance(value, (str, bytes)) and isinstance(value, Iterable) else None
+        if items is None or (self.length is not None and len(items) != self.length):
+            count = f'{self.length} ' if self.length is not None else ''
+            raise error(self.name, f'needs {count}{"finite numbers" if self.kind == "floats" else "integers"}, '
+                                   f'got {value!r}')
+        return [self._number(error, f'{self.name}[{i}]', item, value) for i, item in enumerate(items)]
+
+    def _number(self, error: type[ParameterError], where: str, value: Any, whole: Any = None) -> float | int:
+        """One number of the parameter checked against kind and range; ``whole`` the array it is in."""
+        shown = value if whole is None else whole
+        if self.kind in ('int', 'ints'):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise error(self.name, f'must be {"integers" if whole is not None else "an integer"}, got {shown!r}')
+        else:
+            check_number(error, self.name, value)
+            value = float(value)
+        if self.range and not in_range(self.range, value):
+            raise error(self.name, f'{range_text(self.range)}, got {shown!r}')
+        return value
+
+
+def in_range(text: str, value: float) -> bool:
+    """Whether ``value`` lies in the range ``text`` of a Spec."""
+    match = _RANGE.match(text)
+    if match['side']:
+        bound = float(match['bound'])
+        return {'>': value > bound, '>=': value >= bound, '<': value < bound, '<=': value <= bound}[match['side']]
+    low, high = float(match['low']), float(match['high'])
+    return ((low < value) if match['open'] == '(' else (low <= value)) and \
+        ((value < high) if match['close'] == ')' else (value <= high))
+
+
+def range_text(text: str) -> str:
+    """What a value outside range ``text`` is told: 'must be > 0', 'must lie in [1, 10000]'."""
+    return f'must be {text}' if text[0] in '<>' else f'must lie in {text}'
+
+
+def spec_text(spec: Spec) -> str:
+    """One line about ``spec``: unit, description, range, (read-only)."""
+    parts = [spec.unit, spec.description, spec.range and f'range {spec.range}']
+    return ', '.join(part for part in parts if part) + ('' if spec.live else ' (read-only)')
+
+
+def default_text(spec: Spec, default: Any = None) -> str:
+    """The default of ``spec`` as --help and the docs show it (``default`` when it has none; 'unset')."""
+    value = spec.default if spec.default is not None else default
+    return 'unset' if value is None else repr(value)
+
+
+def help_table(specs: Sequence[Spec], defaults: dict[str, Any] | None = None) -> str:
+    """The ``--help`` lines of ``specs``: name, text (unit, description, range), default; ``defaults``
+    shows a value for specs without a default (the shipped parameters file's)."""
+    width = max(len(spec.name) for spec in specs)
+    defaults = defaults or {}
+    return '\n'.join(f'  {spec.name:{width}s}  {spec_text(spec)} '
+                     f'(default: {default_text(spec, defaults.get(spec.name))})' for spec in specs)
+
+
+def markdown_table(specs: Sequence[Spec], defaults: dict[str, Any] | None = None) -> str:
+    """The docs table of ``specs`` (GitHub markdown): name, kind, default, unit, range, live, meaning."""
+    defaults = defaults or {}
+    rows = ['| name | type | default | unit | range | at run time | meaning |', '|---|---|---|---|---|---|---|']
+    for spec in specs:
+        kind = f'{spec.kind}[{spec.length}]' if spec.length else spec.kind
+        cells = (f'`{spec.name}`', kind, f'`{default_text(spec, defaults.get(spec.name))}`', spec.unit or '—',
+                 spec.range or '—', 'live' if spec.live else 'read-only', spec.description.replace('|', '\\|'))
+        rows.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(rows)
+
+
+def check_all(error: type[ParameterError], specs: Iterable[Spec], values: dict[str, Any]) -> dict[str, Any]:
+    """name -> value of every spec, each checked (``Spec.check``); raises ``error`` naming the first bad one."""
+    return {spec.name: spec.check(error, values.get(spec.name)) for spec in specs}
 
 
 class ParamsFileError(ValueError):

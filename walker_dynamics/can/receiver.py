@@ -8,10 +8,14 @@ Frames with a non-finite receive time never get here as samples (the decoder dro
 them), so every stamp is finite. Samples are stamped at
 receive with the node clock (via ClockMapper) and handed over through a bounded deque (appends and
 pops are thread-safe); when the consumer falls behind, the oldest samples are dropped and counted.
+Every exception survived is logged with its traceback (``logging``, logger ``walker_dynamics.can.receiver``)
+and kept as ``last_error`` (one line, for /diagnostics); a decoder error repeated on every frame is logged
+once with its traceback, then at DEBUG level until another one comes.
 """
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
@@ -24,6 +28,7 @@ from .clock import ClockMapper
 from .decoder import BusDecoder, Sample
 
 OpenBus = Callable[[], can.BusABC]
+LOG = logging.getLogger(__name__)
 
 
 def recorded_pace(messages: Iterable[can.Message], skip: float = 3600.0) -> Iterator[can.Message]:
@@ -177,6 +182,7 @@ class Receiver:
 
     def _fail(self, exc: BaseException) -> None:
         self.last_error = f'{type(exc).__name__}: {exc}'
+        LOG.warning('CAN bus failed (%s), reopening it', self.last_error, exc_info=exc)
         self.state = 'reopening'
         self._close()
 
@@ -186,7 +192,9 @@ class Receiver:
             sample = self.decoder.feed_message(msg)
         except Exception as exc:  # noqa: BLE001
             self.counters.decode_errors += 1
-            self.last_error = f'decoder: {type(exc).__name__}: {exc}'
+            error, self.last_error = self.last_error, f'decoder: {type(exc).__name__}: {exc}'
+            LOG.log(logging.DEBUG if error == self.last_error else logging.ERROR,
+                    'decoding a frame failed (%s), frame skipped', self.last_error, exc_info=exc)
             return
         if sample is None:
             return

@@ -11,7 +11,7 @@ A managed (lifecycle) node: configure checks the parameters and opens the bus (a
 open fails it), activate starts the sensors, the receive thread and publishing, deactivate stops
 them. The sign, axis map, calibration and bias of a sensor, ``timeout`` and ``tare_samples`` change
 at run time; the other parameters are read-only.
-Parameters: see PARAMETERS below and docs/can_driver.md.
+Parameters: nodes.can_parameters.DRIVER_PARAMETERS (and docs/can_driver.md).
 """
 from __future__ import annotations
 
@@ -37,115 +37,15 @@ from std_srvs.srv import Trigger
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
-from walker_dynamics.can.profile import MAX_EXTENDED_ID, MAX_STANDARD_ID
 from walker_dynamics.bags.cdr import stamp_parts
-from walker_dynamics.nodes.node_main import (
-    AUTOSTART, ManagedNode, descriptor, parse_cli, plain_value, reject_undeclared, run_node)
+from walker_dynamics.nodes.can_parameters import (
+    DRIVER_PARAMETERS, SENSOR_KEYS, bus_kwargs, check_base_ids, checked, load_profile)
+from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node
 from walker_dynamics.parameters import HANDLES
 
 NODE_NAME = 'can_driver_node'
-
-#: bus parameters shared with the load-cell emulator: name -> (default, description)
-BUS_PARAMETERS: dict[str, tuple[Any, str]] = {
-    'interface': ('virtual', "python-can interface ('virtual', 'socketcan', 'pcan', ...)"),
-    'channel': ('walker_can', "python-can channel ('can0', or a virtual bus name)"),
-    'bitrate': (1000000, 'bit/s, passed to python-can (ignored by virtual/socketcan)'),
-    'profile': ('can_profile_sri_m8123b2.yaml', 'protocol profile file (absolute, or under config/)'),
-    'left.base_id': (0, 'base CAN ID of the left sensor (profile IDs are offsets from it)'),
-    'right.base_id': (16, 'base CAN ID of the right sensor'),
-}
-
-#: driver-only parameters: name -> (default or rclpy type when it has no default, description)
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    **BUS_PARAMETERS,
-    'log_file': ('', 'replay this python-can log (.asc/.blf/.log/...) instead of a live bus'),
-    'log_realtime': (True, 'replay the log at recorded speed (false: as fast as possible)'),
-    'rate_hz': (0.0, 'sample rate, Hz: the poll rate of polled profiles; the frames of one sample must arrive '
-                     'within assembly_window / rate_hz s (0: the profile rate)'),
-    'timeout': (0.5, 's without a valid sample before a sensor is reported ERROR'),
-    'tare_samples': (100, 'samples averaged by the tare services, [1, 10000]'),
-    'tare_on_start': (False, 'tare both sensors with the first tare_samples samples'),
-    'publish_period': (0.002, 's between publishing timer runs'),
-    'diagnostics_period': (0.25, 's between /diagnostics messages'),
-    'reopen_backoff_min': (0.1, 's before the first reopen attempt of a failed bus'),
-    'reopen_backoff_max': (2.0, 's, upper bound of the doubling reopen backoff'),
-    **{f'{h}.{key}': value for h in HANDLES for key, value in {
-        'enabled': (True, 'decode and publish this sensor'),
-        'frame_id': (f'{h}_load_cell', 'frame_id of the WrenchStamped'),
-        'topic': (f'/walker/{h}_handle/wrench', 'WrenchStamped topic'),
-        'sign': ([1.0] * 6, 'sign per output axis (Fx, Fy, Fz, Tx, Ty, Tz), +1 or -1'),
-        'axis_map': ([0, 1, 2, 3, 4, 5], 'output axis i = sensor axis axis_map[i]'),
-        'calibration': (Parameter.Type.DOUBLE_ARRAY,
-                        '36 numbers, row-major 6x6 raw -> wrench (unset: the profile matrix or identity)'),
-        'bias': ([0.0] * 6, 'initial bias subtracted from the wrench (N, N*m)'),
-    }.items()},
-    AUTOSTART[0]: AUTOSTART[1:],
-}
-SENSOR_KEYS = ('sign', 'axis_map', 'calibration', 'bias')
-"""Per-handle parameters applied at run time (the sensor's wrench matrix and bias)."""
-LIVE_PARAMETERS = frozenset({'timeout', 'tare_samples', *(f'{h}.{key}' for h in HANDLES for key in SENSOR_KEYS)})
+LIVE_PARAMETERS = frozenset(spec.name for spec in DRIVER_PARAMETERS if spec.live)
 """Driver parameters applied at run time; every other one is read-only."""
-
-
-def declare_parameters(node: Node, spec: dict[str, tuple[Any, str]],
-                       live: frozenset[str] = frozenset()) -> dict[str, Any]:
-    """Declare every parameter of ``spec`` on ``node``, read-only unless in ``live``; returns
-    name -> value (None when unset)."""
-    values = {}
-    for name, (default, description) in spec.items():
-        param = node.declare_parameter(name, default, descriptor(description, name in live))
-        values[name] = plain_value(param.value)
-    return values
-
-
-def load_profile(values: dict[str, Any]) -> Profile:
-    """The profile named by the ``profile`` parameter; InvalidCanParameterError names what is wrong."""
-    path = resolve_config_path(str(values['profile']))
-    try:
-        return Profile.from_yaml(path)
-    except CanProfileError as exc:
-        raise InvalidCanParameterError('profile', exc.reason if exc.name == 'profile' else f'{path}: {exc}') from exc
-
-
-def check_base_ids(values: dict[str, Any], profile: Profile,
-                   handles: tuple[str, ...] | list[str] = HANDLES) -> dict[str, int]:
-    """Base IDs per handle: in range for the profile's IDs (11-bit, or 29-bit extended) and not overlapping."""
-    base_ids: dict[str, int] = {}
-    used: set[int] = set()
-    for handle in handles:
-        name = f'{handle}.base_id'
-        base = int(values[name])
-        ids = profile.ids(base)
-        max_id = MAX_EXTENDED_ID if profile.extended_ids else MAX_STANDARD_ID
-        if base < 0 or max(ids) > max_id:
-            raise InvalidCanParameterError(name, f'{base} puts IDs outside 0..{max_id:#x}')
-        if ids & used:
-            raise InvalidCanParameterError(name, f'IDs {sorted(hex(i) for i in ids & used)} overlap another sensor')
-        used |= ids
-        base_ids[handle] = base
-    return base_ids
-
-
-def bus_kwargs(values: dict[str, Any]) -> dict[str, Any]:
-    """``can.Bus`` arguments from the bus parameters; an interface python-can does not know, or a
-    bitrate <= 0, raises InvalidCanParameterError (a typo is a start-up error, not a bus to reopen)."""
-    interface = str(values['interface'])
-    if interface not in can.interfaces.VALID_INTERFACES:
-        raise InvalidCanParameterError(
-            'interface', f'{interface!r} is not a python-can interface (one of '
-                         f'{", ".join(sorted(can.interfaces.VALID_INTERFACES))})')
-    bitrate = int(values['bitrate'])
-    if bitrate <= 0:
-        raise InvalidCanParameterError('bitrate', f'must be > 0 bit/s, got {bitrate}')
-    return dict(interface=interface, channel=str(values['channel']), bitrate=bitrate,
-                receive_own_messages=False)
-
-
-def _positive(values: dict[str, Any], name: str) -> float:
-    value = float(values[name])
-    if not (math.isfinite(value) and value > 0):
-        raise InvalidCanParameterError(name, f'must be > 0, got {value}')
-    return value
 
 
 def set_stamp(stamp: Time, seconds: float) -> None:
@@ -154,17 +54,8 @@ def set_stamp(stamp: Time, seconds: float) -> None:
     stamp.sec, stamp.nanosec = (sec, nanosec) if sec >= 0 else (0, 0)
 
 
-MAX_TARE_SAMPLES = 10_000
-"""Upper bound of ``tare_samples`` (10 s of a 1 kHz sensor)."""
 TARE_POLL_PERIOD = 0.05
 """s between two looks of the tare services for requests and for tares that are done."""
-
-
-def _tare_samples(values: dict[str, Any]) -> int:
-    count = int(values['tare_samples'])
-    if not 1 <= count <= MAX_TARE_SAMPLES:
-        raise InvalidCanParameterError('tare_samples', f'must lie in [1, {MAX_TARE_SAMPLES}], got {count}')
-    return count
 
 
 class DeferredTrigger:
@@ -203,9 +94,8 @@ class CanDriverNode(ManagedNode):
         self.receiver: Receiver | None = None
         self._first_bus: can.BusABC | None = None
         self._timers_of_activation: list = []
-        self._values = declare_parameters(self, PARAMETERS, LIVE_PARAMETERS)
         try:
-            reject_undeclared(self)
+            self._values = declare(self, DRIVER_PARAMETERS)
         except ValueError:
             self.destroy_node()
             raise
@@ -280,16 +170,14 @@ class CanDriverNode(ManagedNode):
 
     def _configure(self, values: dict[str, Any]) -> None:
         """Validate the parameters and build the decoding pipeline; raises InvalidCanParameterError."""
+        values = checked(DRIVER_PARAMETERS, values)
         self.profile = profile = load_profile(values)
         handles = [h for h in HANDLES if values[f'{h}.enabled']]
         if not handles:
             raise InvalidCanParameterError('left.enabled', 'no sensor is enabled')
         base_ids = check_base_ids(values, profile, handles)
-        self.timeout = _positive(values, 'timeout')
-        self.tare_samples = _tare_samples(values)
-        rate_hz = float(values['rate_hz']) or profile.rate_hz
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
+        self.timeout, self.tare_samples = values['timeout'], values['tare_samples']
+        rate_hz = values['rate_hz'] or profile.rate_hz
         self.sensors: dict[str, SensorDecoder] = {}
         for handle in handles:
             self.sensors[handle] = self._sensor(handle, values, profile, base_ids[handle], rate_hz)
@@ -297,14 +185,14 @@ class CanDriverNode(ManagedNode):
             decoder = BusDecoder(self.sensors.values())
         except CanProfileError as exc:
             raise InvalidCanParameterError(exc.name, exc.reason) from exc
-        backoff = (_positive(values, 'reopen_backoff_min'), _positive(values, 'reopen_backoff_max'))
-        log_file = str(values['log_file'])
+        backoff = (values['reopen_backoff_min'], values['reopen_backoff_max'])
+        log_file = values['log_file']
         self.commander = SensorCommander(list(self.sensors.values()), rate_hz, restart_after=self.timeout)
         if log_file:
             path = resolve_config_path(log_file)
             if not path.is_file():
                 raise InvalidCanParameterError('log_file', f'{log_file} does not exist')
-            realtime = bool(values['log_realtime'])
+            realtime = values['log_realtime']
             self._bus_label = f'log {path}'
             open_bus, on_open, on_tick = (lambda: LogReplayBus(str(path), realtime)), None, None
         else:
@@ -318,8 +206,8 @@ class CanDriverNode(ManagedNode):
                                           self.commander.watchdog)
         self.receiver = Receiver(open_bus, decoder, self._now_seconds, on_open=on_open, on_tick=on_tick,
                                  backoff_min=backoff[0], backoff_max=max(backoff))
-        self._topics = {h: str(values[f'{h}.topic']) for h in handles}
-        self._frame_ids = {h: str(values[f'{h}.frame_id']) for h in handles}
+        self._topics = {h: values[f'{h}.topic'] for h in handles}
+        self._frame_ids = {h: values[f'{h}.frame_id'] for h in handles}
         self._wrench_publishers = {h: self.create_lifecycle_publisher(WrenchStamped, self._topics[h],
                                                                       qos_profile_sensor_data)
                                    for h in handles}
@@ -338,8 +226,8 @@ class CanDriverNode(ManagedNode):
         if values['tare_on_start']:
             for sensor in self.sensors.values():
                 sensor.request_tare(self.tare_samples)
-        self._publish_period = _positive(values, 'publish_period')
-        self._diagnostics_period = _positive(values, 'diagnostics_period')
+        self._publish_period = values['publish_period']
+        self._diagnostics_period = values['diagnostics_period']
 
     @staticmethod
     def _sensor(handle: str, values: dict[str, Any], profile: Profile, base_id: int, rate_hz: float) -> SensorDecoder:
@@ -351,10 +239,7 @@ class CanDriverNode(ManagedNode):
         except CanProfileError as exc:
             raise InvalidCanParameterError(f'{handle}.{exc.name}', exc.reason) from exc
         sensor = SensorDecoder(handle, profile, base_id, matrix, rate_hz)
-        bias = [float(b) for b in values[f'{handle}.bias']]
-        if len(bias) != 6 or not all(math.isfinite(b) for b in bias):
-            raise InvalidCanParameterError(f'{handle}.bias', 'needs 6 finite numbers')
-        sensor.set_bias(bias)
+        sensor.set_bias(values[f'{handle}.bias'])
         return sensor
 
     def _now_seconds(self) -> float:
@@ -466,14 +351,12 @@ class CanDriverNode(ManagedNode):
         """Refuse a live change that the configure checks reject, with the reason."""
         if self.receiver is None:  # unconfigured: configure checks them
             return SetParametersResult(successful=True)
-        values = {**self._values, **{p.name: p.value for p in parameters}}
         try:
+            values = checked(DRIVER_PARAMETERS, {**self._values, **{p.name: plain_value(p.value) for p in parameters}})
             for name in {p.name for p in parameters} & LIVE_PARAMETERS:
                 handle = name.partition('.')[0]
                 if handle in self.sensors:
                     self._sensor(handle, values, self.profile, self.sensors[handle].base_id, self.commander.rate_hz)
-            _positive(values, 'timeout')
-            _tare_samples(values)
         except (TypeError, ValueError) as error:  # InvalidCanParameterError is a ValueError
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -483,18 +366,19 @@ class CanDriverNode(ManagedNode):
         self._values, changes = self.apply_changes(self._values, parameters)
         if self.receiver is None or not changes:
             return
-        self.timeout, self.tare_samples = _positive(self._values, 'timeout'), _tare_samples(self._values)
+        values = checked(DRIVER_PARAMETERS, self._values)
+        self.timeout, self.tare_samples = values['timeout'], values['tare_samples']
         for handle in {name.partition('.')[0] for name in changes} & set(self.sensors):
             old_sensor = self.sensors[handle]
             if changes.keys() & {f'{handle}.{key}' for key in SENSOR_KEYS[:3]}:
-                sensor = self._sensor(handle, self._values, self.profile, old_sensor.base_id, self.commander.rate_hz)
+                sensor = self._sensor(handle, values, self.profile, old_sensor.base_id, self.commander.rate_hz)
                 sensor.counters = old_sensor.counters
                 self.sensors[handle] = sensor
                 decoder = BusDecoder(self.sensors.values())
                 decoder.counters = self.receiver.decoder.counters
                 self.receiver.decoder = decoder  # the receive thread takes it with its next frame
             else:
-                old_sensor.set_bias([float(b) for b in self._values[f'{handle}.bias']])
+                old_sensor.set_bias(values[f'{handle}.bias'])
 
     def destroy_node(self) -> None:
         """Stop polling and the receive thread, close the bus, then destroy the node."""
@@ -510,7 +394,7 @@ def _key_values(values: dict[str, Any]) -> list[KeyValue]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics can_driver_node``."""
-    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS,
+    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, DRIVER_PARAMETERS,
                          epilog='Example: can_driver_node --ros-args --params-file config/can_driver.yaml\n'
                                 'See docs/can_driver.md.')
     return run_node(CanDriverNode, NODE_NAME, ros_args)

@@ -11,9 +11,8 @@ import sys
 
 from rclpy.node import Node
 
-from walker_dynamics.nodes.can_driver_node import PARAMETERS as DRIVER_PARAMETERS
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
-from walker_dynamics.nodes.loadcell_emulator import PARAMETERS as EMULATOR_PARAMETERS
+from walker_dynamics.nodes.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
 from walker_dynamics.nodes.node_main import parse_cli, run_node
 
@@ -32,7 +31,8 @@ def build_nodes() -> list[Node]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics can_driver_with_emulator``."""
-    ros_args = parse_cli(NAME, __doc__.splitlines()[0], argv, {**EMULATOR_PARAMETERS, **DRIVER_PARAMETERS},
+    both = {spec.name: spec for spec in (*EMULATOR_PARAMETERS, *DRIVER_PARAMETERS)}   # the driver's rate_hz
+    ros_args = parse_cli(NAME, __doc__.splitlines()[0], argv, both.values(),
                          epilog='Example: can_driver_with_emulator --ros-args --params-file config/can_driver.yaml\n'
                                 'See docs/can_driver.md and launch/walker.launch.py.')
     return run_node(build_nodes, NAME, ros_args)

@@ -7,7 +7,6 @@ scenario's noise and faults (garbage frames, drop-outs, overload) when enabled.
 """
 from __future__ import annotations
 
-import math
 import sys
 from typing import Any
 
@@ -15,9 +14,8 @@ import can
 from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
-from walker_dynamics.nodes.can_driver_node import (BUS_PARAMETERS, bus_kwargs, check_base_ids, declare_parameters,
-                                                   load_profile)
-from walker_dynamics.nodes.node_main import parse_cli, reject_undeclared, run_node
+from walker_dynamics.nodes.can_parameters import EMULATOR_PARAMETERS, bus_kwargs, check_base_ids, checked, load_profile
+from walker_dynamics.nodes.node_main import declare, parse_cli, run_node
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario, ScenarioError
 
@@ -25,37 +23,25 @@ NODE_NAME = 'loadcell_emulator'
 SENT_LINE = 'samples sent: '
 """How the log line at the end starts: then ``handle count`` per sensor (the demo reads it)."""
 
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    **BUS_PARAMETERS,
-    'scenario': ('scenarios/demo.yaml', 'scenario file (absolute, or under config/)'),
-    'rate_hz': (0.0, 'streaming rate, Hz (0: the scenario rate)'),
-    'noise': (True, "add the scenario's noise"),
-    'faults': (True, "inject the scenario's faults"),
-    'loop': (False, 'restart the scenario at its end (false: hold the last wrench)'),
-}
-
 
 class LoadCellEmulatorNode(Node):
     """Owns the emulated device thread; ``scenario`` may be given in-process instead of the file."""
 
     def __init__(self, scenario: Any | None = None, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        values = declare_parameters(self, PARAMETERS)
-        reject_undeclared(self)
+        values = checked(EMULATOR_PARAMETERS, declare(self, EMULATOR_PARAMETERS))
         profile = load_profile(values)
         base_ids = check_base_ids(values, profile)
         if scenario is None:
-            path = resolve_config_path(str(values['scenario']))
+            path = resolve_config_path(values['scenario'])
             try:
                 scenario = Scenario.from_yaml(path)
             except (OSError, ScenarioError) as exc:
                 raise InvalidCanParameterError('scenario', f'{path}: {exc}') from exc
         self.scenario = scenario
-        rate_hz = float(values['rate_hz']) or float(getattr(scenario, 'rate_hz', profile.rate_hz))
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise InvalidCanParameterError('rate_hz', f'must be >= 0, got {values["rate_hz"]}')
+        rate_hz = values['rate_hz'] or float(getattr(scenario, 'rate_hz', profile.rate_hz))
         noise = scenario.noise if values['noise'] else {}
-        self._loop = bool(values['loop'])
+        self._loop = values['loop']
         self.device = EmulatedDevice(
             profile, base_ids, self._wrench, rate_hz=rate_hz,
             noise_std=(float(noise.get('force', 0.0)), float(noise.get('torque', 0.0))),
@@ -94,7 +80,7 @@ class LoadCellEmulatorNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics loadcell_emulator``."""
-    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, PARAMETERS,
+    ros_args = parse_cli(NODE_NAME, __doc__.split('\n\n')[0], argv, EMULATOR_PARAMETERS,
                          epilog='Example: loadcell_emulator --ros-args --params-file config/can_driver.yaml\n'
                                 'See docs/can_driver.md.')
     return run_node(LoadCellEmulatorNode, NODE_NAME, ros_args)

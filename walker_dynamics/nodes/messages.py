@@ -138,9 +138,9 @@ def tick_outputs(result: TickResult) -> TickOutputs:
 
 
 class TickEncoder:
-    """The CDR bytes of tick_messages (what ``serialize_message`` gives for them, up to padding
-    bytes), packed straight from TickOutputs: a batch run writes ~1000 messages per second of bag
-    and building rclpy messages first would cost more than the model."""
+    """The CDR bytes of the five messages of a tick, in TOPICS order (what ``serialize_message`` gives
+    for them, up to padding bytes), packed straight from TickOutputs: a batch run writes ~1000 messages
+    per second of bag and building rclpy messages first would cost more than the model."""
 
     TOPICS = (ODOMETRY_TOPIC, CASTER_JOINT_TOPIC, NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC,
               SLIP_MODE_TOPIC)

@@ -12,13 +12,9 @@ walker_dynamics.nodes.lookahead_messages (the outputs as CDR bytes); this module
 """
 from __future__ import annotations
 
-import ast
-import inspect
 import math
 import sys
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable
 
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
@@ -36,225 +32,31 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 from diagnostic_msgs.msg import DiagnosticArray
 
-from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.compiling import announced
-from walker_dynamics.engine import (
-    HANDLES, IDENTITY_ROTATION, ModelRunner, RunnerConfig, TickResult)
-from walker_dynamics.engine.lookahead import (
-    MAX_PATH_POSES, STEP_BUDGET, BackgroundPredictor, HorizonConfig, next_prediction)
+from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
+from walker_dynamics.engine.lookahead import BackgroundPredictor, next_prediction
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, NonFiniteOutputError, OutputConfig, TickEncoder, tick_outputs, wrench_sample)
+    DiagnosticsWindow, NonFiniteOutputError, TickEncoder, tick_outputs, wrench_sample)
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-from walker_dynamics.model import (
-    InvalidParameterError, NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerParams)
-from walker_dynamics.parameters import ParameterError, check_number, read_params_file
-from walker_dynamics.nodes.node_main import (
-    AUTOSTART, PARAMETER_PREFIXES_OF_ROS, ManagedNode, UnknownParameterError, descriptor, parse_cli, plain_value,
-    reject_undeclared, run_node)
+from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
+from walker_dynamics.nodes.model_parameters import (
+    DEFAULT_PARAMS_FILE, MODEL_PREFIX, NODE_NAME, PARAMETERS, NodeSettings, check_value, settings_from,
+    shipped_defaults, shipped_parameters)
+from walker_dynamics.parameters import ParameterError
+from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node
 
-NODE_NAME = 'model_node'
-MODEL_PREFIX = 'model.'
-DEFAULT_PARAMS_FILE = 'walker.yaml'
-"""Parameters file used, from the installed share/walker_dynamics/config, when no ``model.*`` is given."""
-
-
-class InvalidNodeParameterError(ParameterError):
-    """A parameter of model_node is missing, of the wrong type or out of range; ``name`` names it."""
-
-
-@dataclass(frozen=True)
-class Param:
-    """One declared parameter: name, default (None: required), kind, description with units, and
-    whether a change is applied at run time (``live``; else it is read-only)."""
-
-    name: str
-    default: Any
-    kind: str
-    description: str
-    live: bool = False
-
-
-_DEFAULTS = RunnerConfig()
-_OUTPUT_DEFAULTS = OutputConfig()
-_HORIZON_DEFAULTS = HorizonConfig()
 _ZERO = (0.0,) * 6
-
-NODE_PARAMETERS = (
-    Param('rate_hz', _DEFAULTS.rate_hz, 'float', 'Hz, output and tick rate, (0, 1000]'),
-    Param('substeps', _DEFAULTS.substeps, 'int', 'model steps per tick (dt = 1/(rate_hz·substeps))'),
-    Param('max_catchup_ticks', _DEFAULTS.max_catchup_ticks, 'int',
-          'periods integrated at most in one late tick; older lag is dropped and counted', live=True),
-    Param('input_timeout', _DEFAULTS.input_timeout, 'float',
-          's, a handle without a valid sample for longer is stale: ERROR, its wrench taken as zero', live=True),
-    Param('input_delay', _DEFAULTS.input_delay, 'float',
-          's, a period waits this long past its end for samples stamped in it before it is integrated: '
-          'replays give the offline result tick for tick when every sample comes within it (0: no added '
-          'latency)', live=True),
-    Param('max_force', _DEFAULTS.max_force, 'float', 'N, samples with a larger |F| are dropped', live=True),
-    Param('max_torque', _DEFAULTS.max_torque, 'float', 'N·m, samples with a larger |T| are dropped', live=True),
-    Param('resync_after', _DEFAULTS.resync_after, 'int',
-          'out-of-order samples in a row that re-anchor a handle\'s stamp order (a sensor clock that jumped)',
-          live=True),
-    Param('input_rate_hz', _DEFAULTS.input_rate_hz, 'float',
-          'Hz, the load cells\' nominal rate: stamp gaps count lost samples on /diagnostics (0: not known)',
-          live=True),
-    *(Param(f'{handle}_handle.mounting_rotation', list(IDENTITY_ROTATION), 'floats9',
-            f'row-major 3×3 rotation from the {handle} load-cell axes to frame-1 axes', live=True)
-      for handle in HANDLES),
-    Param('initial_pose.x_w', _DEFAULTS.initial_pose[0], 'float', 'm, initial x_w in the model frame 0 '
-          '(a change applies at the next ~/reset)', live=True),
-    Param('initial_pose.y_w', _DEFAULTS.initial_pose[1], 'float', 'm, initial y_w in the model frame 0', live=True),
-    Param('initial_pose.theta_w', _DEFAULTS.initial_pose[2], 'float', 'rad, initial heading theta_w', live=True),
-    Param('odom_frame_id', _OUTPUT_DEFAULTS.odom_frame_id, 'str', 'frame of the odometry pose'),
-    Param('base_frame_id', _OUTPUT_DEFAULTS.base_frame_id, 'str', 'frame of the walker (rear-axle midpoint)'),
-    Param('pose_covariance_diagonal', list(_OUTPUT_DEFAULTS.pose_covariance_diagonal), 'floats6',
-          'variances of x, y, z (m²), roll, pitch, yaw (rad²) of the odometry pose', live=True),
-    Param('twist_covariance_diagonal', list(_OUTPUT_DEFAULTS.twist_covariance_diagonal), 'floats6',
-          'variances of the odometry twist (m²/s², rad²/s²)', live=True),
-    Param('input_qos_depth', 50, 'int', 'keep-last depth of the wrench subscriptions (best effort): holds the samples '
-          'that arrive while a tick and its look-ahead run (25 ms at 2 kHz)'),
-    Param('output_qos_depth', 10, 'int', 'keep-last depth of the outputs (reliable)'),
-    Param('diagnostics_period', 1.0, 'float', 's, period of /diagnostics'),
-    Param('horizon_period', _HORIZON_DEFAULTS.period, 'float',
-          's, look-ahead every this long on the tick grid (paths, /walker/lookahead, markers), 0 (off) or '
-          '[1/rate_hz, 60]; (2·horizon_s + horizon_trend_s)/horizon_step model steps every period, at most '
-          f'{STEP_BUDGET:g} a second'),
-    Param('horizon_s', _HORIZON_DEFAULTS.horizon, 'float', 's, how far ahead the look-ahead predicts, (0, 10]'),
-    Param('horizon_dt', _HORIZON_DEFAULTS.path_dt, 'float',
-          f's, one predicted pose every this long, (0, horizon_s], horizon_s a multiple of it, at most '
-          f'{MAX_PATH_POSES} poses a path'),
-    Param('horizon_step', _HORIZON_DEFAULTS.step, 'float',
-          's, model step of the look-ahead, [1e-4, horizon_dt], horizon_dt a multiple of it'),
-    Param('horizon_trend_s', _HORIZON_DEFAULTS.trend, 'float',
-          's, the look-ahead also runs the wrenches on at their recent rate of change this long, for the '
-          'slide and lift warnings, [0, horizon_s] (0: off)'),
-    Param('horizon_trend_window', _HORIZON_DEFAULTS.trend_window, 'float',
-          's, that rate is the slope of the wrenches of the predictions within this long, (0, 2]'),
-    Param(AUTOSTART[0], AUTOSTART[1], 'bool', AUTOSTART[2]),
-)
-
-
-def model_parameters() -> tuple[Param, ...]:
-    """The model's parameters, under ``model.``; physical ones are required (no default)."""
-    defaults = WalkerParams.__dataclass_fields__
-    required = set(WalkerParams.required_names())
-    described = _field_descriptions(WalkerParams)
-    return tuple(Param(MODEL_PREFIX + name, None if name in required else defaults[name].default,
-                       'float', described.get(name, f'model parameter {name} (see WalkerParams)'), live=True)
-                 for name in WalkerParams.names())
-
-
-def _field_descriptions(cls: type) -> dict[str, str]:
-    """Field name -> the docstring under it in the class body (units first), as Sphinx reads them."""
-    try:
-        body = ast.parse(inspect.getsource(cls)).body[0].body
-    except (OSError, TypeError, IndexError, AttributeError):  # no source (frozen install): no texts
-        return {}
-    return {field.target.id: text.value.value.strip().removesuffix('.') for field, text in zip(body, body[1:])
-            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
-            and isinstance(text, ast.Expr) and isinstance(text.value, ast.Constant)
-            and isinstance(text.value.value, str)}
-
-
-def shipped_defaults(given: Iterable[str]) -> tuple[Path | None, dict[str, Any]]:
-    """Without any ``model.*`` parameter in ``given`` (the names given), the shipped config/walker.yaml
-    supplies the defaults (as if ``--params-file .../config/walker.yaml`` came first; given parameters
-    still win): (its path, its values); (None, {}) when a model.* is given."""
-    if any(name.startswith(MODEL_PREFIX) for name in given):
-        return None, {}
-    path, values = shipped_parameters()
-    if path is None:
-        raise InvalidNodeParameterError(
-            MODEL_PREFIX + WalkerParams.required_names()[0],
-            f'no model.* parameters given and no installed {DEFAULT_PARAMS_FILE}: pass '
-            f'--ros-args --params-file <prefix>/share/walker_dynamics/config/{DEFAULT_PARAMS_FILE}')
-    return path, values
-
-
-def values_from_files(paths: Sequence[str | Path]) -> dict[str, Any]:
-    """name -> value of every parameter as model_node declares them when started with these
-    parameters files (later ones override earlier ones), read without rclpy; raises ParamsFileError,
-    UnknownParameterError for a name model_node does not declare."""
-    given: dict[str, Any] = {}
-    for path in paths:
-        given.update(read_params_file(path, NODE_NAME))
-    for name in given:
-        if name not in _PARAMETERS and name != 'use_sim_time' and not name.startswith(PARAMETER_PREFIXES_OF_ROS):
-            raise UnknownParameterError(name, NODE_NAME)
-    _, shipped = shipped_defaults(given)
-    return {name: plain_value(given.get(name, shipped.get(name, param.default))) for name, param in _PARAMETERS.items()}
-
-
-def shipped_parameters() -> tuple[Path | None, dict[str, Any]]:
-    """The installed (else the source tree's) config/walker.yaml and its model_node parameters;
-    (None, {}) when there is none."""
-    path = resolve_config_path(DEFAULT_PARAMS_FILE)
-    if not path.is_file():
-        return None, {}
-    return path, read_params_file(path, NODE_NAME)
-
-
-@dataclass(frozen=True)
-class NodeSettings:
-    """Everything model_node reads from its parameters."""
-
-    params: WalkerParams
-    runner: RunnerConfig
-    output: OutputConfig
-    input_qos_depth: int
-    output_qos_depth: int
-    diagnostics_period: float
-    horizon: HorizonConfig = _HORIZON_DEFAULTS
 
 
 def declare_parameters(node: Node) -> dict[str, Any]:
-    """Declare every parameter (one place; read-only unless live); returns name -> value."""
+    """Declare every parameter (model_parameters.PARAMETERS; read-only unless live), the shipped
+    walker.yaml giving the defaults when no model.* is given; returns name -> value."""
     path, shipped = shipped_defaults(node._parameter_overrides)  # noqa: SLF001 (rclpy keeps the given values only here)
     if path is not None:
         node.get_logger().info(f'no model.* parameters given: defaults from {path}')
-    for param in NODE_PARAMETERS + model_parameters():
-        node.declare_parameter(param.name, shipped.get(param.name, param.default),
-                               descriptor(param.description, param.live, dynamic_typing=True))
-    reject_undeclared(node)
-    return {param.name: plain_value(node.get_parameter(param.name).value)
-            for param in NODE_PARAMETERS + model_parameters()}
-
-
-def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
-    """Validate parameter values (name -> value); raises a ValueError naming the parameter."""
-    values = {param.name: _convert(param, raw[param.name]) for param in NODE_PARAMETERS + model_parameters()}
-    model = {name[len(MODEL_PREFIX):]: value for name, value in values.items() if name.startswith(MODEL_PREFIX)}
-    try:
-        params = WalkerParams.from_mapping(model)
-    except InvalidParameterError as error:
-        raise InvalidNodeParameterError(MODEL_PREFIX + error.name, str(error).partition(': ')[2]) from None
-    runner = RunnerConfig(
-        rate_hz=values['rate_hz'], substeps=values['substeps'],
-        input_timeout=values['input_timeout'], max_force=values['max_force'],
-        max_torque=values['max_torque'], max_catchup_ticks=values['max_catchup_ticks'],
-        resync_after=values['resync_after'], input_rate_hz=values['input_rate_hz'],
-        input_delay=values['input_delay'],
-        mounting={handle: tuple(values[f'{handle}_handle.mounting_rotation']) for handle in HANDLES},
-        initial_pose=(values['initial_pose.x_w'], values['initial_pose.y_w'], values['initial_pose.theta_w']))
-    output = OutputConfig(
-        odom_frame_id=values['odom_frame_id'], base_frame_id=values['base_frame_id'],
-        pose_covariance_diagonal=_variances('pose_covariance_diagonal', values),
-        twist_covariance_diagonal=_variances('twist_covariance_diagonal', values))
-    for name in ('input_qos_depth', 'output_qos_depth'):
-        if values[name] < 1:
-            raise InvalidNodeParameterError(name, f'must be >= 1, got {values[name]!r}')
-    if not values['diagnostics_period'] > 0.0:
-        raise InvalidNodeParameterError('diagnostics_period', f'must be > 0 s, got {values["diagnostics_period"]!r}')
-    if 0.0 < values['horizon_period'] < runner.period * (1.0 - 1e-9):
-        raise InvalidNodeParameterError('horizon_period', f'must be 0 (off) or at least one tick period '
-                                        f'(1/rate_hz = {runner.period:g} s), got {values["horizon_period"]!r}')
-    horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
-                            path_dt=values['horizon_dt'], step=values['horizon_step'],
-                            trend=values['horizon_trend_s'], trend_window=values['horizon_trend_window'])
-    return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
-                        values['diagnostics_period'], horizon)
+    return declare(node, PARAMETERS.values(), shipped, dynamic_typing=True)
 
 
 class ModelNode(ManagedNode):
@@ -293,7 +95,7 @@ class ModelNode(ManagedNode):
         self._failed_steps, self._failing = 0, False   # the runner's failed_steps at the last tick; logged
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=settings.output_qos_depth,
                                 reliability=ReliabilityPolicy.RELIABLE)
-        self._publishers_of_tick = [  # in the order of TickMessages
+        self._publishers_of_tick = [  # in the order of TickEncoder.TOPICS
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
@@ -391,7 +193,7 @@ class ModelNode(ManagedNode):
                 return str(error)
             try:
                 for name, value in changed.items():
-                    _convert(_PARAMETERS[name], value)
+                    check_value(name, value)
             except ParameterError as error:
                 return str(error)
             return None
@@ -547,10 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics model_node [--ros-args ...]``; ``argv`` without the
     program name. Exit codes: 0 (Ctrl-C or SIGTERM), 2 (invalid or unknown parameter)."""
     path, shipped = shipped_parameters()
-    table = {p.name: (shipped.get(p.name) if p.default is None else p.default, p.description)
-             for p in NODE_PARAMETERS + model_parameters()}
     ros_args = parse_cli(
-        NODE_NAME, __doc__.splitlines()[0], argv, table,
+        NODE_NAME, __doc__.splitlines()[0], argv, PARAMETERS.values(), shipped,
         epilog=f'Without model.* parameters, {path or "config/" + DEFAULT_PARAMS_FILE} gives the defaults '
                '(the model.* ones above come from it).\n'
                f'Example: {NODE_NAME} --ros-args --params-file config/walker.yaml -p use_sim_time:=true\n'
@@ -582,43 +382,6 @@ def trial_steps(model: WalkerModel, runner: ModelRunner) -> str | None:
             return f'the model cannot step {where} with it ({error})'
     return None
 
-
-def _convert(param: Param, value: Any) -> Any:
-    """Check a parameter value's type (ints are fine for floats); None (not set) is refused."""
-    if value is None:
-        hint = ' (no default: give it in the parameters file)' if param.default is None else ''
-        raise InvalidNodeParameterError(param.name, f'is not set{hint}')
-    if param.kind == 'float':
-        check_number(InvalidNodeParameterError, param.name, value)
-        return float(value)
-    if param.kind == 'int':
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InvalidNodeParameterError(param.name, f'must be an integer, got {value!r}')
-        return value
-    if param.kind == 'bool':
-        if not isinstance(value, bool):
-            raise InvalidNodeParameterError(param.name, f'must be true or false, got {value!r}')
-        return value
-    if param.kind == 'str':
-        if not isinstance(value, str) or not value:
-            raise InvalidNodeParameterError(param.name, f'must be a non-empty string, got {value!r}')
-        return value
-    length = int(param.kind.removeprefix('floats'))
-    numbers = list(value) if not isinstance(value, (str, bytes)) else []
-    if len(numbers) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                         and math.isfinite(v) for v in numbers):
-        raise InvalidNodeParameterError(param.name, f'needs {length} finite numbers, got {value!r}')
-    return [float(v) for v in numbers]
-
-
-def _variances(name: str, values: dict[str, Any]) -> tuple[float, ...]:
-    if any(v < 0.0 for v in values[name]):
-        raise InvalidNodeParameterError(name, f'variances must be >= 0, got {values[name]!r}')
-    return tuple(values[name])
-
-
-_PARAMETERS = {param.name: param for param in NODE_PARAMETERS + model_parameters()}
-"""Every declared parameter by name."""
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -1,10 +1,10 @@
 """The shared ``main()`` of the ROS nodes (model_node, can_driver_node, loadcell_emulator).
 
-- ``parse_cli``: argparse before rclpy.init; ``--help`` lists the node's parameter table (name,
-  description with units, default); ``--executor {events,single}`` picks the executor;
-  ``--ros-args ...`` pass through to rclpy.
-- ``reject_undeclared``: a parameter given to a node that the node does not declare is a typo:
-  ``UnknownParameterError`` names it.
+- ``parse_cli``: argparse before rclpy.init; ``--help`` lists the node's parameters from their Specs
+  (walker_dynamics.parameters: name, unit, description, range, default); ``--executor {events,single}``
+  picks the executor; ``--ros-args ...`` pass through to rclpy.
+- ``declare``: declare a node's parameters from their Specs (read-only unless live); a parameter given
+  to a node that the node does not declare is a typo: ``UnknownParameterError`` names it.
 - ``ManagedNode``: the lifecycle base of model_node and can_driver_node (``autostart``, configure
   errors, parameter changes logged and counted).
 - ``run_node``: rclpy.init, build the node (a managed one with ``autostart`` configures and
@@ -22,7 +22,7 @@ import array
 import os
 import signal
 import sys
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -37,7 +37,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
-from walker_dynamics.parameters import ParameterError
+from walker_dynamics.parameters import ParameterError, Spec, help_table, spec_text
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_TIMEOUT = 0.1
@@ -45,17 +45,18 @@ SPIN_TIMEOUT = 0.1
 PARAMETER_PREFIXES_OF_ROS = ('qos_overrides.',)
 """Parameters rclpy reads itself (QoS overrides), not declared by the node."""
 
-#: name -> (default, description with units); a default of None or a ``Parameter.Type`` means unset
-ParameterTable = Mapping[str, tuple[Any, str]]
-
 EXECUTORS: dict[str, Callable[[], Executor]] = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
 """rclpy executors selectable with ``--executor`` (or WALKER_EXECUTOR); never the MultiThreadedExecutor
 (it stalls timers, rclpy#1223)."""
 EXECUTOR_ENV = 'WALKER_EXECUTOR'
 DEFAULT_EXECUTOR = 'events'
-AUTOSTART = ('autostart', True, 'configure and activate at start-up (false: wait for lifecycle '
-             'transitions on ~/change_state); read-only')
-"""The ``autostart`` parameter of the managed nodes, as (name, default, description)."""
+AUTOSTART = Spec('autostart', 'bool', True, 'configure and activate at start-up (false: wait for lifecycle '
+                 'transitions on ~/change_state; see "Lifecycle")')
+"""The ``autostart`` parameter of the managed nodes."""
+PARAMETER_TYPES = {'float': Parameter.Type.DOUBLE, 'int': Parameter.Type.INTEGER, 'bool': Parameter.Type.BOOL,
+                   'str': Parameter.Type.STRING, 'floats': Parameter.Type.DOUBLE_ARRAY,
+                   'ints': Parameter.Type.INTEGER_ARRAY}
+"""The rclpy type a Spec's kind is declared with when it has no default."""
 
 
 class UnknownParameterError(ParameterError):
@@ -65,15 +66,13 @@ class UnknownParameterError(ParameterError):
         super().__init__(name, f'unknown parameter of {node_name} (a typo?)')
 
 
-def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: ParameterTable,
-              epilog: str = '') -> list[str]:
-    """argparse before rclpy.init: ``--help`` lists ``parameters``; returns the args for rclpy.
-
-    ``argv`` excludes the program name (``sys.argv[1:]`` when None).
+def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: Iterable[Spec],
+              defaults: dict[str, Any] | None = None, epilog: str = '') -> list[str]:
+    """argparse before rclpy.init: ``--help`` lists ``parameters`` (``defaults``: the values shown for
+    those without a default); returns the args for rclpy. ``argv`` excludes the program name
+    (``sys.argv[1:]`` when None).
     """
-    width = max(len(name) for name in parameters)
-    table = '\n'.join(f'  {name:{width}s}  {text} (default: {_default_text(default)})'
-                      for name, (default, text) in parameters.items())
+    table = help_table(list(parameters), defaults)
     parser = argparse.ArgumentParser(
         prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter,
         parents=[_executor_parser()],
@@ -104,10 +103,6 @@ def executor_name(args: list[str]) -> str:
     return _executor_parser().parse_known_args(remove_ros_args(args)[1:])[0].executor
 
 
-def _default_text(default: Any) -> str:
-    return 'unset' if default is None or isinstance(default, Parameter.Type) else repr(default)
-
-
 def reject_undeclared(node: Node) -> None:
     """Raise UnknownParameterError for the first given parameter that ``node`` has not declared.
 
@@ -123,10 +118,22 @@ def plain_value(value: Any) -> Any:
     return list(value) if isinstance(value, array.array) else value
 
 
-def descriptor(description: str, live: bool, dynamic_typing: bool = False) -> ParameterDescriptor:
-    """The descriptor of a declared parameter: read-only unless it is applied at run time (``live``)."""
-    return ParameterDescriptor(description=description if live else f'{description} (read-only)',
-                               read_only=not live, dynamic_typing=dynamic_typing)
+def declare(node: Node, specs: Iterable[Spec], defaults: dict[str, Any] | None = None,
+            dynamic_typing: bool = False) -> dict[str, Any]:
+    """Declare the parameters of ``specs`` on ``node`` (read-only unless live; the descriptor's text is
+    unit, description, range; ``defaults`` override the specs' ones), then reject a given one that is not
+    declared (UnknownParameterError); returns name -> value (None when unset)."""
+    defaults = defaults or {}
+    values = {}
+    for spec in specs:
+        default = defaults.get(spec.name, spec.default)
+        if default is None and not dynamic_typing:
+            default = PARAMETER_TYPES[spec.kind]
+        described = ParameterDescriptor(description=spec_text(spec), read_only=not spec.live,
+                                        dynamic_typing=dynamic_typing)
+        values[spec.name] = plain_value(node.declare_parameter(spec.name, default, described).value)
+    reject_undeclared(node)
+    return values
 
 
 class ManagedNode(LifecycleNode):
@@ -153,7 +160,7 @@ class ManagedNode(LifecycleNode):
     def autostart(self) -> None:
         """Call at the end of the constructor: with the ``autostart`` parameter true, configure and
         activate; a failed configure destroys the node and raises its error (a ValueError)."""
-        if not self.get_parameter(AUTOSTART[0]).value:
+        if not self.get_parameter(AUTOSTART.name).value:
             return
         self._starting = True
         try:

@@ -21,7 +21,6 @@ from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_OK
 
 TARGETS = ('model_node', 'offline')
-DEFAULT_PARAMS = 'walker.yaml'
 BAG_RATE_HZ = 100.0
 BAG_SECONDS = 0.5
 
@@ -32,8 +31,9 @@ def model_node_kernels() -> None:
     from walker_dynamics.engine import ModelRunner, RunnerConfig
     from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig
     from walker_dynamics.model import WalkerModel, WalkerParams
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
 
-    runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS))), RunnerConfig())
+    runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS_FILE))), RunnerConfig())
     predictor = BackgroundPredictor(HorizonConfig())
     try:
         predictor.warm_up(runner.model.constants, runner.state.packed)
@@ -50,6 +50,7 @@ def offline_kernels() -> None:
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.tools.offline import process
 
     with tempfile.TemporaryDirectory(prefix='compile_kernels-') as tmp:
@@ -63,7 +64,7 @@ def offline_kernels() -> None:
                     for handle, topic in WRENCH_TOPICS.items():
                         data = serialize_message(array_to_wrench([10.0, 0.0, 20.0, 0.0, 0.0, 0.0], t, handle))
                         writer.write(topic, data, int(t * 1e9))
-            process(bag, Path(tmp) / f'out_{storage}', [resolve_config_path(DEFAULT_PARAMS)], storage=storage,
+            process(bag, Path(tmp) / f'out_{storage}', [resolve_config_path(DEFAULT_PARAMS_FILE)], storage=storage,
                     plots=False, show_progress=False, horizon=True)
 
 

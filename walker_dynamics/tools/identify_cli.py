@@ -15,8 +15,6 @@ from pathlib import Path
 
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 
-DEFAULT_TRUTH = '/walker/truth_odom'
-
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``identify``."""

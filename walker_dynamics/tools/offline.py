@@ -60,7 +60,7 @@ from walker_dynamics.nodes.messages import (
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import Mode, WalkerModel, WalkerState
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.nodes.model_node import DEFAULT_PARAMS_FILE, settings_from, values_from_files
+from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE, settings_from, values_from_files
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import HANDLES, ParameterError, ParamsFileError
 from walker_dynamics.progress import ProgressLine
@@ -122,7 +122,7 @@ class OfflineResult:
 
 def load_settings(params_files: str | Path | Sequence[str | Path]):
     """model_node's settings from parameters files (later files override earlier ones), read and
-    validated by model_node's own parameter code without rclpy (``model_node.values_from_files``);
+    validated by model_node's own parameter code without rclpy (``model_parameters.values_from_files``);
     raises ParamsFileError or a ParameterError naming the parameter."""
     files = [params_files] if isinstance(params_files, (str, Path)) else list(params_files)
     return settings_from(values_from_files(files))
