@@ -176,11 +176,30 @@ WILDCARD_SECTIONS = ('/**', '**')
 """Section names of a parameters file that apply to every node."""
 
 
+def read_params_files(paths: Sequence[str | Path], node_name: str) -> dict[str, Any]:
+    """The parameters that ROS 2 parameters files (``--params-file`` each, in this order) give node
+    ``node_name``, flat (``model.mu``, ``left_handle.mounting_rotation``; nested mappings name parameters
+    joined with dots), as rcl gives them to the node: of the sections ``/**``, ``node_name`` (=
+    ``/node_name``) and ``/**/node_name``, each holding ``ros__parameters``, rcl keeps one per section
+    name, in the order the names first appear in the files; a later file updates the values of a
+    section; then the sections apply in that order, a later one overriding. So a ``/**`` first met in
+    a later file than ``node_name`` overrides it. Raises ParamsFileError (a file without any section
+    for the node is one)."""
+    sections: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        for name, values in _node_sections(path, node_name):
+            sections.setdefault(name, {}).update(values)
+    return {name: value for values in sections.values() for name, value in values.items()}
+
+
 def read_params_file(path: str | Path, node_name: str) -> dict[str, Any]:
-    """The parameters a ROS 2 parameters file gives node ``node_name``, flat (``model.mu``, ``left_handle.
-    mounting_rotation``), as rcl reads ``--params-file``: the sections ``/**``, ``node_name``,
-    ``/node_name`` and ``/**/node_name``, in file order (a later one overrides), each holding
-    ``ros__parameters``; nested mappings name parameters joined with dots. Raises ParamsFileError."""
+    """The parameters one ROS 2 parameters file gives node ``node_name`` (``read_params_files``)."""
+    return read_params_files([path], node_name)
+
+
+def _node_sections(path: str | Path, node_name: str) -> list[tuple[str, dict[str, Any]]]:
+    """(section name with a leading '/', its flat parameters) of each section of file ``path`` that
+    applies to ``node_name``, in file order; raises ParamsFileError."""
     try:
         with open(path, encoding='utf-8') as stream:
             data = yaml.safe_load(stream)
@@ -198,13 +217,13 @@ def read_params_file(path: str | Path, node_name: str) -> dict[str, Any]:
     if not sections:
         raise ParamsFileError(f'{path} has no {node_name} section (its sections: '
                               f'{", ".join(map(str, data)) or "none"})')
-    values: dict[str, Any] = {}
+    out = []
     for key in sections:
         section = data[key]
         if not isinstance(section, dict) or not isinstance(section.get('ros__parameters'), dict):
             raise ParamsFileError(f'{path}: section {key} holds no ros__parameters mapping')
-        values.update(_flat(section['ros__parameters']))
-    return values
+        out.append(('/' + key.lstrip('/'), _flat(section['ros__parameters'])))
+    return out
 
 
 def _flat(mapping: dict, prefix: str = '') -> dict[str, Any]:

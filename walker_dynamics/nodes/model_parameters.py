@@ -15,7 +15,7 @@ from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, Horizo
 from walker_dynamics.model import InvalidParameterError, WalkerParams
 from walker_dynamics.nodes.messages import OutputConfig
 from walker_dynamics.nodes.node_main import AUTOSTART, PARAMETER_PREFIXES_OF_ROS, UnknownParameterError
-from walker_dynamics.parameters import ParameterError, Spec, check_all, read_params_file
+from walker_dynamics.parameters import ParameterError, Spec, check_all, read_params_file, read_params_files
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'
@@ -173,11 +173,9 @@ def shipped_parameters() -> tuple[Path | None, dict[str, Any]]:
 
 def values_from_files(paths: Sequence[str | Path]) -> dict[str, Any]:
     """name -> value of every parameter as model_node declares them when started with these
-    parameters files (later ones override earlier ones; ``/**`` sections too), read without rclpy;
+    parameters files (``--params-file`` each, in this order: ``parameters.read_params_files``), read without rclpy;
     raises ParamsFileError, UnknownParameterError for a name model_node does not declare."""
-    given: dict[str, Any] = {}
-    for path in paths:
-        given.update(read_params_file(path, NODE_NAME))
+    given = read_params_files(paths, NODE_NAME)
     for name in given:
         if name not in PARAMETERS and name != 'use_sim_time' and not name.startswith(PARAMETER_PREFIXES_OF_ROS):
             raise UnknownParameterError(name, NODE_NAME)
