@@ -1,7 +1,8 @@
 """Integration tests: load-cell emulator -> python-can virtual bus -> can_driver_node -> WrenchStamped.
 
-Everything runs in this process on one SingleThreadedExecutor (python-can's virtual buses only link
-buses inside one process); a probe node subscribes to the wrench topics and /diagnostics.
+Everything runs in this process on one executor, SingleThreadedExecutor unless said (python-can's
+virtual buses only link buses inside one process); a probe node subscribes to the wrench topics and
+/diagnostics.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from ros_fixtures import colcon_install, spin_until  # noqa: F401 - colcon_insta
 from walker_dynamics.can import Profile
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
+from walker_dynamics.nodes.node_main import EXECUTORS
 from walker_dynamics.scenario import Scenario
 
 pytestmark = pytest.mark.ros
@@ -77,7 +79,7 @@ class Graph:
     """Emulator + driver + probe on one executor, on a virtual bus of their own."""
 
     def __init__(self, profile=SRI, scene=None, driver=(), emulator=(), with_emulator=True, log_file=None,
-                 channel=None):
+                 channel=None, executor='single'):
         self.channel = channel or unique_channel()
         left, right = BASE_IDS[profile]
         common = [Parameter('channel', value=self.channel), Parameter('profile', value=profile),
@@ -100,7 +102,7 @@ class Graph:
             self.probe.create_subscription(WrenchStamped, f'/walker/{handle}_handle/wrench',
                                            lambda m, h=handle: self.wrenches[h].append(m), qos)
         self.probe.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 100)
-        self.executor = SingleThreadedExecutor()
+        self.executor = EXECUTORS[executor]()   # node_main's: what the installed nodes spin on
         for node in self.nodes:
             self.executor.add_node(node)
 
@@ -180,14 +182,16 @@ def test_sri_emulator_streams_only_after_the_start_command(graphs):
     assert graph.wrenches['left'] == []
 
 
-@pytest.mark.parametrize('profile', [SRI, ATI])
-def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_in(graphs, profile):
+@pytest.mark.parametrize('profile, executor', [(SRI, 'single'), (ATI, 'single'), (SRI, 'events'), (ATI, 'events')])
+def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_in(graphs, profile, executor):
     """Issue 17 row 9: ~/tare busy-waited in its callback: for tare_samples 20,000 the executor sat
     there 18-19 s (Ctrl-C, parameters, lifecycle, /diagnostics unserved). Now the tare collects while
     the executor serves the rest: the lifecycle state is answered and wrenches and /diagnostics go
-    out meanwhile; the tare answers when its samples are in. tare_samples has an upper bound."""
+    out meanwhile; the tare answers when its samples are in. tare_samples has an upper bound. On both
+    executors of node_main (EventsExecutor, the nodes' default, and SingleThreadedExecutor)."""
     # timeout 20 s: the tare's deadline (2·tare_samples/rate + timeout) holds however slowly this process runs
-    graph = graphs(profile, driver=[Parameter('tare_samples', value=1500), Parameter('timeout', value=20.0)])
+    graph = graphs(profile, driver=[Parameter('tare_samples', value=1500), Parameter('timeout', value=20.0)],
+                   executor=executor)
     assert graph.spin_for_samples(20)
     refused = graph.driver.set_parameters([Parameter('tare_samples', value=20000)])[0]
     assert not refused.successful and "'tare_samples'" in refused.reason, refused.reason

@@ -62,7 +62,10 @@ class DeferredTrigger:
     """A std_srvs/Trigger service that the node serves from a timer, not from an executor callback:
     ``take`` returns the header of a waiting request (None: none), ``answer`` responds to it at any
     later time. So a request that needs time (a tare) never holds up the executor. It is made as
-    ``Node.create_service`` makes one, but not handed to the node, so no executor takes its requests."""
+    ``Node.create_service`` makes one, but not handed to the node, so no executor takes its requests.
+    Not a coroutine service callback awaiting the tare: rclpy Jazzy's EventsExecutor (the nodes' default)
+    sends the coroutine itself as the response (TypeError in ``send_response``), and SingleThreadedExecutor,
+    which awaits it, resumed the pending task at every spin and ran a 20 ms timer once in 5 s meanwhile."""
 
     def __init__(self, node: Node, name: str):
         check_is_valid_srv_type(Trigger)   # loads the type support
