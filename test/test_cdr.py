@@ -179,7 +179,7 @@ def expected_messages(out, config: OutputConfig) -> tuple:
     joint = JointState(header=header(config.base_frame_id), name=[CASTER_JOINT_NAME], position=[out.theta_c],
                        velocity=[out.theta_c_rate])
     normal = Vector3Stamped(header=header(config.base_frame_id))
-    normal.vector.x, normal.vector.y, normal.vector.z = out.n1, out.n2, out.n3
+    normal.vector.x, normal.vector.y, normal.vector.z = out.N1, out.N2, out.N3
     constraint = Vector3Stamped(header=header(config.base_frame_id))
-    constraint.vector.x, constraint.vector.y = out.lam1, out.lam2
+    constraint.vector.x, constraint.vector.y = out.lambda1, out.lambda2
     return odometry, joint, normal, constraint, UInt8(data=out.slip_mode)

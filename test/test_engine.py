@@ -16,7 +16,7 @@ from walker_dynamics.engine import (
     UnknownHandleError)
 from walker_dynamics.nodes.messages import (
     NonFiniteOutputError, OutputConfig, TickEncoder, array_to_wrench, seconds_to_stamp, slip_mode_byte,
-    stamp_to_seconds, tick_outputs, wrench_to_array)
+    stamp_to_seconds, tick_outputs, wrench_values)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState
 from walker_dynamics.model.frames import odometry_from_state
 
@@ -498,6 +498,6 @@ def test_a_non_finite_state_is_never_turned_into_messages():
 def test_wrench_and_stamp_round_trip():
     msg = array_to_wrench([1.0, -2.0, 3.5, 0.25, -0.5, 7.0], 12.345678901, 'left_load_cell')
     assert msg.header.frame_id == 'left_load_cell'
-    np.testing.assert_array_equal(wrench_to_array(msg), [1.0, -2.0, 3.5, 0.25, -0.5, 7.0])
+    assert wrench_values(msg) == (1.0, -2.0, 3.5, 0.25, -0.5, 7.0)
     assert stamp_to_seconds(msg.header.stamp) == pytest.approx(12.345678901, abs=1e-9)
     assert (seconds_to_stamp(1.9999999999).sec, seconds_to_stamp(1.9999999999).nanosec) == (2, 0)

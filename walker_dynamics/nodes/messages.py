@@ -64,11 +64,6 @@ def seconds_to_stamp(seconds: float) -> Time:
     return Time(sec=sec, nanosec=nanosec)
 
 
-def wrench_to_array(msg: WrenchStamped) -> np.ndarray:
-    """WrenchStamped → (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m, in the message's own frame."""
-    return np.array(wrench_values(msg), dtype=float)
-
-
 def wrench_values(msg: WrenchStamped) -> tuple[float, float, float, float, float, float]:
     """WrenchStamped → (Fx, Fy, Fz, Tx, Ty, Tz) in N, N·m, in the message's own frame, as a tuple."""
     force, torque = msg.wrench.force, msg.wrench.torque
@@ -117,11 +112,11 @@ class TickOutputs(NamedTuple):
     yaw_rate: float
     theta_c: float
     theta_c_rate: float
-    n1: float
-    n2: float
-    n3: float
-    lam1: float
-    lam2: float
+    N1: float
+    N2: float
+    N3: float
+    lambda1: float
+    lambda2: float
     slip_mode: int
 
 
@@ -173,8 +168,8 @@ class TickEncoder:
                            out.v_forward, out.v_left, 0.0, 0.0, 0.0, out.yaw_rate, *self._twist_covariance),
             self._joint(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
                         1, out.theta_c, 1, out.theta_c_rate, 0),
-            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.n1, out.n2, out.n3),
-            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.lam1, out.lam2, 0.0),
+            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.N1, out.N2, out.N3),
+            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.lambda1, out.lambda2, 0.0),
             self._byte(LITTLE_ENDIAN_HEADER, out.slip_mode),
         )
 
