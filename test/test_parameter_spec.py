@@ -144,3 +144,43 @@ def test_parameters_files_read_as_rcl_gives_them_to_a_node(order, tmp_path):
     finally:
         rclpy.shutdown(context=context)
     assert read_params_files(files, 'model_node') == {'x': given}
+
+
+SPEC_ONLY_RULES = {'pose_covariance_diagonal', 'twist_covariance_diagonal', 'input_qos_depth', 'output_qos_depth',
+                   'diagnostics_period'}
+"""model_node parameters whose range is checked by their Spec alone (no core config has the rule)."""
+
+
+def outside(spec: Spec) -> list:
+    """Values just outside the range of ``spec`` (each number of an array)."""
+    match = re.match(r'^(?:(>=|>) *(\S+)|([(\[]) *([^,]+), *([^)\]]+?) *([)\]]))$', spec.range)
+    step = 1 if spec.kind in ('int', 'ints') else 1e-9
+    if match[1]:
+        bound = float(match[2])
+        values = [bound if match[1] == '>' else bound - step]
+    else:
+        low, high = float(match[4]), float(match[5])
+        values = [low if match[3] == '(' else low - step, high if match[6] == ')' else high + step]
+    values = [int(v) if spec.kind in ('int', 'ints') else v for v in values]
+    return [[v] * spec.length for v in values] if spec.length else values
+
+
+@pytest.mark.parametrize('spec', [s for s in MODEL_SPECS if s.range], ids=lambda s: s.name)
+def test_the_range_of_a_spec_is_the_rule_of_the_settings_it_builds(spec, monkeypatch):
+    """A value just outside a documented range is refused naming the key; and, but for the few whose
+    Spec is their only rule, the core config (RunnerConfig, HorizonConfig, WalkerParams) refuses it by
+    itself too: the Spec's range is what the core enforces, not a second, different rule."""
+    from walker_dynamics import parameters
+    from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
+    values = values_from_files([REPO / 'config' / 'walker.yaml'])
+    settings_from(values)
+    for value in outside(spec):
+        with pytest.raises(ParameterError, match=rf"^invalid parameter '{re.escape(spec.name)}': "):
+            settings_from({**values, spec.name: value})
+        with monkeypatch.context() as patch:
+            patch.setattr(parameters, 'in_range', lambda text, v: True)
+            if spec.name in SPEC_ONLY_RULES:
+                settings_from({**values, spec.name: value})   # the list is exact: nothing else refuses it
+                continue
+            with pytest.raises(ParameterError, match=rf"^invalid parameter '{re.escape(spec.name)}': "):
+                settings_from({**values, spec.name: value})
