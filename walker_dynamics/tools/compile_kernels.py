@@ -21,7 +21,6 @@ from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_OK
 
 TARGETS = ('model_node', 'offline')
-DEFAULT_PARAMS = 'walker.yaml'
 BAG_RATE_HZ = 100.0
 BAG_SECONDS = 0.5
 
@@ -33,8 +32,9 @@ def model_node_kernels() -> None:
     from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig
     from walker_dynamics.model import WalkerModel, WalkerParams
     from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
 
-    params = WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS))
+    params = WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS_FILE))
     runner = ModelRunner(WalkerModel(params), RunnerConfig())
     predictor = BackgroundPredictor(HorizonConfig())
     try:
@@ -54,6 +54,7 @@ def offline_kernels() -> None:
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.tools.offline import process
 
     with tempfile.TemporaryDirectory(prefix='compile_kernels-') as tmp:
@@ -67,7 +68,7 @@ def offline_kernels() -> None:
                     for handle, topic in WRENCH_TOPICS.items():
                         data = serialize_message(array_to_wrench([10.0, 0.0, 20.0, 0.0, 0.0, 0.0], t, handle))
                         writer.write(topic, data, int(t * 1e9))
-            process(bag, Path(tmp) / f'out_{storage}', [resolve_config_path(DEFAULT_PARAMS)], storage=storage,
+            process(bag, Path(tmp) / f'out_{storage}', [resolve_config_path(DEFAULT_PARAMS_FILE)], storage=storage,
                     plots=False, show_progress=False, horizon=True)
 
 
