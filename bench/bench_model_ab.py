@@ -9,13 +9,17 @@ of the chunks and the ratio of the medians:
    dt = 1 ms and 5 ms;
 2. ``WalkerModel.step`` from Python over the same stream at dt = 1 ms;
 3. the 860 kernel steps of a look-ahead prediction's roll-outs (400 pushed + 400 released + 60 trend
-   steps at 5 ms from walking pace), from compiled code.
+   steps at 5 ms from walking pace), from compiled code;
+
+and whether both models give the same states, bit for bit, over each of these streams and over shoves
+that slide and lift the walker (the largest difference if not).
 
     python bench/bench_model_ab.py --baseline 469a831 [--seconds 2]
 """
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import subprocess
 import sys
@@ -58,6 +62,38 @@ def loop_of(module):
             module.step_packed(p, state, wrenches[k], dt, out)
             state[:] = out
     return loop
+
+
+def shoves(seconds: float, seed: int = 5) -> np.ndarray:
+    """Rows of 12 wrenches at 1 kHz: random shoves held 0.2 s each (up to 300 N sideways, 150 N down) that
+    slide the axles and lift wheels."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(int(seconds / 0.2)):
+        shove = rng.uniform(-1.0, 1.0, 12) * np.array([300, 120, 150, 20, 20, 10] * 2)
+        rows += [shove] * 200
+    return np.array(rows)
+
+
+def agreement(models: dict, streams: dict) -> None:
+    """Print, per stream (name → (start speed m/s, wrench rows, dt s)), whether every state of both models'
+    step kernels (``models``: name → (model, its integrator module)) agrees bit for bit."""
+    for label, (speed, wrenches, dt) in streams.items():
+        paths = {}
+        for name, (model, module) in models.items():
+            state, out = model.initial_state(speed=speed).packed.copy(), np.empty(integrator.STATE_SIZE)
+            path = []
+            for row in wrenches:
+                if module.step_packed(model.constants, state, row, dt, out) != module.OK:
+                    break
+                state = out.copy()
+                path.append(state)
+            paths[name] = np.array(path)
+        old, new = paths['baseline'], paths['this tree']
+        same = old.shape == new.shape and np.array_equal(old.view(np.int64), new.view(np.int64))
+        worst = np.max(np.abs(old - new)) if old.shape == new.shape else math.inf
+        print(f'states, {label}: {len(new)} steps, ' + ('identical bit for bit' if same else
+                                                        f'DIFFERENT (largest difference {worst:.3g})'), flush=True)
 
 
 def compare(label: str, runs: dict, repeats: int, unit: str) -> None:
@@ -126,6 +162,12 @@ def main() -> None:
             return (clock() - start) * 1e3
         compare('a prediction\'s 860 roll-out steps (kernel)', {name: (lambda n=name: rollouts(n)) for name in models},
                 args.repeats, 'ms')
+        shoved = shoves(args.seconds)
+        modules = {'baseline': old.integrator, 'this tree': integrator}
+        agreement({name: (model, modules[name]) for name, (model, _) in models.items()},
+                  {'the stream at 1 ms': (0.6, np.array([np.concatenate(p) for p in held]), 0.001),
+                   'the roll-out plan at 5 ms': (0.0, plan, 0.005),
+                   'shoves at 1 ms': (0.6, shoved, 0.001), 'shoves at 5 ms': (0.6, shoved[::5], 0.005)})
 
 
 if __name__ == '__main__':

@@ -119,22 +119,57 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 @kernel
 def applied(c, t, handle, qd, sticking, fixed) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    return accumulated((handle[0], handle[1], handle[2], handle[3] - c.k * qd[3]), t, sticking, fixed)
+    return accumulated(damped(c, handle, qd), t.rows, sticking, fixed)
 
 
 @kernel
-def accumulated(start, t, sticking, fixed) -> tuple:
+def damped(c, handle, qd) -> tuple:
+    """The handle loads with the swivel damping −k·θ̇_c added, N / N·m (Q without the contacts)."""
+    return (handle[0], handle[1], handle[2], handle[3] - c.k * qd[3])
+
+
+@kernel
+def accumulated(start, rows, sticking, fixed) -> tuple:
     """``start`` (4) plus the generalized force of the slipping contacts' forces ``fixed``, N / N·m."""
     r0, r1, r2, r3 = start
     for i in range(5):
         f = fixed[i]
         if not sticking[i] and f != 0.0:
-            row = t.rows[i]
+            row = rows[i]
             r0 += f * row[0]
             r1 += f * row[1]
             r2 += f * row[2]
             r3 += f * row[3]
     return (r0, r1, r2, r3)
+
+
+@kernel
+def accumulated3(start, rows, sticking, fixed, fixed_x, fixed_y) -> tuple:
+    """(``accumulated`` of ``start`` and ``fixed``, those of zero and ``fixed_x``, ``fixed_y``) in one pass
+    over the rows (the three right-hand sides of ``coupled``; the same sums in the same order)."""
+    r0, r1, r2, r3 = start
+    x0 = x1 = x2 = x3 = y0 = y1 = y2 = y3 = 0.0
+    for i in range(5):
+        if sticking[i]:
+            continue
+        row = rows[i]
+        f, fx, fy = fixed[i], fixed_x[i], fixed_y[i]
+        if f != 0.0:
+            r0 += f * row[0]
+            r1 += f * row[1]
+            r2 += f * row[2]
+            r3 += f * row[3]
+        if fx != 0.0:
+            x0 += fx * row[0]
+            x1 += fx * row[1]
+            x2 += fx * row[2]
+            x3 += fx * row[3]
+        if fy != 0.0:
+            y0 += fy * row[0]
+            y1 += fy * row[1]
+            y2 += fy * row[2]
+            y3 += fy * row[3]
+    return (r0, r1, r2, r3), (x0, x1, x2, x3), (y0, y1, y2, y3)
 
 
 @kernel
@@ -206,7 +241,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
     was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
     """
-    kinematics = t.kinematics
+    kinematics, rows, cp, rd = t.kinematics, t.rows, t.coupling, t.rows_dot_qd
+    start, targets = damped(c, load.handle, qd), (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
     ux, uy = transfer_columns(c, kinematics)                      # N per N·m of each inertial moment
     normal = load.normal
@@ -215,8 +251,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     on = (True, True, True)
     lifting = -1
     for _ in range(4):                                  # the set shrinks every round: four solves at most
-        qdd, forces, normal, det = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
-                                           kx, ky, base, ux, uy, on)
+        qdd, forces, normal, det = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor,
+                                           columns, sticking, directions, kx, ky, base, ux, uy, on)
         kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
         if not det > DET_MIN or kept == on:
             break
@@ -231,8 +267,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     if lifting < 0:
         lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
     clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
-    qdd, forces, _, _ = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
-                                _ZERO4, _ZERO4, base, ux, uy, clamped)
+    qdd, forces, _, _ = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor, columns,
+                                sticking, directions, _ZERO4, _ZERO4, base, ux, uy, clamped)
     mx, my = dot4(kx, qdd), dot4(ky, qdd)
     normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
     normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
@@ -248,20 +284,24 @@ def wheel_limits(mu: float, mu_n: float, normal, on) -> tuple:
 
 
 @kernel
-def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky, base, ux, uy, on) -> tuple:
+def coupled(mu: float, mu_n: float, regularization: float, rows, cp, targets, start, mass_factor, columns, sticking,
+            directions, kx, ky, base, ux, uy, on) -> tuple:
     """(q̈, forces, normal forces, det): the KKT system and N = base + ux·δx + uy·δy, δ = (kx·q̈, ky·q̈),
     solved together with the wheels ``on`` carrying friction (linear in N).
+
+    ``rows``, ``cp`` (C) and ``targets`` (−ȧᵢ·q̇) are those of ``terms.Terms``, ``start`` the handle loads
+    with the swivel damping (``damped``); the arguments are only what it reads (a compiled call copies
+    every value it is passed).
 
     q̈ = x0 + Yx·δx + Yy·δy (x0: friction at ``base``; Y: the KKT response to the friction that a unit
     moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
     right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
-    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
-    cp, rd = t.coupling, t.rows_dot_qd
-    bx = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, ux, on), directions))
-    by = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, uy, on), directions))
+    (r0, r1, r2, r3), bx, by = accumulated3(start, rows, sticking,
+                                            fixed_forces(wheel_limits(mu, mu_n, base, on), directions),
+                                            fixed_forces(wheel_limits(mu, mu_n, ux, on), directions),
+                                            fixed_forces(wheel_limits(mu, mu_n, uy, on), directions))
     x0, f0, yx, lx, yy, ly = constrained_solve3(mass_factor, columns, (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3]),
-                                                bx, by, t.rows, sticking, (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4]),
-                                                c.regularization)
+                                                bx, by, rows, sticking, targets, regularization)
     a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
     a10, a11 = -dot4(ky, yx), 1.0 - dot4(ky, yy)
     det = a00 * a11 - a01 * a10
@@ -271,7 +311,7 @@ def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky
     qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
            x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
     normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])
-    slid = fixed_forces(wheel_limits(c.mu, c.mu_n, normal, on), directions)
+    slid = fixed_forces(wheel_limits(mu, mu_n, normal, on), directions)
     forces = (f0[0] + dx * lx[0] + dy * ly[0] if sticking[0] else slid[0],
               f0[1] + dx * lx[1] + dy * ly[1] if sticking[1] else slid[1],
               f0[2] + dx * lx[2] + dy * ly[2] if sticking[2] else slid[2],
