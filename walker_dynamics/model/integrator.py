@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .contacts import limits, wheel_friction
 from .jit import kernel
 from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
@@ -551,9 +549,25 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     ``p`` is ``terms.Constants.array(params)``. Returns OK, BAD_INPUT or DIVERGED (``out`` untouched
     unless OK). ``out`` must not be ``state``: compiled array arguments do not alias.
     """
+    return step_wrenches(p, state, (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5]),
+                         (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11]), dt, out)
+
+
+@kernel
+def step_pair(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
+    return step_wrenches(p, state, (left[0], left[1], left[2], left[3], left[4], left[5]),
+                         (right[0], right[1], right[2], right[3], right[4], right[5]), dt, out)
+
+
+@kernel
+def step_wrenches(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the wrenches as two 6-tuples (no array made per step)."""
     total = dt
-    for i in range(12):
-        total += wrenches[i]
+    for i in range(6):
+        total += left[i]
+    for i in range(6):
+        total += right[i]
     for i in range(8):
         total += state[i]
     if not math.isfinite(total):          # NaN and ±Inf propagate through the sum (or it overflows)
@@ -563,8 +577,6 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     qd = (state[4], state[5], state[6], state[7])
     was_sticking = (state[16] != 0.0, state[17] != 0.0, state[18] != 0.0, state[19] != 0.0, state[20] != 0.0)
     was_direction = (state[21], state[22], state[23], state[24], state[25])
-    left = (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5])
-    right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
     q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
                                                                     left, right, dt)
     check = 0.0 if substeps > 0 else math.nan
@@ -577,16 +589,6 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     pack(q, qd, normal, forces, sticking, directions, out)
     out[26] = substeps
     return OK
-
-
-@kernel
-def step_pair(p, state, left, right, dt: float, out) -> int:
-    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
-    wrenches = np.empty(12)
-    for i in range(6):
-        wrenches[i] = left[i]
-        wrenches[6 + i] = right[i]
-    return step_packed(p, state, wrenches, dt, out)
 
 
 @kernel
