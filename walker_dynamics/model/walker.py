@@ -56,7 +56,7 @@ class WalkerState:
     __slots__ = ('packed',)
 
     def __init__(self, packed: np.ndarray):
-        packed.flags.writeable = False
+        packed.setflags(write=False)          # (cheaper than packed.flags.writeable = False)
         self.packed = packed
         """the packed state, the layout of ``integrator.STATE_SIZE``."""
 
@@ -251,12 +251,14 @@ class WalkerModel:
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _wrench(values: Sequence[float], name: str) -> np.ndarray:
     """``values`` as 6 contiguous float64 (itself if it already is), or NonFiniteInputError naming ``name``
     (finiteness: the kernel)."""
-    if type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (6,) \
-            and values.flags.c_contiguous:
-        return values
+    if type(values) is np.ndarray and values.dtype is _FLOAT64 and values.strides == (8,) and values.shape == (6,):
+        return values                    # (6 contiguous float64: the attribute checks cheapest first)
     try:
         if len(values) != 6:
             raise NonFiniteInputError(f'{name} must have 6 entries, got {len(values)}')
