@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .contacts import limits, wheel_friction
 from .jit import kernel
 from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
@@ -119,22 +117,57 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 @kernel
 def applied(c, t, handle, qd, sticking, fixed) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    return accumulated((handle[0], handle[1], handle[2], handle[3] - c.k * qd[3]), t, sticking, fixed)
+    return accumulated(damped(c, handle, qd), t.rows, sticking, fixed)
 
 
 @kernel
-def accumulated(start, t, sticking, fixed) -> tuple:
+def damped(c, handle, qd) -> tuple:
+    """The handle loads with the swivel damping −k·θ̇_c added, N / N·m (Q without the contacts)."""
+    return (handle[0], handle[1], handle[2], handle[3] - c.k * qd[3])
+
+
+@kernel
+def accumulated(start, rows, sticking, fixed) -> tuple:
     """``start`` (4) plus the generalized force of the slipping contacts' forces ``fixed``, N / N·m."""
     r0, r1, r2, r3 = start
     for i in range(5):
         f = fixed[i]
         if not sticking[i] and f != 0.0:
-            row = t.rows[i]
+            row = rows[i]
             r0 += f * row[0]
             r1 += f * row[1]
             r2 += f * row[2]
             r3 += f * row[3]
     return (r0, r1, r2, r3)
+
+
+@kernel
+def accumulated3(start, rows, sticking, fixed, fixed_x, fixed_y) -> tuple:
+    """(``accumulated`` of ``start`` and ``fixed``, those of zero and ``fixed_x``, ``fixed_y``) in one pass
+    over the rows (the three right-hand sides of ``coupled``; the same sums in the same order)."""
+    r0, r1, r2, r3 = start
+    x0 = x1 = x2 = x3 = y0 = y1 = y2 = y3 = 0.0
+    for i in range(5):
+        if sticking[i]:
+            continue
+        row = rows[i]
+        f, fx, fy = fixed[i], fixed_x[i], fixed_y[i]
+        if f != 0.0:
+            r0 += f * row[0]
+            r1 += f * row[1]
+            r2 += f * row[2]
+            r3 += f * row[3]
+        if fx != 0.0:
+            x0 += fx * row[0]
+            x1 += fx * row[1]
+            x2 += fx * row[2]
+            x3 += fx * row[3]
+        if fy != 0.0:
+            y0 += fy * row[0]
+            y1 += fy * row[1]
+            y2 += fy * row[2]
+            y3 += fy * row[3]
+    return (r0, r1, r2, r3), (x0, x1, x2, x3), (y0, y1, y2, y3)
 
 
 @kernel
@@ -206,7 +239,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
     was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
     """
-    kinematics = t.kinematics
+    kinematics, rows, cp, rd = t.kinematics, t.rows, t.coupling, t.rows_dot_qd
+    start, targets = damped(c, load.handle, qd), (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
     ux, uy = transfer_columns(c, kinematics)                      # N per N·m of each inertial moment
     normal = load.normal
@@ -215,8 +249,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     on = (True, True, True)
     lifting = -1
     for _ in range(4):                                  # the set shrinks every round: four solves at most
-        qdd, forces, normal, det = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
-                                           kx, ky, base, ux, uy, on)
+        qdd, forces, normal, det = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor,
+                                           columns, sticking, directions, kx, ky, base, ux, uy, on)
         kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
         if not det > DET_MIN or kept == on:
             break
@@ -231,8 +265,8 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     if lifting < 0:
         lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
     clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
-    qdd, forces, _, _ = coupled(c, t, mass_factor, columns, load.handle, qd, sticking, directions,
-                                _ZERO4, _ZERO4, base, ux, uy, clamped)
+    qdd, forces, _, _ = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor, columns,
+                                sticking, directions, _ZERO4, _ZERO4, base, ux, uy, clamped)
     mx, my = dot4(kx, qdd), dot4(ky, qdd)
     normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
     normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
@@ -248,20 +282,24 @@ def wheel_limits(mu: float, mu_n: float, normal, on) -> tuple:
 
 
 @kernel
-def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky, base, ux, uy, on) -> tuple:
+def coupled(mu: float, mu_n: float, regularization: float, rows, cp, targets, start, mass_factor, columns, sticking,
+            directions, kx, ky, base, ux, uy, on) -> tuple:
     """(q̈, forces, normal forces, det): the KKT system and N = base + ux·δx + uy·δy, δ = (kx·q̈, ky·q̈),
     solved together with the wheels ``on`` carrying friction (linear in N).
+
+    ``rows``, ``cp`` (C) and ``targets`` (−ȧᵢ·q̇) are those of ``terms.Terms``, ``start`` the handle loads
+    with the swivel damping (``damped``); the arguments are only what it reads (a compiled call copies
+    every value it is passed).
 
     q̈ = x0 + Yx·δx + Yy·δy (x0: friction at ``base``; Y: the KKT response to the friction that a unit
     moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
     right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
-    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, base, on), directions))
-    cp, rd = t.coupling, t.rows_dot_qd
-    bx = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, ux, on), directions))
-    by = accumulated(_ZERO4, t, sticking, fixed_forces(wheel_limits(c.mu, c.mu_n, uy, on), directions))
+    (r0, r1, r2, r3), bx, by = accumulated3(start, rows, sticking,
+                                            fixed_forces(wheel_limits(mu, mu_n, base, on), directions),
+                                            fixed_forces(wheel_limits(mu, mu_n, ux, on), directions),
+                                            fixed_forces(wheel_limits(mu, mu_n, uy, on), directions))
     x0, f0, yx, lx, yy, ly = constrained_solve3(mass_factor, columns, (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3]),
-                                                bx, by, t.rows, sticking, (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4]),
-                                                c.regularization)
+                                                bx, by, rows, sticking, targets, regularization)
     a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
     a10, a11 = -dot4(ky, yx), 1.0 - dot4(ky, yy)
     det = a00 * a11 - a01 * a10
@@ -271,7 +309,7 @@ def coupled(c, t, mass_factor, columns, handle, qd, sticking, directions, kx, ky
     qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
            x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
     normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])
-    slid = fixed_forces(wheel_limits(c.mu, c.mu_n, normal, on), directions)
+    slid = fixed_forces(wheel_limits(mu, mu_n, normal, on), directions)
     forces = (f0[0] + dx * lx[0] + dy * ly[0] if sticking[0] else slid[0],
               f0[1] + dx * lx[1] + dy * ly[1] if sticking[1] else slid[1],
               f0[2] + dx * lx[2] + dy * ly[2] if sticking[2] else slid[2],
@@ -511,9 +549,25 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     ``p`` is ``terms.Constants.array(params)``. Returns OK, BAD_INPUT or DIVERGED (``out`` untouched
     unless OK). ``out`` must not be ``state``: compiled array arguments do not alias.
     """
+    return step_wrenches(p, state, (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5]),
+                         (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11]), dt, out)
+
+
+@kernel
+def step_pair(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
+    return step_wrenches(p, state, (left[0], left[1], left[2], left[3], left[4], left[5]),
+                         (right[0], right[1], right[2], right[3], right[4], right[5]), dt, out)
+
+
+@kernel
+def step_wrenches(p, state, left, right, dt: float, out) -> int:
+    """``step_packed`` with the wrenches as two 6-tuples (no array made per step)."""
     total = dt
-    for i in range(12):
-        total += wrenches[i]
+    for i in range(6):
+        total += left[i]
+    for i in range(6):
+        total += right[i]
     for i in range(8):
         total += state[i]
     if not math.isfinite(total):          # NaN and ±Inf propagate through the sum (or it overflows)
@@ -523,8 +577,6 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     qd = (state[4], state[5], state[6], state[7])
     was_sticking = (state[16] != 0.0, state[17] != 0.0, state[18] != 0.0, state[19] != 0.0, state[20] != 0.0)
     was_direction = (state[21], state[22], state[23], state[24], state[25])
-    left = (wrenches[0], wrenches[1], wrenches[2], wrenches[3], wrenches[4], wrenches[5])
-    right = (wrenches[6], wrenches[7], wrenches[8], wrenches[9], wrenches[10], wrenches[11])
     q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
                                                                     left, right, dt)
     check = 0.0 if substeps > 0 else math.nan
@@ -537,16 +589,6 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
     pack(q, qd, normal, forces, sticking, directions, out)
     out[26] = substeps
     return OK
-
-
-@kernel
-def step_pair(p, state, left, right, dt: float, out) -> int:
-    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
-    wrenches = np.empty(12)
-    for i in range(6):
-        wrenches[i] = left[i]
-        wrenches[6 + i] = right[i]
-    return step_packed(p, state, wrenches, dt, out)
 
 
 @kernel
