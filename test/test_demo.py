@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
 
 from ros_fixtures import processes_mentioning
 from walker_dynamics import processes
@@ -65,12 +66,15 @@ def test_the_first_demo_on_an_empty_home_runs_the_whole_chain_at_the_load_cells_
     with BagReader(out / 'demo_bag') as bag:
         counts = {name: info.count for name, info in bag.topics.items()}
         duration = bag.duration_ns / 1e9
+        reporting = {status.name.split(':')[0] for message in bag.messages({'/diagnostics': DiagnosticArray})
+                     for status in message.decode().status}
     shares = sample_shares(out / 'demo_bag', out / 'can_driver_with_emulator.log')
     for handle, (got, sent, span) in shares.items():  # the emulator → CAN → driver → bag chain kept up
         assert got >= 0.98 * sent and span > 15.0, (handle, got, sent, span)
         assert f'{handle} {got:,} of the {sent:,} samples sent' in done.stdout
     assert counts[ODOMETRY_TOPIC] > 100 * duration and counts[SLIP_MODE_TOPIC] > 100 * duration
-    assert counts['/diagnostics'] > duration  # driver and model_node both report
+    assert reporting == {'can_driver_node', 'model_node'}  # both report on /diagnostics (1 Hz: not counted,
+    # a loaded machine delays their timers)
     summary = (out / 'offline' / 'summary.txt').read_text()
     assert summary in done.stdout.replace('\r', '')
     # the physics of the demo scenario on the wet floor: walks off, the shove slides the rear axle,
