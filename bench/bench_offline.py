@@ -5,8 +5,8 @@ then batches of bags on one and two cores and on a Dask LocalCluster.
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved):
-- ``offline``: walker_dynamics.tools.offline.run with the output bag written, plus the CSV (the command's
-  work without plots; the plots are timed separately);
+- ``offline``: walker_dynamics.tools.offline.run with the output bag written (the command's work without
+  plots, its default: no CSV), and with the CSV (``--csv``); the plots are timed separately;
 - its stages: reading + decoding the wrenches (``offline.wrench_samples``), the loop kernel
   (``engine.loop.run_loop``: the model steps and the runner's rules), selecting and evaluating the
   published ticks, encoding + writing the output bag, writing the CSV;
@@ -50,6 +50,8 @@ from walker_dynamics.scenario import Scenario  # noqa: E402
 TARGET = 300.0
 PARALLEL_TARGET = 1.7
 START_NS = 1_800_000_000_000_000_000
+CLOCK = time.perf_counter
+"""The clock of the single-bag stages: wall time, or this process's CPU time (``--cpu``, for a shared machine)."""
 
 
 def write_bag(path: Path, seconds: float, rate_hz: float = 1000.0) -> int:
@@ -73,35 +75,35 @@ def write_bag(path: Path, seconds: float, rate_hz: float = 1000.0) -> int:
 def time_stages(bag: Path, out: Path, settings) -> dict[str, float]:
     """Wall times of offline.run + CSV and of each of its stages, in one pass."""
     times = {}
-    started = time.perf_counter()
+    started = CLOCK()
     with BagReader(bag, gap_s=settings.runner.input_timeout) as reader:
         samples = offline.wrench_samples(reader)
-    times['read + decode'] = time.perf_counter() - started
-    mark = time.perf_counter()
+    times['read + decode'] = CLOCK() - started
+    mark = CLOCK()
     loop = run_loop(WalkerModel(settings.params), settings.runner, *samples)
-    times['loop kernel (model + rules)'] = time.perf_counter() - mark
-    mark = time.perf_counter()
+    times['loop kernel (model + rules)'] = CLOCK() - mark
+    mark = CLOCK()
     ticks = offline.Ticks.of(loop, 0.0)
     table = ticks.table()
-    times['published ticks + table'] = time.perf_counter() - mark
-    mark = time.perf_counter()
+    times['published ticks + table'] = CLOCK() - mark
+    mark = CLOCK()
     with BagWriter(out / 'stages', storage='mcap') as writer:
         offline.write_outputs(writer, ticks, settings)
-    times['encode + write output bag'] = time.perf_counter() - mark
-    mark = time.perf_counter()
+    times['encode + write output bag'] = CLOCK() - mark
+    mark = CLOCK()
     with Recorded() as recorded:
         offline.write_outputs(recorded, ticks, settings)
     write_with_rosbags(out / 'rosbags', recorded)
-    times['same bag, rosbags Writer (compare)'] = time.perf_counter() - mark
-    mark = time.perf_counter()
+    times['same bag, rosbags Writer (compare)'] = CLOCK() - mark
+    mark = CLOCK()
     offline.write_csv(table, out / 'stages.csv')
-    times['CSV'] = time.perf_counter() - mark
-    mark = time.perf_counter()
+    times['CSV'] = CLOCK() - mark
+    mark = CLOCK()
     with BagWriter(out / 'whole', storage='mcap') as writer:
         result = offline.run(bag, settings, output_bag=writer)
-    times['offline, --no-csv (bag)'] = time.perf_counter() - mark
+    times['offline (default: bag, no CSV)'] = CLOCK() - mark
     offline.write_csv(result.table, out / 'whole.csv')
-    times['offline (bag + CSV)'] = time.perf_counter() - mark
+    times['offline --csv (bag + CSV)'] = CLOCK() - mark
     return times, result, samples
 
 
@@ -114,8 +116,10 @@ class Recorded:
     def add_topic(self, topic, msg_type, qos=None):
         self.topics[topic] = (msg_type, qos)
 
-    def write_many(self, topics, times, datas):
-        for column, values in zip(self.messages, (topics, times, datas)):
+    def write_raw(self, raw):
+        topics = [raw.topics[c] for c in raw.connection.tolist()]
+        for column, values in zip(self.messages, (topics, raw.time_ns.tolist(),
+                                                  [raw.data(i) for i in range(len(raw.connection))])):
             column.extend(values)
 
     def __enter__(self):
@@ -219,7 +223,11 @@ def main() -> int:
     parser.add_argument('--bags', type=int, default=20, help='bags in a batch (default 20)')
     parser.add_argument('--no-batch', action='store_true', help='single-bag figures only')
     parser.add_argument('--no-start-up', action='store_true', help='skip the whole-process start-up figures')
+    parser.add_argument('--cpu', action='store_true',
+                        help="single-bag stages in this process's CPU time (a shared machine), not wall time")
     args = parser.parse_args()
+    global CLOCK
+    CLOCK = time.process_time if args.cpu else time.perf_counter
     settings = offline.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -243,17 +251,17 @@ def main() -> int:
     steps = int(result.counters.steps)
     print(f'bag: {duration:.2f} s, {messages} wrench messages (2 handles x 1 kHz), {len(result.table["t"])} ticks '
           f'at {settings.runner.rate_hz:g} Hz x {settings.runner.substeps} substeps, {steps} model steps; '
-          f'best of {args.repeat}')
+          f'best of {args.repeat}, {"CPU" if args.cpu else "wall"} time')
     for label, seconds in best.items():
         print(f'  {label:34s} {seconds * 1e3:8.1f} ms  {duration / seconds:8.0f}x real time')
     print(f'  per model step in the loop kernel {1e6 * best["loop kernel (model + rules)"] / max(steps, 1):.2f} us; '
           f'plots (not counted) {plots:.2f} s')
     if not args.no_start_up:
         print(f'  offline command, 1 s bag, whole process: {warm:.2f} s with the kernel cache warm, {cold:.1f} s cold')
-    speed = duration / best['offline (bag + CSV)']
+    speed = duration / best['offline (default: bag, no CSV)']
     model = duration / best['loop kernel (model + rules)']
     print(f'offline speed: {speed:.0f}x real time (target >= {TARGET:g}x: {"met" if speed >= TARGET else "not met"}), '
-          f'{duration / best["offline, --no-csv (bag)"]:.0f}x without the CSV; model steps {model:.0f}x')
+          f'{duration / best["offline --csv (bag + CSV)"]:.0f}x with --csv; model steps {model:.0f}x')
     if batches:
         print(f'batch of {args.bags} bags of {duration:.1f} s, no plots, median of {args.repeat} '
               f'(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores):')

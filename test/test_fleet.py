@@ -55,7 +55,7 @@ BAD = ['walker2/broken.mcap', 'walker3/chatter']
 
 
 def batch(bags, out: Path, *extra, params=PARAMS) -> int:
-    return offline.main([*map(str, bags), '--out', str(out), '--quiet', '--no-plots',
+    return offline.main([*map(str, bags), '--out', str(out), '--quiet', '--no-plots', '--csv',
                          '--params', *map(str, params), *extra])
 
 

@@ -330,7 +330,7 @@ def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_s
     from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
     from walker_dynamics.tools.offline import COLUMNS, LOOKAHEAD_COLUMNS, process, read_csv, run
     plain = run(SAMPLE, sample_settings).table
-    result = process(SAMPLE, tmp_path / 'out', SAMPLE_PARAMS, show_progress=False, horizon=True)
+    result = process(SAMPLE, tmp_path / 'out', SAMPLE_PARAMS, show_progress=False, horizon=True, csv=True)
     table = read_csv(tmp_path / 'out' / 'model_output.csv')
     assert tuple(table) == COLUMNS + LOOKAHEAD_COLUMNS
     for name in COLUMNS:                                    # the model's outputs are unchanged

@@ -4,10 +4,8 @@ reported and the rest is processed; the command writes bag, CSV, plots and summa
 import csv
 import dataclasses
 import re
-import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -204,8 +202,9 @@ def test_truncated_bag_is_processed_up_to_the_damage(tmp_path, settings, sample_
 
 def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, sample_run):
     out = tmp_path / 'out'
-    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--params', *map(str, GOLDEN_PARAMS)]) == 0
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--csv', '--params', *map(str, GOLDEN_PARAMS)]) == 0
     printed = capsys.readouterr().out
+    assert 'model_output/ (bag), model_output.csv, *.png, summary.txt' in printed
     assert 'distance' in printed and 'lift-off events' in printed and 'min N' in printed
     assert (out / 'summary.txt').read_text().strip() == printed.strip()
     for png in ('trajectory.png', 'timeline.png'):
@@ -224,6 +223,16 @@ def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, samp
         odometry = [m.decode() for m in bag.messages() if m.topic == ODOMETRY_TOPIC]
     assert odometry[-1].pose.pose.position.x == sample_run.table['x'][-1]
     assert odometry[-1].header.frame_id == 'odom' and odometry[-1].child_frame_id == 'base_link'
+
+
+def test_without_csv_the_run_writes_the_bag_and_summary_and_says_so(tmp_path, capsys, sample_run):
+    out = tmp_path / 'out'
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', *PARAM_ARGS]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ['model_output', 'summary.txt']
+    assert 'outputs in' in capsys.readouterr().out
+    assert 'model_output/ (bag), summary.txt' in (out / 'summary.txt').read_text()
+    with BagReader(out / 'model_output') as bag:
+        assert bag.topics[ODOMETRY_TOPIC].count == len(sample_run.table['t'])
 
 
 def test_a_missing_bag_is_exit_1_and_leaves_nothing_behind(tmp_path, capsys):
@@ -267,7 +276,7 @@ def test_earlier_outputs_are_kept_unless_overwrite_is_given(tmp_path, capsys, sa
     error = capsys.readouterr().err
     assert '--overwrite' in error and 'model_output.csv' in error
     assert (out / 'model_output.csv').read_text() == 'an earlier run'
-    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', '--overwrite', *PARAM_ARGS]) == 0
+    assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', '--overwrite', '--csv', *PARAM_ARGS]) == 0
     np.testing.assert_array_equal(read_csv(out / 'model_output.csv')['x'], sample_run.table['x'])
     assert (out / 'notes.txt').read_text() == 'not an output of offline'
     assert sorted(p.name for p in out.iterdir()) == [
@@ -282,50 +291,46 @@ def test_a_failure_half_way_leaves_no_partial_output_and_earlier_outputs_as_they
     monkeypatch.setattr(offline, 'write_csv', broken)  # after the output bag, before the summary
     fresh = tmp_path / 'fresh'
     with pytest.raises(OSError, match='disk full'):
-        main([str(SAMPLE), '--out', str(fresh), '--quiet', '--no-plots', *PARAM_ARGS])
+        main([str(SAMPLE), '--out', str(fresh), '--quiet', '--no-plots', '--csv', *PARAM_ARGS])
     assert list(tmp_path.iterdir()) == []
     earlier = tmp_path / 'earlier'
     earlier.mkdir()
     (earlier / 'summary.txt').write_text('an earlier run')
     with pytest.raises(OSError, match='disk full'):
-        main([str(SAMPLE), '--out', str(earlier), '--quiet', '--no-plots', '--overwrite', *PARAM_ARGS])
+        main([str(SAMPLE), '--out', str(earlier), '--quiet', '--no-plots', '--overwrite', '--csv', *PARAM_ARGS])
     assert [p.name for p in earlier.iterdir()] == ['summary.txt']
     assert (earlier / 'summary.txt').read_text() == 'an earlier run'
 
 
-def looped_copy(path: Path, times: int) -> Path:
-    """The sample bag played ``times`` times in a row (bag times and header stamps shifted on)."""
-    with BagReader(SAMPLE) as source, BagWriter(path, storage='mcap') as target:
-        for topic in WRENCH_TOPICS.values():
-            target.add_topic(topic, WrenchStamped, source.topics[topic].qos)
-        messages = [(m.topic, bytes(m.data), m.time_ns) for m in source.messages()]
-        span = source.end_ns - source.start_ns + 2_000_000
-        for loop in range(times):
-            for topic, data, time_ns in messages:
-                assert data[1] == 1  # CDR little endian: header.stamp (int32 sec, uint32 nanosec) at 4
-                sec, nanosec = struct.unpack_from('<iI', data, 4)
-                shifted = divmod(sec * 1_000_000_000 + nanosec + loop * span, 1_000_000_000)
-                target.write(topic, data[:4] + struct.pack('<iI', *shifted) + data[12:],
-                             time_ns + loop * span)
-    return path
+HELD_OFFLINE = """
+import sys, time
+from walker_dynamics.tools import offline
+write = offline.write_outputs
+def held(*args, **kwargs):   # the output bag half written in the staging directory, then a pause
+    write(*args, **kwargs)
+    print('held', file=sys.stderr, flush=True)
+    time.sleep(60)
+offline.write_outputs = held
+sys.exit(offline.main())
+"""
+"""``offline`` (its arguments follow) stopping for a minute once the output bag is written: a Ctrl-C then
+lands in the middle of the run whatever the machine's speed."""
 
 
 def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
-    bag = looped_copy(tmp_path / 'long_bag', 16)  # 16 x 16 s: seconds of work (offline runs ~150x real time)
     out = tmp_path / 'out'
-    process = start([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', str(out),
-                     '--no-plots', *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE, text=True)
+    process = start([sys.executable, '-c', HELD_OFFLINE, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
+                     *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        first = process.stderr.readline()  # the first progress line: the run has started
-        assert first.startswith('offline ['), first
-        time.sleep(0.5)
+        assert process.stderr.readline() == 'held\n'
+        staging, = tmp_path.iterdir()                        # the run's outputs so far, hidden
+        assert staging.name.startswith('.offline-partial-') and (staging / 'model_output').is_dir()
     finally:
         code = stop(process)
     printed, error = process.communicate()
     assert code == EXIT_INTERRUPTED, (printed, error)
     assert 'interrupted' in error and 'Traceback' not in error
-    assert sorted(p.name for p in tmp_path.iterdir()) == ['long_bag']
+    assert list(tmp_path.iterdir()) == []
     assert main([str(SAMPLE), '--out', str(out), '--quiet', '--no-plots', *PARAM_ARGS]) == 0
 
 

@@ -8,7 +8,8 @@ as arrays, for batch runs that must not pay a Python call per message.
   once, with a per-message verdict: a message that is not plainly the little-endian layout with
   its topic's frame_id (``cdr.unpack_wrench_stamped`` decides those) is left to the caller's checked
   per-message fallback, so the bulk path never reads bytes differently from rclpy;
-- ``pack_records``: many messages of one fixed CDR layout encoded at once (``cdr.CdrLayout``).
+- ``pack_rows``: many messages of one fixed CDR layout encoded at once (``cdr.CdrLayout``);
+- ``message_records``: the mcap message records of many messages at once (``mcap_writer``).
 
 A ``RawMessages`` holds every message of a bag: its connection index, receive time (ns) and where
 its bytes lie in one buffer.
@@ -21,12 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rosbags.rosbag2 import ReaderError
 from rosbags.rosbag2.storage_mcap import decompress
 
 from walker_dynamics.model.jit import kernel
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
-_CHANNEL, _MESSAGE, _CHUNK, _DATA_END = 0x04, 0x05, 0x06, 0x0F
+_HEADER, _CHANNEL, _MESSAGE, _CHUNK, _DATA_END = 0x01, 0x04, 0x05, 0x06, 0x0F
+_FOOTER_START = b'\x02\x14' + bytes(7)
+"""A footer record's opcode and length (20 bytes), 37 bytes before the end of the file."""
 _U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
 _CHUNK_HEADER = struct.Struct('<QQQI')
 
@@ -53,20 +57,30 @@ class RawMessages:
 
     def in_time_order(self) -> 'RawMessages':
         """The same messages sorted by receive time (stable: equal times keep file order)."""
+        if np.all(self.time_ns[1:] >= self.time_ns[:-1]):
+            return self
         order = np.argsort(self.time_ns, kind='stable')
         return RawMessages(self.topics, self.connection[order], self.time_ns[order], self.buffer,
                            self.offset[order], self.length[order])
 
 
 def scan_mcap(path: str | Path) -> RawMessages:
-    """Every message of an mcap file, in time order; BulkReadError if the file is not intact."""
+    """Every message of an mcap file, in time order; BulkReadError if the file is not intact (header
+    with the ros2 profile, data end, footer and end magic: what rosbags' reader checks at its open).
+
+    Uncompressed chunks are indexed where they lie in the file (no copy); compressed ones are
+    decompressed and checked by rosbags' own ``decompress``."""
     data = Path(path).read_bytes()
-    if data[:8] != MCAP_MAGIC:
-        raise BulkReadError(f'{path}: not an mcap file')
+    if data[:8] != MCAP_MAGIC or data[-8:] != MCAP_MAGIC or data[-37:-28] != _FOOTER_START:
+        raise BulkReadError(f'{path}: not an intact mcap file (magic, footer)')
+    view = memoryview(data)
+    whole = np.frombuffer(data, dtype=np.uint8)
     channels: dict[int, str] = {}
-    pieces, parts, position, base = [], [], 8, 0
-    ended = False
+    regions: list[tuple[np.ndarray, int, int]] = []     # (buffer, start, end) of records, in file order
+    position, ended = 8, False
     try:
+        if data[position] != _HEADER or _string(view, position + 9) != 'ros2':
+            raise BulkReadError(f'{path}: not a ros2 mcap file')
         while position + 9 <= len(data):
             opcode = data[position]
             (length,) = _U64.unpack_from(data, position + 1)
@@ -74,93 +88,111 @@ def scan_mcap(path: str | Path) -> RawMessages:
             if end > len(data):
                 raise BulkReadError(f'{path}: truncated record at byte {position}')
             if opcode == _CHUNK:
-                records = _chunk_records(data, start, end)
+                regions.append(_chunk_records(view, whole, start, end))
             elif opcode in (_CHANNEL, _MESSAGE):
-                records = data[position:end]
-            else:
-                if opcode == _DATA_END:
-                    ended = True
-                    break
-                position = end
-                continue
-            buffer = np.frombuffer(records, dtype=np.uint8)
-            found = _index_records(buffer, base)
-            for at in found[found[:, 0] == _CHANNEL, 1]:
-                channel, topic = _channel(records, int(at) - base)   # at: the record's content
-                channels[channel] = topic
-            messages = found[found[:, 0] == _MESSAGE]
-            if len(messages):
-                parts.append(messages)
-            pieces.append(buffer)
-            base += len(buffer)
+                regions.append((whole, position, end))
+            elif opcode == _DATA_END:
+                ended = True
+                break
             position = end
-    except (struct.error, IndexError, ValueError) as error:
+    except (struct.error, IndexError, ValueError, ReaderError) as error:
         raise BulkReadError(f'{path}: {error}') from None
     if not ended:
         raise BulkReadError(f'{path}: no data-end record (truncated?)')
+    in_file = all(buffer is whole for buffer, _, _ in regions)
+    parts, base = [], 0
+    try:
+        for buffer, start, end in regions:
+            found = _index_records(buffer, start, end, start if in_file else base)
+            for at in found[found[:, 0] == _CHANNEL, 1]:
+                at = int(at) if in_file else int(at) - base + start    # at: the record's content
+                channel, topic = _channel(buffer, at)
+                channels[channel] = topic
+            parts.append(found[found[:, 0] == _MESSAGE])
+            base += end - start
+    except (struct.error, IndexError, ValueError) as error:
+        raise BulkReadError(f'{path}: {error}') from None
     found = np.concatenate(parts) if parts else np.zeros((0, 5), np.int64)
     ids = sorted(channels)
     if not set(np.unique(found[:, 2]).tolist()) <= set(ids):
         raise BulkReadError(f'{path}: a message of an unknown channel')
     connection = np.searchsorted(np.array(ids, dtype=np.int64), found[:, 2])
-    buffer = np.concatenate(pieces) if pieces else np.zeros(0, np.uint8)
+    if in_file:
+        buffer = whole
+    else:
+        buffer = np.concatenate([b[start:end] for b, start, end in regions]) if regions else np.zeros(0, np.uint8)
     raw = RawMessages(tuple(channels[i] for i in ids), connection, found[:, 3].copy(), buffer,
                       found[:, 1] + 22, found[:, 4])
     return raw.in_time_order()
 
 
-def _chunk_records(data: bytes, start: int, end: int) -> bytes:
-    """The (decompressed, checked) records of the chunk record whose content is data[start:end]."""
-    _, _, size, crc = _CHUNK_HEADER.unpack_from(data, start)
+def _chunk_records(view: memoryview, whole: np.ndarray, start: int, end: int) -> tuple[np.ndarray, int, int]:
+    """(buffer, start, end) of the records of the chunk record whose content is view[start:end]:
+    in the file if uncompressed, else decompressed (and checked) into a new buffer."""
+    _, _, size, crc = _CHUNK_HEADER.unpack_from(view, start)
     at = start + _CHUNK_HEADER.size
-    (name_length,) = _U32.unpack_from(data, at)
-    compression = data[at + 4:at + 4 + name_length].decode('ascii')
-    at += 4 + name_length
-    (records_length,) = _U64.unpack_from(data, at)
-    records = data[at + 8:at + 8 + records_length]
+    compression = _string(view, at)
+    at += 4 + len(compression)
+    (records_length,) = _U64.unpack_from(view, at)
     if at + 8 + records_length > end:
         raise BulkReadError('chunk records overrun the chunk')
-    return decompress(records, compression, size, crc) if compression else records
+    if not compression:
+        return whole, at + 8, at + 8 + records_length
+    records = decompress(view[at + 8:at + 8 + records_length], compression, size, crc)
+    return np.frombuffer(records, dtype=np.uint8), 0, len(records)
 
 
-def _channel(records: bytes, at: int) -> tuple[int, str]:
-    """(id, topic) of the channel record whose content starts at ``records[at]``."""
-    (channel,) = _U16.unpack_from(records, at)
-    (length,) = _U32.unpack_from(records, at + 4)
-    return channel, records[at + 8:at + 8 + length].decode('utf-8')
+def _string(view: memoryview, at: int) -> str:
+    """The mcap string (uint32 length, UTF-8 bytes) at ``view[at]``."""
+    (length,) = _U32.unpack_from(view, at)
+    return bytes(view[at + 4:at + 4 + length]).decode('utf-8')
+
+
+def _channel(buffer: np.ndarray, at: int) -> tuple[int, str]:
+    """(id, topic) of the channel record whose content starts at ``buffer[at]``."""
+    (channel,) = _U16.unpack_from(buffer, at)
+    return channel, _string(memoryview(buffer), at + 4)   # after id and schema id (uint16 each)
 
 
 @kernel
-def _index_records(buffer, base: int):
-    """Rows (opcode, offset + base, channel, log time, data length) of the records in ``buffer``;
-    offsets point at the record's opcode (a message's data starts 22 bytes after its content)."""
-    rows = np.zeros((len(buffer) // 9 + 1, 5), np.int64)
-    count, position = 0, 0
-    while position + 9 <= len(buffer):
+def _index_records(buffer, start: int, end: int, base: int):
+    """Rows (opcode, offset, channel, log time, data length) of the message and channel records in
+    ``buffer[start:end]``; offset: of the record's content, ``base`` standing for ``start`` (a
+    message's data starts 22 bytes after its content)."""
+    rows = np.zeros((_walk_records(buffer, start, end, base, np.zeros((0, 5), np.int64)), 5), np.int64)
+    _walk_records(buffer, start, end, base, rows)
+    return rows
+
+
+@kernel
+def _walk_records(buffer, start: int, end: int, base: int, rows) -> int:
+    """The number of rows of _index_records; fills ``rows`` too unless it is empty."""
+    count, position, fill = 0, start, len(rows) > 0
+    while position + 9 <= end:
         length = 0
         for i in range(8):
             length |= np.int64(buffer[position + 1 + i]) << (8 * i)
         opcode = buffer[position]
-        start = position + 9
-        if length < 0 or start + length > len(buffer):
+        content = position + 9
+        if length < 0 or content + length > end:
             raise ValueError('record overruns its chunk')
         if opcode == _MESSAGE or opcode == _CHANNEL:
-            rows[count, 0] = opcode
-            rows[count, 1] = start + base
-            if opcode == _MESSAGE:
-                if length < 22:
-                    raise ValueError('message record too short')
-                rows[count, 2] = np.int64(buffer[start]) | (np.int64(buffer[start + 1]) << 8)
+            if opcode == _MESSAGE and length < 22:
+                raise ValueError('message record too short')
+            if fill:
+                rows[count, 0], rows[count, 1] = opcode, content - start + base
+            if fill and opcode == _MESSAGE:
+                rows[count, 2] = np.int64(buffer[content]) | (np.int64(buffer[content + 1]) << 8)
                 time = np.int64(0)
                 for i in range(8):
-                    time |= np.int64(buffer[start + 6 + i]) << (8 * i)
+                    time |= np.int64(buffer[content + 6 + i]) << (8 * i)
                 rows[count, 3] = time
                 rows[count, 4] = length - 22
             count += 1
-        position = start + length
-    if position != len(buffer):
+        position = content + length
+    if position != end:
         raise ValueError('trailing bytes after the last record')
-    return rows[:count]
+    return count
 
 
 def read_sqlite(connection: sqlite3.Connection) -> RawMessages:
@@ -244,8 +276,16 @@ def _u32(buffer, at: int) -> int:
 
 
 def pack_records(layout: struct.Struct, columns: list) -> list[bytes]:
+    """``pack_rows`` as one bytes object per message."""
+    rows = pack_rows(layout, columns)
+    data, size = rows.tobytes(), layout.size
+    return [data[k:k + size] for k in range(0, len(data), size)]
+
+
+def pack_rows(layout: struct.Struct, columns: list) -> np.ndarray:
     """Messages of one fixed ``layout`` (``cdr.CdrLayout().compile()``), one per row of ``columns``:
-    a list of the packer's arguments, each a scalar (the same in every message) or a 1-D array."""
+    a list of the packer's arguments, each a scalar (the same in every message) or a 1-D array;
+    returns their bytes, one uint8 row (``layout.size`` bytes) per message."""
     count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
     fields = _fields(layout.format)
     if len(fields) != len(columns):
@@ -255,9 +295,25 @@ def pack_records(layout: struct.Struct, columns: list) -> list[bytes]:
                                             'offsets': [o for _, o in fields], 'itemsize': layout.size}))
     for i, column in enumerate(columns):
         table[f'f{i}'] = column
-    data = table.tobytes()
-    size = layout.size
-    return [data[k:k + size] for k in range(0, len(data), size)]
+    return table.view(np.uint8).reshape(count, layout.size)
+
+
+@kernel
+def message_records(headers, buffer, offsets, lengths):
+    """mcap message records in bulk: for each message i, ``headers[i]`` (a uint8 row: opcode, length
+    and the fixed fields) then its data ``buffer[offsets[i]:offsets[i] + lengths[i]]``."""
+    width = headers.shape[1]
+    out = np.empty(len(offsets) * width + np.sum(lengths), np.uint8)
+    at = 0
+    for i in range(len(offsets)):
+        for k in range(width):
+            out[at + k] = headers[i, k]
+        at += width
+        start = offsets[i]
+        for k in range(lengths[i]):
+            out[at + k] = buffer[start + k]
+        at += lengths[i]
+    return out
 
 
 def _fields(format_: str) -> list[tuple[str, int]]:

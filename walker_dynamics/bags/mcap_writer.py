@@ -25,6 +25,8 @@ from mcap.records import (
     Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 
+from walker_dynamics.bags.bulk import message_records
+
 BAG_VERSION = 9
 CHUNK_SIZE = 2**20
 """Bytes of message records per chunk (a chunk closes once it holds more), as rosbag2 and rosbags."""
@@ -37,6 +39,16 @@ _MESSAGE_HEADER = np.dtype([('opcode', 'u1'), ('length', '<u8'), ('channel', '<u
 """records.Message as written: opcode, record length, then its fields; the data follows."""
 _INDEX_ENTRY = np.dtype([('time', '<u8'), ('offset', '<u8')])
 _Dumper = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+_QOS_TEXT: dict[str, str] = {}
+
+
+def _qos_text(qos: list[dict]) -> str:
+    """A channel's ``offered_qos_profiles`` metadata (YAML as rosbag2 writes it); the topics of a bag
+    mostly share one QoS: dumped once (by the repr of its plain values)."""
+    key = repr(qos)
+    if key not in _QOS_TEXT:
+        _QOS_TEXT[key] = yaml.dump(qos, Dumper=_Dumper, default_flow_style=False).strip()
+    return _QOS_TEXT[key]
 
 
 class McapBag:
@@ -68,7 +80,7 @@ class McapBag:
             schema = self._schemas[msgtype] = Schema(id=len(self._schemas) + 1, name=msgtype,
                                                      encoding=SchemaEncoding.ROS2, data=msgdef.encode('utf-8'))
             self._put(schema)
-        qos_text = yaml.dump(qos, Dumper=_Dumper, default_flow_style=False).strip()
+        qos_text = _qos_text(qos)
         channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=MessageEncoding.CDR,
                           schema_id=schema.id, metadata={'offered_qos_profiles': qos_text})
         self._channels.append(channel)
@@ -87,30 +99,36 @@ class McapBag:
     def _flush_one(self) -> None:
         if self._one:
             one, self._one = self._one, []
-            self._append(*zip(*one))
+            self.write_many(*zip(*one))
 
     def write_many(self, channels: Sequence[int], times_ns: Sequence[int], datas: Sequence[bytes]) -> None:
         """Messages in bag-time order: ``datas[i]`` on channel ``channels[i]`` at ``times_ns[i]``."""
-        self._flush_one()
-        self._append(channels, times_ns, datas)
+        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        offsets = np.zeros(len(datas), np.int64)
+        np.cumsum(lengths[:-1], out=offsets[1:])
+        self.write_arrays(np.asarray(channels, dtype=np.int64), np.asarray(times_ns, dtype=np.int64),
+                          np.frombuffer(b''.join(datas), dtype=np.uint8), offsets, lengths)
 
-    def _append(self, channels: Sequence[int], times_ns: Sequence[int], datas: Sequence[bytes]) -> None:
-        if not len(datas):
+    def write_arrays(self, channels: np.ndarray, times_ns: np.ndarray, buffer: np.ndarray, offsets: np.ndarray,
+                     lengths: np.ndarray) -> None:
+        """Messages in bag-time order: message i on channel ``channels[i]`` at ``times_ns[i]``, its
+        bytes ``buffer[offsets[i]:offsets[i] + lengths[i]]`` (uint8)."""
+        if self._one:
+            self._flush_one()
+        if not len(channels):
             return
-        ids = np.asarray(channels, dtype=np.int64)
-        times = np.asarray(times_ns, dtype=np.int64)
-        datas = list(datas)
-        self._count(ids)
-        self._start = int(times.min()) if self._start is None else min(self._start, int(times.min()))
-        self._end = int(times.max()) if self._end is None else max(self._end, int(times.max()))
-        sizes = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)) + _MESSAGE_HEADER.itemsize
+        self._count(channels)
+        self._start = int(times_ns.min()) if self._start is None else min(self._start, int(times_ns.min()))
+        self._end = int(times_ns.max()) if self._end is None else max(self._end, int(times_ns.max()))
+        sizes = lengths + _MESSAGE_HEADER.itemsize
         start = 0
-        while start < len(datas):
+        while start < len(channels):
             # the message whose record takes the pending chunk past CHUNK_SIZE is its last (as rosbags)
             filled = np.cumsum(sizes[start:])
             over = np.flatnonzero(filled > CHUNK_SIZE - self._pending_bytes)
-            end = start + int(over[0]) + 1 if len(over) else len(datas)
-            self._pending.append((ids[start:end], times[start:end], datas[start:end]))
+            end = start + int(over[0]) + 1 if len(over) else len(channels)
+            self._pending.append((channels[start:end], times_ns[start:end], buffer, offsets[start:end],
+                                  lengths[start:end]))
             self._pending_bytes += int(filled[end - start - 1])
             if len(over):
                 self._close_chunk()
@@ -124,20 +142,22 @@ class McapBag:
         """Pack the pending messages into one chunk record and its message indexes."""
         if not self._pending:
             return
-        ids = np.concatenate([p[0] for p in self._pending])
-        times = np.concatenate([p[1] for p in self._pending])
-        datas = [d for p in self._pending for d in p[2]]
-        self._pending, self._pending_bytes = [], 0
-        headers = np.zeros(len(datas), _MESSAGE_HEADER)
-        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        pending, self._pending, self._pending_bytes = self._pending, [], 0
+        ids = np.concatenate([p[0] for p in pending])
+        times = np.concatenate([p[1] for p in pending])
+        lengths = np.concatenate([p[4] for p in pending])
+        headers = np.zeros(len(ids), _MESSAGE_HEADER)
         headers['opcode'] = Opcode.MESSAGE
         headers['length'] = lengths + (_MESSAGE_HEADER.itemsize - 9)
         headers['channel'] = ids
         headers['log_time'] = headers['publish_time'] = times
-        packed = headers.tobytes()
-        size = _MESSAGE_HEADER.itemsize
-        records = b''.join([part for k, data in enumerate(datas) for part in (packed[k * size:(k + 1) * size], data)])
-        offsets = np.concatenate(([0], np.cumsum(lengths + size)[:-1]))
+        rows = headers.view(np.uint8).reshape(len(ids), _MESSAGE_HEADER.itemsize)
+        parts, at = [], 0
+        for _, _, buffer, offsets, part_lengths in pending:
+            parts.append(message_records(rows[at:at + len(offsets)], buffer, offsets, part_lengths))
+            at += len(offsets)
+        records = np.concatenate(parts).tobytes() if len(parts) > 1 else parts[0].tobytes()
+        offsets = np.concatenate(([0], np.cumsum(lengths + _MESSAGE_HEADER.itemsize)[:-1]))
         compressed = records
         if self._compression:
             import zstandard
@@ -211,8 +231,8 @@ class McapBag:
         self._stream.write(builder.end())
         self._stream.write(MAGIC)
         self._stream.close()
-        document = yaml.dump({'rosbag2_bagfile_information': info}, Dumper=_Dumper, default_flow_style=False,
-                             sort_keys=False)
+        # the same mapping one level down: PyYAML's block style indents it by two spaces, lists included
+        document = 'rosbag2_bagfile_information:\n' + ''.join(f'  {line}\n' for line in text.splitlines())
         (self.path / 'metadata.yaml').write_text(document, encoding='utf-8')
 
     def abort(self) -> None:

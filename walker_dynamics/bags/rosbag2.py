@@ -18,10 +18,11 @@ import struct
 import tempfile
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
+import yaml
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
@@ -29,7 +30,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
 from rosbags.rosbag2 import CompressionMode, Reader, ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import Stores, get_typestore
 
 from walker_dynamics.bags.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
@@ -42,6 +43,7 @@ _MCAP_MAGIC = b'\x89MCAP0\r\n'
 _MCAP_FOOTER = b'\x02' + struct.pack('<Q', 20) + struct.pack('<QQI', 0, 0, 0) + _MCAP_MAGIC
 _INT64_MAX = 2**63 - 1
 _TYPESTORE = None
+_YamlLoader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 
 class BagError(Exception):
@@ -300,6 +302,19 @@ class BagWriter:
         for connection, time_ns, data in zip(connections, times, datas):
             writer.write(connection, time_ns, data)
 
+    def write_raw(self, raw: RawMessages) -> None:
+        """Write the messages of ``raw`` in its order (bag-time order), each on its topic
+        ``raw.topics[raw.connection[i]]`` at ``raw.time_ns[i]``: for mcap without a Python call per message."""
+        missing = [t for t in raw.topics if self._connections.get(t) is None]
+        if missing:
+            raise BagWriteError(f'topic {missing[0]} was not added to {self.path}')
+        if self._mcap is None:
+            self.write_many([raw.topics[c] for c in raw.connection.tolist()], raw.time_ns.tolist(),
+                            [raw.data(i) for i in range(len(raw.connection))])
+            return
+        channels = np.array([self._connections[t] for t in raw.topics], dtype=np.int64)
+        self._mcap.write_arrays(channels[raw.connection], raw.time_ns, raw.buffer, raw.offset, raw.length)
+
     def close(self) -> None:
         """Finish the storage file and write ``metadata.yaml``."""
         if self._mcap is not None:
@@ -334,12 +349,15 @@ class BagReader:
         self._tmp: Optional[tempfile.TemporaryDirectory] = None
         self._reader: Optional[Reader] = None
         self._sqlite: Optional[sqlite3.Connection] = None
+        self._bulk: Optional[list[RawMessages]] = None
         self._open()
 
     # --- opening --------------------------------------------------------------------------------
     def _open(self) -> None:
         if not self.path.exists():
             raise BagOpenError(f'{self.path}: no such bag')
+        if self._open_bulk():
+            return
         try:
             self._reader = self._open_rosbags(self.path)
             return
@@ -357,6 +375,39 @@ class BagReader:
             except (ReaderError, OSError) as err:
                 error = err
         self._salvage(storage, error)
+
+    def _open_bulk(self) -> bool:
+        """Read an intact, uncompressed rosbag2 directory at once: metadata.yaml by PyYAML's C loader,
+        the storage files by ``bulk`` (rosbags' reader spends ~20 ms in its pure-Python YAML alone).
+        False for anything unusual (no or a newer metadata.yaml, compression, a damaged file), which
+        rosbags' reader then opens and reports as before; the topics, counts, QoS and times are those
+        it would give."""
+        try:
+            info = yaml.load((self.path / 'metadata.yaml').read_bytes(), Loader=_YamlLoader)
+            info = info['rosbag2_bagfile_information']
+            paths = [self.path / PurePath(name).name for name in info['relative_file_paths']]
+            if (info['version'] > BAG_VERSION or info['storage_identifier'] not in STORAGE_FORMATS
+                    or info.get('compression_mode', '').lower() not in ('', 'none')
+                    or not paths or not all(p.is_file() for p in paths)):
+                return False
+            topics = []
+            for entry in info['topics_with_message_count']:
+                topic = entry['topic_metadata']
+                if topic['serialization_format'] != 'cdr':
+                    return False
+                offered = topic.get('offered_qos_profiles', [])
+                offered = yaml.load(offered, Loader=_YamlLoader) if isinstance(offered, str) else offered
+                topics.append((topic['name'], topic['type'], entry['message_count'], parse_qos(offered)))
+            count, start = info['message_count'], info['starting_time']['nanoseconds_since_epoch']
+            end = start + info['duration']['nanoseconds']
+            blocks = [scan_mcap(p) if info['storage_identifier'] == 'mcap' else self._bulk_sqlite(p) for p in paths]
+        except (OSError, yaml.YAMLError, ReaderError, BulkReadError, sqlite3.DatabaseError, KeyError, TypeError,
+                ValueError, AttributeError):
+            return False
+        self._load_topics(topics)
+        self.start_ns, self.end_ns = (start, end) if count else (0, 0)
+        self._bulk = blocks
+        return True
 
     def _open_rosbags(self, path: Path) -> Reader:
         reader = Reader(path)
@@ -484,6 +535,9 @@ class BagReader:
     def _raw_blocks(self) -> Iterator[RawMessages]:
         """The storage files read in bulk where they are intact (one block each), else message by
         message through rosbags (or the salvaged sqlite file) in blocks of BLOCK messages."""
+        if self._bulk is not None:     # read at the open (_open_bulk)
+            yield from self._bulk
+            return
         if self._reader is not None:
             paths = self._storage_paths()
             if paths:
@@ -570,6 +624,7 @@ class BagReader:
         if self._sqlite is not None:
             self._sqlite.close()
             self._sqlite = None
+        self._bulk = None
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None

@@ -17,7 +17,7 @@ from geometry_msgs.msg import WrenchStamped
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Header
 
-from walker_dynamics.bags.bulk import pack_records
+from walker_dynamics.bags.bulk import pack_rows
 from walker_dynamics.bags.cdr import (
     LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
     unpack_wrench_stamped)
@@ -181,18 +181,23 @@ class TickEncoder:
     def encode_many(self, sec: np.ndarray, nanosec: np.ndarray, values: np.ndarray) -> tuple[list[bytes], ...]:
         """``encode`` for many ticks at once: stamps (sec, nanosec) and rows of ``frames.TICK_VALUES``;
         the five lists of serialized messages, the same bytes as ``encode`` gives tick by tick."""
+        return tuple([row.tobytes() for row in rows] for rows in self.encode_rows(sec, nanosec, values))
+
+    def encode_rows(self, sec: np.ndarray, nanosec: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``encode_many`` as five uint8 arrays, one row of message bytes per tick (each topic's
+        messages have one fixed size)."""
         (x, y, _yaw, qz, qw, v_forward, v_left, yaw_rate, theta_c, theta_c_rate, n1, n2, n3, lam1, lam2,
          slip_mode) = values.T
         base, zero = self._base_frame, 0.0
         return (
-            pack_records(self._odometry.__self__, [
+            pack_rows(self._odometry.__self__, [
                 LITTLE_ENDIAN_HEADER, sec, nanosec, *self._odom_frames, x, y, zero, zero, zero, qz, qw,
                 *self._pose_covariance, v_forward, v_left, zero, zero, zero, yaw_rate, *self._twist_covariance]),
-            pack_records(self._joint.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
-                                                1, theta_c, 1, theta_c_rate, 0]),
-            pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, n1, n2, n3]),
-            pack_records(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
-            pack_records(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
+            pack_rows(self._joint.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
+                                             1, theta_c, 1, theta_c_rate, 0]),
+            pack_rows(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, n1, n2, n3]),
+            pack_rows(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
+            pack_rows(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
         )
 
 

@@ -47,7 +47,7 @@ class BatchOptions:
     plots: bool = True
     overwrite: bool = False
     horizon: bool = False
-    csv: bool = True
+    csv: bool = False
 
 
 def is_bag(path: Path) -> bool:
@@ -102,14 +102,13 @@ def existing_outputs(jobs: Iterable[BagJob], out: str | Path) -> list[str]:
 def run_bag(options: BatchOptions, job: BagJob) -> Row:
     """One bag as ``offline BAG --out OUT/NAME`` does it; a bag that cannot be run is a failed row."""
     try:
-        with BagReader(job.path, gap_s=options.settings.runner.input_timeout) as reader:
+        with BagReader(job.path, gap_s=options.settings.runner.input_timeout) as reader:   # read once
             start_ns = reader.start_ns
-            wrenches = sum(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics)
-        if not wrenches:
-            return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
-        result = offline.process(job.path, Path(options.out) / job.name, (), settings=options.settings,
-                                 storage=options.storage, plots=options.plots, show_progress=False,
-                                 overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
+            if not any(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics):
+                return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
+            result = offline.process(reader, Path(options.out) / job.name, (), settings=options.settings,
+                                     storage=options.storage, plots=options.plots, show_progress=False,
+                                     overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
     except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
         return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
     return row_of(job.name, result, start_ns)
@@ -176,7 +175,7 @@ def main(args, params: Sequence[Path]) -> int:
     except ParameterError as error:
         return fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
     options = BatchOptions(settings, str(out), args.storage, not args.no_plots, args.overwrite, args.horizon,
-                           not args.no_csv)
+                           args.csv)
     try:
         runner = backends.backend(args.jobs, args.scheduler)
     except MissingOptionalLibraryError as error:

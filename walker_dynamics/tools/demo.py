@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
         with announced('offline', lambda text: print(f'demo: {text}', flush=True)):
-            result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True)
+            result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True, csv=True)
         _CtrlC.check()
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)

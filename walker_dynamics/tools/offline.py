@@ -10,14 +10,14 @@ reading for the parameters file), on the bag's receive times instead of the node
   the first message starts the runner's grid, later ticks fire at the first clock value at or past
   each multiple of the period and integrate the periods due then (``input_delay``), each its own tick.
 
-Writes to ``--out DIR``: ``model_output/`` (a bag with model_node's topics), ``model_output.csv``,
-PNG plots and ``summary.txt``; the summary is printed too. The outputs are made in a hidden staging
-directory and moved into DIR once all are complete: a failure or Ctrl-C leaves DIR as it was.
+Writes to ``--out DIR``: ``model_output/`` (a bag with model_node's topics), PNG plots and
+``summary.txt``, with ``--csv`` also ``model_output.csv``; the summary is printed too. The outputs are
+made in a hidden staging directory and moved into DIR once all are complete: a failure or Ctrl-C
+leaves DIR as it was.
 """
 from __future__ import annotations
 
 import argparse
-import bisect
 import contextlib
 import dataclasses
 import math
@@ -42,7 +42,7 @@ from std_msgs.msg import Float64MultiArray, UInt8
 from visualization_msgs.msg import MarkerArray
 
 from walker_dynamics.bags import BagMessage, BagOpenError, BagReader, BagWriter
-from walker_dynamics.bags.bulk import decode_wrench_stamped
+from walker_dynamics.bags.bulk import RawMessages, decode_wrench_stamped
 from walker_dynamics.bags.cdr import unpack_wrench_stamped
 from walker_dynamics.engine.loop import INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, \
     INFO_TIME_RESET, LoopResult, run_loop, tick_values_of
@@ -118,6 +118,8 @@ class OfflineResult:
     wall_time: float
     settings: object
     foreign: dict[str, int] = field(default_factory=dict)
+    outputs: tuple[str, ...] = ()
+    """What ``process`` wrote into ``--out`` (for the summary)."""
 
 
 def load_settings(params_files: str | Path | Sequence[str | Path]):
@@ -312,32 +314,34 @@ def write_outputs(output_bag: BagWriter, ticks: Ticks, settings, looks: Optional
     """model_node's topics of every published tick and /diagnostics, at the ticks' bag times, in bulk;
     with ``looks`` also the look-ahead topics after the outputs of each tick that predicted."""
     qos = QoSProfile(depth=settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
-    for topic, msg_type in OUTPUT_TOPICS:
+    topics = OUTPUT_TOPICS + (LOOKAHEAD_TOPICS if looks is not None else ())
+    for topic, msg_type in topics:
         output_bag.add_topic(topic, msg_type, qos)
-    loop = ticks.loop
     sec, nanosec = np.divmod(ticks.stamp_ns, 1_000_000_000)
-    encoded = TickEncoder(settings.output).encode_many(sec, nanosec, ticks.values)
-    times = loop.clock_ns[ticks.published]
-    topics, stamps, datas = [], [], []
-    for clock, k, rows in zip(times.tolist(), ticks.published.tolist(), range(len(times))):
-        for topic, messages in zip(TickEncoder.TOPICS, encoded):
-            topics.append(topic)
-            stamps.append(clock)
-            datas.append(messages[rows])
-    for clock, array in diagnostics_messages(ticks, settings):
-        at = bisect.bisect_left(stamps, clock)   # before the outputs of that tick, as model_node
-        topics.insert(at, DIAGNOSTICS_TOPIC)
-        stamps.insert(at, clock)
-        datas.insert(at, serialize_message(array))
-    if looks is not None:
-        for topic, msg_type in LOOKAHEAD_TOPICS:
-            output_bag.add_topic(topic, msg_type, qos)
-        for clock, (topic, data) in lookahead_messages(looks, settings):
-            at = bisect.bisect_right(stamps, clock)   # after the outputs of that tick, as model_node
-            topics.insert(at, topic)
-            stamps.insert(at, clock)
-            datas.insert(at, data)
-    output_bag.write_many(topics, stamps, datas)
+    rows = TickEncoder(settings.output).encode_rows(sec, nanosec, ticks.values)
+    count, names = len(ticks.published), [topic for topic, _ in topics]
+    # message j of tick k: connection of TickEncoder.TOPICS[j], bytes rows[j][k], time: the tick's clock
+    tick_connection = np.tile([names.index(topic) for topic in TickEncoder.TOPICS], count)
+    sizes = np.array([r.shape[1] for r in rows], np.int64)
+    starts = np.concatenate(([0], np.cumsum(sizes * count)[:-1]))
+    tick_offset = (starts[None, :] + np.arange(count)[:, None] * sizes[None, :]).ravel()
+    tick_time = np.repeat(ticks.loop.clock_ns[ticks.published], len(rows))
+    extra = [(clock, names.index(DIAGNOSTICS_TOPIC), serialize_message(array), 0)   # before the tick's outputs
+             for clock, array in diagnostics_messages(ticks, settings)]
+    if looks is not None:                                                           # after them
+        extra += [(clock, names.index(topic), data, 2) for clock, (topic, data) in lookahead_messages(looks, settings)]
+    datas = [data for _, _, data, _ in extra]
+    extra_length = np.fromiter(map(len, datas), np.int64, len(datas))
+    extra_offset = int(np.sum(sizes * count)) + np.concatenate(([0], np.cumsum(extra_length)[:-1])).astype(np.int64)
+    buffer = np.concatenate([r.ravel() for r in rows] + [np.frombuffer(b''.join(datas), np.uint8)])
+    time_ns = np.concatenate((tick_time, np.array([e[0] for e in extra], np.int64)))
+    kind = np.concatenate((np.ones(len(tick_time), np.int64), np.array([e[3] for e in extra], np.int64)))
+    order = np.lexsort((np.arange(len(time_ns)), kind, time_ns))   # by time; at one time diagnostics, ticks, look-ahead
+    connection = np.concatenate((tick_connection, np.array([e[1] for e in extra], np.int64)))
+    offset = np.concatenate((tick_offset, extra_offset))
+    length = np.concatenate((np.tile(sizes, count), extra_length))
+    output_bag.write_raw(RawMessages(tuple(names), connection[order], time_ns[order], buffer, offset[order],
+                                     length[order]))
 
 
 def lookahead_messages(looks: Lookahead, settings) -> Iterator[tuple[int, tuple[str, bytes]]]:
@@ -514,7 +518,7 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
         lines.append('  other topics    ' + ', '.join(f'{topic} ({count})' for topic, count
                                                       in sorted(result.foreign.items())) + ' not used')
     if out_dir is not None:
-        lines.append(f'  outputs in {out_dir}/: model_output/ (bag), model_output.csv, *.png, summary.txt')
+        lines.append(f'  outputs in {out_dir}/: {", ".join(result.outputs)}')
     return '\n'.join(lines)
 
 
@@ -540,9 +544,9 @@ def existing_outputs(out_dir: str | Path) -> list[str]:
     return [name for name in OUTPUTS if os.path.lexists(out / name)]
 
 
-def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | Path], *,
+def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequence[str | Path], *,
             storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
-            overwrite: bool = False, horizon: bool = False, settings=None, csv: bool = True) -> OfflineResult:
+            overwrite: bool = False, horizon: bool = False, settings=None, csv: bool = False) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
 
     Nothing is written before the parameters are valid and the bag is open. The outputs are made in
@@ -552,7 +556,8 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
     ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone. ``horizon``: the
     look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
     ``settings``: model_node's settings already read (``load_settings``; then ``params_files`` is unused).
-    ``csv``: False leaves out model_output.csv (a third of the command's time; the bag holds the same values).
+    ``csv``: also model_output.csv (every tick's outputs and the wrenches used; exact, so it costs more than
+    the rest of the run). ``bag``: a path, or a BagReader opened by the caller (who closes it).
     """
     out = Path(out_dir)
     check_output_dir(out)
@@ -567,7 +572,9 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
         bar.total = max(duration, 1e-9)
         bar.update(position)
 
-    with BagReader(bag, gap_s=settings.runner.input_timeout) as reader, _staging(out) as staging:
+    opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
+              else BagReader(bag, gap_s=settings.runner.input_timeout))
+    with opened as reader, _staging(out) as staging:
         with BagWriter(staging / 'model_output', storage=storage) as writer:
             result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
         bar.total = max(result.bag_duration, 1e-9)
@@ -577,7 +584,10 @@ def process(bag: str | Path, out_dir: str | Path, params_files: Sequence[str | P
         if plots and len(result.table['t']):
             from walker_dynamics.tools.plots import plot_all
             plot_all(result.table, settings.params, staging, period=settings.runner.period)
-        (staging / 'summary.txt').write_text(summary_text(result, str(bag), out) + '\n', encoding='utf-8')
+        result.outputs = ('model_output/ (bag)', *['model_output.csv'] * csv,
+                          *['*.png'] * (plots and len(result.table['t']) > 0), 'summary.txt')
+        text = summary_text(result, str(reader.path if isinstance(bag, BagReader) else bag), out)
+        (staging / 'summary.txt').write_text(text + '\n', encoding='utf-8')
         _commit(staging, out)
     return result
 
@@ -643,9 +653,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="also model_node's look-ahead every horizon_period of the bag clock: its topics in the "
                              'bag, its fields in the CSV, stop points and predicted-lift warnings in the plots')
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
-    parser.add_argument('--no-csv', action='store_true',
-                        help='skip model_output.csv (the bag and summary.txt hold the results; the CSV costs a third '
-                             'of the run)')
+    parser.add_argument('--csv', action=argparse.BooleanOptionalAction, default=False,
+                        help="also write model_output.csv: every tick's outputs, model coordinates and the wrenches "
+                             'used, exact (default off: it costs more than the rest of the run; the bag, summary.txt '
+                             "and a batch's fleet report hold what a run found)")
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     from walker_dynamics.tools import batch     # not at the top: batch builds on this module
     batch.add_arguments(parser)
@@ -668,7 +679,7 @@ def main(argv: list[str] | None = None) -> int:
         with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)):
             result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
                              show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
-                             csv=not args.no_csv)
+                             csv=args.csv)
     except (OutputExistsError, OutputDirError, ParamsFileError) as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
