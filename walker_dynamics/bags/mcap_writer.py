@@ -156,7 +156,7 @@ class McapBag:
         for _, _, buffer, offsets, part_lengths in pending:
             parts.append(message_records(rows[at:at + len(offsets)], buffer, offsets, part_lengths))
             at += len(offsets)
-        records = np.concatenate(parts).tobytes() if len(parts) > 1 else parts[0].tobytes()
+        records = memoryview(np.concatenate(parts) if len(parts) > 1 else parts[0])   # bytes-like, no copy
         offsets = np.concatenate(([0], np.cumsum(lengths + _MESSAGE_HEADER.itemsize)[:-1]))
         compressed = records
         if self._compression:

@@ -11,6 +11,7 @@ Times are bag receive times in integer nanoseconds (``time_ns``); header stamps 
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import shutil
 import sqlite3
@@ -152,6 +153,12 @@ def _typestore():
     return _TYPESTORE
 
 
+@functools.lru_cache(maxsize=None)
+def _definition(msgtype: str) -> tuple[str, str]:
+    """The ros2msg definition and RIHS01 hash of a type of the Jazzy type store (made once a process)."""
+    return _typestore().generate_msgdef(msgtype, ros_version=2)[0], _typestore().hash_rihs01(msgtype)
+
+
 def _duration_to_qostime(duration: Duration) -> QosTime:
     sec, nsec = divmod(duration.nanoseconds, 1_000_000_000)
     return QosTime(sec=sec, nsec=nsec)
@@ -259,9 +266,7 @@ class BagWriter:
                 return
             if topic in self._connections:
                 raise BagWriteError(f'topic {topic} was added twice to {self.path}')
-            msgdef, _ = _typestore().generate_msgdef(name, ros_version=2)
-            self._connections[topic] = self._mcap.add_topic(topic, name, msgdef, _typestore().hash_rihs01(name),
-                                                            dump_qos_v9(offered))
+            self._connections[topic] = self._mcap.add_topic(topic, name, *_definition(name), dump_qos_v9(offered))
         except (WriterError, KeyError) as err:
             raise BagWriteError(f'cannot add topic {topic}: {err}') from None
 
