@@ -1,7 +1,7 @@
 """Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz, stage by stage,
 then batches of bags on one and two cores and on a Dask LocalCluster.
 
-    python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 20] [--no-batch]
+    python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 20] [--no-batch] [--no-start-up] [--cpu]
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved):
