@@ -322,7 +322,8 @@ def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
     process = start([sys.executable, '-c', HELD_OFFLINE, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
                      *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert process.stderr.readline() == 'held\n'
+        lines = iter(process.stderr.readline, '')               # a cold kernel cache announces its compile first
+        assert 'held\n' in lines
         staging, = tmp_path.iterdir()                        # the run's outputs so far, hidden
         assert staging.name.startswith('.offline-partial-') and (staging / 'model_output').is_dir()
     finally:
