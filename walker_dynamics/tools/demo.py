@@ -40,8 +40,10 @@ START_SILENCE = 30.0
 STOP_TIMEOUT = 5.0
 LAG_LIMIT = 10.0
 """s the recording may run past the scenario's duration while the chain's last samples are still on their way."""
-WRENCH_DEPTH = 500
-"""The recorder's queue of each wrench topic (best effort, as published): 1 s of samples at 500 Hz."""
+WRENCH_DEPTH = 5000
+"""The recorder's queue of each wrench topic (best effort, as published): 10 s of samples at 500 Hz, so that
+a stall of the recording process on a loaded machine loses nothing (with 1 s, a 2.2 s stall under a CPU hog
+lost 7.5 % of the samples the driver had published)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,11 +164,14 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
                 _check(started, logs)
                 progress.update(min(elapsed, scenario.duration), _status(latest))
             progress.finish(scenario.duration, _status(latest))
-            processes.stop(started.pop(), STOP_TIMEOUT)  # the load cells; the recorder drains the rest
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.02)
-                _CtrlC.check()
+            # the driver stops its load cells (deactivate: they get their stop command) before its process
+            # ends, so every sample they sent was sent to a driver still reading; the recorder drains the rest
+            request = ChangeState.Request()
+            request.transition.id = Transition.TRANSITION_DEACTIVATE
+            answer, given_up = driver.call_async(request), time.monotonic() + STOP_TIMEOUT
+            _wait_until(executor, lambda: answer.done() or time.monotonic() > given_up, started, logs)
+            _drain(executor, recorder, WRENCH_TOPICS.values())
+            processes.stop(started.pop(), STOP_TIMEOUT)
             return dict(recorder.counts)
     finally:
         for process in reversed(started):
@@ -194,6 +199,19 @@ def _transition(executor, client, transition: int, reached: Callable[[], bool], 
         client.call_async(request)       # a repeated request for a state reached already is refused: harmless
         retry = time.monotonic() + RETRY_S
         _wait_until(executor, lambda: reached() or time.monotonic() > retry, started, logs)
+
+
+def _drain(executor, recorder, topics, quiet_s: float = 0.3, limit_s: float = 5.0) -> None:
+    """Spin until no message of ``topics`` came for ``quiet_s`` (at most ``limit_s``)."""
+    counts = None
+    quiet_since = given_up = time.monotonic()
+    given_up += limit_s
+    while time.monotonic() - quiet_since < quiet_s and time.monotonic() < given_up:
+        executor.spin_once(timeout_sec=0.02)
+        _CtrlC.check()
+        now = [recorder.counts[t] for t in topics]
+        if now != counts:
+            counts, quiet_since = now, time.monotonic()
 
 
 def _recorded(duration: float, elapsed: float, stamps: list[float]) -> bool:
