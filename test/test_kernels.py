@@ -111,12 +111,11 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
     cache = tmp_path / 'cache'
     program = textwrap.dedent('''
         import numpy as np
-        from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
-        model = WalkerModel(WalkerParams.from_yaml(%r))
-        state = model.step(model.initial_state(), [0, 10, 0, 0, 0, 0], [0, 10, 0, 0, 0, 0], 0.005)
-        stats = integrator.step_pair.stats
+        from walker_dynamics.model import frames, jit
+        frames.odometry_from_state(np.zeros(4), np.ones(4))    # a small kernel: the cache rule is the same
+        stats = frames.odometry_from_state.stats
         print(jit.CACHE_DIR, sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))
-    ''' % str(REPO / 'config' / 'walker.yaml'))
+    ''')
     env = {**os.environ, 'PYTHONPATH': str(install), 'XDG_CACHE_HOME': str(cache)}
     env.pop('NUMBA_CACHE_DIR', None)
     env.pop('WALKER_DYNAMICS_CACHE', None)
