@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 from pathlib import Path
 
 import can
@@ -10,8 +11,8 @@ import cantools
 import numpy as np
 import pytest
 
-from walker_dynamics.can import (BusDecoder, CanProfileError, ClockMapper, EmulatedDevice, Profile, Receiver,
-                                 SensorDecoder, SensorEncoder, command_message, mounting_matrix)
+from walker_dynamics.can import (BusDecoder, CanProfileError, ClockMapper, DeviceLoop, EmulatedDevice, Profile,
+                                 Receiver, SensorDecoder, SensorEncoder, command_message, mounting_matrix)
 
 CONFIG = Path(__file__).absolute().parent.parent / 'config'
 SRI = Profile.from_yaml(CONFIG / 'can_profile_sri_m8123b2.yaml')
@@ -246,6 +247,40 @@ def test_emulated_scenario_plays_from_the_hosts_first_start_however_late():
         device.streaming_frames(3.25) if profile is SRI else device.on_frame(*first, 3.25)
         assert seen[-2:] == [0.25, 0.25]
         assert device.stream_origin == 3.0
+
+
+def test_a_stalled_emulator_sends_the_samples_it_owes_each_at_its_own_time():
+    """Fault found in CI: a device thread not scheduled for a while sent the sample of *now* a few times and
+    skipped the rest, so a loaded machine cut pieces out of the scenario (the demo's walker went 3.4 m, not 8)."""
+    from walker_dynamics.can.device import MAX_CATCH_UP_S
+    clock, seen = [0.0], []
+    device = EmulatedDevice(SRI, {'left': 0}, lambda h, t: seen.append(t) or [1, 2, 3, 0.1, 0.2, 0.3], rate_hz=1000.0)
+    sender = can.Bus(interface='virtual', channel='stalled_emulator', preserve_timestamps=True)
+    host = can.Bus(interface='virtual', channel='stalled_emulator')
+    loop = DeviceLoop(device, sender, clock=lambda: clock[0])
+
+    def wait_for(condition) -> None:
+        deadline = time.monotonic() + 10.0
+        while not condition():
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+    loop.start()
+    try:
+        host.send(can.Message(arbitration_id=0x80, data=b'\x02', is_extended_id=False))   # start, at t = 0
+        wait_for(lambda: device.stream_origin is not None)
+        clock[0] = 0.1005                               # the thread was not scheduled for 0.1 s
+        wait_for(lambda: len(seen) >= 100)
+        stamps = [host.recv(1.0).timestamp for _ in range(3 * 100)][::3]
+        clock[0] = 2.1005                               # then for 2 s: the last MAX_CATCH_UP_S of it are sent
+        wait_for(lambda: len(seen) >= 100 + MAX_CATCH_UP_S * 1000 - 1)
+    finally:
+        loop.stop()
+        sender.shutdown()
+        host.shutdown()
+    assert seen[:100] == pytest.approx(0.001 * np.arange(1, 101), abs=1e-12)     # each at its own time
+    assert np.diff(stamps) == pytest.approx(0.001, abs=1e-6)    # and stamped with it (an epoch float: 2e-7 s)
+    assert loop.skipped == pytest.approx(2000 - MAX_CATCH_UP_S * 1000, abs=1)
+    assert seen[-1] == pytest.approx(2.1, abs=1e-9) and len(seen) == pytest.approx(100 + 500, abs=1)
 
 
 def test_emulated_faults_are_rejected_by_the_decoder():

@@ -96,7 +96,7 @@ class EmulatedDevice:
         """The frames of the next sample of ``handle`` at device time ``t`` (faults applied)."""
         if not self.powered[handle]:
             return []
-        t -= t if self.stream_origin is None else self.stream_origin    # scenario time: 0 before any command
+        t = 0.0 if self.stream_origin is None else max(0.0, t - self.stream_origin)   # 0 before any command
         number = self.sample_numbers[handle]
         self.sample_numbers[handle] = number + 1
         faults = set(self.faults_at(handle, t))
@@ -130,16 +130,29 @@ class EmulatedDevice:
         return junk
 
 
+MAX_CATCH_UP_S = 0.5
+"""s of samples a stalled DeviceLoop still sends, each at its own due time (the older ones are skipped): less
+than the driver's ClockMapper jump_threshold, so their latency does not look like a clock jump."""
+
+
 class DeviceLoop:
-    """Runs an EmulatedDevice on a python-can bus in a thread: answers commands, streams at rate."""
+    """Runs an EmulatedDevice on a python-can bus in a thread: answers commands, streams at rate.
+
+    A streamed sample is taken at its due time on the device's clock and stamped with it, as a sensor
+    samples on its own clock whatever the host does: a thread that was not scheduled for a while (a
+    loaded machine) sends the samples it owes back to back, each with its own time and wrench, up to
+    MAX_CATCH_UP_S; older ones are skipped and counted (``skipped``).
+    """
 
     def __init__(self, device: EmulatedDevice, bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> None:
         self.device = device
         self.bus = bus
         self.frames_sent = 0
         self.send_errors = 0
+        self.skipped = 0
         self._clock = clock
         self._t0 = clock()
+        self._wall0 = time.time()     # wall time (s) at device time 0: the frames' stamps
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name='loadcell-emulator', daemon=True)
 
@@ -147,7 +160,7 @@ class DeviceLoop:
         return self._clock() - self._t0
 
     def start(self) -> None:
-        self._t0 = self._clock()
+        self._t0, self._wall0 = self._clock(), time.time()
         self._thread.start()
 
     def stop(self) -> None:
@@ -155,9 +168,10 @@ class DeviceLoop:
         if self._thread.is_alive():
             self._thread.join(2.0)
 
-    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+    def _send(self, frames: list[tuple[int, bytes]], t: float) -> None:
+        """Send ``frames`` stamped back to back from device time ``t`` (s) on the wall clock."""
         profile = self.device.profile
-        stamp = time.time()
+        stamp = self._wall0 + t
         for can_id, data in frames:
             stamp += frame_time(len(data), profile.bitrate)
             try:
@@ -180,9 +194,11 @@ class DeviceLoop:
                 continue
             now = self.elapsed()
             if msg is not None:
-                self._send(self.device.on_frame(msg.arbitration_id, msg.data, now, msg.is_extended_id))
-            if now >= next_due:
-                self._send(self.device.streaming_frames(now))
+                self._send(self.device.on_frame(msg.arbitration_id, msg.data, now, msg.is_extended_id), now)
+            if now - next_due > MAX_CATCH_UP_S:
+                skip = int((now - next_due - MAX_CATCH_UP_S) / period)
+                self.skipped += skip
+                next_due += skip * period
+            while now >= next_due and not self._stop.is_set():
+                self._send(self.device.streaming_frames(next_due), next_due)
                 next_due += period
-                if now - next_due > 10 * period:
-                    next_due = now + period
