@@ -43,9 +43,13 @@ def test_model_node_goes_through_every_transition_and_publishes_only_while_activ
         try:
             assert client.state() == 'unconfigured'
             assert client.transition('configure') and client.state() == 'inactive'
+            # asked again (a repeated request, `ros2 lifecycle set` twice): refused, and the node lives on
+            # (rclpy's handler raised RCLError "Transition is not registered", which ended the process)
+            assert not client.transition('configure') and client.state() == 'inactive' and process.poll() is None
             client.spin_for(QUIET)
             assert odometry == []
             assert client.transition('activate') and client.state() == 'active'
+            assert not client.transition('activate') and client.state() == 'active'
             assert client.spin_until(lambda: len(odometry) >= 5)
             assert client.transition('deactivate') and client.state() == 'inactive'
             client.spin_for(0.2)  # what was in flight

@@ -149,6 +149,20 @@ class ManagedNode(LifecycleNode):
         self.last_parameter_change = ''
         self._starting = False
         self._configure_error: Exception | None = None
+        service = self._service_change_state
+        service.callback = self._refusing_invalid_transitions(service.callback)
+
+    def _refusing_invalid_transitions(self, change_state: Callable) -> Callable:
+        """``~/change_state`` answers ``success: false`` to a transition the current state does not have
+        (e.g. configure asked twice): rclpy's own handler raises RCLError, which ended the process."""
+        def on_change_state(request, response):
+            try:
+                return change_state(request, response)
+            except rclpy_implementation.RCLError as error:
+                self.get_logger().warning(f'refused lifecycle transition {request.transition.id}: {error}')
+                response.success = False
+                return response
+        return on_change_state
 
     def configure_failed(self, error: Exception) -> TransitionCallbackReturn:
         """What ``on_configure`` returns for ``error``: FAILURE, the error logged (raised by autostart)."""
