@@ -22,7 +22,7 @@ sys.path.insert(0, str(REPO))
 
 from walker_dynamics.tools.identify import (  # noqa: E402
     DEFAULT_FIT, identify, load_bag, scenario_samples, write_synthetic_bag)
-from walker_dynamics.tools.offline import load_settings  # noqa: E402
+from walker_dynamics.tools.offline_run import load_settings  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
 
 TARGET_S = 30.0

@@ -5,9 +5,9 @@ then batches of bags on one and two cores and on a Dask LocalCluster.
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved):
-- ``offline``: walker_dynamics.tools.offline.run with the output bag written (the command's work without
+- ``offline``: walker_dynamics.tools.offline_run.run with the output bag written (the command's work without
   plots, its default: no CSV), and with the CSV (``--csv``); the plots are timed separately;
-- its stages: reading + decoding the wrenches (``offline.wrench_samples``), the loop kernel
+- its stages: reading + decoding the wrenches (``wrench_input.wrench_samples``), the loop kernel
   (``engine.loop.run_loop``: the model steps and the runner's rules), selecting and evaluating the
   published ticks, encoding + writing the output bag, writing the CSV;
 - ``per-message path``: the same run through ModelRunner, one Python call per sample and per tick
@@ -38,7 +38,8 @@ sys.path.insert(0, str(REPO))
 from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 
-from walker_dynamics.tools import offline  # noqa: E402
+from walker_dynamics.tools import offline_run, output_bag, table_csv, wrench_input  # noqa: E402
+from walker_dynamics.tools.ticks import Ticks  # noqa: E402
 from walker_dynamics.bags import BagReader, BagWriter  # noqa: E402
 from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
 from walker_dynamics.engine import HANDLES, ModelRunner  # noqa: E402
@@ -73,36 +74,36 @@ def write_bag(path: Path, seconds: float, rate_hz: float = 1000.0) -> int:
 
 
 def time_stages(bag: Path, out: Path, settings) -> dict[str, float]:
-    """Wall times of offline.run + CSV and of each of its stages, in one pass."""
+    """Wall times of offline_run.run + CSV and of each of its stages, in one pass."""
     times = {}
     started = CLOCK()
     with BagReader(bag, gap_s=settings.runner.input_timeout) as reader:
-        samples = offline.wrench_samples(reader)
+        samples = wrench_input.wrench_samples(reader)
     times['read + decode'] = CLOCK() - started
     mark = CLOCK()
     loop = run_loop(WalkerModel(settings.params), settings.runner, *samples)
     times['loop kernel (model + rules)'] = CLOCK() - mark
     mark = CLOCK()
-    ticks = offline.Ticks.of(loop, 0.0)
+    ticks = Ticks.of(loop, 0.0)
     table = ticks.table()
     times['published ticks + table'] = CLOCK() - mark
     mark = CLOCK()
     with BagWriter(out / 'stages', storage='mcap') as writer:
-        offline.write_outputs(writer, ticks, settings)
+        output_bag.write_outputs(writer, ticks, settings)
     times['encode + write output bag'] = CLOCK() - mark
     mark = CLOCK()
     with Recorded() as recorded:
-        offline.write_outputs(recorded, ticks, settings)
+        output_bag.write_outputs(recorded, ticks, settings)
     write_with_rosbags(out / 'rosbags', recorded)
     times['same bag, rosbags Writer (compare)'] = CLOCK() - mark
     mark = CLOCK()
-    offline.write_csv(table, out / 'stages.csv')
+    table_csv.write_csv(table, out / 'stages.csv')
     times['CSV'] = CLOCK() - mark
     mark = CLOCK()
     with BagWriter(out / 'whole', storage='mcap') as writer:
-        result = offline.run(bag, settings, output_bag=writer)
+        result = offline_run.run(bag, settings, output_bag=writer)
     times['offline (default: bag, no CSV)'] = CLOCK() - mark
-    offline.write_csv(result.table, out / 'whole.csv')
+    table_csv.write_csv(result.table, out / 'whole.csv')
     times['offline --csv (bag + CSV)'] = CLOCK() - mark
     return times, result, samples
 
@@ -228,7 +229,7 @@ def main() -> int:
     args = parser.parse_args()
     global CLOCK
     CLOCK = time.process_time if args.cpu else time.perf_counter
-    settings = offline.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
+    settings = offline_run.load_settings([REPO / 'config' / name for name in DEFAULT_PARAMS])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bag, short = tmp / 'bench_bag', tmp / 'short_bag'

@@ -18,7 +18,7 @@ def compiled_kernels():
     start as subprocesses then load them from the cache instead of compiling under a timeout."""
     from pathlib import Path
 
-    from walker_dynamics.tools import offline
+    from walker_dynamics.tools import offline_run
 
     repo = Path(__file__).resolve().parents[1]
-    offline.run(repo / 'test' / 'data' / 'sample_bag', offline.load_settings([repo / 'config' / 'walker.yaml']))
+    offline_run.run(repo / 'test' / 'data' / 'sample_bag', offline_run.load_settings([repo / 'config' / 'walker.yaml']))

@@ -13,7 +13,7 @@ from std_msgs.msg import String
 from walker_dynamics import optional
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
-from walker_dynamics.tools import offline, report
+from walker_dynamics.tools import events, offline, offline_run, output_dir, report
 from walker_dynamics.tools.batch import find_bags
 
 REPO = Path(__file__).resolve().parent.parent
@@ -77,7 +77,7 @@ def test_a_batch_runs_every_bag_of_a_tree_and_reports_the_broken_ones(fleet, cap
     assert 'BagOpenError' in rows['walker2/broken.mcap'].error
     assert rows['walker3/chatter'].error.startswith('no handle wrenches')
     for name in GOOD:                                   # each in its own subfolder, as a single-bag run
-        assert offline.existing_outputs(out / name) == ['model_output', 'model_output.csv', 'summary.txt']
+        assert output_dir.existing_outputs(out / name) == ['model_output', 'model_output.csv', 'summary.txt']
     for name in BAD:
         assert not (out / name).exists()
     durations = {name: rows[name].duration for name in GOOD}
@@ -89,11 +89,11 @@ def test_a_batch_runs_every_bag_of_a_tree_and_reports_the_broken_ones(fleet, cap
 
 def test_the_report_figures_equal_the_single_bag_summaries(fleet):
     root, out, _ = fleet
-    settings = offline.load_settings(PARAMS)
+    settings = offline_run.load_settings(PARAMS)
     rows = {row.bag: row for row in report.read_csv(out / report.REPORT_CSV)}
     for name in GOOD:
-        single = offline.run(root / name, settings)
-        s = offline.summarize(single.table, settings.runner.period)
+        single = offline_run.run(root / name, settings)
+        s = events.summarize(single.table, settings.runner.period)
         row = rows[name]
         assert (row.duration, row.distance, row.max_speed, row.rear_sliding_time, row.caster_sliding_time,
                 row.lift_offs, (row.min_n1, row.min_n2, row.min_n3)) == (

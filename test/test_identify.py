@@ -22,7 +22,8 @@ from walker_dynamics.tools.identify import (
 from walker_dynamics.tools.identify_cli import main
 from walker_dynamics.nodes.messages import WRENCH_TOPICS
 from walker_dynamics.model import WalkerModel, WalkerParams
-from walker_dynamics.tools.offline import load_settings, wrench_samples
+from walker_dynamics.tools.offline_run import load_settings
+from walker_dynamics.tools.wrench_input import wrench_samples
 from walker_dynamics.scenario import Scenario
 
 REPO = Path(__file__).resolve().parent.parent

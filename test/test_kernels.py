@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from walker_dynamics.tools import offline
+from walker_dynamics.tools import offline_run, wrench_input
 from walker_dynamics.bags import BagReader
 from walker_dynamics.engine import HANDLES, ModelRunner, RunnerCounters
 from walker_dynamics.engine.loop import run_loop
@@ -30,13 +30,13 @@ REFERENCE_SECONDS = 11.2
 SCENARIO = textwrap.dedent('''
     import sys
     import numpy as np
-    from walker_dynamics.tools import offline
+    from walker_dynamics.tools import offline_run, wrench_input
     from walker_dynamics.bags import BagReader
     from walker_dynamics.engine.loop import run_loop
     from walker_dynamics.model import WalkerModel, jit
-    settings = offline.load_settings(sys.argv[2:])
+    settings = offline_run.load_settings(sys.argv[2:])
     with BagReader(sys.argv[1]) as reader:
-        times, handles, stamps, wrenches = offline.wrench_samples(reader)
+        times, handles, stamps, wrenches = wrench_input.wrench_samples(reader)
     keep = times <= times[0] + int({seconds} * 1e9)
     loop = run_loop(WalkerModel(settings.params), settings.runner, times[keep], handles[keep], stamps[keep],
                     wrenches[keep])
@@ -47,13 +47,13 @@ SCENARIO = textwrap.dedent('''
 
 @pytest.fixture(scope='module')
 def settings():
-    return offline.load_settings(PARAMS)
+    return offline_run.load_settings(PARAMS)
 
 
 @pytest.fixture(scope='module')
 def samples():
     with BagReader(SAMPLE) as reader:
-        return offline.wrench_samples(reader)
+        return wrench_input.wrench_samples(reader)
 
 
 def run_scenario(env: dict[str, str]) -> tuple[np.ndarray, str]:

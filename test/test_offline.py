@@ -13,12 +13,16 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
-from walker_dynamics.tools import offline
+from walker_dynamics.tools import offline_run
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
-from walker_dynamics.tools.offline import (
-    EXIT_INTERRUPTED, INTEGER_COLUMNS, load_settings, main, read_csv, run, summarize)
+from walker_dynamics.exit_codes import EXIT_INTERRUPTED
+from walker_dynamics.tools.offline import main
+from walker_dynamics.tools.offline_run import load_settings, run
+from walker_dynamics.tools.table_csv import read_csv
+from walker_dynamics.tools.ticks import INTEGER_COLUMNS
+from walker_dynamics.tools.events import summarize
 from walker_dynamics.processes import start, stop
 
 REPO = Path(__file__).resolve().parent.parent
@@ -261,7 +265,7 @@ def test_a_programming_error_is_not_reported_as_an_invalid_parameter(tmp_path, m
     def broken(*args, **kwargs):
         raise ValueError('a bug, not a parameter')
 
-    monkeypatch.setattr(offline, 'run', broken)
+    monkeypatch.setattr(offline_run, 'run', broken)
     with pytest.raises(ValueError, match='a bug'):
         main([str(SAMPLE), '--out', str(tmp_path / 'out'), '--quiet', '--no-plots', *PARAM_ARGS])
     assert list(tmp_path.iterdir()) == []
@@ -288,7 +292,7 @@ def test_a_failure_half_way_leaves_no_partial_output_and_earlier_outputs_as_they
     def broken(*args, **kwargs):
         raise OSError('disk full')
 
-    monkeypatch.setattr(offline, 'write_csv', broken)  # after the output bag, before the summary
+    monkeypatch.setattr(offline_run, 'write_csv', broken)  # after the output bag, before the summary
     fresh = tmp_path / 'fresh'
     with pytest.raises(OSError, match='disk full'):
         main([str(SAMPLE), '--out', str(fresh), '--quiet', '--no-plots', '--csv', *PARAM_ARGS])
@@ -304,13 +308,13 @@ def test_a_failure_half_way_leaves_no_partial_output_and_earlier_outputs_as_they
 
 HELD_OFFLINE = """
 import sys, time
-from walker_dynamics.tools import offline
-write = offline.write_outputs
+from walker_dynamics.tools import offline, offline_run
+write = offline_run.write_outputs
 def held(*args, **kwargs):   # the output bag half written in the staging directory, then a pause
     write(*args, **kwargs)
     print('held', file=sys.stderr, flush=True)
     time.sleep(60)
-offline.write_outputs = held
+offline_run.write_outputs = held
 sys.exit(offline.main())
 """
 """``offline`` (its arguments follow) stopping for a minute once the output bag is written: a Ctrl-C then
@@ -346,7 +350,7 @@ def test_the_csv_is_what_the_csv_module_writes_and_reads_back_exactly(tmp_path):
     back bit for bit, NaN, ±Inf and −0.0 included."""
     import io
 
-    from walker_dynamics.tools.offline import write_csv
+    from walker_dynamics.tools.table_csv import write_csv
     values = np.random.default_rng(3).normal(size=(50, 3)) * 10.0 ** np.arange(-150, 150, 100)
     values[[1, 2, 3, 4], 0] = [np.nan, np.inf, -np.inf, -0.0]
     table = {'t': values[:, 0], 'x': values[:, 1], 'y': values[:, 2], 'slip_mode': np.arange(50) % 8,
@@ -377,7 +381,7 @@ def test_an_unusable_out_or_params_file_is_one_line_and_exit_2_before_the_run(tm
     without a model_node section silently read as "use walker.yaml" (exit 0)."""
     def no_run(*args, **kwargs):
         raise AssertionError('the run started')
-    monkeypatch.setattr(offline, 'run', no_run)
+    monkeypatch.setattr(offline_run, 'run', no_run)
     files = {'broken.yaml': 'model_node:\n  ros__parameters: {rate_hz: [1, \n', 'string.yaml': '"walker"\n',
              'can_driver.yaml': (REPO / 'config' / 'can_driver.yaml').read_text()}
     for name, text in files.items():

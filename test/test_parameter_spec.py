@@ -15,7 +15,7 @@ from walker_dynamics.nodes.can_parameters import DRIVER_PARAMETERS, EMULATOR_PAR
 from walker_dynamics.nodes.model_parameters import PARAMETERS, shipped_parameters
 from walker_dynamics.parameters import ParameterError, Spec, read_params_files
 from walker_dynamics.tools import parameter_docs
-from walker_dynamics.tools.offline import load_settings
+from walker_dynamics.tools.offline_run import load_settings
 
 REPO = Path(__file__).absolute().parent.parent
 MODEL_SPECS = list(PARAMETERS.values())

@@ -20,7 +20,7 @@ from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
 from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
-from walker_dynamics.tools.offline import load_settings, run
+from walker_dynamics.tools.offline_run import load_settings, run
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'

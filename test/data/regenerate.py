@@ -22,7 +22,8 @@ REPO = DATA.parent.parent
 sys.path.insert(0, str(REPO))
 
 from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
-from walker_dynamics.tools.offline import load_settings, run, write_csv  # noqa: E402
+from walker_dynamics.tools.offline_run import load_settings, run  # noqa: E402
+from walker_dynamics.tools.table_csv import write_csv  # noqa: E402
 
 SAMPLE_PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]
 GOLDEN_PARAMS = [*SAMPLE_PARAMS, REPO / 'config' / 'quasi_static.yaml']   # no load transfer: z1 = z2 = 0

@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from walker_dynamics.bags import BagReader
 from walker_dynamics.nodes.messages import WRENCH_TOPICS
-from walker_dynamics.tools import offline
+from walker_dynamics.tools import offline_run, output_dir
 from walker_dynamics.tools.backends import SerialBackend
 from walker_dynamics.tools.identify_cli import positive_int
 from walker_dynamics.tools.report import Row, failed_row, row_of
@@ -96,7 +96,7 @@ def _search(folder: Path, skip: Optional[Path]) -> list[Path]:
 
 def existing_outputs(jobs: Iterable[BagJob], out: str | Path) -> list[str]:
     """The bag subfolders of ``out`` that already hold outputs of a run."""
-    return [job.name for job in jobs if offline.existing_outputs(Path(out) / job.name)]
+    return [job.name for job in jobs if output_dir.existing_outputs(Path(out) / job.name)]
 
 
 def run_bag(options: BatchOptions, job: BagJob) -> Row:
@@ -106,9 +106,9 @@ def run_bag(options: BatchOptions, job: BagJob) -> Row:
             start_ns = reader.start_ns
             if not any(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics):
                 return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
-            result = offline.process(reader, Path(options.out) / job.name, (), settings=options.settings,
-                                     storage=options.storage, plots=options.plots, show_progress=False,
-                                     overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
+            result = offline_run.process(reader, Path(options.out) / job.name, (), settings=options.settings,
+                                         storage=options.storage, plots=options.plots, show_progress=False,
+                                         overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
     except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
         return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
     return row_of(job.name, result, start_ns)
@@ -168,9 +168,9 @@ def main(args, params: Sequence[Path]) -> int:
         return fail(f'--out {out} holds the outputs of an earlier run ({listed}); pass --overwrite to replace '
                     'them, or choose another --out', EXIT_INVALID)
     try:
-        offline.check_output_dir(out)
-        settings = offline.load_settings(params)
-    except (offline.OutputDirError, ParamsFileError) as error:
+        output_dir.check_output_dir(out)
+        settings = offline_run.load_settings(params)
+    except (output_dir.OutputDirError, ParamsFileError) as error:
         return fail(str(error), EXIT_INVALID)
     except ParameterError as error:
         return fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)

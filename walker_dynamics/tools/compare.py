@@ -173,7 +173,7 @@ def compare_tables(live: dict[int, np.ndarray], reference: dict[int, np.ndarray]
 def bag_latency(bag: str | Path) -> float:
     """s: the largest bag receive time − header stamp of the bag's wrench messages (0 if none is later)."""
     from walker_dynamics.bags import BagReader
-    from walker_dynamics.tools.offline import wrench_samples
+    from walker_dynamics.tools.wrench_input import wrench_samples
 
     with BagReader(bag) as reader:
         times, handles, stamps, _ = wrench_samples(reader)
@@ -211,7 +211,7 @@ def reference_record(bag: str | Path, topics: Iterable[str]) -> Record:
 def offline_reference(bag: str | Path, settings, directory: Path) -> Path:
     """``offline``'s output bag of ``bag`` (with the look-ahead when the parameters turn it on)."""
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.tools.offline import run
+    from walker_dynamics.tools.offline_run import run
 
     path = directory / 'offline_output'
     with BagWriter(path, storage='mcap') as writer:
@@ -281,7 +281,7 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
     from rclpy.node import Node
 
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
-    from walker_dynamics.tools.offline import params_file_args
+    from walker_dynamics.tools.offline_run import params_file_args
 
     rclpy.init(args=['compare'])
     node = Node(NODE_NAME)
@@ -382,7 +382,8 @@ def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
     """The whole command after the arguments are checked; returns the exit code."""
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
-    from walker_dynamics.tools.offline import LOOKAHEAD_TOPICS, OUTPUT_TOPICS, load_settings
+    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
 
     with tempfile.TemporaryDirectory(prefix='walker-compare-') as tmp:
         directory = Path(tmp)

@@ -80,7 +80,7 @@ def _positive_rate(text: str) -> float:
 
 def model_node_command(params: list[Path]) -> list[str]:
     """model_node as its own process, from this interpreter (works in a venv and a colcon install)."""
-    from walker_dynamics.tools.offline import params_file_args
+    from walker_dynamics.tools.offline_run import params_file_args
     return [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(params)]
 
 
@@ -112,7 +112,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
     from walker_dynamics.parameters import HANDLES
-    from walker_dynamics.tools.offline import OUTPUT_TOPICS
+    from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.bags.recorder import BagRecorder
     from walker_dynamics.scenario import Scenario
@@ -250,7 +250,7 @@ def sample_shares(bag: Path, chain_log: Path) -> dict[str, tuple[int, int, float
     from walker_dynamics.bags import BagReader
     from walker_dynamics.nodes.loadcell_emulator import SENT_LINE
     from walker_dynamics.parameters import HANDLES
-    from walker_dynamics.tools.offline import wrench_samples
+    from walker_dynamics.tools.wrench_input import wrench_samples
 
     found = re.search(re.escape(SENT_LINE) + r'(.*)', chain_log.read_text(encoding='utf-8', errors='replace'))
     sent = {name: int(n) for name, n in re.findall(r'(\w+) (\d+)', found.group(1))} if found else {}
@@ -311,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.compiling import announced
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
-    from walker_dynamics.tools.offline import process, summarize
+    from walker_dynamics.tools.events import summarize
+    from walker_dynamics.tools.offline_run import process
     from walker_dynamics.scenario import ScenarioError
 
     params = [resolve_config_path(name) for name in args.params]

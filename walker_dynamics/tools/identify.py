@@ -1,7 +1,7 @@
 """identify: fit a walker's parameters to its own bags of handle wrenches and measured motion (ROS-free core).
 
 The model is driven by each bag's recorded wrenches exactly as ``offline`` drives it: the bag is read by
-``offline.wrench_samples`` and run once through ``engine.loop.run_loop``, whose ticks give the grid of
+``wrench_input.wrench_samples`` and run once through ``engine.loop.run_loop``, whose ticks give the grid of
 model steps and the wrenches each tick integrated (zero-order hold, drops, stale handles, mounting
 rotation). The physics of the runner's rules does not depend on the parameters, so that grid is fixed;
 the fit then re-runs the model steps (``integrator.step_packed``, the kernel of every step) on it.
@@ -41,7 +41,8 @@ from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.model.integrator import OK, STATE_SIZE, step_packed
 from walker_dynamics.tools import backends
-from walker_dynamics.tools.offline import Ticks, wrench_samples
+from walker_dynamics.tools.ticks import Ticks
+from walker_dynamics.tools.wrench_input import wrench_samples
 from walker_dynamics.scenario import Scenario
 
 LOG = logging.getLogger('identify')

@@ -4,7 +4,7 @@ The model, driven by the recorded wrenches, is made to reproduce the measured mo
 or motion capture).
 
 The shell around ``walker_dynamics.tools.identify``: reads the parameters files with model_node's own code
-(``offline.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
+(``offline_run.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
 (a parameters overlay with the fitted values), ``report.md`` and one ``fit_*.png`` per bag.
 """
 from __future__ import annotations
@@ -64,9 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
-    from walker_dynamics.tools.offline import DEFAULT_PARAMS, OutputDirError, check_output_dir, load_settings
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
+    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.output_dir import OutputDirError, check_output_dir
 
-    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
+    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS_FILE])]
     missing = [str(path) for path in params if not path.is_file()]
     if missing:
         return _fail(f'no parameters file {", ".join(missing)}', EXIT_INVALID)

@@ -24,7 +24,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from walker_dynamics.engine.lookahead import LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT  # noqa: E402
 from walker_dynamics.nodes.messages import LIFTED_BIT  # noqa: E402
 from walker_dynamics.model import Mode, WalkerParams  # noqa: E402
-from walker_dynamics.tools.offline import lift_off_onsets, warnings_ahead  # noqa: E402
+from walker_dynamics.tools.events import lift_off_onsets, warnings_ahead  # noqa: E402
 
 MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
                 int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}

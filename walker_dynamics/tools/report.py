@@ -2,7 +2,7 @@
 numbers, read back by ``--compare``), Markdown (``fleet_report.md``, also printed) and one overview plot
 (``fleet_overview.png``: slide time and lift-offs per bag over the bags' start times).
 
-The figures of a row are those of the bag's own ``summary.txt`` (``offline.summarize``); with a
+The figures of a row are those of the bag's own ``summary.txt`` (``events.summarize``); with a
 reference batch (``--compare DIR``) the "what changed" column names what moved beyond
 POSE_TOLERANCE / YAW_TOLERANCE or which event counts differ, and the changed bags come first.
 """
@@ -19,7 +19,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from walker_dynamics.model import Mode
-from walker_dynamics.tools.offline import OfflineResult, summarize
+from walker_dynamics.tools.events import summarize
+from walker_dynamics.tools.offline_run import OfflineResult
 
 REPORT_CSV, REPORT_MD, OVERVIEW_PNG = 'fleet_report.csv', 'fleet_report.md', 'fleet_overview.png'
 OUTPUTS = (REPORT_CSV, REPORT_MD, OVERVIEW_PNG)

@@ -1,0 +1,79 @@
+"""lookahead_replay: model_node's look-ahead made over a whole-bag run, at the ticks the node would
+make it, and its columns of the table."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from walker_dynamics.engine.lookahead import (
+    FIELDS, POSE_X, POSE_Y, HorizonConfig, Prediction, Predictor, next_prediction)
+from walker_dynamics.engine.loop import INFO_STAMP, INFO_TIME_RESET
+from walker_dynamics.model import WalkerModel
+from walker_dynamics.model.frames import TICK_VALUES
+from walker_dynamics.tools.ticks import Ticks
+
+
+LOOKAHEAD_COLUMNS = ('lookahead_t', *FIELDS, 'stop_x', 'stop_y')
+"""CSV columns added by ``--horizon``: the latest look-ahead made at or before the row (lookahead_t: the
+time, s as ``t``, of the state it started from; then ``lookahead.FIELDS``: s, m, N, −1 for "none within
+the horizon"; the end of its stop path in odom, m); slip_mode then also carries bits 3/4 of the
+prediction before the row's own, as published."""
+
+
+@dataclass(frozen=True)
+class Lookahead:
+    """The look-ahead of a run: ``ticks`` with slip_mode bits 3/4 as published, the published rows
+    (indices into ``ticks.published``) that predicted, their predictions, and per published row the
+    index of the latest prediction at or before it."""
+
+    ticks: Ticks
+    rows: np.ndarray
+    predictions: list[Prediction]
+    latest: np.ndarray
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """LOOKAHEAD_COLUMNS → arrays, one row per published tick."""
+        t = self.ticks.table()['t']
+        summaries = np.array([p.summary for p in self.predictions]).reshape(-1, len(FIELDS))
+        columns = {'lookahead_t': t[self.rows][self.latest]}
+        columns.update({name: summaries[self.latest, i] for i, name in enumerate(FIELDS)})
+        stops = np.array([p.release_poses[-1, POSE_X:POSE_Y + 1] for p in self.predictions]).reshape(-1, 2)
+        columns['stop_x'], columns['stop_y'] = stops[self.latest, 0], stops[self.latest, 1]
+        return columns
+
+
+def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lookahead:
+    """model_node's look-ahead over a run: at the first published tick at or past each multiple of
+    ``horizon.period`` (HorizonConfig's default when the parameters turn it off) of the model time,
+    from that tick's state with the wrenches it integrated; its warning bits go into the slip_mode of
+    the ticks after it (the node predicts after publishing). A clock jumping back forgets it."""
+    if not horizon.enabled:
+        horizon = dataclasses.replace(horizon, period=HorizonConfig.period)
+    loop, predictor = ticks.loop, Predictor(horizon)
+    published = np.full(len(loop), -1, np.int64)
+    published[ticks.published] = np.arange(len(ticks.published))
+    values = ticks.values.copy()
+    mode = TICK_VALUES.index('slip_mode')
+    rows, predictions, latest = [], [], np.zeros(len(ticks.published), np.int64)
+    bits, due = 0, -math.inf
+    for k in range(len(loop)):
+        if loop.info[k, INFO_TIME_RESET]:
+            bits, due = 0, -math.inf
+            predictor.forget()
+        row = published[k]
+        if row < 0:
+            continue
+        values[row, mode] = int(values[row, mode]) | bits
+        stamp = loop.info[k, INFO_STAMP]
+        if stamp >= due:
+            due = next_prediction(stamp, horizon.period)
+            prediction = predictor.predict(model.constants, loop.states[k], loop.used[k, 0:6], loop.used[k, 6:12],
+                                           stamp)
+            bits = prediction.warning_bits
+            rows.append(row)
+            predictions.append(prediction)
+        latest[row] = len(predictions) - 1
+    return Lookahead(dataclasses.replace(ticks, values=values), np.array(rows, np.int64), predictions, latest)
