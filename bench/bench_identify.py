@@ -19,9 +19,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / 'test'))  # synthetic_bags, shared with the tests
 
-from walker_dynamics.tools.identify import (  # noqa: E402
-    DEFAULT_FIT, identify, load_bag, scenario_samples, write_synthetic_bag)
+from synthetic_bags import scenario_samples, write_synthetic_bag  # noqa: E402
+from walker_dynamics.tools.identify import DEFAULT_FIT, identify  # noqa: E402
+from walker_dynamics.tools.identify_data import load_bag  # noqa: E402
 from walker_dynamics.tools.offline_run import load_settings  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
 

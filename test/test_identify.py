@@ -16,9 +16,12 @@ import yaml
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 
+from synthetic_bags import TruthNoise, scenario_samples, write_synthetic_bag
 from walker_dynamics.bags import BagReader, BagWriter
-from walker_dynamics.tools.identify import (
-    TruthNoise, default_fit, full_errors, identify, load_bag, overlay_yaml, rms, scenario_samples, write_synthetic_bag)
+from walker_dynamics.tools.identify import default_fit, identify
+from walker_dynamics.tools.identify_data import load_bag
+from walker_dynamics.tools.identify_report import overlay_yaml
+from walker_dynamics.tools.identify_residuals import full_errors, rms
 from walker_dynamics.tools.identify_cli import main
 from walker_dynamics.nodes.messages import WRENCH_TOPICS
 from walker_dynamics.model import WalkerModel, WalkerParams

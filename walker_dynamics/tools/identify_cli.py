@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     written), 2 invalid arguments, parameters or bags that cannot be fitted, 130 interrupted.
     """
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from walker_dynamics.tools import identify as core
+    from walker_dynamics.tools import identify as core, identify_data, identify_report
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.optional import MissingOptionalLibraryError
@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_output_dir(out)
         settings = load_settings(params)
-        bags = [core.load_bag(bag, args.truth, settings.params, settings.runner, args.segment) for bag in args.bags]
+        bags = [identify_data.load_bag(bag, args.truth, settings.params, settings.runner, args.segment)
+                for bag in args.bags]
         names = tuple(n.strip() for n in args.fit.split(',')) if args.fit is not None else core.default_fit(bags)
         result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations,
                                scheduler=args.scheduler)
@@ -89,18 +90,18 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(error), EXIT_INVALID)
     except ParameterError as error:
         return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
-    except (core.IdentifyInputError, MissingOptionalLibraryError) as error:
+    except (identify_data.IdentifyInputError, MissingOptionalLibraryError) as error:
         return _fail(str(error), EXIT_INVALID)
     except BagOpenError as error:
         return _fail(str(error), EXIT_FAILED)
     except KeyboardInterrupt:
         return _fail('interrupted', EXIT_INTERRUPTED)
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'identified.yaml').write_text(core.overlay_yaml(result), encoding='utf-8')
-    report = core.report_text(result, args.truth, params, args.segment)
+    (out / 'identified.yaml').write_text(identify_report.overlay_yaml(result), encoding='utf-8')
+    report = identify_report.report_text(result, args.truth, params, args.segment)
     (out / 'report.md').write_text(report, encoding='utf-8')
     if not args.no_plots:
-        core.plot_fit(result, out)
+        identify_report.plot_fit(result, out)
     print(report)
     print(f'identify: wrote {out}/identified.yaml (load it after {" ".join(map(str, params))}), report.md'
           + ('' if args.no_plots else ', fit_*.png'))

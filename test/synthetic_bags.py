@@ -1,0 +1,76 @@
+"""synthetic_bags: bags for identification from known parameters, for the tests and ``bench/bench_identify.py``:
+a scenario's noisy handle wrenches and the odometry of the model they drive, with Gaussian noise."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from walker_dynamics.bags import BagWriter
+from walker_dynamics.bags.bulk import pack_records
+from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string
+from walker_dynamics.engine import HANDLES, RunnerConfig
+from walker_dynamics.engine.loop import run_loop
+from walker_dynamics.model import WalkerModel, WalkerParams
+from walker_dynamics.model.frames import TICK_VALUES
+from walker_dynamics.nodes.messages import WRENCH_TOPICS, OutputConfig, TickEncoder
+from walker_dynamics.scenario import Scenario
+from walker_dynamics.tools.ticks import Ticks
+
+
+@dataclass(frozen=True)
+class TruthNoise:
+    """Gaussian noise of a synthetic truth: position (m), yaw (rad), speeds (m/s and rad/s)."""
+
+    position: float = 0.002
+    yaw: float = 0.005
+    speed: float = 0.01
+
+
+def scenario_samples(scenario: Scenario, start_s: float = 1000.0) -> tuple[np.ndarray, ...]:
+    """A scenario's noisy handle wrenches (``noisy_wrench_at`` at its rate) as ``run_loop``'s arrays:
+    receive time (ns), handle, header stamp (s), wrench; both handles sampled at the same instants."""
+    rng = scenario.rng()
+    times = np.arange(0.0, scenario.duration, 1.0 / scenario.rate_hz)
+    wrenches = np.array([w for t in times for w in scenario.noisy_wrench_at(t, rng)]).reshape(2 * len(times), 6)
+    stamps = np.repeat(start_s + times, 2)
+    return np.rint(stamps * 1e9).astype(np.int64), np.tile([0, 1], len(times)), stamps, wrenches
+
+
+def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], params: WalkerParams,
+                        runner: RunnerConfig, *, truth_rate: float = 50.0, noise: TruthNoise = TruthNoise(),
+                        seed: int = 0, truth_topic: str = '/walker/truth_odom') -> None:
+    """A bag of the wrench samples (``run_loop``'s arrays) and the odometry of the model with ``params``
+    driven by them (``run_loop``), every ``rate_hz/truth_rate``-th published tick, plus Gaussian noise:
+    what ``identify`` needs, from known parameters."""
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry
+    times_ns, handles, stamps, wrenches = samples
+    loop = run_loop(WalkerModel(params), runner, times_ns, handles, stamps, wrenches)
+    ticks = Ticks.of(loop, 0.0)
+    every = max(1, int(round(runner.rate_hz / truth_rate)))
+    values = ticks.values[::every].copy()
+    noise_rng = np.random.default_rng(seed)
+    column = {name: index for index, name in enumerate(TICK_VALUES)}
+    for name, sigma in (('x', noise.position), ('y', noise.position), ('yaw', noise.yaw), ('v_forward', noise.speed),
+                        ('v_left', noise.speed), ('yaw_rate', noise.speed)):
+        values[:, column[name]] += sigma * noise_rng.standard_normal(len(values))
+    values[:, column['qz']] = np.sin(values[:, column['yaw']] / 2.0)
+    values[:, column['qw']] = np.cos(values[:, column['yaw']] / 2.0)
+    sec, nanosec = np.divmod(ticks.stamp_ns[::every], 1_000_000_000)
+    odometry = TickEncoder(OutputConfig()).encode_many(sec, nanosec, values)[0]
+    messages = [(int(loop.clock_ns[row]), truth_topic, data) for row, data in zip(ticks.published[::every], odometry)]
+    for handle, name in enumerate(HANDLES):
+        rows = np.flatnonzero(handles == handle)
+        frame = f'{name}_load_cell'
+        sec, nanosec = np.divmod(np.rint(stamps[rows] * 1e9).astype(np.int64), 1_000_000_000)
+        datas = pack_records(CdrLayout().header(frame).primitive('d', 6).compile(),
+                             [LITTLE_ENDIAN_HEADER, sec, nanosec, *cdr_string(frame), *wrenches[rows].T])
+        messages += [(int(t), WRENCH_TOPICS[name], d) for t, d in zip(times_ns[rows], datas)]
+    messages.sort(key=lambda m: m[0])
+    with BagWriter(path, storage='mcap') as writer:
+        for topic in WRENCH_TOPICS.values():
+            writer.add_topic(topic, WrenchStamped)
+        writer.add_topic(truth_topic, Odometry)
+        writer.write_many([m[1] for m in messages], [m[0] for m in messages], [m[2] for m in messages])
