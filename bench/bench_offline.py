@@ -133,9 +133,10 @@ class Recorded:
 def write_with_rosbags(path: Path, recorded: Recorded) -> None:
     """The recorded messages through rosbags' public Writer, one ``write`` call each."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from walker_dynamics.bags.rosbag2 import _typestore, qos_to_rosbags, type_name
+    from walker_dynamics.bags.message_types import type_name, typestore
+    from walker_dynamics.bags.qos import qos_to_rosbags
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {topic: writer.add_connection(topic, type_name(msg_type), typestore=_typestore(),
+        connections = {topic: writer.add_connection(topic, type_name(msg_type), typestore=typestore(),
                                                     offered_qos_profiles=[qos_to_rosbags(qos)] if qos else [])
                        for topic, (msg_type, qos) in recorded.topics.items()}
         for topic, time_ns, data in zip(*recorded.messages):

@@ -179,9 +179,10 @@ def test_topic_of_wrong_type_is_reported_not_decoded(tmp_path):
 def rosbags_reference(path, topics, times, datas):
     """The same messages written one by one by rosbags' own Writer (the writer this package used before)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from walker_dynamics.bags.rosbag2 import _typestore, qos_to_rosbags
+    from walker_dynamics.bags.message_types import typestore
+    from walker_dynamics.bags.qos import qos_to_rosbags
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {topic: writer.add_connection(topic, 'geometry_msgs/msg/WrenchStamped', typestore=_typestore(),
+        connections = {topic: writer.add_connection(topic, 'geometry_msgs/msg/WrenchStamped', typestore=typestore(),
                                                     offered_qos_profiles=[qos_to_rosbags(qos_profile_sensor_data)])
                        for topic in dict.fromkeys(topics)}
         for topic, t, data in zip(topics, times, datas):
