@@ -42,8 +42,6 @@ FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_di
 wheel lifting (N_i <= 0), the earlier of the hold path and the trend roll-out; m travelled by the
 rear-axle midpoint and s until at rest on the release path; N, the least N1 (caster), N2 (left rear),
 N3 (right rear) over the hold path."""
-UNITS = ('s', 's', 's', 'm', 's', 'N', 'N', 'N')
-"""Units of FIELDS."""
 POSE_X, POSE_Y, POSE_QZ, POSE_QW, POSE_MODE = range(5)
 """Columns of ``Prediction.hold_poses`` / ``release_poses``: base_link x, y (m) and the yaw quaternion's
 z, w in odom (REP 105, by frames.odometry_from_state), and the slip-mode byte of the state."""

@@ -93,12 +93,12 @@ class RunnerConfig:
     def __post_init__(self) -> None:
         """Raise InvalidRunnerParameterError naming the first bad setting."""
         _require('rate_hz', self.rate_hz, lambda v: 0.0 < v <= 1000.0, 'must lie in (0, 1000] Hz')
-        _require_int(self.substeps, 'substeps', 1, 1000)
+        _require_int('substeps', self.substeps, 1, 1000)
         _require('input_timeout', self.input_timeout, lambda v: v > 0.0, 'must be > 0 s')
         _require('max_force', self.max_force, lambda v: v > 0.0, 'must be > 0 N')
         _require('max_torque', self.max_torque, lambda v: v > 0.0, 'must be > 0 N·m')
-        _require_int(self.max_catchup_ticks, 'max_catchup_ticks', 1, 10000)
-        _require_int(self.resync_after, 'resync_after', 1, 1000)
+        _require_int('max_catchup_ticks', self.max_catchup_ticks, 1, 10000)
+        _require_int('resync_after', self.resync_after, 1, 1000)
         _require('input_rate_hz', self.input_rate_hz, lambda v: 0.0 <= v <= 100000.0,
                  'must lie in [0, 100000] Hz (0: not known)')
         limit = MAX_INPUT_DELAY_PERIODS * self.period
@@ -320,9 +320,9 @@ _HANDLE_INDEX = {handle: index for index, handle in enumerate(HANDLES)}
 _DROP_REASONS = (None, DropReason.NON_FINITE, DropReason.ABSURD, DropReason.OUT_OF_ORDER)
 
 
-def _require_int(value: int, name: str, low: int, high: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise InvalidRunnerParameterError(name, f'must be an integer in [{low}, {high}], got {value!r}')
+def _require_int(name: str, value: int, low: int, high: int) -> None:
+    """``parameters.check_number`` for an integer setting in [low, high]."""
+    _require(name, value, lambda v: isinstance(v, int) and low <= v <= high, f'must be an integer in [{low}, {high}]')
 
 
 def _require_rotation(values: tuple[float, ...] | None, name: str) -> None:

@@ -35,9 +35,7 @@ class Contact(IntEnum):
     RIGHT_ROLL = 4
 
 
-LATERAL = (Contact.REAR_LATERAL, Contact.CASTER_LATERAL)
 ROLLING = (Contact.CASTER_ROLL, Contact.LEFT_ROLL, Contact.RIGHT_ROLL)
-ALL = tuple(Contact)
 
 
 @kernel

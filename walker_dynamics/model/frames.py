@@ -13,8 +13,9 @@ from .integrator import slip_mode_bits
 from .jit import kernel
 
 TICK_VALUES = ('x', 'y', 'yaw', 'qz', 'qw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'theta_c_rate',
-               'n1', 'n2', 'n3', 'lam1', 'lam2', 'slip_mode')
-"""What ``tick_values`` returns, in order (m, rad, quaternion z/w, m/s, rad/s, rad, rad/s, N, N, byte)."""
+               'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'slip_mode')
+"""What ``tick_values`` returns, in order (m, rad, quaternion z/w, m/s, rad/s, rad, rad/s, N, N, byte); the
+normal and constraint forces under the names of the CSV columns."""
 
 
 @kernel

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 import yaml
 
-from walker_dynamics.parameters import ParameterError
+from walker_dynamics.parameters import ParameterError, check_number
 
 
 class InvalidParameterError(ParameterError):
@@ -170,9 +170,6 @@ def _model_section(path: str | Path, node_name: str) -> dict[str, Any]:
 
 
 def _number(name: str, value: Any) -> float:
-    if isinstance(value, bool):
-        raise InvalidParameterError(name, f'must be a number, got {value!r}')
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(name, f'must be a number, got {value!r}') from None
+    """``value`` as a float once ``parameters.check_number`` has found it a finite real number."""
+    check_number(InvalidParameterError, name, value)
+    return float(value)

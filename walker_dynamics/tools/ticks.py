@@ -61,8 +61,8 @@ class Ticks:
         for index, name in enumerate(('x_w', 'y_w', 'theta_w')):
             table[name] = loop.states[rows, index]
         table['theta_c'], table['theta_c_rate'] = columns['theta_c'], columns['theta_c_rate']
-        for name, column in (('N1', 'n1'), ('N2', 'n2'), ('N3', 'n3'), ('lambda1', 'lam1'), ('lambda2', 'lam2')):
-            table[name] = columns[column]
+        for name in ('N1', 'N2', 'N3', 'lambda1', 'lambda2'):
+            table[name] = columns[name]
         table['slip_mode'] = columns['slip_mode'].astype(np.int64)
         for index, name in enumerate(COLUMNS[19:31]):
             table[name] = loop.used[rows, index]
