@@ -219,7 +219,7 @@ def fixed_point(p, q, qd, left, right, mode, tolerance=1e-10, rounds=500):
     normal = load.normal
     for _ in range(rounds):
         limit = contacts.limits(c.mu, c.mu_n, normal)
-        qdd, forces = integrator.solve(c, t, load.handle, qd, sticking, integrator.fixed_forces(limit, directions))
+        qdd, forces = integrator.solve(c, t, load.handle, qd, sticking, integrator.slip_forces_of(limit, directions))
         moved = terms.transferred(c, kinematics, qdd, load.normal)
         if max(abs(a - b) for a, b in zip(moved, normal)) <= tolerance:
             return np.array(qdd), np.array(forces), np.array(moved)

@@ -115,9 +115,9 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 
 
 @kernel
-def applied(c, t, handle, qd, sticking, fixed) -> tuple:
+def applied(c, t, handle, qd, sticking, slip_forces) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    return accumulated(damped(c, handle, qd), t.rows, sticking, fixed)
+    return accumulated(damped(c, handle, qd), t.rows, sticking, slip_forces)
 
 
 @kernel
@@ -127,11 +127,11 @@ def damped(c, handle, qd) -> tuple:
 
 
 @kernel
-def accumulated(start, rows, sticking, fixed) -> tuple:
-    """``start`` (4) plus the generalized force of the slipping contacts' forces ``fixed``, N / N·m."""
+def accumulated(start, rows, sticking, slip_forces) -> tuple:
+    """``start`` (4) plus the generalized force of the slipping contacts' forces ``slip_forces``, N / N·m."""
     r0, r1, r2, r3 = start
     for i in range(5):
-        f = fixed[i]
+        f = slip_forces[i]
         if not sticking[i] and f != 0.0:
             row = rows[i]
             r0 += f * row[0]
@@ -142,16 +142,17 @@ def accumulated(start, rows, sticking, fixed) -> tuple:
 
 
 @kernel
-def accumulated3(start, rows, sticking, fixed, fixed_x, fixed_y) -> tuple:
-    """(``accumulated`` of ``start`` and ``fixed``, those of zero and ``fixed_x``, ``fixed_y``) in one pass
-    over the rows (the three right-hand sides of ``coupled``; the same sums in the same order)."""
+def accumulated3(start, rows, sticking, slip_forces, slip_forces_x, slip_forces_y) -> tuple:
+    """(``accumulated`` of ``start`` and ``slip_forces``, those of zero and ``slip_forces_x``,
+    ``slip_forces_y``) in one pass over the rows (the three right-hand sides of ``coupled``; the same sums
+    in the same order)."""
     r0, r1, r2, r3 = start
     x0 = x1 = x2 = x3 = y0 = y1 = y2 = y3 = 0.0
     for i in range(5):
         if sticking[i]:
             continue
         row = rows[i]
-        f, fx, fy = fixed[i], fixed_x[i], fixed_y[i]
+        f, fx, fy = slip_forces[i], slip_forces_x[i], slip_forces_y[i]
         if f != 0.0:
             r0 += f * row[0]
             r1 += f * row[1]
@@ -171,29 +172,29 @@ def accumulated3(start, rows, sticking, fixed, fixed_x, fixed_y) -> tuple:
 
 
 @kernel
-def solve(c, t, handle, qd, sticking, fixed) -> tuple:
-    """(q̈, five contact forces) with the sticking contacts as constraints, the others at ``fixed``."""
+def solve(c, t, handle, qd, sticking, slip_forces) -> tuple:
+    """(q̈, five contact forces) with the sticking contacts as constraints, the others at ``slip_forces``."""
     mass_factor = factor4(t.mass)
-    return factored(c, t, mass_factor, columns5(mass_factor, t.rows, sticking), handle, qd, sticking, fixed)
+    return factored(c, t, mass_factor, columns5(mass_factor, t.rows, sticking), handle, qd, sticking, slip_forces)
 
 
 @kernel
-def factored(c, t, mass_factor, columns, handle, qd, sticking, fixed) -> tuple:
+def factored(c, t, mass_factor, columns, handle, qd, sticking, slip_forces) -> tuple:
     """``solve`` with M factored and the columns M⁻¹·aᵢ of the sticking rows given (linalg.columns5)."""
-    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, fixed)
+    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, slip_forces)
     cp = t.coupling
     rhs = (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3])
     rd = t.rows_dot_qd
     targets = (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
     qdd, multipliers = constrained_solve(mass_factor, columns, rhs, t.rows, sticking, targets, c.regularization)
-    forces = (multipliers[0] if sticking[0] else fixed[0], multipliers[1] if sticking[1] else fixed[1],
-              multipliers[2] if sticking[2] else fixed[2], multipliers[3] if sticking[3] else fixed[3],
-              multipliers[4] if sticking[4] else fixed[4])
+    forces = (multipliers[0] if sticking[0] else slip_forces[0], multipliers[1] if sticking[1] else slip_forces[1],
+              multipliers[2] if sticking[2] else slip_forces[2], multipliers[3] if sticking[3] else slip_forces[3],
+              multipliers[4] if sticking[4] else slip_forces[4])
     return qdd, forces
 
 
 @kernel
-def fixed_forces(limit, directions) -> tuple:
+def slip_forces_of(limit, directions) -> tuple:
     """The friction force of every contact that slips: limit · direction (N)."""
     return (limit[0] * directions[0], limit[1] * directions[1], limit[2] * directions[2],
             limit[3] * directions[3], limit[4] * directions[4])
@@ -222,7 +223,7 @@ def loaded(c, qd, t, load, sticking, directions) -> tuple:
     columns = columns5(mass_factor, t.rows, sticking)
     if c.z1 == 0.0 and c.z2 == 0.0:
         limit = limits(c.mu, c.mu_n, normal)
-        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, fixed_forces(limit, directions))
+        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, slip_forces_of(limit, directions))
         return qdd, forces, normal, True
     return transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions)
 
@@ -295,9 +296,9 @@ def coupled(mu: float, mu_n: float, regularization: float, rows, cp, targets, st
     moment adds), so (I − G)·δ = (kx·x0, ky·x0) with G = [kx; ky]·[Yx Yy]: one 2×2 solve, three
     right-hand sides of one factored system. det = det(I − G) (1 without feedback)."""
     (r0, r1, r2, r3), bx, by = accumulated3(start, rows, sticking,
-                                            fixed_forces(wheel_limits(mu, mu_n, base, on), directions),
-                                            fixed_forces(wheel_limits(mu, mu_n, ux, on), directions),
-                                            fixed_forces(wheel_limits(mu, mu_n, uy, on), directions))
+                                            slip_forces_of(wheel_limits(mu, mu_n, base, on), directions),
+                                            slip_forces_of(wheel_limits(mu, mu_n, ux, on), directions),
+                                            slip_forces_of(wheel_limits(mu, mu_n, uy, on), directions))
     x0, f0, yx, lx, yy, ly = constrained_solve3(mass_factor, columns, (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3]),
                                                 bx, by, rows, sticking, targets, regularization)
     a00, a01 = 1.0 - dot4(kx, yx), -dot4(kx, yy)
@@ -309,7 +310,7 @@ def coupled(mu: float, mu_n: float, regularization: float, rows, cp, targets, st
     qdd = (x0[0] + dx * yx[0] + dy * yy[0], x0[1] + dx * yx[1] + dy * yy[1],
            x0[2] + dx * yx[2] + dy * yy[2], x0[3] + dx * yx[3] + dy * yy[3])
     normal = (base[0] + dx * ux[0] + dy * uy[0], base[1] + dx * ux[1] + dy * uy[1], base[2] + dx * ux[2] + dy * uy[2])
-    slid = fixed_forces(wheel_limits(mu, mu_n, normal, on), directions)
+    slid = slip_forces_of(wheel_limits(mu, mu_n, normal, on), directions)
     forces = (f0[0] + dx * lx[0] + dy * ly[0] if sticking[0] else slid[0],
               f0[1] + dx * lx[1] + dy * ly[1] if sticking[1] else slid[1],
               f0[2] + dx * lx[2] + dy * ly[2] if sticking[2] else slid[2],
@@ -403,7 +404,7 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 
 
 @kernel
-def rate(c, q, qd, left, right, sticking, directions) -> tuple:
+def acceleration_at(c, q, qd, left, right, sticking, directions) -> tuple:
     """(q̈, holds) at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their
     limits); ``holds``: no sticking contact needs more than its break-away force there."""
     t = terms(c, q, qd)
@@ -423,12 +424,12 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
     half = 0.5 * h
     q2 = (q[0] + half * qd[0], q[1] + half * qd[1], q[2] + half * qd[2], q[3] + half * qd[3])
     v2 = (qd[0] + half * qdd[0], qd[1] + half * qdd[1], qd[2] + half * qdd[2], qd[3] + half * qdd[3])
-    a2, holds2 = rate(c, q2, v2, left, right, sticking, directions)
+    a2, holds2 = acceleration_at(c, q2, v2, left, right, sticking, directions)
     q3 = (q[0] + h * (2.0 * v2[0] - qd[0]), q[1] + h * (2.0 * v2[1] - qd[1]),
           q[2] + h * (2.0 * v2[2] - qd[2]), q[3] + h * (2.0 * v2[3] - qd[3]))
     v3 = (qd[0] + h * (2.0 * a2[0] - qdd[0]), qd[1] + h * (2.0 * a2[1] - qdd[1]),
           qd[2] + h * (2.0 * a2[2] - qdd[2]), qd[3] + h * (2.0 * a2[3] - qdd[3]))
-    a3, holds3 = rate(c, q3, v3, left, right, sticking, directions)
+    a3, holds3 = acceleration_at(c, q3, v3, left, right, sticking, directions)
     w = h / 6.0
     q_new = (q[0] + w * (qd[0] + 4.0 * v2[0] + v3[0]), q[1] + w * (qd[1] + 4.0 * v2[1] + v3[1]),
              q[2] + w * (qd[2] + 4.0 * v2[2] + v3[2]), q[3] + w * (qd[3] + 4.0 * v2[3] + v3[3]))
