@@ -117,7 +117,7 @@ def acceleration_bound(p, model, q, qd, left, right, normal) -> float:
     and the velocity-product terms can do: ||q̈||_M <= ||Q + Σ f_i a_i − C||_M⁻¹ + ||q̈ of the constraints||,
     bounded here by the smallest eigenvalue of M."""
     c = terms.Constants.of(p)
-    t = terms.terms(c, tuple(q), tuple(qd))
+    t = terms.equations(c, tuple(q), tuple(qd))
     handle = terms.loads(c, tuple(q), tuple(left), tuple(right)).handle
     limit = contacts.limits(p.mu, p.mu_n, tuple(normal))
     force = np.linalg.norm(handle) + abs(p.k * qd[3]) + np.linalg.norm(t.coupling) + sum(
@@ -133,7 +133,7 @@ def check(p, q, qd, left, right, mode) -> tuple:
     qdd, forces, normal, planar = model.contact_solution(q, qd, left, right, mode)
     assert np.all(np.isfinite(qdd)) and np.all(np.isfinite(forces)) and np.all(np.isfinite(normal))
     assert np.max(np.abs(normal)) <= normal_bound(p, q, qd, qdd, left, right)
-    t = terms.terms(terms.Constants.of(p), tuple(q), tuple(qd))
+    t = terms.equations(terms.Constants.of(p), tuple(q), tuple(qd))
     sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
     SHARE['examples'] += 1
     if not planar:
@@ -199,7 +199,7 @@ def test_a_step_from_the_issues_state_stays_bounded_and_reports_the_lift():
     packed = np.zeros(integrator.STATE_SIZE)
     packed[0:4], packed[4:8] = ISSUE_STATE['q'], ISSUE_STATE['qd']
     packed[17] = 1.0                                             # the caster rolls, the rear axle slides
-    t = terms.terms(terms.Constants.of(p), tuple(ISSUE_STATE['q']), tuple(ISSUE_STATE['qd']))
+    t = terms.equations(terms.Constants.of(p), tuple(ISSUE_STATE['q']), tuple(ISSUE_STATE['qd']))
     packed[21:26] = [-integrator.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
     after = model.step(WalkerState(packed), ISSUE_STATE['left'], ISSUE_STATE['right'], 0.0025)
     assert after.lifted and np.max(np.abs(after.normal_forces)) < 300.0
@@ -212,7 +212,7 @@ def fixed_point(p, q, qd, left, right, mode, tolerance=1e-10, rounds=500):
     converge: (q̈, forces, N)."""
     c = terms.Constants.of(p)
     q, qd = tuple(q), tuple(qd)
-    t, load = terms.terms(c, q, qd), terms.loads(c, q, tuple(left), tuple(right))
+    t, load = terms.equations(c, q, qd), terms.loads(c, q, tuple(left), tuple(right))
     kinematics = terms.com_kinematics(c, q, qd)
     sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
     directions = tuple(-integrator.sign(np.dot(row, qd)) for row in t.rows)

@@ -30,7 +30,7 @@ import math
 from .contacts import limits, wheel_friction
 from .jit import kernel
 from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
-from .terms import constants, inertia_moments, loads, loads_at, terms, transfer_columns
+from .terms import constants, equations, inertia_moments, loads, loads_at, transfer_columns
 
 OK = 0
 """Status of a step: done."""
@@ -115,9 +115,9 @@ def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
 
 
 @kernel
-def applied(c, t, handle, qd, sticking, slip_forces) -> tuple:
+def applied(c, eq, handle, qd, sticking, slip_forces) -> tuple:
     """Q: handle loads, swivel damping and the known forces of the slipping contacts, N / N·m."""
-    return accumulated(damped(c, handle, qd), t.rows, sticking, slip_forces)
+    return accumulated(damped(c, handle, qd), eq.rows, sticking, slip_forces)
 
 
 @kernel
@@ -172,21 +172,21 @@ def accumulated3(start, rows, sticking, slip_forces, slip_forces_x, slip_forces_
 
 
 @kernel
-def solve(c, t, handle, qd, sticking, slip_forces) -> tuple:
+def solve(c, eq, handle, qd, sticking, slip_forces) -> tuple:
     """(q̈, five contact forces) with the sticking contacts as constraints, the others at ``slip_forces``."""
-    mass_factor = factor4(t.mass)
-    return factored(c, t, mass_factor, columns5(mass_factor, t.rows, sticking), handle, qd, sticking, slip_forces)
+    mass_factor = factor4(eq.mass)
+    return factored(c, eq, mass_factor, columns5(mass_factor, eq.rows, sticking), handle, qd, sticking, slip_forces)
 
 
 @kernel
-def factored(c, t, mass_factor, columns, handle, qd, sticking, slip_forces) -> tuple:
+def factored(c, eq, mass_factor, columns, handle, qd, sticking, slip_forces) -> tuple:
     """``solve`` with M factored and the columns M⁻¹·aᵢ of the sticking rows given (linalg.columns5)."""
-    r0, r1, r2, r3 = applied(c, t, handle, qd, sticking, slip_forces)
-    cp = t.coupling
+    r0, r1, r2, r3 = applied(c, eq, handle, qd, sticking, slip_forces)
+    cp = eq.coupling
     rhs = (r0 - cp[0], r1 - cp[1], r2 - cp[2], r3 - cp[3])
-    rd = t.rows_dot_qd
+    rd = eq.rows_dot_qd
     targets = (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
-    qdd, multipliers = constrained_solve(mass_factor, columns, rhs, t.rows, sticking, targets, c.regularization)
+    qdd, multipliers = constrained_solve(mass_factor, columns, rhs, eq.rows, sticking, targets, c.regularization)
     forces = (multipliers[0] if sticking[0] else slip_forces[0], multipliers[1] if sticking[1] else slip_forces[1],
               multipliers[2] if sticking[2] else slip_forces[2], multipliers[3] if sticking[3] else slip_forces[3],
               multipliers[4] if sticking[4] else slip_forces[4])
@@ -201,7 +201,7 @@ def slip_forces_of(limit, directions) -> tuple:
 
 
 @kernel
-def solve_loaded(c, qd, t, load, sticking, directions) -> tuple:
+def solve_loaded(c, qd, eq, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, limits): ``solve`` with the slipping contacts at the friction
     limits of normal forces that agree with the accelerations exactly.
 
@@ -211,25 +211,26 @@ def solve_loaded(c, qd, t, load, sticking, directions) -> tuple:
     <= 0 is lifted and carries no friction: it is dropped and the rest solved again; wheels are only
     ever dropped, so this ends after four solves at most (``test_model_exact_transfer.py``).
     """
-    qdd, forces, normal, _ = loaded(c, qd, t, load, sticking, directions)
+    qdd, forces, normal, _ = loaded(c, qd, eq, load, sticking, directions)
     return qdd, forces, normal, limits(c.mu, c.mu_n, normal)
 
 
 @kernel
-def loaded(c, qd, t, load, sticking, directions) -> tuple:
+def loaded(c, qd, eq, load, sticking, directions) -> tuple:
     """(q̈, contact forces, normal forces, planar) of ``solve_loaded``; ``planar``: see ``transfer_solve``."""
     normal = load.normal
-    mass_factor = factor4(t.mass)
-    columns = columns5(mass_factor, t.rows, sticking)
+    mass_factor = factor4(eq.mass)
+    columns = columns5(mass_factor, eq.rows, sticking)
     if c.z1 == 0.0 and c.z2 == 0.0:
         limit = limits(c.mu, c.mu_n, normal)
-        qdd, forces = factored(c, t, mass_factor, columns, load.handle, qd, sticking, slip_forces_of(limit, directions))
+        slipping = slip_forces_of(limit, directions)
+        qdd, forces = factored(c, eq, mass_factor, columns, load.handle, qd, sticking, slipping)
         return qdd, forces, normal, True
-    return transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions)
+    return transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions)
 
 
 @kernel
-def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -> tuple:
+def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) -> tuple:
     """(q̈, forces, normal forces, planar) of ``solve_loaded`` with load transfer, by an active set of the
     wheels on the ground (each round drops the wheels whose N came out <= 0; at most four solves).
 
@@ -240,7 +241,7 @@ def transfer_solve(c, t, mass_factor, columns, load, qd, sticking, directions) -
     0), N the loads of that q̈, with the wheel that lifted first (the least loaded one if the gain
     was too high already) at N = 0: the state is flagged lifted, and every number stays bounded.
     """
-    kinematics, rows, cp, rd = t.kinematics, t.rows, t.coupling, t.rows_dot_qd
+    kinematics, rows, cp, rd = eq.kinematics, eq.rows, eq.coupling, eq.rows_dot_qd
     start, targets = damped(c, load.handle, qd), (-rd[0], -rd[1], -rd[2], -rd[3], -rd[4])
     kx, ky, k0x, k0y = inertia_moments(c, kinematics)
     ux, uy = transfer_columns(c, kinematics)                      # N per N·m of each inertial moment
@@ -320,11 +321,11 @@ def coupled(mu: float, mu_n: float, regularization: float, rows, cp, targets, st
 
 
 @kernel
-def project(c, t, sticking, qd) -> tuple:
+def project(c, eq, sticking, qd) -> tuple:
     """q̇ minus its M-orthogonal component that violates the sticking constraints (0 if they lock all)."""
-    if spans_all_coordinates(t.rows, sticking):
+    if spans_all_coordinates(eq.rows, sticking):
         return _ZERO4
-    return project_velocity(factor4(t.mass), t.rows, sticking, qd, c.regularization)
+    return project_velocity(factor4(eq.mass), eq.rows, sticking, qd, c.regularization)
 
 
 @kernel
@@ -366,14 +367,14 @@ def worst_breakaway(forces, sticking, limit, margin: float) -> int:
 
 
 @kernel
-def settle(c, t, load, qd, sticking, directions) -> tuple:
+def settle(c, eq, load, qd, sticking, directions) -> tuple:
     """Release sticking contacts that need more than their break-away force, worst first.
 
     Returns (q̈, forces, sticking, directions, normal forces) of the settled configuration.
     """
     margin = 1.0 + c.breakaway_margin
     while True:
-        qdd, forces, normal, limit = solve_loaded(c, qd, t, load, sticking, directions)
+        qdd, forces, normal, limit = solve_loaded(c, qd, eq, load, sticking, directions)
         worst = worst_breakaway(forces, sticking, limit, margin)
         if worst < 0:
             return qdd, forces, sticking, directions, normal
@@ -382,7 +383,7 @@ def settle(c, t, load, qd, sticking, directions) -> tuple:
 
 
 @kernel
-def hold(c, t, handle, limit, sticking) -> tuple:
+def hold(c, eq, handle, limit, sticking) -> tuple:
     """(held, forces): contact forces within the limits that keep a walker at rest, if there are any.
 
     At rest, the sticking contacts may be statically indeterminate (five contacts, four
@@ -393,13 +394,13 @@ def hold(c, t, handle, limit, sticking) -> tuple:
     clamped = _ZERO5
     active = sticking
     while True:
-        _, forces = solve(c, t, handle, _ZERO4, active, clamped)
+        _, forces = solve(c, eq, handle, _ZERO4, active, clamped)
         worst = worst_breakaway(forces, active, limit, margin)
         if worst < 0:
             return True, forces
         active = with_item(active, worst, False)
         clamped = with_item(clamped, worst, limit[worst] * sign(forces[worst]))
-        if not spans_all_coordinates(t.rows, active):
+        if not spans_all_coordinates(eq.rows, active):
             return False, forces
 
 
@@ -407,8 +408,8 @@ def hold(c, t, handle, limit, sticking) -> tuple:
 def acceleration_at(c, q, qd, left, right, sticking, directions) -> tuple:
     """(q̈, holds) at (q, q̇) with the contact configuration frozen (forces of the slipping ones at their
     limits); ``holds``: no sticking contact needs more than its break-away force there."""
-    t = terms(c, q, qd)
-    qdd, forces, _, limit = solve_loaded(c, qd, t, loads_at(c, t.kinematics, left, right), sticking, directions)
+    eq = equations(c, q, qd)
+    qdd, forces, _, limit = solve_loaded(c, qd, eq, loads_at(c, eq.kinematics, left, right), sticking, directions)
     return qdd, worst_breakaway(forces, sticking, limit, 1.0 + c.breakaway_margin) < 0
 
 
@@ -485,31 +486,31 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
     normal, forces, sticking, directions = (0.0, 0.0, 0.0), _ZERO5, _NONE5, _ZERO5
     while True:
         h = min(h, dt - done)
-        t = terms(c, q, qd)
-        load = loads_at(c, t.kinematics, left, right)
+        eq = equations(c, q, qd)
+        load = loads_at(c, eq.kinematics, left, right)
         limit = limits(c.mu, c.mu_n, load.normal)
-        sticking, directions = candidates(c, was_sticking, was_direction, must_stick, t.rows, qd, limit)
+        sticking, directions = candidates(c, was_sticking, was_direction, must_stick, eq.rows, qd, limit)
         v = qd
         newly = False
         for i in range(5):
             newly = newly or (sticking[i] and not was_sticking[i])
         if newly:
-            v = project(c, t, sticking, v)
-            t = terms(c, q, v)
-        if v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0 and v[3] == 0.0 and spans_all_coordinates(t.rows, sticking):
-            held, held_forces = hold(c, t, load.handle, limit, sticking)
+            v = project(c, eq, sticking, v)
+            eq = equations(c, q, v)
+        if v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0 and v[3] == 0.0 and spans_all_coordinates(eq.rows, sticking):
+            held, held_forces = hold(c, eq, load.handle, limit, sticking)
             if held:                                   # statically held: exactly at rest, no creep
                 if substeps == 0:
                     return q, v, load.normal, held_forces, sticking, _ZERO5, 1
                 return q, v, normal, forces, sticking, _ZERO5, substeps + 1
-        qdd, step_forces, sticking, directions, step_normal = settle(c, t, load, v, sticking, directions)
+        qdd, step_forces, sticking, directions, step_normal = settle(c, eq, load, v, sticking, directions)
         q_new, v_new, error, velocity_error, holds = kutta(c, q, v, qdd, left, right, sticking, directions, h)
-        t_new = terms(c, q_new, v_new)
+        eq_new = equations(c, q_new, v_new)
         energy_error, energy, energy_before = 0.0, 0.0, 0.0   # q̇ᵀ·M·δq̇: what the velocity error does to E, J
         for i in range(4):
-            energy_error += v_new[i] * dot4(t_new.mass[i], velocity_error)
-            energy += 0.5 * v_new[i] * dot4(t_new.mass[i], v_new)
-            energy_before += 0.5 * v[i] * dot4(t.mass[i], v)
+            energy_error += v_new[i] * dot4(eq_new.mass[i], velocity_error)
+            energy += 0.5 * v_new[i] * dot4(eq_new.mass[i], v_new)
+            energy_before += 0.5 * v[i] * dot4(eq.mass[i], v)
         energy_bound = ENERGY_TOLERANCE + ERROR_RTOL * abs(energy - energy_before) + ENERGY_RTOL * energy
         resolved = error <= 1.0 and abs(energy_error) <= energy_bound
         if not (resolved and holds) and h > h_min:
@@ -519,7 +520,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             continue
         if not resolved:                                # wrong even at h_min: never accept it
             return q, qd, normal, forces, sticking, directions, -1
-        fraction, contact = reversal(t, v, t_new, v_new, sticking, directions)
+        fraction, contact = reversal(eq, v, eq_new, v_new, sticking, directions)
         if contact >= 0 and h > h_min and (reversing < 0 or contact == reversing) and shortenings < MAX_SHORTENINGS:
             h = max(h * fraction, h_min)   # stop where the slip reverses (secant steps from the late side)
             reversing = contact
@@ -527,7 +528,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             continue
         for i in range(5):
             if sticking[i]:
-                v_new = project(c, t_new, sticking, v_new)
+                v_new = project(c, eq_new, sticking, v_new)
                 break
         if substeps == 0:
             normal, forces = step_normal, step_forces
@@ -632,9 +633,9 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     load = loads(c, pose, zero, zero)
     limit = limits(c.mu, c.mu_n, load.normal)
-    t = terms(c, pose, qd)
-    sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, t.rows, qd, limit)
-    _, forces, normal, _ = solve_loaded(c, qd, t, load, sticking, directions)
+    eq = equations(c, pose, qd)
+    sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, eq.rows, qd, limit)
+    _, forces, normal, _ = solve_loaded(c, qd, eq, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)
     out[26] = 0.0
 
@@ -645,7 +646,7 @@ def constraint_residual(p, state) -> float:
     c = constants(p)
     q = (state[0], state[1], state[2], state[3])
     qd = (state[4], state[5], state[6], state[7])
-    rows = terms(c, q, qd).rows
+    rows = equations(c, q, qd).rows
     worst = 0.0
     for i in range(5):
         if state[16 + i] != 0.0:

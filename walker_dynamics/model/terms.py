@@ -115,7 +115,7 @@ def com_kinematics(c: Constants, q: Sequence[float], qd: Sequence[float]) -> tup
 
 
 @kernel
-def terms(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
+def equations(c: Constants, q: Sequence[float], qd: Sequence[float]) -> Terms:
     """M, C and the contact rows at (q, q̇)."""
     xd, yd, thd_w, thd_c = qd
     sw, cw, sc, cc, sd, cd, g1x, g1y, j2x, j2y, ex, ey, a1x, a1y, b2x, b2y = com_kinematics(c, q, qd)
@@ -221,7 +221,7 @@ def inertia_moments(c: Constants, kinematics: tuple) -> tuple:
     """(kx, ky, k0x, k0y): the moments of the d'Alembert forces −m_i·a_Gi at heights z_i about the rear
     axle (frame-1 x) and about frame-1 y through the origin are kx·q̈ + k0x and ky·q̈ + k0y, N·m.
 
-    a_Gi = J_i·q̈ + J̇_i·q̇ (the Jacobians of ``terms``), so both are affine in q̈: kx, ky are 4-vectors,
+    a_Gi = J_i·q̈ + J̇_i·q̇ (the Jacobians of ``equations``), so both are affine in q̈: kx, ky are 4-vectors,
     k0x, k0y the velocity-product parts (the centripetal accelerations of ``com_kinematics``)."""
     sw, cw, _, _, _, _, g1x, g1y, j2x, j2y, ex, ey, c1x, c1y, c2x, c2y = kinematics
     w1, w2 = c.z1 * c.m1, c.z2 * c.m2

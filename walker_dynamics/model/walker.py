@@ -134,11 +134,11 @@ class WalkerModel:
     # -- the terms of the equations, as numpy arrays ---------------------------------------------
     def mass_matrix(self, q: Sequence[float]) -> np.ndarray:
         """M(q), 4×4 (eq. 16)."""
-        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), (0.0,) * 4).mass)
+        return np.array(terms.equations(self._c, _vec(q, 4, 'q'), (0.0,) * 4).mass)
 
     def coupling(self, q: Sequence[float], qd: Sequence[float]) -> np.ndarray:
         """C(q, q̇), 4 (eq. 17): velocity-product terms, N / N·m."""
-        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), _vec(qd, 4, 'qd')).coupling)
+        return np.array(terms.equations(self._c, _vec(q, 4, 'q'), _vec(qd, 4, 'qd')).coupling)
 
     def constraint_jacobian(self, q: Sequence[float]) -> np.ndarray:
         """A(q), 2×4: rows = rear-axle and caster lateral no-slip constraints (eqs. 44, 45)."""
@@ -146,7 +146,7 @@ class WalkerModel:
 
     def contact_jacobian(self, q: Sequence[float]) -> np.ndarray:
         """All five contact rows, 5×4, ordered as ``Contact`` (lateral rows, then rolling rows)."""
-        return np.array(terms.terms(self._c, _vec(q, 4, 'q'), (0.0,) * 4).rows)
+        return np.array(terms.equations(self._c, _vec(q, 4, 'q'), (0.0,) * 4).rows)
 
     def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float], wrench_right: Sequence[float],
                       qd: Sequence[float] | None = None, qdd: Sequence[float] | None = None) -> np.ndarray:
@@ -168,10 +168,10 @@ class WalkerModel:
         """Q without Aᵀλ (eq. 47): handles + rolling resistance (sign of the rolling speed) + damping."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
         loads = self._loads(q, wrench_left, wrench_right)
-        t = terms.terms(self._c, q, qd)
+        eq = terms.equations(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
-        forces = [0.0, 0.0] + [-limit[i] * integrator.sign(linalg.dot4(t.rows[i], qd)) for i in contacts.ROLLING]
-        return np.array(integrator.applied(self._c, t, loads.handle, qd, (False,) * 5, tuple(forces)))
+        forces = [0.0, 0.0] + [-limit[i] * integrator.sign(linalg.dot4(eq.rows[i], qd)) for i in contacts.ROLLING]
+        return np.array(integrator.applied(self._c, eq, loads.handle, qd, (False,) * 5, tuple(forces)))
 
     def accelerations(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float], mode: Mode = Mode(0)) -> tuple[np.ndarray, np.ndarray]:
@@ -192,11 +192,11 @@ class WalkerModel:
         the wheel that lifts reports N = 0, ``integrator.transfer_solve``)."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
         loads = self._loads(q, wrench_left, wrench_right)
-        t = terms.terms(self._c, q, qd)
+        eq = terms.equations(self._c, q, qd)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-        directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in t.rows)
-        qdd, forces, normal, planar = integrator.loaded(self._c, qd, t, loads, sticking, directions)
+        directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in eq.rows)
+        qdd, forces, normal, planar = integrator.loaded(self._c, qd, eq, loads, sticking, directions)
         if not math.isfinite(sum(qdd) + sum(forces)):
             raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
         return np.array(qdd), np.array(forces), np.array(normal), bool(planar)
@@ -204,7 +204,7 @@ class WalkerModel:
     def kinetic_energy(self, q: Sequence[float], qd: Sequence[float]) -> float:
         """½·q̇ᵀ·M(q)·q̇, J."""
         qd = _vec(qd, 4, 'qd')
-        mass = terms.terms(self._c, _vec(q, 4, 'q'), qd).mass
+        mass = terms.equations(self._c, _vec(q, 4, 'q'), qd).mass
         return 0.5 * sum(qd[i] * linalg.dot4(mass[i], qd) for i in range(4))
 
     def constraint_residual(self, state: WalkerState) -> float:
