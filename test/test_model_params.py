@@ -71,3 +71,14 @@ def test_overlay_file_overrides_only_its_parameters():
     wet = WalkerParams.from_yaml(CONFIG, CONFIG.parent / 'wet_floor.yaml')
     assert wet.mu_n == 0.15 and wet.mu_n < base.mu_n
     assert {n for n in WalkerParams.names() if getattr(wet, n) != getattr(base, n)} == {'mu_n'}
+
+
+def test_a_wildcard_section_is_read_as_rcl_and_offline_read_it(tmp_path):
+    """``/**`` applies to every node (rcl): before, from_yaml took the file's top level as the model's
+    mapping and refused '/**' as an unknown parameter, while offline and model_node read it."""
+    from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
+    overlay = tmp_path / 'all_nodes.yaml'
+    overlay.write_text(yaml.safe_dump({'/**': {'ros__parameters': {'model': {'mu': 0.031, 'm1': 12.5}}}}))
+    params = WalkerParams.from_yaml(CONFIG, overlay)
+    assert (params.mu, params.m1) == (0.031, 12.5)
+    assert params == settings_from(values_from_files([CONFIG, overlay])).params

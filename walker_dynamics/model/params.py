@@ -11,9 +11,7 @@ from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
-
-from walker_dynamics.parameters import ParameterError, check_number
+from walker_dynamics.parameters import ParameterError, check_number, read_params_files
 
 
 class InvalidParameterError(ParameterError):
@@ -111,13 +109,13 @@ class WalkerParams:
         """Read ``config/walker.yaml``: ``<node_name>: ros__parameters: model: {...}``.
 
         Later ``overlays`` (files of the same layout holding some parameters) override earlier
-        values, as repeated ``--params-file`` arguments do for a ROS 2 node. A plain mapping of
-        the parameters (no ROS wrapping) is accepted as well.
+        values, as repeated ``--params-file`` arguments do for a ROS 2 node: the files are read as rcl
+        reads them for the node (``parameters.read_params_files``: ``/**`` sections too); raises
+        ParamsFileError for a file that is not one.
         """
-        values: dict[str, Any] = {}
-        for source in (path, *overlays):
-            values.update(_model_section(source, node_name))
-        return cls.from_mapping(values)
+        values = read_params_files([path, *overlays], node_name)
+        return cls.from_mapping({name[len('model.'):]: value for name, value in values.items()
+                                 if name.startswith('model.')})
 
     def validate(self) -> None:
         """Raise InvalidParameterError for the first non-physical value."""
@@ -149,24 +147,6 @@ class WalkerParams:
                 'y_c', f'must exceed L_c = {self.L_c!r} so the caster contact stays ahead of the rear axle')
         if not 0.0 < self.regularization < 1e-3:
             raise InvalidParameterError('regularization', f'must lie in (0, 1e-3), got {self.regularization!r}')
-
-
-def _model_section(path: str | Path, node_name: str) -> dict[str, Any]:
-    """The ``model`` mapping of one parameters file."""
-    with open(path, encoding='utf-8') as stream:
-        data = yaml.safe_load(stream)
-    if not isinstance(data, dict):
-        raise InvalidParameterError('model', f'{path} holds no mapping of parameters')
-    section = data
-    if isinstance(section.get(node_name), dict):
-        section = section[node_name]
-    if 'ros__parameters' in section:
-        section = section['ros__parameters'] or {}
-    if 'model' in section:
-        section = section['model']
-    if not isinstance(section, dict):
-        raise InvalidParameterError('model', f'{path}: "model" must be a mapping of parameters')
-    return section
 
 
 def _number(name: str, value: Any) -> float:
