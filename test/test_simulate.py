@@ -36,3 +36,13 @@ def test_cli_prints_a_table_and_rejects_a_bad_parameter(tmp_path):
     done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--params', str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "'L_c'" in done.stderr
+
+
+def test_an_unusable_parameters_file_is_one_line_and_exit_2(tmp_path):
+    """A missing file or one without a model_node section: before, from_yaml's reader turned a missing
+    file into ParamsFileError, which simulate let through as a traceback."""
+    (tmp_path / 'other.yaml').write_text('can_driver_node:\n  ros__parameters: {}\n')
+    for name, message in (('missing.yaml', 'cannot read it'), ('other.yaml', 'has no model_node section')):
+        done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--params',
+                               str(tmp_path / name)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and message in done.stderr and len(done.stderr.splitlines()) == 1, done.stderr

@@ -18,6 +18,7 @@ from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.model import InvalidParameterError, WalkerModel, WalkerParams, slip_mode_byte
 from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.parameters import ParamsFileError
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
@@ -71,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
         model = WalkerModel(WalkerParams.from_yaml(*params))
         scenario = Scenario.from_yaml(resolve_config_path(args.scenario))
-    except (InvalidParameterError, ScenarioError, OSError) as error:
+    except (InvalidParameterError, ParamsFileError, ScenarioError, OSError) as error:
         print(f'simulate: {error}', file=sys.stderr)
         return EXIT_INVALID
     print(f'scenario: {scenario.description or args.scenario} ({scenario.duration:g} s, dt {args.dt:g} s)')
