@@ -4,7 +4,7 @@ The model, driven by the recorded wrenches, is made to reproduce the measured mo
 or motion capture).
 
 The shell around ``walker_dynamics.tools.identify``: reads the parameters files with model_node's own code
-(``offline.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
+(``offline_run.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
 (a parameters overlay with the fitted values), ``report.md`` and one ``fit_*.png`` per bag.
 """
 from __future__ import annotations
@@ -59,14 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     written), 2 invalid arguments, parameters or bags that cannot be fitted, 130 interrupted.
     """
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from walker_dynamics.tools import identify as core
+    from walker_dynamics.tools import identify as core, identify_data, identify_report
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
-    from walker_dynamics.tools.offline import DEFAULT_PARAMS, OutputDirError, check_output_dir, load_settings
+    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
+    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.output_dir import OutputDirError, check_output_dir
 
-    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS])]
+    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS_FILE])]
     missing = [str(path) for path in params if not path.is_file()]
     if missing:
         return _fail(f'no parameters file {", ".join(missing)}', EXIT_INVALID)
@@ -79,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_output_dir(out)
         settings = load_settings(params)
-        bags = [core.load_bag(bag, args.truth, settings.params, settings.runner, args.segment) for bag in args.bags]
+        bags = [identify_data.load_bag(bag, args.truth, settings.params, settings.runner, args.segment)
+                for bag in args.bags]
         names = tuple(n.strip() for n in args.fit.split(',')) if args.fit is not None else core.default_fit(bags)
         result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations,
                                scheduler=args.scheduler)
@@ -87,18 +90,18 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(error), EXIT_INVALID)
     except ParameterError as error:
         return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
-    except (core.IdentifyInputError, MissingOptionalLibraryError) as error:
+    except (identify_data.IdentifyInputError, MissingOptionalLibraryError) as error:
         return _fail(str(error), EXIT_INVALID)
     except BagOpenError as error:
         return _fail(str(error), EXIT_FAILED)
     except KeyboardInterrupt:
         return _fail('interrupted', EXIT_INTERRUPTED)
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'identified.yaml').write_text(core.overlay_yaml(result), encoding='utf-8')
-    report = core.report_text(result, args.truth, params, args.segment)
+    (out / 'identified.yaml').write_text(identify_report.overlay_yaml(result), encoding='utf-8')
+    report = identify_report.report_text(result, args.truth, params, args.segment)
     (out / 'report.md').write_text(report, encoding='utf-8')
     if not args.no_plots:
-        core.plot_fit(result, out)
+        identify_report.plot_fit(result, out)
     print(report)
     print(f'identify: wrote {out}/identified.yaml (load it after {" ".join(map(str, params))}), report.md'
           + ('' if args.no_plots else ', fit_*.png'))
