@@ -66,8 +66,10 @@ def test_stop_interrupts_then_kills_a_child_that_ignores_sigint():
 
 
 CLEAN_CTRL_C = """
-import subprocess, sys
+import signal, subprocess, sys
 from walker_dynamics import processes
+signal.signal(signal.SIGINT, signal.SIG_IGN)      # as a shell's background job (or a parent that ignores it)
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
 child = processes.start([sys.executable, '-c', 'import sys, time\\ntry:\\n    print("ready", flush=True); '
                          'time.sleep(120)\\nexcept KeyboardInterrupt:\\n    sys.exit(7)'],
                         stdout=subprocess.PIPE, text=True)
@@ -81,8 +83,8 @@ finally:
 
 
 def test_stop_returns_the_exit_code_of_a_clean_ctrl_c():
-    """From a fresh interpreter, as the demo and the tools use it: in the suite's own process, after some
-    600 tests, the child ignored the SIGINT for the whole grace period in three full runs (never alone;
-    the cause is not found, see the closing note of this change)."""
+    """Also from a parent that ignores SIGINT and blocks SIGTERM (exec keeps both): the child still takes
+    Ctrl-C. Found in the suite: late in a full run this child sat out the whole grace period until SIGKILL
+    (-9), in four full runs (never alone), even started from a fresh interpreter: inherited state."""
     done = subprocess.run([sys.executable, '-c', CLEAN_CTRL_C], env=ENV, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stdout.split() == ['7'], done.stdout + done.stderr

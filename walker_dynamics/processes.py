@@ -34,7 +34,18 @@ def _parent_death_hook() -> Optional[Callable[[], None]]:
         prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
         if os.getppid() != parent:  # the parent died before prctl: nobody would kill us later
             os._exit(1)
+        _default_stop_signals()
     return hook
+
+
+def _default_stop_signals() -> None:
+    """SIGINT and SIGTERM at their defaults and unblocked in the child (exec keeps an ignored signal and the
+    mask): ``stop`` relies on them, whatever the parent inherited (a shell's background job ignores SIGINT;
+    in the full test suite the children of its process sat out SIGINT until SIGKILL)."""
+    stop_signals = (signal.SIGINT, signal.SIGTERM)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)
+    for signum in stop_signals:
+        signal.signal(signum, signal.SIG_DFL)
 
 
 def start(command: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:
