@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import math
 import signal
-import struct
 import subprocess
 import sys
 import time
@@ -112,7 +111,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, wrench_sample
     from walker_dynamics.parameters import HANDLES
     from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
@@ -141,7 +140,8 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
                                          lambda m: latest.__setitem__('mode', m.data), reliable)
             stamps = []    # (first, newest) header stamp of the left wrenches recorded, s
             recorder.create_subscription(
-                WrenchStamped, WRENCH_TOPICS[HANDLES[0]], lambda data: _note_stamp(stamps, data), sensor, raw=True)
+                WrenchStamped, WRENCH_TOPICS[HANDLES[0]],
+                lambda data: _note_stamp(stamps, wrench_sample(data).stamp), sensor, raw=True)
             executor.add_node(recorder)
             started.append(_start(model_node_command(params), logs['model_node']))
             _wait_until(executor, lambda: recorder.count_publishers(ODOMETRY_TOPIC) > 0, started, logs)
@@ -220,10 +220,8 @@ def _recorded(duration: float, elapsed: float, stamps: list[float]) -> bool:
     return elapsed >= duration + LAG_LIMIT or (elapsed >= duration and spanned)
 
 
-def _note_stamp(stamps: list[float], data: bytes) -> None:
-    """Keep the first and the newest header stamp (s) of raw WrenchStamped CDR bytes in ``stamps``."""
-    sec, nanosec = struct.unpack_from('<iI' if data[1] else '>iI', data, 4)   # after the encapsulation header
-    stamp = sec + 1e-9 * nanosec
+def _note_stamp(stamps: list[float], stamp: float) -> None:
+    """Keep the first and the newest header stamp (s) of the recorded wrenches in ``stamps``."""
     stamps[:] = [stamps[0] if stamps else stamp, stamp]
 
 
