@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,3 +35,11 @@ def run(model: WalkerModel, state, wrenches, duration: float, dt: float):
 def wrench(fx=0.0, fy=0.0, fz=0.0, tx=0.0, ty=0.0, tz=0.0) -> np.ndarray:
     """A handle wrench (N, N·m), frame-1 axes."""
     return np.array([fx, fy, fz, tx, ty, tz], dtype=float)
+
+
+def compiled_signatures() -> dict[str, int]:
+    """Signatures compiled (or loaded from the cache) so far in this process, per kernel of the package."""
+    from numba.core.registry import CPUDispatcher
+    return {f'{name}.{attr}': len(value.overloads) for name, module in list(sys.modules.items())
+            if name.startswith('walker_dynamics') for attr, value in list(vars(module).items())
+            if isinstance(value, CPUDispatcher)}

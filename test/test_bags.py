@@ -1,16 +1,21 @@
 """rosbag2 read/write (walker_dynamics.bags): real sqlite3 and mcap bags on disk, damaged on purpose."""
 import math
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import yaml
 from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
 from walker_dynamics.bags.cdr import header_stamp_ns
+from walker_dynamics.bags.mcap_writer import CHUNK_SIZE
 
 LEFT = '/walker/left_handle/wrench'
 ODOM = '/walker/predicted_odom'
@@ -228,3 +233,40 @@ def test_the_mcap_writer_reads_back_as_rosbags_own_writer_and_passes_the_mcap_re
                 'topics_with_message_count')
         seen[name] += ({k: meta[k] for k in keys},)
     assert seen['bulk'] == seen['single'] == seen['rosbags'] and len(seen['bulk'][0]) == 5001
+
+
+@pytest.mark.ros
+def test_a_recorder_loads_its_writers_kernels_when_made_not_on_its_first_chunk(tmp_path):
+    """Fault: the demo's recorder loaded the mcap chunk packer on its first chunk, 2.5 s into the walk, and
+    stalled there 1.7-1.8 s (numba's first load in the process; with an empty cache a compile): every topic's
+    receive times in the bag had that hole, the replayed handles went stale for it, and the walk was 0.66 m
+    and 0.12 m instead of 8 m. Now ``BagRecorder`` loads them when it is made: writing several chunks
+    afterwards, as its callbacks do, loads or compiles no kernel (a fresh process: nothing loaded before)."""
+    script = f'''
+import sys
+sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from rclpy.qos import qos_profile_sensor_data
+from rclpy.serialization import serialize_message
+from model_fixtures import compiled_signatures
+from walker_dynamics.bags import BagWriter
+from walker_dynamics.bags.mcap_writer import CHUNK_SIZE
+from walker_dynamics.bags.recorder import BagRecorder
+rclpy.init()
+with BagWriter({str(tmp_path / 'bag')!r}, storage='mcap') as writer:
+    recorder = BagRecorder(writer, {{'/w': (WrenchStamped, qos_profile_sensor_data)}})
+    loaded = compiled_signatures()
+    data = serialize_message(WrenchStamped())
+    for k in range(3 * CHUNK_SIZE // len(data)):
+        writer.write('/w', data, k)
+    print(sum(loaded.values()), sorted(set(compiled_signatures().items()) - set(loaded.items())))
+recorder.destroy_node()
+rclpy.shutdown()
+'''
+    done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    count, new = done.stdout.split(' ', 1)
+    assert int(count) > 0 and new.strip() == '[]', done.stdout
+    with BagReader(tmp_path / 'bag') as bag:
+        assert bag.topics['/w'].count == 3 * CHUNK_SIZE // len(serialize_message(WrenchStamped()))

@@ -3,13 +3,12 @@ what the demo run does, and model_node publishing it on a real rclpy graph."""
 from __future__ import annotations
 
 import math
-import sys
 import time
 
 import numpy as np
 import pytest
 
-from model_fixtures import CONFIG, shipped_params, wrench
+from model_fixtures import CONFIG, compiled_signatures, shipped_params, wrench
 from walker_dynamics.engine import ModelRunner, RunnerConfig
 from walker_dynamics.engine.lookahead import (
     FIELDS, LIFT_PREDICTED_BIT, MIN_N1, NONE, SLIDE_PREDICTED_BIT, STOP_DISTANCE, STOP_TIME, TIME_TO_LIFT,
@@ -120,14 +119,6 @@ def test_invalid_horizon_settings_name_the_parameter(changes, name):
 
 def test_summary_fields_are_labelled_once():
     assert len(FIELDS) == len(set(FIELDS)) == 8 and CONFIG.is_file()
-
-
-def compiled_signatures() -> dict[str, int]:
-    """Signatures compiled (or loaded) so far in this process, per kernel of the package."""
-    from numba.core.registry import CPUDispatcher
-    return {f'{name}.{attr}': len(value.overloads) for name, module in list(sys.modules.items())
-            if name.startswith('walker_dynamics') for attr, value in list(vars(module).items())
-            if isinstance(value, CPUDispatcher)}
 
 
 @pytest.mark.ros

@@ -90,6 +90,13 @@ class McapBag:
         self._put(channel)
         return channel.id
 
+    def load_kernels(self) -> None:
+        """Load (or compile) now the kernel that packs a chunk of messages written by ``write`` or
+        ``write_many``, with their argument types: a live recorder must not stall on its first chunk
+        (about 1 s to import numba's machinery and load it, more to compile it), while messages queue."""
+        headers = np.zeros((1, _MESSAGE_HEADER.itemsize), np.uint8)
+        message_records(headers, np.frombuffer(b'\0', dtype=np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64))
+
     def write(self, channel: int, time_ns: int, data: bytes) -> None:
         """One message (after those written before); kept until WRITE_BATCH of them are pending."""
         self._one.append((channel, time_ns, data))

@@ -3,7 +3,10 @@
 Subscriptions are raw (serialized bytes straight from the middleware into the bag, nothing is
 deserialized); the bag time of a message is the node clock when it is received, as with
 ``ros2 bag record``. Each topic is recorded with the QoS of its publisher (sensor-data topics best
-effort), and the offered QoS is stored in the bag so ``replay`` republishes with it.
+effort), and the offered QoS is stored in the bag so ``replay`` republishes with it. The writer's
+kernels are loaded when the recorder is made (wrap it in ``compiling.announced``: with an empty cache
+they compile), not on the first chunk: a recorder that stalls there delays every message it receives
+meanwhile, which a bag's receive times keep.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ class BagRecorder(Node):
                  name: str = 'walker_recorder', **kwargs) -> None:
         super().__init__(name, **kwargs)
         self._writer = writer
+        writer.load_kernels()
         self.counts: Counter = Counter()
         for topic, (msg_type, qos) in topics.items():
             writer.add_topic(topic, msg_type, qos)

@@ -79,6 +79,12 @@ class BagWriter:
         except (WriterError, KeyError) as err:
             raise BagWriteError(f'cannot add topic {topic}: {err}') from None
 
+    def load_kernels(self) -> None:
+        """Load (or compile) the kernels that writing messages will call, now (mcap: the chunk packer;
+        sqlite3: none), so that a live recorder does not stall on its first chunk."""
+        if self._mcap is not None:
+            self._mcap.load_kernels()
+
     def write(self, topic: str, msg: Any, time_ns: int) -> None:
         """Write one message (an rclpy message or its serialized bytes) at bag time ``time_ns``."""
         connection = self._connections.get(topic)

@@ -7,8 +7,9 @@
    driver decodes them into the two handle wrenches; in this process a recorder (EventsExecutor)
    writes the wrenches, the model's outputs and /diagnostics into a bag (walker_dynamics.bags). Three
    processes, so that neither the model's ticks nor the recording takes CPU from the load cells;
-3. ``offline`` runs on the recorded bag and writes the plots and the summary; the demo reports the
-   share of the load cells' samples that reached the bag.
+3. ``offline`` runs on the recorded bag and writes the plots and the summary, waiting for each sample
+   as long as the recorder lagged (``analysis_settings``); the demo reports the share of the load
+   cells' samples that reached the bag.
 
 Nothing is left running: both processes are stopped in every case (also on Ctrl-C).
 """
@@ -39,6 +40,8 @@ START_SILENCE = 30.0
 STOP_TIMEOUT = 5.0
 LAG_LIMIT = 10.0
 """s the recording may run past the scenario's duration while the chain's last samples are still on their way."""
+RECORDER = 'the bag recorder'
+"""What the demo announces while its recorder's kernels compile (an empty cache), before the chain starts."""
 WRENCH_DEPTH = 5000
 """The recorder's queue of each wrench topic (best effort, as published): 10 s of samples at 500 Hz, so that
 a stall of the recording process on a loaded machine loses nothing (with 1 s, a 2.2 s stall under a CPU hog
@@ -116,6 +119,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.bags.recorder import BagRecorder
+    from walker_dynamics.compiling import announced
     from walker_dynamics.scenario import Scenario
 
     scenario = Scenario.from_yaml(scenario_path)
@@ -132,7 +136,8 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     executor = EventsExecutor()
     try:
         with BagWriter(bag, storage=args.storage) as writer:
-            recorder = BagRecorder(writer, topics)
+            with announced(RECORDER, lambda text: print(f'demo: {text}', flush=True)):
+                recorder = BagRecorder(writer, topics)
             latest = {}
             recorder.create_subscription(Odometry, ODOMETRY_TOPIC,
                                          lambda m: latest.__setitem__('odom', m), reliable)
@@ -294,6 +299,26 @@ class _CtrlC:
             raise KeyboardInterrupt
 
 
+def analysis_settings(bag: Path, params: list[Path]):
+    """Step 3's settings: model_node's from ``params``, with ``input_delay`` as long as the recording lagged
+    the samples (the bag's largest receive time − header stamp, ``compare.bag_latency``), so that the physics
+    follows the samples' own stamps however late a loaded machine let the recorder take them (with 0, a
+    sample received after its period counts from the next one, and a recorder seconds behind left the
+    replayed handles stale: a walk of 0.00 m instead of 8 m)."""
+    import dataclasses
+
+    from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
+    from walker_dynamics.tools.compare import auto_delay, bag_latency
+    from walker_dynamics.tools.offline_run import load_settings
+
+    settings = load_settings(params)
+    period, latency = settings.runner.period, bag_latency(bag)
+    delay = auto_delay(latency, 0.0, period, MAX_INPUT_DELAY_PERIODS * period)
+    print(f'demo: the recorder took the samples up to {latency:.3f} s after their stamps; offline waits '
+          f'{delay:g} s for them (input_delay)', flush=True)
+    return dataclasses.replace(settings, runner=dataclasses.replace(settings.runner, input_delay=delay))
+
+
 def _on_ctrl_c(signum: int, frame) -> None:
     """SIGINT handler: remember it, then raise KeyboardInterrupt as Python's default handler does."""
     _CtrlC.seen = True
@@ -362,8 +387,10 @@ def main(argv: list[str] | None = None) -> int:
             sample = copy_topics(bag, args.sample_out, list(WRENCH_TOPICS.values()), storage='mcap',
                                  compress=True)
             print(f'demo: wrench-only sample bag {args.sample_out}: {sample}')
+        settings = analysis_settings(bag, params)
         with announced('offline', lambda text: print(f'demo: {text}', flush=True)):
-            result = process(bag, offline_dir, params, show_progress=not args.quiet, horizon=True, csv=True)
+            result = process(bag, offline_dir, (), settings=settings, show_progress=not args.quiet, horizon=True,
+                             csv=True)
         _CtrlC.check()
     except (InvalidCanParameterError, ScenarioError) as error:  # a readable file with bad content
         print(f'demo: {error}', file=sys.stderr)
