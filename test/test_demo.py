@@ -11,12 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.qos import qos_profile_sensor_data
 
 from ros_fixtures import processes_mentioning
 from walker_dynamics import processes
-from walker_dynamics.bags import BagReader
-from walker_dynamics.tools.demo import DEFAULT_PARAMS, sample_shares
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC
+from walker_dynamics.bags import BagReader, BagWriter
+from walker_dynamics.bags.cdr import header_stamp_ns
+from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares
+from walker_dynamics.tools.offline_run import load_settings, run
+from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
@@ -30,6 +34,40 @@ def own_params(tmp_path: Path) -> list[str]:
         shutil.copy(REPO / 'config' / name, tmp_path / name)
         copies.append(str(tmp_path / name))
     return copies
+
+
+def recorded_late(bag: Path, out: Path, lag_s: float) -> Path:
+    """The wrenches of ``bag`` as a recorder took them that fell behind the samples steadily, to ``lag_s``
+    after their stamps at the end (bag time = stamp + 1 ms + lag_s · the share of the bag done)."""
+    with BagReader(bag) as reader:
+        messages = [(m.topic, m.data, header_stamp_ns(m.data)) for m in reader.messages({
+            topic: WrenchStamped for topic in WRENCH_TOPICS.values()})]
+    first, last = min(s for *_, s in messages), max(s for *_, s in messages)
+    with BagWriter(out, storage='mcap') as writer:
+        for topic in WRENCH_TOPICS.values():
+            writer.add_topic(topic, WrenchStamped, qos_profile_sensor_data)
+        late = sorted((stamp + 1_000_000 + int(lag_s * 1e9 * (stamp - first) / (last - first)), topic, data)
+                      for topic, data, stamp in messages)
+        writer.write_many([t for _, t, _ in late], [when for when, _, _ in late], [d for *_, d in late])
+    return out
+
+
+def test_the_demos_analysis_gives_the_walk_of_the_samples_however_late_the_recorder_took_them(tmp_path):
+    """Fault: on a loaded machine the demo's recorder fell seconds behind the load cells; offline on its
+    bag (input_delay 0) took each sample in the period it was received in, the handles went stale and the
+    walk was 0.00-3.3 m instead of 8 m. ``analysis_settings`` waits as long as the bag lagged: the ticks
+    of a recorder 4 s behind equal, bit for bit, those of one 1 ms behind (each sample in its period)."""
+    params = [REPO / 'config' / name for name in DEFAULT_PARAMS]
+    sample = REPO / 'test' / 'data' / 'sample_bag'
+    prompt, late = recorded_late(sample, tmp_path / 'prompt', 0.0), recorded_late(sample, tmp_path / 'late', 4.0)
+    reference = run(prompt, analysis_settings(prompt, params)).table    # every sample in its period
+    behind = run(late, load_settings(params)).table                     # what the demo did before
+    waited = run(late, analysis_settings(late, params)).table
+    n = len(waited['t'])     # the bag's last input_delay holds no period end + delay: a few ticks fewer
+    assert reference['x'].max() > 5.0 and behind['x'].max() < 0.5 * reference['x'].max()
+    assert len(reference['t']) - 4 <= n <= len(reference['t'])
+    for column in ('t', 'x', 'y', 'yaw', 'v_forward', 'N1', 'N2', 'N3', 'slip_mode'):
+        np.testing.assert_array_equal(waited[column], reference[column][:n], err_msg=column)
 
 
 def demo_command(tmp_path: Path, *extra: str) -> list[str]:
