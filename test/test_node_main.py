@@ -28,7 +28,7 @@ pytestmark = pytest.mark.ros
 
 PUSH = np.array([0.0, 12.0, 0.0, 0.0, 0.0, 0.0])
 STOP_TIMEOUT = 15.0      # s, generous: a loaded machine; a hang fails the test, it does not time it
-START_TIMEOUT = 30.0     # s
+START_TIMEOUT = 120.0    # s, ten nodes starting at once: a liveness bound (30 s ran out at load 11 on 2 cores)
 IGNORING_SIGINT = ['sh', '-c', 'trap "" INT; exec "$0" "$@"']   # exec: the node keeps the shell's pid
 COMMANDS = {
     'model_node': ['--ros-args', '--params-file', str(REPO / 'config' / 'walker.yaml')],

@@ -14,6 +14,9 @@ import subprocess
 import sys
 from typing import Any, Callable, Optional, Sequence
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""The signals that stop a process cleanly (Ctrl-C, ``kill``): what ``stop`` sends, what the nodes and
+tools handle, and what they hold while they commit outputs."""
 PR_SET_PDEATHSIG = 1
 """prctl option: the signal the kernel sends a process when its parent dies (linux/prctl.h)."""
 
@@ -42,9 +45,8 @@ def _default_stop_signals() -> None:
     """SIGINT and SIGTERM at their defaults and unblocked in the child (exec keeps an ignored signal and the
     mask): ``stop`` relies on them, whatever the parent inherited (a shell's background job ignores SIGINT;
     in the full test suite the children of its process sat out SIGINT until SIGKILL)."""
-    stop_signals = (signal.SIGINT, signal.SIGTERM)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)
-    for signum in stop_signals:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_DFL)
 
 

@@ -37,9 +37,9 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
+from walker_dynamics.processes import STOP_SIGNALS
 from walker_dynamics.parameters import ParameterError, Spec, help_table, spec_text
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_TIMEOUT = 0.1
 """s, longest wait of one executor round: a stop request is seen at the latest this late."""
 PARAMETER_PREFIXES_OF_ROS = ('qos_overrides.',)

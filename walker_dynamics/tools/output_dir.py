@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from walker_dynamics.processes import STOP_SIGNALS
+
 
 OUTPUTS = ('model_output', 'model_output.csv', 'trajectory.png', 'timeline.png', 'summary.txt')
 """What a run writes into ``--out DIR`` (a bag directory, then files)."""
@@ -76,8 +78,7 @@ def commit_outputs(staging: Path, out: Path) -> None:
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
     """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit."""
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         yield
     finally:
