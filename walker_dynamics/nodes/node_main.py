@@ -154,7 +154,10 @@ class ManagedNode(LifecycleNode):
 
     def _refusing_invalid_transitions(self, change_state: Callable) -> Callable:
         """``~/change_state`` answers ``success: false`` to a transition the current state does not have
-        (e.g. configure asked twice): rclpy's own handler raises RCLError, which ended the process."""
+        (e.g. configure asked twice): rclpy's own handler raises RCLError, which ended the process
+        (ros2/rclpy#1209; fixed upstream by ros2/rclpy#1319, not in the jazzy rclpy installed here). rclpy has
+        no public hook for it, so the service's callback (``_service_change_state``) is wrapped; where rclpy
+        answers the refusal itself, the wrapper passes its answer through (test_lifecycle)."""
         def on_change_state(request, response):
             try:
                 return change_state(request, response)
