@@ -18,6 +18,9 @@ then times, in the same run (best of ``--repeat``, interleaved):
   2 local worker processes (``--jobs 2``) and on a Dask LocalCluster of 2 worker processes (when
   dask.distributed is installed); bags/s and × real time of the median of ``--repeat`` batches, the
   workers warm (their start-up, timed once, is printed apart), with the machine's load average;
+- the control: as many pure-Python tasks of a bag's serial time each, serial and on ``--jobs 2``: the
+  speed-up two workers can have here at all (cores shared with other work, the CPU's clock with both
+  busy, the pool's own cost);
 - start-up: the ``offline`` command as a whole process on a 1 s bag, with the kernel cache warm and
   with an empty cache (a fresh WALKER_DYNAMICS_CACHE), best of 2.
 The issue's targets: ``offline`` ≥ 300× real time end to end; a batch on 2 cores ≥ 1.7× one process.
@@ -218,6 +221,33 @@ def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dic
     return out
 
 
+def cpu_task(iterations: int) -> int:
+    """A task of pure Python arithmetic (no I/O, no numpy): the control of the batch figures."""
+    total = 0
+    for k in range(iterations):
+        total += k & 7
+    return total
+
+
+def time_control(count: int, repeat: int, task_s: float) -> float:
+    """× serial of ``count`` CPU-only tasks of about ``task_s`` s each on ``--jobs 2`` (the same local
+    backend as the batch): what this machine and the pool allow two workers, whatever the bags cost."""
+    from walker_dynamics.tools import backends
+    started = time.perf_counter()
+    cpu_task(100_000)
+    iterations = int(100_000 * task_s / max(time.perf_counter() - started, 1e-9))
+
+    def batch(runner) -> float:
+        started = time.perf_counter()
+        list(runner.map(cpu_task, [iterations] * count))
+        return time.perf_counter() - started
+
+    with backends.SerialBackend() as serial, backends.LocalBackend(2) as local:
+        batch(local)                                          # starts the workers
+        times = [(batch(serial), batch(local)) for _ in range(repeat)]
+    return statistics.median(one for one, _ in times) / statistics.median(two for _, two in times)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=10.0, help='bag length, s (default 10)')
@@ -249,6 +279,9 @@ def main() -> int:
             warm = min(time_start_up(short, tmp / 'warm', None) for _ in range(2))
             cold = min(time_start_up(short, tmp / f'cold{k}', str(tmp / f'cache{k}')) for k in range(2))
         batches = {} if args.no_batch else time_batches(bag, tmp, settings, args.bags, args.repeat)
+        if batches:
+            per_bag = batches['serial (one process)'][0] / args.bags
+            control = time_control(args.bags, args.repeat, per_bag)
     duration = result.bag_duration
     steps = int(result.counters.steps)
     print(f'bag: {duration:.2f} s, {messages} wrench messages (2 handles x 1 kHz), {len(result.table["t"])} ticks '
@@ -273,8 +306,10 @@ def main() -> int:
                   f'{args.bags * duration / seconds:6.0f}x real time  {serial / seconds:4.2f}x serial  '
                   f'(worker start-up {max(start_up, 0.0):.1f} s)')
         parallel = serial / batches['--jobs 2 (local processes)'][0]
+        print(f'  control: {args.bags} pure-Python tasks of {1e3 * per_bag:.0f} ms each, --jobs 2: '
+              f'{control:4.2f}x serial (the ceiling this machine and the pool give two workers)')
         print(f'--jobs 2: {parallel:.2f}x one process (target >= {PARALLEL_TARGET}x: '
-              f'{"met" if parallel >= PARALLEL_TARGET else "not met"})')
+              f'{"met" if parallel >= PARALLEL_TARGET else "not met"}; {parallel / control:.2f} of the control)')
     return 0
 
 
