@@ -18,7 +18,8 @@ from ros_fixtures import processes_mentioning
 from walker_dynamics import processes
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.bags.cdr import header_stamp_ns
-from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares
+from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares, skipped_samples
+from walker_dynamics.nodes.loadcell_emulator import SKIPPED_LINE
 from walker_dynamics.tools.offline_run import load_settings, run
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
 
@@ -121,8 +122,12 @@ def test_the_first_demo_on_an_empty_home_runs_the_whole_chain_at_the_load_cells_
         rows = list(csv.DictReader(stream))
     x = np.array([float(r['x']) for r in rows])
     mode = np.array([int(float(r['slip_mode'])) for r in rows])
-    assert x.max() > 5.0                                   # m forward along odom +x
-    assert np.any(mode & 1) and np.any(mode & 4)           # rear axle slid; a wheel lifted
+    chain_log = out / 'can_driver_with_emulator.log'
+    skipped = skipped_samples(chain_log)   # sample times a starved emulator skipped: the scenario lacks them
+    assert SKIPPED_LINE in chain_log.read_text() and (f'skipped {skipped} sample times' in done.stdout) == (skipped > 0)
+    why = f'the emulated load cells skipped {skipped} sample times'
+    assert x.max() > 5.0, why                              # m forward along odom +x
+    assert np.any(mode & 1) and np.any(mode & 4), why      # rear axle slid; a wheel lifted
     assert abs(float(rows[-1]['v_forward'])) < 0.05 and mode[-1] == 0   # released: at rest, rolling
 
 

@@ -22,6 +22,9 @@ from walker_dynamics.scenario import Scenario, ScenarioError
 NODE_NAME = 'loadcell_emulator'
 SENT_LINE = 'samples sent: '
 """How the log line at the end starts: then ``handle count`` per sensor (the demo reads it)."""
+SKIPPED_LINE = 'sample times skipped: '
+"""How the log line after it starts: then the due times each sensor skipped (DeviceLoop.skipped: its thread
+was not scheduled for more than MAX_CATCH_UP_S), so the scenario lacks them (the demo reads it)."""
 
 
 class LoadCellEmulatorNode(Node):
@@ -75,6 +78,7 @@ class LoadCellEmulatorNode(Node):
         self.loop.stop()
         self.bus.shutdown()
         self.get_logger().info(SENT_LINE + ', '.join(f'{h} {n}' for h, n in self.device.sample_numbers.items()))
+        self.get_logger().info(f'{SKIPPED_LINE}{self.loop.skipped}')
         super().destroy_node()
 
 

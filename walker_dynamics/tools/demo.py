@@ -263,6 +263,17 @@ def _wait_until(executor, condition, started: list[subprocess.Popen], logs: dict
         executor.spin_once(timeout_sec=0.05)
 
 
+def skipped_samples(chain_log: Path) -> int:
+    """The due times the emulated load cells skipped (their thread starved longer than MAX_CATCH_UP_S), from
+    the chain's log (0 if it does not say)."""
+    import re
+
+    from walker_dynamics.nodes.loadcell_emulator import SKIPPED_LINE
+
+    found = re.search(re.escape(SKIPPED_LINE) + r'(\d+)', chain_log.read_text(encoding='utf-8', errors='replace'))
+    return int(found.group(1)) if found else 0
+
+
 def sample_shares(bag: Path, chain_log: Path) -> dict[str, tuple[int, int, float]]:
     """handle -> (its wrench samples in ``bag``, the samples its emulated load cell sent (from its
     log), the span of their stamps in s): how many of the load cells' samples reached the bag."""
@@ -349,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from walker_dynamics.bags import copy_topics
     from walker_dynamics.can import InvalidCanParameterError
+    from walker_dynamics.can.device import MAX_CATCH_UP_S
     from walker_dynamics.compiling import announced
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
@@ -383,6 +395,11 @@ def main(argv: list[str] | None = None) -> int:
             for handle, (got, sent, _) in shares.items()) + ' reached the bag; they sent '
             + ', '.join(f'{sent / max(span, 1e-9):.0f} Hz' for _, sent, span in shares.values())
             + f' (--sensor-rate {args.sensor_rate:g})', flush=True)
+        skipped = skipped_samples(out / 'can_driver_with_emulator.log')
+        if skipped:
+            print(f'demo: note: the emulated load cells skipped {skipped} sample times '
+                  f'({skipped / args.sensor_rate:.2f} s of the scenario): their process was not scheduled for more '
+                  f'than {MAX_CATCH_UP_S:g} s at a time (a loaded machine), so the walk lacks them', flush=True)
         if args.sample_out:
             sample = copy_topics(bag, args.sample_out, list(WRENCH_TOPICS.values()), storage='mcap',
                                  compress=True)
