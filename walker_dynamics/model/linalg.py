@@ -126,11 +126,7 @@ def constrained_solve3(mass_factor, columns, rhs, b1, b2, rows, active, targets,
                 axpy4(j0, c0, y2), _placed(first, j0, -1, 0.0))
     r0, r1 = rows[first], rows[second]
     c0, c1 = columns[first], columns[second]
-    s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
-    eps = regularization * 0.5 * (s00 + s11)
-    s00 += eps
-    s11 += eps
-    det = s00 * s11 - s01 * s01
+    s00, s01, s11, det = _schur2(r0, r1, c0, c1, regularization)
     inverse = 1.0 / det if det > 0.0 else NAN
     e0, e1 = targets[first] - dot4(r0, x), targets[second] - dot4(r1, x)
     f0, f1 = (s11 * e0 - s01 * e1) * inverse, (s00 * e1 - s01 * e0) * inverse
@@ -177,11 +173,7 @@ def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tu
     if k == 2:                                               # the common case, unrolled
         r0, r1 = rows[first], rows[second]
         c0, c1 = columns[first], columns[second]
-        s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
-        eps = regularization * 0.5 * (s00 + s11)
-        s00 += eps
-        s11 += eps
-        det = s00 * s11 - s01 * s01
+        s00, s01, s11, det = _schur2(r0, r1, c0, c1, regularization)
         if not det > 0.0:
             return (NAN, NAN, NAN, NAN, NAN)
         e0, e1 = targets[first] - dot4(r0, x), targets[second] - dot4(r1, x)
@@ -213,6 +205,17 @@ def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tu
     for a in range(k):
         out[index[a]] = solution[a]
     return (out[0], out[1], out[2], out[3], out[4])
+
+
+@kernel
+def _schur2(r0, r1, c0, c1, regularization: float) -> tuple:
+    """(s00, s01, s11, det) of the regularized 2×2 Schur complement S + ε·I of two active rows r0, r1
+    (c0, c1 = M⁻¹·r0, M⁻¹·r1; ε = regularization × the mean of S's diagonal)."""
+    s00, s01, s11 = dot4(r0, c0), dot4(r0, c1), dot4(r1, c1)
+    eps = regularization * 0.5 * (s00 + s11)
+    s00 += eps
+    s11 += eps
+    return s00, s01, s11, s00 * s11 - s01 * s01
 
 
 @kernel
