@@ -27,9 +27,10 @@ import numba
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from walker_dynamics.engine import RunnerConfig, rules
+from walker_dynamics.engine import RunnerConfig, layout
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, integrator, jit
+from walker_dynamics.model.layout import STATE_SIZE
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
 SAMPLE_DT = 0.001
@@ -95,7 +96,7 @@ def _kernel_steps(p, packed, wrenches, dt, out):
 def run_kernel(model: WalkerModel, stream, dt: float) -> float:
     """s of wall time per step of the step kernel alone."""
     wrenches = np.array([np.concatenate(pair) for pair in held(stream, dt)])
-    packed, out = model.initial_state(speed=0.6).packed, np.empty(integrator.STATE_SIZE)
+    packed, out = model.initial_state(speed=0.6).packed, np.empty(STATE_SIZE)
     _kernel_steps(model.constants, packed, wrenches[:10], dt, out)
     started = time.perf_counter()
     _kernel_steps(model.constants, packed, wrenches, dt, out)
@@ -113,7 +114,7 @@ def run_loop_kernel(model: WalkerModel, stream, rate_hz: float, substeps: int) -
     started = time.perf_counter()
     result = run_loop(model, config, times, handles, times * 1e-9, wrenches)
     wall = time.perf_counter() - started
-    return count * SAMPLE_DT / wall, int(result.counts[-1, rules.STEPS])
+    return count * SAMPLE_DT / wall, int(result.counts[-1, layout.STEPS])
 
 
 def interpreted(seconds: float) -> dict:

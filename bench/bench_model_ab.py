@@ -35,6 +35,7 @@ sys.path.insert(0, str(REPO / 'bench'))
 
 import bench_model  # noqa: E402
 from walker_dynamics.model import WalkerModel, WalkerParams, integrator  # noqa: E402
+from walker_dynamics.model.layout import STATE_SIZE  # noqa: E402
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 PUSH = np.array([0.0, 4.0, -20.0, 0.0, 0.0, 0.0])
@@ -81,7 +82,7 @@ def agreement(models: dict, streams: dict) -> None:
     for label, (speed, wrenches, dt) in streams.items():
         paths = {}
         for name, (model, module) in models.items():
-            state, out = model.initial_state(speed=speed).packed.copy(), np.empty(integrator.STATE_SIZE)
+            state, out = model.initial_state(speed=speed).packed.copy(), np.empty(STATE_SIZE)
             path = []
             for row in wrenches:
                 if module.step_packed(model.constants, state, row, dt, out) != module.OK:
@@ -126,13 +127,13 @@ def main() -> None:
             wrenches = np.array([np.concatenate(pair) for pair in bench_model.held(stream, dt)])
 
             def kernel(model, loop, wrenches=wrenches, dt=dt):
-                packed, out = model.initial_state(speed=0.6).packed, np.empty(integrator.STATE_SIZE)
+                packed, out = model.initial_state(speed=0.6).packed, np.empty(STATE_SIZE)
                 start = clock()
                 loop(model.constants, packed, wrenches, dt, out)
                 return (clock() - start) / len(wrenches) * 1e6
             for model, loop in models.values():
                 loop(model.constants, model.initial_state(speed=0.6).packed, wrenches[:10], dt,
-                     np.empty(integrator.STATE_SIZE))
+                     np.empty(STATE_SIZE))
             compare(f'step kernel in a compiled loop, dt = {dt * 1e3:g} ms',
                     {name: (lambda m=m, lp=lp: kernel(m, lp)) for name, (m, lp) in models.items()}, args.repeats, 'µs')
         held = bench_model.held(stream, 0.001)[:2000]
@@ -153,12 +154,12 @@ def main() -> None:
             for _ in range(400):
                 state = model.step(state, PUSH, PUSH, 0.005)
             starts[name] = state.packed
-            loop(model.constants, state.packed, plan[:5], 0.005, np.empty(integrator.STATE_SIZE))
+            loop(model.constants, state.packed, plan[:5], 0.005, np.empty(STATE_SIZE))
 
         def rollouts(name):
             model, loop = models[name]
             start = clock()
-            loop(model.constants, starts[name], plan, 0.005, np.empty(integrator.STATE_SIZE))
+            loop(model.constants, starts[name], plan, 0.005, np.empty(STATE_SIZE))
             return (clock() - start) * 1e3
         compare('a prediction\'s 860 roll-out steps (kernel)', {name: (lambda n=name: rollouts(n)) for name in models},
                 args.repeats, 'ms')

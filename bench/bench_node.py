@@ -174,14 +174,14 @@ def run_noop_model_node(argv: list[str]) -> int:
     steps so that every period publishes): what the node costs around the model."""
     import types
 
-    from walker_dynamics.engine import rules, runner
+    from walker_dynamics.engine import layout, rules, runner
     from walker_dynamics.nodes import model_node
 
     def period_without_steps(p, settings, memory, counts, state, used):
         idle = settings.copy()
-        idle[2] = 0.0
+        idle[layout.SUBSTEPS] = 0.0
         stamp, _, stale_left, stale_right = rules.period(p, idle, memory, counts, state, used)
-        return stamp, int(settings[2]), stale_left, stale_right
+        return stamp, int(settings[layout.SUBSTEPS]), stale_left, stale_right
 
     runner.rules = types.SimpleNamespace(**{**vars(rules), 'period': period_without_steps})
     return model_node.main(argv)

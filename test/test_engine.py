@@ -10,7 +10,7 @@ import typing
 import numpy as np
 import pytest
 
-from walker_dynamics.engine import rules
+from walker_dynamics.engine import layout
 from walker_dynamics.engine import (
     IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
     UnknownHandleError)
@@ -19,6 +19,7 @@ from walker_dynamics.nodes.messages import (
     stamp_to_seconds, tick_outputs, wrench_values)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState
 from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.layout import NORMAL, Q, QD, STICKING
 
 from ros_fixtures import REPO
 
@@ -372,7 +373,7 @@ def test_a_stamp_far_ahead_waits_in_the_buffer_and_overflows_into_the_hold_count
     for k in range(1, 21):
         result, = runner.tick(k / 200.0)
     assert result.used[0] == (0.0,) * 6
-    for k in range(1, rules.BUFFER_SLOTS + 100):      # more periods ahead than the buffer holds
+    for k in range(1, layout.BUFFER_SLOTS + 100):      # more periods ahead than the buffer holds
         runner.on_wrench('left', 10.0 + k / 200.0, (k % 7) * PUSH)
     assert runner.counters.handles['left'].late > 0
     result, = runner.tick(21 / 200.0)
@@ -475,7 +476,8 @@ def edited(state: WalkerState, **values) -> WalkerState:
     return WalkerState(packed)
 
 
-PACKED = {'q': slice(0, 4), 'qd': slice(4, 8), 'normal_forces': slice(8, 11), 'sticking': slice(16, 21)}
+PACKED = {'q': slice(Q, Q + 4), 'qd': slice(QD, QD + 4), 'normal_forces': slice(NORMAL, NORMAL + 3),
+          'sticking': slice(STICKING, STICKING + 5)}
 ROLLING, LIFTED = [1.0, 1.0, 1.0, 1.0, 1.0], [40.0, -1.0, 60.0]
 
 

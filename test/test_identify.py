@@ -297,3 +297,15 @@ def test_a_dask_cluster_evaluates_the_same_fit_as_local_workers(bags, settings):
     for a, b in zip(remote.params, local.params):
         assert (a.value, a.se) == pytest.approx((b.value, b.se), rel=1e-9, abs=0.0), a.name
     assert remote.evaluations == local.evaluations > 1
+
+
+def test_a_bag_whose_left_load_cell_failed_fits_on_the_right_samples(settings, true_params, tmp_path):
+    """The usable samples are both handles' accepted ones (``layout.ACCEPTED_COUNT`` of each): a bag whose
+    left samples are all non-finite still fits on the right's. The count once added the left handle's late
+    samples (offset 6 + 1) in place of the right's accepted ones, and refused such a bag."""
+    times_ns, handles, stamps, wrenches = scenario_samples(variant(seed=5, slides=False))
+    wrenches = wrenches.copy()
+    wrenches[handles == 0] = math.nan
+    write_synthetic_bag(tmp_path / 'right_only', (times_ns, handles, stamps, wrenches), true_params, settings.runner)
+    bag = load_bag(tmp_path / 'right_only', TRUTH, settings.params, settings.runner, 2.0)
+    assert bag.segments and np.all(bag.used[:, 0:6] == 0.0) and np.any(bag.used[:, 6:12] != 0.0)

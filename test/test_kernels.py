@@ -141,14 +141,14 @@ def test_a_kernel_that_kernels_call_is_a_twin_without_machine_code_and_cached_ap
     program = textwrap.dedent('''
         import json, sys
         import numpy as np
-        from walker_dynamics.engine import rules
+        from walker_dynamics.engine import layout, rules
         from walker_dynamics.model import frames
         rotation = np.array([0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0] * 2)
         wrench = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
         out = np.zeros(12)
         if sys.argv[1] == 'kernel':
-            settings = np.zeros(rules.SETTINGS_SIZE)
-            settings[11:29] = rotation
+            settings = np.zeros(layout.SETTINGS_SIZE)
+            settings[layout.MOUNTING:layout.MOUNTING + 2 * layout.ROTATION_SIZE] = rotation
             rules._hold(settings, out, 0, 1.0, wrench)
             twin, caller = (next(iter(d.overloads.values())).library for d in (frames.rotate_into.twin, rules._hold))
             print(json.dumps([out[:6].tolist(), len(frames.rotate_into.overloads), twin.link_only,

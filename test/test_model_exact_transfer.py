@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from walker_dynamics.model import (Mode, NonFiniteStateError, WalkerModel, WalkerParams, WalkerState, contacts,
                                    integrator, terms)
+from walker_dynamics.model.layout import DIRECTIONS, Q, QD, STATE_SIZE, STICKING
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
 """the shipped parameters (z1 = 0.45 m, z2 = 0.08 m)."""
@@ -196,11 +197,11 @@ def test_a_step_from_the_issues_state_stays_bounded_and_reports_the_lift():
     """``step`` from the issue's state (fails on the fixed point: its normal forces ran away)."""
     p = WalkerParams(**ISSUE_PARAMS)
     model = WalkerModel(p)
-    packed = np.zeros(integrator.STATE_SIZE)
-    packed[0:4], packed[4:8] = ISSUE_STATE['q'], ISSUE_STATE['qd']
-    packed[17] = 1.0                                             # the caster rolls, the rear axle slides
+    packed = np.zeros(STATE_SIZE)
+    packed[Q:Q + 4], packed[QD:QD + 4] = ISSUE_STATE['q'], ISSUE_STATE['qd']
+    packed[STICKING + contacts.CASTER_LATERAL] = 1.0          # the caster rolls, the rear axle slides
     t = terms.equations(terms.Constants.of(p), tuple(ISSUE_STATE['q']), tuple(ISSUE_STATE['qd']))
-    packed[21:26] = [-integrator.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
+    packed[DIRECTIONS:DIRECTIONS + 5] = [-integrator.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
     after = model.step(WalkerState(packed), ISSUE_STATE['left'], ISSUE_STATE['right'], 0.0025)
     assert after.lifted and np.max(np.abs(after.normal_forces)) < 300.0
     # (θ̇_c is the caster's rolling constraint's, 17 rad/s: the step starts by projecting q̇ onto it)

@@ -31,30 +31,22 @@ from functools import partial
 import numpy as np
 
 from walker_dynamics.model import integrator
+from walker_dynamics.model.contacts import (
+    CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state
-from walker_dynamics.model.integrator import STATE_SIZE, slip_mode_bits
 from walker_dynamics.model.jit import copy_into, kernel
+from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
 
-FIELDS = ('time_to_rear_slide', 'time_to_caster_slide', 'time_to_lift', 'stop_distance', 'stop_time',
-          'min_n1', 'min_n2', 'min_n3')
-"""The summary of a prediction, in order: s from now to the rear axle sliding, the caster sliding, a
-wheel lifting (N_i <= 0), the earlier of the hold path and the trend roll-out; m travelled by the
-rear-axle midpoint and s until at rest on the release path; N, the least N1 (caster), N2 (left rear),
-N3 (right rear) over the hold path."""
-POSE_X, POSE_Y, POSE_QZ, POSE_QW, POSE_MODE = range(5)
-"""Columns of ``Prediction.hold_poses`` / ``release_poses``: base_link x, y (m) and the yaw quaternion's
-z, w in odom (REP 105, by frames.odometry_from_state), and the slip-mode byte of the state."""
-(TIME_TO_REAR_SLIDE, TIME_TO_CASTER_SLIDE, TIME_TO_LIFT, STOP_DISTANCE, STOP_TIME,
- MIN_N1, MIN_N2, MIN_N3) = range(len(FIELDS))
+from .layout import (
+    MIN_N1, POSE_MODE, POSE_QW, POSE_QZ, POSE_SIZE, POSE_X, POSE_Y, RIGHT, STOP_DISTANCE, STOP_TIME, SUMMARY_NAMES,
+    SUMMARY_SIZE, TIME_TO_CASTER_SLIDE, TIME_TO_LIFT, TIME_TO_REAR_SLIDE, WRENCHES_SIZE)
+
+FIELDS = SUMMARY_NAMES
+"""The summary of a prediction, in order (``layout.SUMMARY_NAMES``)."""
 NONE = -1.0
 """A time of FIELDS whose event does not happen within the horizon (and stop_time of a walker still
 moving when the horizon ends; stop_distance is then the distance within the horizon)."""
-SLIDE_PREDICTED_BIT = 8
-"""/walker/slip_mode bit 3: the hold path (or the trend roll-out) slides an axle, rear or caster."""
-LIFT_PREDICTED_BIT = 16
-"""/walker/slip_mode bit 4: the hold path (or the trend roll-out) lifts a wheel."""
-_REAR, _CASTER, _LIFTED = 1, 2, 4
 
 
 MIN_PERIOD = 1e-3
@@ -139,7 +131,7 @@ class HorizonConfig:
 class Prediction:
     """One look-ahead: ``hold`` and ``release`` paths (rows of packed states) with their ``*_times``
     (s from now, the first row is the current state at 0), their ``*_poses`` (POSE_* columns) and
-    ``summary`` (FIELDS, all finite)."""
+    ``summary`` (FIELDS, all finite): the layouts of ``engine.layout``."""
 
     hold: np.ndarray
     hold_times: np.ndarray
@@ -166,8 +158,8 @@ class Predictor:
         self._release = np.zeros((rows, STATE_SIZE))
         self._hold_times = np.zeros(rows)
         self._release_times = np.zeros(rows)
-        self._summary = np.zeros(len(FIELDS))
-        self._wrenches = np.zeros(12)
+        self._summary = np.zeros(SUMMARY_SIZE)
+        self._wrenches = np.zeros(WRENCHES_SIZE)
         self._history: list[tuple[float, np.ndarray]] = []
 
     def forget(self) -> None:
@@ -184,8 +176,8 @@ class Predictor:
     def kernel_args(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float | None = None
                     ) -> tuple:
         """The arguments of the ``predict`` kernel for these inputs (it writes into this predictor's buffers)."""
-        self._wrenches[0:6] = left
-        self._wrenches[6:12] = right
+        self._wrenches[:RIGHT] = left
+        self._wrenches[RIGHT:] = right
         rate = self._rate(stamp)
         return (constants, state, self._wrenches, rate, self.config.trend_steps if rate.any() else 0,
                 self.config.step, self.config.steps, self.config.every, self._hold, self._hold_times,
@@ -202,7 +194,7 @@ class Predictor:
         """N/s (12): the least-squares slope of the wrenches over the predictions of the last
         ``trend_window`` s and this one; zeros without a stamp, the trend off or a single point."""
         if stamp is None or self.config.trend_steps == 0:
-            return np.zeros(12)
+            return np.zeros(WRENCHES_SIZE)
         history = self._history
         if history and history[-1][0] >= stamp:        # the clock went back or stood still
             history.clear()
@@ -210,7 +202,7 @@ class Predictor:
         while history[0][0] < stamp - self.config.trend_window - 1e-9:
             history.pop(0)
         if len(history) < 2:
-            return np.zeros(12)
+            return np.zeros(WRENCHES_SIZE)
         times = np.array([t for t, _ in history])
         times -= times.mean()
         values = np.array([w for _, w in history])
@@ -300,9 +292,9 @@ def _frozen(values: np.ndarray) -> np.ndarray:
 @kernel
 def poses_of(states):
     """The POSE_* columns of rows of packed states (odom, REP 105)."""
-    out = np.empty((len(states), 5))
+    out = np.empty((len(states), POSE_SIZE))
     for k in range(len(states)):
-        x, y, yaw, _, _, _ = odometry_from_state(states[k, 0:4], states[k, 4:8])
+        x, y, yaw, _, _, _ = odometry_from_state(states[k, Q:Q + 4], states[k, QD:QD + 4])
         out[k, POSE_X] = x
         out[k, POSE_Y] = y
         out[k, POSE_QZ] = math.sin(yaw / 2.0)
@@ -314,7 +306,7 @@ def poses_of(states):
 @kernel
 def trended(wrenches, rate, t: float, out) -> None:
     """``out`` = wrenches + rate·t (N, N·m), a component that passes zero on its way there held at 0."""
-    for i in range(12):
+    for i in range(WRENCHES_SIZE):
         value = wrenches[i] + rate[i] * t
         out[i] = 0.0 if value * wrenches[i] < 0.0 else value
 
@@ -327,18 +319,19 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
 
     Writes the state every ``every`` steps into ``path`` rows (row 0: ``state``; a last row for the
     rest or a failed step when it falls between) and their times (s from now) into ``times``;
-    ``events`` gets the time to the rear sliding, the caster sliding, a wheel lifting (NONE if never),
-    the distance travelled (m, rear-axle midpoint), the time at rest (NONE if still moving) and the
-    least N1, N2, N3. Returns the rows written. A step that fails ends the roll-out there.
+    ``events`` (the layout of the summary, ``layout.SUMMARY_FIELDS``) gets the time to the rear sliding,
+    the caster sliding, a wheel lifting (NONE if never), the distance travelled (m, rear-axle midpoint),
+    the time at rest (NONE if still moving) and the least N1, N2, N3. Returns the rows written. A step
+    that fails ends the roll-out there.
     """
     current = state.copy()
     after = np.empty(STATE_SIZE)
     applied = wrenches.copy()
-    for k in range(5):
+    for k in range(MIN_N1):
         events[k] = NONE
-    events[3] = 0.0
+    events[STOP_DISTANCE] = 0.0
     for i in range(3):
-        events[5 + i] = current[8 + i]
+        events[MIN_N1 + i] = current[NORMAL + i]
     copy_into(path[0], current)
     times[0] = 0.0
     rows = 1
@@ -346,23 +339,23 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     while True:
         bits = slip_mode_bits(current)
         t = n * dt
-        if bits & _REAR and events[0] < 0.0:
-            events[0] = t
-        if bits & _CASTER and events[1] < 0.0:
-            events[1] = t
-        if bits & _LIFTED and events[2] < 0.0:
-            events[2] = t
+        if bits & REAR_SLIDING_BIT and events[TIME_TO_REAR_SLIDE] < 0.0:
+            events[TIME_TO_REAR_SLIDE] = t
+        if bits & CASTER_SLIDING_BIT and events[TIME_TO_CASTER_SLIDE] < 0.0:
+            events[TIME_TO_CASTER_SLIDE] = t
+        if bits & LIFTED_BIT and events[TIME_TO_LIFT] < 0.0:
+            events[TIME_TO_LIFT] = t
         for i in range(3):
-            events[5 + i] = min(events[5 + i], current[8 + i])
-        at_rest = current[4] == 0.0 and current[5] == 0.0 and current[6] == 0.0 and current[7] == 0.0
+            events[MIN_N1 + i] = min(events[MIN_N1 + i], current[NORMAL + i])
+        at_rest = current[QD] == 0.0 and current[QD + 1] == 0.0 and current[QD + 2] == 0.0 and current[QD + 3] == 0.0
         if until_rest and at_rest:
-            events[4] = t
+            events[STOP_TIME] = t
         if (until_rest and at_rest) or n == steps:
             break
         trended(wrenches, rate, (n + 0.5) * dt, applied)
         if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
             break
-        events[3] += math.hypot(after[0] - current[0], after[1] - current[1])
+        events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
         copy_into(current, after)
         n += 1
         if n % every == 0:
@@ -382,20 +375,20 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
     """The release, trend (``trend_steps`` > 0, the wrenches changing at ``rate``) and hold roll-outs
     (see the module doc) and their summary (FIELDS) into the given arrays (rows:
     max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths."""
-    events = np.empty(8)
-    zero = np.zeros(12)
+    events = np.empty(SUMMARY_SIZE)
+    zero = np.zeros(WRENCHES_SIZE)
     n_release = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
-    summary[STOP_DISTANCE] = events[3]
-    summary[STOP_TIME] = events[4]
+    summary[STOP_DISTANCE] = events[STOP_DISTANCE]
+    summary[STOP_TIME] = events[STOP_TIME]
     trend = np.full(3, NONE)
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
         roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
-        copy_into(trend, events[0:3])
+        copy_into(trend, events[TIME_TO_REAR_SLIDE:TIME_TO_LIFT + 1])
     n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
     for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
-        held, trending = events[i], trend[i]
+        held, trending = events[TIME_TO_REAR_SLIDE + i], trend[i]
         summary[TIME_TO_REAR_SLIDE + i] = held if trending < 0.0 or (0.0 <= held < trending) else trending
-        summary[MIN_N1 + i] = events[5 + i]
+        summary[MIN_N1 + i] = events[MIN_N1 + i]
     return n_hold, n_release
 
 

@@ -21,21 +21,23 @@ import numpy as np
 
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES, tick_values
-from walker_dynamics.model.integrator import STATE_SIZE, constraint_residual
+from walker_dynamics.model.integrator import constraint_residual
 from walker_dynamics.model.jit import copy_into, kernel
+from walker_dynamics.model.layout import STATE_SIZE
 
 from . import rules
+from .layout import (
+    COUNTS_SIZE, INFO_RESIDUAL, INFO_SIZE, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET,
+    MEMORY_SIZE, WRENCHES_SIZE)
 from .runner import RunnerConfig
-
-INFO_STAMP, INFO_STEPS, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_TIME_RESET, INFO_RESIDUAL = range(6)
-"""Columns of ``LoopResult.info``: grid stamp (s), steps, stale flags, clock jumped back, residual (m/s)."""
 
 
 @dataclass(frozen=True)
 class LoopResult:
     """One row per period integrated (and per tick with none due): the bag clock of its tick (ns),
-    ``info`` (INFO_* columns), the packed state after it (``integrator.STATE_SIZE``), the wrenches it
-    integrated (left, right in frame 1) and the runner's counts (``rules.COUNTS_SIZE``, cumulative)."""
+    ``info`` (``layout.INFO_*`` columns), the packed state after it (``model.layout``), the wrenches it
+    integrated (``layout.WRENCHES_SIZE``: left, right in frame 1) and the runner's counts
+    (``layout.COUNTS_SIZE``, cumulative)."""
 
     clock_ns: np.ndarray
     info: np.ndarray
@@ -54,13 +56,13 @@ def run_loop(model: WalkerModel, config: RunnerConfig, times_ns: np.ndarray, han
     count = len(times_ns)
     period_ns = int(round(1e9 / config.rate_hz))
     ticks = 0 if count == 0 else 2 * int(times_ns.max() // period_ns - times_ns[0] // period_ns + 3)
-    out = LoopResult(np.zeros(ticks, np.int64), np.zeros((ticks, 6)), np.zeros((ticks, STATE_SIZE)),
-                     np.zeros((ticks, 12)), np.zeros((ticks, rules.COUNTS_SIZE), np.int64))
+    out = LoopResult(np.zeros(ticks, np.int64), np.zeros((ticks, INFO_SIZE)), np.zeros((ticks, STATE_SIZE)),
+                     np.zeros((ticks, WRENCHES_SIZE)), np.zeros((ticks, COUNTS_SIZE), np.int64))
     if count == 0:
         return out
     settings = config.settings()
-    memory = np.empty(rules.MEMORY_SIZE)
-    counts = np.zeros(rules.COUNTS_SIZE, np.int64)
+    memory = np.empty(MEMORY_SIZE)
+    counts = np.zeros(COUNTS_SIZE, np.int64)
     state = np.empty(STATE_SIZE)
     rules.reset(model.constants, settings, memory, state)
     done = _loop(model.constants, settings, memory, counts, state, times_ns,
@@ -95,7 +97,7 @@ def _loop(p, settings, memory, counts, state, times_ns, handles, stamps, wrenche
 def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, states_out, used_out,
           counts_out) -> int:
     """One tick at bag time ``clock`` (ns): its periods recorded from row ``row`` on; returns the next row."""
-    used = np.zeros(12)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
+    used = np.zeros(WRENCHES_SIZE)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
     due, time_reset = rules.clock(p, settings, memory, counts, state, clock * 1e-9)
     if due == 0:
         stamp = rules.grid_stamp(settings, memory)

@@ -11,25 +11,13 @@ sample older than ``input_timeout`` at the period's end). Samples stamped in a l
 per-handle buffer (one per period: the last of a period wins); a sample stamped in a period already
 integrated is *late*: held from the next period on and counted.
 
-The runner's whole mutable state lives in two arrays that both paths pass in:
-
-- ``memory`` (float64, MEMORY_SIZE): per handle h at 10·h: the held wrench in frame-1 axes (0:6), the
-  stamp of the last accepted sample (6, orders them; NaN: none yet), the stamp of the held wrench (7;
-  NaN: none yet, the grid start once it starts) and the number of consecutive out-of-order samples
-  (8); then the time grid: its start (20; NaN: not started), the periods integrated or skipped since
-  (21) and the last tick time (22; NaN: no tick yet); then per handle h at BUFFER + BUFFER_STRIDE·h the
-  buffer of samples waiting for their period: first slot, slots in use, then BUFFER_SLOTS slots of
-  (period, stamp, wrench in frame 1);
-- ``counts`` (int64, COUNTS_SIZE): per handle h at HANDLE_COUNTS·h received, accepted, non-finite,
-  absurd, out-of-order, resynchronised, lost (samples missing between two accepted ones, from their
-  stamps and the sensors' nominal ``input_rate_hz``: what a full subscription queue dropped), late
-  (not integrated in the period of their stamp: it was integrated before they came, or their stamp
-  lay more than BUFFER_SLOTS periods ahead); then ticks, steps, overruns, skipped periods, time
-  resets, failed steps.
-
-``settings`` (float64, SETTINGS_SIZE) holds the RunnerConfig: period, dt, substeps, input_timeout,
-max_force, max_torque, max_catchup_ticks, resync_after, the initial pose (x_w, y_w, θ_w), the
-two mounting rotations (row-major 3×3, left then right), input_rate_hz (0: not known) and input_delay.
+The runner's whole mutable state lives in two arrays that both paths pass in, ``memory`` (the held
+wrenches and stamps, the time grid, the buffers of samples waiting for their period) and ``counts``
+(per handle received, accepted, non-finite, absurd, out-of-order, resynchronised, lost (missing between
+two accepted ones by their stamps at the sensors' nominal ``input_rate_hz``: what a full subscription
+queue dropped), late (not integrated in the period of their stamp: it was integrated before they came,
+or their stamp lay more than BUFFER_SLOTS periods ahead); then ticks, steps, overruns, skipped periods,
+time resets, failed steps); ``settings`` holds the RunnerConfig. Their layouts: ``engine.layout``.
 """
 from __future__ import annotations
 
@@ -40,26 +28,19 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import rotate_into
 from walker_dynamics.model.jit import copy_into, kernel
+from walker_dynamics.model.layout import STATE_SIZE
+
+from .layout import (
+    ABSURD_COUNT, ACCEPTED_COUNT, BUFFER, BUFFER_SLOTS, BUFFER_STRIDE, DT, FAILED_STEPS, FIRST_SLOT,
+    GRID_START, HANDLE_COUNTS, HANDLE_STRIDE, HELD, HELD_STAMP, INITIAL_POSE, INPUT_DELAY, INPUT_RATE_HZ,
+    INPUT_TIMEOUT, LAST_NOW, LAST_STAMP, LATE, LOST, MAX_CATCHUP_TICKS, MAX_FORCE, MAX_TORQUE,
+    MOUNTING, NON_FINITE_COUNT, OUT_OF_ORDER_COUNT, OUT_OF_ORDER_RUN, OVERRUNS, PERIOD, PERIODS, RECEIVED,
+    RESYNC_AFTER, RESYNCS, RIGHT, ROTATION_SIZE, SKIPPED_PERIODS, SLOT, SLOT_STAMP, SLOT_WRENCH,
+    SLOTS, SLOTS_USED, STEPS, SUBSTEPS, TICKS, TIME_RESETS, WRENCH_SIZE)
 
 ACCEPTED, NON_FINITE, ABSURD, OUT_OF_ORDER = 0, 1, 2, 3
 """Verdicts of ``take_sample``."""
 
-SETTINGS_SIZE = 31
-HANDLE_COUNTS = 8
-RECEIVED, ACCEPTED_COUNT, NON_FINITE_COUNT, ABSURD_COUNT, OUT_OF_ORDER_COUNT, RESYNCS, LOST, LATE = range(
-    HANDLE_COUNTS)
-"""Offsets of one handle's counts (handle h at HANDLE_COUNTS·h)."""
-TICKS, STEPS, OVERRUNS, SKIPPED_PERIODS, TIME_RESETS, FAILED_STEPS = range(2 * HANDLE_COUNTS, 2 * HANDLE_COUNTS + 6)
-COUNTS_SIZE = 2 * HANDLE_COUNTS + 6
-"""Indices of the runner's counts."""
-GRID_START, PERIODS, LAST_NOW = 20, 21, 22
-"""Indices of the time grid in ``memory``."""
-BUFFER_SLOTS = 8192
-"""Periods ahead a handle's buffer holds (41 s at 200 Hz): input_delay (at most BUFFER_SLOTS − 4 periods)
-and a node that holds its ticks back for a slow look-ahead meanwhile (model_node)."""
-SLOT = 8
-BUFFER, BUFFER_STRIDE = 23, 2 + SLOT * BUFFER_SLOTS
-MEMORY_SIZE = BUFFER + 2 * BUFFER_STRIDE
 BOUNDARY_TOLERANCE = 1e-6
 """Periods: a stamp this close to a period's end still belongs to it (float rounding of stamps on the grid)."""
 
@@ -75,7 +56,7 @@ def take_sample(settings, memory, counts, handle: int, stamp: float, wrench) -> 
     A good sample is held at once before the grid starts or when its period is past (late), else it
     waits in the buffer for its period.
     """
-    base, at = HANDLE_COUNTS * handle, 10 * handle
+    base, at = HANDLE_COUNTS * handle, HANDLE_STRIDE * handle
     counts[base + RECEIVED] += 1
     finite = math.isfinite(stamp)
     for i in range(6):
@@ -85,22 +66,22 @@ def take_sample(settings, memory, counts, handle: int, stamp: float, wrench) -> 
         return NON_FINITE
     force = math.sqrt(wrench[0] * wrench[0] + wrench[1] * wrench[1] + wrench[2] * wrench[2])
     torque = math.sqrt(wrench[3] * wrench[3] + wrench[4] * wrench[4] + wrench[5] * wrench[5])
-    if not force <= settings[4] or not torque <= settings[5]:     # an overflow to inf is absurd too
+    if not force <= settings[MAX_FORCE] or not torque <= settings[MAX_TORQUE]:     # an overflow to inf is absurd too
         counts[base + ABSURD_COUNT] += 1
         return ABSURD
-    last = memory[at + 6]
+    last = memory[at + LAST_STAMP]
     if not math.isnan(last) and stamp < last:
-        memory[at + 8] += 1.0
-        if memory[at + 8] < settings[7]:
+        memory[at + OUT_OF_ORDER_RUN] += 1.0
+        if memory[at + OUT_OF_ORDER_RUN] < settings[RESYNC_AFTER]:
             counts[base + OUT_OF_ORDER_COUNT] += 1
             return OUT_OF_ORDER
         counts[base + RESYNCS] += 1
         _hold_waiting(memory, handle, math.inf)
-    elif not math.isnan(last) and settings[29] > 0.0:
-        counts[base + LOST] += max(0, int(np.rint((stamp - last) * settings[29])) - 1)
-    memory[at + 8] = 0.0
+    elif not math.isnan(last) and settings[INPUT_RATE_HZ] > 0.0:
+        counts[base + LOST] += max(0, int(np.rint((stamp - last) * settings[INPUT_RATE_HZ])) - 1)
+    memory[at + OUT_OF_ORDER_RUN] = 0.0
     counts[base + ACCEPTED_COUNT] += 1
-    memory[at + 6] = stamp
+    memory[at + LAST_STAMP] = stamp
     if math.isnan(memory[GRID_START]):
         _hold(settings, memory, handle, stamp, wrench)
         return ACCEPTED
@@ -111,69 +92,71 @@ def take_sample(settings, memory, counts, handle: int, stamp: float, wrench) -> 
         _hold(settings, memory, handle, stamp, wrench)
         return ACCEPTED
     buffer = BUFFER + BUFFER_STRIDE * handle
-    first, used = int(memory[buffer]), int(memory[buffer + 1])
-    newest = buffer + 2 + SLOT * ((first + used - 1) % BUFFER_SLOTS)
+    first, used = int(memory[buffer + FIRST_SLOT]), int(memory[buffer + SLOTS_USED])
+    newest = buffer + SLOTS + SLOT * ((first + used - 1) % BUFFER_SLOTS)
     if used == 0 or memory[newest] != period:
         if used == BUFFER_SLOTS:      # a stamp far ahead: the oldest waiting sample is held early
             counts[base + LATE] += 1
-            _hold_waiting(memory, handle, memory[buffer + 2 + SLOT * first])
-            first, used = int(memory[buffer]), int(memory[buffer + 1])
-        newest = buffer + 2 + SLOT * ((first + used) % BUFFER_SLOTS)
-        memory[buffer + 1] = used + 1
-    memory[newest] = period
-    memory[newest + 1] = stamp
-    rotate_into(settings[11:29], 9 * handle, wrench, memory, newest + 2)
+            _hold_waiting(memory, handle, memory[buffer + SLOTS + SLOT * first])
+            first, used = int(memory[buffer + FIRST_SLOT]), int(memory[buffer + SLOTS_USED])
+        newest = buffer + SLOTS + SLOT * ((first + used) % BUFFER_SLOTS)
+        memory[buffer + SLOTS_USED] = used + 1
+    memory[newest] = period                       # SLOT_PERIOD
+    memory[newest + SLOT_STAMP] = stamp
+    rotate_into(settings[MOUNTING:MOUNTING + 2 * ROTATION_SIZE], ROTATION_SIZE * handle, wrench, memory,
+                newest + SLOT_WRENCH)
     return ACCEPTED
 
 
 @kernel
 def _period_of(settings, memory, stamp: float) -> float:
     """The grid period (P, as in ``memory[PERIODS]``) whose interval (start + P·T, start + (P+1)·T] holds ``stamp``."""
-    return np.ceil((stamp - memory[GRID_START]) / settings[0] - BOUNDARY_TOLERANCE) - 1.0   # a float: any stamp
+    return np.ceil((stamp - memory[GRID_START]) / settings[PERIOD] - BOUNDARY_TOLERANCE) - 1.0   # a float: any stamp
 
 
 @kernel
 def newest(memory, handle: int) -> int:
     """Where in ``memory`` the wrench (frame 1) of the newest kept sample of ``handle`` is: waiting, else held."""
     buffer = BUFFER + BUFFER_STRIDE * handle
-    used = int(memory[buffer + 1])
+    used = int(memory[buffer + SLOTS_USED])
     if used == 0:
-        return 10 * handle
-    return buffer + 2 + SLOT * ((int(memory[buffer]) + used - 1) % BUFFER_SLOTS) + 2
+        return HANDLE_STRIDE * handle + HELD
+    return buffer + SLOTS + SLOT * ((int(memory[buffer + FIRST_SLOT]) + used - 1) % BUFFER_SLOTS) + SLOT_WRENCH
 
 
 @kernel
 def _hold(settings, memory, handle: int, stamp: float, wrench) -> None:
     """Hold ``wrench`` (load-cell axes) of ``handle`` from now on, stamped ``stamp``."""
-    rotate_into(settings[11:29], 9 * handle, wrench, memory, 10 * handle)
-    memory[10 * handle + 7] = stamp
+    rotate_into(settings[MOUNTING:MOUNTING + 2 * ROTATION_SIZE], ROTATION_SIZE * handle, wrench, memory,
+                HANDLE_STRIDE * handle + HELD)
+    memory[HANDLE_STRIDE * handle + HELD_STAMP] = stamp
 
 
 @kernel
 def _hold_waiting(memory, handle: int, up_to: float) -> None:
     """Hold the buffered samples of ``handle`` of the periods up to ``up_to`` in turn (the last one stays held)."""
-    buffer, at = BUFFER + BUFFER_STRIDE * handle, 10 * handle
-    first, used = int(memory[buffer]), int(memory[buffer + 1])
-    while used > 0 and memory[buffer + 2 + SLOT * first] <= up_to:
-        slot = buffer + 2 + SLOT * first
-        memory[at + 7] = memory[slot + 1]
-        for i in range(6):            # not a slice assignment: that compiles numba's error message (~4 s)
-            memory[at + i] = memory[slot + 2 + i]
+    buffer, at = BUFFER + BUFFER_STRIDE * handle, HANDLE_STRIDE * handle
+    first, used = int(memory[buffer + FIRST_SLOT]), int(memory[buffer + SLOTS_USED])
+    while used > 0 and memory[buffer + SLOTS + SLOT * first] <= up_to:     # its SLOT_PERIOD
+        slot = buffer + SLOTS + SLOT * first
+        memory[at + HELD_STAMP] = memory[slot + SLOT_STAMP]
+        for i in range(WRENCH_SIZE):  # not a slice assignment: that compiles numba's error message (~4 s)
+            memory[at + HELD + i] = memory[slot + SLOT_WRENCH + i]
         first = (first + 1) % BUFFER_SLOTS
         used -= 1
-    memory[buffer] = first
-    memory[buffer + 1] = used
+    memory[buffer + FIRST_SLOT] = first
+    memory[buffer + SLOTS_USED] = used
 
 
 @kernel
 def reset(p, settings, memory, state) -> None:
     """Initial pose at rest, caster trailing, into ``state``; forget held wrenches, stamps, buffers and the grid."""
-    pose = np.array((settings[8], settings[9], settings[10], math.pi))
+    pose = np.array((settings[INITIAL_POSE], settings[INITIAL_POSE + 1], settings[INITIAL_POSE + 2], math.pi))
     integrator.initial_packed(p, pose, 0.0, 0.0, state)
     memory[:] = 0.0
     for handle in range(2):
-        memory[10 * handle + 6] = math.nan
-        memory[10 * handle + 7] = math.nan
+        memory[HANDLE_STRIDE * handle + LAST_STAMP] = math.nan
+        memory[HANDLE_STRIDE * handle + HELD_STAMP] = math.nan
     memory[GRID_START] = math.nan
     memory[LAST_NOW] = math.nan
 
@@ -196,16 +179,16 @@ def clock(p, settings, memory, counts, state, now: float) -> tuple:
     if math.isnan(memory[GRID_START]):
         memory[GRID_START] = now
         for handle in range(2):
-            if math.isnan(memory[10 * handle + 7]):
-                memory[10 * handle + 7] = now
+            if math.isnan(memory[HANDLE_STRIDE * handle + HELD_STAMP]):
+                memory[HANDLE_STRIDE * handle + HELD_STAMP] = now
         return 0, time_reset
-    period = settings[0]
-    due = int(np.rint((now - settings[30] - memory[GRID_START]) / period)) - int(memory[PERIODS])
+    period = settings[PERIOD]
+    due = int(np.rint((now - settings[INPUT_DELAY] - memory[GRID_START]) / period)) - int(memory[PERIODS])
     if due <= 0:
         return 0, time_reset
     if due > 1:
         counts[OVERRUNS] += 1
-    catchup = int(settings[6])
+    catchup = int(settings[MAX_CATCHUP_TICKS])
     if due > catchup:
         counts[SKIPPED_PERIODS] += due - catchup
         memory[PERIODS] += due - catchup
@@ -227,17 +210,12 @@ def period(p, settings, memory, counts, state, used) -> tuple:
     memory[PERIODS] += 1.0
     stamp = grid_stamp(settings, memory)
     stale_left, stale_right = stale(settings, memory, stamp)
-    for i in range(6):
-        used[i] = 0.0 if stale_left else memory[i]
-        used[6 + i] = 0.0 if stale_right else memory[10 + i]
-    steps = 0
-    after = np.empty(integrator.STATE_SIZE)      # never step a state into itself: kernels may assume no aliasing
-    for _ in range(int(settings[2])):
-        if integrator.step_packed(p, state, used, settings[1], after) != integrator.OK:
-            counts[FAILED_STEPS] += 1
-            break
-        copy_into(state, after)
-        steps += 1
+    for i in range(WRENCH_SIZE):
+        used[i] = 0.0 if stale_left else memory[HELD + i]
+        used[RIGHT + i] = 0.0 if stale_right else memory[HANDLE_STRIDE + HELD + i]
+    steps = integrate(p, state, used, settings[DT], int(settings[SUBSTEPS]))
+    if steps < int(settings[SUBSTEPS]):
+        counts[FAILED_STEPS] += 1
     counts[STEPS] += steps
     return stamp, steps, stale_left, stale_right
 
@@ -246,10 +224,26 @@ def period(p, settings, memory, counts, state, used) -> tuple:
 def grid_stamp(settings, memory) -> float:
     """s: the end of the last period integrated or skipped (the model time of the state; the grid
     start before the first period)."""
-    return memory[GRID_START] + memory[PERIODS] * settings[0]
+    return memory[GRID_START] + memory[PERIODS] * settings[PERIOD]
 
 
 @kernel
 def stale(settings, memory, at: float) -> tuple:
     """(left, right) stale at time ``at`` (s): the held wrench stamped more than input_timeout before it."""
-    return at - memory[7] > settings[3], at - memory[17] > settings[3]
+    return (at - memory[HELD_STAMP] > settings[INPUT_TIMEOUT],
+            at - memory[HANDLE_STRIDE + HELD_STAMP] > settings[INPUT_TIMEOUT])
+
+
+@kernel
+def integrate(p, state, wrenches, dt: float, steps: int) -> int:
+    """Advance packed ``state`` in place by ``steps`` model steps of ``dt`` s under ``wrenches``
+    (WRENCHES_SIZE, frame 1); a step that fails keeps the state of before it and ends the run. Returns
+    the steps done: the stepping rule of a period, which identification re-runs on a bag's tick grid."""
+    done = 0
+    after = np.empty(STATE_SIZE)      # never step a state into itself: kernels may assume no aliasing
+    for _ in range(steps):
+        if integrator.step_packed(p, state, wrenches, dt, after) != integrator.OK:
+            break
+        copy_into(state, after)
+        done += 1
+    return done

@@ -39,14 +39,14 @@ import numpy as np
 
 from walker_dynamics.model import WalkerModel, WalkerState
 from walker_dynamics.model.frames import tick_values
-from walker_dynamics.model.integrator import STATE_SIZE
+from walker_dynamics.model.layout import STATE_SIZE
 
 from walker_dynamics.parameters import HANDLES, ParameterError, check_number
 
-from . import rules
+from . import layout, rules
 
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-MAX_INPUT_DELAY_PERIODS = rules.BUFFER_SLOTS - 4
+MAX_INPUT_DELAY_PERIODS = layout.BUFFER_SLOTS - 4
 """input_delay at most this many periods: the samples waiting for their period fit the rules' buffer."""
 ROTATION_TOLERANCE = 1e-6
 _ZERO_WRENCH = (0.0,) * 6
@@ -122,11 +122,18 @@ class RunnerConfig:
         return 1.0 / (self.rate_hz * self.substeps)
 
     def settings(self) -> np.ndarray:
-        """The settings array of the rule kernels (``rules.SETTINGS_SIZE``)."""
-        values = [self.period, self.dt, self.substeps, self.input_timeout, self.max_force, self.max_torque,
-                  self.max_catchup_ticks, self.resync_after, *self.initial_pose,
-                  *self.mounting['left'], *self.mounting['right'], self.input_rate_hz, self.input_delay]
-        return np.array(values, dtype=np.float64)
+        """The settings array of the rule kernels (``layout.SETTINGS_SIZE``)."""
+        out = np.empty(layout.SETTINGS_SIZE)
+        out[layout.PERIOD], out[layout.DT], out[layout.SUBSTEPS] = self.period, self.dt, self.substeps
+        out[layout.INPUT_TIMEOUT], out[layout.MAX_FORCE], out[layout.MAX_TORQUE] = (
+            self.input_timeout, self.max_force, self.max_torque)
+        out[layout.MAX_CATCHUP_TICKS], out[layout.RESYNC_AFTER] = self.max_catchup_ticks, self.resync_after
+        out[layout.INITIAL_POSE:layout.INITIAL_POSE + 3] = self.initial_pose
+        for h, handle in enumerate(HANDLES):
+            at = layout.MOUNTING + layout.ROTATION_SIZE * h
+            out[at:at + layout.ROTATION_SIZE] = self.mounting[handle]
+        out[layout.INPUT_RATE_HZ], out[layout.INPUT_DELAY] = self.input_rate_hz, self.input_delay
+        return out
 
 
 @dataclass
@@ -166,11 +173,11 @@ class RunnerCounters:
 
     @classmethod
     def of(cls, counts: Sequence[int]) -> 'RunnerCounters':
-        """The counters in a counts array of the rule kernels (``rules.COUNTS_SIZE``)."""
+        """The counters in a counts array of the rule kernels (``layout.COUNTS_SIZE``)."""
         values = [int(v) for v in counts]
-        size = rules.HANDLE_COUNTS
+        size = layout.HANDLE_COUNTS
         handles = {handle: HandleCounters(*values[size * h:size * (h + 1)]) for h, handle in enumerate(HANDLES)}
-        return cls(handles, *values[rules.TICKS:rules.FAILED_STEPS + 1])
+        return cls(handles, *values[layout.TICKS:layout.FAILED_STEPS + 1])
 
 
 @dataclass(frozen=True)
@@ -207,9 +214,9 @@ class ModelRunner:
         self.model = model
         self.config = config
         self._settings = config.settings()
-        self._memory = np.empty(rules.MEMORY_SIZE)
-        self._counts = np.zeros(rules.COUNTS_SIZE, dtype=np.int64)
-        self._used = np.zeros(12)
+        self._memory = np.empty(layout.MEMORY_SIZE)
+        self._counts = np.zeros(layout.COUNTS_SIZE, dtype=np.int64)
+        self._used = np.zeros(layout.WRENCHES_SIZE)
         self.reset()
         self.warm_up()
 
@@ -218,9 +225,9 @@ class ModelRunner:
         so that the first real tick does not pay for it; the runner's state is untouched."""
         memory, counts, packed = self._memory.copy(), self._counts.copy(), self._state.packed.copy()
         for now in (0.0, self.config.period + self.config.input_delay):
-            rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(6))
+            rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(layout.WRENCH_SIZE))
             rules.clock(self.model.constants, self._settings, memory, counts, packed, now)
-        rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(12))
+        rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(layout.WRENCHES_SIZE))
         rules.stale(self._settings, memory, rules.grid_stamp(self._settings, memory))
         self.model.constraint_residual(WalkerState(packed))
         tick_values(packed)
@@ -271,13 +278,13 @@ class ModelRunner:
         """The wrench of the newest sample ``handle`` kept, in frame-1 axes (N, N·m): held, or waiting
         for its period; staleness ignored."""
         at = rules.newest(self._memory, _HANDLE_INDEX[handle])
-        return self._memory[at:at + 6].copy()
+        return self._memory[at:at + layout.WRENCH_SIZE].copy()
 
     @property
     def used(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """The wrenches (left, right; frame 1, zero while stale) that the last period integrated."""
         used = self._used.tolist()
-        return tuple(used[:6]), tuple(used[6:])
+        return tuple(used[:layout.RIGHT]), tuple(used[layout.RIGHT:])
 
     def tick(self, now: float, limit: int | None = None) -> list[TickResult]:
         """Advance the model by every period due at ``now`` (s), see the module doc: one TickResult per
@@ -300,8 +307,7 @@ class ModelRunner:
             stamp, steps, stale_left, stale_right = rules.period(constants, settings, memory, counts, packed,
                                                                  self._used)
             self._state = WalkerState(packed)
-            used = self._used.tolist()
-            results.append(self._result(stamp, steps, (stale_left, stale_right), (tuple(used[:6]), tuple(used[6:])),
+            results.append(self._result(stamp, steps, (stale_left, stale_right), self.used,
                                         time_reset and not results, started))
             started = time.perf_counter()
         return results

@@ -9,10 +9,10 @@
 >>> round(float(state.qd[1]), 2) > 0                  # moving forward (frame-1 +y)
 True
 """
-from .contacts import Contact, Mode
+from .contacts import LIFTED_BIT, Contact, Mode
 from .linalg import SingularSystemError
 from .params import InvalidParameterError, WalkerParams
-from .walker import LIFTED_BIT, NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerState, slip_mode_byte
+from .walker import NonFiniteInputError, NonFiniteStateError, WalkerModel, WalkerState, slip_mode_byte
 
 __all__ = ['Contact', 'InvalidParameterError', 'LIFTED_BIT', 'Mode', 'NonFiniteInputError', 'NonFiniteStateError',
            'SingularSystemError', 'WalkerModel', 'WalkerParams', 'WalkerState', 'slip_mode_byte']

@@ -16,13 +16,32 @@ from __future__ import annotations
 from enum import IntEnum, IntFlag
 
 from .jit import kernel
+from .layout import NORMAL, STICKING
 
 
 class Mode(IntFlag):
-    """Which lateral constraints are broken: 0 = both rolling (document case 1), 3 = both sliding."""
+    """The bits of the /walker/slip_mode byte. REAR_SLIDING and CASTER_SLIDING: which lateral constraints
+    are broken (0 = both rolling, document case 1; 3 = both sliding); LIFTED: some N_i <= 0 (the
+    three-wheel model does not hold there); SLIDE_PREDICTED, LIFT_PREDICTED: the look-ahead's hold path
+    (or trend roll-out) slides an axle, lifts a wheel (``engine.lookahead``)."""
 
     REAR_SLIDING = 1
     CASTER_SLIDING = 2
+    LIFTED = 4
+    SLIDE_PREDICTED = 8
+    LIFT_PREDICTED = 16
+
+
+REAR_SLIDING_BIT = int(Mode.REAR_SLIDING)
+CASTER_SLIDING_BIT = int(Mode.CASTER_SLIDING)
+LIFTED_BIT = int(Mode.LIFTED)
+SLIDE_PREDICTED_BIT = int(Mode.SLIDE_PREDICTED)
+LIFT_PREDICTED_BIT = int(Mode.LIFT_PREDICTED)
+"""The bits of ``Mode`` as plain ints, for the kernels (numba reads module ints as constants)."""
+LATERAL_BITS = REAR_SLIDING_BIT | CASTER_SLIDING_BIT
+"""The bits of the lateral constraints that slide."""
+STATE_BITS = LATERAL_BITS | LIFTED_BIT
+"""The bits a state has by itself (``slip_mode_bits``); the others are the look-ahead's."""
 
 
 class Contact(IntEnum):
@@ -36,6 +55,21 @@ class Contact(IntEnum):
 
 
 ROLLING = (Contact.CASTER_ROLL, Contact.LEFT_ROLL, Contact.RIGHT_ROLL)
+REAR_LATERAL, CASTER_LATERAL = int(Contact.REAR_LATERAL), int(Contact.CASTER_LATERAL)
+"""``Contact`` indices as plain ints, for the kernels."""
+
+
+@kernel
+def slip_mode_bits(state) -> int:
+    """The ``Mode`` bits of a packed state (``layout``): REAR_SLIDING, CASTER_SLIDING, LIFTED."""
+    bits = 0
+    if state[STICKING + REAR_LATERAL] == 0.0:
+        bits |= REAR_SLIDING_BIT
+    if state[STICKING + CASTER_LATERAL] == 0.0:
+        bits |= CASTER_SLIDING_BIT
+    if min(state[NORMAL], min(state[NORMAL + 1], state[NORMAL + 2])) <= 0.0:
+        bits |= LIFTED_BIT
+    return bits
 
 
 @kernel

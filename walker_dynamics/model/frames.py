@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import math
 
-from .integrator import slip_mode_bits
+from .contacts import slip_mode_bits
 from .jit import kernel
+from .layout import FORCES, NORMAL, Q, QD, THETA_C
 
 TICK_VALUES = ('x', 'y', 'yaw', 'qz', 'qw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'theta_c_rate',
                'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'slip_mode')
@@ -35,10 +36,10 @@ def odometry_from_state(q, qd) -> tuple:
 @kernel
 def tick_values(packed) -> tuple:
     """The published numbers of a packed state, as named by TICK_VALUES (odom/base_link, REP 105)."""
-    x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(packed[0:4], packed[4:8])
+    x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(packed[Q:Q + 4], packed[QD:QD + 4])
     return (x, y, yaw, math.sin(yaw / 2.0), math.cos(yaw / 2.0), v_forward, v_left, yaw_rate,
-            packed[3], packed[7], packed[8], packed[9], packed[10], packed[11], packed[12],
-            float(slip_mode_bits(packed)))
+            packed[Q + THETA_C], packed[QD + THETA_C], packed[NORMAL], packed[NORMAL + 1], packed[NORMAL + 2],
+            packed[FORCES], packed[FORCES + 1], float(slip_mode_bits(packed)))
 
 
 @kernel

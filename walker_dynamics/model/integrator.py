@@ -21,7 +21,7 @@ Three checks make the step safe at every force the runner admits:
   step starts from there with the contacts settled anew.
 
 States cross the kernels as tuples: q, q̇ (4), normal forces (3), contact forces, sticking flags and
-friction directions (5 each, ordered as ``contacts.Contact``).
+friction directions (5 each, ordered as ``contacts.Contact``); packed into one array (``layout``) by ``pack``.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ import math
 
 from .contacts import limits, wheel_friction
 from .jit import kernel
+from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STICKING, SUBSTEPS
 from .linalg import columns5, constrained_solve, constrained_solve3, dot4, factor4, project_velocity
 from .terms import constants, equations, inertia_moments, loads, loads_at, transfer_columns
 
@@ -56,10 +57,6 @@ DET_MIN = 0.05
 planar state: the normal forces would amplify their own friction by 1/DET_MIN or more (it tips)."""
 MAX_SHORTENINGS = 6
 """secant steps at most towards a slip reversal inside one sub-step."""
-
-STATE_SIZE = 27
-"""Length of a packed state: q (0:4), q̇ (4:8), normal forces (8:11), contact forces (11:16),
-sticking flags as 0/1 (16:21), friction directions (21:26), sub-steps of the step that made it (26)."""
 
 _NONE5 = (False, False, False, False, False)
 _ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -546,7 +543,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
 
 @kernel
 def step_packed(p, state, wrenches, dt: float, out) -> int:
-    """One step of the packed ``state`` (STATE_SIZE) into ``out`` under wrenches (left 0:6, right 6:12).
+    """One step of the packed ``state`` (``layout.STATE_SIZE``) into ``out`` under wrenches (left 0:6, right 6:12).
 
     ``p`` is ``terms.Constants.array(params)``. Returns OK, BAD_INPUT or DIVERGED (``out`` untouched
     unless OK). ``out`` must not be ``state``: compiled array arguments do not alias.
@@ -570,15 +567,19 @@ def step_wrenches(p, state, left, right, dt: float, out) -> int:
         total += left[i]
     for i in range(6):
         total += right[i]
-    for i in range(8):
-        total += state[i]
+    for i in range(4):
+        total += state[Q + i]
+    for i in range(4):
+        total += state[QD + i]
     if not math.isfinite(total):          # NaN and ±Inf propagate through the sum (or it overflows)
         return BAD_INPUT
     c = constants(p)
-    q = (state[0], state[1], state[2], state[3])
-    qd = (state[4], state[5], state[6], state[7])
-    was_sticking = (state[16] != 0.0, state[17] != 0.0, state[18] != 0.0, state[19] != 0.0, state[20] != 0.0)
-    was_direction = (state[21], state[22], state[23], state[24], state[25])
+    q = (state[Q], state[Q + 1], state[Q + 2], state[Q + 3])
+    qd = (state[QD], state[QD + 1], state[QD + 2], state[QD + 3])
+    was_sticking = (state[STICKING] != 0.0, state[STICKING + 1] != 0.0, state[STICKING + 2] != 0.0,
+                    state[STICKING + 3] != 0.0, state[STICKING + 4] != 0.0)
+    was_direction = (state[DIRECTIONS], state[DIRECTIONS + 1], state[DIRECTIONS + 2], state[DIRECTIONS + 3],
+                     state[DIRECTIONS + 4])
     q, qd, normal, forces, sticking, directions, substeps = advance(c, q, qd, was_sticking, was_direction,
                                                                     left, right, dt)
     check = 0.0 if substeps > 0 else math.nan
@@ -589,36 +590,22 @@ def step_wrenches(p, state, left, right, dt: float, out) -> int:
     if not math.isfinite(check):
         return DIVERGED
     pack(q, qd, normal, forces, sticking, directions, out)
-    out[26] = substeps
+    out[SUBSTEPS] = substeps
     return OK
 
 
 @kernel
-def slip_mode_bits(state) -> int:
-    """The /walker/slip_mode byte of a packed state: bit 0 rear axle sliding, bit 1 caster sliding,
-    bit 2 a wheel lifted (some N_i <= 0)."""
-    bits = 0
-    if state[16] == 0.0:
-        bits |= 1
-    if state[17] == 0.0:
-        bits |= 2
-    if min(state[8], min(state[9], state[10])) <= 0.0:
-        bits |= 4
-    return bits
-
-
-@kernel
 def pack(q, qd, normal, forces, sticking, directions, out) -> None:
-    """Write a state into ``out`` (STATE_SIZE floats, the layout of step_packed)."""
+    """Write a state into ``out`` (STATE_SIZE floats, ``layout``; all but SUBSTEPS)."""
     for i in range(4):
-        out[i] = q[i]
-        out[4 + i] = qd[i]
+        out[Q + i] = q[i]
+        out[QD + i] = qd[i]
     for i in range(3):
-        out[8 + i] = normal[i]
+        out[NORMAL + i] = normal[i]
     for i in range(5):
-        out[11 + i] = forces[i]
-        out[16 + i] = 1.0 if sticking[i] else 0.0
-        out[21 + i] = directions[i]
+        out[FORCES + i] = forces[i]
+        out[STICKING + i] = 1.0 if sticking[i] else 0.0
+        out[DIRECTIONS + i] = directions[i]
 
 
 @kernel
@@ -637,18 +624,18 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     sticking, directions = candidates(c, _NONE5, _ZERO5, _NONE5, eq.rows, qd, limit)
     _, forces, normal, _ = solve_loaded(c, qd, eq, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)
-    out[26] = 0.0
+    out[SUBSTEPS] = 0.0
 
 
 @kernel
 def constraint_residual(p, state) -> float:
     """max |a_i·q̇| over the sticking contacts of a packed state, m/s (0 when none sticks)."""
     c = constants(p)
-    q = (state[0], state[1], state[2], state[3])
-    qd = (state[4], state[5], state[6], state[7])
+    q = (state[Q], state[Q + 1], state[Q + 2], state[Q + 3])
+    qd = (state[QD], state[QD + 1], state[QD + 2], state[QD + 3])
     rows = equations(c, q, qd).rows
     worst = 0.0
     for i in range(5):
-        if state[16 + i] != 0.0:
+        if state[STICKING + i] != 0.0:
             worst = max(worst, abs(dot4(rows[i], qd)))
     return worst

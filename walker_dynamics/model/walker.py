@@ -28,13 +28,14 @@ from typing import Sequence
 import numpy as np
 
 from . import contacts, integrator, linalg, terms
-from .contacts import Mode
+from .contacts import CASTER_LATERAL, LATERAL_BITS, LIFTED_BIT, REAR_LATERAL, Mode, slip_mode_bits
+from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS
 from .params import WalkerParams
 
-LIFTED_BIT = 4
-"""bit of the slip-mode byte that says a wheel has lifted (bits 0 and 1 are ``Mode``)."""
 _Q, _QD, _NORMAL, _FORCES, _STICKING, _DIRECTIONS = (
-    slice(0, 4), slice(4, 8), slice(8, 11), slice(11, 16), slice(16, 21), slice(21, 26))
+    slice(Q, Q + 4), slice(QD, QD + 4), slice(NORMAL, NORMAL + 3), slice(FORCES, FORCES + 5),
+    slice(STICKING, STICKING + 5), slice(DIRECTIONS, DIRECTIONS + 5))
+_LAMBDA = slice(FORCES + REAR_LATERAL, FORCES + CASTER_LATERAL + 1)
 
 
 class NonFiniteInputError(ValueError):
@@ -50,7 +51,7 @@ class WalkerState:
 
     ``lam``, ``contact_forces`` and ``normal_forces`` are those of the step that produced the state
     (evaluated at its start, or at the start of its last sub-step when the step split itself).
-    All arrays are read-only views of one packed buffer (``integrator.STATE_SIZE`` floats).
+    All arrays are read-only views of one packed buffer (``layout.STATE_SIZE`` floats).
     """
 
     __slots__ = ('packed',)
@@ -58,7 +59,7 @@ class WalkerState:
     def __init__(self, packed: np.ndarray):
         packed.setflags(write=False)          # (cheaper than packed.flags.writeable = False)
         self.packed = packed
-        """the packed state, the layout of ``integrator.STATE_SIZE``."""
+        """the packed state (``model.layout``)."""
 
     @property
     def q(self) -> np.ndarray:
@@ -73,12 +74,12 @@ class WalkerState:
     @property
     def mode(self) -> Mode:
         """which lateral constraints slide."""
-        return Mode(integrator.slip_mode_bits(self.packed) & ~LIFTED_BIT)
+        return Mode(slip_mode_bits(self.packed) & LATERAL_BITS)
 
     @property
     def lam(self) -> np.ndarray:
         """[λ1, λ2], N: lateral ground force on the rear axle along +x1 and on the caster along +y2."""
-        return self.packed[11:13]
+        return self.packed[_LAMBDA]
 
     @property
     def normal_forces(self) -> np.ndarray:
@@ -88,7 +89,7 @@ class WalkerState:
     @property
     def lifted(self) -> bool:
         """some wheel has N_i <= 0: the three-wheel model does not hold there (friction uses max(N, 0))."""
-        return bool(integrator.slip_mode_bits(self.packed) & LIFTED_BIT)
+        return bool(slip_mode_bits(self.packed) & LIFTED_BIT)
 
     @property
     def sticking(self) -> tuple[bool, ...]:
@@ -103,7 +104,7 @@ class WalkerState:
     @property
     def substeps(self) -> int:
         """sub-steps the step that made this state took (1: not split; 0: an initial state)."""
-        return int(self.packed[26])
+        return int(self.packed[SUBSTEPS])
 
     @property
     def contact_forces(self) -> np.ndarray:
@@ -116,8 +117,8 @@ class WalkerState:
 
 
 def slip_mode_byte(state: WalkerState) -> int:
-    """The /walker/slip_mode byte: bit 0 rear axle sliding, bit 1 caster sliding, bit 2 a wheel lifted."""
-    return int(integrator.slip_mode_bits(state.packed))
+    """The /walker/slip_mode byte of a state: its ``Mode`` bits REAR_SLIDING, CASTER_SLIDING, LIFTED."""
+    return int(slip_mode_bits(state.packed))
 
 
 class WalkerModel:
@@ -222,7 +223,7 @@ class WalkerModel:
         """
         q = _vec((x_w, y_w, theta_w, theta_c), 4, 'initial pose')
         speed, yaw_rate = _vec((speed, yaw_rate), 2, 'initial speed and yaw rate')
-        out = np.empty(integrator.STATE_SIZE)
+        out = np.empty(STATE_SIZE)
         integrator.initial_packed(self.constants, np.array(q), speed, yaw_rate, out)
         return WalkerState(out)
 
@@ -234,7 +235,7 @@ class WalkerModel:
             if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
                 raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
             dt = float(dt)
-        out = np.empty(integrator.STATE_SIZE)
+        out = np.empty(STATE_SIZE)
         status = integrator.step_pair(self.constants, state.packed, left, right, dt, out)
         if status == integrator.OK:
             return WalkerState(out)

@@ -21,10 +21,13 @@ import numpy as np
 from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
-from walker_dynamics.engine.lookahead import FIELDS, POSE_MODE, POSE_X, POSE_Y, Prediction
-from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.engine.lookahead import FIELDS, Prediction
+from walker_dynamics.model import WalkerParams
+from walker_dynamics.model.contacts import (
+    CASTER_SLIDING_BIT, LATERAL_BITS, LIFTED_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state
-from walker_dynamics.model.integrator import slip_mode_bits
+from walker_dynamics.model.layout import NORMAL, Q
 from walker_dynamics.nodes.messages import require_finite
 
 MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
@@ -168,10 +171,10 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     the handle forces (``wrenches``: left 0:3, right 6:9, frame 1, N) as arrows at the load cells, the
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
-    require_finite('marker state', state[0:11])
+    require_finite('marker state', state[Q:NORMAL + 3])
     require_finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
     require_finite('handle wrenches', wrenches)
-    q = state[0:4]
+    q = state[Q:Q + 4]
     half = params.L / 2.0
     caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
     contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
@@ -181,21 +184,21 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
                         (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
     for i, contact in enumerate(contacts):
-        sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
-        colour = MARKER_COLOURS['lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear')
+        sliding = bits & (CASTER_SLIDING_BIT if i == 0 else REAR_SLIDING_BIT)
+        colour = MARKER_COLOURS['lifted' if state[NORMAL + i] <= 0.0 else ('caster' if i == 0 else 'rear')
                                 if sliding else 'rolling']
         specs.append(MarkerSpec('wheels', i, Marker.SPHERE, contact, _line(0.08), colour))
-        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[8 + i]), 0.0))
+        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[NORMAL + i]), 0.0))
         specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
                                 (contact, top)))
-    for i, sign in enumerate((-1.0, 1.0)):
-        at = _point(q, sign * params.x_lc, params.y_lc, params.h)
-        fx, fy, fz = (float(v) for v in wrenches[6 * i:6 * i + 3])
+    for i, (sign, at) in enumerate(((-1.0, LEFT), (1.0, RIGHT))):
+        cell = _point(q, sign * params.x_lc, params.y_lc, params.h)
+        fx, fy, fz = (float(v) for v in wrenches[at:at + 3])
         tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
-        specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (at, tip)))
+        specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
     hold = tuple((x, y, 0.0) for x, y in prediction.hold_poses[:, POSE_X:POSE_Y + 1].tolist())
-    modes = tuple(_MODE_COLOURS[int(b) & 7] for b in prediction.hold_poses[:, POSE_MODE].tolist())
+    modes = tuple(_MODE_COLOURS[int(b) & STATE_BITS] for b in prediction.hold_poses[:, POSE_MODE].tolist())
     release = tuple((x, y, 0.0) for x, y in prediction.release_poses[:, POSE_X:POSE_Y + 1].tolist())
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
@@ -209,12 +212,11 @@ def mode_name(bits: int) -> str:
     """The MARKER_COLOURS key of a slip-mode byte."""
     if bits & LIFTED_BIT:
         return 'lifted'
-    lateral = bits & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
-    return {0: 'rolling', int(Mode.REAR_SLIDING): 'rear', int(Mode.CASTER_SLIDING): 'caster'}.get(lateral, 'both')
+    return {0: 'rolling', REAR_SLIDING_BIT: 'rear', CASTER_SLIDING_BIT: 'caster'}.get(bits & LATERAL_BITS, 'both')
 
 
-_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(8))
-"""RGB by the slip-mode bits 0–2 of a state (integrator.slip_mode_bits)."""
+_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(STATE_BITS + 1))
+"""RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
 
 
 def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:

@@ -7,9 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from walker_dynamics.engine.lookahead import LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT
-from walker_dynamics.model import Mode
-from walker_dynamics.nodes.messages import LIFTED_BIT
+from walker_dynamics.model.contacts import (
+    CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT)
 
 
 @dataclass(frozen=True)
@@ -51,7 +50,7 @@ def lookahead_summary(table: dict[str, np.ndarray]) -> str:
     t, mode = table['t'], table['slip_mode']
     leads = []
     for name, event, warning in (('lift', LIFTED_BIT, LIFT_PREDICTED_BIT),
-                                 ('rear slide', int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT)):
+                                 ('rear slide', REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT)):
         events = warnings_ahead(mode, event, warning)
         if events:
             if all(b >= 0 for _, b in events):
@@ -76,8 +75,8 @@ def summarize(table: dict[str, np.ndarray], period: float) -> Summary:
         displacement=float(math.hypot(x[-1] - x[0], y[-1] - y[0])),
         heading_change=float(table['yaw'][-1] - table['yaw'][0]),
         max_speed=float(np.max(np.hypot(table['v_forward'], table['v_left']))),
-        rear_sliding_time=float(np.count_nonzero(mode & int(Mode.REAR_SLIDING)) * period),
-        caster_sliding_time=float(np.count_nonzero(mode & int(Mode.CASTER_SLIDING)) * period),
+        rear_sliding_time=float(np.count_nonzero(mode & REAR_SLIDING_BIT) * period),
+        caster_sliding_time=float(np.count_nonzero(mode & CASTER_SLIDING_BIT) * period),
         lift_off_times=tuple(float(table['t'][i]) for i in onsets),
         min_normal=tuple(float(np.min(table[n])) for n in ('N1', 'N2', 'N3')),
     )

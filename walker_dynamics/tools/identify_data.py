@@ -22,9 +22,11 @@ import numpy as np
 
 from walker_dynamics.bags import BagReader, message_class
 from walker_dynamics.engine import RunnerConfig
-from walker_dynamics.engine import rules
-from walker_dynamics.engine.loop import INFO_STAMP, INFO_TIME_RESET, run_loop
+from walker_dynamics.engine.layout import ACCEPTED_COUNT, COUNTS_SIZE, HANDLE_COUNTS, INFO_STAMP, INFO_TIME_RESET
+from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel, WalkerParams
+from walker_dynamics.model.contacts import CASTER_LATERAL, REAR_LATERAL
+from walker_dynamics.model.layout import STICKING
 from walker_dynamics.tools.wrench_input import wrench_samples
 
 
@@ -184,8 +186,8 @@ def load_bag(path: str | Path, truth_topic: str, params: WalkerParams, runner: R
         truth = read_truth(reader, truth_topic)
         samples = wrench_samples(reader)
     loop = run_loop(WalkerModel(params), runner, *samples)
-    last = loop.counts[-1] if len(loop) else np.zeros(rules.COUNTS_SIZE, np.int64)
-    accepted = int(last[rules.ACCEPTED_COUNT] + last[6 + rules.ACCEPTED_COUNT])
+    last = loop.counts[-1] if len(loop) else np.zeros(COUNTS_SIZE, np.int64)
+    accepted = int(last[ACCEPTED_COUNT] + last[HANDLE_COUNTS + ACCEPTED_COUNT])
     if accepted < MIN_WRENCH_SAMPLES:
         raise IdentifyInputError(f'{path}: too few usable wrench samples ({accepted} of {len(samples[0])}, need '
                                  f'{MIN_WRENCH_SAMPLES}; non-finite and absurd ones are dropped)')
@@ -195,7 +197,7 @@ def load_bag(path: str | Path, truth_topic: str, params: WalkerParams, runner: R
     periods = np.concatenate(([0], np.rint(np.diff(stamps) / runner.period).astype(np.int64)))
     keep = np.flatnonzero((periods > 0) | (np.arange(len(periods)) == 0))
     t, steps, used = stamps[keep], periods[keep] * runner.substeps, np.ascontiguousarray(loop.used[keep])
-    slides = bool(np.any(loop.states[:, 16:18] == 0.0))
+    slides = bool(np.any(loop.states[:, STICKING + REAR_LATERAL:STICKING + CASTER_LATERAL + 1] == 0.0))
     segments = _segments(t, truth, params, segment_s)
     if sum(i1 - i0 for _, _, i0, i1, _ in segments) < MIN_TRUTH_SAMPLES:
         raise IdentifyInputError(f'{path}: too few truth samples overlap the wrenches (need {MIN_TRUTH_SAMPLES} in '

@@ -17,7 +17,8 @@ import numpy as np
 from walker_dynamics.engine.loop import tick_values_of
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.model.integrator import OK, STATE_SIZE, step_packed
+from walker_dynamics.model.integrator import OK, step_packed
+from walker_dynamics.model.layout import STATE_SIZE
 from walker_dynamics.tools.identify_data import BagData
 
 

@@ -8,9 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from walker_dynamics.engine.lookahead import (
-    FIELDS, POSE_X, POSE_Y, HorizonConfig, Prediction, Predictor, next_prediction)
-from walker_dynamics.engine.loop import INFO_STAMP, INFO_TIME_RESET
+from walker_dynamics.engine.layout import INFO_STAMP, INFO_TIME_RESET, POSE_X, POSE_Y
+from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.tools.ticks import Ticks

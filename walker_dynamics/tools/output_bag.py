@@ -17,8 +17,9 @@ from visualization_msgs.msg import MarkerArray
 from walker_dynamics.bags import BagWriter
 from walker_dynamics.bags.bulk import RawMessages
 from walker_dynamics.engine import RunnerCounters, TickResult
-from walker_dynamics.engine.loop import (
-    INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET, LoopResult)
+from walker_dynamics.engine.layout import (
+    INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET)
+from walker_dynamics.engine.loop import LoopResult
 from walker_dynamics.model import WalkerState
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.nodes.messages import (

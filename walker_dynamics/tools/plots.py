@@ -21,16 +21,16 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from walker_dynamics.engine.lookahead import LIFT_PREDICTED_BIT, SLIDE_PREDICTED_BIT  # noqa: E402
-from walker_dynamics.nodes.messages import LIFTED_BIT  # noqa: E402
-from walker_dynamics.model import Mode, WalkerParams  # noqa: E402
+from walker_dynamics.model import WalkerParams  # noqa: E402
+from walker_dynamics.model.contacts import (  # noqa: E402
+    CASTER_SLIDING_BIT, LATERAL_BITS, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT)
 from walker_dynamics.tools.events import lift_off_onsets, warnings_ahead  # noqa: E402
 
-MODE_COLOURS = {0: '#1f77b4', int(Mode.REAR_SLIDING): '#ff7f0e', int(Mode.CASTER_SLIDING): '#9467bd',
-                int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): '#d62728'}
-MODE_NAMES = {0: 'rolling', int(Mode.REAR_SLIDING): 'rear axle sliding',
-              int(Mode.CASTER_SLIDING): 'caster sliding',
-              int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING): 'both sliding'}
+MODE_COLOURS = {0: '#1f77b4', REAR_SLIDING_BIT: '#ff7f0e', CASTER_SLIDING_BIT: '#9467bd',
+                LATERAL_BITS: '#d62728'}
+MODE_NAMES = {0: 'rolling', REAR_SLIDING_BIT: 'rear axle sliding',
+              CASTER_SLIDING_BIT: 'caster sliding',
+              LATERAL_BITS: 'both sliding'}
 LIFT_COLOUR = '#e377c2'
 SLIDE_BAND = '#ffbb78'
 OUTSIDE = {'loc': 'upper left', 'bbox_to_anchor': (1.005, 1.0), 'borderaxespad': 0.0}
@@ -65,7 +65,7 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
     """The path of base_link in odom with heading arrows, caster track and footprints."""
     x, y, yaw, mode = table['x'], table['y'], table['yaw'], table['slip_mode'].astype(int)
     t = table['t']
-    lateral = mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
+    lateral = mode & LATERAL_BITS
     fig, ax = plt.subplots(figsize=(9, 7.5), dpi=110)
 
     caster_x, caster_y = _to_odom(table, *_caster_contact(table, params))
@@ -125,7 +125,7 @@ def _draw_lookahead(ax, table: dict[str, np.ndarray]) -> None:
                label=f'stop point if let go (every {STOP_EVERY:g} s)')
     for event, warning, name, marker, colour, offset in (
             (LIFTED_BIT, LIFT_PREDICTED_BIT, 'lift', '^', LIFT_COLOUR, (6, -12)),
-            (int(Mode.REAR_SLIDING), SLIDE_PREDICTED_BIT, 'slide', 'v', MODE_COLOURS[int(Mode.REAR_SLIDING)], (6, 6))):
+            (REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, 'slide', 'v', MODE_COLOURS[REAR_SLIDING_BIT], (6, 6))):
         annotated = -np.inf
         for n, (onset, first) in enumerate(warnings_ahead(table['slip_mode'], event, warning)):
             if first < 0:
@@ -193,7 +193,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 def plot_timeline(table: dict[str, np.ndarray], params: WalkerParams, path: Path, *, period: float) -> Path:
     """Handle forces, N1–N3, λ1/λ2 with ±μ_n·N, and the slip/lift bands over time."""
     t, mode = table['t'], table['slip_mode'].astype(int)
-    sliding = (mode & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)) != 0
+    sliding = (mode & LATERAL_BITS) != 0
     lifted = (mode & LIFTED_BIT) != 0
     fig, axes = plt.subplots(7, 1, figsize=(12.5, 14.5), dpi=100, sharex=True,
                              gridspec_kw={'height_ratios': [2.5, 2, 1.8, 3, 2.5, 2.5, 1.2]})
@@ -221,8 +221,8 @@ def plot_timeline(table: dict[str, np.ndarray], params: WalkerParams, path: Path
         ax.set_ylabel(f'{label.split()[0]} (N)')
         ax.legend(fontsize=8, **OUTSIDE)
 
-    bands = [(int(Mode.REAR_SLIDING), 'rear sliding', '#ff7f0e'),
-             (int(Mode.CASTER_SLIDING), 'caster sliding', '#9467bd'), (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR)]
+    bands = [(REAR_SLIDING_BIT, 'rear sliding', '#ff7f0e'),
+             (CASTER_SLIDING_BIT, 'caster sliding', '#9467bd'), (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR)]
     if 'lookahead_t' in table:
         bands += [(SLIDE_PREDICTED_BIT, 'slide predicted', SLIDE_BAND),
                   (LIFT_PREDICTED_BIT, 'lift predicted', '#f7b6d2')]

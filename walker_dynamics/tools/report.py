@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from walker_dynamics.model import Mode
+from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT
 from walker_dynamics.tools.events import summarize
 from walker_dynamics.tools.offline_run import OfflineResult
 
@@ -88,7 +88,7 @@ def row_of(bag: str, result: OfflineResult, start_ns: int) -> Row:
         bag=bag, start_time=datetime.fromtimestamp(start_ns / 1e9, timezone.utc).isoformat(timespec='milliseconds'),
         start_ns=int(start_ns), duration=s.duration, distance=s.distance, max_speed=s.max_speed,
         rear_sliding_time=s.rear_sliding_time, caster_sliding_time=s.caster_sliding_time,
-        rear_slides=_onsets(mode, int(Mode.REAR_SLIDING)), caster_slides=_onsets(mode, int(Mode.CASTER_SLIDING)),
+        rear_slides=_onsets(mode, REAR_SLIDING_BIT), caster_slides=_onsets(mode, CASTER_SLIDING_BIT),
         lift_offs=len(s.lift_off_times), min_n1=s.min_normal[0], min_n2=s.min_normal[1], min_n3=s.min_normal[2],
         stop_distance=float(np.max(table['stop_distance'])) if 'stop_distance' in table and len(mode) else math.nan,
         dropped_samples=sum(c.dropped for c in handles), late_samples=sum(c.out_of_order for c in handles),

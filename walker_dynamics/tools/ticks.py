@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from walker_dynamics.engine.loop import (
-    INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, LoopResult, tick_values_of)
+from walker_dynamics.engine.layout import INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS
+from walker_dynamics.engine.loop import LoopResult, tick_values_of
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.parameters import HANDLES
 
