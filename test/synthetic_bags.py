@@ -13,7 +13,7 @@ from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string
 from walker_dynamics.engine import HANDLES, RunnerConfig
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel, WalkerParams
-from walker_dynamics.model.frames import TICK_VALUES
+from walker_dynamics.model.frames import TICK_VALUES, yaw_quaternion
 from walker_dynamics.nodes.messages import WRENCH_TOPICS, OutputConfig, TickEncoder
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.ticks import Ticks
@@ -56,8 +56,7 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
     for name, sigma in (('x', noise.position), ('y', noise.position), ('yaw', noise.yaw), ('v_forward', noise.speed),
                         ('v_left', noise.speed), ('yaw_rate', noise.speed)):
         values[:, column[name]] += sigma * noise_rng.standard_normal(len(values))
-    values[:, column['qz']] = np.sin(values[:, column['yaw']] / 2.0)
-    values[:, column['qw']] = np.cos(values[:, column['yaw']] / 2.0)
+    values[:, [column['qz'], column['qw']]] = [yaw_quaternion(yaw) for yaw in values[:, column['yaw']].tolist()]
     sec, nanosec = np.divmod(ticks.stamp_ns[::every], 1_000_000_000)
     odometry = TickEncoder(OutputConfig()).encode_many(sec, nanosec, values)[0]
     messages = [(int(loop.clock_ns[row]), truth_topic, data) for row, data in zip(ticks.published[::every], odometry)]

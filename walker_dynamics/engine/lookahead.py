@@ -33,7 +33,7 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.contacts import (
     CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
-from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.frames import odometry_from_state, yaw_quaternion
 from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
@@ -297,8 +297,7 @@ def poses_of(states):
         x, y, yaw, _, _, _ = odometry_from_state(states[k, Q:Q + 4], states[k, QD:QD + 4])
         out[k, POSE_X] = x
         out[k, POSE_Y] = y
-        out[k, POSE_QZ] = math.sin(yaw / 2.0)
-        out[k, POSE_QW] = math.cos(yaw / 2.0)
+        out[k, POSE_QZ], out[k, POSE_QW] = yaw_quaternion(yaw)
         out[k, POSE_MODE] = slip_mode_bits(states[k])
     return out
 

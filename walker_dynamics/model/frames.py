@@ -1,9 +1,13 @@
-"""Frame 1 of the model versus REP 103/105, and the load cells' axes (the one place that maps between them).
+"""The geometry of the walker: frame 1 of the model versus REP 103/105, the load cells' axes, and the
+points of the walker (the one place that maps between them).
 
 Frame 1: x along the rear axle to the right, y forward, z up; global frame 0 with the same axes at
 θ_w = 0. REP 103 base_link: x forward, y left, z up. Hence odom (x, y, yaw) = (y_w, −x_w, θ_w): at
 θ_w the walker's forward axis (−sin θ_w, cos θ_w) in frame 0 is (cos θ_w, sin θ_w) in odom, so yaw
 is θ_w itself, counter-clockwise positive.
+
+The point kernels take sines and cosines, not angles, and use only + and ·: the same kernels work on
+scalars and, called from Python, elementwise on numpy arrays (the plots' columns).
 """
 from __future__ import annotations
 
@@ -20,6 +24,47 @@ normal and constraint forces under the names of the CSV columns."""
 
 
 @kernel
+def odom_from_frame0(x0: float, y0: float) -> tuple:
+    """odom (x, y) of the frame-0 point (x0, y0), m."""
+    return y0, -x0
+
+
+@kernel
+def frame0_from_odom(x: float, y: float) -> tuple:
+    """frame-0 (x0, y0) of the odom point (x, y), m (the inverse of ``odom_from_frame0``)."""
+    return -y, x
+
+
+@kernel
+def odom_point(x_w, y_w, sin_w, cos_w, a, b) -> tuple:
+    """odom (x, y) of the frame-1 point (a, b) (m) of a walker at (x_w, y_w) m, heading θ_w (its sine and
+    cosine)."""
+    return odom_from_frame0(x_w + cos_w * a - sin_w * b, y_w + sin_w * a + cos_w * b)
+
+
+@kernel
+def caster_contact(x_c, y_c, L_c, sin_c, cos_c) -> tuple:
+    """frame-1 (x, y) of the caster wheel's contact, m: the swivel hinge (x_c, y_c) + L_c·(sin θ_c, cos θ_c)
+    (θ_c = π trails behind the hinge)."""
+    return x_c + L_c * sin_c, y_c + L_c * cos_c
+
+
+@kernel
+def footprint(L, x_c, y_c, L_c, sin_c, cos_c) -> tuple:
+    """The walker's outline in frame 1, m: (caster contact, left rear wheel, right rear wheel, swivel hinge),
+    each (x, y); the rear axle joins the wheels, the frame joins them to the hinge, the caster arm the
+    hinge to the contact."""
+    half = L / 2.0
+    return caster_contact(x_c, y_c, L_c, sin_c, cos_c), (-half, 0.0), (half, 0.0), (x_c, y_c)
+
+
+@kernel
+def yaw_quaternion(yaw: float) -> tuple:
+    """(z, w) of the unit quaternion of a rotation by ``yaw`` rad about z."""
+    return math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+@kernel
 def odometry_from_state(q, qd) -> tuple:
     """(x, y, yaw, v_forward, v_left, yaw_rate) of base_link (rear-axle midpoint) in odom.
 
@@ -30,14 +75,16 @@ def odometry_from_state(q, qd) -> tuple:
     s, c = math.sin(th_w), math.cos(th_w)
     v_forward = -s * xd + c * yd      # along frame-1 +y
     v_right = c * xd + s * yd         # along frame-1 +x (lateral slip of the rear axle)
-    return y_w, -x_w, th_w, v_forward, -v_right, thd
+    x, y = odom_from_frame0(x_w, y_w)
+    return x, y, th_w, v_forward, -v_right, thd
 
 
 @kernel
 def tick_values(packed) -> tuple:
     """The published numbers of a packed state, as named by TICK_VALUES (odom/base_link, REP 105)."""
     x, y, yaw, v_forward, v_left, yaw_rate = odometry_from_state(packed[Q:Q + 4], packed[QD:QD + 4])
-    return (x, y, yaw, math.sin(yaw / 2.0), math.cos(yaw / 2.0), v_forward, v_left, yaw_rate,
+    qz, qw = yaw_quaternion(yaw)
+    return (x, y, yaw, qz, qw, v_forward, v_left, yaw_rate,
             packed[Q + THETA_C], packed[QD + THETA_C], packed[NORMAL], packed[NORMAL + 1], packed[NORMAL + 2],
             packed[FORCES], packed[FORCES + 1], float(slip_mode_bits(packed)))
 

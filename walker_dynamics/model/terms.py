@@ -6,7 +6,8 @@ tests; they agree with the document's eqs. 16 (M), 17 (C), 44/45 (A) and 47 (Q).
 float arithmetic on tuples, compiled by numba (``jit.kernel``): the hot path of the integrator.
 
 Geometry (frame 1, see NOTES.md): body-2 axes are frame-1 axes rotated by π/2 − θ_c; the caster
-wheel contact sits at hinge + L_c·(sin θ_c, cos θ_c), so θ_c = π trails behind the hinge.
+wheel contact sits at hinge + L_c·(sin θ_c, cos θ_c) (``frames.caster_contact``), so θ_c = π trails
+behind the hinge.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from .frames import caster_contact
 from .jit import kernel
 from .linalg import dot4
 from .params import WalkerParams
@@ -183,7 +185,7 @@ def loads_at(c: Constants, kinematics: tuple, left: Sequence[float], right: Sequ
     # weight·(COM x, y) = g·(m1·(u1, v1) + m2·(caster COM)), caster contact at (x_p, y_p).
     gx = g * (m1 * u1 + m2 * (xc + u2 * sc - v2 * cc))
     gy = g * (m1 * v1 + m2 * (yc + u2 * cc + v2 * sc))
-    x_p, y_p = xc + lc * sc, yc + lc * cc
+    x_p, y_p = caster_contact(xc, yc, lc, sc, cc)
     moment_x = yl * (fz1 + fz2) - h * fy + tx1 + tx2            # about the rear axle (frame-1 x)
     moment_y = h * fx + xl * (fz1 - fz2) + ty1 + ty2            # about frame-1 y through the origin
     n1 = (gy - moment_x) / y_p
@@ -240,7 +242,7 @@ def transfer_columns(c: Constants, kinematics: tuple) -> tuple:
     and about frame-1 y (moment_y) of ``inertia_moments``, 1/m. N1 carries moment_x over the caster
     contact's arm y_p; N2 − N3 the rest about frame-1 y (the balances of ``loads``); N1 + N2 + N3 stays."""
     sc, cc = kinematics[2], kinematics[3]
-    x_p, y_p = c.x_c + c.L_c * sc, c.y_c + c.L_c * cc
+    x_p, y_p = caster_contact(c.x_c, c.y_c, c.L_c, sc, cc)
     dn1 = -1.0 / y_p
     across = 1.0 / c.L                      # half of 2/L: N2 and N3 each take half of the change of N2 − N3
     return ((dn1, -0.5 * dn1 + across * x_p * dn1, -0.5 * dn1 - across * x_p * dn1), (0.0, -across, across))

@@ -24,16 +24,14 @@ from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string
 from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
 from walker_dynamics.model import WalkerParams
-from walker_dynamics.model.contacts import (
-    CASTER_SLIDING_BIT, LATERAL_BITS, LIFTED_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits)
-from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits
+from walker_dynamics.model.frames import footprint, odom_point
 from walker_dynamics.model.layout import NORMAL, Q
 from walker_dynamics.nodes.messages import require_finite
+from walker_dynamics.palette import MODE_COLOURS, mode_name
 
-MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
-                  'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
-                  'force': (0.1, 0.1, 0.1)}
-"""RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
+MARKER_COLOURS = {**MODE_COLOURS, 'force': (0.1, 0.1, 0.1)}
+"""RGB of the markers by contact mode (``palette``, as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
 LAYOUT_CACHE_SIZE = 16
@@ -175,10 +173,8 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     require_finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
     require_finite('handle wrenches', wrenches)
     q = state[Q:Q + 4]
-    half = params.L / 2.0
-    caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
-    contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
-    hinge = _point(q, params.x_c, params.y_c)
+    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(q[3]), math.cos(q[3]))
+    *contacts, hinge = (_point(q, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
     bits = slip_mode_bits(state)
     force = MARKER_COLOURS['force']
     specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
@@ -208,21 +204,13 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     return specs
 
 
-def mode_name(bits: int) -> str:
-    """The MARKER_COLOURS key of a slip-mode byte."""
-    if bits & LIFTED_BIT:
-        return 'lifted'
-    return {0: 'rolling', REAR_SLIDING_BIT: 'rear', CASTER_SLIDING_BIT: 'caster'}.get(bits & LATERAL_BITS, 'both')
-
-
 _MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(STATE_BITS + 1))
 """RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
 
 
 def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
-    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (frame 0 → odom by frames.odometry_from_state)."""
-    c, s = math.cos(q[2]), math.sin(q[2])
-    x, y = odometry_from_state((q[0] + c * a - s * b, q[1] + s * a + c * b, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))[0:2]
+    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (``frames.odom_point``)."""
+    x, y = odom_point(q[0], q[1], math.sin(q[2]), math.cos(q[2]), a, b)
     return float(x), float(y), float(z)
 
 

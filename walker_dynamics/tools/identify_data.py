@@ -5,7 +5,7 @@ The model is driven by each bag's recorded wrenches exactly as ``offline`` drive
 ``wrench_input.wrench_samples`` and run once through ``engine.loop.run_loop``, whose ticks give the grid of
 model steps and the wrenches each tick integrated (zero-order hold, drops, stale handles, mounting
 rotation). The physics of the runner's rules does not depend on the parameters, so that grid is fixed;
-the fit then re-runs the model steps (``integrator.step_packed``, the kernel of every step) on it.
+the fit then re-runs the model steps on it by the runner's own rule of a period (``rules.integrate``).
 
 Frames: the truth (nav_msgs/Odometry or geometry_msgs/PoseStamped, REP 105: odom x = y_w, y = −x_w,
 yaw = θ_w, twist in base_link) is aligned so that its first pose is the origin of the model's odom
@@ -26,6 +26,7 @@ from walker_dynamics.engine.layout import ACCEPTED_COUNT, COUNTS_SIZE, HANDLE_CO
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.contacts import CASTER_LATERAL, REAR_LATERAL
+from walker_dynamics.model.frames import frame0_from_odom
 from walker_dynamics.model.layout import STICKING
 from walker_dynamics.tools.wrench_input import wrench_samples
 
@@ -248,4 +249,4 @@ def start_state(truth: Truth, t0: float, params: WalkerParams) -> Optional[tuple
         truth.twist[before, 0] + truth.twist[before, 2] * params.x_c
     moving = np.flatnonzero(np.hypot(v_right, v_ahead) > TRAIL_SPEED)
     theta_c = math.atan2(-v_right[moving[-1]], -v_ahead[moving[-1]]) if len(moving) else math.pi
-    return (-y, x, yaw, theta_c, v_forward, yaw_rate)
+    return (*frame0_from_odom(x, y), yaw, theta_c, v_forward, yaw_rate)

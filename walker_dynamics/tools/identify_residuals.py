@@ -15,9 +15,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from walker_dynamics.engine.loop import tick_values_of
+from walker_dynamics.engine.rules import integrate
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.model.integrator import OK, step_packed
 from walker_dynamics.model.layout import STATE_SIZE
 from walker_dynamics.tools.identify_data import BagData
 
@@ -43,16 +43,11 @@ def segment_errors(model: WalkerModel, bag: BagData, segment: int, start: Option
     a, b, i0, i1, measured = bag.segments[segment]
     start = measured if start is None else start
     state = model.initial_state(*start).packed.copy()
-    after = np.empty(STATE_SIZE)
     states = np.empty((b - a + 1, STATE_SIZE))
     states[0] = state
     p, dt, used, steps = model.constants, bag.dt, bag.used, bag.steps
     for row in range(1, b - a + 1):
-        wrenches = used[a + row]
-        for _ in range(steps[a + row]):
-            if step_packed(p, state, wrenches, dt, after) != OK:
-                break                      # as the runner: keep the state, end the tick
-            state, after = after, state
+        integrate(p, state, used[a + row], dt, int(steps[a + row]))      # the runner's rule of a period
         states[row] = state
     values = tick_values_of(states)
     times = bag.t[a:b + 1]

@@ -24,17 +24,19 @@ from matplotlib.patches import Patch  # noqa: E402
 from walker_dynamics.model import WalkerParams  # noqa: E402
 from walker_dynamics.model.contacts import (  # noqa: E402
     CASTER_SLIDING_BIT, LATERAL_BITS, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT)
+from walker_dynamics.model.frames import footprint, odom_point  # noqa: E402
+from walker_dynamics.palette import MODE_COLOURS as PALETTE, mode_name  # noqa: E402
 from walker_dynamics.tools.events import lift_off_onsets, warnings_ahead  # noqa: E402
 
-MODE_COLOURS = {0: '#1f77b4', REAR_SLIDING_BIT: '#ff7f0e', CASTER_SLIDING_BIT: '#9467bd',
-                LATERAL_BITS: '#d62728'}
+MODE_COLOURS = {bits: PALETTE[mode_name(bits)] for bits in (0, REAR_SLIDING_BIT, CASTER_SLIDING_BIT, LATERAL_BITS)}
+"""RGB of the path by its lateral slip bits (``palette``, as the markers)."""
 MODE_NAMES = {0: 'rolling', REAR_SLIDING_BIT: 'rear axle sliding',
               CASTER_SLIDING_BIT: 'caster sliding',
               LATERAL_BITS: 'both sliding'}
-LIFT_COLOUR = '#e377c2'
+LIFT_COLOUR = PALETTE['lifted']
 SLIDE_BAND = '#ffbb78'
 OUTSIDE = {'loc': 'upper left', 'bbox_to_anchor': (1.005, 1.0), 'borderaxespad': 0.0}
-STOP_COLOUR = '#2ca02c'
+STOP_COLOUR = PALETTE['stop']
 STOP_EVERY = 0.5
 """s between two stop points drawn on the trajectory."""
 
@@ -46,19 +48,17 @@ def plot_all(table: dict[str, np.ndarray], params: WalkerParams, out_dir: str | 
             plot_timeline(table, params, out / 'timeline.png', period=period)]
 
 
-def _to_odom(table: dict[str, np.ndarray], x1, y1) -> tuple[np.ndarray, np.ndarray]:
-    """Odom (x, y) in m of the frame-1 point (x1, y1) in m (a constant, or one per row) for every row
-    (frame 0 → odom: (y0, −x0))."""
-    c, s = np.cos(table['theta_w']), np.sin(table['theta_w'])
-    x0 = table['x_w'] + c * x1 - s * y1
-    y0 = table['y_w'] + s * x1 + c * y1
-    return y0, -x0
+def _to_odom(table: dict[str, np.ndarray], point) -> tuple[np.ndarray, np.ndarray]:
+    """Odom (x, y) in m of the frame-1 ``point`` (x1, y1) in m (constants, or one per row) for every row."""
+    theta = table['theta_w']
+    a, b = (np.broadcast_to(value, theta.shape).astype(float) for value in point)
+    return odom_point(table['x_w'], table['y_w'], np.sin(theta), np.cos(theta), a, b)
 
 
-def _caster_contact(table: dict[str, np.ndarray], params) -> tuple[np.ndarray, np.ndarray]:
-    """Frame-1 caster contact: hinge (x_c, y_c) + L_c·(sin θ_c, cos θ_c)."""
-    return (params.x_c + params.L_c * np.sin(table['theta_c']),
-            params.y_c + params.L_c * np.cos(table['theta_c']))
+def _outline(table: dict[str, np.ndarray], params) -> tuple:
+    """``frames.footprint`` of every row: frame-1 caster contact, left and right rear wheel, hinge (m)."""
+    theta_c = table['theta_c']
+    return footprint(params.L, params.x_c, params.y_c, params.L_c, np.sin(theta_c), np.cos(theta_c))
 
 
 def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Path) -> Path:
@@ -68,7 +68,7 @@ def plot_trajectory(table: dict[str, np.ndarray], params: WalkerParams, path: Pa
     lateral = mode & LATERAL_BITS
     fig, ax = plt.subplots(figsize=(9, 7.5), dpi=110)
 
-    caster_x, caster_y = _to_odom(table, *_caster_contact(table, params))
+    caster_x, caster_y = _to_odom(table, _outline(table, params)[0])
     ax.plot(caster_x, caster_y, color='0.55', lw=0.9, ls='--', label='caster wheel track', zorder=1)
 
     points = np.column_stack((x, y))
@@ -149,16 +149,12 @@ def _evenly_along_path(x: np.ndarray, y: np.ndarray, count: int) -> np.ndarray:
 def _draw_footprint(ax, table: dict[str, np.ndarray], params, i: int) -> None:
     """Rear axle with its wheels, frame to the caster hinge and the caster arm at row ``i``."""
     row = {k: table[k][i:i + 1] for k in ('x_w', 'y_w', 'theta_w', 'theta_c')}
-    half = params.L / 2.0
-    corners = [(-half, 0.0), (half, 0.0), (params.x_c, params.y_c), (-half, 0.0)]
-    xs, ys = zip(*(_to_odom(row, px, py) for px, py in corners))
+    caster, left, right, hinge = (_to_odom(row, point) for point in _outline(row, params))
+    xs, ys = zip(left, right, hinge, left)
     ax.plot(np.concatenate(xs), np.concatenate(ys), color='0.3', lw=1.0, zorder=2)
-    for side in (-half, half):
-        wx, wy = _to_odom(row, side, 0.0)
+    for wx, wy in (left, right):
         ax.plot(wx, wy, 'o', color='0.2', ms=4, zorder=2)
-    cx1, cy1 = _caster_contact(row, params)
-    hx, hy = _to_odom(row, params.x_c, params.y_c)
-    kx, ky = _to_odom(row, float(cx1[0]), float(cy1[0]))
+    (hx, hy), (kx, ky) = hinge, caster
     ax.plot([hx[0], kx[0]], [hy[0], ky[0]], color='0.2', lw=1.6, zorder=2)
     ax.plot(kx, ky, 'o', color='0.2', ms=3, zorder=2)
 
@@ -221,8 +217,8 @@ def plot_timeline(table: dict[str, np.ndarray], params: WalkerParams, path: Path
         ax.set_ylabel(f'{label.split()[0]} (N)')
         ax.legend(fontsize=8, **OUTSIDE)
 
-    bands = [(REAR_SLIDING_BIT, 'rear sliding', '#ff7f0e'),
-             (CASTER_SLIDING_BIT, 'caster sliding', '#9467bd'), (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR)]
+    bands = [(REAR_SLIDING_BIT, 'rear sliding', PALETTE['rear']),
+             (CASTER_SLIDING_BIT, 'caster sliding', PALETTE['caster']), (LIFTED_BIT, 'wheel lifted', LIFT_COLOUR)]
     if 'lookahead_t' in table:
         bands += [(SLIDE_PREDICTED_BIT, 'slide predicted', SLIDE_BAND),
                   (LIFT_PREDICTED_BIT, 'lift predicted', '#f7b6d2')]
