@@ -1,5 +1,5 @@
 """The load transfer solved exactly (issue 18): N is affine in q̈ (the d'Alembert forces at the COM heights)
-and q̈ affine in N (the friction limits); ``integrator.transfer_solve`` solves both together, with an
+and q̈ affine in N (the friction limits); ``contact_solve.transfer_solve`` solves both together, with an
 active set of the wheels on the ground, instead of iterating between them (which ran away where the
 friction fed back on its own normal force faster than it was damped)."""
 from __future__ import annotations
@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from walker_dynamics.model import (Mode, NonFiniteStateError, WalkerModel, WalkerParams, WalkerState, contacts,
-                                   integrator, terms)
+from walker_dynamics.model import (Mode, NonFiniteStateError, WalkerModel, WalkerParams, WalkerState, contact_solve,
+                                   contacts, linalg, terms)
 from walker_dynamics.model.layout import DIRECTIONS, Q, QD, STATE_SIZE, STICKING
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
@@ -145,7 +145,7 @@ def check(p, q, qd, left, right, mode) -> tuple:
     limit = contacts.limits(p.mu, p.mu_n, tuple(normal))
     for i in range(5):
         if not sticking[i]:
-            assert forces[i] == pytest.approx(-limit[i] * integrator.sign(np.dot(t.rows[i], qd)), abs=1e-9)
+            assert forces[i] == pytest.approx(-limit[i] * linalg.sign(np.dot(t.rows[i], qd)), abs=1e-9)
     # the equations of motion with those forces, and the sticking constraints
     load = terms.loads(terms.Constants.of(p), tuple(q), tuple(left), tuple(right))
     applied = np.array(load.handle) - [0, 0, 0, p.k * qd[3]] + np.array(t.rows).T @ forces
@@ -201,7 +201,7 @@ def test_a_step_from_the_issues_state_stays_bounded_and_reports_the_lift():
     packed[Q:Q + 4], packed[QD:QD + 4] = ISSUE_STATE['q'], ISSUE_STATE['qd']
     packed[STICKING + contacts.CASTER_LATERAL] = 1.0          # the caster rolls, the rear axle slides
     t = terms.equations(terms.Constants.of(p), tuple(ISSUE_STATE['q']), tuple(ISSUE_STATE['qd']))
-    packed[DIRECTIONS:DIRECTIONS + 5] = [-integrator.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
+    packed[DIRECTIONS:DIRECTIONS + 5] = [-linalg.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
     after = model.step(WalkerState(packed), ISSUE_STATE['left'], ISSUE_STATE['right'], 0.0025)
     assert after.lifted and np.max(np.abs(after.normal_forces)) < 300.0
     # (θ̇_c is the caster's rolling constraint's, 17 rad/s: the step starts by projecting q̇ onto it)
@@ -216,11 +216,12 @@ def fixed_point(p, q, qd, left, right, mode, tolerance=1e-10, rounds=500):
     t, load = terms.equations(c, q, qd), terms.loads(c, q, tuple(left), tuple(right))
     kinematics = terms.com_kinematics(c, q, qd)
     sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-    directions = tuple(-integrator.sign(np.dot(row, qd)) for row in t.rows)
+    directions = tuple(-linalg.sign(np.dot(row, qd)) for row in t.rows)
     normal = load.normal
     for _ in range(rounds):
         limit = contacts.limits(c.mu, c.mu_n, normal)
-        qdd, forces = integrator.solve(c, t, load.handle, qd, sticking, integrator.slip_forces_of(limit, directions))
+        slipping = contact_solve.slip_forces_of(limit, directions)
+        qdd, forces = contact_solve.solve(c, t, load.handle, qd, sticking, slipping)
         moved = terms.transferred(c, kinematics, qdd, load.normal)
         if max(abs(a - b) for a, b in zip(moved, normal)) <= tolerance:
             return np.array(qdd), np.array(forces), np.array(moved)

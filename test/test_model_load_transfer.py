@@ -70,7 +70,7 @@ def test_forces_and_tipping_moments_vanish_with_the_inertia_forces_at_random_sta
 def test_the_balance_holds_at_a_steps_own_accelerations():
     """Normal forces and accelerations depend on each other through the friction limits (here a sideways
     slide on a slippery floor): a step's normal forces are those of its own start accelerations, to
-    1e-6 N (the fixed point of integrator.solve_loaded). ``accelerations`` gives the same start
+    1e-6 N (the fixed point of contact_solve.solve_loaded). ``accelerations`` gives the same start
     accelerations while the contacts do not switch."""
     model = WalkerModel(shipped_params(mu_n=0.15))
     state = model.initial_state(speed=1.0, yaw_rate=0.5)

@@ -1,6 +1,6 @@
 """Look-ahead: the model run forward from the current state, as one compiled call (ROS-free).
 
-Two roll-outs from a packed state (``integrator.STATE_SIZE``), with the model's own contact rules
+Two roll-outs from a packed state (``model.layout``), with the model's own contact rules
 (``integrator.step_packed``) at a fixed step ``dt``:
 
 - **hold**: the wrenches the next tick would integrate (left 0:6, right 6:12, frame 1, N and N·m),

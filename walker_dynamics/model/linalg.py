@@ -1,4 +1,5 @@
-"""Small dense linear algebra in plain floats for the 4-coordinate KKT systems of the walker (kernels).
+"""Small dense linear algebra in plain floats for the 4-coordinate KKT systems of the walker (kernels),
+and the tuple helpers of the kernels (``sign``, ``with_item``, the rank test ``spans_all_coordinates``).
 
 The mass matrix is 4×4 and at most five contact rows are active, so everything is unrolled on tuples
 (no allocation in the compiled code). Contact rows come as the five rows of ``terms.Terms.rows`` with
@@ -16,7 +17,10 @@ from .jit import kernel
 
 NAN = math.nan
 _NAN10 = (NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN)
-_ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
+ZERO4 = (0.0, 0.0, 0.0, 0.0)
+ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
+NONE5 = (False, False, False, False, False)
+"""Zero 4- and 5-tuples of floats, a 5-tuple of False: the empty vectors and masks of the kernels."""
 
 
 class SingularSystemError(ArithmeticError):
@@ -109,12 +113,12 @@ def constrained_solve3(mass_factor, columns, rhs, b1, b2, rows, active, targets,
     k, first, second = _first_two_active(active)
     if k > 2:
         x, f = constrained_solve(mass_factor, columns, rhs, rows, active, targets, regularization)
-        y1, g1 = constrained_solve(mass_factor, columns, b1, rows, active, _ZERO5, regularization)
-        y2, g2 = constrained_solve(mass_factor, columns, b2, rows, active, _ZERO5, regularization)
+        y1, g1 = constrained_solve(mass_factor, columns, b1, rows, active, ZERO5, regularization)
+        y2, g2 = constrained_solve(mass_factor, columns, b2, rows, active, ZERO5, regularization)
         return x, f, y1, g1, y2, g2
     x, y1, y2 = solve4(mass_factor, rhs), solve4(mass_factor, b1), solve4(mass_factor, b2)
     if k == 0:
-        return x, _ZERO5, y1, _ZERO5, y2, _ZERO5
+        return x, ZERO5, y1, ZERO5, y2, ZERO5
     if k == 1:
         r0, c0 = rows[first], columns[first]
         s00 = dot4(r0, c0)
@@ -264,3 +268,51 @@ def _cholesky_solve(a, b, x, n: int) -> bool:
             s -= low[k, i] * x[k]
         x[i] = s / low[i, i]
     return True
+
+
+@kernel
+def sign(value: float) -> float:
+    """+1, −1 or 0."""
+    return 1.0 if value > 0.0 else (-1.0 if value < 0.0 else 0.0)
+
+
+@kernel
+def with_item(values, i: int, value):
+    """The 5-tuple ``values`` with item i replaced by ``value``."""
+    return (value if i == 0 else values[0], value if i == 1 else values[1], value if i == 2 else values[2],
+            value if i == 3 else values[3], value if i == 4 else values[4])
+
+
+@kernel
+def spans_all_coordinates(rows, active, tolerance: float = 1e-9) -> bool:
+    """True when the active rows (contact constraints) have rank 4, i.e. they forbid every motion."""
+    count = 0
+    for i in range(5):
+        if active[i]:
+            count += 1
+    if count < 4:
+        return False
+    b0 = b1 = b2 = b3 = ZERO4
+    rank = 0
+    for i in range(5):
+        if not active[i]:
+            continue
+        v = rows[i]
+        scale = math.sqrt(dot4(v, v))
+        for j in range(rank):
+            b = b0 if j == 0 else (b1 if j == 1 else (b2 if j == 2 else b3))
+            d = dot4(v, b)
+            v = (v[0] - d * b[0], v[1] - d * b[1], v[2] - d * b[2], v[3] - d * b[3])
+        norm = math.sqrt(dot4(v, v))
+        if norm > tolerance * scale:
+            unit = (v[0] / norm, v[1] / norm, v[2] / norm, v[3] / norm)
+            if rank == 0:
+                b0 = unit
+            elif rank == 1:
+                b1 = unit
+            elif rank == 2:
+                b2 = unit
+            else:
+                b3 = unit
+            rank += 1
+    return rank == 4

@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import contacts, integrator, linalg, terms
+from . import contact_solve, contacts, integrator, linalg, terms
 from .contacts import CASTER_LATERAL, LATERAL_BITS, LIFTED_BIT, REAR_LATERAL, Mode, slip_mode_bits
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS
 from .params import WalkerParams
@@ -171,8 +171,8 @@ class WalkerModel:
         loads = self._loads(q, wrench_left, wrench_right)
         eq = terms.equations(self._c, q, qd)
         limit = contacts.limits(self.params.mu, self.params.mu_n, loads.normal)
-        forces = [0.0, 0.0] + [-limit[i] * integrator.sign(linalg.dot4(eq.rows[i], qd)) for i in contacts.ROLLING]
-        return np.array(integrator.applied(self._c, eq, loads.handle, qd, (False,) * 5, tuple(forces)))
+        forces = [0.0, 0.0] + [-limit[i] * linalg.sign(linalg.dot4(eq.rows[i], qd)) for i in contacts.ROLLING]
+        return np.array(contact_solve.applied(self._c, eq, loads.handle, qd, (False,) * 5, tuple(forces)))
 
     def accelerations(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float], mode: Mode = Mode(0)) -> tuple[np.ndarray, np.ndarray]:
@@ -190,14 +190,14 @@ class WalkerModel:
                                                                                        np.ndarray, bool]:
         """(q̈, the five contact forces (N), [N1, N2, N3] (N), planar) of ``accelerations``: N and q̈ solved
         together (load transfer). ``planar`` False: no consistent planar state exists (the walker tips;
-        the wheel that lifts reports N = 0, ``integrator.transfer_solve``)."""
+        the wheel that lifts reports N = 0, ``contact_solve.transfer_solve``)."""
         q, qd = _vec(q, 4, 'q'), _vec(qd, 4, 'qd')
         loads = self._loads(q, wrench_left, wrench_right)
         eq = terms.equations(self._c, q, qd)
         mode = Mode(mode)
         sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-        directions = tuple(-integrator.sign(linalg.dot4(row, qd)) for row in eq.rows)
-        qdd, forces, normal, planar = integrator.loaded(self._c, qd, eq, loads, sticking, directions)
+        directions = tuple(-linalg.sign(linalg.dot4(row, qd)) for row in eq.rows)
+        qdd, forces, normal, planar = contact_solve.loaded(self._c, qd, eq, loads, sticking, directions)
         if not math.isfinite(sum(qdd) + sum(forces)):
             raise linalg.SingularSystemError(f'the KKT system at q={q}, qd={qd} is singular')
         return np.array(qdd), np.array(forces), np.array(normal), bool(planar)
