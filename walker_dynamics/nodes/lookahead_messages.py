@@ -21,7 +21,7 @@ import numpy as np
 from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
-from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
 from walker_dynamics.model import WalkerParams
 from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits
@@ -76,12 +76,12 @@ class LookaheadEncoder:
     def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> bytes:
         """nav_msgs/Path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``,
         each pose stamped with its future time."""
-        require_finite('predicted path', [*poses[:, 0:4].ravel().tolist(), *times.tolist()])
+        require_finite('predicted path', [*poses[:, POSE_X:POSE_QW + 1].ravel().tolist(), *times.tolist()])
         count = len(poses)
         layout = self._layout(('path', count), lambda: self._path_layout(count))
         frame = self._frame
         args = [LITTLE_ENDIAN_HEADER, *stamp_parts(stamp_s), *frame, count]
-        for (x, y, qz, qw), t in zip(poses[:, 0:4].tolist(), times.tolist()):
+        for (x, y, qz, qw), t in zip(poses[:, POSE_X:POSE_QW + 1].tolist(), times.tolist()):
             args += (*stamp_parts(stamp_s + t), *frame, x, y, 0.0, 0.0, 0.0, qz, qw)
         return layout.pack(*args)
 
@@ -170,7 +170,8 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
     require_finite('marker state', state[Q:NORMAL + 3])
-    require_finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
+    require_finite('marker paths', [*prediction.hold_poses[:, POSE_X:POSE_Y + 1].ravel(),
+                                    *prediction.release_poses[:, POSE_X:POSE_Y + 1].ravel()])
     require_finite('handle wrenches', wrenches)
     q = state[Q:Q + 4]
     outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(q[3]), math.cos(q[3]))

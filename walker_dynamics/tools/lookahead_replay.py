@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from walker_dynamics.engine.layout import INFO_STAMP, INFO_TIME_RESET, POSE_X, POSE_Y
+from walker_dynamics.engine.layout import INFO_STAMP, INFO_TIME_RESET, LEFT, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
@@ -69,8 +69,8 @@ def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lo
         stamp = loop.info[k, INFO_STAMP]
         if stamp >= due:
             due = next_prediction(stamp, horizon.period)
-            prediction = predictor.predict(model.constants, loop.states[k], loop.used[k, 0:6], loop.used[k, 6:12],
-                                           stamp)
+            used = loop.used[k]
+            prediction = predictor.predict(model.constants, loop.states[k], used[LEFT:RIGHT], used[RIGHT:], stamp)
             bits = prediction.warning_bits
             rows.append(row)
             predictions.append(prediction)

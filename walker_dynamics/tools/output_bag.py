@@ -18,7 +18,7 @@ from walker_dynamics.bags import BagWriter
 from walker_dynamics.bags.bulk import RawMessages
 from walker_dynamics.engine import RunnerCounters, TickResult
 from walker_dynamics.engine.layout import (
-    INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET)
+    INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET, LEFT, RIGHT)
 from walker_dynamics.engine.loop import LoopResult
 from walker_dynamics.model import WalkerState
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
@@ -120,6 +120,6 @@ def _tick_result(loop: LoopResult, k: int, step_time: float, residual: float) ->
     info = loop.info[k]
     return TickResult(stamp=float(info[INFO_STAMP]), state=WalkerState(loop.states[k].copy()),
                       steps=int(info[INFO_STEPS]), stale=(bool(info[INFO_STALE_LEFT]), bool(info[INFO_STALE_RIGHT])),
-                      used=(tuple(loop.used[k, 0:6].tolist()), tuple(loop.used[k, 6:12].tolist())),
+                      used=(tuple(loop.used[k, LEFT:RIGHT].tolist()), tuple(loop.used[k, RIGHT:].tolist())),
                       time_reset=bool(info[INFO_TIME_RESET]), counters=RunnerCounters.of(loop.counts[k]),
                       constraint_residual=float(residual), step_time=step_time)

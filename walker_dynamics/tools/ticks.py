@@ -7,17 +7,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from walker_dynamics.engine.layout import INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS
+from walker_dynamics.model.layout import Q, THETA_W, X_W, Y_W
 from walker_dynamics.engine.loop import LoopResult, tick_values_of
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.parameters import HANDLES
 
 
+WRENCH_COLUMNS = tuple(f'{h}_{c}' for h in HANDLES for c in ('Fx', 'Fy', 'Fz', 'Tx', 'Ty', 'Tz'))
+"""The columns of the wrenches a tick integrated, in the order of ``engine.layout`` (left, right; frame 1)."""
 COLUMNS = (
     't', 'stamp_ns',
     'x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate',           # odom / base_link (REP 105)
     'x_w', 'y_w', 'theta_w', 'theta_c', 'theta_c_rate',           # model coordinates (frame 0)
     'N1', 'N2', 'N3', 'lambda1', 'lambda2', 'slip_mode',
-    *(f'{h}_{c}' for h in HANDLES for c in ('Fx', 'Fy', 'Fz', 'Tx', 'Ty', 'Tz')),  # frame 1, as used
+    *WRENCH_COLUMNS,                                               # frame 1, as used
     'stale_left', 'stale_right',
 )
 """CSV columns, one row per published tick: t in s from the first message, stamp_ns the message
@@ -58,13 +61,13 @@ class Ticks:
         table = {'t': (self.stamp_ns - t0) / 1e9, 'stamp_ns': self.stamp_ns}
         for name in ('x', 'y', 'yaw', 'v_forward', 'v_left', 'yaw_rate'):
             table[name] = columns[name]
-        for index, name in enumerate(('x_w', 'y_w', 'theta_w')):
-            table[name] = loop.states[rows, index]
+        for index, name in ((X_W, 'x_w'), (Y_W, 'y_w'), (THETA_W, 'theta_w')):
+            table[name] = loop.states[rows, Q + index]
         table['theta_c'], table['theta_c_rate'] = columns['theta_c'], columns['theta_c_rate']
         for name in ('N1', 'N2', 'N3', 'lambda1', 'lambda2'):
             table[name] = columns[name]
         table['slip_mode'] = columns['slip_mode'].astype(np.int64)
-        for index, name in enumerate(COLUMNS[19:31]):
+        for index, name in enumerate(WRENCH_COLUMNS):
             table[name] = loop.used[rows, index]
         table['stale_left'] = loop.info[rows, INFO_STALE_LEFT].astype(np.int64)
         table['stale_right'] = loop.info[rows, INFO_STALE_RIGHT].astype(np.int64)
