@@ -21,16 +21,17 @@ import numpy as np
 from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
-from walker_dynamics.engine.lookahead import FIELDS, POSE_MODE, POSE_X, POSE_Y, Prediction
-from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams
-from walker_dynamics.model.frames import odometry_from_state
-from walker_dynamics.model.integrator import slip_mode_bits
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.engine.lookahead import FIELDS, Prediction
+from walker_dynamics.model import WalkerParams
+from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits
+from walker_dynamics.model.frames import footprint, odom_point
+from walker_dynamics.model.layout import NORMAL, Q
 from walker_dynamics.nodes.messages import require_finite
+from walker_dynamics.palette import MODE_COLOURS, mode_name
 
-MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
-                  'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
-                  'force': (0.1, 0.1, 0.1)}
-"""RGB of the markers by contact mode (as in the offline plots), the stop path and the handle forces."""
+MARKER_COLOURS = {**MODE_COLOURS, 'force': (0.1, 0.1, 0.1)}
+"""RGB of the markers by contact mode (``palette``, as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
 LAYOUT_CACHE_SIZE = 16
@@ -75,12 +76,12 @@ class LookaheadEncoder:
     def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> bytes:
         """nav_msgs/Path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``,
         each pose stamped with its future time."""
-        require_finite('predicted path', [*poses[:, 0:4].ravel().tolist(), *times.tolist()])
+        require_finite('predicted path', [*poses[:, POSE_X:POSE_QW + 1].ravel().tolist(), *times.tolist()])
         count = len(poses)
         layout = self._layout(('path', count), lambda: self._path_layout(count))
         frame = self._frame
         args = [LITTLE_ENDIAN_HEADER, *stamp_parts(stamp_s), *frame, count]
-        for (x, y, qz, qw), t in zip(poses[:, 0:4].tolist(), times.tolist()):
+        for (x, y, qz, qw), t in zip(poses[:, POSE_X:POSE_QW + 1].tolist(), times.tolist()):
             args += (*stamp_parts(stamp_s + t), *frame, x, y, 0.0, 0.0, 0.0, qz, qw)
         return layout.pack(*args)
 
@@ -168,34 +169,33 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     the handle forces (``wrenches``: left 0:3, right 6:9, frame 1, N) as arrows at the load cells, the
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
-    require_finite('marker state', state[0:11])
-    require_finite('marker paths', [*prediction.hold_poses[:, 0:2].ravel(), *prediction.release_poses[:, 0:2].ravel()])
+    require_finite('marker state', state[Q:NORMAL + 3])
+    require_finite('marker paths', [*prediction.hold_poses[:, POSE_X:POSE_Y + 1].ravel(),
+                                    *prediction.release_poses[:, POSE_X:POSE_Y + 1].ravel()])
     require_finite('handle wrenches', wrenches)
-    q = state[0:4]
-    half = params.L / 2.0
-    caster = (params.x_c + params.L_c * math.sin(q[3]), params.y_c + params.L_c * math.cos(q[3]))
-    contacts = [_point(q, *caster), _point(q, -half, 0.0), _point(q, half, 0.0)]   # N1 caster, N2 left, N3 right
-    hinge = _point(q, params.x_c, params.y_c)
+    q = state[Q:Q + 4]
+    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(q[3]), math.cos(q[3]))
+    *contacts, hinge = (_point(q, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
     bits = slip_mode_bits(state)
     force = MARKER_COLOURS['force']
     specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
                         (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
     for i, contact in enumerate(contacts):
-        sliding = bits & (int(Mode.CASTER_SLIDING) if i == 0 else int(Mode.REAR_SLIDING))
-        colour = MARKER_COLOURS['lifted' if state[8 + i] <= 0.0 else ('caster' if i == 0 else 'rear')
+        sliding = bits & (CASTER_SLIDING_BIT if i == 0 else REAR_SLIDING_BIT)
+        colour = MARKER_COLOURS['lifted' if state[NORMAL + i] <= 0.0 else ('caster' if i == 0 else 'rear')
                                 if sliding else 'rolling']
         specs.append(MarkerSpec('wheels', i, Marker.SPHERE, contact, _line(0.08), colour))
-        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[8 + i]), 0.0))
+        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[NORMAL + i]), 0.0))
         specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
                                 (contact, top)))
-    for i, sign in enumerate((-1.0, 1.0)):
-        at = _point(q, sign * params.x_lc, params.y_lc, params.h)
-        fx, fy, fz = (float(v) for v in wrenches[6 * i:6 * i + 3])
+    for i, (sign, at) in enumerate(((-1.0, LEFT), (1.0, RIGHT))):
+        cell = _point(q, sign * params.x_lc, params.y_lc, params.h)
+        fx, fy, fz = (float(v) for v in wrenches[at:at + 3])
         tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
-        specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (at, tip)))
+        specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
     hold = tuple((x, y, 0.0) for x, y in prediction.hold_poses[:, POSE_X:POSE_Y + 1].tolist())
-    modes = tuple(_MODE_COLOURS[int(b) & 7] for b in prediction.hold_poses[:, POSE_MODE].tolist())
+    modes = tuple(_MODE_COLOURS[int(b) & STATE_BITS] for b in prediction.hold_poses[:, POSE_MODE].tolist())
     release = tuple((x, y, 0.0) for x, y in prediction.release_poses[:, POSE_X:POSE_Y + 1].tolist())
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
@@ -205,22 +205,13 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     return specs
 
 
-def mode_name(bits: int) -> str:
-    """The MARKER_COLOURS key of a slip-mode byte."""
-    if bits & LIFTED_BIT:
-        return 'lifted'
-    lateral = bits & int(Mode.REAR_SLIDING | Mode.CASTER_SLIDING)
-    return {0: 'rolling', int(Mode.REAR_SLIDING): 'rear', int(Mode.CASTER_SLIDING): 'caster'}.get(lateral, 'both')
-
-
-_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(8))
-"""RGB by the slip-mode bits 0–2 of a state (integrator.slip_mode_bits)."""
+_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(STATE_BITS + 1))
+"""RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
 
 
 def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
-    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (frame 0 → odom by frames.odometry_from_state)."""
-    c, s = math.cos(q[2]), math.sin(q[2])
-    x, y = odometry_from_state((q[0] + c * a - s * b, q[1] + s * a + c * b, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))[0:2]
+    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (``frames.odom_point``)."""
+    x, y = odom_point(q[0], q[1], math.sin(q[2]), math.cos(q[2]), a, b)
     return float(x), float(y), float(z)
 
 

@@ -5,7 +5,7 @@ The model is driven by each bag's recorded wrenches exactly as ``offline`` drive
 ``wrench_input.wrench_samples`` and run once through ``engine.loop.run_loop``, whose ticks give the grid of
 model steps and the wrenches each tick integrated (zero-order hold, drops, stale handles, mounting
 rotation). The physics of the runner's rules does not depend on the parameters, so that grid is fixed;
-the fit then re-runs the model steps (``integrator.step_packed``, the kernel of every step) on it.
+the fit then re-runs the model steps on it by the runner's own rule of a period (``rules.integrate``).
 
 Frames: the truth (nav_msgs/Odometry or geometry_msgs/PoseStamped, REP 105: odom x = y_w, y = −x_w,
 yaw = θ_w, twist in base_link) is aligned so that its first pose is the origin of the model's odom
@@ -22,9 +22,12 @@ import numpy as np
 
 from walker_dynamics.bags import BagReader, message_class
 from walker_dynamics.engine import RunnerConfig
-from walker_dynamics.engine import rules
-from walker_dynamics.engine.loop import INFO_STAMP, INFO_TIME_RESET, run_loop
+from walker_dynamics.engine.layout import ACCEPTED_COUNT, COUNTS_SIZE, HANDLE_COUNTS, INFO_STAMP, INFO_TIME_RESET
+from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel, WalkerParams
+from walker_dynamics.model.contacts import CASTER_LATERAL, REAR_LATERAL
+from walker_dynamics.model.frames import frame0_from_odom
+from walker_dynamics.model.layout import STICKING
 from walker_dynamics.tools.wrench_input import wrench_samples
 
 
@@ -184,8 +187,8 @@ def load_bag(path: str | Path, truth_topic: str, params: WalkerParams, runner: R
         truth = read_truth(reader, truth_topic)
         samples = wrench_samples(reader)
     loop = run_loop(WalkerModel(params), runner, *samples)
-    last = loop.counts[-1] if len(loop) else np.zeros(rules.COUNTS_SIZE, np.int64)
-    accepted = int(last[rules.ACCEPTED_COUNT] + last[6 + rules.ACCEPTED_COUNT])
+    last = loop.counts[-1] if len(loop) else np.zeros(COUNTS_SIZE, np.int64)
+    accepted = int(last[ACCEPTED_COUNT] + last[HANDLE_COUNTS + ACCEPTED_COUNT])
     if accepted < MIN_WRENCH_SAMPLES:
         raise IdentifyInputError(f'{path}: too few usable wrench samples ({accepted} of {len(samples[0])}, need '
                                  f'{MIN_WRENCH_SAMPLES}; non-finite and absurd ones are dropped)')
@@ -195,7 +198,7 @@ def load_bag(path: str | Path, truth_topic: str, params: WalkerParams, runner: R
     periods = np.concatenate(([0], np.rint(np.diff(stamps) / runner.period).astype(np.int64)))
     keep = np.flatnonzero((periods > 0) | (np.arange(len(periods)) == 0))
     t, steps, used = stamps[keep], periods[keep] * runner.substeps, np.ascontiguousarray(loop.used[keep])
-    slides = bool(np.any(loop.states[:, 16:18] == 0.0))
+    slides = bool(np.any(loop.states[:, STICKING + REAR_LATERAL:STICKING + CASTER_LATERAL + 1] == 0.0))
     segments = _segments(t, truth, params, segment_s)
     if sum(i1 - i0 for _, _, i0, i1, _ in segments) < MIN_TRUTH_SAMPLES:
         raise IdentifyInputError(f'{path}: too few truth samples overlap the wrenches (need {MIN_TRUTH_SAMPLES} in '
@@ -246,4 +249,4 @@ def start_state(truth: Truth, t0: float, params: WalkerParams) -> Optional[tuple
         truth.twist[before, 0] + truth.twist[before, 2] * params.x_c
     moving = np.flatnonzero(np.hypot(v_right, v_ahead) > TRAIL_SPEED)
     theta_c = math.atan2(-v_right[moving[-1]], -v_ahead[moving[-1]]) if len(moving) else math.pi
-    return (-y, x, yaw, theta_c, v_forward, yaw_rate)
+    return (*frame0_from_odom(x, y), yaw, theta_c, v_forward, yaw_rate)
