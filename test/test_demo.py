@@ -155,20 +155,20 @@ def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
 def test_a_ctrl_c_lost_inside_a_finalizer_still_stops_the_demo(monkeypatch):
     """The CI failure of stop 14: SIGINT landed in rclpy's ``Future.__del__``, Python dropped the
     KeyboardInterrupt, and the demo ran to the end with exit 0. The flag the loops check survives."""
-    from walker_dynamics.tools import demo
+    from walker_dynamics.tools import demo_chain
 
     class Finalized:
         def __del__(self):
-            demo._on_ctrl_c(signal.SIGINT, None)
+            demo_chain._on_ctrl_c(signal.SIGINT, None)
 
     lost = []
     monkeypatch.setattr(sys, 'unraisablehook', lambda unraisable: lost.append(unraisable.exc_type))
-    monkeypatch.setattr(demo._CtrlC, 'seen', False)
-    demo._CtrlC.check()  # no Ctrl-C yet: nothing happens
+    monkeypatch.setattr(demo_chain.CtrlC, 'seen', False)
+    demo_chain.CtrlC.check()  # no Ctrl-C yet: nothing happens
     Finalized()          # Ctrl-C inside a finalizer: Python drops its KeyboardInterrupt
     assert lost == [KeyboardInterrupt]
     with pytest.raises(KeyboardInterrupt):
-        demo._CtrlC.check()
+        demo_chain.CtrlC.check()
 
 
 @pytest.mark.parametrize('option, value', [('--profile', 'no_such_profile.yaml'),

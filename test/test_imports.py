@@ -64,3 +64,63 @@ def test_a_circle_is_found():
 
 def test_the_package_has_no_import_circle():
     assert circles(import_graph()) == []
+
+
+BASE = 'walker_dynamics.parameters'
+"""The one shared module below every layer (handle names, ParameterError, the number check, Spec)."""
+MAY_IMPORT = {
+    'model': set(),
+    'engine': {'model'},
+    'can': set(),
+    'bags': {'model'},
+    'helpers': {'model'},
+    'nodes': {'helpers', 'model', 'engine', 'can', 'bags'},
+    'tools': {'helpers', 'model', 'engine', 'can', 'bags', 'nodes'},
+}
+"""Layer → the layers its modules may import (besides their own layer and BASE): every import points down.
+'helpers' are the other modules at the package's top (compiling, processes, scenario, progress, ...)."""
+NOT_IN = {'rclpy': ('model', 'engine', 'can', 'helpers'), 'can': ('model', 'engine', 'bags', 'helpers'),
+          'rosbags': ('model', 'engine', 'can'), 'matplotlib': ('model', 'engine', 'can', 'bags', 'nodes')}
+"""Third-party package → the layers that must not import it (ROS message packages count as rclpy)."""
+
+
+def layer(module: str) -> str:
+    """The folder (layer) of a walker_dynamics module; 'helpers' for the modules at the package's top."""
+    parts = module.split('.')
+    return parts[1] if len(parts) > 1 and (PACKAGE / parts[1]).is_dir() else 'helpers'
+
+
+def third_party(path: Path) -> set[str]:
+    """The top-level names of the packages outside walker_dynamics that a file imports (ROS messages as rclpy)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+        if isinstance(node, ast.Import):
+            names |= {alias.name.split('.')[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            names.add(node.module.split('.')[0])
+    return {'rclpy' if name.endswith('_msgs') else name for name in names} - {'walker_dynamics'}
+
+
+def layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of the graph that points up or sideways across the layers of MAY_IMPORT."""
+    return sorted(f'{source} imports {target}' for source, targets in graph.items() for target in targets
+                  if target != BASE and layer(target) != layer(source)
+                  and layer(target) not in MAY_IMPORT[layer(source)])
+
+
+def test_an_import_that_points_up_is_found():
+    assert layer_violations({'walker_dynamics.model.terms': {'walker_dynamics.engine.rules', BASE},
+                             'walker_dynamics.engine.rules': {'walker_dynamics.model.terms'}}) == [
+        'walker_dynamics.model.terms imports walker_dynamics.engine.rules']
+
+
+def test_every_import_points_down_the_layers_the_readme_names():
+    """model (the physics) and can imports no other layer, engine and bags only model, nodes no tool."""
+    assert layer_violations(import_graph()) == []
+
+
+def test_the_core_layers_import_no_ros_and_no_can():
+    """The physics core, the rules and the CAN layer are ROS-free; only the shell and the bags touch rclpy."""
+    found = sorted(f'{module_name(path)} imports {package}' for path in PACKAGE.rglob('*.py')
+                   for package in third_party(path) if layer(module_name(path)) in NOT_IN.get(package, ()))
+    assert found == []
