@@ -18,7 +18,9 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
+from . import profile_keys as keys
 from .errors import InvalidProfileKeyError
+from .profile_keys import AXIS_COUNT
 
 #: signal type name -> (struct code, size in bytes, is_float)
 SIGNAL_TYPES: dict[str, tuple[str, int, bool]] = {
@@ -29,7 +31,6 @@ SIGNAL_TYPES: dict[str, tuple[str, int, bool]] = {
 }
 BYTE_ORDERS = {'little_endian': '<', 'big_endian': '>'}
 MODES = ('stream', 'poll')
-AXIS_COUNT = 6
 MAX_STANDARD_ID = 0x7FF        # 11-bit CAN IDs
 MAX_EXTENDED_ID = 0x1FFFFFFF   # 29-bit CAN IDs
 TOP_LEVEL_KEYS = ('name', 'source', 'mode', 'rate_hz', 'bitrate', 'constants', 'dbc', 'frames', 'axes', 'status',
@@ -124,13 +125,13 @@ class Profile:
 
         Every key is type-checked (an unknown key is a typo); no other exception escapes.
         """
-        data = _mapping('profile', data, TOP_LEVEL_KEYS)
-        extended = _bool('extended_ids', data.get('extended_ids', False))
+        data = keys.mapping('profile', data, TOP_LEVEL_KEYS)
+        extended = keys.boolean('extended_ids', data.get('extended_ids', False))
         max_id = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
-        constants = _constants(data.get('constants', {}))
-        dbc = _load_dbc(_text('dbc', data['dbc']), base_dir) if data.get('dbc') is not None else None
+        constants = keys.constants(data.get('constants', {}))
+        dbc = _load_dbc(keys.text('dbc', data['dbc']), base_dir) if data.get('dbc') is not None else None
         frames = tuple(_frame(f'frames[{i}]', f, constants, dbc, max_id)
-                       for i, f in enumerate(_list('frames', data.get('frames'))))
+                       for i, f in enumerate(keys.list_of('frames', data.get('frames'))))
         if not frames:
             raise InvalidProfileKeyError('frames', 'at least one frame is required')
         offsets = [f.offset for f in frames]
@@ -142,23 +143,23 @@ class Profile:
                 if sig.name in signals:
                     raise InvalidProfileKeyError(f'frames[{i}].signals[{j}].name', f'duplicate signal {sig.name!r}')
                 signals[sig.name] = sig
-        status = _mapping('status', _or_empty(data.get('status')), ('signal', 'overload_mask', 'error_mask'))
+        status = keys.mapping('status', keys.or_empty(data.get('status')), ('signal', 'overload_mask', 'error_mask'))
         status_signal = _role_signal('status', status, signals)
-        overload_mask = _int('status.overload_mask', status.get('overload_mask', 0), 0)
-        error_mask = _int('status.error_mask', status.get('error_mask', 0), 0)
+        overload_mask = keys.integer('status.overload_mask', status.get('overload_mask', 0), 0)
+        error_mask = keys.integer('status.error_mask', status.get('error_mask', 0), 0)
         if overload_mask & error_mask:
             raise InvalidProfileKeyError('status.error_mask', 'shares bits with overload_mask')
-        counter = _mapping('sample_counter', _or_empty(data.get('sample_counter')),
-                           ('signal', 'modulus', 'resync_after'))
+        counter = keys.mapping('sample_counter', keys.or_empty(data.get('sample_counter')),
+                               ('signal', 'modulus', 'resync_after'))
         counter_signal = _role_signal('sample_counter', counter, signals)
-        modulus = _int('sample_counter.modulus', counter.get('modulus', 0), 0)
+        modulus = keys.integer('sample_counter.modulus', counter.get('modulus', 0), 0)
         if counter_signal is not None and modulus < 2:
             raise InvalidProfileKeyError('sample_counter.modulus', f'must be >= 2, got {modulus}')
         if counter_signal is not None and counter_signal == status_signal:
             raise InvalidProfileKeyError('sample_counter.signal', 'is the status signal')
         axes = _axes(data.get('axes'), signals, {status_signal, counter_signal} - {None})
-        mode = _choice('mode', data.get('mode'), MODES)
-        commands_data = _mapping('commands', _or_empty(data.get('commands')), None)
+        mode = keys.choice('mode', data.get('mode'), MODES)
+        commands_data = keys.mapping('commands', keys.or_empty(data.get('commands')), None)
         commands = {name: _command(f'commands.{name}', value, max_id) for name, value in commands_data.items()}
         required = ('request',) if mode == 'poll' else ('start', 'stop')
         for key in required:
@@ -167,17 +168,17 @@ class Profile:
         calibration = data.get('calibration')
         full_scale = data.get('full_scale')
         return cls(
-            name=_text('name', data.get('name', 'unnamed')), mode=mode,
-            rate_hz=_positive('rate_hz', data.get('rate_hz')),
-            bitrate=_int('bitrate', data.get('bitrate', 1_000_000), 1), frames=frames, axes=axes,
+            name=keys.text('name', data.get('name', 'unnamed')), mode=mode,
+            rate_hz=keys.positive('rate_hz', data.get('rate_hz')),
+            bitrate=keys.integer('bitrate', data.get('bitrate', 1_000_000), 1), frames=frames, axes=axes,
             commands=commands, status_signal=status_signal, overload_mask=overload_mask, error_mask=error_mask,
             counter_signal=counter_signal, counter_modulus=modulus,
-            counter_resync=_int('sample_counter.resync_after', counter.get('resync_after', 3), 1),
+            counter_resync=keys.integer('sample_counter.resync_after', counter.get('resync_after', 3), 1),
             calibration=None if calibration is None else validate_matrix('calibration', calibration),
-            full_scale=None if full_scale is None else _six_positive('full_scale', full_scale),
+            full_scale=None if full_scale is None else keys.six_positive('full_scale', full_scale),
             extended_ids=extended,
-            assembly_window=_fraction('assembly_window', data.get('assembly_window', 0.5)),
-            source=_text('source', data.get('source', '')), signals=signals)
+            assembly_window=keys.fraction('assembly_window', data.get('assembly_window', 0.5)),
+            source=keys.text('source', data.get('source', '')), signals=signals)
 
     def ids(self, base_id: int) -> set[int]:
         """Every CAN ID this sensor uses (frames and commands) at ``base_id``."""
@@ -190,7 +191,7 @@ class Profile:
 
 def validate_matrix(name: str, rows: Any) -> tuple[tuple[float, ...], ...]:
     """A non-singular 6x6 matrix of finite numbers, given as 6 rows of 6 or as 36 numbers row-major."""
-    if isinstance(rows, (str, bytes, Mapping)) or _has_bool(rows):
+    if isinstance(rows, (str, bytes, Mapping)) or keys.has_bool(rows):
         raise InvalidProfileKeyError(name, 'not a matrix of numbers')
     try:
         flat = np.asarray(rows, dtype=float).ravel()
@@ -206,115 +207,9 @@ def validate_matrix(name: str, rows: Any) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in row) for row in matrix)
 
 
-def _has_bool(value: Any) -> bool:
-    """True when ``value`` is a bool or a (nested) list holding one (YAML ``true`` is not a number)."""
-    if isinstance(value, bool):
-        return True
-    return isinstance(value, (list, tuple)) and any(_has_bool(v) for v in value)
-
-
-def _mapping(key: str, value: Any, allowed: tuple[str, ...] | None) -> Mapping:
-    """A mapping with string keys, each in ``allowed`` (None: any name)."""
-    if not isinstance(value, Mapping):
-        raise InvalidProfileKeyError(key, f'must be a mapping, got {value!r}')
-    for name in value:
-        path = name if key == 'profile' else f'{key}.{name}'
-        if not isinstance(name, str):
-            raise InvalidProfileKeyError(path, 'key must be a string')
-        if allowed is not None and name not in allowed:
-            raise InvalidProfileKeyError(path, f'unknown key (a typo?); one of {", ".join(allowed)}')
-    return value
-
-
-def _or_empty(value: Any) -> Any:
-    """An optional section: absent or null is an empty mapping (``false``, ``[]``, ``0`` are still wrong)."""
-    return {} if value is None else value
-
-
-def _list(key: str, value: Any) -> list:
-    if not isinstance(value, list):
-        raise InvalidProfileKeyError(key, f'must be a list, got {value!r}')
-    return value
-
-
-def _text(key: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise InvalidProfileKeyError(key, f'must be a string, got {value!r}')
-    return value
-
-
-def _choice(key: str, value: Any, options) -> str:
-    """One of the names in ``options``."""
-    if not isinstance(value, str) or value not in options:
-        raise InvalidProfileKeyError(key, f'must be one of {", ".join(options)}, got {value!r}')
-    return value
-
-
-def _bool(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise InvalidProfileKeyError(key, f'must be true or false, got {value!r}')
-    return value
-
-
-def _int(key: str, value: Any, low: int, high: int | None = None) -> int:
-    """An integer (not a bool) within low..high."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InvalidProfileKeyError(key, f'must be an integer, got {value!r}')
-    if value < low or (high is not None and value > high):
-        raise InvalidProfileKeyError(key, f'must be in {low}..{"" if high is None else high}, got {value}')
-    return value
-
-
-def _real(key: str, value: Any) -> float:
-    """A finite number (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InvalidProfileKeyError(key, f'must be a finite number, got {value!r}')
-    return float(value)
-
-
-def _positive(key: str, value: Any) -> float:
-    number = _real(key, value)
-    if number <= 0:
-        raise InvalidProfileKeyError(key, f'must be > 0, got {number}')
-    return number
-
-
-def _fraction(key: str, value: Any) -> float:
-    number = _positive(key, value)
-    if number > 1:
-        raise InvalidProfileKeyError(key, f'must be in (0, 1] sample periods, got {number}')
-    return number
-
-
-def _six_positive(key: str, values: Any) -> tuple[float, ...]:
-    vals = tuple(_positive(f'{key}[{i}]', v) for i, v in enumerate(_list(key, values)))
-    if len(vals) != AXIS_COUNT:
-        raise InvalidProfileKeyError(key, f'needs {AXIS_COUNT} positive numbers, got {len(vals)}')
-    return vals
-
-
-def _constants(data: Any) -> dict[str, float]:
-    out = {}
-    for key, value in _mapping('constants', data, None).items():
-        number = _real(f'constants.{key}', value)
-        if number == 0:
-            raise InvalidProfileKeyError(f'constants.{key}', 'must be non-zero')
-        out[key] = number
-    return out
-
-
-def _number(key: str, value: Any, constants: Mapping[str, float]) -> float:
-    """A finite number, or the name of an entry of ``constants``."""
-    if isinstance(value, str):
-        if value not in constants:
-            raise InvalidProfileKeyError(key, f'unknown constant {value!r}')
-        return constants[value]
-    return _real(key, value)
-
-
 def _axes(value: Any, signals: Mapping[str, SignalSpec], reserved: set[str]) -> tuple[str, ...]:
     """Six distinct data signals in wrench order (not the status or counter field)."""
-    axes = tuple(_text(f'axes[{i}]', a) for i, a in enumerate(_list('axes', value)))
+    axes = tuple(keys.text(f'axes[{i}]', a) for i, a in enumerate(keys.list_of('axes', value)))
     if len(axes) != AXIS_COUNT:
         raise InvalidProfileKeyError('axes', f'needs {AXIS_COUNT} signal names, got {len(axes)}')
     for i, axis in enumerate(axes):
@@ -332,7 +227,7 @@ def _role_signal(key: str, data: Mapping, signals: Mapping[str, SignalSpec]) -> 
     name = data.get('signal')
     if name is None:
         return None
-    name = _text(f'{key}.signal', name)
+    name = keys.text(f'{key}.signal', name)
     if name not in signals:
         raise InvalidProfileKeyError(f'{key}.signal', f'unknown signal {name!r}')
     if signals[name].is_float:
@@ -341,52 +236,53 @@ def _role_signal(key: str, data: Mapping, signals: Mapping[str, SignalSpec]) -> 
 
 
 def _command(key: str, data: Any, max_id: int) -> CommandSpec:
-    data = _mapping(key, data, ('offset', 'data'))
+    data = keys.mapping(key, data, ('offset', 'data'))
     if 'offset' not in data or 'data' not in data:
         raise InvalidProfileKeyError(key, 'needs offset and data')
-    payload = bytes(_int(f'{key}.data[{i}]', b, 0, 255) for i, b in enumerate(_list(f'{key}.data', data['data'])))
+    payload = bytes(keys.integer(f'{key}.data[{i}]', b, 0, 255)
+                    for i, b in enumerate(keys.list_of(f'{key}.data', data['data'])))
     if len(payload) > 8:
         raise InvalidProfileKeyError(f'{key}.data', 'more than 8 data bytes')
-    return CommandSpec(offset=_int(f'{key}.offset', data['offset'], 0, max_id), data=payload)
+    return CommandSpec(offset=keys.integer(f'{key}.offset', data['offset'], 0, max_id), data=payload)
 
 
 def _frame(name: str, data: Any, constants: Mapping[str, float], dbc: Any, max_id: int) -> FrameSpec:
-    data = _mapping(name, data, ('offset', 'dlc', 'signals', 'message'))
+    data = keys.mapping(name, data, ('offset', 'dlc', 'signals', 'message'))
     if 'offset' not in data:
         raise InvalidProfileKeyError(f'{name}.offset', 'required')
-    offset = _int(f'{name}.offset', data['offset'], 0, max_id)
+    offset = keys.integer(f'{name}.offset', data['offset'], 0, max_id)
     if 'message' in data:
         if dbc is None:
             raise InvalidProfileKeyError(f'{name}.message', 'the profile has no dbc')
         for key in ('dlc', 'signals'):
             if key in data:
                 raise InvalidProfileKeyError(f'{name}.{key}', 'not allowed with message (the DBC defines it)')
-        return _frame_from_dbc(name, offset, _text(f'{name}.message', data['message']), dbc)
+        return _frame_from_dbc(name, offset, keys.text(f'{name}.message', data['message']), dbc)
     if 'signals' not in data:
         raise InvalidProfileKeyError(f'{name}.signals', 'required (or a message of the dbc)')
     signals = [_signal(f'{name}.signals[{j}]', sig, constants)
-               for j, sig in enumerate(_list(f'{name}.signals', data['signals']))]
+               for j, sig in enumerate(keys.list_of(f'{name}.signals', data['signals']))]
     dlc = data.get('dlc', max((s.end for s in signals), default=0))
-    return _checked_frame(name, offset, _int(f'{name}.dlc', dlc, 1, 8), signals)
+    return _checked_frame(name, offset, keys.integer(f'{name}.dlc', dlc, 1, 8), signals)
 
 
 def _signal(name: str, data: Any, constants: Mapping[str, float]) -> SignalSpec:
-    data = _mapping(name, data, ('name', 'start', 'type', 'byte_order', 'scale', 'divisor', 'offset'))
-    kind = _choice(f'{name}.type', data.get('type'), SIGNAL_TYPES)
-    order = _choice(f'{name}.byte_order', data.get('byte_order', 'little_endian'), BYTE_ORDERS)
-    scale = _number(f'{name}.scale', data.get('scale', 1.0), constants)
-    divisor = _number(f'{name}.divisor', data.get('divisor', 1.0), constants)
+    data = keys.mapping(name, data, ('name', 'start', 'type', 'byte_order', 'scale', 'divisor', 'offset'))
+    kind = keys.choice(f'{name}.type', data.get('type'), SIGNAL_TYPES)
+    order = keys.choice(f'{name}.byte_order', data.get('byte_order', 'little_endian'), BYTE_ORDERS)
+    scale = keys.number(f'{name}.scale', data.get('scale', 1.0), constants)
+    divisor = keys.number(f'{name}.divisor', data.get('divisor', 1.0), constants)
     for key, value in (('scale', scale), ('divisor', divisor)):
         if value == 0:
             raise InvalidProfileKeyError(f'{name}.{key}', 'must be non-zero')
     if not (math.isfinite(scale / divisor) and scale / divisor != 0):
         raise InvalidProfileKeyError(f'{name}.scale', f'scale / divisor = {scale / divisor} is not a usable factor')
-    label = _text(f'{name}.name', data.get('name'))
+    label = keys.text(f'{name}.name', data.get('name'))
     if not label:
         raise InvalidProfileKeyError(f'{name}.name', 'must not be empty')
-    return SignalSpec(name=label, start=_int(f'{name}.start', data.get('start'), 0, 7), type=kind,
+    return SignalSpec(name=label, start=keys.integer(f'{name}.start', data.get('start'), 0, 7), type=kind,
                       byte_order=order, scale=scale, divisor=divisor,
-                      offset=_number(f'{name}.offset', data.get('offset', 0.0), constants))
+                      offset=keys.number(f'{name}.offset', data.get('offset', 0.0), constants))
 
 
 def _checked_frame(name: str, offset: int, dlc: int, signals: list[SignalSpec]) -> FrameSpec:
