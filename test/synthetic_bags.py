@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from walker_dynamics.bags import BagWriter
-from walker_dynamics.bags.bulk import pack_records
-from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string
+from walker_dynamics.bags.cdr import WRENCH_FIELDS, WRENCH_STAMPED
+from walker_dynamics.bags.cdr_layout import message_layout
 from walker_dynamics.engine import HANDLES, RunnerConfig
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.nodes.messages import WRENCH_TOPICS, OutputConfig, TickEncoder
+from walker_dynamics.nodes.message_definitions import rclpy_definitions
+from walker_dynamics.nodes.messages import STAMP, WRENCH_TOPICS, OutputConfig, TickEncoder
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.ticks import Ticks
 
@@ -65,8 +66,9 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
         rows = np.flatnonzero(handles == handle)
         frame = f'{name}_load_cell'
         sec, nanosec = np.divmod(np.rint(stamps[rows] * 1e9).astype(np.int64), 1_000_000_000)
-        datas = pack_records(CdrLayout().header(frame).primitive('d', 6).compile(),
-                             [LITTLE_ENDIAN_HEADER, sec, nanosec, *cdr_string(frame), *wrenches[rows].T])
+        packer = message_layout(rclpy_definitions, WRENCH_STAMPED, {'header.frame_id': frame}).packer(
+            (*STAMP, *WRENCH_FIELDS[4:]))
+        datas = [row.tobytes() for row in packer.pack_rows((sec, nanosec, *wrenches[rows].T))]
         messages += [(int(t), WRENCH_TOPICS[name], d) for t, d in zip(times_ns[rows], datas)]
     messages.sort(key=lambda m: m[0])
     with BagWriter(path, storage='mcap') as writer:

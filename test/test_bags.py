@@ -10,7 +10,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from std_msgs.msg import String
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
-from walker_dynamics.bags.cdr import header_stamp_ns
+from walker_dynamics.bags.bulk import header_stamp_ns
 
 LEFT = '/walker/left_handle/wrench'
 ODOM = '/walker/predicted_odom'

@@ -18,15 +18,18 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 
-from walker_dynamics.bags.cdr import header_stamp_ns, unpack_wrench_stamped
+from walker_dynamics.bags.bulk import header_stamp_ns
+from walker_dynamics.bags.cdr import WrenchDecoder, typestore_layouts
 from std_msgs.msg import Header
 from walker_dynamics.nodes.messages import (
-    CASTER_JOINT_NAME, OutputConfig, TickEncoder, message_sample, tick_outputs, wrench_sample)
+    CASTER_JOINT_NAME, WRENCH_DECODER, OutputConfig, TickEncoder, message_sample, tick_outputs, wrench_sample)
 
 from test_engine import make_runner
 
 SPECIAL = (math.nan, math.inf, -math.inf, -0.0, 0.0, 5e-324, -1.7976931348623157e308, 1e-300)
 ALPHABET = 'abcxyz_/0123456789ÄéΩ中 '
+unpack_wrench_stamped = WRENCH_DECODER.decode
+"""The fast path of model_node and offline (laid out by rclpy's WrenchStamped)."""
 
 
 def random_message(rng: random.Random) -> WrenchStamped:
@@ -58,6 +61,9 @@ def bits(values) -> tuple:
     return tuple(struct.pack('<d', v) for v in values)
 
 
+TYPESTORE_DECODER = WrenchDecoder(typestore_layouts())
+
+
 def assert_same_sample(fast, reference) -> None:
     assert fast.stamp == reference.stamp and fast.frame_id == reference.frame_id
     assert bits(fast.wrench) == bits(reference.wrench)
@@ -76,6 +82,7 @@ def test_random_messages_decode_exactly_as_rclpy_does_in_both_byte_orders():
             assert fast is not None  # everything rclpy writes takes the fast path
             fast_paths += 1
             assert_same_sample(fast, message_sample(reference))
+            assert_same_sample(TYPESTORE_DECODER.decode(data), fast)   # laid out by rosbags' definition
             assert_same_sample(wrench_sample(data), message_sample(reference))
             assert header_stamp_ns(data) == reference.header.stamp.sec * 10**9 + reference.header.stamp.nanosec
     assert fast_paths == 6000

@@ -6,9 +6,8 @@ as arrays, for batch runs that must not pay a Python call per message.
 - ``read_sqlite``: the messages of a rosbag2 sqlite3 file in one query;
 - ``decode_wrench_stamped``: header stamps and wrenches of many ``geometry_msgs/WrenchStamped`` at
   once, with a per-message verdict: a message that is not plainly the little-endian layout with
-  its topic's frame_id (``cdr.unpack_wrench_stamped`` decides those) is left to the caller's checked
+  its topic's frame_id (``cdr.WrenchDecoder.decode`` decides those) is left to the caller's checked
   per-message fallback, so the bulk path never reads bytes differently from rclpy;
-- ``pack_rows``: many messages of one fixed CDR layout encoded at once (``cdr.CdrLayout``);
 - ``message_records``: the mcap message records of many messages at once (``mcap_writer``).
 
 A ``RawMessages`` holds every message of a bag: its connection index, receive time (ns) and where
@@ -25,6 +24,8 @@ import numpy as np
 from rosbags.rosbag2 import ReaderError
 from rosbags.rosbag2.storage_mcap import decompress
 
+from walker_dynamics.bags.cdr import MAX_FRAME_ID, WRENCH_BYTES, header_offsets
+from walker_dynamics.bags.cdr_layout import PAYLOAD
 from walker_dynamics.model.jit import kernel
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -223,48 +224,53 @@ class WrenchArrays:
     ok: np.ndarray
 
 
-def decode_wrench_stamped(raw: RawMessages, rows: np.ndarray, frame_ids: dict[int, bytes]) -> WrenchArrays:
+def decode_wrench_stamped(raw: RawMessages, rows: np.ndarray, frame_ids: dict[int, bytes],
+                          at: tuple[int, int, int, int]) -> WrenchArrays:
     """Decode messages ``rows`` of ``raw``; ``frame_ids`` maps a connection to the frame_id (UTF-8
-    bytes, checked by the caller) that its messages must carry to be decoded here."""
+    bytes, checked by the caller) that its messages must carry to be decoded here; ``at``: where the
+    fields lie (``cdr.WrenchDecoder.offsets``, from the message definition)."""
     expected = np.full(len(raw.topics), -1, np.int64)
-    names = np.zeros((len(raw.topics), 4096), np.uint8)
+    names = np.zeros((len(raw.topics), MAX_FRAME_ID), np.uint8)
     for index, text in frame_ids.items():
-        if len(text) < 4096:
+        if len(text) < MAX_FRAME_ID:
             expected[index] = len(text)
             names[index, :len(text)] = np.frombuffer(text, dtype=np.uint8)
     count = len(rows)
     out = WrenchArrays(np.zeros(count, np.int64), np.zeros(count), np.zeros((count, 6)), np.zeros(count, np.bool_))
     _decode_wrenches(raw.buffer, raw.offset[rows], raw.length[rows], raw.connection[rows], expected, names,
-                     out.stamp_ns, out.stamp, out.wrench, out.ok)
+                     *at, out.stamp_ns, out.stamp, out.wrench, out.ok)
     return out
 
 
 @kernel
-def _decode_wrenches(buffer, offsets, lengths, connections, expected, names, stamp_ns, stamp, wrench, ok) -> None:
-    """The kernel of decode_wrench_stamped: little-endian CDR, the connection's frame_id, enough bytes."""
+def _decode_wrenches(buffer, offsets, lengths, connections, expected, names, sec_at, nanosec_at, frame_at, align,
+                     stamp_ns, stamp, wrench, ok) -> None:
+    """The kernel of decode_wrench_stamped: little-endian CDR, the connection's frame_id, enough bytes;
+    ``sec_at``, ``nanosec_at``, ``frame_at``, ``align``: cdr.WrenchOffsets."""
     for m in range(len(offsets)):
         at, size, want = offsets[m], lengths[m], expected[connections[m]]
-        if want < 0 or size < 16 or buffer[at] != 0 or buffer[at + 1] != 1:
+        chars = frame_at + 4        # the frame_id's bytes, after its uint32 length
+        if want < 0 or size < chars or buffer[at] != 0 or buffer[at + 1] != 1:
             continue
-        text = _u32(buffer, at + 12)
+        text = _u32(buffer, at + frame_at)
         if text != want + 1:
             continue
-        pad = -(16 + text - 4) % 8
-        values = at + 16 + text + pad
-        if values + 48 > at + size or buffer[at + 16 + want] != 0:
+        values = chars + text
+        values += -(values - PAYLOAD) % align
+        if values + WRENCH_BYTES > size or buffer[at + chars + want] != 0:
             continue
         same = True
         for i in range(want):
-            same = same and buffer[at + 16 + i] == names[connections[m], i]
+            same = same and buffer[at + chars + i] == names[connections[m], i]
         if not same:
             continue
-        sec = np.int64(_u32(buffer, at + 4))
+        sec = np.int64(_u32(buffer, at + sec_at))
         if sec >= 2 ** 31:
             sec -= 2 ** 32
-        nanosec = np.int64(_u32(buffer, at + 8))
+        nanosec = np.int64(_u32(buffer, at + nanosec_at))
         stamp_ns[m] = sec * 1_000_000_000 + nanosec
         stamp[m] = sec + nanosec * 1e-9
-        wrench[m, :] = buffer[values:values + 48].view(np.float64)
+        wrench[m, :] = buffer[at + values:at + values + WRENCH_BYTES].view(np.float64)
         ok[m] = True
 
 
@@ -273,29 +279,6 @@ def _u32(buffer, at: int) -> int:
     """The little-endian uint32 at buffer[at]."""
     return (np.int64(buffer[at]) | (np.int64(buffer[at + 1]) << 8) | (np.int64(buffer[at + 2]) << 16)
             | (np.int64(buffer[at + 3]) << 24))
-
-
-def pack_records(layout: struct.Struct, columns: list) -> list[bytes]:
-    """``pack_rows`` as one bytes object per message."""
-    rows = pack_rows(layout, columns)
-    data, size = rows.tobytes(), layout.size
-    return [data[k:k + size] for k in range(0, len(data), size)]
-
-
-def pack_rows(layout: struct.Struct, columns: list) -> np.ndarray:
-    """Messages of one fixed ``layout`` (``cdr.CdrLayout().compile()``), one per row of ``columns``:
-    a list of the packer's arguments, each a scalar (the same in every message) or a 1-D array;
-    returns their bytes, one uint8 row (``layout.size`` bytes) per message."""
-    count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
-    fields = _fields(layout.format)
-    if len(fields) != len(columns):
-        raise ValueError(f'{len(columns)} columns for a layout of {len(fields)} fields')
-    table = np.zeros(count, dtype=np.dtype({'names': [f'f{i}' for i in range(len(fields))],
-                                            'formats': [f for f, _ in fields],
-                                            'offsets': [o for _, o in fields], 'itemsize': layout.size}))
-    for i, column in enumerate(columns):
-        table[f'f{i}'] = column
-    return table.view(np.uint8).reshape(count, layout.size)
 
 
 @kernel
@@ -316,47 +299,18 @@ def message_records(headers, buffer, offsets, lengths):
     return out
 
 
-def _fields(format_: str) -> list[tuple[str, int]]:
-    """(numpy format, offset) of each packer argument of a little-endian struct format."""
-    fields, offset = [], 0
-    for count, code in _tokens(format_.lstrip('<')):
-        if code == 'x':
-            offset += count
-        elif code == 's':
-            fields.append((f'S{count}', offset))
-            offset += count
-        else:
-            kind = {'i': '<i4', 'I': '<u4', 'd': '<f8', 'B': 'u1'}[code]
-            width = struct.calcsize('<' + code)
-            for _ in range(count):
-                fields.append((kind, offset))
-                offset += width
-    return fields
-
-
-def _tokens(format_: str):
-    """(count, code) pairs of a struct format without byte-order prefix."""
-    number = ''
-    for char in format_:
-        if char.isdigit():
-            number += char
-        else:
-            yield int(number or 1), char
-            number = ''
-
-
 @kernel
-def header_stamps_ns(buffer, offsets):
+def header_stamps_ns(buffer, offsets, sec_at, nanosec_at):
     """``header.stamp`` (ns) of CDR messages whose first field is a std_msgs/Header, starting at
-    ``offsets`` in ``buffer``: int32 sec, uint32 nanosec after the 4-byte encapsulation header, whose
-    second byte tells the byte order (1 = little endian)."""
+    ``offsets`` in ``buffer``: int32 sec, uint32 nanosec at ``sec_at``, ``nanosec_at`` from the
+    message's start (``cdr.header_offsets``), whose second byte tells the byte order (1 = little endian)."""
     out = np.zeros(len(offsets), np.int64)
     for m in range(len(offsets)):
         at = offsets[m]
         if buffer[at + 1] == 1:
-            sec, nanosec = _u32(buffer, at + 4), _u32(buffer, at + 8)
+            sec, nanosec = _u32(buffer, at + sec_at), _u32(buffer, at + nanosec_at)
         else:
-            sec, nanosec = _u32_big(buffer, at + 4), _u32_big(buffer, at + 8)
+            sec, nanosec = _u32_big(buffer, at + sec_at), _u32_big(buffer, at + nanosec_at)
         if sec >= 2 ** 31:
             sec -= 2 ** 32
         out[m] = sec * 1_000_000_000 + nanosec
@@ -368,3 +322,9 @@ def _u32_big(buffer, at: int) -> int:
     """The big-endian uint32 at buffer[at]."""
     return ((np.int64(buffer[at]) << 24) | (np.int64(buffer[at + 1]) << 16) | (np.int64(buffer[at + 2]) << 8)
             | np.int64(buffer[at + 3]))
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header
+    (``header_stamps_ns`` for one message)."""
+    return int(header_stamps_ns(np.frombuffer(data, dtype=np.uint8), np.zeros(1, np.int64), *header_offsets())[0])

@@ -1,36 +1,37 @@
 """Fast decoding of the CDR bytes of the high-rate input, ``geometry_msgs/msg/WrenchStamped`` (ROS-free).
 
-The layout (OMG CDR as rmw_fastrtps/cyclonedds write it, alignment relative to the payload that
-follows the 4-byte encapsulation header):
+The layout comes from the message definition (``bags.cdr_layout``; by default rosbags' Jazzy type
+store, made at the first use; the nodes pass rclpy's own): header.stamp.sec (int32), .nanosec
+(uint32), header.frame_id (uint32 length n including the NUL, n bytes), padding, wrench.force.x/y/z,
+wrench.torque.x/y/z (6 float64), after the 4-byte encapsulation header (0x0000 CDR big endian, 0x0001
+little endian, 2 option bytes). A WrenchDecoder refuses at its construction a definition that is not
+this (LayoutError).
 
-====== ========================================================================
-offset field
-====== ========================================================================
-0      encapsulation id (big endian uint16): 0x0000 CDR big endian, 0x0001 CDR little endian; 2 option bytes
-4      header.stamp.sec (int32), header.stamp.nanosec (uint32)
-12     header.frame_id: uint32 length n including the terminating NUL, then n bytes
-…      padding to a multiple of 8 from offset 4
-…      wrench.force.x/y/z, wrench.torque.x/y/z: 6 float64
-====== ========================================================================
-
-:func:`unpack_wrench_stamped` returns None for anything it is not sure about (another
-encapsulation, a string without its NUL or with an embedded one, invalid UTF-8, a frame_id longer
-than 4 kB, too few bytes):
-the caller then lets rclpy decide (``walker_dynamics.nodes.messages.wrench_sample``), so the fast path
-never accepts bytes that rclpy would read differently.
+``WrenchDecoder.decode`` returns None for anything it is not sure about (another encapsulation, a
+string without its NUL or with an embedded one, invalid UTF-8, a frame_id longer than 4 kB, too few
+bytes): the caller then lets rclpy decide (``walker_dynamics.nodes.messages.wrench_sample``), so the
+fast path never accepts bytes that rclpy would read differently.
 """
 from __future__ import annotations
 
+import functools
 import struct
 from typing import NamedTuple, Optional
 
-import numpy as np
+from walker_dynamics.bags.cdr_layout import Definitions, LayoutError, message_layout, typestore_definitions
 
+WRENCH_STAMPED = 'geometry_msgs/msg/WrenchStamped'
+WRENCH_FIELDS = ('encapsulation', 'header.stamp.sec', 'header.stamp.nanosec', 'header.frame_id',
+                 *(f'wrench.{part}.{axis}' for part in ('force', 'torque') for axis in 'xyz'))
+"""The leaves a WrenchDecoder reads, in the order of the definition."""
+HEADER_FIELDS = ('encapsulation', 'stamp.sec', 'stamp.nanosec', 'frame_id')
+"""The leaves of std_msgs/Header that ``header_stamps`` reads the stamp from."""
+MAX_FRAME_ID = 4096
+"""Bytes of a frame_id (with its NUL) beyond which the fast paths leave a message to rclpy."""
+WRENCH_BYTES = 6 * struct.calcsize('<d')
+"""Bytes of the wrench's 6 float64 (what WrenchDecoder checks the definition has)."""
 _BYTE_ORDER = {b'\x00\x01': '<', b'\x00\x00': '>'}  # CDR little / big endian encapsulation ids
-_PAYLOAD = 4           # the encapsulation header precedes the CDR payload
-_STRING_START = 16     # offset of the frame_id characters (after sec, nanosec, length)
 _LENGTH = {kind: struct.Struct(order + 'I') for kind, order in _BYTE_ORDER.items()}
-_LAYOUTS: dict[tuple[bytes, int], struct.Struct] = {}
 
 
 class WrenchSample(NamedTuple):
@@ -39,6 +40,17 @@ class WrenchSample(NamedTuple):
     stamp: float
     frame_id: str
     wrench: tuple[float, float, float, float, float, float]
+
+
+class WrenchOffsets(NamedTuple):
+    """Where a serialized WrenchStamped holds its fields (bytes from the message's start): stamp sec
+    and nanosec, the frame_id's length; the 6 float64 of the wrench follow the frame_id's bytes,
+    aligned to ``wrench_align`` relative to the payload."""
+
+    sec: int
+    nanosec: int
+    frame_id: int
+    wrench_align: int
 
 
 def stamp_seconds(sec: int, nanosec: int) -> float:
@@ -51,91 +63,61 @@ def stamp_parts(seconds: float) -> tuple[int, int]:
     return divmod(int(round(seconds * 1e9)), 1_000_000_000)
 
 
-def _layout(kind: bytes, length: int) -> struct.Struct:
-    """sec, nanosec, string length, the string's bytes, padding, 6 float64: one Struct per frame_id length."""
-    layout = _LAYOUTS.get((kind, length))
-    if layout is None:
-        pad = -(_STRING_START + length - _PAYLOAD) % 8
-        layout = _LAYOUTS[kind, length] = struct.Struct(f'{_BYTE_ORDER[kind]}iII{length}s{pad}x6d')
-    return layout
+@functools.lru_cache(maxsize=None)
+def typestore_layouts() -> Definitions:
+    """The definitions of rosbags' Jazzy type store (made once a process, at the first use)."""
+    from walker_dynamics.bags.message_types import typestore
+    return typestore_definitions(typestore())
 
 
-def unpack_wrench_stamped(data: bytes) -> Optional[WrenchSample]:
-    """The sample in the CDR bytes of a WrenchStamped, or None if ``data`` is not plainly that layout."""
-    kind = bytes(data[:2])  # hashable also when data is a bytearray or memoryview
-    length_field = _LENGTH.get(kind)
-    if length_field is None or len(data) < _STRING_START:
-        return None
-    (length,) = length_field.unpack_from(data, 12)
-    if length == 0 or length > 4096:
-        return None
-    layout = _layout(kind, length)
-    if len(data) < _PAYLOAD + layout.size:
-        return None
-    fields = layout.unpack_from(data, _PAYLOAD)
-    text = fields[3]
-    if text[-1] != 0 or b'\x00' in text[:-1]:
-        return None
-    try:
-        frame_id = text[:-1].decode('utf-8')
-    except UnicodeDecodeError:
-        return None
-    return WrenchSample(stamp_seconds(fields[0], fields[1]), frame_id, fields[4:])
+class WrenchDecoder:
+    """Decodes serialized WrenchStamped by the layout of ``definitions`` (LayoutError at construction
+    if it is not WRENCH_FIELDS with a wrench of 6 float64)."""
+
+    def __init__(self, definitions: Definitions):
+        layout = message_layout(definitions, WRENCH_STAMPED).check(WRENCH_FIELDS)
+        if any(layout.codes[name] != 'd' for name in WRENCH_FIELDS[4:]):
+            raise LayoutError(f'{WRENCH_STAMPED}: the wrench is not 6 float64: {layout.format()}')
+        self.definitions = definitions
+        self.offsets = WrenchOffsets(*(layout.offsets[name] for name in WRENCH_FIELDS[1:4]), WRENCH_BYTES // 6)
+        self._layouts: dict[tuple[bytes, int], struct.Struct] = {}
+
+    def _layout(self, kind: bytes, length: int) -> struct.Struct:
+        """The struct of messages whose frame_id has ``length`` bytes with its NUL (one per length)."""
+        layout = self._layouts.get((kind, length))
+        if layout is None:
+            shape = {'header.frame_id': length - 1}
+            layout = self._layouts[kind, length] = struct.Struct(
+                message_layout(self.definitions, WRENCH_STAMPED, shape).format(_BYTE_ORDER[kind]))
+        return layout
+
+    def decode(self, data: bytes) -> Optional[WrenchSample]:
+        """The sample in the CDR bytes of a WrenchStamped, or None if ``data`` is not plainly that layout."""
+        kind = bytes(data[:2])  # hashable also when data is a bytearray or memoryview
+        length_field = _LENGTH.get(kind)
+        at = self.offsets.frame_id
+        if length_field is None or len(data) < at + 4:
+            return None
+        (length,) = length_field.unpack_from(data, at)
+        if length == 0 or length > MAX_FRAME_ID:
+            return None
+        layout = self._layout(kind, length)
+        if len(data) < layout.size:
+            return None
+        fields = layout.unpack_from(data)
+        text = fields[3]
+        if text[-1] != 0 or b'\x00' in text[4:-1]:
+            return None
+        try:
+            frame_id = text[4:-1].decode('utf-8')
+        except UnicodeDecodeError:
+            return None
+        return WrenchSample(stamp_seconds(fields[1], fields[2]), frame_id, fields[4:])
 
 
-def header_stamp_ns(data: bytes) -> int:
-    """``header.stamp`` (ns) of a CDR-serialized message whose first field is a std_msgs/Header
-    (``bulk.header_stamps_ns`` for one message)."""
-    from walker_dynamics.bags.bulk import header_stamps_ns
-    return int(header_stamps_ns(np.frombuffer(data, dtype=np.uint8), np.zeros(1, np.int64))[0])
-
-
-LITTLE_ENDIAN_HEADER = b'\x00\x01\x00\x00'
-"""The encapsulation header of little-endian CDR (what rclpy writes on x86 and ARM)."""
-
-
-class CdrLayout:
-    """A little-endian CDR message layout, compiled into one ``struct.Struct``.
-
-    Fields are appended in message order; the alignment of each primitive to its size (relative to
-    the payload after the 4-byte encapsulation header) is worked out once, so that encoding a
-    message is one ``pack``. The packer's arguments are: the encapsulation header
-    (LITTLE_ENDIAN_HEADER), then per field its value(s); a string is two arguments,
-    ``cdr_string(text)``; a sequence is its uint32 length, then its elements.
-    """
-
-    def __init__(self) -> None:
-        self._format = ['<4s']
-        self._offset = 0
-
-    def primitive(self, code: str, count: int = 1) -> CdrLayout:
-        """``count`` values of a struct code: i/I (int32/uint32), d (float64), B (uint8)."""
-        size = struct.calcsize(code)
-        pad = -self._offset % size
-        if pad:
-            self._format.append(f'{pad}x')
-        self._format.append(f'{count}{code}')
-        self._offset += pad + size * count
-        return self
-
-    def string(self, text: str) -> CdrLayout:
-        """A string field that will hold ``text`` (its length is part of the layout)."""
-        length, _ = cdr_string(text)
-        self.primitive('I')
-        self._format.append(f'{length}s')
-        self._offset += length
-        return self
-
-    def header(self, frame_id: str) -> CdrLayout:
-        """A std_msgs/Header: stamp (int32 sec, uint32 nanosec) and frame_id."""
-        return self.primitive('i').primitive('I').string(frame_id)
-
-    def compile(self) -> struct.Struct:
-        """The packer of messages of this layout."""
-        return struct.Struct(''.join(self._format))
-
-
-def cdr_string(text: str) -> tuple[int, bytes]:
-    """The two packer arguments of a CDR string: length including the NUL, and the bytes."""
-    data = text.encode('utf-8') + b'\x00'
-    return len(data), data
+@functools.lru_cache(maxsize=None)
+def header_offsets(definitions: Definitions | None = None) -> tuple[int, int]:
+    """Offsets (bytes from the message's start) of header.stamp.sec and .nanosec of a message whose
+    first field is a std_msgs/Header (default definitions: ``typestore_layouts``)."""
+    layout = message_layout(definitions or typestore_layouts(), 'std_msgs/msg/Header').check(HEADER_FIELDS)
+    return layout.offsets['stamp.sec'], layout.offsets['stamp.nanosec']

@@ -23,6 +23,7 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.rosbag2.metadata import parse_qos
 
 from walker_dynamics.bags.bulk import BulkReadError, RawMessages, header_stamps_ns, read_sqlite, scan_mcap
+from walker_dynamics.bags.cdr import header_offsets
 from walker_dynamics.bags.mcap_writer import BAG_VERSION
 from walker_dynamics.bags.message_types import has_header, message_class, type_name
 from walker_dynamics.bags.qos import qos_from_rosbags
@@ -369,10 +370,10 @@ class _OrderCheck:
             self.last_time[topic] = int(times[-1])
             if not self.with_header.get(topic):
                 continue
-            stamped = mine[raw.length[mine] >= 12]
+            stamped = mine[raw.length[mine] >= header_offsets()[1] + 4]
             if not len(stamped):
                 continue
-            stamps = header_stamps_ns(raw.buffer, raw.offset[stamped])
+            stamps = header_stamps_ns(raw.buffer, raw.offset[stamped], *header_offsets())
             high = np.maximum.accumulate(np.concatenate(([self.last_stamp.get(topic, stamps[0])], stamps)))
             for k in np.flatnonzero(stamps < high[:-1]):
                 found.append((int(stamped[k]), 'out_of_order', topic, int(raw.time_ns[stamped[k]]),

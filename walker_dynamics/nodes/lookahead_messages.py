@@ -3,29 +3,31 @@
 
 model_node publishes these bytes (``Publisher.publish`` takes serialized messages) and ``offline
 --horizon`` writes them into the output bag: one encoder for both. Packing them from the numbers with
-``bags.cdr.CdrLayout`` (one ``struct`` per message shape, cached) costs about a tenth of building the
-rclpy messages and having rclpy convert and serialize them (≈ 1.3 ms a prediction, measured by
-bench/bench_lookahead.py). Path lengths vary from one prediction to the next (the stop path ends at
-rest), so the layouts are kept in a small least-recently-used cache (LAYOUT_CACHE_SIZE): memory stays
-bounded however long the node runs. ``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back
-as the messages they stand for.
+``bags.cdr_layout`` (layouts derived from rclpy's message classes, one ``struct`` per message shape,
+cached) costs about a tenth of building the rclpy messages and having rclpy convert and serialize them
+(≈ 1.3 ms a prediction, measured by bench/bench_lookahead.py). Path lengths vary from one prediction to
+the next (the stop path ends at rest), so the layouts are kept in a small least-recently-used cache
+(LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs. A changed message definition
+stops the encoder at its construction (LayoutError). ``test/test_lookahead_messages.py`` checks that
+rclpy reads the bytes back as the messages they stand for.
 """
 from __future__ import annotations
 
 import math
-import struct
 from collections import OrderedDict
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from visualization_msgs.msg import Marker
 
-from walker_dynamics.bags.cdr import LITTLE_ENDIAN_HEADER, CdrLayout, cdr_string, stamp_parts
+from walker_dynamics.bags.cdr import stamp_parts
+from walker_dynamics.bags.cdr_layout import Definitions, Packer, message_layout
 from walker_dynamics.engine.lookahead import FIELDS, POSE_MODE, POSE_X, POSE_Y, Prediction
 from walker_dynamics.model import LIFTED_BIT, Mode, WalkerParams
 from walker_dynamics.model.frames import odometry_from_state
 from walker_dynamics.model.integrator import slip_mode_bits
-from walker_dynamics.nodes.messages import require_finite
+from walker_dynamics.nodes.message_definitions import rclpy_definitions
+from walker_dynamics.nodes.messages import STAMP, require_finite
 
 MARKER_COLOURS = {'rolling': (0.12, 0.47, 0.71), 'rear': (1.0, 0.5, 0.05), 'caster': (0.58, 0.40, 0.74),
                   'both': (0.84, 0.15, 0.16), 'lifted': (0.89, 0.47, 0.76), 'stop': (0.17, 0.63, 0.17),
@@ -52,14 +54,29 @@ class MarkerSpec(NamedTuple):
     colours: tuple[tuple[float, float, float], ...] = ()
 
 
-class LookaheadEncoder:
-    """The four look-ahead messages of one prediction as CDR bytes, in ``frame_id`` (odom)."""
+POSE_ARGUMENTS = (*STAMP, 'pose.position.x', 'pose.position.y', 'pose.orientation.z', 'pose.orientation.w')
+"""The leaves of a path's geometry_msgs/PoseStamped that vary (planar pose); the others are 0."""
+MARKER_ARGUMENTS = (*STAMP, 'id', 'type', 'pose.position.x', 'pose.position.y', 'pose.position.z',
+                    'scale.x', 'scale.y', 'scale.z', 'color.r', 'color.g', 'color.b')
+"""The leaves of a visualization_msgs/Marker that a MarkerSpec sets (then its points and colours)."""
+MARKER_CONSTANTS = {'action': Marker.ADD, 'pose.orientation.x': 0.0, 'pose.orientation.y': 0.0,
+                    'pose.orientation.z': 0.0, 'pose.orientation.w': 1.0, 'color.a': 1.0, 'lifetime.sec': 0,
+                    'lifetime.nanosec': 0, 'frame_locked': 0, 'texture.header.stamp.sec': 0,
+                    'texture.header.stamp.nanosec': 0, 'mesh_use_embedded_materials': 0}
+"""The other numeric leaves of a Marker (its strings and sequences but ns, points, colors are empty)."""
 
-    def __init__(self, frame_id: str):
+
+class LookaheadEncoder:
+    """The four look-ahead messages of one prediction as CDR bytes, in ``frame_id`` (odom); the
+    layouts come from ``definitions`` (rclpy's classes): LayoutError at construction if one changed."""
+
+    def __init__(self, frame_id: str, definitions: Definitions = rclpy_definitions):
         self.frame_id = frame_id
-        self._frame = cdr_string(frame_id)
-        self._empty = cdr_string('')
-        self._layouts: OrderedDict[object, struct.Struct] = OrderedDict()
+        self._definitions = definitions
+        self._layouts: OrderedDict[object, Packer] = OrderedDict()
+        self._summary = self._summary_packer()
+        self._path_packer(1)
+        self._markers_packer([MarkerSpec('', 0, 0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, ((0.0,) * 3,), ((0.0,) * 3,))])
 
     def encode(self, prediction: Prediction, state: np.ndarray, wrenches: Sequence[float], params: WalkerParams,
                stamp_s: float) -> tuple[bytes, bytes, bytes, bytes]:
@@ -77,88 +94,73 @@ class LookaheadEncoder:
         each pose stamped with its future time."""
         require_finite('predicted path', [*poses[:, 0:4].ravel().tolist(), *times.tolist()])
         count = len(poses)
-        layout = self._layout(('path', count), lambda: self._path_layout(count))
-        frame = self._frame
-        args = [LITTLE_ENDIAN_HEADER, *stamp_parts(stamp_s), *frame, count]
-        for (x, y, qz, qw), t in zip(poses[:, 0:4].tolist(), times.tolist()):
-            args += (*stamp_parts(stamp_s + t), *frame, x, y, 0.0, 0.0, 0.0, qz, qw)
-        return layout.pack(*args)
+        packer = self._cached(('path', count), lambda: self._path_packer(count))
+        values = [*stamp_parts(stamp_s)]
+        for pose, t in zip(poses[:, 0:4].tolist(), times.tolist()):
+            values += (*stamp_parts(stamp_s + t), *pose)
+        return packer.pack(tuple(values))
 
     def summary(self, summary: Sequence[float]) -> bytes:
         """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
         field's name, size 1, stride 1), data in that order."""
-        values = [float(v) for v in require_finite('look-ahead', summary)]
-        layout = self._layout('summary', _summary_layout)
-        args = [LITTLE_ENDIAN_HEADER, len(FIELDS)]
-        for name in FIELDS:
-            args += (*cdr_string(name), 1, 1)
-        return layout.pack(*args, 0, len(values), *values)
+        return self._summary.pack(tuple(float(v) for v in require_finite('look-ahead', summary)))
 
     def markers(self, specs: Sequence[MarkerSpec], stamp_s: float) -> bytes:
         """visualization_msgs/MarkerArray of ``specs``, every marker stamped ``stamp_s`` in frame_id."""
         key = ('markers', *((s.ns, len(s.points), len(s.colours)) for s in specs))
-        layout = self._layout(key, lambda: self._markers_layout(specs))
-        sec, nanosec = stamp_parts(stamp_s)
-        frame, empty = self._frame, self._empty
-        args = [LITTLE_ENDIAN_HEADER, len(specs)]
+        packer = self._cached(key, lambda: self._markers_packer(specs))
+        stamp = stamp_parts(stamp_s)
+        values: list = []
         for s in specs:
-            args += (sec, nanosec, *frame, *cdr_string(s.ns), s.id, s.type, 0, *s.position, 0.0, 0.0, 0.0, 1.0,
-                     *s.scale, *s.rgb, 1.0, 0, 0, 0, len(s.points))
+            values += (*stamp, s.id, s.type, *s.position, *s.scale, *s.rgb)
             for point in s.points:
-                args += point
-            args.append(len(s.colours))
+                values += point
             for rgb in s.colours:
-                args += (*rgb, 1.0)
-            args += (*empty, 0, 0, *empty, *empty, 0, 0, *empty, *empty, *empty, 0, 0)
-        return layout.pack(*args)
+                values += rgb
+        return packer.pack(tuple(values))
 
-    def _layout(self, key: object, make: Callable[[], CdrLayout]) -> struct.Struct:
-        """The compiled layout of ``key`` (``make()`` compiled when not cached; the cache is LRU-bounded)."""
-        layout = self._layouts.get(key)
-        if layout is None:
-            layout = self._layouts[key] = make().compile()
+    def _cached(self, key: object, make: Callable[[], Packer]) -> Packer:
+        """The packer of ``key`` (``make()`` when not cached; the cache is LRU-bounded)."""
+        packer = self._layouts.get(key)
+        if packer is None:
+            packer = self._layouts[key] = make()
             if len(self._layouts) > LAYOUT_CACHE_SIZE:
                 self._layouts.popitem(last=False)
         else:
             self._layouts.move_to_end(key)
-        return layout
+        return packer
 
-    def _path_layout(self, count: int) -> CdrLayout:
-        shape = CdrLayout().header(self.frame_id).primitive('I')
-        for _ in range(count):
-            shape.header(self.frame_id).primitive('d', 7)
-        return shape
+    def _path_packer(self, count: int) -> Packer:
+        """nav_msgs/Path of ``count`` poses, all in frame_id."""
+        frame = {'header.frame_id': self.frame_id}
+        layout = message_layout(self._definitions, 'nav_msgs/msg/Path', {**frame, 'poses': [frame] * count})
+        poses = [f'poses[{i}].' for i in range(count)]
+        return layout.packer((*STAMP, *(pose + name for pose in poses for name in POSE_ARGUMENTS)),
+                             {pose + name: 0.0 for pose in poses
+                              for name in ('pose.position.z', 'pose.orientation.x', 'pose.orientation.y')})
 
-    def _markers_layout(self, specs: Sequence[MarkerSpec]) -> CdrLayout:
-        shape = CdrLayout().primitive('I')
-        for spec in specs:
-            _marker_layout(shape, self.frame_id, spec)
-        return shape
+    def _summary_packer(self) -> Packer:
+        """std_msgs/Float64MultiArray with one dimension per lookahead.FIELDS."""
+        layout = message_layout(self._definitions, 'std_msgs/msg/Float64MultiArray',
+                                {'layout.dim': [{'label': name} for name in FIELDS], 'data': len(FIELDS)})
+        dims = {f'layout.dim[{i}].{name}': 1 for i in range(len(FIELDS)) for name in ('size', 'stride')}
+        return layout.packer([f'data[{i}]' for i in range(len(FIELDS))], {**dims, 'layout.data_offset': 0})
 
-
-def _summary_layout() -> CdrLayout:
-    """std_msgs/Float64MultiArray with one dimension per lookahead.FIELDS."""
-    shape = CdrLayout().primitive('I')
-    for name in FIELDS:
-        shape.string(name).primitive('I', 2)
-    return shape.primitive('I').primitive('I').primitive('d', len(FIELDS))     # data_offset, data
-
-
-def _marker_layout(shape: CdrLayout, frame_id: str, spec: MarkerSpec) -> None:
-    """Append one visualization_msgs/Marker (ROS 2 Jazzy fields, in order) to ``shape``; an empty
-    sequence has no elements and so no alignment."""
-    shape.header(frame_id).string(spec.ns).primitive('i', 3)      # header, ns, id, type, action
-    shape.primitive('d', 7 + 3).primitive('f', 4)                 # pose, scale, color
-    shape.primitive('i').primitive('I').primitive('B')            # lifetime, frame_locked
-    shape.primitive('I')
-    if spec.points:
-        shape.primitive('d', 3 * len(spec.points))
-    shape.primitive('I')
-    if spec.colours:
-        shape.primitive('f', 4 * len(spec.colours))
-    shape.string('').header('').string('').primitive('I')         # texture_resource, texture
-    shape.primitive('I').string('').string('')                     # uv_coordinates, text, mesh_resource
-    shape.string('').primitive('I').primitive('B')                 # mesh_file, mesh_use_embedded_materials
+    def _markers_packer(self, specs: Sequence[MarkerSpec]) -> Packer:
+        """visualization_msgs/MarkerArray of markers shaped as ``specs`` (ns, number of points and colours)."""
+        layout = message_layout(self._definitions, 'visualization_msgs/msg/MarkerArray', {'markers': [
+            {'header.frame_id': self.frame_id, 'ns': s.ns, 'points': len(s.points), 'colors': len(s.colours)}
+            for s in specs]})
+        arguments: list[str] = []
+        constants: dict[str, object] = {}
+        for i, spec in enumerate(specs):
+            marker = f'markers[{i}].'
+            arguments += (marker + name for name in MARKER_ARGUMENTS)
+            arguments += (f'{marker}points[{k}].{axis}' for k in range(len(spec.points)) for axis in 'xyz')
+            arguments += (f'{marker}colors[{k}].{c}' for k in range(len(spec.colours)) for c in 'rgb')
+            constants.update((marker + name, value) for name, value in MARKER_CONSTANTS.items())
+            constants.update((f'{marker}colors[{k}].a', 1.0) for k in range(len(spec.colours)))
+        return layout.packer(arguments, constants)
 
 
 def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Prediction,

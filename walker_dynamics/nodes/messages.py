@@ -17,13 +17,12 @@ from geometry_msgs.msg import WrenchStamped
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Header
 
-from walker_dynamics.bags.bulk import pack_rows
-from walker_dynamics.bags.cdr import (
-    LITTLE_ENDIAN_HEADER, CdrLayout, WrenchSample, cdr_string, stamp_parts, stamp_seconds,
-    unpack_wrench_stamped)
+from walker_dynamics.bags.cdr import WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds
+from walker_dynamics.bags.cdr_layout import Definitions, message_layout
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.model import LIFTED_BIT, Mode, slip_mode_byte  # noqa: F401 (re-exported)
 from walker_dynamics.model.frames import tick_values
+from walker_dynamics.nodes.message_definitions import rclpy_definitions
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
 ODOMETRY_TOPIC = '/walker/predicted_odom'
@@ -37,6 +36,10 @@ STOP_PATH_TOPIC = '/walker/stop_path'
 LOOKAHEAD_TOPIC = '/walker/lookahead'
 MARKERS_TOPIC = '/walker/markers'
 CASTER_JOINT_NAME = 'caster_swivel'
+STAMP = ('header.stamp.sec', 'header.stamp.nanosec')
+"""The leaves of a std_msgs/Header's stamp, as a message's first field (cdr_layout names)."""
+WRENCH_DECODER = WrenchDecoder(rclpy_definitions)
+"""The fast decoder of WrenchStamped, laid out by rclpy's own class (refuses at import if it changed)."""
 
 
 class NonFiniteOutputError(ValueError):
@@ -78,10 +81,10 @@ def message_sample(msg: WrenchStamped) -> WrenchSample:
 def wrench_sample(data: bytes) -> WrenchSample:
     """The serialized bytes of a WrenchStamped as a WrenchSample, equal to rclpy's decoding.
 
-    The plain CDR layout is read directly (walker_dynamics.bags.cdr, ~1 µs); anything else goes through
+    The plain CDR layout is read directly (WRENCH_DECODER, ~1 µs); anything else goes through
     ``rclpy.serialization.deserialize_message`` and raises what it raises.
     """
-    sample = unpack_wrench_stamped(data)
+    sample = WRENCH_DECODER.decode(data)
     return message_sample(deserialize_message(data, WrenchStamped)) if sample is None else sample
 
 
@@ -135,42 +138,42 @@ def tick_outputs(result: TickResult) -> TickOutputs:
 class TickEncoder:
     """The CDR bytes of the five messages of a tick, in TOPICS order (what ``serialize_message`` gives
     for them, up to padding bytes), packed straight from TickOutputs: a batch run writes ~1000 messages
-    per second of bag and building rclpy messages first would cost more than the model."""
+    per second of bag and building rclpy messages first would cost more than the model. The layouts
+    come from ``definitions`` (rclpy's classes): LayoutError at construction if one changed."""
 
     TOPICS = (ODOMETRY_TOPIC, CASTER_JOINT_TOPIC, NORMAL_FORCES_TOPIC, CONSTRAINT_FORCES_TOPIC,
               SLIP_MODE_TOPIC)
     """The topics of ``encode``'s five byte strings, in order."""
 
-    def __init__(self, config: OutputConfig):
-        odom, base = cdr_string(config.odom_frame_id), cdr_string(config.base_frame_id)
-        self._odom_frames = (*odom, *base)
-        self._base_frame = base
-        self._joint_name = cdr_string(CASTER_JOINT_NAME)
-        self._pose_covariance = tuple(_diagonal_covariance(config.pose_covariance_diagonal))
-        self._twist_covariance = tuple(_diagonal_covariance(config.twist_covariance_diagonal))
-        self._odometry = (CdrLayout().header(config.odom_frame_id).string(config.base_frame_id)
-                          .primitive('d', 7 + 36 + 6 + 36).compile().pack)  # pose, covariance, twist, cov.
-        self._joint = (CdrLayout().header(config.base_frame_id)
-                       .primitive('I').string(CASTER_JOINT_NAME)                      # name[1]
-                       .primitive('I').primitive('d').primitive('I').primitive('d')   # position[1], velocity[1]
-                       .primitive('I')
-                       .compile().pack)
-        self._vector = (CdrLayout().header(config.base_frame_id)
-                        .primitive('d', 3).compile().pack)
-        self._byte = CdrLayout().primitive('B').compile().pack
+    def __init__(self, config: OutputConfig, definitions: Definitions = rclpy_definitions):
+        base = config.base_frame_id
+        odometry = message_layout(definitions, 'nav_msgs/msg/Odometry',
+                                  {'header.frame_id': config.odom_frame_id, 'child_frame_id': base})
+        self._odometry = odometry.packer(
+            (*STAMP, 'pose.pose.position.x', 'pose.pose.position.y', 'pose.pose.orientation.z',
+             'pose.pose.orientation.w', 'twist.twist.linear.x', 'twist.twist.linear.y', 'twist.twist.angular.z'),
+            {'pose.pose.position.z': 0.0, 'pose.pose.orientation.x': 0.0, 'pose.pose.orientation.y': 0.0,
+             'pose.covariance': _diagonal_covariance(config.pose_covariance_diagonal),
+             'twist.twist.linear.z': 0.0, 'twist.twist.angular.x': 0.0, 'twist.twist.angular.y': 0.0,
+             'twist.covariance': _diagonal_covariance(config.twist_covariance_diagonal)})
+        joint = message_layout(definitions, 'sensor_msgs/msg/JointState',
+                               {'header.frame_id': base, 'name': [CASTER_JOINT_NAME], 'position': 1, 'velocity': 1})
+        self._joint = joint.packer((*STAMP, 'position[0]', 'velocity[0]'))
+        vector = message_layout(definitions, 'geometry_msgs/msg/Vector3Stamped', {'header.frame_id': base})
+        self._normal = vector.packer((*STAMP, 'vector.x', 'vector.y', 'vector.z'))
+        self._constraint = vector.packer((*STAMP, 'vector.x', 'vector.y'), {'vector.z': 0.0})
+        self._slip = message_layout(definitions, 'std_msgs/msg/UInt8').packer(('data',))
 
     def encode(self, out: TickOutputs) -> tuple[bytes, bytes, bytes, bytes, bytes]:
         """The serialized odometry, caster joint, normal forces, constraint forces, slip mode."""
-        sec, nanosec, base = out.sec, out.nanosec, self._base_frame
+        sec, nanosec = out.sec, out.nanosec
         return (
-            self._odometry(LITTLE_ENDIAN_HEADER, sec, nanosec, *self._odom_frames,
-                           out.x, out.y, 0.0, 0.0, 0.0, out.qz, out.qw, *self._pose_covariance,
-                           out.v_forward, out.v_left, 0.0, 0.0, 0.0, out.yaw_rate, *self._twist_covariance),
-            self._joint(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
-                        1, out.theta_c, 1, out.theta_c_rate, 0),
-            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.N1, out.N2, out.N3),
-            self._vector(LITTLE_ENDIAN_HEADER, sec, nanosec, *base, out.lambda1, out.lambda2, 0.0),
-            self._byte(LITTLE_ENDIAN_HEADER, out.slip_mode),
+            self._odometry.pack((sec, nanosec, out.x, out.y, out.qz, out.qw, out.v_forward, out.v_left,
+                                 out.yaw_rate)),
+            self._joint.pack((sec, nanosec, out.theta_c, out.theta_c_rate)),
+            self._normal.pack((sec, nanosec, out.N1, out.N2, out.N3)),
+            self._constraint.pack((sec, nanosec, out.lambda1, out.lambda2)),
+            self._slip.pack((out.slip_mode,)),
         )
 
     def encode_many(self, sec: np.ndarray, nanosec: np.ndarray, values: np.ndarray) -> tuple[list[bytes], ...]:
@@ -183,16 +186,12 @@ class TickEncoder:
         messages have one fixed size)."""
         (x, y, _yaw, qz, qw, v_forward, v_left, yaw_rate, theta_c, theta_c_rate, n1, n2, n3, lam1, lam2,
          slip_mode) = values.T
-        base, zero = self._base_frame, 0.0
         return (
-            pack_rows(self._odometry.__self__, [
-                LITTLE_ENDIAN_HEADER, sec, nanosec, *self._odom_frames, x, y, zero, zero, zero, qz, qw,
-                *self._pose_covariance, v_forward, v_left, zero, zero, zero, yaw_rate, *self._twist_covariance]),
-            pack_rows(self._joint.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, 1, *self._joint_name,
-                                             1, theta_c, 1, theta_c_rate, 0]),
-            pack_rows(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, n1, n2, n3]),
-            pack_rows(self._vector.__self__, [LITTLE_ENDIAN_HEADER, sec, nanosec, *base, lam1, lam2, zero]),
-            pack_rows(self._byte.__self__, [LITTLE_ENDIAN_HEADER, slip_mode.astype(np.uint8)]),
+            self._odometry.pack_rows((sec, nanosec, x, y, qz, qw, v_forward, v_left, yaw_rate)),
+            self._joint.pack_rows((sec, nanosec, theta_c, theta_c_rate)),
+            self._normal.pack_rows((sec, nanosec, n1, n2, n3)),
+            self._constraint.pack_rows((sec, nanosec, lam1, lam2)),
+            self._slip.pack_rows((slip_mode,)),
         )
 
 
@@ -303,6 +302,7 @@ def require_finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
 
 
 def _diagonal_covariance(diagonal: tuple[float, ...]) -> list[float]:
+    """The 36 row-major elements of a 6×6 covariance with ``diagonal``."""
     covariance = [0.0] * 36
     for index, variance in enumerate(diagonal):
         covariance[7 * index] = float(variance)

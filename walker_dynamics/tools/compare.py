@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import struct
 import subprocess
 import sys
 import tempfile
@@ -237,14 +236,14 @@ class Recorder:
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, qos)
 
     def _keeper(self, topic: str):
+        from walker_dynamics.bags.bulk import header_stamp_ns
         from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
 
         def keep(data: bytes) -> None:
             self.record.add(topic, data, time.time_ns())
             self.last_message = time.monotonic()
-            if topic == ODOMETRY_TOPIC:     # CDR: 4 bytes of encapsulation, then header.stamp sec, nanosec
-                sec, nanosec = struct.unpack_from('<iI', data, 4)
-                self.last_stamp = sec * 1_000_000_000 + nanosec
+            if topic == ODOMETRY_TOPIC:
+                self.last_stamp = header_stamp_ns(data)
         return keep
 
     def _on_diagnostics(self, msg) -> None:

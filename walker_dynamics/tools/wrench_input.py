@@ -7,8 +7,7 @@ from geometry_msgs.msg import WrenchStamped
 
 from walker_dynamics.bags import BagMessage, BagReader
 from walker_dynamics.bags.bulk import decode_wrench_stamped
-from walker_dynamics.bags.cdr import unpack_wrench_stamped
-from walker_dynamics.nodes.messages import WRENCH_TOPICS, wrench_sample
+from walker_dynamics.nodes.messages import WRENCH_DECODER, WRENCH_TOPICS, wrench_sample
 from walker_dynamics.parameters import HANDLES
 
 
@@ -28,10 +27,10 @@ def wrench_samples(reader: BagReader) -> tuple[np.ndarray, np.ndarray, np.ndarra
         frame_ids = {}
         for index, topic in enumerate(raw.topics):
             first = rows[raw.connection[rows] == index][:1]
-            sample = unpack_wrench_stamped(raw.data(int(first[0]))) if len(first) else None
+            sample = WRENCH_DECODER.decode(raw.data(int(first[0]))) if len(first) else None
             if sample is not None:
                 frame_ids[index] = sample.frame_id.encode('utf-8')
-        decoded = decode_wrench_stamped(raw, rows, frame_ids)
+        decoded = decode_wrench_stamped(raw, rows, frame_ids, WRENCH_DECODER.offsets)
         stamps, wrenches = decoded.stamp, decoded.wrench
         for k in np.flatnonzero(~decoded.ok):
             i = int(rows[k])
