@@ -82,10 +82,11 @@ def field_shape(value, kind, detail, path: str) -> dict:
     if kind == Nodetype.BASE:
         return {path: value} if detail[0] == 'string' else {}
     (inner_kind, inner), _ = detail
-    shape = {path: len(value)} if kind == Nodetype.SEQUENCE else {}
-    for i, element in enumerate(value):
-        shape.update(field_shape(element, inner_kind, inner, f'{path}[{i}]'))
-    return shape
+    if kind == Nodetype.ARRAY:          # the elements' strings by path (no array of messages holds one here)
+        return {f'{path}[{i}]': element for i, element in enumerate(value) if isinstance(element, str)}
+    if inner_kind == Nodetype.NAME:
+        return {path: [shape_of(element, inner) for element in value]}
+    return {path: list(value) if inner[0] == 'string' else len(value)}
 
 
 def leaf_value(msg, name: str):

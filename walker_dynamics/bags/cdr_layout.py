@@ -22,8 +22,10 @@ bytes; ``CdrLayout.check`` does the same for a decoder's expectations.
 """
 from __future__ import annotations
 
+import functools
 import operator
 import struct
+from collections import Counter
 from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
@@ -82,7 +84,7 @@ class CdrLayout:
             if leaf.offset > at:
                 parts.append(f'{leaf.offset - at}x')
             parts.append(leaf.code)
-            at = leaf.offset + struct.calcsize('<' + leaf.code)
+            at = leaf.offset + _size(leaf.code)
         if self.size > at:
             parts.append(f'{self.size - at}x')
         return ''.join(parts)
@@ -118,28 +120,28 @@ class Packer:
         for name, value in constants.items():
             fixed.update(_elements(layout, name, value))
         given = [*fixed, *arguments]
-        unknown = sorted(set(given) - set(layout.names))
-        twice = sorted({name for name in given if given.count(name) > 1})
-        unset = [name for name in layout.names if name not in given]
+        counts = Counter(given)
+        unknown = sorted(set(counts) - set(layout.names))
+        twice = sorted(name for name, count in counts.items() if count > 1)
+        unset = [name for name in layout.names if name not in counts]
         if unknown or twice or unset:
             raise LayoutError(f'{layout.msgtype}: the encoder does not match the definition: '
                               f'unknown fields {unknown}, set twice {twice}, not set {unset}')
         self.layout, self.size, self._arguments = layout, layout.size, tuple(arguments)
-        self._template = np.zeros(1, layout.dtype())
-        for name, value in fixed.items():
-            self._template[name] = value
-        template = self._template.tobytes()
+        template = struct.pack(layout.format(), *(fixed.get(leaf.name, b'' if leaf.code.endswith('s') else 0)
+                                                  for leaf in layout.leaves))
+        self._template = template
         position = {name: k for k, name in enumerate(self._arguments)}
         parts, blobs, order, at = ['<'], [], [], 0
-        for leaf in sorted((layout.leaves[layout.names.index(name)] for name in self._arguments),
-                           key=lambda leaf: leaf.offset):
+        leaves = {leaf.name: leaf for leaf in layout.leaves}
+        for leaf in sorted((leaves[name] for name in self._arguments), key=lambda leaf: leaf.offset):
             if leaf.offset > at:
                 parts.append(f'{leaf.offset - at}s')
                 order.append(-1 - len(blobs))
                 blobs.append(template[at:leaf.offset])
             parts.append(leaf.code)
             order.append(position[leaf.name])
-            at = leaf.offset + struct.calcsize('<' + leaf.code)
+            at = leaf.offset + _size(leaf.code)
         if self.size > at:
             parts.append(f'{self.size - at}s')
             order.append(-1 - len(blobs))
@@ -148,6 +150,10 @@ class Packer:
         self._blobs = tuple(reversed(blobs))        # values + blobs: blob k at index -1 - k
         index = [k if k >= 0 else len(self._arguments) + len(blobs) + k for k in order]
         self._order = operator.itemgetter(*index) if len(index) > 1 else lambda row: (row[index[0]],)
+
+    @functools.lru_cache(maxsize=None)
+    def _dtype(self) -> np.dtype:
+        return self.layout.dtype()
 
     def pack(self, values: tuple) -> bytes:
         """One message: ``values`` of the arguments, in their order (a tuple)."""
@@ -159,10 +165,11 @@ class Packer:
         if len(columns) != len(self._arguments):
             raise ValueError(f'{len(columns)} columns for {len(self._arguments)} arguments')
         count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
-        table = np.repeat(self._template, count)
+        rows = np.tile(np.frombuffer(self._template, np.uint8), count)     # padding bytes included
+        table = rows.view(self._dtype())
         for name, column in zip(self._arguments, columns):
             table[name] = column
-        return table.view(np.uint8).reshape(count, self.size)
+        return rows.reshape(count, self.size)
 
 
 def message_layout(definitions: Definitions, msgtype: str, shape: Mapping[str, object] = {}) -> CdrLayout:
@@ -200,11 +207,27 @@ def _field(definitions, kind, detail, path, shape, leaves, at, used) -> int:
         used.add(path)
         elements = [None] * spec if isinstance(spec, int) else list(spec)
         at = _primitive('I', f'len({path})', leaves, at, len(elements))
+    laid: dict[tuple, tuple] = {}     # (element shape, alignment phase) → its leaves and fields used, relative
     for i, element in enumerate(elements):
         item = f'{path}[{i}]'
-        sub = {item: element} if element is not None and not isinstance(element, Mapping) else \
-            {f'{item}.{key}': value for key, value in (element or {}).items()}
-        at = _field(definitions, inner_kind, inner, item, {**shape, **sub}, leaves, at, used)
+        if inner_kind != Nodetype.NAME:
+            if element is not None:
+                shape[item] = element
+            at = _field(definitions, inner_kind, inner, item, shape, leaves, at, used)
+            continue
+        key = (repr(element), (at - PAYLOAD) % 8)
+        if key not in laid:       # lay out the element once per shape and phase, then copy it
+            mine, uses = [], set()
+            sub = {f'{item}.{name}': value for name, value in (element or {}).items()}
+            end = _message(definitions, inner, item + '.', sub, mine, at, uses)
+            unknown = sorted(set(_shape_paths(element or {}, item + '.')) - uses)
+            if unknown:
+                raise LayoutError(f'{path}: no such string or sequence field {unknown}')
+            cut = len(item)
+            laid[key] = ([(leaf.name[cut:], leaf.code, leaf.offset - at, leaf.value) for leaf in mine], end - at)
+        relative, size = laid[key]
+        leaves.extend(Leaf(item + name, code, at + offset, value) for name, code, offset, value in relative)
+        at += size
     return at
 
 
@@ -224,7 +247,7 @@ def _base(typename, path, shape, leaves, at, used) -> int:
 
 
 def _primitive(code, path, leaves, at, value=None) -> int:
-    size = struct.calcsize('<' + code)
+    size = _size(code)
     at = _align(at, size)
     leaves.append(Leaf(path, code, at, value))
     return at + size
@@ -235,15 +258,12 @@ def _align(at: int, size: int) -> int:
 
 
 def _shape_paths(shape: Mapping, prefix: str = '') -> list[str]:
+    """The paths ``shape`` names (the elements given as mappings are checked where they are laid out)."""
     paths = []
     for key, value in shape.items():
         paths.append(prefix + key)
         if isinstance(value, (list, tuple)):
-            for i, element in enumerate(value):
-                if isinstance(element, Mapping):
-                    paths += _shape_paths(element, f'{prefix}{key}[{i}].')
-                else:
-                    paths.append(f'{prefix}{key}[{i}]')
+            paths += (f'{prefix}{key}[{i}]' for i, element in enumerate(value) if not isinstance(element, Mapping))
     return paths
 
 
@@ -257,6 +277,12 @@ def _elements(layout: CdrLayout, name: str, value) -> list[tuple[str, object]]:
     return pairs
 
 
+@functools.lru_cache(maxsize=None)
+def _size(code: str) -> int:
+    return struct.calcsize('<' + code)
+
+
+@functools.lru_cache(maxsize=None)
 def _numpy_code(code: str) -> str:
     if code.endswith('s'):
         return f'S{code[:-1]}'
