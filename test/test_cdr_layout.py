@@ -89,19 +89,28 @@ def field_shape(value, kind, detail, path: str) -> dict:
     return {path: list(value) if inner[0] == 'string' else len(value)}
 
 
-def leaf_value(msg, name: str):
-    """The value of a leaf (``poses[2].pose.position.x``) of a rosbags message."""
+def field_value(msg, path: str):
+    """The value of a field (``poses[2].pose.position.x``) of a rosbags message."""
     value = msg
-    for part in name.split('.'):
+    for part in path.split('.'):
         field, _, index = part.partition('[')
         value = getattr(value, field)
         if index:
             value = value[int(index[:-1])]
-    return value.item() if isinstance(value, np.generic) else value
+    return value
 
 
-def numeric_leaves(layout) -> list[str]:
-    return [leaf.name for leaf in layout.leaves[1:] if leaf.value is None]
+def leaf_values(msg, leaf) -> list:
+    """The values of a leaf: one, or a run's n (``pose.covariance``, ``points[:].(x,y,z)``)."""
+    if '[:].(' in leaf.name:
+        path, fields = leaf.name.split('[:].(')
+        return [getattr(element, name) for element in field_value(msg, path) for name in fields[:-1].split(',')]
+    value = field_value(msg, leaf.name)
+    return np.asarray(value).tolist() if leaf.code[:-1] and not leaf.code.endswith('s') else [value]
+
+
+def numeric_leaves(layout) -> list:
+    return [leaf for leaf in layout.leaves[1:] if leaf.value is None]
 
 
 @pytest.mark.parametrize('msgtype', TYPES + OTHER_TYPES)
@@ -112,12 +121,14 @@ def test_the_derived_layout_packs_and_reads_the_bytes_of_rosbags_serializer(msgt
         expected = TYPESTORE.serialize_cdr(msg, msgtype)
         layout = message_layout(DEFINITIONS, msgtype, shape_of(msg, msgtype))
         arguments = numeric_leaves(layout)
-        values = tuple(leaf_value(msg, name) for name in arguments)
-        packer = layout.packer(arguments)
-        assert packer.pack(values) == expected
-        assert packer.pack_rows([np.array([v]) for v in values]).tobytes() == expected
-        read = dict(zip(layout.names, struct.unpack(layout.format(), expected)))
-        assert tuple(read[name] for name in arguments) == values
+        values = [leaf_values(msg, leaf) for leaf in arguments]
+        packer = layout.packer([leaf.name for leaf in arguments])
+        assert packer.pack(tuple(v for run in values for v in run)) == expected
+        columns = [np.array([run]) if leaf.code[:-1] else np.array(run) for leaf, run in zip(arguments, values)]
+        assert packer.pack_rows(columns).tobytes() == expected
+        every = [[expected[:4]] if leaf.name == 'encapsulation' else [leaf.value] if leaf.value is not None
+                 else leaf_values(msg, leaf) for leaf in layout.leaves]     # what the layout reads back
+        assert struct.unpack(layout.format(), expected) == tuple(v for run in every for v in run)
 
 
 @pytest.mark.parametrize('msgtype', TYPES + OTHER_TYPES)

@@ -2,12 +2,13 @@
 encoder and decoder of the package (``bags.cdr``, ``bags.bulk``, ``nodes.messages``,
 ``nodes.lookahead_messages``).
 
-``message_layout(definitions, msgtype, shape)`` flattens a message definition into its leaves (one per
-``struct`` argument, named by their path: ``header.stamp.sec``, ``pose.covariance[7]``,
-``poses[2].pose.position.x``, ``len(poses)`` for a sequence's count) with their offsets in the
-serialized bytes, by the rules of XCDR1 as rmw_fastrtps/cyclonedds write it: little endian, a 4-byte
-encapsulation header (leaf ``encapsulation``), each primitive aligned to its size relative to the
-payload after that header; a string is a uint32 length including the NUL, the UTF-8 bytes and the
+``message_layout(definitions, msgtype, shape)`` flattens a message definition into its leaves (named
+by their path: ``header.stamp.sec``, ``poses[2].pose.position.x``, ``len(poses)`` for a sequence's
+count; an array or sequence of a primitive type is one leaf of n values, ``pose.covariance``, and so
+is a sequence of messages made of one primitive type, ``points[:].(x,y,z)`` of n × 3 values) with
+their offsets in the serialized bytes, by the rules of XCDR1 as rmw_fastrtps/cyclonedds write it:
+little endian, a 4-byte encapsulation header (leaf ``encapsulation``), each primitive aligned to its
+size relative to the payload after that header; a string is a uint32 length including the NUL, the UTF-8 bytes and the
 NUL; a sequence is its uint32 count, then its elements; an array only its elements. Strings and
 sequence lengths vary from one message to the next, so a layout is made for one ``shape``: a mapping of
 field paths to a string's text (a constant of the layout) or its length in bytes (a variable), a
@@ -117,8 +118,7 @@ class Packer:
     def __init__(self, layout: CdrLayout, arguments: Sequence[str], constants: Mapping[str, object] = {}):
         fixed = {layout.names[0]: LITTLE_ENDIAN_HEADER}
         fixed.update((leaf.name, leaf.value) for leaf in layout.leaves if leaf.value is not None)
-        for name, value in constants.items():
-            fixed.update(_elements(layout, name, value))
+        fixed.update(constants)
         given = [*fixed, *arguments]
         counts = Counter(given)
         unknown = sorted(set(counts) - set(layout.names))
@@ -128,19 +128,29 @@ class Packer:
             raise LayoutError(f'{layout.msgtype}: the encoder does not match the definition: '
                               f'unknown fields {unknown}, set twice {twice}, not set {unset}')
         self.layout, self.size, self._arguments = layout, layout.size, tuple(arguments)
-        template = struct.pack(layout.format(), *(fixed.get(leaf.name, b'' if leaf.code.endswith('s') else 0)
-                                                  for leaf in layout.leaves))
-        self._template = template
-        position = {name: k for k, name in enumerate(self._arguments)}
-        parts, blobs, order, at = ['<'], [], [], 0
+        values: list = []
+        for leaf in layout.leaves:
+            width, value = _width(leaf.code), fixed.get(leaf.name, b'' if leaf.code.endswith('s') else 0)
+            if _is_run(leaf.code):
+                value = list(value) if leaf.name in fixed else [0] * width
+                if len(value) != width:
+                    raise LayoutError(f'{layout.msgtype}: {leaf.name} has {width} values, not {len(value)}')
+                values += value
+            else:
+                values.append(value)
+        template = self._template = struct.pack(layout.format(), *values)
         leaves = {leaf.name: leaf for leaf in layout.leaves}
+        start, first = {}, 0                  # each argument's first value in ``values`` of pack
+        for name in self._arguments:
+            start[name], first = first, first + _width(leaves[name].code)
+        parts, blobs, order, at = ['<'], [], [], 0
         for leaf in sorted((leaves[name] for name in self._arguments), key=lambda leaf: leaf.offset):
             if leaf.offset > at:
                 parts.append(f'{leaf.offset - at}s')
                 order.append(-1 - len(blobs))
                 blobs.append(template[at:leaf.offset])
             parts.append(leaf.code)
-            order.append(position[leaf.name])
+            order.extend(range(start[leaf.name], start[leaf.name] + _width(leaf.code)))
             at = leaf.offset + _size(leaf.code)
         if self.size > at:
             parts.append(f'{self.size - at}s')
@@ -148,7 +158,7 @@ class Packer:
             blobs.append(template[at:])
         self.struct = struct.Struct(''.join(parts))
         self._blobs = tuple(reversed(blobs))        # values + blobs: blob k at index -1 - k
-        index = [k if k >= 0 else len(self._arguments) + len(blobs) + k for k in order]
+        index = [k if k >= 0 else first + len(blobs) + k for k in order]
         self._order = operator.itemgetter(*index) if len(index) > 1 else lambda row: (row[index[0]],)
 
     @functools.lru_cache(maxsize=None)
@@ -156,12 +166,13 @@ class Packer:
         return self.layout.dtype()
 
     def pack(self, values: tuple) -> bytes:
-        """One message: ``values`` of the arguments, in their order (a tuple)."""
+        """One message: ``values`` of the arguments, in their order (a tuple; an argument of n values
+        gives its n values in a row)."""
         return self.struct.pack(*self._order(values + self._blobs))
 
     def pack_rows(self, columns: Sequence) -> np.ndarray:
-        """Many messages: per argument a 1-D array (one value per message) or a scalar (the same in
-        every message); their bytes, one uint8 row of ``size`` bytes per message."""
+        """Many messages: per argument a 1-D array (one value per message; of n values: rows of n)
+        or a scalar (the same in every message); their bytes, one uint8 row of ``size`` bytes per message."""
         if len(columns) != len(self._arguments):
             raise ValueError(f'{len(columns)} columns for {len(self._arguments)} arguments')
         count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
@@ -207,6 +218,8 @@ def _field(definitions, kind, detail, path, shape, leaves, at, used) -> int:
         used.add(path)
         elements = [None] * spec if isinstance(spec, int) else list(spec)
         at = _primitive('I', f'len({path})', leaves, at, len(elements))
+    if elements and inner_kind == Nodetype.BASE and inner[0] != 'string':
+        return _run(PRIMITIVES.get(inner[0]), len(elements), path, leaves, at)
     laid: dict[tuple, tuple] = {}     # (element shape, alignment phase) → its leaves and fields used, relative
     for i, element in enumerate(elements):
         item = f'{path}[{i}]'
@@ -223,10 +236,15 @@ def _field(definitions, kind, detail, path, shape, leaves, at, used) -> int:
             unknown = sorted(set(_shape_paths(element or {}, item + '.')) - uses)
             if unknown:
                 raise LayoutError(f'{path}: no such string or sequence field {unknown}')
-            cut = len(item)
-            laid[key] = ([(leaf.name[cut:], leaf.code, leaf.offset - at, leaf.value) for leaf in mine], end - at)
+            laid[key] = ([(leaf.name.replace(item, '\0', 1), leaf.code, leaf.offset - at, leaf.value)
+                          for leaf in mine], end - at)
         relative, size = laid[key]
-        leaves.extend(Leaf(item + name, code, at + offset, value) for name, code, offset, value in relative)
+        run = _message_run(relative, size) if i == 0 and all(e is None for e in elements) else None
+        if run is not None:              # n messages of k values of one primitive type: one leaf
+            code, fields = run
+            return _run(code, len(elements) * len(fields), f'{path}[:].({",".join(fields)})', leaves, at)
+        leaves.extend(Leaf(name.replace('\0', item, 1), code, at + offset, value)
+                      for name, code, offset, value in relative)
         at += size
     return at
 
@@ -253,6 +271,28 @@ def _primitive(code, path, leaves, at, value=None) -> int:
     return at + size
 
 
+def _run(code, count, name, leaves, at) -> int:
+    """Append ``count`` values of a primitive ``code`` as one leaf."""
+    if code is None:
+        raise LayoutError(f'{name}: a type that has no CDR layout here')
+    at = _align(at, _size(code))
+    leaves.append(Leaf(name, f'{count}{code}', at))
+    return at + count * _size(code)
+
+
+def _message_run(relative, size):
+    """(code, field names) if an element's leaves are k primitives of one code, in a row from its start."""
+    codes = {code for _, code, _, value in relative}
+    if len(codes) != 1 or any(value is not None for *_, value in relative):
+        return None
+    (code,) = codes
+    pad = relative[0][2]                 # the first element's alignment (the others follow without)
+    if code not in PRIMITIVES.values() or [offset for _, _, offset, _ in relative] != \
+            [pad + k * _size(code) for k in range(len(relative))] or size != pad + len(relative) * _size(code):
+        return None
+    return code, [name[2:] for name, *_ in relative]      # '\0.x' → 'x'
+
+
 def _align(at: int, size: int) -> int:
     return at + (-(at - PAYLOAD) % size)
 
@@ -267,23 +307,25 @@ def _shape_paths(shape: Mapping, prefix: str = '') -> list[str]:
     return paths
 
 
-def _elements(layout: CdrLayout, name: str, value) -> list[tuple[str, object]]:
-    """(leaf, value) pairs a constant sets: the leaf itself, or the elements of an array."""
-    if name in layout.offsets or not isinstance(value, (tuple, list)):
-        return [(name, value)]
-    pairs = [(f'{name}[{i}]', v) for i, v in enumerate(value)]
-    if f'{name}[{len(value)}]' in layout.offsets or (pairs and pairs[-1][0] not in layout.offsets):
-        raise LayoutError(f'{layout.msgtype}: {name} does not have {len(value)} elements')
-    return pairs
-
-
 @functools.lru_cache(maxsize=None)
 def _size(code: str) -> int:
     return struct.calcsize('<' + code)
 
 
+def _is_run(code: str) -> bool:
+    """Whether a leaf holds n values of a primitive ('36d'; a string '9s' is one value)."""
+    return not code.endswith('s') and bool(code[:-1])
+
+
 @functools.lru_cache(maxsize=None)
-def _numpy_code(code: str) -> str:
+def _width(code: str) -> int:
+    """Values of a leaf: n for a run ('36d'), else 1."""
+    return int(code[:-1]) if _is_run(code) else 1
+
+
+@functools.lru_cache(maxsize=None)
+def _numpy_code(code: str):
     if code.endswith('s'):
         return f'S{code[:-1]}'
-    return np.dtype('<' + code).str
+    base = np.dtype('<' + code[-1])
+    return np.dtype((base, (_width(code),))) if _is_run(code) and _width(code) > 1 else base

@@ -7,7 +7,9 @@ model_node publishes these bytes (``Publisher.publish`` takes serialized message
 cached) costs about a tenth of building the rclpy messages and having rclpy convert and serialize them
 (≈ 1.3 ms a prediction, measured by bench/bench_lookahead.py). Path lengths vary from one prediction to
 the next (the stop path ends at rest), so the layouts are kept in a small least-recently-used cache
-(LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs. A changed message definition
+(LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs; a shape not in the cache is
+laid out from the definition in ~2 ms (path of 41 poses, markers; ~0.2 ms when the layouts were
+written by hand), about one prediction in three on the sample bag. A changed message definition
 stops the encoder at its construction (LayoutError). ``test/test_lookahead_messages.py`` checks that
 rclpy reads the bytes back as the messages they stand for.
 """
@@ -58,7 +60,7 @@ POSE_ARGUMENTS = (*STAMP, 'pose.position.x', 'pose.position.y', 'pose.orientatio
 """The leaves of a path's geometry_msgs/PoseStamped that vary (planar pose); the others are 0."""
 MARKER_ARGUMENTS = (*STAMP, 'id', 'type', 'pose.position.x', 'pose.position.y', 'pose.position.z',
                     'scale.x', 'scale.y', 'scale.z', 'color.r', 'color.g', 'color.b')
-"""The leaves of a visualization_msgs/Marker that a MarkerSpec sets (then its points and colours)."""
+"""The leaves of a visualization_msgs/Marker that a MarkerSpec sets (then its points, its colours with alpha 1)."""
 MARKER_CONSTANTS = {'action': Marker.ADD, 'pose.orientation.x': 0.0, 'pose.orientation.y': 0.0,
                     'pose.orientation.z': 0.0, 'pose.orientation.w': 1.0, 'color.a': 1.0, 'lifetime.sec': 0,
                     'lifetime.nanosec': 0, 'frame_locked': 0, 'texture.header.stamp.sec': 0,
@@ -116,7 +118,7 @@ class LookaheadEncoder:
             for point in s.points:
                 values += point
             for rgb in s.colours:
-                values += rgb
+                values += (*rgb, 1.0)
         return packer.pack(tuple(values))
 
     def _cached(self, key: object, make: Callable[[], Packer]) -> Packer:
@@ -144,7 +146,7 @@ class LookaheadEncoder:
         layout = message_layout(self._definitions, 'std_msgs/msg/Float64MultiArray',
                                 {'layout.dim': [{'label': name} for name in FIELDS], 'data': len(FIELDS)})
         dims = {f'layout.dim[{i}].{name}': 1 for i in range(len(FIELDS)) for name in ('size', 'stride')}
-        return layout.packer([f'data[{i}]' for i in range(len(FIELDS))], {**dims, 'layout.data_offset': 0})
+        return layout.packer(['data'], {**dims, 'layout.data_offset': 0})
 
     def _markers_packer(self, specs: Sequence[MarkerSpec]) -> Packer:
         """visualization_msgs/MarkerArray of markers shaped as ``specs`` (ns, number of points and colours)."""
@@ -156,10 +158,9 @@ class LookaheadEncoder:
         for i, spec in enumerate(specs):
             marker = f'markers[{i}].'
             arguments += (marker + name for name in MARKER_ARGUMENTS)
-            arguments += (f'{marker}points[{k}].{axis}' for k in range(len(spec.points)) for axis in 'xyz')
-            arguments += (f'{marker}colors[{k}].{c}' for k in range(len(spec.colours)) for c in 'rgb')
+            arguments += [f'{marker}points[:].(x,y,z)'] if spec.points else []       # n × 3 values
+            arguments += [f'{marker}colors[:].(r,g,b,a)'] if spec.colours else []    # n × 4 values
             constants.update((marker + name, value) for name, value in MARKER_CONSTANTS.items())
-            constants.update((f'{marker}colors[{k}].a', 1.0) for k in range(len(spec.colours)))
         return layout.packer(arguments, constants)
 
 

@@ -158,7 +158,7 @@ class TickEncoder:
              'twist.covariance': _diagonal_covariance(config.twist_covariance_diagonal)})
         joint = message_layout(definitions, 'sensor_msgs/msg/JointState',
                                {'header.frame_id': base, 'name': [CASTER_JOINT_NAME], 'position': 1, 'velocity': 1})
-        self._joint = joint.packer((*STAMP, 'position[0]', 'velocity[0]'))
+        self._joint = joint.packer((*STAMP, 'position', 'velocity'))
         vector = message_layout(definitions, 'geometry_msgs/msg/Vector3Stamped', {'header.frame_id': base})
         self._normal = vector.packer((*STAMP, 'vector.x', 'vector.y', 'vector.z'))
         self._constraint = vector.packer((*STAMP, 'vector.x', 'vector.y'), {'vector.z': 0.0})
