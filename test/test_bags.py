@@ -14,7 +14,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
-from walker_dynamics.bags.cdr import header_stamp_ns
+from walker_dynamics.bags.bulk import header_stamp_ns
 from walker_dynamics.bags.mcap_writer import CHUNK_SIZE
 
 LEFT = '/walker/left_handle/wrench'
