@@ -16,6 +16,7 @@ its bytes lie in one buffer.
 """
 from __future__ import annotations
 
+import functools
 import sqlite3
 import struct
 from dataclasses import dataclass
@@ -285,17 +286,30 @@ def pack_records(layout: struct.Struct, columns: list) -> list[bytes]:
 def pack_rows(layout: struct.Struct, columns: list) -> np.ndarray:
     """Messages of one fixed ``layout`` (``cdr.CdrLayout().compile()``), one per row of ``columns``:
     a list of the packer's arguments, each a scalar (the same in every message) or a 1-D array;
-    returns their bytes, one uint8 row (``layout.size`` bytes) per message."""
+    returns their bytes, one uint8 row (``layout.size`` bytes) per message.
+
+    The scalars are packed once by ``layout.pack`` itself (a row copied to every message), then the
+    array columns are written over it through a structured view of their fields."""
     count = max((len(c) for c in columns if isinstance(c, np.ndarray)), default=1)
     fields = _fields(layout.format)
     if len(fields) != len(columns):
         raise ValueError(f'{len(columns)} columns for a layout of {len(fields)} fields')
-    table = np.zeros(count, dtype=np.dtype({'names': [f'f{i}' for i in range(len(fields))],
-                                            'formats': [f for f, _ in fields],
-                                            'offsets': [o for _, o in fields], 'itemsize': layout.size}))
-    for i, column in enumerate(columns):
-        table[f'f{i}'] = column
-    return table.view(np.uint8).reshape(count, layout.size)
+    varying = tuple(i for i, c in enumerate(columns) if isinstance(c, np.ndarray))
+    blank = [(b'' if fields[i][0][0] == 'S' else 0) if i in varying else c for i, c in enumerate(columns)]
+    rows = np.empty((count, layout.size), np.uint8)
+    rows[:] = np.frombuffer(layout.pack(*blank), np.uint8)
+    table = rows.view(_columns_dtype(layout.format, varying)).reshape(count)
+    for name, i in zip(table.dtype.names, varying):
+        table[name] = columns[i]
+    return rows
+
+
+@functools.lru_cache(maxsize=64)
+def _columns_dtype(format_: str, varying: tuple[int, ...]) -> np.dtype:
+    """The structured dtype of a message of ``format_`` whose fields are only its arguments ``varying``."""
+    fields = _fields(format_)
+    return np.dtype({'names': [f'f{i}' for i in varying], 'formats': [fields[i][0] for i in varying],
+                     'offsets': [fields[i][1] for i in varying], 'itemsize': struct.calcsize(format_)})
 
 
 @kernel
@@ -304,19 +318,22 @@ def message_records(headers, buffer, offsets, lengths):
     and the fixed fields) then its data ``buffer[offsets[i]:offsets[i] + lengths[i]]``."""
     width = headers.shape[1]
     out = np.empty(len(offsets) * width + np.sum(lengths), np.uint8)
-    at = 0
+    at, row = np.uint64(0), np.uint64(width)
     for i in range(len(offsets)):
-        for k in range(width):
+        # unsigned indices: no negative-index wraparound in the loops, which the compiler then copies in
+        # blocks (about 7x faster than int64 ones)
+        for k in range(row):
             out[at + k] = headers[i, k]
-        at += width
-        start = offsets[i]
-        for k in range(lengths[i]):
+        at += row
+        start, size = np.uint64(offsets[i]), np.uint64(lengths[i])
+        for k in range(size):
             out[at + k] = buffer[start + k]
-        at += lengths[i]
+        at += size
     return out
 
 
-def _fields(format_: str) -> list[tuple[str, int]]:
+@functools.lru_cache(maxsize=64)
+def _fields(format_: str) -> tuple[tuple[str, int], ...]:
     """(numpy format, offset) of each packer argument of a little-endian struct format."""
     fields, offset = [], 0
     for count, code in _tokens(format_.lstrip('<')):
@@ -331,7 +348,7 @@ def _fields(format_: str) -> list[tuple[str, int]]:
             for _ in range(count):
                 fields.append((kind, offset))
                 offset += width
-    return fields
+    return tuple(fields)
 
 
 def _tokens(format_: str):
