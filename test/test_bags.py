@@ -15,7 +15,7 @@ from std_msgs.msg import String
 
 from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
 from walker_dynamics.bags.cdr import header_stamp_ns
-from walker_dynamics.bags.mcap_writer import CHUNK_SIZE
+from walker_dynamics.bags.mcap_writer import CHUNK_SIZE, McapBag, metadata_text
 
 LEFT = '/walker/left_handle/wrench'
 ODOM = '/walker/predicted_odom'
@@ -235,6 +235,23 @@ def test_the_mcap_writer_reads_back_as_rosbags_own_writer_and_passes_the_mcap_re
     assert seen['bulk'] == seen['single'] == seen['rosbags'] and len(seen['bulk'][0]) == 5001
 
 
+def test_metadata_yaml_is_pyyamls_dump_for_bags_of_the_same_topics_with_other_times_and_counts(tmp_path):
+    """metadata.yaml's text is dumped once per set of topics and its times and counts put back into it:
+    every bag's text must still be exactly PyYAML's dump of its own metadata, counts of one digit or twenty."""
+    texts = set()
+    for k, (count, start) in enumerate([(3, T0), (0, 0), (123_456, 1), (7, 2**63 - 1), (3, T0)]):
+        bag = McapBag(tmp_path / str(k) / 'bag')
+        bag.add_topic(LEFT, 'geometry_msgs/msg/WrenchStamped', 'msgdef', 'RIHS01_00', [{'depth': 5, 'history': 1}])
+        bag.add_topic(ODOM, 'nav_msgs/msg/Odometry', 'msgdef', 'RIHS01_11', [{'depth': 10, 'history': 1}])
+        bag._counts, bag._start, bag._end = [count, 2 * count + 1], start, start + count
+        info = bag.metadata()
+        text = metadata_text(info)
+        assert text == yaml.dump(info, Dumper=yaml.SafeDumper, default_flow_style=False, sort_keys=False)
+        texts.add(text)
+        bag.abort()
+    assert len(texts) == 4
+
+
 @pytest.mark.ros
 def test_a_recorder_loads_its_writers_kernels_when_made_not_on_its_first_chunk(tmp_path):
     """Fault: the demo's recorder loaded the mcap chunk packer on its first chunk, 2.5 s into the walk, and
@@ -251,7 +268,7 @@ from rclpy.qos import qos_profile_sensor_data
 from rclpy.serialization import serialize_message
 from model_fixtures import compiled_signatures
 from walker_dynamics.bags import BagWriter
-from walker_dynamics.bags.mcap_writer import CHUNK_SIZE
+from walker_dynamics.bags.mcap_writer import CHUNK_SIZE, McapBag, metadata_text
 from walker_dynamics.bags.recorder import BagRecorder
 rclpy.init()
 with BagWriter({str(tmp_path / 'bag')!r}, storage='mcap') as writer:

@@ -40,6 +40,11 @@ _MESSAGE_HEADER = np.dtype([('opcode', 'u1'), ('length', '<u8'), ('channel', '<u
 _INDEX_ENTRY = np.dtype([('time', '<u8'), ('offset', '<u8')])
 _Dumper = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 _QOS_TEXT: dict[str, str] = {}
+_METADATA_TEXT: dict[str, str] = {}
+_NUMBERS = frozenset({'nanoseconds_since_epoch', 'nanoseconds', 'message_count'})
+"""The keys of metadata.yaml whose values change from bag to bag of the same topics."""
+_PLACEHOLDER = -7 * 10**18
+"""The first of the stand-ins for those values (negative: no real count or time), each its own."""
 
 
 def _qos_text(qos: list[dict]) -> str:
@@ -49,6 +54,29 @@ def _qos_text(qos: list[dict]) -> str:
     if key not in _QOS_TEXT:
         _QOS_TEXT[key] = yaml.dump(qos, Dumper=_Dumper, default_flow_style=False).strip()
     return _QOS_TEXT[key]
+
+
+def metadata_text(info: dict) -> str:
+    """``info`` as PyYAML's block style dumps it (the order of its keys kept). The representer (~0.5 ms
+    here) runs once per bag layout: the document is dumped with a stand-in for each time and count
+    (_NUMBERS) and kept; the numbers are then put back into its text, where each is ``key: value``."""
+    numbers: list[int] = []
+
+    def stand_in(key, value):
+        if key in _NUMBERS and type(value) is int:
+            numbers.append(value)
+            return _PLACEHOLDER - len(numbers) + 1
+        if isinstance(value, dict):
+            return {k: stand_in(k, v) for k, v in value.items()}
+        return [stand_in(None, item) for item in value] if isinstance(value, list) else value
+    template = stand_in(None, info)
+    key = repr(template)
+    text = _METADATA_TEXT.get(key)
+    if text is None:
+        text = _METADATA_TEXT[key] = yaml.dump(template, Dumper=_Dumper, default_flow_style=False, sort_keys=False)
+    for k, value in enumerate(numbers):
+        text = text.replace(f' {_PLACEHOLDER - k}\n', f' {value}\n', 1)
+    return text
 
 
 class McapBag:
@@ -212,8 +240,7 @@ class McapBag:
         """Write the last chunk, the summary and footer, then metadata.yaml."""
         self._flush_one()
         self._close_chunk()
-        info = self.metadata()
-        text = yaml.dump(info, Dumper=_Dumper, default_flow_style=False, sort_keys=False)
+        text = metadata_text(self.metadata())
         metadata_start = self._stream.tell()
         self._put(Metadata(name='rosbag2', metadata={'serialized_metadata': text.strip()}))
         metadata_length = self._stream.tell() - metadata_start
