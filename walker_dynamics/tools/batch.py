@@ -8,6 +8,8 @@ two bags of the same name in different folders do not collide.
 """
 from __future__ import annotations
 
+import ctypes
+import functools
 import os
 import sys
 import time
@@ -23,6 +25,9 @@ from walker_dynamics.tools.identify_cli import positive_int
 from walker_dynamics.tools.report import Row, failed_row, row_of
 
 STORAGE_SUFFIXES = ('.mcap', '.db3')
+HEAP_KEPT = 128 << 20
+"""Bytes of freed memory a process running bag after bag keeps for the next (glibc's trim threshold)."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3   # glibc's mallopt parameters (malloc.h)
 
 
 class BatchInputError(ValueError):
@@ -99,8 +104,25 @@ def existing_outputs(jobs: Iterable[BagJob], out: str | Path) -> list[str]:
     return [job.name for job in jobs if output_dir.existing_outputs(Path(out) / job.name)]
 
 
+@functools.lru_cache(maxsize=None)
+def keep_freed_memory() -> None:
+    """Let this process reuse the memory of one bag's buffers for the next (glibc; elsewhere nothing).
+
+    By default glibc maps each large buffer (the bag, the output records: MB each) afresh and returns
+    it to the kernel when freed, so every bag faults its pages in again (~1400 page faults and ~6 ms
+    of system time per 10 s bag, with two workers also competing for the kernel's page zeroing):
+    buffers under 32 MiB now come from the heap, which keeps up to HEAP_KEPT bytes when freed."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+    mallopt(_M_TRIM_THRESHOLD, HEAP_KEPT)
+
+
 def run_bag(options: BatchOptions, job: BagJob) -> Row:
     """One bag as ``offline BAG --out OUT/NAME`` does it; a bag that cannot be run is a failed row."""
+    keep_freed_memory()
     try:
         with BagReader(job.path, gap_s=options.settings.runner.input_timeout) as reader:   # read once
             start_ns = reader.start_ns
