@@ -3,6 +3,8 @@ damaged one and two of the same name; the fleet report's figures are the single-
 finds exactly the bags a parameter change moved; serial, --jobs 2 and a Dask LocalCluster write the
 same outputs."""
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -181,3 +183,25 @@ def test_bags_are_named_by_their_path_below_the_common_folder(tmp_path):
     names = [job.name for job in find_bags([root / 'walker1', root / 'walker2', root / 'walker1' / 'monday' / 'walk'])]
     assert names == ['walker1/monday/walk', 'walker2/broken.mcap', 'walker2/monday/walk', 'walker2/short.mcap']
     assert np.all([Path(job.path).is_absolute() for job in find_bags([root])])
+
+
+FAULTS_OF_RUNS = """
+import resource, sys
+from walker_dynamics.tools import batch, offline_run
+options = batch.BatchOptions(offline_run.load_settings(sys.argv[2:]), sys.argv[1], plots=False, overwrite=True)
+job = batch.BagJob(%r, 'walk')
+for run in range(4):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    assert not batch.run_bag(options, job).failed
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_a_process_running_bag_after_bag_reuses_its_memory_instead_of_faulting_it_in_again(tmp_path):
+    """Fault: each bag's MB-sized buffers were mapped afresh and handed back to the kernel when freed,
+    so a worker faulted ~1400 pages in again per 10 s bag (~5 ms of system time, the kernel's page
+    zeroing shared by both workers of --jobs 2). After its first bags a worker touches no new page."""
+    done = subprocess.run([sys.executable, '-c', FAULTS_OF_RUNS % str(SAMPLE), str(tmp_path), *map(str, PARAMS)],
+                          capture_output=True, text=True, check=True, cwd=REPO)
+    faults = [int(line) for line in done.stdout.split()]
+    assert faults[0] > 200 and max(faults[2:]) < faults[0] / 20, faults
