@@ -17,7 +17,8 @@ then times, in the same run (best of ``--repeat``, interleaved):
 - a batch (``tools.batch.run_batch``) of ``--bags`` copies of the bag, no plots: in this process, in
   2 local worker processes (``--jobs 2``) and on a Dask LocalCluster of 2 worker processes (when
   dask.distributed is installed); bags/s and × real time of the median of ``--repeat`` batches, the
-  workers warm (their start-up, timed once, is printed apart), with the machine's load average;
+  workers warm (their start-up, timed once, is printed apart), with the machine's load average, and
+  the serial batch's CPU time per bag (user, system: page faults and file-system calls show there);
 - the control: as many pure-Python tasks of a bag's serial time each, serial and on ``--jobs 2``: the
   speed-up two workers can have here at all (cores shared with other work, the CPU's clock with both
   busy, the pool's own cost);
@@ -27,6 +28,7 @@ The issue's targets: ``offline`` ≥ 300× real time end to end; a batch on 2 co
 """
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -198,6 +200,10 @@ def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dic
         assert not any(row.failed for row in rows), [row.error for row in rows if row.failed]
         return time.perf_counter() - started
 
+    def cpu() -> tuple[float, float]:
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        return usage.ru_utime, usage.ru_stime
+
     out = {}
     backends_of = [('serial (one process)', lambda: backends.SerialBackend()),
                    ('--jobs 2 (local processes)', lambda: backends.LocalBackend(2))]
@@ -213,8 +219,12 @@ def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dic
         for label, make in backends_of:
             with make() as runner:
                 first = one(runner)                       # starts the workers, loads the kernels
+                before = cpu()
                 times = [one(runner) for _ in range(repeat)]
+                used = [(b - a) / (repeat * count) for a, b in zip(before, cpu())]
             out[label] = (statistics.median(times), first - statistics.median(times))
+            if label.startswith('serial'):
+                out['cpu per bag'] = used
     finally:
         if cluster is not None:
             cluster.close()
@@ -301,6 +311,8 @@ def main() -> int:
         print(f'batch of {args.bags} bags of {duration:.1f} s, no plots, median of {args.repeat} '
               f'(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores):')
         serial = batches['serial (one process)'][0]
+        user, system = batches.pop('cpu per bag')
+        print(f'  serial, CPU time per bag in this process: {1e3 * user:.1f} ms user, {1e3 * system:.1f} ms system')
         for label, (seconds, start_up) in batches.items():
             print(f'  {label:30s} {seconds:6.2f} s  {args.bags / seconds:6.1f} bags/s  '
                   f'{args.bags * duration / seconds:6.0f}x real time  {serial / seconds:4.2f}x serial  '
