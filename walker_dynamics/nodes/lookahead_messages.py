@@ -9,7 +9,9 @@ cached) costs about a tenth of building the rclpy messages and having rclpy conv
 the next (the stop path ends at rest), so the layouts are kept in a small least-recently-used cache
 (LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs; a shape not in the cache is
 laid out from the definition in ~2 ms (path of 41 poses, markers; ~0.2 ms when the layouts were
-written by hand), about one prediction in three on the sample bag. A changed message definition
+written by hand; ~9 ms and 0.75 MB for 200 poses). With 64 shapes kept, 104 of the 981 shapes the
+sample bag's ``--horizon`` run asks for are laid out anew (210 with 16), and the run costs no more CPU
+than with the hand-written layouts. A changed message definition
 stops the encoder at its construction (LayoutError). ``test/test_lookahead_messages.py`` checks that
 rclpy reads the bytes back as the messages they stand for.
 """
@@ -38,8 +40,9 @@ MARKER_COLOURS = {**MODE_COLOURS, 'force': (0.1, 0.1, 0.1)}
 """RGB of the markers by contact mode (``palette``, as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
-LAYOUT_CACHE_SIZE = 16
-"""Compiled message layouts a LookaheadEncoder keeps (least recently used dropped first)."""
+LAYOUT_CACHE_SIZE = 64
+"""Compiled message layouts a LookaheadEncoder keeps (least recently used dropped first): at most ~48 MB
+(64 paths of MAX_PATH_POSES poses), ~10–20 MB for the shipped horizon's paths."""
 
 
 class MarkerSpec(NamedTuple):
