@@ -4,7 +4,8 @@ then batches of bags on one and two cores and on a Dask LocalCluster.
     python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 20] [--no-batch] [--no-start-up] [--cpu]
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
-then times, in the same run (best of ``--repeat``, interleaved):
+then times, in the same run (best of ``--repeat``, interleaved; the garbage collected before each stage,
+so that no stage pays for the objects the one before left, e.g. rosbags' Writer's):
 - ``offline``: walker_dynamics.tools.offline_run.run with the output bag written (the command's work without
   plots, its default: no CSV), and with the CSV (``--csv``); the plots are timed separately;
 - its stages: reading + decoding the wrenches (``wrench_input.wrench_samples``), the loop kernel
@@ -27,6 +28,7 @@ then times, in the same run (best of ``--repeat``, interleaved):
 The issue's targets: ``offline`` ≥ 300× real time end to end; a batch on 2 cores ≥ 1.7× one process.
 """
 import argparse
+import gc
 import os
 import resource
 import shutil
@@ -81,29 +83,36 @@ def write_bag(path: Path, seconds: float, rate_hz: float = 1000.0) -> int:
 def time_stages(bag: Path, out: Path, settings) -> dict[str, float]:
     """Wall times of offline_run.run + CSV and of each of its stages, in one pass."""
     times = {}
+    gc.collect()
     started = CLOCK()
     with BagReader(bag, gap_s=settings.runner.input_timeout) as reader:
         samples = wrench_input.wrench_samples(reader)
     times['read + decode'] = CLOCK() - started
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     loop = run_loop(WalkerModel(settings.params), settings.runner, *samples)
     times['loop kernel (model + rules)'] = CLOCK() - mark
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     ticks = Ticks.of(loop, 0.0)
     table = ticks.table()
     times['published ticks + table'] = CLOCK() - mark
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     with BagWriter(out / 'stages', storage='mcap') as writer:
         output_bag.write_outputs(writer, ticks, settings)
     times['encode + write output bag'] = CLOCK() - mark
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     with Recorded() as recorded:
         output_bag.write_outputs(recorded, ticks, settings)
     write_with_rosbags(out / 'rosbags', recorded)
     times['same bag, rosbags Writer (compare)'] = CLOCK() - mark
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     table_csv.write_csv(table, out / 'stages.csv')
     times['CSV'] = CLOCK() - mark
+    gc.collect()                  # the garbage of the stage before is not this stage's work
     mark = CLOCK()
     with BagWriter(out / 'whole', storage='mcap') as writer:
         result = offline_run.run(bag, settings, output_bag=writer)
