@@ -1,7 +1,7 @@
 """Offline speed: bag seconds processed per wall second (× real time), both handles at 1 kHz, stage by stage,
 then batches of bags on one and two cores and on a Dask LocalCluster.
 
-    python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 20] [--no-batch] [--no-start-up] [--cpu]
+    python bench/bench_offline.py [--seconds 10] [--repeat 3] [--bags 40] [--no-batch] [--no-start-up] [--cpu]
 
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved; the garbage collected before each stage,
@@ -271,7 +271,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=10.0, help='bag length, s (default 10)')
     parser.add_argument('--repeat', type=int, default=3, help='timed runs, best kept (default 3)')
-    parser.add_argument('--bags', type=int, default=20, help='bags in a batch (default 20)')
+    parser.add_argument('--bags', type=int, default=40,
+                        help='bags in a batch (default 40: 20 now last 0.65 s serially, too short for a stable median)')
     parser.add_argument('--no-batch', action='store_true', help='single-bag figures only')
     parser.add_argument('--no-start-up', action='store_true', help='skip the whole-process start-up figures')
     parser.add_argument('--cpu', action='store_true',
