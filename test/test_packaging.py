@@ -88,6 +88,7 @@ def test_package_xml_declares_every_ros_package_and_pip_key_the_code_imports():
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
                 [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
             imported |= {name.split('.')[0] for name in names}
-    ros = {name for name in imported if name.endswith(('_msgs', '_srvs', '_interfaces')) or name == 'rclpy'}
+    ros = {name for name in imported if name.endswith(('_msgs', '_srvs', '_interfaces'))
+           or name in ('rclpy', 'rosidl_parser')}
     assert 'visualization_msgs' in ros and ros <= declared, ros - declared
     assert 'rosbags' in imported and 'python3-rosbags-pip' in declared

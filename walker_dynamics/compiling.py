@@ -22,7 +22,9 @@ if jit.COMPILED:
 else:
     Listener = object
 
-EXPECTED_S = {'model_node': 25.0, 'offline': 25.0, 'the bag recorder': 3.0}
+BAG_RECORDER = 'the bag recorder'
+"""What a live recorder (the demo's) announces while its bag writer's kernels compile (an empty cache)."""
+EXPECTED_S = {'model_node': 25.0, 'offline': 25.0, BAG_RECORDER: 3.0}
 """s, the compile time assumed before one was measured on this machine (model_node: 45 s measured on a 2-core
 x86 machine before the kernels that kernels call compiled as twins, times the 0.57 that this saved there)."""
 PROGRESS_EVERY = 3.0

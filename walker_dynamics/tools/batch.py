@@ -27,6 +27,8 @@ from walker_dynamics.tools.report import Row, failed_row, row_of
 STORAGE_SUFFIXES = ('.mcap', '.db3')
 HEAP_KEPT = 128 << 20
 """Bytes of freed memory a process running bag after bag keeps for the next (glibc's trim threshold)."""
+HEAP_BELOW = 32 << 20
+"""Bytes: buffers smaller than this come from the heap, not from a mapping of their own (glibc's mmap threshold)."""
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3   # glibc's mallopt parameters (malloc.h)
 
 
@@ -111,12 +113,12 @@ def keep_freed_memory() -> None:
     By default glibc maps each large buffer (the bag, the output records: MB each) afresh and returns
     it to the kernel when freed, so every bag faults its pages in again (~1400 page faults and ~6 ms
     of system time per 10 s bag, with two workers also competing for the kernel's page zeroing):
-    buffers under 32 MiB now come from the heap, which keeps up to HEAP_KEPT bytes when freed."""
+    buffers under HEAP_BELOW now come from the heap, which keeps up to HEAP_KEPT bytes when freed."""
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):
         return
-    mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+    mallopt(_M_MMAP_THRESHOLD, HEAP_BELOW)
     mallopt(_M_TRIM_THRESHOLD, HEAP_KEPT)
 
 

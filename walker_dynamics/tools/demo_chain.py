@@ -26,8 +26,6 @@ START_SILENCE = 30.0
 STOP_TIMEOUT = 5.0
 LAG_LIMIT = 10.0
 """s the recording may run past the scenario's duration while the chain's last samples are still on their way."""
-RECORDER = 'the bag recorder'
-"""What the demo announces while its recorder's kernels compile (an empty cache), before the chain starts."""
 WRENCH_DEPTH = 5000
 """The recorder's queue of each wrench topic (best effort, as published): 10 s of samples at 500 Hz, so that
 a stall of the recording process on a loaded machine loses nothing (with 1 s, a 2.2 s stall under a CPU hog
@@ -71,7 +69,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.bags.recorder import BagRecorder
-    from walker_dynamics.compiling import announced
+    from walker_dynamics.compiling import BAG_RECORDER, announced
     from walker_dynamics.scenario import Scenario
 
     scenario = Scenario.from_yaml(scenario_path)
@@ -88,7 +86,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     executor = EventsExecutor()
     try:
         with BagWriter(bag, storage=args.storage) as writer:
-            with announced(RECORDER, lambda text: print(f'demo: {text}', flush=True)):
+            with announced(BAG_RECORDER, lambda text: print(f'demo: {text}', flush=True)):
                 recorder = BagRecorder(writer, topics)
             latest = {}
             recorder.create_subscription(Odometry, ODOMETRY_TOPIC,
