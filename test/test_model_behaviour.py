@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel
+from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState
 
 from model_fixtures import asymmetric_params, run, shipped_params, wrench
 
@@ -210,3 +210,23 @@ def test_constraint_forces_do_not_depend_on_heading():
         qdd, lam = model.accelerations(turned.q, turned.qd, left, right)
         np.testing.assert_allclose(lam, lam0, rtol=1e-10, atol=1e-10)
         assert np.all(np.isfinite(qdd))
+
+
+def test_a_state_owns_its_numbers_and_every_wrench_form_steps_alike():
+    """A state is read-only and a copy: changing the array it was made from changes nothing. A wrench as
+    a list, a strided view or contiguous float64 gives the same next state, bit for bit."""
+    model = WalkerModel(shipped_params())
+    start = model.initial_state(speed=0.5)
+    packed = start.packed.copy()
+    state = WalkerState(packed)
+    packed[:] = np.nan
+    assert np.array_equal(state.packed, start.packed) and not state.packed.flags.writeable
+    with pytest.raises(ValueError):
+        state.qd[0] = 1.0
+    left, right = wrench(fy=9.0, fz=-20.0), wrench(fx=2.0, fy=11.0, fz=-15.0)
+    strided = np.zeros((6, 2))
+    strided[:, 0] = right
+    contiguous = model.step(state, left, right, DT)
+    for pair in ((list(left), list(right)), (left, strided[:, 0])):
+        assert np.array_equal(model.step(state, *pair, DT).packed, contiguous.packed)
+    assert np.array_equal(state.packed, start.packed)

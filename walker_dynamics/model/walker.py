@@ -51,15 +51,32 @@ class WalkerState:
 
     ``lam``, ``contact_forces`` and ``normal_forces`` are those of the step that produced the state
     (evaluated at its start, or at the start of its last sub-step when the step split itself).
-    All arrays are read-only views of one packed buffer (``layout.STATE_SIZE`` floats).
+    All arrays are read-only views of one packed buffer (``layout.STATE_SIZE`` floats) that the state
+    owns (``WalkerState(packed)`` copies ``packed``).
     """
 
-    __slots__ = ('packed',)
+    __slots__ = ('_data', '_view')
 
     def __init__(self, packed: np.ndarray):
-        packed.setflags(write=False)          # (cheaper than packed.flags.writeable = False)
-        self.packed = packed
-        """the packed state (``model.layout``)."""
+        self._data = np.array(packed, dtype=np.float64)     # its own copy: nothing else can change it
+        self._view = None
+
+    @classmethod
+    def _owning(cls, data: np.ndarray) -> 'WalkerState':
+        """The state of ``data`` (STATE_SIZE float64 that nothing else holds: a kernel's output), no copy."""
+        state = _new_state(cls)
+        state._data, state._view = data, None
+        return state
+
+    @property
+    def packed(self) -> np.ndarray:
+        """the packed state (``model.layout``), read-only (made read-only on first use: that costs more than
+        a step's Python call)."""
+        view = self._view
+        if view is None:
+            view = self._view = self._data.view()
+            view.setflags(write=False)
+        return view
 
     @property
     def q(self) -> np.ndarray:
@@ -225,20 +242,25 @@ class WalkerModel:
         speed, yaw_rate = _vec((speed, yaw_rate), 2, 'initial speed and yaw rate')
         out = np.empty(STATE_SIZE)
         integrator.initial_packed(self.constants, np.array(q), speed, yaw_rate, out)
-        return WalkerState(out)
+        return WalkerState._owning(out)
 
     def step(self, state: WalkerState, wrench_left: Sequence[float], wrench_right: Sequence[float],
              dt: float) -> WalkerState:
         """The state ``dt`` seconds later under constant handle wrenches (N, N·m, frame-1 axes)."""
-        left, right = _wrench(wrench_left, 'wrench_left'), _wrench(wrench_right, 'wrench_right')
-        if type(dt) is not float or not 0.0 < dt < math.inf:
+        left, right = wrench_left, wrench_right
+        if not (type(left) is _NDARRAY and left.dtype is _FLOAT64 and left.shape == _SIX and left.strides == _DENSE):
+            left = _wrench(left, 'wrench_left')     # (6 contiguous float64 pass as they are: checks cheapest first)
+        if not (type(right) is _NDARRAY and right.dtype is _FLOAT64 and right.shape == _SIX
+                and right.strides == _DENSE):
+            right = _wrench(right, 'wrench_right')
+        if type(dt) is not float or not 0.0 < dt < _INF:
             if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
                 raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
             dt = float(dt)
-        out = np.empty(STATE_SIZE)
-        status = integrator.step_pair(self.constants, state.packed, left, right, dt, out)
-        if status == integrator.OK:
-            return WalkerState(out)
+        out = _empty(STATE_SIZE)
+        status = _step_pair(self.constants, state._data, left, right, dt, out)
+        if status == _OK:
+            return WalkerState._owning(out)
         if status == integrator.BAD_INPUT:
             for name, values in (('wrench_left', left), ('wrench_right', right)):
                 if not np.all(np.isfinite(values)):
@@ -252,14 +274,13 @@ class WalkerModel:
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
 
-_FLOAT64 = np.dtype(np.float64)
+_FLOAT64, _NDARRAY, _SIX, _DENSE, _INF = np.dtype(np.float64), np.ndarray, (6,), (8,), math.inf
+_empty, _new_state, _step_pair, _OK = np.empty, object.__new__, integrator.step_pair, integrator.OK
+"""What ``WalkerModel.step`` looks up on every call, bound once (each global or attribute look-up costs)."""
 
 
 def _wrench(values: Sequence[float], name: str) -> np.ndarray:
-    """``values`` as 6 contiguous float64 (itself if it already is), or NonFiniteInputError naming ``name``
-    (finiteness: the kernel)."""
-    if type(values) is np.ndarray and values.dtype is _FLOAT64 and values.strides == (8,) and values.shape == (6,):
-        return values                    # (6 contiguous float64: the attribute checks cheapest first)
+    """``values`` as 6 contiguous float64, or NonFiniteInputError naming ``name`` (finiteness: the kernel)."""
     try:
         if len(values) != 6:
             raise NonFiniteInputError(f'{name} must have 6 entries, got {len(values)}')
