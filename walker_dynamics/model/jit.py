@@ -108,6 +108,13 @@ if numba is not None:
     if _LOCATORS is not None and not os.environ.get('NUMBA_CACHE_DIR') and _KernelLocator not in _LOCATORS:
         _LOCATORS.insert(0, _KernelLocator)
 
+INLINE_THRESHOLD = 3000
+"""LLVM's inlining threshold for the kernels (numba's default: 275). At 275 a step calls ~30 kernels out of
+line, each call passing its tuples as ~20-100 scalars; at 3000 most are inlined: the same results
+(inlining changes no floating-point operation), the step ~1.5x faster, the cold compile ~5 % longer
+(5000: ~1.8x, ~+30 %; 10000: ~1.8x, ~+50 %; bench/bench_model_ab.py, issue 18). It holds for every
+numba kernel of the process whose code generator this module creates (the first to compile)."""
+
 COMPILED = numba is not None and not numba.config.DISABLE_JIT
 """True when the kernels run as machine code (numba present and NUMBA_DISABLE_JIT unset)."""
 
@@ -161,6 +168,9 @@ if COMPILED:
         def serialize_using_object_code(self):
             return self.serialize_using_bitcode() if self.link_only else super().serialize_using_object_code()
 
+    import llvmlite.binding
+
+    llvmlite.binding.set_option('walker_dynamics', f'-inline-threshold={INLINE_THRESHOLD}')   # before the codegen
     _CODEGEN = cpu_target.target_context.codegen()
     _CODEGEN._library_class = _Library
     _SET_ENVIRONMENT = _CODEGEN.set_env
