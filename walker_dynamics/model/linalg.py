@@ -30,17 +30,24 @@ class SingularSystemError(ArithmeticError):
 @kernel
 def factor4(a) -> tuple:
     """Cholesky factor L of a symmetric positive definite 4×4 matrix, unrolled (the mass matrix), with
-    its diagonal stored inverted (1/l_ii: ``solve4`` multiplies instead of dividing); NaNs if not PD."""
+    its diagonal stored inverted (1/l_ii: ``solve4`` multiplies instead of dividing); NaNs if not PD.
+
+    The mass matrix has a01 = +0 and a11 = a00 (the total mass, ``terms.equations``): then l10 = 0 and
+    l11 = l00 exactly, taken without the division, square root and inverse (the same numbers)."""
     a00, a01, a02, a03 = a[0]
     a11, a12, a13 = a[1][1], a[1][2], a[1][3]
     a22, a23, a33 = a[2][2], a[2][3], a[3][3]
     d0 = a00
     if d0 > 0.0:
         l00 = math.sqrt(d0)
-        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
-        d1 = a11 - l10 * l10
+        i00 = 1.0 / l00
+        l20, l30 = a02 / l00, a03 / l00
+        plain = a01 == 0.0 and a11 == a00 and math.copysign(1.0, a01) > 0.0
+        l10 = 0.0 if plain else a01 / l00
+        d1 = a11 if plain else a11 - l10 * l10
         if d1 > 0.0:
-            l11 = math.sqrt(d1)
+            l11 = l00 if plain else math.sqrt(d1)
+            i11 = i00 if plain else 1.0 / l11
             l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
             d2 = a22 - l20 * l20 - l21 * l21
             if d2 > 0.0:
@@ -48,7 +55,7 @@ def factor4(a) -> tuple:
                 l32 = (a23 - l30 * l20 - l31 * l21) / l22
                 d3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
                 if d3 > 0.0:
-                    return (1.0 / l00, l10, 1.0 / l11, l20, l21, 1.0 / l22, l30, l31, l32, 1.0 / math.sqrt(d3))
+                    return (i00, l10, i11, l20, l21, 1.0 / l22, l30, l31, l32, 1.0 / math.sqrt(d3))
     return _NAN10
 
 
