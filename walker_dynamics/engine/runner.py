@@ -229,8 +229,9 @@ class ModelRunner:
             rules.clock(self.model.constants, self._settings, memory, counts, packed, now)
         rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(layout.WRENCHES_SIZE))
         rules.stale(self._settings, memory, rules.grid_stamp(self._settings, memory))
-        self.model.constraint_residual(WalkerState(packed))
-        tick_values(packed)
+        state = WalkerState(packed)                # as a tick calls them: on a state's (read-only) array
+        self.model.constraint_residual(state)
+        tick_values(state.packed)
 
     @property
     def state(self) -> WalkerState:
