@@ -153,27 +153,30 @@ def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) 
     normal = load.normal
     base = (normal[0] + ux[0] * k0x + uy[0] * k0y, normal[1] + ux[1] * k0x + uy[1] * k0y,
             normal[2] + ux[2] * k0x + uy[2] * k0y)               # N at q̈ = 0, N
-    on = (True, True, True)
-    lifting = -1
-    for _ in range(4):                                  # the set shrinks every round: four solves at most
+    on, gx, gy = (True, True, True), kx, ky
+    lifting, rounds = -1, 0
+    while True:                # one call of ``coupled``: a kernel's second call site would compile it twice
         qdd, forces, normal, det = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor,
-                                           columns, sticking, directions, kx, ky, base, ux, uy, on)
-        kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
-        if not det > DET_MIN or kept == on:
+                                           columns, sticking, directions, gx, gy, base, ux, uy, on)
+        if rounds < 0:                                  # the tipping state's solve: done
             break
+        rounds += 1
+        kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
+        if det > DET_MIN and kept != on:
+            if lifting < 0:
+                lifting = 0 if not kept[0] else (1 if not kept[1] else 2)
+            on = kept
+            if rounds < 4:                  # the set shrinks every round: four solves at most
+                continue
+        planar = det > DET_MIN and kept == on
+        for j in range(3):
+            planar = planar and (on[j] or not normal[j] > 0.0)
+        if planar:
+            return qdd, forces, normal, True
         if lifting < 0:
-            lifting = 0 if not kept[0] else (1 if not kept[1] else 2)
-        on = kept
-    planar = det > DET_MIN and kept == on
-    for j in range(3):
-        planar = planar and (on[j] or not normal[j] > 0.0)
-    if planar:
-        return qdd, forces, normal, True
-    if lifting < 0:
-        lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
-    clamped = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
-    qdd, forces, _, _ = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor, columns,
-                                sticking, directions, ZERO4, ZERO4, base, ux, uy, clamped)
+            lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
+        on, gx, gy = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0), ZERO4, ZERO4
+        rounds = -1
     mx, my = dot4(kx, qdd), dot4(ky, qdd)
     normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
     normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
