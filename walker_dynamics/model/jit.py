@@ -13,12 +13,12 @@ caches; every copy of the same sources (the source tree, a pip or colcon install
 cache; and a changed kernel is never served from a stale cache (numba itself checks only the calling
 function's own file, by time stamp). ``NUMBA_CACHE_DIR``, when set, wins (numba's own setting).
 
-A cold compile costs what numba does per kernel: it links every callee's module into each caller and
-emits machine code for the whole tree there, at every level of the call tree, and gives every kernel
-a Python wrapper. So a kernel called from another kernel is compiled as a *twin* (``kernel``): no
-Python wrapper, and no machine code of its own (its optimised code is only linked into its callers);
-the kernels that Python calls emit their whole tree, the same machine code as before
-(bench/bench_startup.py, bench/bench_model_ab.py).
+A cold compile costs what numba does per kernel: it links every callee's module into each caller,
+optimises the whole tree there and emits its machine code, at every level of the call tree, and gives
+every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
+(``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
+linked into its callers); the kernels that Python calls optimise and emit their whole tree once
+(bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit, as fast).
 """
 from __future__ import annotations
 
@@ -121,6 +121,9 @@ if COMPILED:
 
     IN_KERNELS = '.in_kernels'
     """Suffix of the qualified name of a kernel's twin: the copy that other kernels call (``kernel``)."""
+    TWIN_FUNCTION_OPT = 1
+    """LLVM level of a twin's function passes; its caller that Python calls optimises the whole tree at
+    numba's (3). 3 here costs 2-3 s more of a cold compile for no faster code (bench/bench_model_ab.py)."""
 
     class _Kernel(CPUDispatcher):
         """numba's dispatcher, except that a kernel called from another one is compiled for the plain
@@ -142,12 +145,27 @@ if COMPILED:
 
     class _Library(JITCodeLibrary):
         """numba's code library, except that a twin's (``IN_KERNELS``) is only ever linked into its
-        callers: it is optimised as before (so every caller gets the very same code) but never turned
-        into machine code of its own, which numba did for every kernel and every level of the call tree."""
+        callers: never turned into machine code of its own, and optimised only once, whole, in the kernel
+        that Python calls (the twin's functions get ``TWIN_FUNCTION_OPT``'s function passes, which shrink
+        them for linking, and no module passes). numba emitted machine code for every kernel and ran the
+        module passes at every level of the call tree over all the callees' code linked in again."""
 
         def __init__(self, codegen, name, **kwargs):
             super().__init__(codegen, name, **kwargs)
             self.link_only = name.endswith(IN_KERNELS)
+
+        def _optimize_functions(self, ll_module):
+            if not self.link_only:
+                super()._optimize_functions(ll_module)
+                return
+            ll_module.data_layout = self._codegen._data_layout
+            for function in ll_module.functions:
+                passes, builder = self._codegen._function_pass_manager(opt=TWIN_FUNCTION_OPT)
+                passes.run(function, builder)
+
+        def _optimize_final_module(self):
+            if not self.link_only:
+                super()._optimize_final_module()
 
         def _finalize_final_module(self):
             if not self.link_only:
