@@ -98,10 +98,12 @@ def _tick(p, settings, memory, counts, state, clock, row, clock_out, info_out, s
           counts_out) -> int:
     """One tick at bag time ``clock`` (ns): its periods recorded from row ``row`` on; returns the next row."""
     used = np.zeros(WRENCHES_SIZE)   # a kernel gets arrays of its own, never views of another argument (no aliasing)
-    due, time_reset = rules.clock(p, settings, memory, counts, state, clock * 1e-9)
+    due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, clock * 1e-9)
+    time_reset = due == rules.TIME_RESET
+    if time_reset:                       # the clock jumped back: the initial pose, and the grid anew
+        rules.reset(p, settings, memory, state)
+        due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, clock * 1e-9)
     if due == 0:
-        stamp = rules.grid_stamp(settings, memory)
-        stale_left, stale_right = rules.stale(settings, memory, stamp)
         return _record(p, state, counts, clock, row, stamp, 0, stale_left, stale_right, time_reset, used,
                        clock_out, info_out, states_out, used_out, counts_out)
     for k in range(due):

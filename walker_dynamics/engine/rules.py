@@ -40,6 +40,8 @@ from .layout import (
 
 ACCEPTED, NON_FINITE, ABSURD, OUT_OF_ORDER = 0, 1, 2, 3
 """Verdicts of ``take_sample``."""
+TIME_RESET = -1
+"""The periods due that ``clock`` returns when the clock jumped back (the caller resets, ticks again)."""
 
 BOUNDARY_TOLERANCE = 1e-6
 """Periods: a stamp this close to a period's end still belongs to it (float rounding of stamps on the grid)."""
@@ -162,18 +164,20 @@ def reset(p, settings, memory, state) -> None:
 
 
 @kernel
-def clock(p, settings, memory, counts, state, now: float) -> tuple:
-    """A tick at node time ``now`` (s): returns (periods due, clock jumped back); the caller then runs
-    ``period`` that many times.
+def clock(settings, memory, counts, now: float) -> tuple:
+    """A tick at node time ``now`` (s): returns (periods due, the grid stamp (s, ``grid_stamp``), left
+    stale, right stale (``stale`` at that stamp)); the caller then runs ``period`` that many times.
 
-    The first tick starts the grid; a clock that jumps back resets ``state`` (packed, in place) and the
-    runner to the initial pose. Period P is due once ``now`` ≥ its end + input_delay − period/2; more
-    than ``max_catchup_ticks`` due: the older ones are skipped (counted), so lag never accumulates.
+    The first tick starts the grid. A clock that jumps back is counted and returns ``TIME_RESET``
+    periods due with nothing else changed: the caller then resets the state and the runner
+    (``reset``) and ticks again at ``now``, which starts the grid anew (the model stays out of this
+    kernel, compiled once in ``reset``). Period P is due once ``now`` ≥ its end + input_delay −
+    period/2; more than ``max_catchup_ticks`` due: the older ones are skipped (counted), so lag never
+    accumulates.
     """
-    time_reset = not math.isnan(memory[LAST_NOW]) and now < memory[LAST_NOW]
-    if time_reset:
+    if not math.isnan(memory[LAST_NOW]) and now < memory[LAST_NOW]:
         counts[TIME_RESETS] += 1
-        reset(p, settings, memory, state)
+        return TIME_RESET, math.nan, False, False
     memory[LAST_NOW] = now
     counts[TICKS] += 1
     if math.isnan(memory[GRID_START]):
@@ -181,19 +185,20 @@ def clock(p, settings, memory, counts, state, now: float) -> tuple:
         for handle in range(2):
             if math.isnan(memory[HANDLE_STRIDE * handle + HELD_STAMP]):
                 memory[HANDLE_STRIDE * handle + HELD_STAMP] = now
-        return 0, time_reset
-    period = settings[PERIOD]
-    due = int(np.rint((now - settings[INPUT_DELAY] - memory[GRID_START]) / period)) - int(memory[PERIODS])
-    if due <= 0:
-        return 0, time_reset
-    if due > 1:
-        counts[OVERRUNS] += 1
-    catchup = int(settings[MAX_CATCHUP_TICKS])
-    if due > catchup:
-        counts[SKIPPED_PERIODS] += due - catchup
-        memory[PERIODS] += due - catchup
-        due = catchup
-    return due, time_reset
+        due = 0
+    else:
+        period = settings[PERIOD]
+        due = max(0, int(np.rint((now - settings[INPUT_DELAY] - memory[GRID_START]) / period)) - int(memory[PERIODS]))
+        if due > 1:
+            counts[OVERRUNS] += 1
+        catchup = int(settings[MAX_CATCHUP_TICKS])
+        if due > catchup:
+            counts[SKIPPED_PERIODS] += due - catchup
+            memory[PERIODS] += due - catchup
+            due = catchup
+    stamp = grid_stamp(settings, memory)
+    stale_left, stale_right = stale(settings, memory, stamp)
+    return due, stamp, stale_left, stale_right
 
 
 @kernel

@@ -226,9 +226,8 @@ class ModelRunner:
         memory, counts, packed = self._memory.copy(), self._counts.copy(), self._state.packed.copy()
         for now in (0.0, self.config.period + self.config.input_delay):
             rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(layout.WRENCH_SIZE))
-            rules.clock(self.model.constants, self._settings, memory, counts, packed, now)
+            rules.clock(self._settings, memory, counts, now)
         rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(layout.WRENCHES_SIZE))
-        rules.stale(self._settings, memory, rules.grid_stamp(self._settings, memory))
         self.model.constraint_residual(WalkerState(packed))
         tick_values(packed)
 
@@ -295,11 +294,14 @@ class ModelRunner:
             raise ValueError(f'tick time must be finite, got {now!r}')
         packed = self._state.packed.copy()
         constants, settings, memory, counts = self.model.constants, self._settings, self._memory, self._counts
-        due, time_reset = rules.clock(constants, settings, memory, counts, packed, float(now))
+        due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, float(now))
+        time_reset = due == rules.TIME_RESET
+        if time_reset:                       # the clock jumped back: the initial pose, and the grid anew
+            rules.reset(constants, settings, memory, packed)
+            due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, float(now))
         if due == 0:
-            stamp = rules.grid_stamp(settings, memory)
             self._state = WalkerState(packed)
-            return [self._result(stamp, 0, rules.stale(settings, memory, stamp), (_ZERO_WRENCH, _ZERO_WRENCH),
+            return [self._result(stamp, 0, (stale_left, stale_right), (_ZERO_WRENCH, _ZERO_WRENCH),
                                  time_reset, started)]
         results = []
         for _ in range(due if limit is None else min(due, limit)):

@@ -183,32 +183,30 @@ def _schur_solve(rows, columns, active, targets, x, regularization: float) -> tu
         e0, e1 = targets[first] - dot4(r0, x), targets[second] - dot4(r1, x)
         f0, f1 = (s11 * e0 - s01 * e1) / det, (s00 * e1 - s01 * e0) / det
         return _placed(first, f0, second, f1)
-    index = np.zeros(k, np.int64)
+    index = (0, 0, 0, 0, 0)                                  # the active rows, in order
     a = 0
     for i in range(5):
         if active[i]:
-            index[a] = i
+            index = with_item(index, a, i)
             a += 1
-    residual = np.empty(k)
-    schur = np.empty((k, k))
+    work = np.empty(2 * k * k + 3 * k)                       # _cholesky_solve's: one allocation, one form
     trace = 0.0
     for a in range(k):
         row = rows[index[a]]
-        residual[a] = targets[index[a]] - dot4(row, x)
+        work[k * k + a] = targets[index[a]] - dot4(row, x)  # the residual
         for b in range(k):
-            schur[a, b] = dot4(row, columns[index[b]])
+            work[a * k + b] = dot4(row, columns[index[b]])   # S, row-major
     for a in range(k):
-        trace += schur[a, a]
+        trace += work[a * k + a]
     eps = regularization * trace / k
     for a in range(k):
-        schur[a, a] += eps
-    solution = np.empty(k)
-    if not _cholesky_solve(schur, residual, solution, k):
+        work[a * k + a] += eps
+    if not _cholesky_solve(work, k):
         return (NAN, NAN, NAN, NAN, NAN)
-    out = [0.0, 0.0, 0.0, 0.0, 0.0]
+    out = (0.0, 0.0, 0.0, 0.0, 0.0)
     for a in range(k):
-        out[index[a]] = solution[a]
-    return (out[0], out[1], out[2], out[3], out[4])
+        out = with_item(out, index[a], work[k * k + k + a])
+    return out
 
 
 @kernel
@@ -245,31 +243,32 @@ def _placed(i: int, fi: float, j: int, fj: float) -> tuple:
 
 
 @kernel
-def _cholesky_solve(a, b, x, n: int) -> bool:
-    """x with a·x = b for a symmetric positive definite n×n ``a`` (False if it is not PD)."""
-    low = np.zeros((n, n))
+def _cholesky_solve(work, n: int) -> bool:
+    """x with a·x = b for a symmetric positive definite n×n ``a`` (False if it is not PD), in one
+    1-D ``work`` of 2n² + 3n: a (row-major) at 0, b at n², x written at n² + n, then the
+    Cholesky factor (row-major, lower triangle) and the forward solution."""
+    b, x, low, y = n * n, n * n + n, n * n + 2 * n, 2 * n * n + 2 * n
     for i in range(n):
         for j in range(i + 1):
-            s = a[i, j]
+            s = work[i * n + j]
             for k in range(j):
-                s -= low[i, k] * low[j, k]
+                s -= work[low + i * n + k] * work[low + j * n + k]
             if i == j:
                 if not s > 0.0:
                     return False
-                low[i, i] = math.sqrt(s)
+                work[low + i * n + i] = math.sqrt(s)
             else:
-                low[i, j] = s / low[j, j]
-    y = np.empty(n)
+                work[low + i * n + j] = s / work[low + j * n + j]
     for i in range(n):
-        s = b[i]
+        s = work[b + i]
         for k in range(i):
-            s -= low[i, k] * y[k]
-        y[i] = s / low[i, i]
+            s -= work[low + i * n + k] * work[y + k]
+        work[y + i] = s / work[low + i * n + i]
     for i in range(n - 1, -1, -1):
-        s = y[i]
+        s = work[y + i]
         for k in range(i + 1, n):
-            s -= low[k, i] * x[k]
-        x[i] = s / low[i, i]
+            s -= work[low + k * n + i] * work[x + k]
+        work[x + i] = s / work[low + i * n + i]
     return True
 
 
