@@ -5,6 +5,8 @@ cache is and how long it takes; after ``compile_kernels`` it compiles nothing; `
 How fast the announcement comes is bench/bench_startup.py's figure, not a test's."""
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -107,3 +109,26 @@ def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_read
     assert runs == ['offline']                              # marked ready: nothing to do
     assert compile_kernels.main(['offline']) == 0
     assert runs == ['offline', 'offline']
+
+
+BOTH_WAYS = r'''
+import json, sys
+from walker_dynamics.model import jit
+from walker_dynamics.tools import compile_kernels
+compile_kernels.model_node_kernels()
+both = sorted({f'{d.py_func.__module__}.{d.py_func.__qualname__}' for m, module in list(sys.modules.items())
+              if m.startswith('walker_dynamics.') for d in vars(module).values()
+              if isinstance(d, jit._PythonKernel) and d.overloads and d.twin.overloads})
+print(json.dumps(both))
+'''
+
+
+def test_model_node_compiles_no_kernel_both_for_python_and_for_kernels(tmp_path):
+    """A kernel compiled as an entry (Python calls it) and as a twin (kernels call it) costs its front
+    end twice and its tree's optimisation once more: model_node's rules are shaped so that none is
+    (``rules.clock`` leaves the reset to its caller and returns the grid stamp and staleness), but for
+    ``slip_mode_bits`` (a few lines: the look-ahead markers' colours read it from Python). An empty
+    cache: a twin is compiled only when its caller is (a cached caller loads its machine code whole)."""
+    done = subprocess.run([sys.executable, '-c', BOTH_WAYS], capture_output=True, text=True, timeout=900,
+                          check=True, env={**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')})
+    assert json.loads(done.stdout.splitlines()[-1]) == ['walker_dynamics.model.contacts.slip_mode_bits']
