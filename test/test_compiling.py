@@ -5,8 +5,6 @@ cache is and how long it takes; after ``compile_kernels`` it compiles nothing; `
 How fast the announcement comes is bench/bench_startup.py's figure, not a test's."""
 from __future__ import annotations
 
-import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +28,12 @@ def empty_home(colcon_install, tmp_path: Path) -> dict[str, str]:  # noqa: F811
 
 def compiled_files(cache: Path) -> list[Path]:
     return [p for p in cache.rglob('*') if p.suffix in ('.nbi', '.nbc')] if cache.exists() else []
+
+
+def compiled_both_ways(cache: Path) -> list[str]:
+    """The kernels (module.qualname) saved in ``cache`` both as an entry and as a twin (``jit.IN_KERNELS``)."""
+    names = {path.name.split('-')[0] for path in cache.rglob('*.nbi')}
+    return sorted(name for name in names if name + jit.IN_KERNELS in names)
 
 
 def output_until(process: subprocess.Popen, *markers: str) -> list[str]:
@@ -77,6 +81,12 @@ def test_after_compile_kernels_the_installed_model_node_starts_without_compiling
     assert built.returncode == 0, built.stdout + built.stderr
     assert 'compiled the kernels of model_node' in built.stderr and str(tmp_path / 'cache') in built.stderr
     assert compiled_files(tmp_path / 'cache')
+    # A kernel compiled as an entry (Python calls it) and as a twin (kernels call it) costs its front end
+    # twice and its tree's optimisation once more: model_node's rules are shaped so that none is
+    # (``rules.clock`` leaves the reset to its caller and returns the grid stamp and staleness), but
+    # ``slip_mode_bits`` (a few lines: the look-ahead markers' colours read it from Python). The cache
+    # was empty, so every kernel compiled was saved, a twin under its name + jit.IN_KERNELS.
+    assert compiled_both_ways(tmp_path / 'cache') == ['contacts.slip_mode_bits']
     node = processes.start([str(colcon_install.executable('model_node'))], env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
     try:
@@ -109,26 +119,3 @@ def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_read
     assert runs == ['offline']                              # marked ready: nothing to do
     assert compile_kernels.main(['offline']) == 0
     assert runs == ['offline', 'offline']
-
-
-BOTH_WAYS = r'''
-import json, sys
-from walker_dynamics.model import jit
-from walker_dynamics.tools import compile_kernels
-compile_kernels.model_node_kernels()
-both = sorted({f'{d.py_func.__module__}.{d.py_func.__qualname__}' for m, module in list(sys.modules.items())
-              if m.startswith('walker_dynamics.') for d in vars(module).values()
-              if isinstance(d, jit._PythonKernel) and d.overloads and d.twin.overloads})
-print(json.dumps(both))
-'''
-
-
-def test_model_node_compiles_no_kernel_both_for_python_and_for_kernels(tmp_path):
-    """A kernel compiled as an entry (Python calls it) and as a twin (kernels call it) costs its front
-    end twice and its tree's optimisation once more: model_node's rules are shaped so that none is
-    (``rules.clock`` leaves the reset to its caller and returns the grid stamp and staleness), but for
-    ``slip_mode_bits`` (a few lines: the look-ahead markers' colours read it from Python). An empty
-    cache: a twin is compiled only when its caller is (a cached caller loads its machine code whole)."""
-    done = subprocess.run([sys.executable, '-c', BOTH_WAYS], capture_output=True, text=True, timeout=900,
-                          check=True, env={**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')})
-    assert json.loads(done.stdout.splitlines()[-1]) == ['walker_dynamics.model.contacts.slip_mode_bits']
