@@ -24,10 +24,9 @@ else:
 
 BAG_RECORDER = 'the bag recorder'
 """What a live recorder (the demo's) announces while its bag writer's kernels compile (an empty cache)."""
-EXPECTED_S = {'model_node': 20.0, 'offline': 20.0, BAG_RECORDER: 3.0}
-"""s, the compile time assumed before one was measured on this machine (model_node: 45 s measured on a 2-core
-x86 machine before the kernels that kernels call compiled as twins, times the 0.57 and then 0.72 that the
-twins and their single optimisation saved there)."""
+EXPECTED_S = {'model_node': 25.0, 'offline': 25.0, BAG_RECORDER: 3.0}
+"""s, the compile time assumed before one was measured on this machine (model_node: 25-30 s measured on a
+2-core x86 machine with the twins' single optimisation and the inlining threshold, bench/bench_startup.py)."""
 PROGRESS_EVERY = 3.0
 """s between two progress lines while compiling."""
 RECORD = jit.CACHE_DIR.parent / 'compile-times.json'
