@@ -38,16 +38,19 @@ def or_empty(value: Any) -> Any:
     return {} if value is None else value
 
 
-def list_of(key: str, value: Any) -> list:
-    if not isinstance(value, list):
-        raise InvalidProfileKeyError(key, f'must be a list, got {value!r}')
+def _instance(key: str, value: Any, kind: type, described: str) -> Any:
+    """``value`` if it is a ``kind``, else InvalidProfileKeyError: ``key`` must be ``described``."""
+    if not isinstance(value, kind):
+        raise InvalidProfileKeyError(key, f'must be {described}, got {value!r}')
     return value
+
+
+def list_of(key: str, value: Any) -> list:
+    return _instance(key, value, list, 'a list')
 
 
 def text(key: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise InvalidProfileKeyError(key, f'must be a string, got {value!r}')
-    return value
+    return _instance(key, value, str, 'a string')
 
 
 def choice(key: str, value: Any, options) -> str:
@@ -58,9 +61,7 @@ def choice(key: str, value: Any, options) -> str:
 
 
 def boolean(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise InvalidProfileKeyError(key, f'must be true or false, got {value!r}')
-    return value
+    return _instance(key, value, bool, 'true or false')
 
 
 def integer(key: str, value: Any, low: int, high: int | None = None) -> int:
