@@ -18,7 +18,7 @@ optimises the whole tree there and emits its machine code, at every level of the
 every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
 (``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
 linked into its callers); the kernels that Python calls optimise and emit their whole tree once
-(bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit, as fast).
+(bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit).
 """
 from __future__ import annotations
 
@@ -111,8 +111,9 @@ if numba is not None:
 INLINE_THRESHOLD = 3000
 """LLVM's inlining threshold for the kernels (numba's default: 275). At 275 a step calls ~30 kernels out of
 line, each call passing its tuples as ~20-100 scalars; at 3000 most are inlined: the same results
-(inlining changes no floating-point operation), the step ~1.5x faster, the cold compile ~5 % longer
-(5000: ~1.8x, ~+30 %; 10000: ~1.8x, ~+50 %; bench/bench_model_ab.py, issue 18). It holds for every
+(inlining changes no floating-point operation), the step ~1.5x faster, the cold compile of model_node's
+kernels 2-8 CPU s longer (the kernels Python calls inline their whole tree; bench/bench_startup.py,
+bench/bench_model_ab.py, issues 16 and 18). It holds for every
 numba kernel of the process whose code generator this module creates (the first to compile)."""
 
 COMPILED = numba is not None and not numba.config.DISABLE_JIT
