@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState
+from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState, integrator, jit
 
 from model_fixtures import asymmetric_params, run, shipped_params, wrench
 
@@ -227,6 +227,11 @@ def test_a_state_owns_its_numbers_and_every_wrench_form_steps_alike():
     strided = np.zeros((6, 2))
     strided[:, 0] = right
     contiguous = model.step(state, left, right, DT)
-    for pair in ((list(left), list(right)), (left, strided[:, 0])):
+    frozen = left.copy()
+    frozen.flags.writeable = False
+    forms = ((list(left), list(right)), (left, strided[:, 0]), (frozen, right), (left.astype(np.float32), right))
+    for pair in forms:
         assert np.array_equal(model.step(state, *pair, DT).packed, contiguous.packed)
     assert np.array_equal(state.packed, start.packed)
+    if jit.COMPILED:    # each form converted in Python, none compiled as a variant of its own (seconds a form)
+        assert len(integrator.step_pair.signatures) == 1

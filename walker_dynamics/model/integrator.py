@@ -212,7 +212,10 @@ def step_packed(p, state, wrenches, dt: float, out) -> int:
 
 @kernel
 def step_pair(p, state, left, right, dt: float, out) -> int:
-    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python)."""
+    """``step_packed`` with the two wrenches as separate 6-arrays (``WalkerModel.step``: no copy in Python);
+    BAD_INPUT also when a wrench does not hold 6 values or dt is not > 0."""
+    if len(left) != 6 or len(right) != 6 or not dt > 0.0:
+        return BAD_INPUT
     return step_wrenches(p, state, (left[0], left[1], left[2], left[3], left[4], left[5]),
                          (right[0], right[1], right[2], right[3], right[4], right[5]), dt, out)
 

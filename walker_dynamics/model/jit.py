@@ -246,3 +246,11 @@ def copy_into(out, values) -> None:
     compiles numba's shape-mismatch message, string formatting (~4 s CPU, once a process); this does not."""
     for i in range(len(values)):
         out[i] = values[i]
+
+
+def only_form(compiled, *arguments) -> None:
+    """Compile the kernel ``compiled`` (or load it from the cache) for the types of ``arguments``, and for
+    no other: called with other types it then raises TypeError instead of compiling a variant (seconds
+    on a call path), so its caller need not check dtypes, layouts and flags in Python. Compiled only."""
+    compiled.compile(tuple(numba.typeof(a) for a in arguments))
+    compiled.disable_compile()

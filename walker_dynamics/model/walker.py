@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import contact_solve, contacts, integrator, linalg, terms
+from . import contact_solve, contacts, integrator, jit, linalg, terms
 from .contacts import CASTER_LATERAL, LATERAL_BITS, LIFTED_BIT, REAR_LATERAL, Mode, slip_mode_bits
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS
 from .params import WalkerParams
@@ -247,18 +247,20 @@ class WalkerModel:
     def step(self, state: WalkerState, wrench_left: Sequence[float], wrench_right: Sequence[float],
              dt: float) -> WalkerState:
         """The state ``dt`` seconds later under constant handle wrenches (N, N·m, frame-1 axes)."""
-        left, right = wrench_left, wrench_right
-        if not (type(left) is _NDARRAY and left.dtype is _FLOAT64 and left.shape == _SIX and left.strides == _DENSE):
-            left = _wrench(left, 'wrench_left')     # (6 contiguous float64 pass as they are: checks cheapest first)
-        if not (type(right) is _NDARRAY and right.dtype is _FLOAT64 and right.shape == _SIX
-                and right.strides == _DENSE):
-            right = _wrench(right, 'wrench_right')
-        if type(dt) is not float or not 0.0 < dt < _INF:
-            if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
-                raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
-            dt = float(dt)
         out = _empty(STATE_SIZE)
-        status = _step_pair(self.constants, state._data, left, right, dt, out)
+        status = _NOT_TRIED
+        if _ONE_FORM[0] and type(wrench_left) is _NDARRAY and type(wrench_right) is _NDARRAY and type(dt) is float:
+            try:            # the kernel's one compiled form (``_one_form``) checks lengths, dt and finiteness
+                status = _step_pair(self.constants, state._data, wrench_left, wrench_right, dt, out)
+            except TypeError:   # not 6 writable contiguous float64 each: converted below
+                pass
+        if status == _OK:
+            return WalkerState._owning(out)
+        left, right = _wrench(wrench_left, 'wrench_left'), _wrench(wrench_right, 'wrench_right')
+        dt = _time_step(dt)
+        if status == _NOT_TRIED:
+            _one_form(self.constants, state._data, left, right, dt, out)
+            status = _step_pair(self.constants, state._data, left, right, dt, out)
         if status == _OK:
             return WalkerState._owning(out)
         if status == integrator.BAD_INPUT:
@@ -274,21 +276,40 @@ class WalkerModel:
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
 
-_FLOAT64, _NDARRAY, _SIX, _DENSE, _INF = np.dtype(np.float64), np.ndarray, (6,), (8,), math.inf
+_NDARRAY, _INF, _NOT_TRIED = np.ndarray, math.inf, -1
 _empty, _new_state, _step_pair, _OK = np.empty, object.__new__, integrator.step_pair, integrator.OK
 """What ``WalkerModel.step`` looks up on every call, bound once (each global or attribute look-up costs)."""
+_ONE_FORM = [not jit.COMPILED]
+"""[True] once ``_one_form`` made ``integrator.step_pair``'s only compiled form (interpreted: no forms)."""
+
+
+def _one_form(*arguments) -> None:
+    """Compile (or load from the cache) ``integrator.step_pair`` for the types of ``arguments`` (float64 C
+    arrays, wrenches writable, and a float) and for nothing else: called with any other type it then
+    raises TypeError (``WalkerModel.step`` converts and calls again) instead of compiling a variant, so
+    the fast path needs no checks of dtype, layout or flags in Python (0.5 µs of a step)."""
+    if not _ONE_FORM[0]:
+        jit.only_form(_step_pair, *arguments)
+        _ONE_FORM[0] = True
 
 
 def _wrench(values: Sequence[float], name: str) -> np.ndarray:
-    """``values`` as 6 contiguous float64, or NonFiniteInputError naming ``name`` (finiteness: the kernel)."""
+    """``values`` as a new array of 6 float64, or NonFiniteInputError naming ``name`` (finiteness: the kernel)."""
     try:
         if len(values) != 6:
             raise NonFiniteInputError(f'{name} must have 6 entries, got {len(values)}')
-        return np.ascontiguousarray(values, dtype=np.float64).reshape(6)
+        return np.array(values, dtype=np.float64).reshape(6)
     except (TypeError, ValueError) as error:
         if isinstance(error, NonFiniteInputError):
             raise
         raise NonFiniteInputError(f'{name} must be 6 numbers, got {values!r}') from None
+
+
+def _time_step(dt) -> float:
+    """``dt`` as a float > 0 s, or NonFiniteInputError."""
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real) or not math.isfinite(dt) or not dt > 0.0:
+        raise NonFiniteInputError(f'dt must be a finite real number > 0 s, got {dt!r}')
+    return float(dt)
 
 
 def _vec(values: Sequence[float], n: int, name: str) -> tuple[float, ...]:
