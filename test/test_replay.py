@@ -71,6 +71,8 @@ def test_replay_publishes_every_message_then_clock_at_its_bag_time(tmp_path, pro
     # /clock is best effort (ClockQoS): a loaded machine may lose a few, the last one included
     assert clocks[0] == t0 and clocks[-1] >= times[-5] and clocks == sorted(clocks)
     assert len(set(times) & set(clocks)) >= 0.9 * len(times)  # /clock steps through every bag time
+    # then holds the last one (END_HOLD_S, every 50 ms): one lost sample cannot leave a node's clock short
+    assert clocks.count(times[-1]) >= 3 and set(clocks[clocks.index(times[-1]):]) == {times[-1]}
     # a message comes before the clock reaches its bag time (DDS keeps the order on this machine)
     in_order = sum(next((v for k, v in events[i:] if k == 'clock'), None) == times[int(value)]
                    for i, (kind, value) in enumerate(events) if kind == 'wrench')

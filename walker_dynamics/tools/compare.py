@@ -40,6 +40,9 @@ from walker_dynamics.tools.compare_tables import (
 NODE_NAME = 'walker_compare'
 SILENCE_S = 60.0
 """s without a new output after replay ended, before the recording gives up waiting for the last tick."""
+QUIET_S = 1.0
+"""s without a new output after the last tick's odometry, before the recording ends: the tick's other
+topics and the look-ahead that the node publishes after it are still on the way (a busy machine)."""
 START_TIMEOUT_S = 300.0
 """s for model_node to subscribe (it compiles its kernels first when the cache is empty)."""
 
@@ -137,8 +140,8 @@ def spin_until(node, predicate, timeout: float) -> bool:
 
 def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: float, logs: Path,
                 last_stamp: int) -> Recorder:
-    """Start model_node and replay (children), record the outputs until replay is done and the node
-    published the tick stamped ``last_stamp`` (ns; or went silent for SILENCE_S)."""
+    """Start model_node and replay (children), record the outputs until replay is done, the node
+    published the tick stamped ``last_stamp`` (ns; or went silent for SILENCE_S) and then nothing for QUIET_S."""
     import rclpy
     from rclpy.node import Node
 
@@ -164,6 +167,7 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
             raise ChildFailedError(f'replay exited with {children[1].returncode}; see {logs / "replay.log"}')
         spin_until(node, lambda: recorder.last_stamp >= last_stamp
                    or time.monotonic() - recorder.last_message > SILENCE_S, math.inf)
+        spin_until(node, lambda: time.monotonic() - recorder.last_message > QUIET_S, math.inf)
         if children[0].poll() is not None:
             raise ChildFailedError(f'model_node exited with {children[0].returncode}; see {logs / "model_node.log"}')
         return recorder

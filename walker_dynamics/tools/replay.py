@@ -4,7 +4,8 @@ Each message is published as recorded (serialized bytes, the recorded publisher'
 for sensor-data topics such as the wrenches), then ``/clock`` (rosgraph_msgs/Clock) is set to its
 bag time, so that ``model_node --ros-args -p use_sim_time:=true`` runs on bag time and sees every
 message before the clock tick it belongs to (see docs/bags.md). Before the first message ``/clock``
-holds the bag's start time for ``--delay`` seconds so subscribers connect and sim-time timers start.
+holds the bag's start time for ``--delay`` seconds so subscribers connect and sim-time timers start;
+after the last one it holds the last message's time for ``END_HOLD_S``.
 """
 from __future__ import annotations
 
@@ -22,6 +23,10 @@ from walker_dynamics.progress import ProgressLine
 CLOCK_TOPIC = '/clock'
 NODE_NAME = 'walker_replay'
 WAIT_FOR_SUBSCRIBERS_TIMEOUT = 15.0
+END_HOLD_S = 0.5
+"""s that /clock repeats the last message's time before replay ends (or loops): /clock is best effort, and a
+busy machine may lose its last samples, which would leave a sim-time node's clock short of the bag's end,
+its last periods never due."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,17 +99,19 @@ class Player:
             time.sleep(0.05)
         return False
 
-    def hold(self, seconds: float) -> None:
-        """Publish /clock = the bag's start time for ``seconds`` s (subscribers connect meanwhile)."""
+    def hold(self, seconds: float, time_ns: Optional[int] = None) -> None:
+        """Publish /clock = ``time_ns`` (default: the bag's start time) every 50 ms for ``seconds`` s
+        (subscribers connect meanwhile, or get the clock's last value surely)."""
         end = time.monotonic() + seconds
         while True:
-            self.publish_clock(self.reader.start_ns)
+            self.publish_clock(self.reader.start_ns if time_ns is None else time_ns)
             if time.monotonic() >= end:
                 return
             time.sleep(0.05)
 
     def play_once(self) -> None:
-        """One pass through the bag at ``rate``; each message, then /clock at its time."""
+        """One pass through the bag at ``rate``; each message, then /clock at its time; then /clock holds
+        the last message's time for END_HOLD_S."""
         start_ns = self.reader.start_ns
         wall_start = None     # set when the first message is read (reading may take a moment)
         last_clock = None
@@ -123,6 +130,8 @@ class Player:
             self.progress.update((message.time_ns - start_ns) * 1e-9,
                                  f'x{self.rate:g}, {self.published} msgs')
         self.progress.finish(self.duration, f'x{self.rate:g}, {self.published} msgs')
+        if self._clock_pub is not None and last_clock is not None:
+            self.hold(END_HOLD_S, last_clock)
 
     def close(self) -> None:
         """Close the bag."""
