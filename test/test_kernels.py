@@ -133,6 +133,40 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
 
 
 @pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+def test_the_twins_in_a_kernel_python_calls_are_internal_to_it_under_names_of_its_own(tmp_path):
+    """Compiled in a fresh cache and loaded from it again: ``step_pair`` (``WalkerModel.step``) and
+    ``step_packed`` each hold the whole step, and keep twins that they call more than once out of line
+    (``sticking.project``, ``contact_solve.loaded``): each such function is internal, and no name is
+    defined by both. (With shared names, MCJIT resolved a name to the first module loaded that defined
+    it, internal or not: a kernel called another's copy, whose arguments LLVM had changed, and crashed.)"""
+    program = textwrap.dedent('''
+        import json
+        import numpy as np
+        from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
+        from walker_dynamics.can.paths import resolve_config_path
+        model = WalkerModel(WalkerParams.from_yaml(resolve_config_path('walker.yaml')))
+        state = model.step(model.initial_state(speed=0.5), np.ones(6), np.ones(6), 0.005)
+        out = np.empty_like(state.packed)
+        integrator.step_packed(model.constants, state.packed, np.ones(12), 0.005, out)
+        names = []
+        for kernel in (integrator.step_pair, integrator.step_packed):
+            library = next(iter(kernel.overloads.values())).library
+            module = library._shared_module or library._final_module
+            twins = [f for f in module.functions if not f.is_declaration and jit._TWIN_SYMBOL in f.name]
+            names.append([(f.name, f.linkage.name) for f in twins])
+        print(json.dumps([names, out.tolist()]))
+    ''')
+    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
+    env.pop('NUMBA_CACHE_DIR', None)
+    runs = [json.loads(subprocess.run([sys.executable, '-c', program], cwd=tmp_path, env=env, capture_output=True,
+                                      text=True, timeout=600, check=True).stdout) for _ in ('compiled', 'cached')]
+    for names, after in runs:
+        assert names[0] and names[1] and all(linkage == 'internal' for pairs in names for _, linkage in pairs)
+        assert not {name for name, _ in names[0]} & {name for name, _ in names[1]}
+        assert after == runs[0][1]
+
+
 def test_a_kernel_that_kernels_call_is_a_twin_without_machine_code_and_cached_apart(tmp_path):
     """``rules._hold`` calls ``frames.rotate_into``: the twin compiled for it has no Python wrapper and
     no machine code of its own (its code is in ``_hold``'s); Python's ``rotate_into``, first called in

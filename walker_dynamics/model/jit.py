@@ -17,7 +17,8 @@ A cold compile costs what numba does per kernel: it links every callee's module 
 optimises the whole tree there and emits its machine code, at every level of the call tree, and gives
 every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
 (``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
-linked into its callers); the kernels that Python calls optimise and emit their whole tree once
+linked into its callers); the kernels that Python calls optimise and emit their whole tree once, the
+twins' functions internal to it (``_internalize_twins``: inlined however large where called once)
 (bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit).
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ import hashlib
 import os
 import shutil
 import time
+import uuid
 from pathlib import Path
 
 try:
@@ -173,6 +175,7 @@ if COMPILED:
 
         def _optimize_final_module(self):
             if not self.link_only:
+                _internalize_twins(self._final_module)
                 super()._optimize_final_module()
 
         def _finalize_final_module(self):
@@ -207,6 +210,22 @@ if COMPILED:
             _SET_ENVIRONMENT(name, _PENDING.pop(name))
 
     _CODEGEN.set_env = _set_environment
+
+    _TWIN_SYMBOL = f'{len(IN_KERNELS) - 1}{IN_KERNELS[1:]}'
+    """What a twin's mangled function name holds (numba spells the qualname ``x.in_kernels`` as ``...10in_kernels``)."""
+
+    def _internalize_twins(module) -> None:
+        """Make the twins' functions linked into ``module`` (a kernel Python calls) internal to it, as a C
+        compiler treats static functions: LLVM then inlines a twin called once however large it is (the
+        others by INLINE_THRESHOLD) and may change the arguments of those it keeps (the step 1.15x
+        faster, bench/bench_step_parts.py; the same numbers). Each gets a name of this module's own: MCJIT
+        resolves a symbol to any module loaded that defines one of that name, whatever its linkage, so a
+        later kernel's copy of the same twin would call this one with the arguments it had before."""
+        tag = uuid.uuid4().hex[:16]
+        for function in module.functions:
+            if not function.is_declaration and _TWIN_SYMBOL in function.name:
+                function.linkage = 'internal'
+                function.name = f'{function.name}.{tag}'
 
     def _twin(function):
         """A copy of ``function`` (same code and globals) named ``<qualname>IN_KERNELS``."""
