@@ -164,3 +164,45 @@ def test_a_kernel_that_kernels_call_is_a_twin_without_machine_code_and_cached_ap
     expected = [-2.0, 1.0, 3.0, -5.0, 4.0, 6.0]          # R·f, R·t with R = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
     assert runs[0] == [expected, 0, True, [False, True]]  # only the twin compiled: linked into _hold, not emitted
     assert runs[1] == [expected, 1]                      # Python's own compile, correct
+
+
+@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+def test_a_standalone_kernel_is_emitted_once_and_called_by_symbol_also_from_the_cache(tmp_path):
+    """``integrator.step_wrenches`` is standalone: its twin is machine code of its own, which
+    ``rules.period`` calls by symbol (its library lists it and only declares the function) instead of
+    optimising a copy of the step; a second process on the same cache loads both without compiling
+    (the step first, so that period's code links to it) and steps the walker bit for bit as the first,
+    and as the interpreted kernels to 1e-12 (libm)."""
+    program = textwrap.dedent('''
+        import json, sys
+        from walker_dynamics.can.paths import resolve_config_path
+        from walker_dynamics.engine import ModelRunner, RunnerConfig, rules
+        from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
+        runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path('walker.yaml'))), RunnerConfig())
+        for k in range(100):                              # 0.5 s of a push on both handles
+            for handle in ('left', 'right'):
+                runner.on_wrench(handle, 0.005 * k, (0.0, 40.0, -30.0, 0.0, 0.0, 0.0))
+            runner.tick(0.005 * k + 0.02)
+        facts = []
+        if jit.COMPILED:
+            step, period = (next(iter(d.overloads.values())) for d in (integrator.step_wrenches.twin, rules.period))
+            facts = [step.library.standalone, [c is step.library for c in period.library.calls]] + [
+                [sum(getattr(d.stats, n).values()) for d in (integrator.step_wrenches.twin, rules.period)]
+                for n in ('cache_misses', 'cache_hits')]
+            if sys.argv[1] == 'first':       # made into machine code; period's code only declares it
+                facts += [step.library._compiled,
+                          period.library._final_module.get_function(step.fndesc.mangled_name).is_declaration]
+        print(json.dumps([runner.state.packed.tolist(), facts]))
+    ''')
+    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
+    env.pop('NUMBA_CACHE_DIR', None)
+
+    def run(how: str, extra: dict) -> list:
+        return json.loads(subprocess.run([sys.executable, '-c', program, how], cwd=tmp_path, env={**env, **extra},
+                                         capture_output=True, text=True, timeout=600, check=True).stdout)
+    first, second, interpreted = run('first', {}), run('second', {}), run('interpreted', {'NUMBA_DISABLE_JIT': '1'})
+    assert first[1] == [True, [True], [1, 1], [0, 0], True, True]   # compiled once each
+    assert second[1] == [True, [True], [0, 0], [1, 1]]              # both loaded from the cache
+    assert second[0] == first[0]
+    assert np.max(np.abs(np.array(first[0]) - interpreted[0])) <= 1e-12
+    assert np.hypot(first[0][0], first[0][1]) > 0.01           # it moved (m)

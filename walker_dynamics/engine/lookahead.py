@@ -375,11 +375,15 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
     (see the module doc) and their summary (FIELDS) into the given arrays (rows:
     max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths."""
     events = np.empty(SUMMARY_SIZE)
-    zero = np.zeros(WRENCHES_SIZE)
+    zero = np.empty(WRENCHES_SIZE)        # not np.zeros, np.full: numba's implementations, ~0.3 s of a cold compile
+    for i in range(WRENCHES_SIZE):
+        zero[i] = 0.0
     n_release = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
     summary[STOP_DISTANCE] = events[STOP_DISTANCE]
     summary[STOP_TIME] = events[STOP_TIME]
-    trend = np.full(3, NONE)
+    trend = np.empty(3)
+    for i in range(3):
+        trend[i] = NONE
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
         roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
         copy_into(trend, events[TIME_TO_REAR_SLIDE:TIME_TO_LIFT + 1])

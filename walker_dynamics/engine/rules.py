@@ -150,10 +150,13 @@ def _hold_waiting(memory, handle: int, up_to: float) -> None:
     memory[buffer + SLOTS_USED] = used
 
 
-@kernel
+@kernel(cold=True)
 def reset(p, settings, memory, state) -> None:
     """Initial pose at rest, caster trailing, into ``state``; forget held wrenches, stamps, buffers and the grid."""
-    pose = np.array((settings[INITIAL_POSE], settings[INITIAL_POSE + 1], settings[INITIAL_POSE + 2], math.pi))
+    pose = np.empty(4)                   # not np.array of a tuple: one implementation less to compile
+    for i in range(3):
+        pose[i] = settings[INITIAL_POSE + i]
+    pose[3] = math.pi
     integrator.initial_packed(p, pose, 0.0, 0.0, state)
     memory[:] = 0.0
     for handle in range(2):

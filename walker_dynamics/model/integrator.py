@@ -34,7 +34,7 @@ from .jit import kernel
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STICKING, SUBSTEPS
 from .linalg import NONE5, ZERO5, dot4, spans_all_coordinates, with_item
 from .sticking import candidates, hold, project, settle, worst_breakaway
-from .terms import constants, equations, loads, loads_at
+from .terms import constants, equations, loads_at
 
 OK = 0
 """Status of a step: done."""
@@ -217,7 +217,7 @@ def step_pair(p, state, left, right, dt: float, out) -> int:
                          (right[0], right[1], right[2], right[3], right[4], right[5]), dt, out)
 
 
-@kernel
+@kernel(standalone=True)
 def step_wrenches(p, state, left, right, dt: float, out) -> int:
     """``step_packed`` with the wrenches as two 6-tuples (no array made per step)."""
     total = dt
@@ -276,9 +276,9 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     arm = c.x_c * math.sin(pose[3]) + c.y_c * math.cos(pose[3]) + c.L_c
     qd = (-sw * speed, cw * speed, yaw_rate, (speed * math.sin(pose[3]) + yaw_rate * arm) / c.L_c)
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    load = loads(c, pose, zero, zero)
-    limit = limits(c.mu, c.mu_n, load.normal)
     eq = equations(c, pose, qd)
+    load = loads_at(c, eq.kinematics, zero, zero)       # = loads(c, pose, ...), as a step calls it (one compile)
+    limit = limits(c.mu, c.mu_n, load.normal)
     sticking, directions = candidates(c, NONE5, ZERO5, NONE5, eq.rows, qd, limit)
     _, forces, normal, _ = solve_loaded(c, qd, eq, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)

@@ -18,11 +18,18 @@ optimises the whole tree there and emits its machine code, at every level of the
 every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
 (``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
 linked into its callers); the kernels that Python calls optimise and emit their whole tree once
-(bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit).
+(bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit). Two exceptions: the
+twin of a *standalone* kernel (``kernel(standalone=True)``: the step, which both ``rules.period`` and
+``lookahead.predict`` hold) is optimised and emitted once, as a function of its own that its callers
+call by symbol, not inline (a cached caller loads it first); a *cold* kernel (``kernel(cold=True)``:
+one Python calls rarely, ``rules.reset``) links its tree's code as the twins made it, not optimised
+again (``COLD_MODULE_OPT``).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib
 import os
 import shutil
 import time
@@ -120,7 +127,6 @@ COMPILED = numba is not None and not numba.config.DISABLE_JIT
 """True when the kernels run as machine code (numba present and NUMBA_DISABLE_JIT unset)."""
 
 if COMPILED:
-    import functools
     import types as pytypes
 
     from numba.core import types
@@ -129,6 +135,15 @@ if COMPILED:
 
     IN_KERNELS = '.in_kernels'
     """Suffix of the qualified name of a kernel's twin: the copy that other kernels call (``kernel``)."""
+    STANDALONE = '.standalone'
+    """Suffix of the qualified name of a standalone kernel's twin (``kernel(standalone=True)``)."""
+    COLD = '.cold'
+    """Suffix of the qualified name of a cold kernel's Python dispatcher (``kernel(cold=True)``)."""
+    COLD_MODULE_OPT = 0
+    """LLVM level of a cold kernel's module passes: its callees' code is linked in as their twins made it
+    (``TWIN_FUNCTION_OPT``), not inlined nor optimised again."""
+    CALLS = '+calls'
+    """Suffix of a cached library's kind when its code calls standalone twins (``_Library``)."""
     TWIN_FUNCTION_OPT = 1
     """LLVM level of a twin's function passes; its caller that Python calls optimises the whole tree at
     numba's (3). 3 here costs 2-3 s more of a cold compile for no faster code (bench/bench_model_ab.py)."""
@@ -141,6 +156,12 @@ if COMPILED:
         def get_call_template(self, args, kws):
             return super().get_call_template(tuple(types.unliteral(a) for a in args),
                                              {k: types.unliteral(v) for k, v in kws.items()})
+
+        def add_overload(self, cres):
+            super().add_overload(cres)
+            if getattr(cres.library, 'standalone', False):
+                qualname = self.py_func.__qualname__[:-len(STANDALONE)]
+                cres.library.origin = (self.py_func.__module__, qualname, tuple(cres.signature.args))
 
     class _PythonKernel(_Kernel):
         """The dispatcher Python calls; inside a kernel its name stands for ``twin`` (``kernel``)."""
@@ -156,14 +177,32 @@ if COMPILED:
         callers: never turned into machine code of its own, and optimised only once, whole, in the kernel
         that Python calls (the twin's functions get ``TWIN_FUNCTION_OPT``'s function passes, which shrink
         them for linking, and no module passes). numba emitted machine code for every kernel and ran the
-        module passes at every level of the call tree over all the callees' code linked in again."""
+        module passes at every level of the call tree over all the callees' code linked in again.
+
+        A standalone twin's (``STANDALONE``) is emitted as numba does, but never linked into its
+        callers: they keep its declaration, which the JIT resolves to its machine code, and list it in
+        ``calls``, which their cache entries name so that loading one first loads these (``CALLS``). A
+        cold kernel's (``COLD``) gets the twins' function passes and ``COLD_MODULE_OPT``'s module passes."""
 
         def __init__(self, codegen, name, **kwargs):
             super().__init__(codegen, name, **kwargs)
             self.link_only = name.endswith(IN_KERNELS)
+            self.standalone = name.endswith(STANDALONE)
+            self.cold = name.endswith(COLD)
+            self.origin = None          # a standalone twin's (module, qualname of its kernel, argument types)
+            self.calls = []             # the standalone twins' libraries that this code calls by symbol
+
+        def add_linking_library(self, library):
+            if getattr(library, 'standalone', False):
+                library._ensure_finalized()             # its machine code: this code calls it by symbol
+                called = [library]
+            else:
+                super().add_linking_library(library)
+                called = getattr(library, 'calls', ())
+            self.calls += [c for c in called if c not in self.calls]
 
         def _optimize_functions(self, ll_module):
-            if not self.link_only:
+            if not (self.link_only or self.cold):
                 super()._optimize_functions(ll_module)
                 return
             ll_module.data_layout = self._codegen._data_layout
@@ -172,7 +211,11 @@ if COMPILED:
                 passes.run(function, builder)
 
         def _optimize_final_module(self):
-            if not self.link_only:
+            if self.cold:
+                passes, builder = self._codegen._module_pass_manager(opt=COLD_MODULE_OPT, loop_vectorize=False,
+                                                                     slp_vectorize=False)
+                passes.run(self._final_module, builder)
+            elif not self.link_only:
                 super()._optimize_final_module()
 
         def _finalize_final_module(self):
@@ -185,7 +228,30 @@ if COMPILED:
             self._finalized = True
 
         def serialize_using_object_code(self):
-            return self.serialize_using_bitcode() if self.link_only else super().serialize_using_object_code()
+            name, kind, data = (self.serialize_using_bitcode() if self.link_only
+                                else super().serialize_using_object_code())
+            if not self.calls:
+                return name, kind, data
+            return name, kind + CALLS, (data, [called.origin for called in self.calls])
+
+        @classmethod
+        def _unserialize(cls, codegen, state):
+            name, kind, data = state
+            if not kind.endswith(CALLS):
+                return super()._unserialize(codegen, state)
+            data, origins = data
+            calls = [_standalone_library(*origin) for origin in origins]    # loaded first: symbols to link to
+            self = super()._unserialize(codegen, (name, kind[:-len(CALLS)], data))
+            self.calls = calls
+            return self
+
+    def _standalone_library(module: str, qualname: str, args: tuple):
+        """The library of the standalone twin of kernel ``module.qualname`` for ``args``, compiled or loaded."""
+        found = importlib.import_module(module)
+        for part in qualname.split('.'):
+            found = getattr(found, part)
+        found.twin.compile(args)
+        return found.twin.overloads[args].library
 
     import llvmlite.binding
 
@@ -208,12 +274,12 @@ if COMPILED:
 
     _CODEGEN.set_env = _set_environment
 
-    def _twin(function):
-        """A copy of ``function`` (same code and globals) named ``<qualname>IN_KERNELS``."""
+    def _twin(function, suffix: str):
+        """A copy of ``function`` (same code and globals) named ``<qualname><suffix>``."""
         twin = pytypes.FunctionType(function.__code__, function.__globals__, function.__name__,
                                     function.__defaults__, function.__closure__)
         functools.update_wrapper(twin, function)
-        twin.__qualname__ = function.__qualname__ + IN_KERNELS
+        twin.__qualname__ = function.__qualname__ + suffix
         return twin
 
 
@@ -223,19 +289,25 @@ _OPTIONS = {'nopython': True, 'boundscheck': None, 'nogil': True, 'error_model':
 guarded denominator."""
 
 
-def kernel(function):
+def kernel(function=None, *, standalone: bool = False, cold: bool = False):
     """Compile ``function`` with numba (nopython, cached, GIL released), or return it unchanged.
 
     Compiled, Python calls one dispatcher and other kernels call its twin, a second dispatcher of the
     same function without a Python wrapper whose code is only linked into its callers (``_Library``);
-    the two are cached apart. A kernel called both ways compiles once each way.
+    the two are cached apart. A kernel called both ways compiles once each way. ``standalone``: the
+    twin is machine code of its own, optimised once, that its callers call by symbol (for a big tree
+    that several kernels hold, called once per long piece of work: the step). ``cold``: the code
+    Python calls is not optimised as a whole (for a kernel that runs rarely: half the compile).
     """
+    if function is None:
+        return functools.partial(kernel, standalone=standalone, cold=cold)
     if not COMPILED:
         return function
-    dispatcher = _PythonKernel(py_func=function, locals={}, targetoptions=dict(_OPTIONS))
+    dispatcher = _PythonKernel(py_func=_twin(function, COLD) if cold else function, locals={},
+                               targetoptions=dict(_OPTIONS))
     dispatcher.enable_caching()
-    dispatcher.twin = _Kernel(py_func=_twin(function), locals={}, targetoptions={
-        **_OPTIONS, 'no_cpython_wrapper': True, 'no_cfunc_wrapper': True})
+    dispatcher.twin = _Kernel(py_func=_twin(function, STANDALONE if standalone else IN_KERNELS), locals={},
+                              targetoptions={**_OPTIONS, 'no_cpython_wrapper': True, 'no_cfunc_wrapper': True})
     dispatcher.twin.enable_caching()
     return dispatcher
 
