@@ -119,9 +119,10 @@ INLINE_THRESHOLD = 3000
 """LLVM's inlining threshold for the kernels (numba's default: 275). At 275 a step calls ~30 kernels out of
 line, each call passing its tuples as ~20-100 scalars; at 3000 most are inlined: the same results
 (inlining changes no floating-point operation), the step ~1.5x faster, the cold compile of model_node's
-kernels 2-8 CPU s longer (the kernels Python calls inline their whole tree; bench/bench_startup.py,
-bench/bench_model_ab.py, issues 16 and 18). It holds for every
-numba kernel of the process whose code generator this module creates (the first to compile)."""
+kernels within ~1 CPU s of 275's (13-16 s either way; it was 2-8 s longer while ``rules.period`` and
+``lookahead.predict`` each inlined the whole step, which is now standalone; bench/bench_startup.py,
+bench/bench_model_ab.py, issues 16 and 18). It holds for every numba kernel of the process whose code
+generator this module creates (the first to compile)."""
 
 COMPILED = numba is not None and not numba.config.DISABLE_JIT
 """True when the kernels run as machine code (numba present and NUMBA_DISABLE_JIT unset)."""
