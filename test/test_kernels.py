@@ -172,7 +172,8 @@ def test_a_standalone_kernel_is_emitted_once_and_called_by_symbol_also_from_the_
     ``rules.period`` calls by symbol (its library lists it and only declares the function) instead of
     optimising a copy of the step; a second process on the same cache loads both without compiling
     (the step first, so that period's code links to it) and steps the walker bit for bit as the first,
-    and as the interpreted kernels to 1e-12 (libm)."""
+    and as the interpreted kernels to 1e-12 (libm). No emitted library leaves a callee's copy weak:
+    the JIT bound the step's to the cold ``rules.reset``'s unoptimised ones (the step 2× slower)."""
     program = textwrap.dedent('''
         import json, sys
         from walker_dynamics.can.paths import resolve_config_path
@@ -192,6 +193,9 @@ def test_a_standalone_kernel_is_emitted_once_and_called_by_symbol_also_from_the_
             if sys.argv[1] == 'first':       # made into machine code; period's code only declares it
                 facts += [step.library._compiled,
                           period.library._final_module.get_function(step.fndesc.mangled_name).is_declaration]
+                reset = next(iter(rules.reset.overloads.values()))    # cold, compiled first (the runner's start)
+                facts.append(sorted({f.linkage.name for c in (step, period, reset)   # no symbol the JIT could bind
+                                     for f in c.library._final_module.functions if not f.is_declaration}))
         print(json.dumps([runner.state.packed.tolist(), facts]))
     ''')
     env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
@@ -201,7 +205,8 @@ def test_a_standalone_kernel_is_emitted_once_and_called_by_symbol_also_from_the_
         return json.loads(subprocess.run([sys.executable, '-c', program, how], cwd=tmp_path, env={**env, **extra},
                                          capture_output=True, text=True, timeout=600, check=True).stdout)
     first, second, interpreted = run('first', {}), run('second', {}), run('interpreted', {'NUMBA_DISABLE_JIT': '1'})
-    assert first[1] == [True, [True], [1, 1], [0, 0], True, True]   # compiled once each
+    assert first[1] == [True, [True], [1, 1], [0, 0], True, True,   # compiled once each
+                        ['external', 'internal']]                  # to another library's copy: no weak ones
     assert second[1] == [True, [True], [0, 0], [1, 1]]              # both loaded from the cache
     assert second[0] == first[0]
     assert np.max(np.abs(np.array(first[0]) - interpreted[0])) <= 1e-12

@@ -212,6 +212,8 @@ if COMPILED:
                 passes.run(function, builder)
 
         def _optimize_final_module(self):
+            if not self.link_only:
+                _internalize(self._final_module)
             if self.cold:
                 passes, builder = self._codegen._module_pass_manager(opt=COLD_MODULE_OPT, loop_vectorize=False,
                                                                      slp_vectorize=False)
@@ -245,6 +247,17 @@ if COMPILED:
             self = super()._unserialize(codegen, (name, kind[:-len(CALLS)], data))
             self.calls = calls
             return self
+
+    def _internalize(module) -> None:
+        """Make the callees' functions linked into ``module`` (numba's linkonce_odr copies) its own (internal).
+
+        A copy left weak is a global symbol that the JIT binds to the first library that defined it, so
+        a step emitted after a cold kernel called that kernel's unoptimised copies of the functions it
+        did not inline (2.9 instead of 1.4 µs a step; issue 16). Internal copies called once are inlined
+        as well: the step ~15 % faster, its compile ~0.9 s longer."""
+        for function in module.functions:
+            if not function.is_declaration and function.linkage == llvmlite.binding.Linkage.linkonce_odr:
+                function.linkage = 'internal'
 
     def _standalone_library(module: str, qualname: str, args: tuple):
         """The library of the standalone twin of kernel ``module.qualname`` for ``args``, compiled or loaded."""
