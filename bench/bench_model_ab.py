@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -34,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / 'bench'))
 
 import bench_model  # noqa: E402
-from walker_dynamics.model import WalkerModel, WalkerParams, integrator  # noqa: E402
+from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit  # noqa: E402
 from walker_dynamics.model.layout import STATE_SIZE  # noqa: E402
 
 CONFIG = REPO / 'config' / 'walker.yaml'
@@ -50,7 +51,15 @@ def baseline_package(revision: str, into: Path):
     for name in ('model', 'engine', 'bags'):                      # what its jit.py hashes
         (into / name).mkdir(exist_ok=True)
     sys.path.insert(0, str(into))
+    cache = os.environ.get('WALKER_DYNAMICS_CACHE')
+    os.environ['WALKER_DYNAMICS_CACHE'] = str(into / 'cache')   # compiled anew, by this tree's code generator:
     import oldmodel
+    if jit.COMPILED:       # its jit.py patched numba's over this tree's, whose cached code it cannot load
+        jit._CODEGEN._library_class, jit._CODEGEN.set_env = jit._Library, jit._set_environment
+    if cache is None:
+        del os.environ['WALKER_DYNAMICS_CACHE']
+    else:
+        os.environ['WALKER_DYNAMICS_CACHE'] = cache
     return oldmodel
 
 
