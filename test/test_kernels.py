@@ -134,28 +134,29 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
 
 @pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
 @pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
-def test_the_twins_in_a_kernel_python_calls_are_internal_to_it_under_names_of_its_own(tmp_path):
-    """Compiled in a fresh cache and loaded from it again: ``step_pair`` (``WalkerModel.step``) and
-    ``step_packed`` each hold the whole step, and keep twins that they call more than once out of line
-    (``sticking.project``, ``contact_solve.loaded``): each such function is internal, and no name is
-    defined by both. (With shared names, MCJIT resolved a name to the first module loaded that defined
-    it, internal or not: a kernel called another's copy, whose arguments LLVM had changed, and crashed.)"""
+def test_the_callees_in_an_emitted_kernel_are_internal_to_it_under_names_of_its_own(tmp_path):
+    """Compiled in a fresh cache and loaded from it again: the standalone step (``WalkerModel.step``'s)
+    and the cold ``rules.reset`` both keep copies of the contact solve out of line; each such copy is
+    internal, and no name is defined by both. (With shared names, MCJIT resolved a name to the first
+    module loaded that defined it, internal or not: a kernel called another's copy, whose arguments
+    LLVM had changed, and crashed.)"""
     program = textwrap.dedent('''
         import json
         import numpy as np
+        from walker_dynamics.engine import ModelRunner, RunnerConfig, rules
         from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
         from walker_dynamics.can.paths import resolve_config_path
         model = WalkerModel(WalkerParams.from_yaml(resolve_config_path('walker.yaml')))
         state = model.step(model.initial_state(speed=0.5), np.ones(6), np.ones(6), 0.005)
-        out = np.empty_like(state.packed)
-        integrator.step_packed(model.constants, state.packed, np.ones(12), 0.005, out)
+        ModelRunner(model, RunnerConfig())                                       # its reset
+        marker = f'{len(jit.IN_KERNELS) - 1}{jit.IN_KERNELS[1:]}'                # numba's spelling of it
         names = []
-        for kernel in (integrator.step_pair, integrator.step_packed):
+        for kernel in (integrator.step_wrenches.twin, rules.reset):
             library = next(iter(kernel.overloads.values())).library
             module = library._shared_module or library._final_module
-            twins = [f for f in module.functions if not f.is_declaration and jit._TWIN_SYMBOL in f.name]
-            names.append([(f.name, f.linkage.name) for f in twins])
-        print(json.dumps([names, out.tolist()]))
+            copies = [f for f in module.functions if not f.is_declaration and marker in f.name]
+            names.append([(f.name, f.linkage.name) for f in copies])
+        print(json.dumps([names, state.packed.tolist()]))
     ''')
     env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
     env.pop('NUMBA_CACHE_DIR', None)

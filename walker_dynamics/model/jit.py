@@ -18,7 +18,7 @@ optimises the whole tree there and emits its machine code, at every level of the
 every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
 (``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
 linked into its callers); the kernels that Python calls optimise and emit their whole tree once, the
-twins' functions internal to it (``_internalize_twins``: inlined however large where called once)
+twins' functions internal to it (``_internalize``: inlined however large where called once)
 (bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit). Two exceptions: the
 twin of a *standalone* kernel (``kernel(standalone=True)``: the step, which both ``rules.period`` and
 ``lookahead.predict`` hold) is optimised and emitted once, as a function of its own that its callers
@@ -221,7 +221,6 @@ if COMPILED:
                                                                      slp_vectorize=False)
                 passes.run(self._final_module, builder)
             elif not self.link_only:
-                _internalize_twins(self._final_module)
                 super()._optimize_final_module()
 
         def _finalize_final_module(self):
@@ -252,15 +251,21 @@ if COMPILED:
             return self
 
     def _internalize(module) -> None:
-        """Make the callees' functions linked into ``module`` (numba's linkonce_odr copies) its own (internal).
+        """Make the callees' functions linked into ``module`` (numba's linkonce_odr copies) its own: internal,
+        under names of this module's own.
 
         A copy left weak is a global symbol that the JIT binds to the first library that defined it, so
         a step emitted after a cold kernel called that kernel's unoptimised copies of the functions it
         did not inline (2.9 instead of 1.4 µs a step; issue 16). Internal copies called once are inlined
-        as well: the step ~15 % faster, its compile ~0.9 s longer."""
+        as well, however large, as a C compiler treats static functions: the step ~15 % faster, its
+        compile ~0.9 s longer; LLVM may change the arguments of those it keeps. Hence the names: MCJIT
+        resolves a name to any module loaded that defines it, whatever its linkage, and a weak call of
+        the same name elsewhere called such a copy with the arguments it had before (a crash, issue 18)."""
+        tag = uuid.uuid4().hex[:16]
         for function in module.functions:
             if not function.is_declaration and function.linkage == llvmlite.binding.Linkage.linkonce_odr:
                 function.linkage = 'internal'
+                function.name = f'{function.name}.{tag}'
 
     def _standalone_library(module: str, qualname: str, args: tuple):
         """The library of the standalone twin of kernel ``module.qualname`` for ``args``, compiled or loaded."""
@@ -290,22 +295,6 @@ if COMPILED:
             _SET_ENVIRONMENT(name, _PENDING.pop(name))
 
     _CODEGEN.set_env = _set_environment
-
-    _TWIN_SYMBOL = f'{len(IN_KERNELS) - 1}{IN_KERNELS[1:]}'
-    """What a twin's mangled function name holds (numba spells the qualname ``x.in_kernels`` as ``...10in_kernels``)."""
-
-    def _internalize_twins(module) -> None:
-        """Make the twins' functions linked into ``module`` (a kernel Python calls) internal to it, as a C
-        compiler treats static functions: LLVM then inlines a twin called once however large it is (the
-        others by INLINE_THRESHOLD) and may change the arguments of those it keeps (the step 1.15x
-        faster, bench/bench_step_parts.py; the same numbers). Each gets a name of this module's own: MCJIT
-        resolves a symbol to any module loaded that defines one of that name, whatever its linkage, so a
-        later kernel's copy of the same twin would call this one with the arguments it had before."""
-        tag = uuid.uuid4().hex[:16]
-        for function in module.functions:
-            if not function.is_declaration and _TWIN_SYMBOL in function.name:
-                function.linkage = 'internal'
-                function.name = f'{function.name}.{tag}'
 
     def _twin(function, suffix: str):
         """A copy of ``function`` (same code and globals) named ``<qualname><suffix>``."""
