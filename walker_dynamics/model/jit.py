@@ -23,7 +23,8 @@ twin of a *standalone* kernel (``kernel(standalone=True)``: the step, which both
 ``lookahead.predict`` hold) is optimised and emitted once, as a function of its own that its callers
 call by symbol, not inline (a cached caller loads it first); a *cold* kernel (``kernel(cold=True)``:
 one Python calls rarely, ``rules.reset``) links its tree's code as the twins made it, not optimised
-again (``COLD_MODULE_OPT``).
+again (``COLD_MODULE_OPT``). The callees' code linked into a library that is made into machine code is
+that library's own (internal, ``_internalize``), never bound to another library's copy.
 """
 from __future__ import annotations
 
