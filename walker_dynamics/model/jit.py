@@ -17,15 +17,15 @@ A cold compile costs what numba does per kernel: it links every callee's module 
 optimises the whole tree there and emits its machine code, at every level of the call tree, and gives
 every kernel a Python wrapper. So a kernel called from another kernel is compiled as a *twin*
 (``kernel``): no Python wrapper, no machine code of its own and no module passes (its code is only
-linked into its callers); the kernels that Python calls optimise and emit their whole tree once, the
-twins' functions internal to it (``_internalize``: inlined however large where called once)
+linked into its callers); the kernels that Python calls optimise and emit their whole tree once
 (bench/bench_startup.py; bench/bench_model_ab.py: the same results bit for bit). Two exceptions: the
 twin of a *standalone* kernel (``kernel(standalone=True)``: the step, which both ``rules.period`` and
 ``lookahead.predict`` hold) is optimised and emitted once, as a function of its own that its callers
 call by symbol, not inline (a cached caller loads it first); a *cold* kernel (``kernel(cold=True)``:
 one Python calls rarely, ``rules.reset``) links its tree's code as the twins made it, not optimised
 again (``COLD_MODULE_OPT``). The callees' code linked into a library that is made into machine code is
-that library's own (internal, ``_internalize``), never bound to another library's copy.
+that library's own (internal, under names of its own: ``_internalize``), never bound to another library's
+copy; LLVM inlines such a copy called once however large it is.
 """
 from __future__ import annotations
 
