@@ -4,8 +4,9 @@ Every part runs in one compiled loop over the same states, taken every 20 ms fro
 1 kHz stream (a weaving push at walking pace; dt 1 ms, default parameters with load transfer), each
 with its own wrenches; a loop computes a part's inputs from the state as ``integrator.advance`` does (the
 contact terms, loads, limits and stick candidates at the step's start) and the loop of those inputs
-alone is subtracted. Printed: ns per call (median of the repeats), calls per step, ns per step, and the
-share of the whole step; the "own" rows are what a kernel does besides the parts listed under it (the
+alone is subtracted. Printed: the step as Python calls it (``step_packed``), then ns per call (median of
+the repeats), calls per step, ns per step and the share of ``advance`` (the step, measured with its
+parts: inlined into the same loop); the "own" rows are what a kernel does besides the parts listed under it (the
 difference of the two figures, so it carries both figures' noise).
 
 A part measured alone is inlined into a loop of its own, so its figure is close to, not exactly, what
@@ -133,45 +134,41 @@ def main() -> int:
     args = parser.parse_args()
     model = WalkerModel(WalkerParams.from_yaml(CONFIG))
     ns, substeps = timings(model, args.repeats)
-    step = ns['step']
+    whole = ns['advance']
     derived = {
-        'step: unpack, checks, pack': step - ns['advance'],
-        'advance: its own (energy, halving logic, end-of-step terms)':
-            ns['advance'] - ns['settle'] - ns['kutta'] - ns['project'] - ns['reversal'] - 2 * ns['equations']
-            - ns['loads_at'] - ns['candidates'],
-        'kutta: its own (RK3 arithmetic, error)': ns['kutta'] - 2 * ns['acceleration_at'],
-        'acceleration_at: its own (break-away check)':
-            ns['acceleration_at'] - ns['equations'] - ns['loads_at'] - ns['solve_loaded'],
+        'advance: its own': ns['advance'] - ns['settle'] - ns['kutta'] - ns['project'] - ns['reversal']
+        - 2 * ns['equations'] - ns['loads_at'] - ns['candidates'],
+        'kutta: its own': ns['kutta'] - 2 * ns['acceleration_at'],
+        'acceleration_at: its own': ns['acceleration_at'] - ns['equations'] - ns['loads_at'] - ns['solve_loaded'],
         'solve_loaded: its own': ns['solve_loaded'] - ns['factor4 + columns5'] - ns['transfer_solve'],
-        'transfer_solve: its own (inertia terms, active set)': ns['transfer_solve'] - ns['coupled'],
+        'transfer_solve: its own': ns['transfer_solve'] - ns['coupled'],
     }
     rows = [  # (label, ns per call, calls per step of one sub-step)
-        ('step (step_packed), whole', step, 1),
-        ('  step: unpack, checks, pack', derived['step: unpack, checks, pack'], 1),
-        ('  advance: start terms (equations, loads_at)', ns['equations'] + ns['loads_at'], 1),
-        ('  advance: stick candidates', ns['candidates'], 1),
-        ('  advance: settle (one loaded solve + break-away)', ns['settle'], 1),
-        ('  advance: kutta (two stages)', ns['kutta'], 1),
+        ('advance (one step, with the parts below)', whole, 1),
+        ('  start terms (equations, loads_at)', ns['equations'] + ns['loads_at'], 1),
+        ('  stick candidates', ns['candidates'], 1),
+        ('  settle (one loaded solve + break-away)', ns['settle'], 1),
+        ('  kutta (two stages)', ns['kutta'], 1),
         ('    a stage: equations', ns['equations'], 2),
         ('    a stage: loads_at', ns['loads_at'], 2),
         ('    a stage: solve_loaded', ns['solve_loaded'], 2),
         ('      factor4 + columns5', ns['factor4 + columns5'], 3),
         ('      transfer_solve', ns['transfer_solve'], 3),
         ('        coupled (3 right-hand sides + 2x2)', ns['coupled'], 3),
-        ('        transfer_solve: its own', derived['transfer_solve: its own (inertia terms, active set)'], 3),
+        ('        transfer_solve: its own (inertia terms, active set)', derived['transfer_solve: its own'], 3),
         ('      solve_loaded: its own', derived['solve_loaded: its own'], 3),
-        ('    a stage: break-away check', derived['acceleration_at: its own (break-away check)'], 2),
-        ('    kutta: RK3 arithmetic, error', derived['kutta: its own (RK3 arithmetic, error)'], 1),
-        ('  advance: end-of-step equations', ns['equations'], 1),
-        ('  advance: reversal', ns['reversal'], 1),
-        ('  advance: project', ns['project'], 1),
-        ('  advance: its own (energy check, sub-step logic)',
-         derived['advance: its own (energy, halving logic, end-of-step terms)'], 1),
+        ('    a stage: break-away check', derived['acceleration_at: its own'], 2),
+        ('    kutta: RK3 arithmetic, error', derived['kutta: its own'], 1),
+        ('  end-of-step equations', ns['equations'], 1),
+        ('  reversal', ns['reversal'], 1),
+        ('  project', ns['project'], 1),
+        ('  advance: its own (energy check, sub-step logic)', derived['advance: its own'], 1),
     ]
-    print(f'numba {numba.__version__}; {substeps:.3f} sub-steps per step on average; dt {DT * 1e3:g} ms')
-    print(f'{"part":56s} {"ns/call":>8s} {"calls":>6s} {"ns/step":>8s} {"share":>6s}')
+    print(f'numba {numba.__version__}; {substeps:.3f} sub-steps per step on average; dt {DT * 1e3:g} ms; '
+          f'the step as Python and the runner call it (step_packed, the standalone step): {ns["step"]:.1f} ns')
+    print(f'{"part":60s} {"ns/call":>8s} {"calls":>6s} {"ns/step":>8s} {"share":>6s}')
     for label, per_call, calls in rows:
-        print(f'{label:56s} {per_call:8.1f} {calls:6d} {per_call * calls:8.1f} {100 * per_call * calls / step:5.1f}%')
+        print(f'{label:60s} {per_call:8.1f} {calls:6d} {per_call * calls:8.1f} {100 * per_call * calls / whole:5.1f}%')
     return 0
 
 
