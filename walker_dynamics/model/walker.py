@@ -279,8 +279,9 @@ class WalkerModel:
 _NDARRAY, _INF, _NOT_TRIED = np.ndarray, math.inf, -1
 _empty, _new_state, _step_pair, _OK = np.empty, object.__new__, integrator.step_pair, integrator.OK
 """What ``WalkerModel.step`` looks up on every call, bound once (each global or attribute look-up costs)."""
-_ONE_FORM = [not jit.COMPILED]
-"""[True] once ``_one_form`` made ``integrator.step_pair``'s only compiled form (interpreted: no forms)."""
+_ONE_FORM = [False]
+"""[True] once ``_one_form`` made ``integrator.step_pair``'s only compiled form (never when the kernels run
+interpreted: then every call is checked and converted, the reference)."""
 
 
 def _one_form(*arguments) -> None:
@@ -288,7 +289,7 @@ def _one_form(*arguments) -> None:
     arrays, wrenches writable, and a float) and for nothing else: called with any other type it then
     raises TypeError (``WalkerModel.step`` converts and calls again) instead of compiling a variant, so
     the fast path needs no checks of dtype, layout or flags in Python (0.5 µs of a step)."""
-    if not _ONE_FORM[0]:
+    if jit.COMPILED and not _ONE_FORM[0]:
         jit.only_form(_step_pair, *arguments)
         _ONE_FORM[0] = True
 
