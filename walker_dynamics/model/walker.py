@@ -276,7 +276,7 @@ class WalkerModel:
         return terms.loads(self._c, q, _vec(wrench_left, 6, 'wrench_left'), _vec(wrench_right, 6, 'wrench_right'))
 
 
-_NDARRAY, _INF, _NOT_TRIED = np.ndarray, math.inf, -1
+_NDARRAY, _NOT_TRIED = np.ndarray, -1
 _empty, _new_state, _step_pair, _OK = np.empty, object.__new__, integrator.step_pair, integrator.OK
 """What ``WalkerModel.step`` looks up on every call, bound once (each global or attribute look-up costs)."""
 _ONE_FORM = [False]
