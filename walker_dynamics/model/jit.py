@@ -215,13 +215,14 @@ if COMPILED:
                 passes.run(function, builder)
 
         def _optimize_final_module(self):
-            if not self.link_only:
-                _internalize(self._final_module)
+            if self.link_only:
+                return
+            _internalize(self._final_module)
             if self.cold:
                 passes, builder = self._codegen._module_pass_manager(opt=COLD_MODULE_OPT, loop_vectorize=False,
                                                                      slp_vectorize=False)
                 passes.run(self._final_module, builder)
-            elif not self.link_only:
+            else:
                 super()._optimize_final_module()
 
         def _finalize_final_module(self):
