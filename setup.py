@@ -6,8 +6,9 @@ wheels of rclpy and the message packages (a colcon/ROS install has its own, so t
 The install step (``colcon build``, ``setup.py install``) ends by compiling the kernels into the
 user's kernel cache (``compile_kernels``) where numba and rclpy are importable, so that the installed
 nodes start without compiling; pip's isolated wheel build has neither and only says so.
-numba and rosbags are pinned to the minor versions tested: the kernel cache subclasses a private
-numba class and the bulk bag reader and sqlite3 writer reach into rosbags (contract tests: test_contracts.py).
+The ranges are those tested: each lower end is Ubuntu 24.04's version (CI runs the tests with
+constraints/ubuntu-24.04.txt and with the newest releases); rosbags keeps a tested minor version, as the
+bulk bag reader and sqlite3 writer reach into it (test_contracts.py).
 """
 import os
 import subprocess
@@ -21,8 +22,19 @@ from setuptools.command.install import install
 
 PACKAGE = 'walker_dynamics'
 HERE = Path(__file__).resolve().parent
-TESTED = ['numba>=0.68.1,<0.69', 'rosbags>=0.11.9,<0.12']
-"""The version ranges of numba and rosbags that the contract tests pass with."""
+REQUIRES = [
+    'setuptools',
+    'numpy>=1.26',
+    'numba>=0.58',
+    'scipy>=1.11',
+    'matplotlib>=3.6',
+    'pyyaml',
+    'python-can',
+    'cantools',
+    'rosbags>=0.11.9,<0.12',
+    'mcap>=1.2,<2',
+]
+"""What ``pip install`` pulls, with the ranges requirements.txt declares (test_contracts.py checks both)."""
 
 
 class InstallAndCompile(install):
@@ -54,8 +66,7 @@ setup(
         ('share/' + PACKAGE + '/config/scenarios', glob('config/scenarios/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
-    install_requires=['setuptools', 'numpy', 'pyyaml', 'python-can', 'cantools', 'mcap>=1.2,<2', 'matplotlib',
-                      'scipy', *TESTED],
+    install_requires=REQUIRES,
     extras_require={'fleet': ['dask[distributed]>=2024.8,<2027'],
                     'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
                     'test': ['pytest', 'pytest-timeout', 'sympy', 'colcon-common-extensions', 'flake8']},

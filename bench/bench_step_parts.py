@@ -165,7 +165,7 @@ def main() -> int:
         ('  advance: its own (energy check, sub-step logic)', derived['advance: its own'], 1),
     ]
     print(f'numba {numba.__version__}; {substeps:.3f} sub-steps per step on average; dt {DT * 1e3:g} ms; '
-          f'the step as Python and the runner call it (step_packed, the standalone step): {ns["step"]:.1f} ns')
+          f'the step as Python and the runner call it (step_packed): {ns["step"]:.1f} ns')
     print(f'{"part":60s} {"ns/call":>8s} {"calls":>6s} {"ns/step":>8s} {"share":>6s}')
     for label, per_call, calls in rows:
         print(f'{label:60s} {per_call:8.1f} {calls:6d} {per_call * calls:8.1f} {100 * per_call * calls / whole:5.1f}%')

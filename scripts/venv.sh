@@ -2,18 +2,26 @@
 # kernels into the user's kernel cache (compile_kernels), activates the venv and confines ROS 2
 # discovery to this machine with a domain id of this run's own. Where ../shared/vendor/ros2-jazzy
 # exists (CI, the developers' machines) the ros2 CLI and launch from its sources go in too.
+# WALKER_VENV names another venv; WALKER_CONSTRAINTS a pip constraints file for it (CI's Ubuntu 24.04
+# pass: constraints/ubuntu-24.04.txt).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${WALKER_VENV:-$ROOT/.venv}"
 VENDOR="$ROOT/../shared/vendor/ros2-jazzy"
+CONSTRAINTS=()
+if [ -n "${WALKER_CONSTRAINTS:-}" ]; then
+    [ -f "$WALKER_CONSTRAINTS" ] || { echo "[setup] WALKER_CONSTRAINTS: no file $WALKER_CONSTRAINTS" >&2; exit 2; }
+    CONSTRAINTS=(-c "$(cd "$(dirname "$WALKER_CONSTRAINTS")" && pwd)/$(basename "$WALKER_CONSTRAINTS")")
+fi
 STAMP="$VENV/.installed-$({ cat "$ROOT/requirements.txt" "$ROOT/requirements-test.txt" "$ROOT/setup.py"
+                            [ -n "${WALKER_CONSTRAINTS:-}" ] && cat "$WALKER_CONSTRAINTS"
                             [ -d "$VENDOR" ] && echo vendor; true; } | sha1sum | cut -c1-12)"
 if [ ! -f "$STAMP" ]; then
     echo "[setup] creating $VENV (first run only, about a minute; log: $VENV/install.log)" >&2
     python3 -m venv "$VENV"
     {
         "$VENV/bin/python" -m pip install --upgrade pip &&
-        "$VENV/bin/python" -m pip install -r "$ROOT/requirements-test.txt" &&
+        "$VENV/bin/python" -m pip install "${CONSTRAINTS[@]}" -r "$ROOT/requirements-test.txt" &&
         "$VENV/bin/python" -m pip install --no-deps -e "$ROOT" &&
         if [ -d "$VENDOR" ]; then  # the recipe of its README
             "$VENV/bin/python" -m pip install pyyaml osrf-pycommon lark psutil packaging importlib-metadata &&

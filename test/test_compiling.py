@@ -30,12 +30,6 @@ def compiled_files(cache: Path) -> list[Path]:
     return [p for p in cache.rglob('*') if p.suffix in ('.nbi', '.nbc')] if cache.exists() else []
 
 
-def compiled_both_ways(cache: Path) -> list[str]:
-    """The kernels (module.qualname) saved in ``cache`` both as an entry and as a twin (``jit.IN_KERNELS``)."""
-    names = {path.name.split('-')[0] for path in cache.rglob('*.nbi')}
-    return sorted(name for name in names if name + jit.IN_KERNELS in names)
-
-
 def output_until(process: subprocess.Popen, *markers: str) -> list[str]:
     """The lines ``process`` writes up to the first holding one of ``markers`` (all if none does)."""
     lines = []
@@ -81,12 +75,6 @@ def test_after_compile_kernels_the_installed_model_node_starts_without_compiling
     assert built.returncode == 0, built.stdout + built.stderr
     assert 'compiled the kernels of model_node' in built.stderr and str(tmp_path / 'cache') in built.stderr
     assert compiled_files(tmp_path / 'cache')
-    # A kernel compiled as an entry (Python calls it) and as a twin (kernels call it) costs its front end
-    # twice and its tree's optimisation once more: model_node's rules are shaped so that none is
-    # (``rules.clock`` leaves the reset to its caller and returns the grid stamp and staleness), but
-    # ``slip_mode_bits`` (a few lines: the look-ahead markers' colours read it from Python). The cache
-    # was empty, so every kernel compiled was saved, a twin under its name + jit.IN_KERNELS.
-    assert compiled_both_ways(tmp_path / 'cache') == ['contacts.slip_mode_bits']
     node = processes.start([str(colcon_install.executable('model_node'))], env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
     try:

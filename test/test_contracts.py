@@ -1,8 +1,8 @@
-"""What this package takes from the insides of numba and rosbags still holds (setup.py pins the
-tested ranges; these fail loudly when an upgrade changes the insides):
+"""The declared version ranges hold, and what this package takes from the insides of rosbags still holds:
 
-- the kernel cache: jit's locator (a subclass of numba's private ``_CacheLocator``) is the one the
-  kernels' caches use, so they are cached under ``jit.CACHE_DIR`` stamped by the sources' hash;
+- the ranges: setup.py and requirements.txt declare the same lower ends, constraints/ubuntu-24.04.txt
+  pins exactly those ends (CI runs the tests once with it and once with the newest releases), and the
+  installed versions lie in the ranges; rosbags keeps a tested minor version;
 - the bulk sqlite3 writer: ``BagWriter.write_many`` (which fills rosbags' sqlite3 table and its
   message counts itself) takes its bulk path and writes the very file that rosbags' own writer makes
   message by message. (mcap bags are written through the ``mcap`` library's public writer:
@@ -20,8 +20,6 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 
 from walker_dynamics.bags import BagWriter
-from walker_dynamics.engine import rules
-from walker_dynamics.model import jit
 from walker_dynamics.nodes.messages import array_to_wrench
 
 REPO = Path(__file__).absolute().parent.parent
@@ -29,35 +27,38 @@ LEFT, RIGHT, ODOM = '/walker/left_handle/wrench', '/walker/right_handle/wrench',
 T0 = 1_700_000_000_000_000_000
 
 
-def pinned(name: str) -> tuple[str, str]:
-    """(lowest, excluded upper) version of ``name`` in setup.py's TESTED."""
-    text = (REPO / 'setup.py').read_text(encoding='utf-8')
-    match = re.search(rf"'{name}>=([0-9.]+),<([0-9.]+)'", text)
-    assert match, f'setup.py pins no tested range of {name}'
-    return match.group(1), match.group(2)
+def declared(text: str, name: str) -> str:
+    """The version specifier that ``text`` (setup.py or requirements.txt) gives ``name``."""
+    match = re.search(rf"^\s*'?{re.escape(name)}((?:[<>=!~]=?[0-9.]+,?)+)", text, re.M)
+    assert match, f'no version range of {name}'
+    return match.group(1)
 
 
 def as_tuple(text: str) -> tuple[int, ...]:
     return tuple(int(part) for part in re.findall(r'\d+', text)[:3])
 
 
-@pytest.mark.parametrize('name', ['numba', 'rosbags'])
-def test_the_installed_version_lies_in_the_tested_range_and_requirements_say_the_same(name):
-    low, high = pinned(name)
-    assert as_tuple(low) <= as_tuple(version(name)) < as_tuple(high)
-    requirements = (REPO / 'requirements.txt').read_text(encoding='utf-8')
-    assert re.search(rf'^{name}>={re.escape(low)},<{re.escape(high)}\b', requirements, re.M), requirements
+SETUP = (REPO / 'setup.py').read_text(encoding='utf-8')
+REQUIREMENTS = (REPO / 'requirements.txt').read_text(encoding='utf-8')
+UBUNTU = dict(line.split('==') for line in (REPO / 'constraints' / 'ubuntu-24.04.txt').read_text(
+    encoding='utf-8').split() if '==' in line)
 
 
-@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
-def test_the_kernel_cache_locator_in_use_is_jits_under_its_cache_dir():
-    from numba.core import caching
-    assert caching.CacheImpl._locator_classes[0] is jit._KernelLocator
-    locator = rules.period._cache._impl.locator
-    assert type(locator) is jit._KernelLocator
-    assert Path(locator.get_cache_path()).is_relative_to(jit.CACHE_DIR)
-    assert locator.get_source_stamp() == jit.SOURCES_DIGEST
-    assert isinstance(rules.period, jit._Kernel)   # numba's own dispatcher, subclassed (jit.kernel)
+@pytest.mark.parametrize('name', ['numpy', 'numba', 'scipy', 'matplotlib', 'rosbags', 'mcap'])
+def test_setup_and_requirements_declare_one_range_and_the_installed_version_lies_in_it(name):
+    specifier = declared(REQUIREMENTS, name)
+    assert declared(SETUP, name) == specifier
+    low = re.match(r'>=([0-9.]+)', specifier).group(1)
+    assert as_tuple(low) <= as_tuple(version(name))
+    high = re.search(r'<([0-9.]+)', specifier)
+    assert high is None or as_tuple(version(name)) < as_tuple(high.group(1))
+
+
+@pytest.mark.parametrize('name', ['numpy', 'numba', 'scipy', 'matplotlib'])
+def test_the_ubuntu_constraints_pin_the_low_end_of_each_range(name):
+    """The constraints file is the low end CI tests: Ubuntu 24.04's version, the range's lower bound."""
+    low = re.match(r'>=([0-9.]+)', declared(REQUIREMENTS, name)).group(1)
+    assert as_tuple(low)[:2] == as_tuple(UBUNTU[name])[:2]
 
 
 def messages(count: int) -> list[tuple[str, int, bytes]]:

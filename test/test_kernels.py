@@ -1,6 +1,6 @@
 """The compiled kernels: the same functions interpreted give the same numbers, the whole-bag loop gives
-model_node's ticks one for one, the compiled code is cached where a read-only install can use it, and
-a kernel that kernels call is compiled as a twin without machine code of its own."""
+model_node's ticks one for one, the compiled code is cached where a read-only install can use it and
+shared by every copy of the same sources, never stale, and small kernels are inlined into their callers."""
 from __future__ import annotations
 
 import json
@@ -132,117 +132,54 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
     assert jit.CACHE_DIR.name.startswith('kernels-')
 
 
-@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
-@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
-def test_the_callees_in_an_emitted_kernel_are_internal_to_it_under_names_of_its_own(tmp_path):
-    """Compiled in a fresh cache and loaded from it again: the standalone step (``WalkerModel.step``'s)
-    and the cold ``rules.reset`` both keep copies of the contact solve out of line; each such copy is
-    internal, and no name is defined by both. (With shared names, MCJIT resolved a name to the first
-    module loaded that defined it, internal or not: a kernel called another's copy, whose arguments
-    LLVM had changed, and crashed.)"""
-    program = textwrap.dedent('''
-        import json
-        import numpy as np
-        from walker_dynamics.engine import ModelRunner, RunnerConfig, rules
-        from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
-        from walker_dynamics.can.paths import resolve_config_path
-        model = WalkerModel(WalkerParams.from_yaml(resolve_config_path('walker.yaml')))
-        state = model.step(model.initial_state(speed=0.5), np.ones(6), np.ones(6), 0.005)
-        ModelRunner(model, RunnerConfig())                                       # its reset
-        marker = f'{len(jit.IN_KERNELS) - 1}{jit.IN_KERNELS[1:]}'                # numba's spelling of it
-        names = []
-        for kernel in (integrator.step_wrenches.twin, rules.reset):
-            library = next(iter(kernel.overloads.values())).library
-            module = library._shared_module or library._final_module
-            copies = [f for f in module.functions if not f.is_declaration and marker in f.name]
-            names.append([(f.name, f.linkage.name) for f in copies])
-        print(json.dumps([names, state.packed.tolist()]))
-    ''')
-    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
-    env.pop('NUMBA_CACHE_DIR', None)
-    runs = [json.loads(subprocess.run([sys.executable, '-c', program], cwd=tmp_path, env=env, capture_output=True,
-                                      text=True, timeout=600, check=True).stdout) for _ in ('compiled', 'cached')]
-    for names, after in runs:
-        assert names[0] and names[1] and all(linkage == 'internal' for pairs in names for _, linkage in pairs)
-        assert not {name for name, _ in names[0]} & {name for name, _ in names[1]}
-        assert after == runs[0][1]
+COPY_PROGRAM = textwrap.dedent('''
+    import json
+    from walker_dynamics.model import frames, jit
+    point = frames.odom_from_frame0(1.0, 2.0)
+    stats = frames.odom_from_frame0.stats
+    print(json.dumps([str(jit.CACHE_DIR), sum(stats.cache_hits.values()), sum(stats.cache_misses.values()),
+                      list(point)]))
+''')
 
 
-def test_a_kernel_that_kernels_call_is_a_twin_without_machine_code_and_cached_apart(tmp_path):
-    """``rules._hold`` calls ``frames.rotate_into``: the twin compiled for it has no Python wrapper and
-    no machine code of its own (its code is in ``_hold``'s); Python's ``rotate_into``, first called in
-    a second process on the same cache, is a compile of its own (not the twin's entry, which has no
-    entry point) and rotates as the interpreted kernel does."""
-    program = textwrap.dedent('''
-        import json, sys
-        import numpy as np
-        from walker_dynamics.engine import layout, rules
-        from walker_dynamics.model import frames
-        rotation = np.array([0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0] * 2)
-        wrench = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
-        out = np.zeros(12)
-        if sys.argv[1] == 'kernel':
-            settings = np.zeros(layout.SETTINGS_SIZE)
-            settings[layout.MOUNTING:layout.MOUNTING + 2 * layout.ROTATION_SIZE] = rotation
-            rules._hold(settings, out, 0, 1.0, wrench)
-            twin, caller = (next(iter(d.overloads.values())).library for d in (frames.rotate_into.twin, rules._hold))
-            print(json.dumps([out[:6].tolist(), len(frames.rotate_into.overloads), twin.link_only,
-                              [twin._compiled, caller._compiled]]))          # made into machine code
-        else:
-            frames.rotate_into(rotation, 9, wrench, out, 0)
-            print(json.dumps([out[:6].tolist(), sum(frames.rotate_into.stats.cache_misses.values())]))
-    ''')
-    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
+def run_copy(package: Path, cache: Path) -> list:
+    """[cache dir, cache hits, cache misses, odom_from_frame0(1, 2)] of a process importing ``package``."""
+    env = {**os.environ, 'PYTHONPATH': str(package), 'WALKER_DYNAMICS_CACHE': str(cache)}
     env.pop('NUMBA_CACHE_DIR', None)
-    runs = [json.loads(subprocess.run([sys.executable, '-c', program, how], cwd=tmp_path, env=env, capture_output=True,
-                                      text=True, timeout=600, check=True).stdout) for how in ('kernel', 'python')]
-    expected = [-2.0, 1.0, 3.0, -5.0, 4.0, 6.0]          # R·f, R·t with R = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
-    assert runs[0] == [expected, 0, True, [False, True]]  # only the twin compiled: linked into _hold, not emitted
-    assert runs[1] == [expected, 1]                      # Python's own compile, correct
+    done = subprocess.run([sys.executable, '-c', COPY_PROGRAM], cwd=package, env=env, capture_output=True,
+                          text=True, timeout=600, check=True)
+    return json.loads(done.stdout)
 
 
 @pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
-def test_a_standalone_kernel_is_emitted_once_and_called_by_symbol_also_from_the_cache(tmp_path):
-    """``integrator.step_wrenches`` is standalone: its twin is machine code of its own, which
-    ``rules.period`` calls by symbol (its library lists it and only declares the function) instead of
-    optimising a copy of the step; a second process on the same cache loads both without compiling
-    (the step first, so that period's code links to it) and steps the walker bit for bit as the first,
-    and as the interpreted kernels to 1e-12 (libm). No emitted library leaves a callee's copy weak:
-    the JIT bound the step's to the cold ``rules.reset``'s unoptimised ones (the step 2× slower)."""
-    program = textwrap.dedent('''
-        import json, sys
-        from walker_dynamics.can.paths import resolve_config_path
-        from walker_dynamics.engine import ModelRunner, RunnerConfig, rules
-        from walker_dynamics.model import WalkerModel, WalkerParams, integrator, jit
-        runner = ModelRunner(WalkerModel(WalkerParams.from_yaml(resolve_config_path('walker.yaml'))), RunnerConfig())
-        for k in range(100):                              # 0.5 s of a push on both handles
-            for handle in ('left', 'right'):
-                runner.on_wrench(handle, 0.005 * k, (0.0, 40.0, -30.0, 0.0, 0.0, 0.0))
-            runner.tick(0.005 * k + 0.02)
-        facts = []
-        if jit.COMPILED:
-            step, period = (next(iter(d.overloads.values())) for d in (integrator.step_wrenches.twin, rules.period))
-            facts = [step.library.standalone, [c is step.library for c in period.library.calls]] + [
-                [sum(getattr(d.stats, n).values()) for d in (integrator.step_wrenches.twin, rules.period)]
-                for n in ('cache_misses', 'cache_hits')]
-            if sys.argv[1] == 'first':       # made into machine code; period's code only declares it
-                facts += [step.library._compiled,
-                          period.library._final_module.get_function(step.fndesc.mangled_name).is_declaration]
-                reset = next(iter(rules.reset.overloads.values()))    # cold, compiled first (the runner's start)
-                facts.append(sorted({f.linkage.name for c in (step, period, reset)   # no symbol the JIT could bind
-                                     for f in c.library._final_module.functions if not f.is_declaration}))
-        print(json.dumps([runner.state.packed.tolist(), facts]))
-    ''')
-    env = {**os.environ, 'WALKER_DYNAMICS_CACHE': str(tmp_path / 'cache')}
-    env.pop('NUMBA_CACHE_DIR', None)
+def test_every_copy_of_the_same_sources_shares_one_cache_and_a_changed_kernel_is_never_served_stale(tmp_path):
+    """Two copies of the package (say a source tree and a pip install) on one cache: the second loads what
+    the first compiled. A copy whose kernel changed compiles it anew and runs the change."""
+    copies = [tmp_path / name for name in ('tree', 'install', 'changed')]
+    for copy in copies:
+        shutil.copytree(REPO / 'walker_dynamics', copy / 'walker_dynamics',
+                        ignore=shutil.ignore_patterns('__pycache__'))
+    frames = copies[2] / 'walker_dynamics' / 'model' / 'frames.py'
+    text = frames.read_text(encoding='utf-8')
+    assert '    return y0, -x0\n' in text
+    frames.write_text(text.replace('    return y0, -x0\n', '    return y0, x0\n'), encoding='utf-8')
+    cache = tmp_path / 'cache'
+    tree, install, changed = (run_copy(copy, cache) for copy in copies)
+    assert tree[1:] == [0, 1, [2.0, -1.0]]               # compiled (a miss), stored
+    assert install == [tree[0], 1, 0, [2.0, -1.0]]       # the same folder, loaded (a hit)
+    assert changed[0] != tree[0] and changed[1:] == [0, 1, [2.0, 1.0]]   # a folder of its own, compiled
 
-    def run(how: str, extra: dict) -> list:
-        return json.loads(subprocess.run([sys.executable, '-c', program, how], cwd=tmp_path, env={**env, **extra},
-                                         capture_output=True, text=True, timeout=600, check=True).stdout)
-    first, second, interpreted = run('first', {}), run('second', {}), run('interpreted', {'NUMBA_DISABLE_JIT': '1'})
-    assert first[1] == [True, [True], [1, 1], [0, 0], True, True,   # compiled once each
-                        ['external', 'internal']]                  # to another library's copy: no weak ones
-    assert second[1] == [True, [True], [0, 0], [1, 1]]              # both loaded from the cache
-    assert second[0] == first[0]
-    assert np.max(np.abs(np.array(first[0]) - interpreted[0])) <= 1e-12
-    assert np.hypot(first[0][0], first[0][1]) > 0.01           # it moved (m)
+
+def code_lines(function) -> int:
+    return len({line for *_, line in function.__code__.co_lines() if line})
+
+
+@pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)')
+def test_small_kernels_are_compiled_to_be_inlined_into_their_callers_and_large_ones_to_be_called():
+    """``jit.INLINE_LINES`` decides numba's ``forceinline`` (its effect on speed: bench/bench_model_ab.py)."""
+    from walker_dynamics.model import frames, integrator
+    for small in (frames.odom_from_frame0, integrator.step_packed):
+        assert code_lines(small.py_func) <= jit.INLINE_LINES and small.targetoptions['forceinline'] is True
+    for large in (integrator.step_wrenches, integrator.advance):
+        assert code_lines(large.py_func) > jit.INLINE_LINES and large.targetoptions['forceinline'] is False
+    assert all(kernel.targetoptions['nogil'] for kernel in (frames.odom_from_frame0, integrator.step_wrenches))

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState, integrator, jit
+from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState, jit, walker
 
 from model_fixtures import asymmetric_params, run, shipped_params, wrench
 
@@ -234,4 +234,4 @@ def test_a_state_owns_its_numbers_and_every_wrench_form_steps_alike():
         assert np.array_equal(model.step(state, *pair, DT).packed, contiguous.packed)
     assert np.array_equal(state.packed, start.packed)
     if jit.COMPILED:    # each form converted in Python, none compiled as a variant of its own (seconds a form)
-        assert len(integrator.step_pair.signatures) == 1
+        assert len(walker._step_pair.signatures) == 1

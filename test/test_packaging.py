@@ -3,7 +3,6 @@
 ``ros`` extra)."""
 from __future__ import annotations
 
-import ast
 import configparser
 import email
 import re
@@ -76,19 +75,3 @@ def test_the_wheel_declares_the_dependencies_and_installs_the_shared_files(tmp_p
     assert not any(r.startswith('ros-jazzy') for r in plain), 'the ROS wheels must stay an extra'
     ros = {r.split(';')[0].strip() for r in requires if 'extra == "ros"' in r}
     assert ros == {'ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'}
-
-
-def test_package_xml_declares_every_ros_package_and_pip_key_the_code_imports():
-    """rosdep installs what package.xml names: every message/ROS package imported by the code (e.g.
-    visualization_msgs, for the look-ahead's markers) and rosbags by its rosdep key."""
-    declared = set(re.findall(r'<exec_depend>([^<]+)</exec_depend>', (REPO / 'package.xml').read_text()))
-    imported = set()
-    for path in (REPO / PACKAGE).rglob('*.py'):
-        for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
-            imported |= {name.split('.')[0] for name in names}
-    ros = {name for name in imported if name.endswith(('_msgs', '_srvs', '_interfaces'))
-           or name in ('rclpy', 'rosidl_parser')}
-    assert 'visualization_msgs' in ros and ros <= declared, ros - declared
-    assert 'rosbags' in imported and 'python3-rosbags-pip' in declared

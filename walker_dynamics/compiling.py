@@ -24,9 +24,9 @@ else:
 
 BAG_RECORDER = 'the bag recorder'
 """What a live recorder (the demo's) announces while its bag writer's kernels compile (an empty cache)."""
-EXPECTED_S = {'model_node': 20.0, 'offline': 25.0, BAG_RECORDER: 3.0}
-"""s, the compile time assumed before one was measured on this machine (model_node: 15-18 s measured on a
-2-core x86 machine with the standalone step and the cold reset, bench/bench_startup.py)."""
+EXPECTED_S = {'model_node': 40.0, 'offline': 20.0, BAG_RECORDER: 3.0}
+"""s, the compile time assumed before one was measured on this machine (model_node: about 40 s measured
+on a 2-core x86 machine with numba 0.58.1 and 0.68.1, bench/bench_startup.py)."""
 PROGRESS_EVERY = 3.0
 """s between two progress lines while compiling."""
 RECORD = jit.CACHE_DIR.parent / 'compile-times.json'

@@ -150,7 +150,7 @@ def _hold_waiting(memory, handle: int, up_to: float) -> None:
     memory[buffer + SLOTS_USED] = used
 
 
-@kernel(cold=True)
+@kernel
 def reset(p, settings, memory, state) -> None:
     """Initial pose at rest, caster trailing, into ``state``; forget held wrenches, stamps, buffers and the grid."""
     pose = np.empty(4)                   # not np.array of a tuple: one implementation less to compile

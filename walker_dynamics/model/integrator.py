@@ -220,7 +220,7 @@ def step_pair(p, state, left, right, dt: float, out) -> int:
                          (right[0], right[1], right[2], right[3], right[4], right[5]), dt, out)
 
 
-@kernel(standalone=True)
+@kernel
 def step_wrenches(p, state, left, right, dt: float, out) -> int:
     """``step_packed`` with the wrenches as two 6-tuples (no array made per step)."""
     total = dt

@@ -285,12 +285,13 @@ interpreted: then every call is checked and converted, the reference)."""
 
 
 def _one_form(*arguments) -> None:
-    """Compile (or load from the cache) ``integrator.step_pair`` for the types of ``arguments`` (float64 C
+    """Make ``_step_pair`` ``integrator.step_pair``'s compiled form for the types of ``arguments`` (float64 C
     arrays, wrenches writable, and a float) and for nothing else: called with any other type it then
     raises TypeError (``WalkerModel.step`` converts and calls again) instead of compiling a variant, so
     the fast path needs no checks of dtype, layout or flags in Python (0.5 µs of a step)."""
+    global _step_pair
     if jit.COMPILED and not _ONE_FORM[0]:
-        jit.only_form(_step_pair, *arguments)
+        _step_pair = jit.one_form(integrator.step_pair, *arguments)
         _ONE_FORM[0] = True
 
 
