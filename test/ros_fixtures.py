@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -121,3 +122,31 @@ def processes_mentioning(text: str) -> list[str]:
         if text in cmdline and entry.name != str(os.getpid()):
             found.append(f'{entry.name}: {cmdline}')
     return found
+
+
+def source_copy(target: Path) -> Path:
+    """The repository's files (no venvs, builds, caches or .git) copied to ``target``: what a clone holds."""
+    shutil.copytree(REPO, target, symlinks=True, ignore=shutil.ignore_patterns(
+        '.git', '.venv*', 'build', 'install', 'log', '*.egg-info', '__pycache__', 'demo_output', '.pytest_cache'))
+    return target
+
+
+def odometry_from(command: list[str], env: dict[str, str], log_path: Path, timeout: float = 180.0):
+    """The first nav_msgs/Odometry on /walker/predicted_odom while ``command`` runs (its log in the failure)."""
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
+
+    received = []
+    rclpy.init()
+    try:
+        with running(command, env, log_path) as process:
+            node = rclpy.create_node('odometry_probe')
+            node.create_subscription(Odometry, ODOMETRY_TOPIC, received.append,
+                                     QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            spin_until(node, lambda: received or process.poll() is not None, timeout)
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    assert received, f'no odometry from {command[0]}:\n' + log_path.read_text(encoding='utf-8', errors='replace')
+    return received[0]

@@ -56,24 +56,32 @@ def rosdep(env: dict[str, str], *arguments: str) -> subprocess.CompletedProcess:
                           timeout=300, cwd=REPO)
 
 
+def rosdep_sources(folder: Path, own: Path = OWN.parent) -> dict[str, str]:
+    """The environment of a rosdep that reads the database copy and the yaml files in ``own`` (the
+    README's recipe, with its files in ``folder`` instead of /etc/ros and ~/.ros)."""
+    folder.mkdir(parents=True)
+    index = (ROSDISTRO / 'index.yaml').read_text(encoding='utf-8')
+    (folder / 'index.yaml').write_text(index.replace('jazzy/distribution.yaml',
+                                                     f'file://{ROSDISTRO}/jazzy/distribution.yaml'), encoding='utf-8')
+    (folder / 'sources').mkdir()
+    (folder / 'sources' / '20-default.list').write_text(
+        f'yaml file://{ROSDISTRO}/rosdep/base.yaml\nyaml file://{ROSDISTRO}/rosdep/python.yaml\n', encoding='utf-8')
+    (folder / 'sources' / '50-walker-dynamics.list').write_text(
+        ''.join(f'yaml file://{path}\n' for path in sorted(own.glob('*.yaml'))), encoding='utf-8')
+    return {'ROSDISTRO_INDEX_URL': f'file://{folder}/index.yaml', 'ROSDEP_SOURCE_PATH': str(folder / 'sources'),
+            'ROS_HOME': str(folder / 'ros'), 'ROS_DISTRO': 'jazzy', 'ROS_PYTHON_VERSION': '3'}
+
+
 @pytest.fixture(scope='module')
 def rosdep_env(tmp_path_factory) -> dict[str, str]:
-    """The environment of a rosdep that reads the database copy and the package's yaml (the README recipe)."""
+    """The environment of rosdep on the database copy and the package's yaml, updated."""
     if not ROSDISTRO.is_dir():
         pytest.skip(f'no copy of the rosdistro database at {ROSDISTRO} (../shared is absent)')
     if shutil.which('rosdep') is None:
         pytest.skip('rosdep is not installed (pip install rosdep)')
     tmp = tmp_path_factory.mktemp('rosdep')
-    index = (ROSDISTRO / 'index.yaml').read_text(encoding='utf-8')
-    (tmp / 'index.yaml').write_text(index.replace('jazzy/distribution.yaml',
-                                                  f'file://{ROSDISTRO}/jazzy/distribution.yaml'), encoding='utf-8')
-    (tmp / 'sources').mkdir()
-    (tmp / 'sources' / '20-default.list').write_text(
-        f'yaml file://{ROSDISTRO}/rosdep/base.yaml\nyaml file://{ROSDISTRO}/rosdep/python.yaml\n', encoding='utf-8')
-    (tmp / 'sources' / '50-walker-dynamics.list').write_text(f'yaml file://{OWN}\n', encoding='utf-8')
     env = {name: value for name, value in os.environ.items() if name not in ('AMENT_PREFIX_PATH', 'ROS_PACKAGE_PATH')}
-    env = {**env, 'ROSDISTRO_INDEX_URL': f'file://{tmp}/index.yaml', 'ROSDEP_SOURCE_PATH': str(tmp / 'sources'),
-           'ROS_HOME': str(tmp / 'ros'), 'ROS_DISTRO': 'jazzy', 'HOME': str(tmp)}
+    env = {**env, **rosdep_sources(tmp / 'db'), 'HOME': str(tmp)}
     done = rosdep(env, 'update', '--rosdistro', 'jazzy')
     assert done.returncode == 0, done.stdout + done.stderr
     return env

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.engine import HANDLES, IDENTITY_ROTATION, RunnerConfig
 from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, HorizonConfig
 from walker_dynamics.model import InvalidParameterError, WalkerParams
@@ -157,7 +157,7 @@ def shipped_defaults(given: Iterable[str]) -> tuple[Path | None, dict[str, Any]]
     if path is None:
         raise InvalidNodeParameterError(
             MODEL_PREFIX + WalkerParams.required_names()[0],
-            f'no model.* parameters given and no installed {DEFAULT_PARAMS_FILE}: pass '
+            f'no model.* parameters given and {not_found(DEFAULT_PARAMS_FILE)}: pass '
             f'--ros-args --params-file <prefix>/share/walker_dynamics/config/{DEFAULT_PARAMS_FILE}')
     return path, values
 

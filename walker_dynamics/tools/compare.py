@@ -31,7 +31,7 @@ from typing import Sequence
 import numpy as np
 
 from walker_dynamics import processes
-from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.parameters import ParameterError
 from walker_dynamics.tools.compare_tables import (
@@ -223,9 +223,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (math.isfinite(args.margin) and args.margin >= 0.0):
         parser.error('--margin must be a finite number of seconds >= 0')
     params = [resolve_config_path(name) for name in args.params]
-    missing = [str(path) for path in params if not path.is_file()]
+    missing = [name for name, path in zip(args.params, params) if not path.is_file()]
     if missing:
-        print(f'compare: no parameters file {", ".join(missing)}', file=sys.stderr)
+        print(f'compare: --params: {not_found(missing[0])}', file=sys.stderr)
         return EXIT_INVALID
     try:
         return run_comparison(args, params)

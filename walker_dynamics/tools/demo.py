@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.can import InvalidCanParameterError
     from walker_dynamics.can.device import MAX_CATCH_UP_S
     from walker_dynamics.compiling import announced
-    from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.can.paths import not_found, resolve_config_path
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
     from walker_dynamics.tools.events import summarize
     from walker_dynamics.tools.offline_run import process
@@ -137,10 +137,10 @@ def main(argv: list[str] | None = None) -> int:
 
     params = [resolve_config_path(name) for name in args.params]
     scenario = resolve_config_path(args.scenario)
-    for option, path in (*(('--params', p) for p in params), ('--scenario', scenario),
-                         ('--profile', resolve_config_path(args.profile))):
-        if not path.is_file():
-            print(f'demo: {option}: {path} not found', file=sys.stderr)
+    for option, name in (*(('--params', p) for p in args.params), ('--scenario', args.scenario),
+                         ('--profile', args.profile)):
+        if not resolve_config_path(name).is_file():
+            print(f'demo: {option}: {not_found(name)}', file=sys.stderr)
             return EXIT_INVALID
     out = Path(args.out).absolute()
     bag, offline_dir = out / 'demo_bag', out / 'offline'

@@ -61,17 +61,18 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     from walker_dynamics.tools import identify as core, identify_data, identify_report
     from walker_dynamics.bags import BagOpenError
-    from walker_dynamics.can.paths import resolve_config_path
+    from walker_dynamics.can.paths import not_found, resolve_config_path
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
     from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.tools.offline_run import load_settings
     from walker_dynamics.tools.output_dir import OutputDirError, check_output_dir
 
-    params = [resolve_config_path(name) for name in (args.params or [DEFAULT_PARAMS_FILE])]
-    missing = [str(path) for path in params if not path.is_file()]
+    names = args.params or [DEFAULT_PARAMS_FILE]
+    params = [resolve_config_path(name) for name in names]
+    missing = [name for name, path in zip(names, params) if not path.is_file()]
     if missing:
-        return _fail(f'no parameters file {", ".join(missing)}', EXIT_INVALID)
+        return _fail(f'--params: {not_found(missing[0])}', EXIT_INVALID)
     if not args.segment > 0.0:
         return _fail(f'--segment must be > 0 s, got {args.segment}', EXIT_INVALID)
     if args.fit is not None and not args.fit.strip(' ,'):

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from walker_dynamics.bags import BagOpenError
-from walker_dynamics.can.paths import resolve_config_path
+from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
@@ -50,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     batch.add_arguments(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     params = [resolve_config_path(name) for name in args.params]
-    missing = [str(path) for path in params if not path.is_file()]
+    missing = [name for name, path in zip(args.params, params) if not path.is_file()]
     if missing:
-        print(f'offline: no parameters file {", ".join(missing)}', file=sys.stderr)
+        print(f'offline: --params: {not_found(missing[0])}', file=sys.stderr)
         return EXIT_INVALID
     if not args.no_plots:
         try:
