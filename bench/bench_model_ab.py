@@ -14,7 +14,10 @@ thread CPU time, printing min and median of the rounds and the ratio of the medi
 and whether both models give the same states, bit for bit, over each of these streams and over shoves
 that slide and lift the walker (a hash of every state of each).
 
-    python bench/bench_model_ab.py --baseline d807263 [--seconds 2] [--repeats 9]
+    python bench/bench_model_ab.py --baseline d807263 [--seconds 2] [--repeats 9] [--python PYTHON]
+
+``--python`` runs this tree under another interpreter (e.g. a venv with Ubuntu 24.04's numba 0.58.1),
+the baseline under this one: the figures of one numba against the baseline's on the other.
 """
 from __future__ import annotations
 
@@ -86,7 +89,7 @@ def _worker(seconds: float) -> None:
     hashes = {'the stream at 1 ms': path_hash(0.6, rows[0.001], 0.001),
               'the roll-out plan at 5 ms': path_hash(0.0, plan, 0.005, walking),
               'shoves at 1 ms': path_hash(0.6, shoves, 0.001), 'shoves at 5 ms': path_hash(0.6, shoves[::5], 0.005)}
-    print(json.dumps(hashes), flush=True)
+    print(json.dumps({**hashes, 'numba': numba.__version__}), flush=True)
     clock = time.thread_time
     out = np.empty(STATE_SIZE)
     start = model.initial_state(speed=0.6)
@@ -110,11 +113,11 @@ def _worker(seconds: float) -> None:
         print(json.dumps(figures), flush=True)
 
 
-def _start(tree: Path, cache: Path | None, seconds: float) -> subprocess.Popen:
+def _start(python: str, tree: Path, cache: Path | None, seconds: float) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(tree), os.environ.get('PYTHONPATH')])))
     if cache is not None:
         env['WALKER_DYNAMICS_CACHE'] = str(cache)
-    return subprocess.Popen([sys.executable, __file__, '--worker', '--seconds', str(seconds)], env=env, text=True,
+    return subprocess.Popen([python, __file__, '--worker', '--seconds', str(seconds)], env=env, text=True,
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
 
@@ -123,6 +126,7 @@ def main() -> None:
     parser.add_argument('--baseline', help='git revision whose model is the baseline (required but with --worker)')
     parser.add_argument('--seconds', type=float, default=2.0, help='simulated seconds of the stream')
     parser.add_argument('--repeats', type=int, default=9, help='alternating rounds per figure')
+    parser.add_argument('--python', default=sys.executable, help="this tree's interpreter (default: this one)")
     parser.add_argument('--worker', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -135,8 +139,8 @@ def main() -> None:
                                  check=True, capture_output=True).stdout
         subprocess.run(['tar', '-x', '-C', tmp], input=archive, check=True)
         print('compiling both models (the baseline into a cache of its own) ...', file=sys.stderr, flush=True)
-        workers = {'baseline': _start(Path(tmp), Path(tmp) / 'cache', args.seconds),
-                   'this tree': _start(REPO, None, args.seconds)}
+        workers = {'baseline': _start(sys.executable, Path(tmp), Path(tmp) / 'cache', args.seconds),
+                   'this tree': _start(args.python, REPO, None, args.seconds)}
         hashes = {name: json.loads(worker.stdout.readline()) for name, worker in workers.items()}
         times: dict[str, dict[str, list[float]]] = {name: {} for name in workers}
         for _ in range(args.repeats):
@@ -148,8 +152,10 @@ def main() -> None:
         for worker in workers.values():
             worker.stdin.close()
             worker.wait()
-    print(f'model, baseline {args.baseline} vs this tree, thread CPU time, {args.repeats} alternating rounds '
-          '(the machine may be shared: compare the ratio)')
+    versions = {name: hashes[name].pop('numba') for name in workers}
+    print(f'model, baseline {args.baseline} (numba {versions["baseline"]}) vs this tree (numba '
+          f'{versions["this tree"]}), thread CPU time, {args.repeats} alternating rounds (the machine may be '
+          'shared: compare the ratio)')
     for label in times['this tree']:
         medians = {name: statistics.median(times[name][label]) for name in workers}
         figures = '  '.join(f'{name} min {min(times[name][label]):.3f} median {medians[name]:.3f}' for name in workers)
