@@ -1,5 +1,5 @@
 """Benchmark of the model core: one fixed step, compiled and interpreted, versus scipy's solve_ivp (RK45,
-the document's ode45), and the whole-loop kernel.
+the paper's ode45), and the whole-loop kernel.
 
 Prints, all in one run: median and p99 wall time of ``WalkerModel.step`` at dt = 1 ms and 5 ms on a
 1 kHz stream of noisy handle wrenches with the compiled kernels, the same with the interpreted

@@ -200,7 +200,7 @@ def test_non_finite_inputs_are_rejected(bad):
 
 
 def test_constraint_forces_do_not_depend_on_heading():
-    """No division by cos θ_w (erratum 3): λ is the same at θ_w = 0 and next to ±π/2."""
+    """No division by cos θ_w: λ is the same at θ_w = 0 and next to ±π/2."""
     model = WalkerModel(asymmetric_params())
     left, right = wrench(fx=4.0, fy=9.0, fz=-20.0), wrench(fy=14.0, fz=-10.0)
     reference = model.initial_state(speed=0.7, yaw_rate=0.3)

@@ -1,4 +1,5 @@
-"""Normal forces balance every vertical force and tipping moment (NOTES errata 1 and 2)."""
+"""Normal forces balance every vertical force and tipping moment (eq. 32 corrected:
+docs/model.md)."""
 import math
 
 import numpy as np
@@ -42,7 +43,7 @@ def test_normal_forces_satisfy_static_balance_for_any_caster_angle(seed):
 
 
 def test_printed_eq32_breaks_the_vertical_balance_that_the_corrected_form_keeps():
-    """Erratum 1: the document's N2 lacks −N3; as printed, N1 + N2 + N3 exceeds the load by N3."""
+    """The paper's printed N2 lacks −N3; as printed, N1 + N2 + N3 exceeds the load by N3."""
     params = shipped_params()
     model = WalkerModel(params)
     q = np.array([0.0, 0.0, 0.0, math.pi])

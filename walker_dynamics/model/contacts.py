@@ -5,7 +5,7 @@ Jacobian (the contact's slip velocity is ``a·q̇``, its force enters the equati
 friction limit. A contact *sticks* (it is a constraint ``a·q̇ = 0`` whose force must stay within the
 limit) or *slips* (its force is the limit, opposing the slip).
 
-- REAR_LATERAL, CASTER_LATERAL: the document's two nonholonomic constraints (eqs. 24, 30) with the
+- REAR_LATERAL, CASTER_LATERAL: the paper's two nonholonomic constraints (eqs. 24, 30) with the
   multipliers λ1, λ2 and limits μ_n·(N2+N3), μ_n·N1. Sliding sideways = the constraint is dropped.
 - CASTER_ROLL, LEFT_ROLL, RIGHT_ROLL: rolling resistance μ·N_i along each wheel's rolling direction
   (eqs. 36, 40, 41). A wheel that rolls feels μ·N_i against its motion; a wheel at rest holds up to
@@ -21,7 +21,7 @@ from .layout import NORMAL, STICKING
 
 class Mode(IntFlag):
     """The bits of the /walker/slip_mode byte. REAR_SLIDING and CASTER_SLIDING: which lateral constraints
-    are broken (0 = both rolling, document case 1; 3 = both sliding); LIFTED: some N_i <= 0 (the
+    are broken (0 = both rolling, the paper's case 1; 3 = both sliding); LIFTED: some N_i <= 0 (the
     three-wheel model does not hold there); SLIDE_PREDICTED, LIFT_PREDICTED: the look-ahead's hold path
     (or trend roll-out) slides an axle, lifts a wheel (``engine.lookahead``)."""
 

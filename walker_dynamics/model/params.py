@@ -1,6 +1,6 @@
 """Physical and numerical parameters of the walker model, validated, from a ROS 2 parameters file.
 
-Symbols are those of walker-derivation.txt (see shared NOTES.md): body 1 is the frame with the rear
+Symbols are those of docs/model.md: body 1 is the frame with the rear
 wheels, body 2 the swivel caster. Positions are in frame 1 (origin at the rear-axle midpoint, +x right
 along the axle, +y forward, z up) unless said otherwise; SI units throughout.
 """

@@ -2,10 +2,10 @@
 
 Derived from first principles (positions of the two centres of mass, the contact points and the
 load cells as functions of q = [x_w, y_w, θ_w, θ_c]) and checked against a sympy Lagrangian in the
-tests; they agree with the document's eqs. 16 (M), 17 (C), 44/45 (A) and 47 (Q). Everything here is
+tests; they agree with the paper's eqs. 16 (M), 17 (C), 44/45 (A) and 47 (Q). Everything here is
 float arithmetic on tuples, compiled by numba (``jit.kernel``): the hot path of the integrator.
 
-Geometry (frame 1, see NOTES.md): body-2 axes are frame-1 axes rotated by π/2 − θ_c; the caster
+Geometry (frame 1, docs/model.md): body-2 axes are frame-1 axes rotated by π/2 − θ_c; the caster
 wheel contact sits at hinge + L_c·(sin θ_c, cos θ_c) (``frames.caster_contact``), so θ_c = π trails
 behind the hinge.
 """

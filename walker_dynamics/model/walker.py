@@ -1,10 +1,10 @@
 """The walker model: equations of motion, contact modes and a fixed-step integrator.
 
-Equations (NOTES.md, KKT form):  M(q)·q̈ + C(q, q̇) = Q(q, q̇, wrenches) + Σ_i a_iᵀ·f_i, where the
+Equations (docs/model.md, KKT form):  M(q)·q̈ + C(q, q̇) = Q(q, q̇, wrenches) + Σ_i a_iᵀ·f_i, where the
 sum runs over the five ground contacts of ``contacts.Contact``. A sticking contact adds the equation
 a_i·q̈ = −ȧ_i·q̇ and its force f_i is a multiplier (λ1, λ2 for the lateral ones); a slipping contact
-has the known force f_i = ±limit_i. Solving [q̈, f] together avoids the document's division by
-cos θ_w (erratum 3) and covers its four cases of section 6 with one code path.
+has the known force f_i = ±limit_i. Solving [q̈, f] together avoids the paper's division by
+cos θ_w and covers its four cases of section 6 with one code path.
 
 ``step`` integrates one fixed time step (``integrator.advance``, a compiled kernel): it settles the
 contact configuration at the start of the step (stick candidates from zero crossings of the slip
@@ -139,7 +139,7 @@ def slip_mode_byte(state: WalkerState) -> int:
 
 
 class WalkerModel:
-    """The constrained planar walker of walker-derivation.txt, corrected as in NOTES.md."""
+    """The constrained planar walker of docs/model.md."""
 
     def __init__(self, params: WalkerParams):
         params.validate()
@@ -168,9 +168,9 @@ class WalkerModel:
 
     def normal_forces(self, q: Sequence[float], wrench_left: Sequence[float], wrench_right: Sequence[float],
                       qd: Sequence[float] | None = None, qdd: Sequence[float] | None = None) -> np.ndarray:
-        """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 with errata 1 and 2).
+        """(N1, N2, N3), N: caster, left rear, right rear (eq. 31 as corrected in docs/model.md).
 
-        Quasi-static, as in the document; given the velocities and accelerations (q̇, q̈), with the
+        Quasi-static, as in the paper; given the velocities and accelerations (q̇, q̈), with the
         load transfer of the bodies' inertia at heights z1, z2 (``terms.load_transfer``).
         """
         q = _vec(q, 4, 'q')
@@ -193,9 +193,9 @@ class WalkerModel:
 
     def accelerations(self, q: Sequence[float], qd: Sequence[float], wrench_left: Sequence[float],
                       wrench_right: Sequence[float], mode: Mode = Mode(0)) -> tuple[np.ndarray, np.ndarray]:
-        """(q̈, [λ1, λ2]) in the given slip mode (document section 6, solved as one KKT system).
+        """(q̈, [λ1, λ2]) in the given slip mode (the paper's section 6, solved as one KKT system).
 
-        A lateral contact that ``mode`` marks sliding carries λ = −μ_n·N·sign(slip speed) (erratum 6);
+        A lateral contact that ``mode`` marks sliding carries λ = −μ_n·N·sign(slip speed);
         rolling resistance is −μ·N_i·sign(rolling speed), zero at zero speed. ``step`` refines both
         at zero speed (stiction); this is the smooth right-hand side in between.
         """
