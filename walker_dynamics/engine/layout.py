@@ -17,9 +17,9 @@ SUBSTEPS = 2
 INPUT_TIMEOUT = 3
 """s: a held wrench stamped longer ago than this at a period's end is stale."""
 MAX_FORCE = 4
-"""N: a sample with a larger |F| is absurd."""
+"""N: a sample with a larger ‖F‖ is absurd."""
 MAX_TORQUE = 5
-"""N·m: a sample with a larger |T| is absurd."""
+"""N·m: a sample with a larger ‖T‖ is absurd."""
 MAX_CATCHUP_TICKS = 6
 """periods a tick integrates at most (a whole number)."""
 RESYNC_AFTER = 7

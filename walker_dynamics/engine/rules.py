@@ -51,8 +51,8 @@ BOUNDARY_TOLERANCE = 1e-6
 def take_sample(settings, memory, counts, handle: int, stamp: float, wrench) -> int:
     """Judge one sample of ``handle`` (0 left, 1 right) and keep it if good; returns the verdict.
 
-    ``wrench`` (6) is in the load cell's axes. Dropped: non-finite values or stamps, |F| > max_force,
-    |T| > max_torque, a stamp older than the last accepted one. ``resync_after`` out-of-order samples
+    ``wrench`` (6) is in the load cell's axes. Dropped: non-finite values or stamps, ‖F‖ > max_force,
+    ‖T‖ > max_torque, a stamp older than the last accepted one. ``resync_after`` out-of-order samples
     in a row (a sensor clock that jumped back, or one stamp from the future) re-anchor the order on
     the newest (the samples waiting are held first): the handle recovers instead of being locked out.
     A good sample is held at once before the grid starts or when its period is past (late), else it

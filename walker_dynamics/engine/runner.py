@@ -12,7 +12,8 @@ integrates depends on the samples' header stamps alone (``engine.rules``): the s
 same ticks whenever the ticks run, as long as each sample comes within ``input_delay``.
 
 Input handling (also in docs/model_node.md):
-- non-finite, absurd (|F| > max_force N or |T| > max_torque N·m) and out-of-order samples (header
+
+- non-finite, absurd (‖F‖ > max_force N or ‖T‖ > max_torque N·m) and out-of-order samples (header
   stamp older than the last accepted one of that handle) are dropped and counted, never integrated;
   ``resync_after`` out-of-order samples in a row re-anchor the order (a stamp from the future, a
   sensor clock that jumped back), so a handle is never locked out;

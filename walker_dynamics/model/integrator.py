@@ -9,8 +9,8 @@ Three checks make the step safe at every force the runner admits:
 
 - **its own error**: Kutta's RK3 carries the midpoint rule (second order) in its first two stages;
   their difference is a free estimate of the step's error. A step whose velocity error exceeds
-  ``ERROR_RTOL``·|q̇| + ``ERROR_ATOL``, or would change the kinetic energy by more than
-  ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·|ΔE| + ``ENERGY_RTOL``·E, is done as two halves (recursively,
+  ``ERROR_RTOL``·abs(q̇) + ``ERROR_ATOL``, or would change the kinetic energy by more than
+  ``ENERGY_TOLERANCE`` + ``ERROR_RTOL``·abs(ΔE) + ``ENERGY_RTOL``·E, is done as two halves (recursively,
   down to dt/2^MAX_HALVINGS); a sub-step of dt/2^MAX_HALVINGS that still fails these two checks is not
   resolved (a stiff parameter such as a huge swivel damping k, or an absurd wrench): the step diverged,
   rather than accepting a wrong sub-step whose garbage positions the contact logic would hide;
@@ -45,7 +45,7 @@ DIVERGED = 2
 parameter or a singular system); nothing changed."""
 
 ERROR_RTOL = 1e-3
-"""relative velocity error per step above which a step is split (of max(|q̇| before, after))."""
+"""relative velocity error per step above which a step is split (of max(abs(q̇) before, after))."""
 ERROR_ATOL = 1e-4
 """m/s or rad/s: absolute velocity error per step above which a step is split."""
 ENERGY_TOLERANCE = 1e-7
@@ -73,7 +73,7 @@ def kutta(c, q, qd, qdd, left, right, sticking, directions, h: float) -> tuple:
     """One RK3 step of length h from (q, q̇) with q̈ at the start given: (q, q̇, error ratio, velocity
     error, holds).
 
-    The ratio is |RK3 − midpoint rule| over its tolerance, worst coordinate; ``holds`` is False when a
+    The ratio is abs(RK3 − midpoint rule) over its tolerance, worst coordinate; ``holds`` is False when a
     sticking contact would need more than its break-away force at the midpoint or the end: the
     configuration frozen at the start does not hold for the whole step.
     """
@@ -290,7 +290,7 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
 
 @kernel
 def constraint_residual(p, state) -> float:
-    """max |a_i·q̇| over the sticking contacts of a packed state, m/s (0 when none sticks)."""
+    """max abs(a_i·q̇) over the sticking contacts of a packed state, m/s (0 when none sticks)."""
     c = constants(p)
     q = (state[Q], state[Q + 1], state[Q + 2], state[Q + 3])
     qd = (state[QD], state[QD + 1], state[QD + 2], state[QD + 3])

@@ -226,7 +226,7 @@ class WalkerModel:
         return 0.5 * sum(qd[i] * linalg.dot4(mass[i], qd) for i in range(4))
 
     def constraint_residual(self, state: WalkerState) -> float:
-        """max |a_i·q̇| over the sticking contacts, m/s (0 when none sticks)."""
+        """max abs(a_i·q̇) over the sticking contacts, m/s (0 when none sticks)."""
         return float(integrator.constraint_residual(self.constants, state.packed))
 
     # -- states and time stepping ----------------------------------------------------------------

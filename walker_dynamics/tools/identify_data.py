@@ -48,7 +48,7 @@ TRAIL_SPEED = 0.05
 
 
 SLIDE_SPEED = 0.05
-"""m/s: a truth lateral speed |v_left| above this is a slide (mu_n is then fitted by default)."""
+"""m/s: a truth lateral speed abs(v_left) above this is a slide (mu_n is then fitted by default)."""
 
 
 CALM_YAW_RATE = 1.0

@@ -1,4 +1,4 @@
-"""parameter_docs: write (or ``--check``) the parameter tables of docs/*.md from the nodes' Specs.
+"""parameter_docs: write (or ``--check``) the parameter tables of ``docs/*.md`` from the nodes' Specs.
 
 Each table sits between ``<!-- parameters of NODE ... -->`` and ``<!-- end of the parameters of NODE -->``
 in its docs page; it is generated (walker_dynamics.parameters.markdown_table), never edited by hand.
