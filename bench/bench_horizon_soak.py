@@ -1,4 +1,4 @@
-"""Soak of the look-ahead at its most expensive accepted settings (issue 17 row 6), figures printed, never asserted.
+"""Soak of the look-ahead at its most expensive accepted settings, figures printed, never asserted.
 
 model_node runs as its own process (EventsExecutor) at 1 kHz × 1 substep with the longest and finest
 look-ahead the budgets accept: horizon_s 10, horizon_dt 0.05 (200 poses, MAX_PATH_POSES), horizon_step
@@ -9,7 +9,7 @@ prediction to the next). Every ``--every`` s: model_node's RSS (MiB, /proc), its
 and the ticks and skipped periods from its /diagnostics; at the end RSS at start and end, the slope
 (MiB/min, least squares over the run after the first sample), the look-ahead messages received.
 
-The settings of the issue (horizon_dt 0.001, horizon_step 0.001: 600,000 steps/s) are refused at
+Finer settings (horizon_dt 0.001, horizon_step 0.001: 600,000 steps/s) are refused at
 start now; before, they grew the RSS by 1.5 MB/s and skipped 40 % of the periods.
 
 Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/bench_horizon_soak.py --seconds 60

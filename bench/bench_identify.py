@@ -8,7 +8,7 @@ handles at 250 Hz) with the truth odometry of the model with known parameters (+
 config/walker.yaml: loading + fitting one bag with one process, N bags with ``--jobs`` and, for
 comparison, N bags with one process. Prints
 the wall times, the parameter sets evaluated and the segment runs of the model, and the fitted values
-against the true ones. The issue's target: one bag in ≤ 30 s. Never asserts.
+against the true ones. The target: one bag in ≤ 30 s. Never asserts.
 """
 import argparse
 import dataclasses

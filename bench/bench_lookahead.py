@@ -1,4 +1,4 @@
-"""Benchmark of the look-ahead (issue 9), figures printed, never asserted (≤ ~30 s).
+"""Benchmark of the look-ahead, figures printed, never asserted (≤ ~30 s).
 
 1. One prediction (``engine.lookahead.Predictor.predict``: hold and release roll-outs, 2 s at 5 ms,
    i.e. 400 steps each, plus the trend roll-out of the wrenches' recent rate, 60 steps) from a walker

@@ -25,7 +25,7 @@ so that no stage pays for the objects the one before left, e.g. rosbags' Writer'
   busy, the pool's own cost);
 - start-up: the ``offline`` command as a whole process on a 1 s bag, with the kernel cache warm and
   with an empty cache (a fresh WALKER_DYNAMICS_CACHE), best of 2.
-The issue's targets: ``offline`` ≥ 300× real time end to end; a batch on 2 cores ≥ 1.7× one process.
+The targets: ``offline`` ≥ 300× real time end to end; a batch on 2 cores ≥ 1.7× one process.
 """
 import argparse
 import gc

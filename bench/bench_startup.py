@@ -12,7 +12,7 @@ REF`` also for the sources of git REF (e.g. the parent commit), run alternately 
 so both are measured in the same conditions (the machine may be shared: compare the two, medians).
 
 Needs ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID of its own (the probe and the node
-meet on the graph). The issue's targets: warm start to the first tick ≤ 2 s; the cold compile of
+meet on the graph). The targets: warm start to the first tick ≤ 2 s; the cold compile of
 model_node's kernels ≤ 15 s; the first start after the build step ≤ 10 s.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Where a step's time goes, stage by stage (issue 18): the step kernel and each of its parts alone, compiled.
+"""Where a step's time goes, stage by stage: the step kernel and each of its parts alone, compiled.
 
 Every part runs in one compiled loop over the same states, taken every 20 ms from 10 s of bench_model's
 1 kHz stream (a weaving push at walking pace; dt 1 ms, default parameters with load transfer), each

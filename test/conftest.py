@@ -12,10 +12,11 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1,
 import pytest  # noqa: E402
 
 
-@pytest.fixture(scope='session', autouse=True)
+@pytest.fixture(scope='session')
 def compiled_kernels():
-    """Compile every kernel once, in this process, before any test: the nodes and tools that tests
-    start as subprocesses then load them from the cache instead of compiling under a timeout."""
+    """Compile every kernel once, in this process, before the first test that uses it: the nodes and tools
+    that tests start as subprocesses then load them from the cache instead of compiling under a timeout.
+    The modules of such tests say ``pytestmark = pytest.mark.usefixtures('compiled_kernels')``."""
     from pathlib import Path
 
     from walker_dynamics.tools import offline_run

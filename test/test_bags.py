@@ -17,6 +17,8 @@ from walker_dynamics.bags import BagOpenError, BagReader, BagWriter
 from walker_dynamics.bags.bulk import header_stamp_ns
 from walker_dynamics.bags.mcap_writer import CHUNK_SIZE, McapBag, metadata_text
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 LEFT = '/walker/left_handle/wrench'
 ODOM = '/walker/predicted_odom'
 T0 = 1_700_000_000_000_000_000

@@ -1,4 +1,4 @@
-"""The faults of issue 12 (CAN half), one test each: every test here failed before its fix.
+"""The CAN faults found, one test each: every test here failed before its fix.
 
 Pure tests of the CAN layer (no ROS); the node-level ones (NaN stamps in a log, a power-cycled
 sensor, malformed profiles at start-up) are in test_can_nodes.py.

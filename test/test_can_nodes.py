@@ -184,7 +184,7 @@ def test_sri_emulator_streams_only_after_the_start_command(graphs):
 
 @pytest.mark.parametrize('profile, executor', [(SRI, 'single'), (ATI, 'single'), (SRI, 'events'), (ATI, 'events')])
 def test_a_long_tare_leaves_the_executor_free_and_answers_once_its_samples_are_in(graphs, profile, executor):
-    """Issue 17 row 9: ~/tare busy-waited in its callback: for tare_samples 20,000 the executor sat
+    """~/tare busy-waited in its callback: for tare_samples 20,000 the executor sat
     there 18-19 s (Ctrl-C, parameters, lifecycle, /diagnostics unserved). Now the tare collects while
     the executor serves the rest: the lifecycle state is answered and wrenches and /diagnostics go
     out meanwhile; the tare answers when its samples are in. tare_samples has an upper bound. On both
@@ -431,7 +431,7 @@ def test_published_wrenches_are_never_nan_even_for_nan_on_the_wire(graphs):
 
 @pytest.mark.parametrize('realtime', [False, True])
 def test_a_log_with_nan_and_inf_receive_times_is_replayed_without_a_crash(graphs, tmp_path, realtime):
-    """Issue 12 fault 5: before, every later stamp became NaN and publish_samples raised (and at
+    """Before, every later stamp became NaN and publish_samples raised (and at
     recorded speed can.MessageSync slept forever on the Inf time)."""
     log = tmp_path / 'bad_stamps.log'
     lines = []
@@ -454,7 +454,7 @@ def test_a_log_with_nan_and_inf_receive_times_is_replayed_without_a_crash(graphs
 
 
 def test_a_power_cycled_streaming_sensor_is_started_again(graphs):
-    """Issue 12 fault 12: a rebooted SRI board is silent until started; the driver re-sends start."""
+    """A rebooted SRI board is silent until started; the driver re-sends start."""
     graph = graphs(SRI, driver=[Parameter('timeout', value=0.3)])
     assert graph.spin_for_samples(50)
     device = graph.emulator.device
@@ -479,7 +479,7 @@ def test_a_power_cycled_streaming_sensor_is_started_again(graphs):
     ('calibration', [[0.0] * 6] * 6, 'calibration'),
 ])
 def test_a_malformed_profile_stops_the_node_with_one_line_naming_the_key(tmp_path, path, value, key):
-    """Issue 12 fault 4: one FATAL line naming the profile key, exit code 2, no traceback."""
+    """One FATAL line naming the profile key, exit code 2, no traceback."""
     import yaml
     from test_can_faults import _with
     profile = tmp_path / 'bad_profile.yaml'

@@ -1,10 +1,12 @@
 """demo: the README's main command end to end (emulator → CAN → driver → model_node → bag → offline)."""
 import csv
 import os
+import queue
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,6 +24,11 @@ from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample
 from walker_dynamics.nodes.loadcell_emulator import SKIPPED_LINE
 from walker_dynamics.tools.offline_run import load_settings, run
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
+LIVE_PROGRESS = 'demo ['
+"""The start of the demo's progress line, printed from the first recorded sample of the live part on."""
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
@@ -69,6 +76,12 @@ def test_the_demos_analysis_gives_the_walk_of_the_samples_however_late_the_recor
     assert len(reference['t']) - 4 <= n <= len(reference['t'])
     for column in ('t', 'x', 'y', 'yaw', 'v_forward', 'N1', 'N2', 'N3', 'slip_mode'):
         np.testing.assert_array_equal(waited[column], reference[column][:n], err_msg=column)
+
+
+def forward_lines(stream, into: queue.Queue) -> None:
+    """Put every line of ``stream`` into ``into`` until the stream ends."""
+    for line in stream:
+        into.put(line)
 
 
 def demo_command(tmp_path: Path, *extra: str) -> list[str]:
@@ -134,26 +147,39 @@ def test_the_first_demo_on_an_empty_home_runs_the_whole_chain_at_the_load_cells_
 @pytest.mark.ros
 @pytest.mark.slow
 def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
-    demo = processes.start(demo_command(tmp_path), cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True)
+    """Ctrl-C once the live part runs: its first progress line says the load cells' samples are recorded."""
+    command = [part for part in demo_command(tmp_path) if part != '--quiet']
+    demo = processes.start(command, cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    lines = queue.Queue()
+    reader = threading.Thread(target=forward_lines, args=(demo.stdout, lines), daemon=True)
+    reader.start()
+    output = []
     try:
-        deadline = time.monotonic() + 60
-        while not any('model_node' in p for p in processes_mentioning(str(tmp_path))):
-            assert time.monotonic() < deadline and demo.poll() is None, 'model_node never started'
-            time.sleep(0.2)
-        time.sleep(3.0)  # inside the live part
+        deadline = time.monotonic() + 120
+        while not (output and output[-1].startswith(LIVE_PROGRESS)):
+            assert demo.poll() is None, ''.join(output)
+            try:
+                output.append(lines.get(timeout=max(deadline - time.monotonic(), 0.0)))
+            except queue.Empty:
+                raise AssertionError('the live part never started:\n' + ''.join(output)) from None
+        assert any('model_node' in p for p in processes_mentioning(str(tmp_path)))
         demo.send_signal(signal.SIGINT)
-        output, _ = demo.communicate(timeout=30)
+        demo.wait(timeout=30)
+        reader.join(timeout=10)
     finally:
         if demo.poll() is None:
             demo.kill()
+    while not lines.empty():
+        output.append(lines.get())
+    output = ''.join(output)
     assert demo.returncode == 130, output
     assert 'interrupted' in output
     assert processes_mentioning(str(tmp_path)) == []
 
 
 def test_a_ctrl_c_lost_inside_a_finalizer_still_stops_the_demo(monkeypatch):
-    """The CI failure of stop 14: SIGINT landed in rclpy's ``Future.__del__``, Python dropped the
+    """A CI failure: SIGINT landed in rclpy's ``Future.__del__``, Python dropped the
     KeyboardInterrupt, and the demo ran to the end with exit 0. The flag the loops check survives."""
     from walker_dynamics.tools import demo_chain
 

@@ -18,6 +18,8 @@ from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
 from walker_dynamics.tools import events, offline, offline_run, output_dir, report
 from walker_dynamics.tools.batch import find_bags
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 PARAMS = [REPO / 'config' / 'walker.yaml']

@@ -29,11 +29,13 @@ from walker_dynamics.tools.offline_run import load_settings
 from walker_dynamics.tools.wrench_input import wrench_samples
 from walker_dynamics.scenario import Scenario
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 REPO = Path(__file__).resolve().parent.parent
 START_FILES = [REPO / 'config' / name for name in ('walker.yaml', 'wet_floor.yaml', 'quasi_static.yaml')]
 # The walker of these bags and of the fit has no load transfer (z1 = z2 = 0): with it (the shipped 0.45/0.08 m) the
 # same fit still recovers m1, mu, I1 within 5 % and mu_n within 10 %, but leaves 21 mm RMS instead of 5 mm (the
-# segments' start states carry no swivel rate or slide; see the closing note of issue 10).
+# segments' start states carry no swivel rate or slide).
 """What the team starts from: the placeholders, on their slippery floor."""
 TRUE = {'m1': 11.5, 'mu': 0.022, 'v1': 0.25, 'I1': 1.05, 'k': 0.013, 'mu_n': 0.12}
 """The walker the bags come from: +28 %, −27 %, +25 %, +28 %, +30 %, −20 % off the start values."""
@@ -233,7 +235,7 @@ BROKEN_FILES = {'broken.yaml': 'model_node:\n  ros__parameters: {model: [1, 2\n'
 ])
 def test_an_unusable_out_params_file_or_fit_is_one_line_and_exit_2_before_any_fit(
         bags, tmp_path, capsys, monkeypatch, case, message):
-    """Issue 17 rows 3-5 and ``--fit ''``: found after the whole fit (a traceback, the fit lost), read as
+    """Bad arguments and ``--fit ''``: found after the whole fit (a traceback, the fit lost), read as
     "use the defaults", an rclpy traceback, or the default set fitted instead."""
     import walker_dynamics.tools.identify as core
 

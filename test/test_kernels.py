@@ -22,6 +22,8 @@ from walker_dynamics.model import WalkerModel, jit
 
 from ros_fixtures import REPO
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 PARAMS = [REPO / 'config' / name for name in ('walker.yaml', 'wet_floor.yaml')]
 REFERENCE_SECONDS = 11.2

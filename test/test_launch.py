@@ -19,6 +19,8 @@ from ros_fixtures import REPO, colcon_install, processes_mentioning, running, sp
 from walker_dynamics import processes
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 LAUNCH_FILE = REPO / 'launch' / 'walker.launch.py'
 VENDOR = REPO.parent / 'shared' / 'vendor' / 'ros2-jazzy'
 """The ros2 CLI and launch from their sources (scripts/venv.sh installs them from here when present)."""

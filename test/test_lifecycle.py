@@ -23,7 +23,7 @@ from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.scenario import Scenario
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 QUIET = 0.5

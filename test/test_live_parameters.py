@@ -28,7 +28,7 @@ from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, SLIP_MODE_TOPIC, W
 from walker_dynamics.model import WalkerModel, WalkerParams, slip_mode_byte
 from walker_dynamics.scenario import Scenario
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 DRY_MU_N = WalkerParams.from_yaml(CONFIG).mu_n

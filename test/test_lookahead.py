@@ -1,4 +1,4 @@
-"""The look-ahead (issue 9): the prediction kernel against direct simulation, its warnings against
+"""The look-ahead: the prediction kernel against direct simulation, its warnings against
 what the demo run does, and model_node publishing it on a real rclpy graph."""
 from __future__ import annotations
 
@@ -432,7 +432,7 @@ def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):
 
 
 def test_the_next_prediction_time_never_overflows():
-    """Issue 17 row 7: floor(stamp / period) of a wall-clock stamp and a period of 1e-300 s overflowed
+    """floor(stamp / period) of a wall-clock stamp and a period of 1e-300 s overflowed
     (OverflowError on the first tick); a grid finer than a float at ``stamp`` gives the next float."""
     stamp = 1.8e9
     for period in (1e-300, 1e-9, 0.05):

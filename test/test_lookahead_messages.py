@@ -120,7 +120,7 @@ def test_nothing_non_finite_is_encoded():
 
 
 def test_the_encoder_memory_stays_bounded_however_the_path_lengths_vary():
-    """Issue 17 row 6: one compiled layout per path length and marker point count, never evicted
+    """One compiled layout per path length and marker point count, never evicted
     (390 layouts, 476 MB over a long offline run). Paths of every length up to 200 poses: encoding a
     second set of lengths holds no more memory than the first did."""
     import dataclasses

@@ -1,4 +1,4 @@
-"""The load transfer solved exactly (issue 18): N is affine in q̈ (the d'Alembert forces at the COM heights)
+"""The load transfer solved exactly: N is affine in q̈ (the d'Alembert forces at the COM heights)
 and q̈ affine in N (the friction limits); ``contact_solve.transfer_solve`` solves both together, with an
 active set of the wheels on the ground, instead of iterating between them (which ran away where the
 friction fed back on its own normal force faster than it was damped)."""
@@ -20,14 +20,14 @@ from walker_dynamics.model.layout import DIRECTIONS, Q, QD, STATE_SIZE, STICKING
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'
 """the shipped parameters (z1 = 0.45 m, z2 = 0.08 m)."""
 
-ISSUE_PARAMS = dict(m1=9.995346, u1=0.010261, v1=0.293892, I1=1.037248, m2=0.504365, u2=0.003374,
-                    v2=0.00328, I2=0.000433, L=0.354821, x_c=-0.01439, y_c=0.626737, L_c=0.035059,
-                    x_lc=0.267178, y_lc=0.034379, h=0.626117, g=9.81, mu=0.037544, mu_n=0.720031,
-                    k=0.008251, z1=0.510248, z2=0.086783)
-ISSUE_STATE = dict(q=[-0.200372, -1.454203, 2.573828, 0.561272], qd=[-0.848611, -0.897162, -1.774352, 0.14632],
-                   left=[-10.074486, -5.55161, -27.293916, -0.308375, 0.292082, -1.222326],
-                   right=[-39.392295, 2.897584, -19.327569, 1.317272, -0.094782, 0.438542], mode=Mode.REAR_SLIDING)
-"""The state of the issue where the fixed point returned N = (6.2e5, −5.5e7, 5.4e7) N."""
+RUNAWAY_PARAMS = dict(m1=9.995346, u1=0.010261, v1=0.293892, I1=1.037248, m2=0.504365, u2=0.003374,
+                      v2=0.00328, I2=0.000433, L=0.354821, x_c=-0.01439, y_c=0.626737, L_c=0.035059,
+                      x_lc=0.267178, y_lc=0.034379, h=0.626117, g=9.81, mu=0.037544, mu_n=0.720031,
+                      k=0.008251, z1=0.510248, z2=0.086783)
+RUNAWAY_STATE = dict(q=[-0.200372, -1.454203, 2.573828, 0.561272], qd=[-0.848611, -0.897162, -1.774352, 0.14632],
+                     left=[-10.074486, -5.55161, -27.293916, -0.308375, 0.292082, -1.222326],
+                     right=[-39.392295, 2.897584, -19.327569, 1.317272, -0.094782, 0.438542], mode=Mode.REAR_SLIDING)
+"""The state where the fixed point returned N = (6.2e5, −5.5e7, 5.4e7) N."""
 
 
 def com_accelerations(p, q, qd, qdd) -> np.ndarray:
@@ -86,8 +86,6 @@ STATE = st.tuples(st.floats(-2, 2), st.floats(-2, 2), ANGLE, ANGLE)
 RATE = st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-2.0, 2.0), st.floats(-6.0, 6.0))
 WRENCH = st.tuples(*[st.floats(-40, 40)] * 3, *[st.floats(-3, 3)] * 3)
 MODES = st.sampled_from([Mode(0), Mode.REAR_SLIDING, Mode.CASTER_SLIDING, Mode.REAR_SLIDING | Mode.CASTER_SLIDING])
-SHARE = {'examples': 0, 'tipping': 0, 'lifted': 0}
-"""What the property test met (printed at the end of the module with -s)."""
 
 
 def walker(values: dict) -> WalkerParams:
@@ -136,9 +134,7 @@ def check(p, q, qd, left, right, mode) -> tuple:
     assert np.max(np.abs(normal)) <= normal_bound(p, q, qd, qdd, left, right)
     t = terms.equations(terms.Constants.of(p), tuple(q), tuple(qd))
     sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-    SHARE['examples'] += 1
     if not planar:
-        SHARE['tipping'] += 1
         assert np.min(normal) <= 0.0 and 0.0 in normal           # said so: a wheel reports lifted (N = 0)
         return qdd, forces, normal, planar
     # the friction of every slipping contact is its limit at the normal forces reported, against the slip
@@ -160,8 +156,6 @@ def check(p, q, qd, left, right, mode) -> tuple:
     if np.min(normal) > 0.0:
         # no wheel lifts: weight, handles, d'Alembert forces and N balance (vertical force, both moments)
         assert np.abs(balance_residuals(p, q, qd, qdd, left, right, normal)).max() <= 1e-6
-    else:
-        SHARE['lifted'] += 1
     return qdd, forces, normal, planar
 
 
@@ -175,34 +169,27 @@ def test_the_exact_solve_balances_bounded_and_says_when_the_walker_tips(values, 
     check(walker(values), list(q), list(qd), list(left), list(right), mode)
 
 
-def test_zz_share_of_tipping_states_is_reported():
-    """Runs after the property test (module order): prints what it met (pytest -s)."""
-    if SHARE['examples']:
-        print(f"\nexact transfer: {SHARE['examples']} states, {SHARE['tipping']} tipping "
-              f"({100.0 * SHARE['tipping'] / SHARE['examples']:.1f} %), {SHARE['lifted']} planar with a wheel lifted")
-
-
-def test_the_issues_runaway_state_is_bounded_and_flagged_tipping():
-    """The state of issue 18 (rear axle sliding): the fixed point returned N = (6.2e5, −5.5e7, 5.4e7) N. No
+def test_the_runaway_state_is_bounded_and_flagged_tipping():
+    """The runaway state (rear axle sliding): the fixed point returned N = (6.2e5, −5.5e7, 5.4e7) N. No
     wheel set is consistent there (with both rear wheels loaded N2 < 0; with the right one alone its own
     friction feeds back with a gain above 1): the walker tips, the left rear wheel reports lifted."""
-    p = WalkerParams(**ISSUE_PARAMS)
-    qdd, forces, normal, planar = check(p, ISSUE_STATE['q'], ISSUE_STATE['qd'], ISSUE_STATE['left'],
-                                        ISSUE_STATE['right'], ISSUE_STATE['mode'])
+    p = WalkerParams(**RUNAWAY_PARAMS)
+    qdd, forces, normal, planar = check(p, RUNAWAY_STATE['q'], RUNAWAY_STATE['qd'], RUNAWAY_STATE['left'],
+                                        RUNAWAY_STATE['right'], RUNAWAY_STATE['mode'])
     assert not planar and normal[1] == 0.0
     assert np.max(np.abs(normal)) < 300.0 and np.max(np.abs(qdd)) < 2000.0
 
 
-def test_a_step_from_the_issues_state_stays_bounded_and_reports_the_lift():
-    """``step`` from the issue's state (fails on the fixed point: its normal forces ran away)."""
-    p = WalkerParams(**ISSUE_PARAMS)
+def test_a_step_from_the_runaway_state_stays_bounded_and_reports_the_lift():
+    """``step`` from the runaway state (fails on the fixed point: its normal forces ran away)."""
+    p = WalkerParams(**RUNAWAY_PARAMS)
     model = WalkerModel(p)
     packed = np.zeros(STATE_SIZE)
-    packed[Q:Q + 4], packed[QD:QD + 4] = ISSUE_STATE['q'], ISSUE_STATE['qd']
+    packed[Q:Q + 4], packed[QD:QD + 4] = RUNAWAY_STATE['q'], RUNAWAY_STATE['qd']
     packed[STICKING + contacts.CASTER_LATERAL] = 1.0          # the caster rolls, the rear axle slides
-    t = terms.equations(terms.Constants.of(p), tuple(ISSUE_STATE['q']), tuple(ISSUE_STATE['qd']))
-    packed[DIRECTIONS:DIRECTIONS + 5] = [-linalg.sign(np.dot(row, ISSUE_STATE['qd'])) for row in t.rows]
-    after = model.step(WalkerState(packed), ISSUE_STATE['left'], ISSUE_STATE['right'], 0.0025)
+    t = terms.equations(terms.Constants.of(p), tuple(RUNAWAY_STATE['q']), tuple(RUNAWAY_STATE['qd']))
+    packed[DIRECTIONS:DIRECTIONS + 5] = [-linalg.sign(np.dot(row, RUNAWAY_STATE['qd'])) for row in t.rows]
+    after = model.step(WalkerState(packed), RUNAWAY_STATE['left'], RUNAWAY_STATE['right'], 0.0025)
     assert after.lifted and np.max(np.abs(after.normal_forces)) < 300.0
     # (θ̇_c is the caster's rolling constraint's, 17 rad/s: the step starts by projecting q̇ onto it)
     assert np.all(np.isfinite(after.packed)) and np.max(np.abs(after.qd[:3])) < 10.0

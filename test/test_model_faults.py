@@ -1,4 +1,4 @@
-"""Faults found by fuzzing the model (issue 12, faults 7–10), each kept fixed by a test that says "never"
+"""Faults found by fuzzing the model, each kept fixed by a test that says "never"
 (hypothesis, derandomized so that CI is reproducible; bench/bench_fuzz_model.py runs the same properties longer).
 
 7. violent handling (600–1500 N per handle in odd directions, large torques) at dt = 2.5 ms used to
@@ -52,7 +52,7 @@ def reference(model, state, left, right, dt):
 @given(start=moving_state, push_steps=st.integers(0, 40), left=handle_wrench, right=handle_wrench)
 def test_a_step_is_within_one_percent_of_its_sub_stepped_reference_at_every_admitted_force(
         start, push_steps, left, right):
-    """Fault 7: never more than 1 % off 100 sub-steps, at any wrench model_node admits."""
+    """Never more than 1 % off 100 sub-steps, at any wrench model_node admits."""
     state = MODEL.initial_state(**start)
     for _ in range(push_steps):                       # a walker already on its way
         state = MODEL.step(state, [0.0, 20.0, -20.0, 0, 0, 0], [0.0, 20.0, -20.0, 0, 0, 0], DT)
@@ -64,7 +64,7 @@ def test_a_step_is_within_one_percent_of_its_sub_stepped_reference_at_every_admi
 
 
 def test_the_violent_example_of_the_fuzzer_is_accurate_and_said_so():
-    """Fault 7's example: a split step (``substeps`` > 1) instead of an exploded caster."""
+    """An example: a split step (``substeps`` > 1) instead of an exploded caster."""
     state = MODEL.initial_state(theta_c=2.0, speed=1.2, yaw_rate=0.5)
     left = wrench_of((0.3, -0.8, 0.5), 1400.0, (1.0, 0.2, -0.4), 280.0)
     right = wrench_of((-0.7, 0.1, -0.6), 1200.0, (-0.2, 1.0, 0.9), 250.0)
@@ -75,7 +75,7 @@ def test_the_violent_example_of_the_fuzzer_is_accurate_and_said_so():
 
 @pytest.mark.parametrize('size', [1e155, 1e200, 1e300])
 def test_absurd_finite_wrenches_raise_non_finite_state_not_overflow(size):
-    """Fault 8: the documented error, with the state left as it was."""
+    """The documented error, with the state left as it was."""
     state = MODEL.initial_state(speed=1.0)
     before = state.packed.copy()
     with pytest.raises(NonFiniteStateError):
@@ -93,7 +93,7 @@ passive = st.fixed_dictionaries({
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=passive)
 def test_friction_never_does_positive_work_on_a_passive_walker(case):
-    """Fault 9: with μ = k = 0 and the hands off, no 5 ms step ever gains more than 1e-6 J (slides
+    """With μ = k = 0 and the hands off, no 5 ms step ever gains more than 1e-6 J (slides
     that end, reverse or start again included); the kinetic energy only goes down."""
     model = WalkerModel(dataclasses.replace(PARAMS, mu=0.0, k=0.0, mu_n=case['mu_n']))
     state = model.initial_state(theta_c=case['theta_c'], speed=case['speed'], yaw_rate=case['yaw_rate'])
@@ -110,7 +110,7 @@ def test_friction_never_does_positive_work_on_a_passive_walker(case):
 
 
 def test_the_slide_that_gained_energy_now_loses_it():
-    """Fault 9's mechanism: a sideways slide of the rear axle stops inside a step; the step splits
+    """The mechanism: a sideways slide of the rear axle stops inside a step; the step splits
     there, the axle sticks, and the energy does not rise."""
     model = WalkerModel(dataclasses.replace(PARAMS, mu=0.0, k=0.0, mu_n=0.15))
     state = model.initial_state()
@@ -128,7 +128,7 @@ def test_the_slide_that_gained_energy_now_loses_it():
 
 
 def test_dt_must_be_a_real_number_not_a_bool():
-    """Fault 10: True is refused by name; numpy floats are real numbers."""
+    """True is refused by name; numpy floats are real numbers."""
     state = MODEL.initial_state()
     push = [0.0, 10.0, 0.0, 0.0, 0.0, 0.0]
     with pytest.raises(NonFiniteInputError, match='dt'):

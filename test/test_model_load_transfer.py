@@ -1,4 +1,4 @@
-"""Normal forces that feel the walker's own acceleration (issue 13): the d'Alembert forces −m_i·a_Gi of both
+"""Normal forces that feel the walker's own acceleration: the d'Alembert forces −m_i·a_Gi of both
 bodies at their heights z1, z2 enter the vertical and tipping balances; with z1 = z2 = 0 the model is the
 paper's quasi-static one, bit for bit (the golden test of test_offline.py runs it so)."""
 from __future__ import annotations

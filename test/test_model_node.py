@@ -27,7 +27,7 @@ from walker_dynamics.nodes.messages import (
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import odometry_from_state
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.usefixtures('compiled_kernels')]
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 PARAMS = WalkerParams.from_yaml(CONFIG)

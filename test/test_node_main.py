@@ -24,7 +24,7 @@ from ros_fixtures import REPO, colcon_install, spin_until  # noqa: F401 (fixture
 from walker_dynamics import processes
 from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]
 
 PUSH = np.array([0.0, 12.0, 0.0, 0.0, 0.0, 0.0])
 STOP_TIMEOUT = 15.0      # s, generous: a loaded machine; a hang fails the test, it does not time it

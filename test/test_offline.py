@@ -25,6 +25,8 @@ from walker_dynamics.tools.ticks import INTEGER_COLUMNS
 from walker_dynamics.tools.events import summarize
 from walker_dynamics.processes import start, stop
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 GOLDEN = REPO / 'test' / 'data' / 'sample_golden.csv'
@@ -377,7 +379,7 @@ def test_the_csv_is_what_the_csv_module_writes_and_reads_back_exactly(tmp_path):
 ])
 def test_an_unusable_out_or_params_file_is_one_line_and_exit_2_before_the_run(tmp_path, capsys, monkeypatch, case,
                                                                               message):
-    """Issue 17 rows 3-5: a staging-directory traceback, an rclpy RCLError traceback, or a params file
+    """A staging-directory traceback, an rclpy RCLError traceback, or a params file
     without a model_node section silently read as "use walker.yaml" (exit 0)."""
     def no_run(*args, **kwargs):
         raise AssertionError('the run started')

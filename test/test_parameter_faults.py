@@ -1,4 +1,4 @@
-"""What a ROS user does to model_node's parameters (issue 17, rows 1, 2, 6, 7 and 8): ``ros2 param
+"""What a ROS user does to model_node's parameters: ``ros2 param
 delete`` and ``ros2 param set`` of any name, type or value, live or unconfigured, never kill the node
 and never leave it unconfigurable; a refusal gives its reason. A real model_node in this process, driven
 through its parameter and lifecycle services (what the ``ros2 param`` / ``ros2 lifecycle`` verbs call).
@@ -82,7 +82,7 @@ def ros():
 
 
 def test_deleting_a_parameter_of_an_active_node_is_refused_and_the_node_runs_on(graphs):
-    """Row 1: ``ros2 param delete /model_node max_force`` killed the node (TypeError in the callback);
+    """``ros2 param delete /model_node max_force`` killed the node (TypeError in the callback);
     ``model.regularization`` was undeclared for good."""
     graph = graphs()
     assert graph.client.state() == 'active'
@@ -96,7 +96,7 @@ def test_deleting_a_parameter_of_an_active_node_is_refused_and_the_node_runs_on(
 
 
 def test_deleting_a_parameter_of_an_unconfigured_node_is_refused_and_configure_succeeds(graphs):
-    """Row 2: the same delete while unconfigured was accepted and every configure after it failed, silently."""
+    """The same delete while unconfigured was accepted and every configure after it failed, silently."""
     graph = graphs(autostart=False)
     assert graph.client.state() == 'unconfigured'
     result = graph.client.delete('max_force')
@@ -120,7 +120,7 @@ def test_an_unconfigured_node_refuses_a_bad_value_but_mends_bad_values_one_at_a_
 @pytest.mark.parametrize('name, value', [('model.z1', 50.0), ('model.z1', 3.0), ('model.mu', 50.0),
                                          ('model.k', 1e9)])
 def test_a_live_model_value_the_model_cannot_step_with_is_refused_with_the_reason(graphs, name, value):
-    """Row 8: these were accepted, then every step failed: no odometry at all, nothing logged."""
+    """These were accepted, then every step failed: no odometry at all, nothing logged."""
     graph = graphs()
     result = graph.client.set(name, value)
     assert not result.successful and repr(name) in result.reason, result.reason
@@ -129,7 +129,7 @@ def test_a_live_model_value_the_model_cannot_step_with_is_refused_with_the_reaso
 
 
 def test_a_horizon_period_below_one_tick_is_refused_at_start(graphs):
-    """Row 7: ``horizon_period:=1e-300`` was accepted (within [0, 60]); the first tick overflowed."""
+    """``horizon_period:=1e-300`` was accepted (within [0, 60]); the first tick overflowed."""
     with pytest.raises(ValueError, match="'horizon_period'.*one tick period"):
         graphs(horizon_period=1e-300)
     with pytest.raises(ValueError, match="'horizon_period'"):
@@ -139,7 +139,7 @@ def test_a_horizon_period_below_one_tick_is_refused_at_start(graphs):
 
 
 def test_a_look_ahead_over_the_budget_is_refused_at_configure_naming_the_budget(graphs):
-    """Row 6: valid but extreme horizons took 113 % of a core, skipped 40 % of the periods and grew
+    """Valid but extreme horizons took 113 % of a core, skipped 40 % of the periods and grew
     the memory without bound; now refused, naming the budget."""
     extreme = dict(rate_hz=1000.0, substeps=1, horizon_s=10.0, horizon_dt=0.001, horizon_step=0.001,
                    horizon_trend_s=10.0)
@@ -191,7 +191,7 @@ def test_random_parameter_requests_never_kill_the_node_nor_leave_it_unconfigurab
 
 
 def test_steps_that_fail_anyway_are_an_error_once_in_the_log_and_on_diagnostics(graphs, capfd):
-    """Row 8, the rest: when every step fails (here a model slipped past the checks), the node said
+    """When every step fails (here a model slipped past the checks), the node said
     nothing (only failed_steps counted); now one ERROR line and an ERROR dynamics status."""
     graph = graphs(diagnostics_period=0.2)
     node = graph.node

@@ -1,4 +1,4 @@
-"""One parameter vocabulary (issue 19, point 4): each node's Specs are the one source of its
+"""One parameter vocabulary: each node's Specs are the one source of its
 declaration, validation, ``--help`` and docs table; one parameters file (with a ``/**`` section)
 reads the same in model_node (rclpy's own parsing of ``--params-file``) and in ``offline``."""
 from __future__ import annotations

@@ -22,6 +22,8 @@ from walker_dynamics.tools.demo import DEFAULT_PARAMS
 from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
 from walker_dynamics.tools.offline_run import load_settings, run
 
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
+
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
 PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]  # as the sample was recorded
@@ -150,7 +152,7 @@ def first_seconds(bag: Path, seconds: float, out: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit(tmp_path, cpu_hog):
-    """Issue 20: the sample bag replayed into model_node on sim time with a CPU hog on the other core:
+    """The sample bag replayed into model_node on sim time with a CPU hog on the other core:
     >= 99.9 % of offline's ticks published live with the same stamp and bit-identical pose, twist, N,
     λ and slip mode (look-ahead off: see the next test)."""
     code, report = compare(SAMPLE, tmp_path, '--min-share', str(MIN_IDENTICAL),

@@ -1,4 +1,4 @@
-"""Fault 11 of issue 12: one wrench stamped in the future (a sensor PC's clock glitch) used to lock its
+"""One wrench stamped in the future (a sensor PC's clock glitch) used to lock its
 handle out until ``~/reset``; every later, correct sample was dropped as out of order. Now a run of
 ``resync_after`` out-of-order samples re-anchors the order, so a handle recovers from any bad stamp."""
 from __future__ import annotations
@@ -67,7 +67,7 @@ def test_a_handle_recovers_within_half_a_second_of_good_input_after_any_bad_stam
 
 
 def test_samples_a_full_queue_dropped_are_counted_as_lost_from_the_stamps():
-    """Issue 12: at 5 kHz model_node received 36 % of the samples and /diagnostics counted no drop. With
+    """At 5 kHz model_node received 36 % of the samples and /diagnostics counted no drop. With
     the sensors' nominal rate given, every gap in the accepted stamps counts its missing samples."""
     rate = 1000.0
     runner = ModelRunner(MODEL, RunnerConfig(input_rate_hz=rate))

@@ -3,11 +3,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from walker_dynamics.tools import simulate
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.scenario import Scenario
+
+pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
