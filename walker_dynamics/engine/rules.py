@@ -28,7 +28,7 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import rotate_into
 from walker_dynamics.model.jit import copy_into, kernel
-from walker_dynamics.model.layout import STATE_SIZE
+from walker_dynamics.model.layout import STATE_SIZE, THETA_C
 
 from .layout import (
     ABSURD_COUNT, ACCEPTED_COUNT, BUFFER, BUFFER_SLOTS, BUFFER_STRIDE, DT, FAILED_STEPS, FIRST_SLOT,
@@ -156,7 +156,7 @@ def reset(p, settings, memory, state) -> None:
     pose = np.empty(4)                   # not np.array of a tuple: one implementation less to compile
     for i in range(3):
         pose[i] = settings[INITIAL_POSE + i]
-    pose[3] = math.pi
+    pose[THETA_C] = math.pi
     integrator.initial_packed(p, pose, 0.0, 0.0, state)
     memory[:] = 0.0
     for handle in range(2):

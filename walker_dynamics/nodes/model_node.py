@@ -34,6 +34,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from walker_dynamics.compiling import announced
 from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
+from walker_dynamics.engine.layout import WRENCHES_SIZE
 from walker_dynamics.engine.lookahead import BackgroundPredictor, next_prediction
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
@@ -90,7 +91,7 @@ class ModelNode(ManagedNode):
             if self._predictor is not None:   # and what its messages call (markers, paths) from Python
                 packed = self._runner.state.packed     # read-only, as _predict passes it
                 LookaheadEncoder(settings.output.odom_frame_id).encode(
-                    self._predictor.warm_up(self._runner.model.constants, packed), packed, (0.0,) * 12,
+                    self._predictor.warm_up(self._runner.model.constants, packed), packed, (0.0,) * WRENCHES_SIZE,
                     settings.params, 0.0)
         self._encoder = TickEncoder(settings.output)
         self._diagnostics = DiagnosticsWindow(self.get_name())

@@ -204,8 +204,8 @@ class Evaluator:
         self.evaluations = 0
         self.segment_runs = 0
         self.columns = [residual_columns(bag) for bag in bags]
-        rows = [(segment[3] - segment[2]) * len(columns)
-                for bag, columns in zip(bags, self.columns) for segment in bag.segments]
+        rows = [(i1 - i0) * len(columns)
+                for bag, columns in zip(bags, self.columns) for _, _, i0, i1, _ in bag.segments]
         self.clusters = np.repeat(np.arange(len(rows)), rows)
         """the segment (numbered over all bags) of each residual"""
         self._bounds = np.concatenate(([0], np.cumsum(rows)))

@@ -69,6 +69,10 @@ MIN_TRUTH_SAMPLES = 20
 MIN_MOTION = (0.05, 0.05)
 """A truth that moves less than 0.05 m and turns less than 0.05 rad never moves."""
 
+TRUTH_T, TRUTH_X, TRUTH_Y, TRUTH_YAW, TRUTH_TWIST = 0, 1, 2, 3, slice(4, 7)
+"""Columns of the truth rows ``read_truth`` collects: stamp (s), position x, y (m), yaw (rad) and, from an
+Odometry truth, its twist (forward m/s, left m/s, yaw rate rad/s)."""
+
 
 class IdentifyInputError(ValueError):
     """The bags or the request cannot be fitted; the message says why in one line."""
@@ -127,22 +131,22 @@ def read_truth(reader: BagReader, topic: str) -> Truth:
         twist = (msg.twist.twist.linear.x, msg.twist.twist.linear.y, msg.twist.twist.angular.z) if odometry else ()
         rows.append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, pose.position.x, pose.position.y,
                      yaw, *twist))
-    data = np.array(rows, dtype=float).reshape(len(rows), 7 if odometry else 4)
+    data = np.array(rows, dtype=float).reshape(len(rows), TRUTH_TWIST.stop if odometry else TRUTH_TWIST.start)
     if not np.all(np.isfinite(data)):
         raise IdentifyInputError(f'{reader.path}: truth topic {topic} holds non-finite values')
-    backwards = int(np.count_nonzero(np.diff(data[:, 0]) < 0.0))
+    backwards = int(np.count_nonzero(np.diff(data[:, TRUTH_T]) < 0.0))
     if backwards:
         LOG.warning(f'{reader.path}: {backwards} truth stamps on {topic} go back in time: the samples are sorted '
                     'by header stamp (a sensor clock that jumped?)')
-    data = data[np.argsort(data[:, 0], kind='stable')]
-    data = data[np.concatenate(([True], np.diff(data[:, 0]) > 0.0))] if len(data) else data
+    data = data[np.argsort(data[:, TRUTH_T], kind='stable')]
+    data = data[np.concatenate(([True], np.diff(data[:, TRUTH_T]) > 0.0))] if len(data) else data
     if len(data) < MIN_TRUTH_SAMPLES:
         raise IdentifyInputError(f'{reader.path}: too few truth samples on {topic} ({len(data)}, need '
                                  f'{MIN_TRUTH_SAMPLES})')
-    t = data[:, 0]
-    yaw = np.unwrap(data[:, 3])
+    t = data[:, TRUTH_T]
+    yaw = np.unwrap(data[:, TRUTH_YAW])
     c, s = math.cos(yaw[0]), math.sin(yaw[0])
-    dx, dy = data[:, 1] - data[0, 1], data[:, 2] - data[0, 2]
+    dx, dy = data[:, TRUTH_X] - data[0, TRUTH_X], data[:, TRUTH_Y] - data[0, TRUTH_Y]
     pose = np.column_stack((c * dx + s * dy, -s * dx + c * dy, yaw - yaw[0]))
     displacement = float(np.ptp(np.hypot(pose[:, 0], pose[:, 1])))
     if displacement < MIN_MOTION[0] and np.ptp(pose[:, 2]) < MIN_MOTION[1]:
@@ -150,7 +154,7 @@ def read_truth(reader: BagReader, topic: str) -> Truth:
                                  f'its start at most, {np.ptp(pose[:, 2]):.3f} rad of heading; needs '
                                  f'{MIN_MOTION[0]:g} m or {MIN_MOTION[1]:g} rad)')
     if odometry:
-        twist = data[:, 4:7]
+        twist = data[:, TRUTH_TWIST]
     else:
         vx, vy, yaw_rate = local_slopes(t, pose, START_WINDOW).T
         heading = pose[:, 2]
