@@ -101,7 +101,7 @@ class Soak:
                 self.model_diag[status.name] = {kv.key: kv.value for kv in status.values}
 
     def published(self) -> dict[str, int]:
-        return dict(self.driver._published)  # noqa: SLF001 - the driver's own count of published wrenches
+        return dict(self.driver.diagnostics.published)  # the driver's own count of published wrenches
 
     def spin_for(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -185,7 +185,7 @@ def report(soak: Soak, elapsed: float, rss: tuple[float, float]) -> None:
           f'queue_overflow {bus.counters.queue_overflow}, decode_errors {bus.counters.decode_errors}')
     for handle, sensor in driver.sensors.items():
         c = sensor.counters
-        print(f'  driver {handle:5s}: decoded {c.samples}, published {driver._published[handle]}, '  # noqa: SLF001
+        print(f'  driver {handle:5s}: decoded {c.samples}, published {driver.diagnostics.published[handle]}, '
               f'dropped {c.drops} (incomplete {c.incomplete}, missed {c.missed}), rejected {c.errors} '
               f'(bad_dlc {c.bad_dlc}, nonfinite {c.nonfinite}, bad_stamp {c.bad_stamp}, '
               f'out_of_order {c.out_of_order}), resyncs {c.resyncs}, restarts {driver.commander.restarts[handle]}')

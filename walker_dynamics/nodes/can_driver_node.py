@@ -6,7 +6,8 @@ clock (walker_dynamics.can.clock). ``/diagnostics``: per-sensor rate, drops, err
 the bus state. Services ``~/tare``, ``~/tare_left``, ``~/tare_right`` (std_srvs/Trigger) average
 ``tare_samples`` samples into a bias; they answer once the samples are in, without holding up the
 executor (``DeferredTrigger``). A dedicated receive thread decodes frames (never dies on an
-exception, reopens the bus with backoff); a timer publishes the decoded samples.
+exception, reopens the bus with backoff); a timer publishes the decoded samples. The tare services
+are a ``TareServer`` (nodes.tare_server), the statuses a ``DriverDiagnostics`` (nodes.driver_diagnostics).
 A managed (lifecycle) node: configure checks the parameters and opens the bus (a bus that cannot
 open fails it), activate starts the sensors, the receive thread and publishing, deactivate stops
 them. The sign, axis map, calibration and bias of a sensor, ``timeout`` and ``tare_samples`` change
@@ -15,24 +16,18 @@ Parameters: nodes.can_parameters.DRIVER_PARAMETERS (and docs/can_driver.md).
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from typing import Any
 
 import can
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import State, TransitionCallbackReturn
-from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.impl.implementation_singleton import rclpy_implementation
-from rclpy.qos import qos_profile_sensor_data, qos_profile_services_default
-from rclpy.service import Service
-from rclpy.type_support import check_is_valid_srv_type
-from std_srvs.srv import Trigger
+from rclpy.qos import qos_profile_sensor_data
 
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
@@ -40,7 +35,9 @@ from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParamete
 from walker_dynamics.bags.cdr import stamp_parts
 from walker_dynamics.nodes.can_parameters import (
     DRIVER_PARAMETERS, SENSOR_KEYS, bus_kwargs, check_base_ids, checked, load_profile)
+from walker_dynamics.nodes.driver_diagnostics import DriverDiagnostics
 from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node
+from walker_dynamics.nodes.tare_server import TARE_POLL_PERIOD, TareServer
 from walker_dynamics.parameters import HANDLES
 
 NODE_NAME = 'can_driver_node'
@@ -52,41 +49,6 @@ def set_stamp(stamp: Time, seconds: float) -> None:
     """Set a builtin_interfaces/Time in place from seconds (rounded to the nanosecond, clamped at 0)."""
     sec, nanosec = stamp_parts(seconds)
     stamp.sec, stamp.nanosec = (sec, nanosec) if sec >= 0 else (0, 0)
-
-
-TARE_POLL_PERIOD = 0.05
-"""s between two looks of the tare services for requests and for tares that are done."""
-
-
-class DeferredTrigger:
-    """A std_srvs/Trigger service that the node serves from a timer, not from an executor callback:
-    ``take`` returns the header of a waiting request (None: none), ``answer`` responds to it at any
-    later time. So a request that needs time (a tare) never holds up the executor. It is made as
-    ``Node.create_service`` makes one, but not handed to the node, so no executor takes its requests.
-    Not a coroutine service callback awaiting the tare: rclpy Jazzy's EventsExecutor (the nodes' default)
-    sends the coroutine itself as the response (TypeError in ``send_response``), and SingleThreadedExecutor,
-    which awaits it, resumed the pending task at every spin and ran a 20 ms timer once in 5 s meanwhile."""
-
-    def __init__(self, node: Node, name: str):
-        check_is_valid_srv_type(Trigger)   # loads the type support
-        with node.handle:
-            handle = rclpy_implementation.Service(node.handle, Trigger, name,
-                                                  qos_profile_services_default.get_c_qos_profile())
-        self._service = Service(handle, Trigger, name, None, None, qos_profile_services_default)
-
-    def take(self) -> Any:
-        """The header of the next request waiting (None when there is none)."""
-        with self._service.handle:
-            taken = self._service.handle.service_take_request(Trigger.Request)
-        return None if taken is None or taken[0] is None else taken[1]
-
-    def answer(self, header: Any, success: bool, message: str) -> None:
-        """Send the response to the request of ``header``."""
-        self._service.send_response(Trigger.Response(success=success, message=message), header)
-
-    def destroy(self) -> None:
-        """Destroy the service (requests not answered are dropped)."""
-        self._service.destroy()
 
 
 class CanDriverNode(ManagedNode):
@@ -153,11 +115,10 @@ class CanDriverNode(ManagedNode):
         self._release_bus()
         if self.receiver is None:
             return
-        for publisher in (*self._wrench_publishers.values(), self._diagnostics):
+        for publisher in (*self._wrench_publishers.values(), self._diagnostics_publisher):
             self.destroy_lifecycle_publisher(publisher)
         self.destroy_timer(self._tare_timer)
-        for service, _ in self._tare_services:
-            service.destroy()
+        self._tare_server.destroy()
         self.receiver = None
 
     def _release_bus(self) -> None:
@@ -215,16 +176,10 @@ class CanDriverNode(ManagedNode):
                                                                       qos_profile_sensor_data)
                                    for h in handles}
         self._messages = {h: WrenchStamped() for h in handles}
-        self._diagnostics = self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._last_seen: dict[str, float | None] = {h: None for h in handles}
-        self._published = {h: 0 for h in handles}
-        self._rate_window = (time.monotonic(), dict(self._published), self.receiver.thread_cpu_time())
-        self._rates = {h: 0.0 for h in handles}
-        self._cpu_share = 0.0
-        self._reported = {h: (0, 0) for h in handles}
-        self._tare_services = [(DeferredTrigger(self, f'~/tare_{handle}'), [handle]) for handle in handles]
-        self._tare_services.append((DeferredTrigger(self, '~/tare'), list(handles)))
-        self._tares: list[tuple[DeferredTrigger, Any, list[str], float]] = []   # (service, header, handles, deadline)
+        self._diagnostics_publisher = self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.diagnostics = DriverDiagnostics(self.get_name(), self._bus_label, self.sensors, self.receiver,
+                                             self.commander)
+        self._tare_server = TareServer(self, handles, self.get_logger().info)
         self._tare_timer = self.create_timer(TARE_POLL_PERIOD, self._serve_tares)
         if values['tare_on_start']:
             for sensor in self.sensors.values():
@@ -251,6 +206,7 @@ class CanDriverNode(ManagedNode):
     def publish_samples(self) -> int:
         """Publish every sample the receive thread has decoded; returns how many."""
         samples = self.receiver.samples
+        last_seen, published = self.diagnostics.last_seen, self.diagnostics.published
         count = 0
         now = time.monotonic()
         while samples:
@@ -262,93 +218,20 @@ class CanDriverNode(ManagedNode):
             msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = w[0], w[1], w[2]
             msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = w[3], w[4], w[5]
             self._wrench_publishers[sample.handle].publish(msg)
-            self._last_seen[sample.handle] = now
-            self._published[sample.handle] += 1
+            last_seen[sample.handle] = now
+            published[sample.handle] += 1
             count += 1
         return count
 
     def _serve_tares(self) -> None:
-        """Start a tare for each new request (the next tare_samples samples of its sensors), answer
-        those whose samples are in, and fail those past their deadline (2·tare_samples/rate + timeout s)."""
-        for service, handles in self._tare_services:
-            header = service.take()
-            if header is not None:
-                for handle in handles:
-                    self.sensors[handle].request_tare(self.tare_samples)
-                deadline = time.monotonic() + self.tare_samples / self.commander.rate_hz * 2.0 + self.timeout
-                self._tares.append((service, header, handles, deadline))
-        waiting = []
-        for service, header, handles, deadline in self._tares:
-            sensors = [self.sensors[h] for h in handles]
-            if any(s.tare_pending for s in sensors) and time.monotonic() < deadline:
-                waiting.append((service, header, handles, deadline))
-                continue
-            failed = [s.handle for s in sensors if s.tare_pending]
-            for sensor in sensors:
-                if sensor.tare_pending:
-                    sensor.cancel_tare()
-            if failed:
-                message = f'tare failed: no {self.tare_samples} valid samples from {", ".join(failed)}'
-            else:
-                message = '; '.join(f'{s.handle} bias ' + ' '.join(f'{b:.4g}' for b in s.bias) for s in sensors)
-            service.answer(header, not failed, message)
-            self.get_logger().info(message)
-        self._tares = waiting
-
-    def sensor_status(self, handle: str, now: float) -> DiagnosticStatus:
-        """Diagnostics of one sensor: ERROR when stale (> timeout), WARN on overload or new rejects."""
-        sensor = self.sensors[handle]
-        counters = sensor.counters
-        last = self._last_seen[handle]
-        age = math.inf if last is None else now - last
-        reported = self._reported[handle]
-        self._reported[handle] = (counters.drops, counters.errors)
-        if age > self.timeout:
-            level, message = DiagnosticStatus.ERROR, (
-                'no valid sample yet' if last is None else f'no valid sample for {age:.2f} s')
-        elif sensor.overload_active:
-            level, message = DiagnosticStatus.WARN, 'overload'
-        elif (counters.drops, counters.errors) != reported:
-            level, message = DiagnosticStatus.WARN, 'dropped or rejected samples'
-        else:
-            level, message = DiagnosticStatus.OK, 'ok'
-        values = {'rate_hz': f'{self._rates[handle]:.1f}', 'published': self._published[handle],
-                  **counters.as_dict(), 'restarts': self.commander.restarts[handle],
-                  'overload_active': sensor.overload_active,
-                  'last_status': sensor.last_status, 'age_s': f'{age:.3f}',
-                  'bias': ' '.join(f'{b:.6g}' for b in sensor.bias), 'bus_state': self.receiver.state}
-        return DiagnosticStatus(
-            level=level, name=f'{self.get_name()}: {handle} load cell', message=message,
-            hardware_id=f'{self._bus_label} base {sensor.base_id:#x}',
-            values=_key_values(values))
-
-    def bus_status(self) -> DiagnosticStatus:
-        """Diagnostics of the bus and the receive loop."""
-        receiver = self.receiver
-        state = receiver.state
-        level = DiagnosticStatus.OK if state in ('open', 'finished') else DiagnosticStatus.ERROR
-        values = {'state': state, **vars(receiver.counters), **vars(receiver.decoder.counters),
-                  'receive_thread_cpu_share': f'{self._cpu_share:.3f}', 'last_error': receiver.last_error,
-                  'clock_offset_resets': receiver.clock.resets, 'parameter_changes': self.parameter_changes,
-                  'last_parameter_change': self.last_parameter_change}
-        return DiagnosticStatus(level=level, name=f'{self.get_name()}: CAN bus', message=state,
-                                hardware_id=self._bus_label,
-                                values=_key_values(values))
+        self._tare_server.serve(self.sensors, self.tare_samples, self.timeout, self.commander.rate_hz)
 
     def publish_diagnostics(self) -> None:
         """Publish the per-sensor and bus statuses on /diagnostics (rates over the last period, Hz)."""
         self.publish_samples()
-        now = time.monotonic()
-        start, published, cpu = self._rate_window
-        cpu_now = self.receiver.thread_cpu_time()
-        if now > start:
-            self._rates = {h: (self._published[h] - published[h]) / (now - start) for h in self._published}
-            self._cpu_share = max(0.0, cpu_now - cpu) / (now - start)
-        self._rate_window = (now, dict(self._published), cpu_now)
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [self.sensor_status(h, now) for h in self.sensors] + [self.bus_status()]
-        self._diagnostics.publish(msg)
+        self._diagnostics_publisher.publish(self.diagnostics.build(
+            self.get_clock().now().to_msg(), self.timeout,
+            {'parameter_changes': self.parameter_changes, 'last_parameter_change': self.last_parameter_change}))
 
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """Refuse a live change that the configure checks reject, with the reason."""
@@ -388,11 +271,6 @@ class CanDriverNode(ManagedNode):
         self._stop_receiving()
         self._release_bus()
         super().destroy_node()
-
-
-def _key_values(values: dict[str, Any]) -> list[KeyValue]:
-    """Diagnostic values as KeyValue entries (values as text)."""
-    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 def main(argv: list[str] | None = None) -> int:
