@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(importlib.util.find_spec('rosdoc2') is None,
-                       reason='rosdoc2 is not installed (pip install rosdoc2; it is in requirements-test.txt)'),
+                       reason="rosdoc2 is not installed (pip install 'rosdoc2>=0.2.1,<0.3')"),
 ]
 
 PROBLEM = re.compile(r'\b(WARNING|ERROR|CRITICAL)\b')
