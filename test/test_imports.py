@@ -108,6 +108,19 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
                   and layer(target) not in MAY_IMPORT[layer(source)])
 
 
+INTERFACE = {f'walker_dynamics.nodes.{name}' for name in
+             ('messages', 'lookahead_messages', 'message_definitions', 'model_parameters', 'can_parameters')}
+"""The shared interface that lies in nodes/ (topic names, message encoders and definitions, parameter specs): the
+only modules of nodes/ another layer may import; they import no other module of nodes/ (no node, no node_main)."""
+
+
+def interface_leaks(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a nodes/ module outside INTERFACE by another layer or by INTERFACE itself."""
+    return sorted(f'{source} imports {target}' for source, targets in graph.items() for target in targets
+                  if layer(target) == 'nodes' and target not in INTERFACE
+                  and (layer(source) != 'nodes' or source in INTERFACE))
+
+
 def test_an_import_that_points_up_is_found():
     assert layer_violations({'walker_dynamics.model.terms': {'walker_dynamics.engine.rules', BASE},
                              'walker_dynamics.engine.rules': {'walker_dynamics.model.terms'}}) == [
@@ -117,6 +130,20 @@ def test_an_import_that_points_up_is_found():
 def test_every_import_points_down_the_layers_the_readme_names():
     """model (the physics) and can imports no other layer, engine and bags only model, nodes no tool."""
     assert layer_violations(import_graph()) == []
+
+
+def test_an_import_of_a_node_outside_the_interface_is_found():
+    graph = {'walker_dynamics.tools.demo': {'walker_dynamics.nodes.loadcell_emulator',
+                                            'walker_dynamics.nodes.messages'},
+             'walker_dynamics.nodes.model_parameters': {'walker_dynamics.nodes.node_main'},
+             'walker_dynamics.nodes.model_node': {'walker_dynamics.nodes.node_main'}}
+    assert interface_leaks(graph) == ['walker_dynamics.nodes.model_parameters imports walker_dynamics.nodes.node_main',
+                                      'walker_dynamics.tools.demo imports walker_dynamics.nodes.loadcell_emulator']
+
+
+def test_the_tools_reach_nodes_only_through_the_shared_interface():
+    """offline and every other tool import from nodes/ only INTERFACE, a closed set: no node, no node_main."""
+    assert interface_leaks(import_graph()) == []
 
 
 def test_the_core_layers_import_no_ros_and_no_can():

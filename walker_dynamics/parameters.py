@@ -29,6 +29,13 @@ class ParameterError(ValueError):
         self.reason = reason
 
 
+class UnknownParameterError(ParameterError):
+    """A parameter was given (params file, ``-p``, overrides) that the node does not declare."""
+
+    def __init__(self, name: str, node_name: str):
+        super().__init__(name, f'unknown parameter of {node_name} (a typo?)')
+
+
 def check_number(error: type[ParameterError], name: str, value,
                  condition: Callable[[float], bool] | None = None, message: str = '') -> None:
     """Raise ``error(name, …)`` unless ``value`` is a finite real number (a bool is not one) for which
@@ -111,6 +118,13 @@ class Spec:
         if self.range and not in_range(self.range, value):
             raise error(self.name, f'{range_text(self.range)}, got {shown!r}')
         return value
+
+
+AUTOSTART = Spec('autostart', 'bool', True, 'configure and activate at start-up (false: wait for lifecycle '
+                 'transitions on ~/change_state; see "Lifecycle")')
+"""The ``autostart`` parameter of the managed nodes."""
+PARAMETER_PREFIXES_OF_ROS = ('qos_overrides.',)
+"""Parameters rclpy reads itself (QoS overrides), not declared by the node."""
 
 
 def in_range(text: str, value: float) -> bool:

@@ -130,6 +130,13 @@ class EmulatedDevice:
         return junk
 
 
+SENT_LINE = 'samples sent: '
+"""How the emulator's log line of ``EmulatedDevice.sample_numbers`` starts (then ``handle count`` per sensor;
+the demo reads it)."""
+SKIPPED_LINE = 'sample times skipped: '
+"""How the emulator's log line of ``DeviceLoop.skipped`` starts (the due times a sensor skipped because its
+thread was not scheduled for more than MAX_CATCH_UP_S, so the scenario lacks them; the demo reads it)."""
+
 MAX_CATCH_UP_S = 0.5
 """s of samples a stalled DeviceLoop still sends, each at its own due time (the older ones are skipped): less
 than the driver's ClockMapper jump_threshold, so their latency does not look like a clock jump."""

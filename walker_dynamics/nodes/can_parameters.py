@@ -9,8 +9,7 @@ import can
 
 from walker_dynamics.can import CanProfileError, InvalidCanParameterError, Profile, resolve_config_path
 from walker_dynamics.can.profile import MAX_EXTENDED_ID, MAX_STANDARD_ID
-from walker_dynamics.nodes.node_main import AUTOSTART
-from walker_dynamics.parameters import HANDLES, Spec, check_all
+from walker_dynamics.parameters import AUTOSTART, HANDLES, Spec, check_all
 
 MAX_TARE_SAMPLES = 10_000
 """Upper bound of ``tare_samples`` (10 s of a 1 kHz sensor)."""

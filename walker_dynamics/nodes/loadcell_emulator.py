@@ -14,17 +14,13 @@ import can
 from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
+from walker_dynamics.can.device import SENT_LINE, SKIPPED_LINE
 from walker_dynamics.nodes.can_parameters import EMULATOR_PARAMETERS, bus_kwargs, check_base_ids, checked, load_profile
 from walker_dynamics.nodes.node_main import declare, parse_cli, run_node
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario, ScenarioError
 
 NODE_NAME = 'loadcell_emulator'
-SENT_LINE = 'samples sent: '
-"""How the log line at the end starts: then ``handle count`` per sensor (the demo reads it)."""
-SKIPPED_LINE = 'sample times skipped: '
-"""How the log line after it starts: then the due times each sensor skipped (DeviceLoop.skipped: its thread
-was not scheduled for more than MAX_CATCH_UP_S), so the scenario lacks them (the demo reads it)."""
 
 
 class LoadCellEmulatorNode(Node):

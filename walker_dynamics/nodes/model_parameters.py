@@ -14,8 +14,9 @@ from walker_dynamics.engine import HANDLES, IDENTITY_ROTATION, RunnerConfig
 from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, HorizonConfig
 from walker_dynamics.model import InvalidParameterError, WalkerParams
 from walker_dynamics.nodes.messages import OutputConfig
-from walker_dynamics.nodes.node_main import AUTOSTART, PARAMETER_PREFIXES_OF_ROS, UnknownParameterError
-from walker_dynamics.parameters import ParameterError, Spec, check_all, read_params_file, read_params_files
+from walker_dynamics.parameters import (
+    AUTOSTART, PARAMETER_PREFIXES_OF_ROS, ParameterError, Spec, UnknownParameterError, check_all, read_params_file,
+    read_params_files)
 
 NODE_NAME = 'model_node'
 MODEL_PREFIX = 'model.'

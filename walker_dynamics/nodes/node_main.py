@@ -38,32 +38,21 @@ from rclpy.utilities import remove_ros_args
 
 from walker_dynamics.exit_codes import EXIT_INVALID, EXIT_OK
 from walker_dynamics.processes import STOP_SIGNALS
-from walker_dynamics.parameters import ParameterError, Spec, help_table, spec_text
+from walker_dynamics.parameters import (
+    AUTOSTART, PARAMETER_PREFIXES_OF_ROS, Spec, UnknownParameterError, help_table, spec_text)
 
 SPIN_TIMEOUT = 0.1
 """s, longest wait of one executor round: a stop request is seen at the latest this late."""
-PARAMETER_PREFIXES_OF_ROS = ('qos_overrides.',)
-"""Parameters rclpy reads itself (QoS overrides), not declared by the node."""
 
 EXECUTORS: dict[str, Callable[[], Executor]] = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
 """rclpy executors selectable with ``--executor`` (or WALKER_EXECUTOR); never the MultiThreadedExecutor
 (it stalls timers, rclpy#1223)."""
 EXECUTOR_ENV = 'WALKER_EXECUTOR'
 DEFAULT_EXECUTOR = 'events'
-AUTOSTART = Spec('autostart', 'bool', True, 'configure and activate at start-up (false: wait for lifecycle '
-                 'transitions on ~/change_state; see "Lifecycle")')
-"""The ``autostart`` parameter of the managed nodes."""
 PARAMETER_TYPES = {'float': Parameter.Type.DOUBLE, 'int': Parameter.Type.INTEGER, 'bool': Parameter.Type.BOOL,
                    'str': Parameter.Type.STRING, 'floats': Parameter.Type.DOUBLE_ARRAY,
                    'ints': Parameter.Type.INTEGER_ARRAY}
 """The rclpy type a Spec's kind is declared with when it has no default."""
-
-
-class UnknownParameterError(ParameterError):
-    """A parameter was given (params file, ``-p``, overrides) that the node does not declare."""
-
-    def __init__(self, name: str, node_name: str):
-        super().__init__(name, f'unknown parameter of {node_name} (a typo?)')
 
 
 def parse_cli(prog: str, description: str, argv: list[str] | None, parameters: Iterable[Spec],

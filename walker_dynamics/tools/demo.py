@@ -68,7 +68,7 @@ def skipped_samples(chain_log: Path) -> int:
     the chain's log (0 if it does not say)."""
     import re
 
-    from walker_dynamics.nodes.loadcell_emulator import SKIPPED_LINE
+    from walker_dynamics.can.device import SKIPPED_LINE
 
     found = re.search(re.escape(SKIPPED_LINE) + r'(\d+)', chain_log.read_text(encoding='utf-8', errors='replace'))
     return int(found.group(1)) if found else 0
@@ -80,7 +80,7 @@ def sample_shares(bag: Path, chain_log: Path) -> dict[str, tuple[int, int, float
     import re
 
     from walker_dynamics.bags import BagReader
-    from walker_dynamics.nodes.loadcell_emulator import SENT_LINE
+    from walker_dynamics.can.device import SENT_LINE
     from walker_dynamics.parameters import HANDLES
     from walker_dynamics.tools.wrench_input import wrench_samples
 
