@@ -7,7 +7,7 @@ a summary (schemas, channels, statistics, chunk and metadata indexes, summary of
 
 Messages are kept in arrays until a chunk's worth (CHUNK_SIZE bytes) is pending; the chunk's message
 records are then packed at once with numpy (one header row per message) instead of one library call per
-message (``mcap.writer.Writer.add_message`` costs ~30 µs a message here). Every record is made by
+message (``mcap.writer.Writer.add_message``, tens of µs a message). Every record is made by
 ``mcap.records`` on ``mcap.data_stream.RecordBuilder``; the message records and message indexes are
 packed in bulk exactly as ``records.Message`` / ``records.MessageIndex`` write them.
 """
@@ -57,8 +57,8 @@ def _qos_text(qos: list[dict]) -> str:
 
 
 def metadata_text(info: dict) -> str:
-    """``info`` as PyYAML's block style dumps it (the order of its keys kept). The representer (~0.5 ms
-    here) runs once per bag layout: the document is dumped with a stand-in for each time and count
+    """``info`` as PyYAML's block style dumps it (the order of its keys kept). The representer (slow) runs
+    once per bag layout: the document is dumped with a stand-in for each time and count
     (_NUMBERS) and kept; the numbers are then put back into its text, where each is ``key: value``."""
     numbers: list[int] = []
 

@@ -85,7 +85,7 @@ class BagReader:
 
     def _open_bulk(self) -> bool:
         """Read an intact, uncompressed rosbag2 directory at once: metadata.yaml by PyYAML's C loader,
-        the storage files by ``bulk`` (rosbags' reader spends ~20 ms in its pure-Python YAML alone).
+        the storage files by ``bulk`` (rosbags' reader parses it with pure-Python YAML).
         False for anything unusual (no or a newer metadata.yaml, compression, a damaged file), which
         rosbags' reader then opens and reports as before; the topics, counts, QoS and times are those
         it would give."""
