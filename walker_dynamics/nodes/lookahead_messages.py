@@ -2,13 +2,18 @@
 /walker/lookahead (std_msgs/Float64MultiArray) and /walker/markers (visualization_msgs/MarkerArray).
 
 model_node publishes these bytes (``Publisher.publish`` takes serialized messages) and ``offline
---horizon`` writes them into the output bag: one encoder for both, packing the numbers with
-``bags.cdr_layout`` (layouts derived from rclpy's message classes, one ``struct`` per message shape)
-instead of building rclpy messages (``bench/bench_lookahead.py`` compares the two). Path lengths vary
-from one prediction to the next (the stop path ends at rest), so the layouts are kept in a
-least-recently-used cache of LAYOUT_CACHE_SIZE shapes: memory stays bounded however long the node runs.
-A changed message definition stops the encoder at its construction (LayoutError).
-``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back as the messages they stand for.
+--horizon`` writes them into the output bag: one encoder for both. Packing them from the numbers with
+``bags.cdr_layout`` (layouts derived from rclpy's message classes, one ``struct`` per message shape,
+cached) costs about a tenth of building the rclpy messages and having rclpy convert and serialize them
+(≈ 1.3 ms a prediction, measured by bench/bench_lookahead.py). Path lengths vary from one prediction to
+the next (the stop path ends at rest), so the layouts are kept in a small least-recently-used cache
+(LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs; a shape not in the cache is
+laid out from the definition in ~2 ms (path of 41 poses, markers; ~0.2 ms when the layouts were
+written by hand; ~9 ms and 0.75 MB for 200 poses). With 64 shapes kept, 104 of the 981 shapes the
+sample bag's ``--horizon`` run asks for are laid out anew (210 with 16), and the run costs no more CPU
+than with the hand-written layouts. A changed message definition
+stops the encoder at its construction (LayoutError). ``test/test_lookahead_messages.py`` checks that
+rclpy reads the bytes back as the messages they stand for.
 """
 from __future__ import annotations
 
