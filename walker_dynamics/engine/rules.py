@@ -28,7 +28,7 @@ import numpy as np
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import rotate_into
 from walker_dynamics.model.jit import copy_into, kernel
-from walker_dynamics.model.layout import STATE_SIZE
+from walker_dynamics.model.layout import STATE_SIZE, THETA_C
 
 from .layout import (
     ABSURD_COUNT, ACCEPTED_COUNT, BUFFER, BUFFER_SLOTS, BUFFER_STRIDE, DT, FAILED_STEPS, FIRST_SLOT,
@@ -51,8 +51,8 @@ BOUNDARY_TOLERANCE = 1e-6
 def take_sample(settings, memory, counts, handle: int, stamp: float, wrench) -> int:
     """Judge one sample of ``handle`` (0 left, 1 right) and keep it if good; returns the verdict.
 
-    ``wrench`` (6) is in the load cell's axes. Dropped: non-finite values or stamps, |F| > max_force,
-    |T| > max_torque, a stamp older than the last accepted one. ``resync_after`` out-of-order samples
+    ``wrench`` (6) is in the load cell's axes. Dropped: non-finite values or stamps, ‖F‖ > max_force,
+    ‖T‖ > max_torque, a stamp older than the last accepted one. ``resync_after`` out-of-order samples
     in a row (a sensor clock that jumped back, or one stamp from the future) re-anchor the order on
     the newest (the samples waiting are held first): the handle recovers instead of being locked out.
     A good sample is held at once before the grid starts or when its period is past (late), else it
@@ -156,7 +156,7 @@ def reset(p, settings, memory, state) -> None:
     pose = np.empty(4)                   # not np.array of a tuple: one implementation less to compile
     for i in range(3):
         pose[i] = settings[INITIAL_POSE + i]
-    pose[3] = math.pi
+    pose[THETA_C] = math.pi
     integrator.initial_packed(p, pose, 0.0, 0.0, state)
     memory[:] = 0.0
     for handle in range(2):
