@@ -35,7 +35,7 @@ from walker_dynamics.model.contacts import (
     CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state, yaw_quaternion
 from walker_dynamics.model.jit import copy_into, kernel
-from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, X_W, Y_W
+from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, SUBSTEPS, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
 
 from .layout import (
@@ -140,6 +140,8 @@ class Prediction:
     release_times: np.ndarray
     release_poses: np.ndarray
     summary: np.ndarray
+    substeps: int = 0
+    """model sub-steps the prediction took (of the step's own splitting, ``layout.SUBSTEPS``), all roll-outs."""
 
     @property
     def warning_bits(self) -> int:
@@ -185,10 +187,11 @@ class Predictor:
 
     def prediction(self, rows: tuple[int, int]) -> Prediction:
         """The Prediction in the buffers, ``rows`` = what the ``predict`` kernel returned (copies)."""
-        n_hold, n_release = rows
+        n_hold, n_release, substeps = rows
         hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
         return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
-                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy())
+                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy(),
+                          int(substeps))
 
     def _rate(self, stamp: float | None) -> np.ndarray:
         """N/s (12): the least-squares slope of the wrenches over the predictions of the last
@@ -312,7 +315,7 @@ def trended(wrenches, rate, t: float, out) -> None:
 
 @kernel
 def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_rest: bool, path, times,
-             events) -> int:
+             events) -> tuple:
     """Step packed ``state`` ``steps`` times (``until_rest``: stop once q̇ is 0) under ``wrenches``
     changing at ``rate`` (per s, ``trended`` at each step's midpoint; zeros: held).
 
@@ -320,8 +323,8 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     rest or a failed step when it falls between) and their times (s from now) into ``times``;
     ``events`` (the layout of the summary, ``layout.SUMMARY_FIELDS``) gets the time to the rear sliding,
     the caster sliding, a wheel lifting (NONE if never), the distance travelled (m, rear-axle midpoint),
-    the time at rest (NONE if still moving) and the least N1, N2, N3. Returns the rows written. A step
-    that fails ends the roll-out there.
+    the time at rest (NONE if still moving) and the least N1, N2, N3. Returns (rows written, model
+    sub-steps taken). A step that fails ends the roll-out there.
     """
     current = state.copy()
     after = np.empty(STATE_SIZE)
@@ -335,6 +338,7 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     times[0] = 0.0
     rows = 1
     n = 0
+    substeps = 0
     while True:
         bits = slip_mode_bits(current)
         t = n * dt
@@ -356,6 +360,7 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
             break
         events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
         copy_into(current, after)
+        substeps += int(after[SUBSTEPS])
         n += 1
         if n % every == 0:
             copy_into(path[rows], current)
@@ -365,7 +370,7 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
         copy_into(path[rows], current)
         times[rows] = n * dt
         rows += 1
-    return rows
+    return rows, substeps
 
 
 @kernel
@@ -373,26 +378,27 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
             release, release_times, summary) -> tuple:
     """The release, trend (``trend_steps`` > 0, the wrenches changing at ``rate``) and hold roll-outs
     (see the module doc) and their summary (FIELDS) into the given arrays (rows:
-    max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths."""
+    max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths and the
+    model sub-steps of all three."""
     events = np.empty(SUMMARY_SIZE)
     zero = np.empty(WRENCHES_SIZE)        # not np.zeros, np.full: numba's implementations, ~0.3 s of a cold compile
     for i in range(WRENCHES_SIZE):
         zero[i] = 0.0
-    n_release = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
+    n_release, substeps = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
     summary[STOP_DISTANCE] = events[STOP_DISTANCE]
     summary[STOP_TIME] = events[STOP_TIME]
     trend = np.empty(3)
     for i in range(3):
         trend[i] = NONE
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
-        roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
+        substeps += roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)[1]
         copy_into(trend, events[TIME_TO_REAR_SLIDE:TIME_TO_LIFT + 1])
-    n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
+    n_hold, held_substeps = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
     for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
         held, trending = events[TIME_TO_REAR_SLIDE + i], trend[i]
         summary[TIME_TO_REAR_SLIDE + i] = held if trending < 0.0 or (0.0 <= held < trending) else trending
         summary[MIN_N1 + i] = events[MIN_N1 + i]
-    return n_hold, n_release
+    return n_hold, n_release, substeps + held_substeps
 
 
 def _multiple(value: float, unit: float) -> bool:

@@ -57,6 +57,13 @@ MAX_HALVINGS = 12
 """a step is split down to dt/2^12 at most (there its error must be within bounds, or the step diverged)."""
 MAX_SHORTENINGS = 6
 """secant steps at most towards a slip reversal inside one sub-step."""
+MAX_RESTS = 8
+"""returns to rest at most in one step, each within REST_GAP of the last, of a walker whose contacts lock
+q but do not hold it (a break-away from rest takes one or two): past them it is at the stick-slip
+boundary, where two configurations alternate at sub-steps of dt/2^MAX_HALVINGS and move it ~1e-14 m
+each, and it stays at rest for the rest of the step."""
+REST_GAP = 8
+"""sub-steps of dt/2^MAX_HALVINGS: the longest time between two returns to rest counted by MAX_RESTS."""
 
 
 @kernel
@@ -139,6 +146,7 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
     shortenings = 0
     substeps = 0
     normal, forces, sticking, directions = (0.0, 0.0, 0.0), ZERO5, NONE5, ZERO5
+    rests, rest_done = 0, -dt                            # returns to rest that did not hold, and the last one
     while True:
         h = min(h, dt - done)
         eq = equations(c, q, qd)
@@ -157,6 +165,11 @@ def advance(c, q, qd, was_sticking, was_direction, left, right, dt: float) -> tu
             if held:                                   # statically held: exactly at rest, no creep
                 if substeps == 0:
                     return q, v, load.normal, held_forces, sticking, ZERO5, 1
+                return q, v, normal, forces, sticking, ZERO5, substeps + 1
+            if done > rest_done:                       # a sub-step's start, not a retry of a shorter one
+                rests = rests + 1 if done - rest_done <= REST_GAP * h_min else 1
+                rest_done = done
+            if rests > MAX_RESTS:                      # the stick-slip boundary: it stays where it is
                 return q, v, normal, forces, sticking, ZERO5, substeps + 1
         qdd, step_forces, sticking, directions, step_normal = settle(c, eq, load, v, sticking, directions)
         q_new, v_new, error, velocity_error, holds = kutta(c, q, v, qdd, left, right, sticking, directions, h)
