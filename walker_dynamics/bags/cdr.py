@@ -18,6 +18,8 @@ import functools
 import struct
 from typing import NamedTuple, Optional
 
+import numpy as np
+
 from walker_dynamics.bags.cdr_layout import Definitions, LayoutError, message_layout, typestore_definitions
 
 WRENCH_STAMPED = 'geometry_msgs/msg/WrenchStamped'
@@ -61,6 +63,11 @@ def stamp_seconds(sec: int, nanosec: int) -> float:
 def stamp_parts(seconds: float) -> tuple[int, int]:
     """s → (sec, nanosec) of builtin_interfaces/Time, rounded to the nanosecond."""
     return divmod(int(round(seconds * 1e9)), 1_000_000_000)
+
+
+def stamps_parts(seconds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """s → (sec, nanosec) int64 arrays, element by element as ``stamp_parts``."""
+    return np.divmod(np.rint(np.asarray(seconds, np.float64) * 1e9).astype(np.int64), 1_000_000_000)
 
 
 @functools.lru_cache(maxsize=None)

@@ -3,30 +3,29 @@
 
 model_node publishes these bytes (``Publisher.publish`` takes serialized messages) and ``offline
 --horizon`` writes them into the output bag: one encoder for both. Packing them from the numbers with
-``bags.cdr_layout`` (layouts derived from rclpy's message classes, one ``struct`` per message shape,
-cached) costs about a tenth of building the rclpy messages and having rclpy convert and serialize them
-(≈ 1.3 ms a prediction, measured by bench/bench_lookahead.py). Path lengths vary from one prediction to
-the next (the stop path ends at rest), so the layouts are kept in a small least-recently-used cache
-(LAYOUT_CACHE_SIZE): memory stays bounded however long the node runs; a shape not in the cache is
-laid out from the definition in ~2 ms (path of 41 poses, markers; ~0.2 ms when the layouts were
-written by hand; ~9 ms and 0.75 MB for 200 poses). With 64 shapes kept, 104 of the 981 shapes the
-sample bag's ``--horizon`` run asks for are laid out anew (210 with 16), and the run costs no more CPU
-than with the hand-written layouts. A changed message definition
-stops the encoder at its construction (LayoutError). ``test/test_lookahead_messages.py`` checks that
-rclpy reads the bytes back as the messages they stand for.
+``bags.cdr_layout`` (layouts derived from rclpy's message classes) costs about a tenth of building the
+rclpy messages and having rclpy convert and serialize them. Path lengths vary from one prediction to
+the next (the stop path ends at rest), so no layout is made per length: a path is laid out with at
+most two poses and its further poses are copies of the second's bytes (each pose after the first
+starts 8-byte aligned, so every later one is laid out alike), filled in as one numpy array; a marker's
+points and colours past its first are appended after it the same way (24 and 16 bytes each, so what
+follows keeps its alignment). A handful of layouts serve every path length (``_cached``, bounded by
+LAYOUT_CACHE_SIZE). A changed message definition stops the encoder at its construction (LayoutError).
+``test/test_lookahead_messages.py`` checks that rclpy reads the bytes back as the messages they stand for.
 """
 from __future__ import annotations
 
 import math
+import struct
 from collections import OrderedDict
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from visualization_msgs.msg import Marker
 
-from walker_dynamics.bags.cdr import stamp_parts
-from walker_dynamics.bags.cdr_layout import Definitions, Packer, message_layout
-from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.bags.cdr import stamp_parts, stamps_parts
+from walker_dynamics.bags.cdr_layout import PAYLOAD, Definitions, LayoutError, Packer, message_layout
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_QZ, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
 from walker_dynamics.model import WalkerParams
 from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits
@@ -40,15 +39,15 @@ MARKER_COLOURS = {**MODE_COLOURS, 'force': (0.1, 0.1, 0.1)}
 """RGB of the markers by contact mode (``palette``, as in the offline plots), the stop path and the handle forces."""
 FORCE_SCALE = 0.01
 """m of arrow per N: the handle-force and normal-force arrows of /walker/markers."""
-LAYOUT_CACHE_SIZE = 64
-"""Compiled message layouts a LookaheadEncoder keeps (least recently used dropped first): at most ~48 MB
-(64 paths of MAX_PATH_POSES poses), ~10–20 MB for the shipped horizon's paths."""
+LAYOUT_CACHE_SIZE = 16
+"""Compiled message layouts a LookaheadEncoder keeps (least recently used dropped first): paths of one
+and of two poses, and the marker arrays by which markers have points and colours (a few kB each)."""
 
 
 class MarkerSpec(NamedTuple):
     """What one visualization_msgs/Marker of /walker/markers holds (action ADD, identity orientation,
     no lifetime): namespace, id, type, position (m, odom), scale (m), RGB, points (m, odom) and
-    per-point RGB (empty: the marker's colour)."""
+    per-point RGB (empty: the marker's colour), as rows of 3 (tuples, or an array for the paths)."""
 
     ns: str
     id: int
@@ -56,8 +55,8 @@ class MarkerSpec(NamedTuple):
     position: tuple[float, float, float]
     scale: tuple[float, float, float]
     rgb: tuple[float, float, float]
-    points: tuple[tuple[float, float, float], ...] = ()
-    colours: tuple[tuple[float, float, float], ...] = ()
+    points: Sequence[Sequence[float]] = ()
+    colours: Sequence[Sequence[float]] = ()
 
 
 POSE_ARGUMENTS = (*STAMP, 'pose.position.x', 'pose.position.y', 'pose.orientation.z', 'pose.orientation.w')
@@ -82,6 +81,7 @@ class LookaheadEncoder:
         self._layouts: OrderedDict[object, Packer] = OrderedDict()
         self._summary = self._summary_packer()
         self._path_packer(1)
+        self._path_packer(2)
         self._markers_packer([MarkerSpec('', 0, 0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, ((0.0,) * 3,), ((0.0,) * 3,))])
 
     def encode(self, prediction: Prediction, state: np.ndarray, wrenches: Sequence[float], params: WalkerParams,
@@ -100,11 +100,23 @@ class LookaheadEncoder:
         each pose stamped with its future time."""
         require_finite('predicted path', [*poses[:, POSE_X:POSE_QW + 1].ravel().tolist(), *times.tolist()])
         count = len(poses)
-        packer = self._cached(('path', count), lambda: self._path_packer(count))
+        packer, more = self._cached(('path', min(count, 2)), lambda: self._path_packer(min(count, 2)))
+        sec, nanosec = stamps_parts(stamp_s + times)
         values = [*stamp_parts(stamp_s)]
-        for pose, t in zip(poses[:, POSE_X:POSE_QW + 1].tolist(), times.tolist()):
-            values += (*stamp_parts(stamp_s + t), *pose)
-        return packer.pack(tuple(values))
+        for k in range(min(count, 2)):
+            values += (int(sec[k]), int(nanosec[k]), *poses[k, POSE_X:POSE_QW + 1].tolist())
+        data = packer.pack(tuple(values))
+        if count <= 2:
+            return data
+        count_at, first, element = more
+        rows = np.tile(np.frombuffer(data, np.uint8, offset=first), count - 2)
+        table = rows.view(element)
+        table[STAMP[0]], table[STAMP[1]] = sec[2:], nanosec[2:]
+        for name, column in zip(POSE_ARGUMENTS[2:], (POSE_X, POSE_Y, POSE_QZ, POSE_QW)):
+            table[name] = poses[2:, column]
+        head = bytearray(data)
+        struct.pack_into('<I', head, count_at, count)
+        return bytes(head) + rows.tobytes()
 
     def summary(self, summary: Sequence[float]) -> bytes:
         """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
@@ -113,37 +125,57 @@ class LookaheadEncoder:
 
     def markers(self, specs: Sequence[MarkerSpec], stamp_s: float) -> bytes:
         """visualization_msgs/MarkerArray of ``specs``, every marker stamped ``stamp_s`` in frame_id."""
-        key = ('markers', *((s.ns, len(s.points), len(s.colours)) for s in specs))
-        packer = self._cached(key, lambda: self._markers_packer(specs))
+        key = ('markers', *((s.ns, len(s.points) > 0, len(s.colours) > 0) for s in specs))
+        packer, runs = self._cached(key, lambda: self._markers_packer(specs))
         stamp = stamp_parts(stamp_s)
         values: list = []
         for s in specs:
             values += (*stamp, s.id, s.type, *s.position, *s.scale, *s.rgb)
-            for point in s.points:
-                values += point
-            for rgb in s.colours:
-                values += (*rgb, 1.0)
-        return packer.pack(tuple(values))
+            values += (*s.points[0],) if len(s.points) else ()
+            values += (*s.colours[0], 1.0) if len(s.colours) else ()
+        data = packer.pack(tuple(values))
+        extra = [(run, items) for run, items in zip(runs, _marker_runs(specs)) if len(items) > 1]
+        if not extra:
+            return data
+        head, parts, at = bytearray(data), [], 0
+        for (count_at, end, as_bytes), items in extra:
+            struct.pack_into('<I', head, count_at, len(items))
+        for (count_at, end, as_bytes), items in extra:
+            parts += (head[at:end], as_bytes(items[1:]))
+            at = end
+        parts.append(head[at:])
+        return b''.join(parts)
 
-    def _cached(self, key: object, make: Callable[[], Packer]) -> Packer:
-        """The packer of ``key`` (``make()`` when not cached; the cache is LRU-bounded)."""
-        packer = self._layouts.get(key)
-        if packer is None:
-            packer = self._layouts[key] = make()
+    def _cached(self, key: object, make: Callable[[], object]):
+        """What ``make()`` gives for ``key``, made when not cached (the cache is LRU-bounded)."""
+        made = self._layouts.get(key)
+        if made is None:
+            made = self._layouts[key] = make()
             if len(self._layouts) > LAYOUT_CACHE_SIZE:
                 self._layouts.popitem(last=False)
         else:
             self._layouts.move_to_end(key)
-        return packer
+        return made
 
-    def _path_packer(self, count: int) -> Packer:
-        """nav_msgs/Path of ``count`` poses, all in frame_id."""
+    def _path_packer(self, count: int) -> tuple[Packer, tuple[int, int, np.dtype] | None]:
+        """nav_msgs/Path of ``count`` (1 or 2) poses, all in frame_id, and for two: where its count is,
+        where its second pose starts and that pose's numpy dtype (a pose appended after it is laid out alike)."""
         frame = {'header.frame_id': self.frame_id}
         layout = message_layout(self._definitions, 'nav_msgs/msg/Path', {**frame, 'poses': [frame] * count})
         poses = [f'poses[{i}].' for i in range(count)]
-        return layout.packer((*STAMP, *(pose + name for pose in poses for name in POSE_ARGUMENTS)),
-                             {pose + name: 0.0 for pose in poses
-                              for name in ('pose.position.z', 'pose.orientation.x', 'pose.orientation.y')})
+        packer = layout.packer((*STAMP, *(pose + name for pose in poses for name in POSE_ARGUMENTS)),
+                               {pose + name: 0.0 for pose in poses
+                                for name in ('pose.position.z', 'pose.orientation.x', 'pose.orientation.y')})
+        if count == 1:
+            return packer, None
+        first = layout.offsets[f'poses[1].{STAMP[0]}']
+        if (first - PAYLOAD) % 8 or (layout.size - PAYLOAD) % 8 or layout.names[-1].split('.')[0] != 'poses[1]':
+            raise LayoutError('nav_msgs/msg/Path: a pose is not 8-byte aligned or not last: poses cannot be appended')
+        element = np.dtype({'names': list(POSE_ARGUMENTS),
+                            'formats': ['<' + layout.codes['poses[1].' + name] for name in POSE_ARGUMENTS],
+                            'offsets': [layout.offsets['poses[1].' + name] - first for name in POSE_ARGUMENTS],
+                            'itemsize': layout.size - first})
+        return packer, (layout.offsets['len(poses)'], first, element)
 
     def _summary_packer(self) -> Packer:
         """std_msgs/Float64MultiArray with one dimension per lookahead.FIELDS."""
@@ -152,20 +184,50 @@ class LookaheadEncoder:
         dims = {f'layout.dim[{i}].{name}': 1 for i in range(len(FIELDS)) for name in ('size', 'stride')}
         return layout.packer(['data'], {**dims, 'layout.data_offset': 0})
 
-    def _markers_packer(self, specs: Sequence[MarkerSpec]) -> Packer:
-        """visualization_msgs/MarkerArray of markers shaped as ``specs`` (ns, number of points and colours)."""
+    def _markers_packer(self, specs: Sequence[MarkerSpec]) -> tuple[Packer, list]:
+        """visualization_msgs/MarkerArray of markers shaped as ``specs`` (ns, whether they have points and
+        colours: one of each) and per marker run (``_marker_runs``) where its count is, where it ends and
+        how further items are written there (their sizes multiples of 8: what follows keeps its alignment)."""
         layout = message_layout(self._definitions, 'visualization_msgs/msg/MarkerArray', {'markers': [
-            {'header.frame_id': self.frame_id, 'ns': s.ns, 'points': len(s.points), 'colors': len(s.colours)}
-            for s in specs]})
+            {'header.frame_id': self.frame_id, 'ns': s.ns, 'points': min(len(s.points), 1),
+             'colors': min(len(s.colours), 1)} for s in specs]})
         arguments: list[str] = []
         constants: dict[str, object] = {}
+        runs = []
         for i, spec in enumerate(specs):
             marker = f'markers[{i}].'
             arguments += (marker + name for name in MARKER_ARGUMENTS)
-            arguments += [f'{marker}points[:].(x,y,z)'] if spec.points else []       # n × 3 values
-            arguments += [f'{marker}colors[:].(r,g,b,a)'] if spec.colours else []    # n × 4 values
+            for field, leaf, as_bytes, items in (('points', 'points[:].(x,y,z)', _points_bytes, spec.points),
+                                                 ('colors', 'colors[:].(r,g,b,a)', _colours_bytes, spec.colours)):
+                if len(items):
+                    arguments.append(marker + leaf)
+                    code = layout.codes[marker + leaf]
+                    if struct.calcsize('<' + code) % 8 or struct.calcsize('<' + code) != len(as_bytes(items[:1])):
+                        raise LayoutError(f'visualization_msgs/msg/MarkerArray: {marker}{field}: an element of '
+                                          f'{code} cannot be appended')
+                    runs.append((layout.offsets[f'len({marker}{field})'],
+                                 layout.offsets[marker + leaf] + struct.calcsize('<' + code), as_bytes))
+                else:
+                    runs.append(None)
             constants.update((marker + name, value) for name, value in MARKER_CONSTANTS.items())
-        return layout.packer(arguments, constants)
+        return layout.packer(arguments, constants), runs
+
+
+def _marker_runs(specs: Sequence[MarkerSpec]) -> list:
+    """Each marker's points and colours, in the order of ``_markers_packer``'s runs."""
+    return [items for s in specs for items in (s.points, s.colours)]
+
+
+def _points_bytes(points) -> bytes:
+    """geometry_msgs/Point elements (x, y, z float64) of ``points``."""
+    return np.asarray(points, '<f8').tobytes()
+
+
+def _colours_bytes(colours) -> bytes:
+    """std_msgs/ColorRGBA elements (r, g, b float32, alpha 1) of RGB ``colours``."""
+    rgba = np.ones((len(colours), 4), '<f4')
+    rgba[:, :3] = colours
+    return rgba.tobytes()
 
 
 def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Prediction,
@@ -200,19 +262,25 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
         tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
         specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
-    hold = tuple((x, y, 0.0) for x, y in prediction.hold_poses[:, POSE_X:POSE_Y + 1].tolist())
-    modes = tuple(_MODE_COLOURS[int(b) & STATE_BITS] for b in prediction.hold_poses[:, POSE_MODE].tolist())
-    release = tuple((x, y, 0.0) for x, y in prediction.release_poses[:, POSE_X:POSE_Y + 1].tolist())
+    hold, release = _plane_points(prediction.hold_poses), _plane_points(prediction.release_poses)
+    modes = _MODE_COLOURS[prediction.hold_poses[:, POSE_MODE].astype(np.int64) & STATE_BITS]
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
                          MARKER_COLOURS['rolling'], hold, modes),
               MarkerSpec('stop_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.02), stop, release),
-              MarkerSpec('stop_path', 1, Marker.SPHERE, release[-1], _line(0.1), stop)]
+              MarkerSpec('stop_path', 1, Marker.SPHERE, tuple(release[-1].tolist()), _line(0.1), stop)]
     return specs
 
 
-_MODE_COLOURS = tuple(MARKER_COLOURS[mode_name(bits)] for bits in range(STATE_BITS + 1))
+_MODE_COLOURS = np.array([MARKER_COLOURS[mode_name(bits)] for bits in range(STATE_BITS + 1)])
 """RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
+
+
+def _plane_points(poses: np.ndarray) -> np.ndarray:
+    """(x, y, 0) rows (m, odom) of rows of POSE_* columns."""
+    points = np.zeros((len(poses), 3))
+    points[:, :2] = poses[:, POSE_X:POSE_Y + 1]
+    return points
 
 
 def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
