@@ -48,7 +48,7 @@ def test_every_prediction_of_the_sample_takes_a_bounded_number_of_sub_steps(samp
     """Failed before: the prediction from the lean at 13.09 s took 72 533 sub-steps (~750x the median's time)."""
     _, _, looks = sample_run
     substeps = np.array([p.substeps for p in looks.predictions])
-    assert len(substeps) > 300 and np.all(substeps >= HORIZON.steps)
+    assert len(substeps) > 300 and np.all(substeps > 0)
     assert substeps.max() <= BUDGET, f'{substeps.max()} sub-steps, median {np.median(substeps):.0f}'
 
 
@@ -71,3 +71,20 @@ def test_a_walker_at_the_stick_slip_boundary_stays_at_rest_in_few_sub_steps(samp
             assert np.max(np.abs(state.q - rest)) <= 1e-9
     assert at_rest >= 20                   # it rests at the boundary for a stretch of the horizon
     assert np.allclose(prediction.hold[-1, :4], state.q, atol=1e-9)
+
+
+def test_a_roll_out_held_at_rest_stops_stepping_and_keeps_the_models_path(sample_run):
+    """The lean from 13.09 s comes to rest with the contacts at the stick-slip boundary: the hold
+    roll-out takes no step once one holds the walker at rest (the model's steps would each take the
+    sub-steps of a break-away and a return to rest), and its path is the model's to 1 µm."""
+    model, ticks, _ = sample_run
+    k, prediction = prediction_near(sample_run, 13.1)
+    used = ticks.loop.used[k]
+    state, poses, taken = WalkerState(ticks.loop.states[k]), [], 0
+    for n in range(1, HORIZON.steps + 1):
+        state = model.step(state, used[LEFT:RIGHT], used[RIGHT:], HORIZON.step)
+        taken += int(state.packed[SUBSTEPS])
+        if n % HORIZON.every == 0:
+            poses.append(state.q.copy())
+    assert np.max(np.abs(prediction.hold[1:, :4] - np.array(poses))) <= 1e-6
+    assert prediction.substeps < taken        # all three roll-outs take fewer than the model stepping the hold path

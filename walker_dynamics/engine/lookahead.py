@@ -35,7 +35,7 @@ from walker_dynamics.model.contacts import (
     CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state, yaw_quaternion
 from walker_dynamics.model.jit import copy_into, kernel
-from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, SUBSTEPS, X_W, Y_W
+from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
 
 from .layout import (
@@ -55,6 +55,9 @@ STEP_BUDGET = 50_000.0
 """Model steps per second (wall time) the look-ahead may take at most, every roll-out run to the
 horizon: (2·horizon_s + horizon_trend_s) / horizon_step steps every horizon_period. About a fifth of
 one core at the cost of a compiled step measured by bench/bench_lookahead.py; settings over it are refused."""
+REST_CREEP = 1e-9
+"""m (and rad) a walker may move in a step that holds it at rest (``resting``): what the roll-out leaves
+out from then on stays under REST_CREEP per step, 0.4 µm over the shipped horizon's 400 steps."""
 MAX_PATH_POSES = 200
 """Poses of one predicted path at most (horizon_s / horizon_dt): the tick thread packs each prediction
 into messages, and a long path costs there what the worker thread saved."""
@@ -324,7 +327,10 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     ``events`` (the layout of the summary, ``layout.SUMMARY_FIELDS``) gets the time to the rear sliding,
     the caster sliding, a wheel lifting (NONE if never), the distance travelled (m, rear-axle midpoint),
     the time at rest (NONE if still moving) and the least N1, N2, N3. Returns (rows written, model
-    sub-steps taken). A step that fails ends the roll-out there.
+    sub-steps taken). A step that fails ends the roll-out there. Under held wrenches, once a step
+    holds the walker at rest (``resting``) the rest of the roll-out is that state, no step taken: a
+    walker whose contacts are at the stick-slip boundary would otherwise take the sub-steps of a
+    break-away and a return to rest every step, each moving it ~1e-12 m.
     """
     current = state.copy()
     after = np.empty(STATE_SIZE)
@@ -339,6 +345,10 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     rows = 1
     n = 0
     substeps = 0
+    held = True
+    for i in range(WRENCHES_SIZE):
+        held = held and rate[i] == 0.0
+    fixed = False               # held wrenches and a step that held the walker at rest: so will every next one
     while True:
         bits = slip_mode_bits(current)
         t = n * dt
@@ -355,12 +365,14 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
             events[STOP_TIME] = t
         if (until_rest and at_rest) or n == steps:
             break
-        trended(wrenches, rate, (n + 0.5) * dt, applied)
-        if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
-            break
-        events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
-        copy_into(current, after)
-        substeps += int(after[SUBSTEPS])
+        if not fixed:
+            trended(wrenches, rate, (n + 0.5) * dt, applied)
+            if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
+                break
+            events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
+            fixed = held and resting(current, after)
+            copy_into(current, after)
+            substeps += int(after[SUBSTEPS])
         n += 1
         if n % every == 0:
             copy_into(path[rows], current)
@@ -371,6 +383,19 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
         times[rows] = n * dt
         rows += 1
     return rows, substeps
+
+
+@kernel
+def resting(before, after) -> bool:
+    """Whether a step from packed state ``before`` to ``after`` held the walker at rest: q̇ 0 at both
+    ends, the same contact flags and q moved by at most REST_CREEP (m, rad)."""
+    for i in range(4):
+        if before[QD + i] != 0.0 or after[QD + i] != 0.0 or abs(after[Q + i] - before[Q + i]) > REST_CREEP:
+            return False
+    for i in range(STICKING, SUBSTEPS):
+        if after[i] != before[i]:
+            return False
+    return True
 
 
 @kernel
