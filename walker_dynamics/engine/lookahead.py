@@ -24,6 +24,7 @@ worker thread (model_node), ``offline --horizon`` calls it inline: the same pred
 from __future__ import annotations
 
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
@@ -227,13 +228,15 @@ class BackgroundPredictor:
         self.predictor = Predictor(config)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='lookahead')
         self._pending = None
+        self.last_seconds = 0.0
+        """s of wall time the kernel of the prediction last collected took on the worker thread."""
 
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
         """Start ``Predictor.predict`` on copies of the arguments; that of ``constants`` read-only as
         the runner's and offline's are (the kernels are compiled for one kind of array, not both)."""
         self._drop()
         args = self.predictor.kernel_args(_frozen(constants), state.copy(), left, right, stamp)
-        self._pending = self._pool.submit(predict, *args)
+        self._pending = self._pool.submit(_timed, args)
 
     def warm_up(self, constants: np.ndarray, state: np.ndarray) -> Prediction:
         """Compile (or load from the cache) the kernels of a prediction now, not on a tick, and return
@@ -250,7 +253,10 @@ class BackgroundPredictor:
     def collect(self) -> Prediction | None:
         """The prediction last submitted, once it is done (None if there is none); its error, if any."""
         pending, self._pending = self._pending, None
-        return None if pending is None else self.predictor.prediction(pending.result())
+        if pending is None:
+            return None
+        rows, self.last_seconds = pending.result()
+        return self.predictor.prediction(rows)
 
     def forget(self) -> None:
         """Drop a prediction under way and the trend's history (``Predictor.forget``)."""
@@ -267,6 +273,13 @@ class BackgroundPredictor:
         pending, self._pending = self._pending, None
         if pending is not None:
             pending.result()
+
+
+def _timed(args: tuple) -> tuple[tuple, float]:
+    """(what ``predict(*args)`` returns, s of wall time it took)."""
+    started = time.perf_counter()
+    rows = predict(*args)
+    return rows, time.perf_counter() - started
 
 
 def next_prediction(stamp: float, period: float) -> float:

@@ -23,13 +23,15 @@ class Mode(IntFlag):
     """The bits of the /walker/slip_mode byte. REAR_SLIDING and CASTER_SLIDING: which lateral constraints
     are broken (0 = both rolling, document case 1; 3 = both sliding); LIFTED: some N_i <= 0 (the
     three-wheel model does not hold there); SLIDE_PREDICTED, LIFT_PREDICTED: the look-ahead's hold path
-    (or trend roll-out) slides an axle, lifts a wheel (``engine.lookahead``)."""
+    (or trend roll-out) slides an axle, lifts a wheel (``engine.lookahead``); PREDICTION_STALE: those two
+    come from a prediction more than two look-ahead periods old (model_node: a newer one is overdue)."""
 
     REAR_SLIDING = 1
     CASTER_SLIDING = 2
     LIFTED = 4
     SLIDE_PREDICTED = 8
     LIFT_PREDICTED = 16
+    PREDICTION_STALE = 32
 
 
 REAR_SLIDING_BIT = int(Mode.REAR_SLIDING)
@@ -37,6 +39,7 @@ CASTER_SLIDING_BIT = int(Mode.CASTER_SLIDING)
 LIFTED_BIT = int(Mode.LIFTED)
 SLIDE_PREDICTED_BIT = int(Mode.SLIDE_PREDICTED)
 LIFT_PREDICTED_BIT = int(Mode.LIFT_PREDICTED)
+PREDICTION_STALE_BIT = int(Mode.PREDICTION_STALE)
 """The bits of ``Mode`` as plain ints, for the kernels (numba reads module ints as constants)."""
 LATERAL_BITS = REAR_SLIDING_BIT | CASTER_SLIDING_BIT
 """The bits of the lateral constraints that slide."""

@@ -199,7 +199,10 @@ class DiagnosticsWindow:
     """Collects ticks between two /diagnostics messages and builds the DiagnosticArray.
 
     Levels: ERROR while a handle is stale; WARN when samples were dropped, ticks overran, model steps
-    failed or the clock jumped back within the window; OK otherwise.
+    failed, the clock jumped back or ticks carried a stale prediction's warning bits within the
+    window; OK otherwise. With the look-ahead on, the dynamics status also gives the predictions'
+    time (the last one and the longest of the window, ms of wall time on the worker thread), the
+    look-ahead periods that passed without a prediction starting and the ticks published with a stale one.
     """
 
     def __init__(self, name: str):
@@ -210,6 +213,10 @@ class DiagnosticsWindow:
         self._max_residual = 0.0
         self._unpublishable = 0
         self._unpublishable_before = 0
+        self._predictions = 0
+        self._prediction_last = self._prediction_max = 0.0
+        self._skipped_predictions = 0
+        self._stale_ticks = self._stale_ticks_before = 0
 
     def add(self, result: TickResult) -> None:
         """Account one tick."""
@@ -222,6 +229,18 @@ class DiagnosticsWindow:
     def add_unpublishable(self) -> None:
         """Account a tick whose outputs were not finite (and so not published)."""
         self._unpublishable += 1
+
+    def add_prediction(self, seconds: float, skipped: int) -> None:
+        """Account a published prediction whose kernel took ``seconds`` (s) and that started ``skipped``
+        look-ahead periods after it was due."""
+        self._predictions += 1
+        self._prediction_last = seconds
+        self._prediction_max = max(self._prediction_max, seconds)
+        self._skipped_predictions += skipped
+
+    def add_stale_prediction_tick(self) -> None:
+        """Account a tick published with a stale prediction's warning bits (contacts.PREDICTION_STALE_BIT)."""
+        self._stale_ticks += 1
 
     def build(self, stamp_s: float, node_values: Mapping[str, str] | None = None) -> DiagnosticArray | None:
         """The diagnostics of the window that ends now (None before the first tick); starts a new one.
@@ -238,6 +257,8 @@ class DiagnosticsWindow:
         self._step_times = []
         self._max_residual = 0.0
         self._unpublishable_before = self._unpublishable
+        self._prediction_max = 0.0
+        self._stale_ticks_before = self._stale_ticks
         return DiagnosticArray(header=Header(stamp=seconds_to_stamp(stamp_s)), status=statuses)
 
     def _input_status(self, handle: str, index: int, first: TickResult, last: TickResult,
@@ -272,6 +293,8 @@ class DiagnosticsWindow:
         elif (counters.overruns > before.overruns or counters.time_resets > before.time_resets
                 or self._unpublishable > self._unpublishable_before):
             level, message = DiagnosticStatus.WARN, 'overruns, time resets or unpublishable ticks'
+        elif self._stale_ticks > self._stale_ticks_before:
+            level, message = DiagnosticStatus.WARN, 'look-ahead late: ticks carried a stale prediction'
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         step_times = self._step_times or [0.0]
@@ -286,6 +309,11 @@ class DiagnosticsWindow:
             'time_resets': str(counters.time_resets),
             'failed_steps': str(counters.failed_steps),
             'unpublishable_ticks': str(self._unpublishable),
+            **({'predictions': str(self._predictions),
+                'prediction_time_last_ms': f'{1e3 * self._prediction_last:.3f}',
+                'prediction_time_max_ms': f'{1e3 * self._prediction_max:.3f}',
+                'predictions_skipped': str(self._skipped_predictions),
+                'stale_prediction_ticks': str(self._stale_ticks)} if self._predictions else {}),
         })
 
 

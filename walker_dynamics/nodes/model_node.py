@@ -41,6 +41,7 @@ from walker_dynamics.nodes.messages import (
     DiagnosticsWindow, NonFiniteOutputError, TickEncoder, tick_outputs, wrench_sample)
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
+from walker_dynamics.model.contacts import PREDICTION_STALE_BIT
 from walker_dynamics.nodes.model_parameters import (
     DEFAULT_PARAMS_FILE, MODEL_PREFIX, NODE_NAME, PARAMETERS, NodeSettings, check_value, settings_from,
     shipped_defaults, shipped_parameters)
@@ -103,7 +104,7 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
-        self._predicted_from = None   # (packed state, wrenches, params, stamp) of the prediction under way
+        self._predicted_from = None   # (packed state, wrenches, params, stamp, periods skipped) of the prediction under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
@@ -268,7 +269,11 @@ class ModelNode(ManagedNode):
             return
         if self._predicted_from is not None and self._predictor.ready():
             self._publish_prediction()
-        outputs = outputs._replace(slip_mode=outputs.slip_mode | self._warning_bits)  # the last prediction's bits
+        bits = self._warning_bits                 # the last prediction's, marked when it is stale
+        if self._bits_stamp is not None and result.stamp - self._bits_stamp > 2.0 * self._settings.horizon.period + 1e-9:
+            bits |= PREDICTION_STALE_BIT
+            self._diagnostics.add_stale_prediction_tick()
+        outputs = outputs._replace(slip_mode=outputs.slip_mode | bits)
         for publisher, data in zip(self._publishers_of_tick, self._encoder.encode(outputs)):
             publisher.publish(data)   # CDR bytes: a third of the cost of rclpy messages
         if self._predictor is not None and result.stamp >= self._next_prediction and self._predicted_from is None:
@@ -277,6 +282,7 @@ class ModelNode(ManagedNode):
     def _forget_prediction(self) -> None:
         """No prediction yet: no warning bits, the next tick predicts (one under way is dropped)."""
         self._warning_bits = 0
+        self._bits_stamp = None       # stamp of the prediction whose bits the ticks carry (None: no prediction)
         self._next_prediction = -math.inf
         self._predicted_from = None
         if self._predictor is not None:
@@ -289,19 +295,23 @@ class ModelNode(ManagedNode):
         done (``_on_tick``): which tick carries which prediction is fixed by the stamps, as offline.
         With ``input_delay`` 0 (no added latency) no tick is held back: the first one after it is done
         publishes it (a prediction due while one is under way waits for the tick after it is published)."""
-        self._next_prediction = next_prediction(result.stamp, self._settings.horizon.period)
+        period = self._settings.horizon.period
+        due, self._next_prediction = self._next_prediction, next_prediction(result.stamp, period)
+        skipped = max(0, int((result.stamp - due) / period + 1e-9)) if math.isfinite(due) else 0
         left, right = result.used
         packed = result.state.packed.copy()
         packed.flags.writeable = False    # one type for every kernel called on it (compiled at configure)
         self._predictor.submit(self._runner.model.constants, packed, left, right, result.stamp)
-        self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
+        self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp, skipped)
 
     def _publish_prediction(self) -> None:
         """Publish the prediction under way once done (paths, summary, markers, all stamped with the
         stamp of the tick it started from; poses at future times) and take its warning bits."""
-        packed, wrenches, params, stamp = self._predicted_from
+        packed, wrenches, params, stamp, skipped = self._predicted_from
         self._predicted_from = None
         prediction = self._predictor.collect()
+        self._diagnostics.add_prediction(self._predictor.last_seconds, skipped)
+        self._bits_stamp = stamp
         try:
             messages = self._lookahead_encoder.encode(prediction, packed, wrenches, params, stamp)
         except NonFiniteOutputError as error:
