@@ -245,3 +245,44 @@ def test_ctrl_c_exits_130_like_the_other_tools(tmp_path, probe):
             replay.kill()
             replay.wait()
     assert 'Traceback' not in log.read_text(encoding='utf-8')
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(900)    # three replays in real time on a loaded machine
+def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_hog(tmp_path, probe, cpu_hog):
+    """The sample bag (a slide at ~10.6 s, a lift at ~13.1 s) replayed at 1x into model_node on sim time
+    with the default look-ahead (every 0.05 s), three runs with a CPU hog on the other core: no two
+    consecutive /walker/predicted_path stamps (sim time) are more than 0.15 s apart over the whole
+    bag, and /diagnostics gives the predictions' time. Failed before: gaps of 0.70 s at 13.10 s and
+    1.60 s at 10.60 s while a prediction from those states ran."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
+
+    from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, PREDICTED_PATH_TOPIC
+    from walker_dynamics.tools.offline_run import params_file_args
+    stamps: list[float] = []
+    dynamics: dict[str, str] = {}
+    probe.create_subscription(PathMsg, PREDICTED_PATH_TOPIC,
+                              lambda m: stamps.append(m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec),
+                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    probe.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda m: dynamics.update(
+        (v.key, v.value) for s in m.status if s.name.endswith('dynamics') for v in s.values),
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    node = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(PARAMS),
+            '-p', 'use_sim_time:=true']
+    with running(node, ENV, tmp_path / 'model_node.log'):
+        assert spin_until(probe, lambda: probe.count_publishers(PREDICTED_PATH_TOPIC) > 0, 300), \
+            (tmp_path / 'model_node.log').read_text()
+        for run in range(3):
+            stamps.clear()
+            with running(replay_command(SAMPLE, '--wait-for-subscribers', '--delay', '0.5'), ENV,
+                         tmp_path / f'replay_{run}.log') as replay:
+                assert wait(replay, probe, 300) == 0
+            spin_until(probe, lambda: False, 0.5)
+            gaps = np.diff(stamps)
+            assert len(stamps) > 250 and stamps[-1] - stamps[0] > 14.0, (run, len(stamps))
+            worst = int(np.argmax(gaps))
+            assert gaps[worst] <= 0.15, f'run {run}: {gaps[worst]:.3f} s without a prediction after {stamps[worst]:.3f} s'
+    assert int(dynamics['predictions']) > 750 and float(dynamics['prediction_time_last_ms']) > 0.0
+    assert {'prediction_time_max_ms', 'predictions_skipped', 'stale_prediction_ticks'} <= set(dynamics)
