@@ -254,8 +254,8 @@ def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_h
     """The sample bag (a slide at ~10.6 s, a lift at ~13.1 s) replayed at 1x into model_node on sim time
     with the default look-ahead (every 0.05 s), three runs with a CPU hog on the other core: no two
     consecutive /walker/predicted_path stamps (sim time) are more than 0.15 s apart over the whole
-    bag, and /diagnostics gives the predictions' time. Failed before: gaps of 0.70 s at 13.10 s and
-    1.60 s at 10.60 s while a prediction from those states ran."""
+    bag, and /diagnostics gives the predictions' time. Failed before: 1.97 s without a prediction in
+    the first run, while one from the sample's sliding and lifting states ran."""
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Path as PathMsg
 
