@@ -274,15 +274,16 @@ def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_h
     with running(node, ENV, tmp_path / 'model_node.log'):
         assert spin_until(probe, lambda: probe.count_publishers(PREDICTED_PATH_TOPIC) > 0, 300), \
             (tmp_path / 'model_node.log').read_text()
-        for run in range(3):
+        for attempt in range(3):
             stamps.clear()
             with running(replay_command(SAMPLE, '--wait-for-subscribers', '--delay', '0.5'), ENV,
-                         tmp_path / f'replay_{run}.log') as replay:
+                         tmp_path / f'replay_{attempt}.log') as replay:
                 assert wait(replay, probe, 300) == 0
             spin_until(probe, lambda: False, 0.5)
             gaps = np.diff(stamps)
-            assert len(stamps) > 250 and stamps[-1] - stamps[0] > 14.0, (run, len(stamps))
+            assert len(stamps) > 250 and stamps[-1] - stamps[0] > 14.0, (attempt, len(stamps))
             worst = int(np.argmax(gaps))
-            assert gaps[worst] <= 0.15, f'run {run}: {gaps[worst]:.3f} s without a prediction after {stamps[worst]:.3f} s'
+            assert gaps[worst] <= 0.15, \
+                f'run {attempt}: {gaps[worst]:.3f} s without a prediction after {stamps[worst]:.3f} s'
     assert int(dynamics['predictions']) > 750 and float(dynamics['prediction_time_last_ms']) > 0.0
     assert {'prediction_time_max_ms', 'predictions_skipped', 'stale_prediction_ticks'} <= set(dynamics)

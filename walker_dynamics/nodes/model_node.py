@@ -104,7 +104,7 @@ class ModelNode(ManagedNode):
                 (Odometry, ODOMETRY_TOPIC), (JointState, CASTER_JOINT_TOPIC), (Vector3Stamped, NORMAL_FORCES_TOPIC),
                 (Vector3Stamped, CONSTRAINT_FORCES_TOPIC), (UInt8, SLIP_MODE_TOPIC))]
         self._diagnostics_pub = self.create_lifecycle_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, output_qos)
-        self._predicted_from = None   # (packed state, wrenches, params, stamp, periods skipped) of the prediction under way
+        self._predicted_from = None   # (packed state, wrenches, params, stamp, periods skipped) of the one under way
         self._lookahead_encoder = LookaheadEncoder(settings.output.odom_frame_id)
         self._publishers_of_horizon = [  # paths, summary, markers: see _predict
             self.create_lifecycle_publisher(msg_type, topic, output_qos) for msg_type, topic in (
@@ -270,7 +270,8 @@ class ModelNode(ManagedNode):
         if self._predicted_from is not None and self._predictor.ready():
             self._publish_prediction()
         bits = self._warning_bits                 # the last prediction's, marked when it is stale
-        if self._bits_stamp is not None and result.stamp - self._bits_stamp > 2.0 * self._settings.horizon.period + 1e-9:
+        stale_after = 2.0 * self._settings.horizon.period + 1e-9
+        if self._bits_stamp is not None and result.stamp - self._bits_stamp > stale_after:
             bits |= PREDICTION_STALE_BIT
             self._diagnostics.add_stale_prediction_tick()
         outputs = outputs._replace(slip_mode=outputs.slip_mode | bits)
