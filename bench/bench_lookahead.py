@@ -13,9 +13,10 @@
    around ``Predictor.predict``: min, median, p99, max (targets max ≤ 5× and p99 ≤ 3× the median) on
    the sample bag (shipped and wet-floor parameters), the demo scenario's stream (walker.yaml +
    wet_floor.yaml, as the demo records it) and a generated stream of leans and shoves that lift and
-   slide; then ``offline --horizon`` against the plain run on the sample bag (CPU, no plots; target
-   ≤ 3×) and the encoding of a 200-pose prediction (target ≤ 0.2 ms). With ``--baseline REV`` the same
-   in a worker process on that revision's package, interleaved stream by stream with this tree's.
+   slide; then ``offline --horizon`` against the plain run on the sample bag (the summary's ``run in``
+   of the command, and warm in-process CPU; no plots; target ≤ 3×) and the encoding of a 200-pose
+   prediction (target ≤ 0.2 ms). With ``--baseline REV`` the same in a worker process on that
+   revision's package, interleaved stream by stream with this tree's.
 
 Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/bench_lookahead.py
      [--only streams --baseline d807263]
@@ -196,8 +197,25 @@ def stream_figures(name: str) -> dict:
                             horizon=horizon)
                     runs[horizon].append(time.process_time() - started)
         figures['offline_s'] = [min(runs[False][1:]), min(runs[True][1:])]
+        figures['offline_cli_s'] = offline_cli_figures(STREAMS[name])
         figures['encode_ms'] = encode_figures()
     return figures
+
+
+def offline_cli_figures(params: list[Path], rounds: int = 3) -> list[float]:
+    """The ``run in`` s of ``offline``'s summary (bag read, run, look-ahead, output bag; no plots) on the
+    sample, each run a process of its own as a user starts it: [plain, --horizon], medians of ``rounds``."""
+    import re
+    import statistics
+    runs: dict[bool, list[float]] = {False: [], True: []}
+    with tempfile.TemporaryDirectory() as out:
+        for _ in range(rounds):
+            for horizon in (False, True):
+                done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', str(SAMPLE), '--out', out,
+                                       '--overwrite', '--no-plots', '--quiet', '--params', *map(str, params),
+                                       *(['--horizon'] if horizon else [])], capture_output=True, text=True, check=True)
+                runs[horizon].append(float(re.search(r'run in ([\d.]+) s', done.stdout).group(1)))
+    return [statistics.median(runs[False]), statistics.median(runs[True])]
 
 
 def encode_figures(repeats: int = 300) -> list[float]:
@@ -262,12 +280,15 @@ def print_streams(baseline: str | None) -> None:
                   f'{t.max() / median:.1f}x)', flush=True)
             if 'offline_s' in figures:
                 offline[name, label] = figures
-    print('   offline (CPU s, best of 3, no plots): plain | --horizon (ratio; target 3x); '
+    print('   offline on the sample, plain | --horizon (ratio; target 3x): the summary\'s "run in" of the command '
+          '(a process each, median of 3) and in-process CPU s (warm, best of 3, no plots); '
           'encoding a 200-pose prediction, ms: median | p99 (target 0.2)')
     for (name, label), figures in offline.items():
         plain, horizon = figures['offline_s']
+        cli_plain, cli_horizon = figures['offline_cli_s']
         encode = figures['encode_ms']
-        print(f'  {name:18s} {label:10s} {plain:5.2f} | {horizon:5.2f} s ({horizon / plain:.1f}x); '
+        print(f'  {name:18s} {label:10s} {cli_plain:5.2f} | {cli_horizon:5.2f} s ({cli_horizon / cli_plain:.1f}x); '
+              f'{plain:5.2f} | {horizon:5.2f} s ({horizon / plain:.1f}x); '
               f'{np.median(encode):.3f} | {np.percentile(encode, 99):.3f} ms', flush=True)
 
 
