@@ -400,3 +400,46 @@ def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  
     assert lines['rate_hz'].endswith(f'(default: {RunnerConfig().rate_hz!r})')
     assert ' kg, ' in lines['model.m1'] and lines['model.m1'].endswith(f'(default: {PARAMS.m1!r})')
     assert 'N·m·s/rad' in lines['model.k'] and lines['model.k'].endswith(f'(default: {PARAMS.k!r})')
+
+
+def test_a_prediction_more_than_two_periods_old_is_marked_stale(tmp_path, rclpy_context):  # noqa: F811
+    """/clock drives the node tick by tick, each prediction done before the next tick: no slip mode
+    carries bit 5. Then the clock jumps 1 s ahead: the ticks of the catch-up carry the last
+    prediction's bits, started more than 2 horizon periods before them, with bit 5 (stale) until a
+    newer prediction is published; /diagnostics counts those ticks and the look-ahead periods skipped."""
+    import os
+    import sys
+    from walker_dynamics.model.contacts import PREDICTION_STALE_BIT
+    command = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', '--params-file', str(CONFIG),
+               '-p', 'use_sim_time:=true', '-p', 'input_timeout:=10.0', '-p', 'diagnostics_period:=0.1']
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
+    start, period = 100.0, 1.0 / RATE_HZ
+    with running(command, env, tmp_path / 'model_node.log'):
+        probe = Probe('stale_probe')
+        try:
+            assert probe.spin_until(lambda: (probe.node.count_subscribers('/clock') > 0
+                                             and probe.wrench_pubs['left'].get_subscription_count() > 0), 60.0)
+            for _ in range(5):
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start)))
+                probe.publish(FORWARD, FORWARD, start)
+                probe.spin_for(0.1)
+            for k in range(1, 61):
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(start + k * period)))
+                assert probe.spin_until(lambda: len(probe.odometry) >= k, 10.0), f'no tick {k}'
+                probe.spin_for(0.02)                  # the prediction is done before the next tick
+            before = [m.data for m in probe.received[SLIP_MODE_TOPIC]]
+            probe.clear()
+            jumped = start + 60 * period + 1.0
+            for k in range(0, 40):
+                probe.clock_pub.publish(Clock(clock=seconds_to_stamp(jumped + k * period)))
+                probe.spin_for(0.02)
+            probe.spin_for(0.2)
+        finally:
+            probe.destroy()
+    after = [m.data for m in probe.received[SLIP_MODE_TOPIC]]
+    assert len(before) == 60 and not any(bits & PREDICTION_STALE_BIT for bits in before)
+    assert any(bits & PREDICTION_STALE_BIT for bits in after)
+    assert not after[-1] & PREDICTION_STALE_BIT              # a fresh prediction since
+    dynamics = {v.key: v.value for m in probe.received[DIAGNOSTICS_TOPIC] for s in m.status
+                if s.name.endswith('dynamics') for v in s.values}
+    assert int(dynamics['stale_prediction_ticks']) >= 1 and int(dynamics['predictions_skipped']) >= 19
