@@ -15,7 +15,7 @@ from rosgraph_msgs.msg import Clock
 
 from ros_fixtures import running, spin_until
 from walker_dynamics import processes
-from walker_dynamics.bags import BagReader, BagWriter
+from walker_dynamics.bags import BagWriter
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
@@ -135,17 +135,6 @@ def without_lookahead(tmp_path: Path) -> Path:
     return path
 
 
-def first_seconds(bag: Path, seconds: float, out: Path) -> None:
-    """The wrench messages of ``bag`` within ``seconds`` of its start, as a new bag (same bytes, times)."""
-    with BagReader(bag) as reader:
-        messages = [m for m in reader.messages({topic: WrenchStamped for topic in WRENCH_TOPICS.values()})
-                    if m.time_ns - reader.start_ns <= seconds * 1e9]
-    with BagWriter(out, storage='mcap') as writer:
-        for topic in WRENCH_TOPICS.values():
-            writer.add_topic(topic, WrenchStamped, qos_profile_sensor_data)
-        writer.write_many([m.topic for m in messages], [m.time_ns for m in messages], [m.data for m in messages])
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
@@ -163,12 +152,11 @@ def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_with_the_lookahead_on_live_predictions_and_ticks_equal_offlines(tmp_path, cpu_hog):
-    """The same with the look-ahead on (model_node's default), over the sample's first 10 s: the
-    predictions (paths, summaries) and the warning bits in the slip mode equal offline --horizon's.
-    (At 10.6 s one prediction from a sliding state takes 9.5 s of CPU instead of ~10 ms: with
-    input_delay > 0 the node holds its ticks back for it, which would only make this test slow.)"""
-    first_seconds(SAMPLE, 10.0, tmp_path / 'first_10_s')
-    code, report = compare(tmp_path / 'first_10_s', tmp_path, '--min-share', str(MIN_IDENTICAL))
+    """The same with the look-ahead on (model_node's default), over the whole sample, its slide and
+    lift included: the predictions (paths, summaries) and the warning bits in the slip mode equal
+    offline --horizon's. (Over its first 10 s only before: at 10.6 s one prediction from a sliding
+    state took seconds of CPU, and with input_delay > 0 the node holds its ticks back for it.)"""
+    code, report = compare(SAMPLE, tmp_path, '--min-share', str(MIN_IDENTICAL))
     assert identical_share(report) >= MIN_IDENTICAL and identical_share(report, 'predictions') >= MIN_IDENTICAL
     assert code == 0
 
