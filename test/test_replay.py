@@ -15,7 +15,7 @@ from rosgraph_msgs.msg import Clock
 
 from ros_fixtures import running, spin_until
 from walker_dynamics import processes
-from walker_dynamics.bags import BagReader, BagWriter
+from walker_dynamics.bags import BagWriter
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
@@ -137,17 +137,6 @@ def without_lookahead(tmp_path: Path) -> Path:
     return path
 
 
-def first_seconds(bag: Path, seconds: float, out: Path) -> None:
-    """The wrench messages of ``bag`` within ``seconds`` of its start, as a new bag (same bytes, times)."""
-    with BagReader(bag) as reader:
-        messages = [m for m in reader.messages({topic: WrenchStamped for topic in WRENCH_TOPICS.values()})
-                    if m.time_ns - reader.start_ns <= seconds * 1e9]
-    with BagWriter(out, storage='mcap') as writer:
-        for topic in WRENCH_TOPICS.values():
-            writer.add_topic(topic, WrenchStamped, qos_profile_sensor_data)
-        writer.write_many([m.topic for m in messages], [m.time_ns for m in messages], [m.data for m in messages])
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
@@ -165,12 +154,11 @@ def test_live_model_node_on_the_replayed_sample_gives_offlines_ticks_bit_for_bit
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
 def test_with_the_lookahead_on_live_predictions_and_ticks_equal_offlines(tmp_path, cpu_hog):
-    """The same with the look-ahead on (model_node's default), over the sample's first 10 s: the
-    predictions (paths, summaries) and the warning bits in the slip mode equal offline --horizon's.
-    (At 10.6 s one prediction from a sliding state takes 9.5 s of CPU instead of ~10 ms: with
-    input_delay > 0 the node holds its ticks back for it, which would only make this test slow.)"""
-    first_seconds(SAMPLE, 10.0, tmp_path / 'first_10_s')
-    code, report = compare(tmp_path / 'first_10_s', tmp_path, '--min-share', str(MIN_IDENTICAL))
+    """The same with the look-ahead on (model_node's default), over the whole sample, its slide and
+    lift included: the predictions (paths, summaries) and the warning bits in the slip mode equal
+    offline --horizon's. (Over its first 10 s only before: at 10.6 s one prediction from a sliding
+    state took seconds of CPU, and with input_delay > 0 the node holds its ticks back for it.)"""
+    code, report = compare(SAMPLE, tmp_path, '--min-share', str(MIN_IDENTICAL))
     assert identical_share(report) >= MIN_IDENTICAL and identical_share(report, 'predictions') >= MIN_IDENTICAL
     assert code == 0
 
@@ -247,3 +235,45 @@ def test_ctrl_c_exits_130_like_the_other_tools(tmp_path, probe):
             replay.kill()
             replay.wait()
     assert 'Traceback' not in log.read_text(encoding='utf-8')
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(900)    # three replays in real time on a loaded machine
+def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_hog(tmp_path, probe, cpu_hog):
+    """The sample bag (a slide at ~10.6 s, a lift at ~13.1 s) replayed at 1x into model_node on sim time
+    with the default look-ahead (every 0.05 s), three runs with a CPU hog on the other core: no two
+    consecutive /walker/predicted_path stamps (sim time) are more than 0.15 s apart over the whole
+    bag, and /diagnostics gives the predictions' time. Failed before: 1.97 s without a prediction in
+    the first run, while one from the sample's sliding and lifting states ran."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
+
+    from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, PREDICTED_PATH_TOPIC
+    from walker_dynamics.tools.offline_run import params_file_args
+    stamps: list[float] = []
+    dynamics: dict[str, str] = {}
+    probe.create_subscription(PathMsg, PREDICTED_PATH_TOPIC,
+                              lambda m: stamps.append(m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec),
+                              QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    probe.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda m: dynamics.update(
+        (v.key, v.value) for s in m.status if s.name.endswith('dynamics') for v in s.values),
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    node = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(PARAMS),
+            '-p', 'use_sim_time:=true']
+    with running(node, ENV, tmp_path / 'model_node.log'):
+        assert spin_until(probe, lambda: probe.count_publishers(PREDICTED_PATH_TOPIC) > 0, 300), \
+            (tmp_path / 'model_node.log').read_text()
+        for attempt in range(3):
+            stamps.clear()
+            with running(replay_command(SAMPLE, '--wait-for-subscribers', '--delay', '0.5'), ENV,
+                         tmp_path / f'replay_{attempt}.log') as replay:
+                assert wait(replay, probe, 300) == 0
+            spin_until(probe, lambda: False, 0.5)
+            gaps = np.diff(stamps)
+            assert len(stamps) > 250 and stamps[-1] - stamps[0] > 14.0, (attempt, len(stamps))
+            worst = int(np.argmax(gaps))
+            assert gaps[worst] <= 0.15, \
+                f'run {attempt}: {gaps[worst]:.3f} s without a prediction after {stamps[worst]:.3f} s'
+    assert int(dynamics['predictions']) > 750 and float(dynamics['prediction_time_last_ms']) > 0.0
+    assert {'prediction_time_max_ms', 'predictions_skipped', 'stale_prediction_ticks'} <= set(dynamics)

@@ -24,6 +24,7 @@ worker thread (model_node), ``offline --horizon`` calls it inline: the same pred
 from __future__ import annotations
 
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
@@ -35,7 +36,7 @@ from walker_dynamics.model.contacts import (
     CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state, yaw_quaternion
 from walker_dynamics.model.jit import copy_into, kernel
-from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, X_W, Y_W
+from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
 
 from .layout import (
@@ -55,6 +56,9 @@ STEP_BUDGET = 50_000.0
 """Model steps per second (wall time) the look-ahead may take at most, every roll-out run to the
 horizon: (2·horizon_s + horizon_trend_s) / horizon_step steps every horizon_period. About a fifth of
 one core at the cost of a compiled step measured by bench/bench_lookahead.py; settings over it are refused."""
+REST_CREEP = 1e-9
+"""m (and rad) a walker may move in a step that holds it at rest (``resting``): what the roll-out leaves
+out from then on stays under REST_CREEP per step, 0.4 µm over the shipped horizon's 400 steps."""
 MAX_PATH_POSES = 200
 """Poses of one predicted path at most (horizon_s / horizon_dt): the tick thread packs each prediction
 into messages, and a long path costs there what the worker thread saved."""
@@ -140,6 +144,8 @@ class Prediction:
     release_times: np.ndarray
     release_poses: np.ndarray
     summary: np.ndarray
+    substeps: int = 0
+    """model sub-steps the prediction took (of the step's own splitting, ``layout.SUBSTEPS``), all roll-outs."""
 
     @property
     def warning_bits(self) -> int:
@@ -185,10 +191,11 @@ class Predictor:
 
     def prediction(self, rows: tuple[int, int]) -> Prediction:
         """The Prediction in the buffers, ``rows`` = what the ``predict`` kernel returned (copies)."""
-        n_hold, n_release = rows
+        n_hold, n_release, substeps = rows
         hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
         return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
-                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy())
+                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy(),
+                          int(substeps))
 
     def _rate(self, stamp: float | None) -> np.ndarray:
         """N/s (12): the least-squares slope of the wrenches over the predictions of the last
@@ -221,13 +228,15 @@ class BackgroundPredictor:
         self.predictor = Predictor(config)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='lookahead')
         self._pending = None
+        self.last_seconds = 0.0
+        """s of wall time the kernel of the prediction last collected took on the worker thread."""
 
     def submit(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float) -> None:
         """Start ``Predictor.predict`` on copies of the arguments; that of ``constants`` read-only as
         the runner's and offline's are (the kernels are compiled for one kind of array, not both)."""
         self._drop()
         args = self.predictor.kernel_args(_frozen(constants), state.copy(), left, right, stamp)
-        self._pending = self._pool.submit(predict, *args)
+        self._pending = self._pool.submit(_timed, args)
 
     def warm_up(self, constants: np.ndarray, state: np.ndarray) -> Prediction:
         """Compile (or load from the cache) the kernels of a prediction now, not on a tick, and return
@@ -244,7 +253,10 @@ class BackgroundPredictor:
     def collect(self) -> Prediction | None:
         """The prediction last submitted, once it is done (None if there is none); its error, if any."""
         pending, self._pending = self._pending, None
-        return None if pending is None else self.predictor.prediction(pending.result())
+        if pending is None:
+            return None
+        rows, self.last_seconds = pending.result()
+        return self.predictor.prediction(rows)
 
     def forget(self) -> None:
         """Drop a prediction under way and the trend's history (``Predictor.forget``)."""
@@ -261,6 +273,13 @@ class BackgroundPredictor:
         pending, self._pending = self._pending, None
         if pending is not None:
             pending.result()
+
+
+def _timed(args: tuple) -> tuple[tuple, float]:
+    """(what ``predict(*args)`` returns, s of wall time it took)."""
+    started = time.perf_counter()
+    rows = predict(*args)
+    return rows, time.perf_counter() - started
 
 
 def next_prediction(stamp: float, period: float) -> float:
@@ -312,7 +331,7 @@ def trended(wrenches, rate, t: float, out) -> None:
 
 @kernel
 def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_rest: bool, path, times,
-             events) -> int:
+             events) -> tuple:
     """Step packed ``state`` ``steps`` times (``until_rest``: stop once q̇ is 0) under ``wrenches``
     changing at ``rate`` (per s, ``trended`` at each step's midpoint; zeros: held).
 
@@ -320,8 +339,11 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     rest or a failed step when it falls between) and their times (s from now) into ``times``;
     ``events`` (the layout of the summary, ``layout.SUMMARY_FIELDS``) gets the time to the rear sliding,
     the caster sliding, a wheel lifting (NONE if never), the distance travelled (m, rear-axle midpoint),
-    the time at rest (NONE if still moving) and the least N1, N2, N3. Returns the rows written. A step
-    that fails ends the roll-out there.
+    the time at rest (NONE if still moving) and the least N1, N2, N3. Returns (rows written, model
+    sub-steps taken). A step that fails ends the roll-out there. Under held wrenches, once a step
+    holds the walker at rest (``resting``) the rest of the roll-out is that state, no step taken: a
+    walker whose contacts are at the stick-slip boundary would otherwise take the sub-steps of a
+    break-away and a return to rest every step, each moving it ~1e-12 m.
     """
     current = state.copy()
     after = np.empty(STATE_SIZE)
@@ -335,6 +357,11 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
     times[0] = 0.0
     rows = 1
     n = 0
+    substeps = 0
+    held = True
+    for i in range(WRENCHES_SIZE):
+        held = held and rate[i] == 0.0
+    fixed = False               # held wrenches and a step that held the walker at rest: so will every next one
     while True:
         bits = slip_mode_bits(current)
         t = n * dt
@@ -351,11 +378,14 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
             events[STOP_TIME] = t
         if (until_rest and at_rest) or n == steps:
             break
-        trended(wrenches, rate, (n + 0.5) * dt, applied)
-        if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
-            break
-        events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
-        copy_into(current, after)
+        if not fixed:
+            trended(wrenches, rate, (n + 0.5) * dt, applied)
+            if integrator.step_packed(p, current, applied, dt, after) != integrator.OK:
+                break
+            events[STOP_DISTANCE] += math.hypot(after[Q + X_W] - current[Q + X_W], after[Q + Y_W] - current[Q + Y_W])
+            fixed = held and resting(current, after)
+            copy_into(current, after)
+            substeps += int(after[SUBSTEPS])
         n += 1
         if n % every == 0:
             copy_into(path[rows], current)
@@ -365,7 +395,20 @@ def roll_out(p, state, wrenches, rate, dt: float, steps: int, every: int, until_
         copy_into(path[rows], current)
         times[rows] = n * dt
         rows += 1
-    return rows
+    return rows, substeps
+
+
+@kernel
+def resting(before, after) -> bool:
+    """Whether a step from packed state ``before`` to ``after`` held the walker at rest: q̇ 0 at both
+    ends, the same contact flags and q moved by at most REST_CREEP (m, rad)."""
+    for i in range(4):
+        if before[QD + i] != 0.0 or after[QD + i] != 0.0 or abs(after[Q + i] - before[Q + i]) > REST_CREEP:
+            return False
+    for i in range(STICKING, SUBSTEPS):
+        if after[i] != before[i]:
+            return False
+    return True
 
 
 @kernel
@@ -373,26 +416,27 @@ def predict(p, state, wrenches, rate, trend_steps: int, dt: float, steps: int, e
             release, release_times, summary) -> tuple:
     """The release, trend (``trend_steps`` > 0, the wrenches changing at ``rate``) and hold roll-outs
     (see the module doc) and their summary (FIELDS) into the given arrays (rows:
-    max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths."""
+    max(steps, trend_steps) // every + 2); returns the rows of the hold and release paths and the
+    model sub-steps of all three."""
     events = np.empty(SUMMARY_SIZE)
     zero = np.empty(WRENCHES_SIZE)        # not np.zeros, np.full: numba's implementations, ~0.3 s of a cold compile
     for i in range(WRENCHES_SIZE):
         zero[i] = 0.0
-    n_release = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
+    n_release, substeps = roll_out(p, state, zero, zero, dt, steps, every, True, release, release_times, events)
     summary[STOP_DISTANCE] = events[STOP_DISTANCE]
     summary[STOP_TIME] = events[STOP_TIME]
     trend = np.empty(3)
     for i in range(3):
         trend[i] = NONE
     if trend_steps > 0:                   # into the hold buffers, which the hold path then overwrites
-        roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)
+        substeps += roll_out(p, state, wrenches, rate, dt, trend_steps, every, False, hold, hold_times, events)[1]
         copy_into(trend, events[TIME_TO_REAR_SLIDE:TIME_TO_LIFT + 1])
-    n_hold = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
+    n_hold, held_substeps = roll_out(p, state, wrenches, zero, dt, steps, every, False, hold, hold_times, events)
     for i in range(3):                     # rear slide, caster slide, lift: the earlier of hold and trend
         held, trending = events[TIME_TO_REAR_SLIDE + i], trend[i]
         summary[TIME_TO_REAR_SLIDE + i] = held if trending < 0.0 or (0.0 <= held < trending) else trending
         summary[MIN_N1 + i] = events[MIN_N1 + i]
-    return n_hold, n_release
+    return n_hold, n_release, substeps + held_substeps
 
 
 def _multiple(value: float, unit: float) -> bool:
