@@ -61,6 +61,19 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
     sec, nanosec = np.divmod(ticks.stamp_ns[::every], 1_000_000_000)
     odometry = TickEncoder(OutputConfig()).encode_many(sec, nanosec, values)[0]
     messages = [(int(loop.clock_ns[row]), truth_topic, data) for row, data in zip(ticks.published[::every], odometry)]
+    messages += wrench_messages(samples)
+    messages.sort(key=lambda m: m[0])
+    with BagWriter(path, storage='mcap') as writer:
+        for topic in WRENCH_TOPICS.values():
+            writer.add_topic(topic, WrenchStamped)
+        writer.add_topic(truth_topic, Odometry)
+        writer.write_many([m[1] for m in messages], [m[0] for m in messages], [m[2] for m in messages])
+
+
+def wrench_messages(samples: tuple[np.ndarray, ...]) -> list[tuple[int, str, bytes]]:
+    """(receive time ns, topic, CDR bytes) of every wrench sample of ``run_loop``'s arrays."""
+    times_ns, handles, stamps, wrenches = samples
+    messages = []
     for handle, name in enumerate(HANDLES):
         rows = np.flatnonzero(handles == handle)
         frame = f'{name}_load_cell'
@@ -69,9 +82,4 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
             (*STAMP, *WRENCH_FIELDS[4:]))
         datas = [row.tobytes() for row in packer.pack_rows((sec, nanosec, *wrenches[rows].T))]
         messages += [(int(t), WRENCH_TOPICS[name], d) for t, d in zip(times_ns[rows], datas)]
-    messages.sort(key=lambda m: m[0])
-    with BagWriter(path, storage='mcap') as writer:
-        for topic in WRENCH_TOPICS.values():
-            writer.add_topic(topic, WrenchStamped)
-        writer.add_topic(truth_topic, Odometry)
-        writer.write_many([m[1] for m in messages], [m[0] for m in messages], [m[2] for m in messages])
+    return messages

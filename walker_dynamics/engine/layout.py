@@ -134,10 +134,98 @@ the slip-mode bits of the state (``contacts.slip_mode_bits``)."""
 POSE_SIZE = 5
 POSE_FIELDS = ((POSE_X, 1), (POSE_Y, 1), (POSE_QZ, 1), (POSE_QW, 1), (POSE_MODE, 1))
 
+
+# -- the observer (``engine.observer``): its settings, memory and counts ------------------------------
+FILTER_SIZE = 7
+"""The observer's filter states: x, y (m, odom), yaw (rad), v_forward (m/s), yaw_rate (rad/s) of base_link,
+then the adapted parameters mu and m1 (kg)."""
+FX, FY, FYAW, FV, FW, FMU, FM1 = range(FILTER_SIZE)
+"""Offsets of the filter states (rows and columns of its covariance)."""
+MEASURED = 5
+"""Filter states a measurement gives: x, y, yaw, v_forward, yaw_rate."""
+ADAPTED_NAMES = ('mu', 'm1')
+"""The parameters the observer can adapt, in the order of their filter states (FMU, FM1)."""
+
+OBS_ENABLED = 0
+"""1: the observer corrects the state (0: off, no kernel of it runs)."""
+OBS_GATE = 1
+"""the squared Mahalanobis distance above which a measurement is gated (chi-square, MEASURED dof)."""
+OBS_RESYNC_AFTER = 2
+"""gated measurements in a row after which the state re-anchors on the measurement (a whole number)."""
+OBS_PROCESS_NOISE = 3
+"""(FILTER_SIZE) the variance each filter state gains a second (units² / s)."""
+OBS_INITIAL_VARIANCE = OBS_PROCESS_NOISE + FILTER_SIZE
+"""(FILTER_SIZE) the filter's variances at a reset (units²); a parameter's variance never exceeds its own."""
+OBS_ADAPT = OBS_INITIAL_VARIANCE + FILTER_SIZE
+"""(2) 1.0 per parameter of ADAPTED_NAMES that is adapted."""
+OBS_BOUNDS = OBS_ADAPT + 2
+"""(4) low, high of mu, then of m1 (the physical range of WalkerParams)."""
+OBS_MIN_SPEED = OBS_BOUNDS + 4
+"""m/s: mu is adapted only while |v_forward| is above this (rolling resistance acts)."""
+OBS_MIN_ACCEL = OBS_MIN_SPEED + 1
+"""m/s²: m1 is adapted only while the forward acceleration is above this."""
+OBS_VARIANCE_FLOOR = OBS_MIN_ACCEL + 1
+"""(MEASURED) the least variance of each measured value (a message's zero covariance means unknown)."""
+OBS_MAX_AGE = OBS_VARIANCE_FLOOR + MEASURED
+"""s: a measurement stamped longer than this before the end of the last period corrected is late."""
+OBS_SETTINGS_SIZE = OBS_MAX_AGE + 1
+OBS_SETTINGS_FIELDS = ((OBS_ENABLED, 1), (OBS_GATE, 1), (OBS_RESYNC_AFTER, 1), (OBS_PROCESS_NOISE, FILTER_SIZE),
+                       (OBS_INITIAL_VARIANCE, FILTER_SIZE), (OBS_ADAPT, 2), (OBS_BOUNDS, 4), (OBS_MIN_SPEED, 1),
+                       (OBS_MIN_ACCEL, 1), (OBS_VARIANCE_FLOOR, MEASURED), (OBS_MAX_AGE, 1))
+
+MEASUREMENT_VALUES = 6
+"""(6) x, y (m, odom), yaw (rad), v_forward, v_left (m/s), yaw_rate (rad/s): a nav_msgs/Odometry's pose and twist."""
+MEASUREMENT_POSE_COV = 6
+"""(9) row-major 3×3 covariance of x, y, yaw (the x, y, yaw rows and columns of the message's 6×6 pose covariance)."""
+MEASUREMENT_TWIST_COV = 15
+"""(9) row-major 3×3 covariance of v_forward, v_left, yaw_rate (of the message's 6×6 twist covariance)."""
+MEASUREMENT_SIZE = 24
+MEASUREMENT_FIELDS = ((0, MEASUREMENT_VALUES), (MEASUREMENT_POSE_COV, 9), (MEASUREMENT_TWIST_COV, 9))
+
+OBS_COVARIANCE = 0
+"""(FILTER_SIZE²) the filter's covariance, row-major."""
+OBS_LAST_STAMP = FILTER_SIZE * FILTER_SIZE
+"""s: the stamp of the newest measurement applied or gated (NaN: none yet); older ones are late."""
+OBS_GATED_RUN = OBS_LAST_STAMP + 1
+"""gated measurements in a row."""
+OBS_SPEED = OBS_GATED_RUN + 1
+"""m/s: v_forward at the end of the last period corrected (NaN: none yet), for the acceleration."""
+OBS_FIRST = OBS_SPEED + 1
+"""the ring index of the oldest waiting measurement."""
+OBS_WAITING = OBS_FIRST + 1
+"""measurements waiting for their period."""
+OBS_SLOTS = OBS_WAITING + 1
+"""(OBS_SLOT·OBS_BUFFER_SLOTS) the ring of waiting measurements, each its stamp then MEASUREMENT_SIZE values,
+in stamp order."""
+OBS_SLOT = 1 + MEASUREMENT_SIZE
+OBS_BUFFER_SLOTS = 256
+"""measurements that wait at most (5 s of odometry at 50 Hz)."""
+OBS_MEMORY_SIZE = OBS_SLOTS + OBS_SLOT * OBS_BUFFER_SLOTS
+OBS_MEMORY_FIELDS = ((OBS_COVARIANCE, FILTER_SIZE * FILTER_SIZE), (OBS_LAST_STAMP, 1), (OBS_GATED_RUN, 1),
+                     (OBS_SPEED, 1), (OBS_FIRST, 1), (OBS_WAITING, 1), (OBS_SLOTS, OBS_SLOT * OBS_BUFFER_SLOTS))
+
+OBS_RECEIVED, OBS_APPLIED, OBS_LATE, OBS_GATED, OBS_NON_FINITE, OBS_RESYNCS, OBS_OVERFLOW = range(7)
+"""The observer's counts: received, applied, late (stamped before the newest one applied, or more than
+OBS_MAX_AGE before the end of the last period corrected), gated (beyond the gate), non-finite, re-anchored after OBS_RESYNC_AFTER gated in a row,
+dropped because OBS_BUFFER_SLOTS were waiting."""
+OBS_COUNTS_SIZE = 7
+OBS_COUNTS_FIELDS = tuple((i, 1) for i in range(OBS_COUNTS_SIZE))
+
+# -- the loop's observer rows (LoopResult.observed, OBSERVED_SIZE columns) -----------------------------
+OBSERVED_ESTIMATES = 0
+"""(4) mu, its sd, m1 (kg), its sd: the constants the next period steps with and the filter's sds (0: not adapted)."""
+OBSERVED_COUNTS = 4
+"""(OBS_COUNTS_SIZE) the observer's counts, cumulative."""
+OBSERVED_SIZE = OBSERVED_COUNTS + OBS_COUNTS_SIZE
+OBSERVED_FIELDS = ((OBSERVED_ESTIMATES, 4), (OBSERVED_COUNTS, OBS_COUNTS_SIZE))
+
 LAYOUTS = {'settings': (SETTINGS_FIELDS, SETTINGS_SIZE), 'memory handle': (HANDLE_FIELDS, HANDLE_STRIDE),
            'memory slot': (SLOT_FIELDS, SLOT), 'memory buffer': (BUFFER_FIELDS, BUFFER_STRIDE),
            'memory': (MEMORY_FIELDS, MEMORY_SIZE), 'handle counts': (HANDLE_COUNT_FIELDS, HANDLE_COUNTS),
            'counts': (COUNTS_FIELDS, COUNTS_SIZE), 'wrenches': (WRENCHES_FIELDS, WRENCHES_SIZE),
            'loop info': (INFO_FIELDS, INFO_SIZE), 'summary': (SUMMARY_FIELDS, SUMMARY_SIZE),
-           'poses': (POSE_FIELDS, POSE_SIZE)}
+           'poses': (POSE_FIELDS, POSE_SIZE), 'observer settings': (OBS_SETTINGS_FIELDS, OBS_SETTINGS_SIZE),
+           'measurement': (MEASUREMENT_FIELDS, MEASUREMENT_SIZE),
+           'observer memory': (OBS_MEMORY_FIELDS, OBS_MEMORY_SIZE),
+           'observer counts': (OBS_COUNTS_FIELDS, OBS_COUNTS_SIZE), 'loop observed': (OBSERVED_FIELDS, OBSERVED_SIZE)}
 """Every layout of this module: (fields, size), for ``test_layouts.py``."""

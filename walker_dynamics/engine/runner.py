@@ -43,7 +43,8 @@ from walker_dynamics.model.layout import STATE_SIZE
 
 from walker_dynamics.parameters import HANDLES, ParameterError, check_number
 
-from . import layout, rules
+from . import layout, observer, rules
+from .observer import ObserverConfig, ObserverCounters
 
 IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 MAX_INPUT_DELAY_PERIODS = layout.BUFFER_SLOTS - 4
@@ -201,24 +202,62 @@ class TickResult:
     counters: RunnerCounters
     constraint_residual: float
     step_time: float = field(compare=False)
+    observer: ObserverCounters | None = None
+    """the observer's counts (None: no observer)."""
+    estimates: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """name → (estimate, sd) of the adapted parameters after this period (``observer.estimates``)."""
 
 
 class ModelRunner:
     """Holds the model, its state and the latest wrench per handle; advances on a fixed grid.
 
     A thin shell over the rule kernels: the settings, the held wrenches, stamps and the time grid
-    and the counters are the arrays that ``engine.rules`` reads and writes.
+    and the counters are the arrays that ``engine.rules`` reads and writes; with an enabled
+    ``observer`` (``engine.observer``) each period is corrected to the measurements given to
+    ``on_odometry``, and the adapted parameters live in the constants the model steps with.
     """
 
-    def __init__(self, model: WalkerModel, config: RunnerConfig):
-        self.model = model
+    def __init__(self, model: WalkerModel, config: RunnerConfig, observer_config: ObserverConfig | None = None):
         self.config = config
+        self.observer_config = observer_config if observer_config is not None else ObserverConfig()
         self._settings = config.settings()
         self._memory = np.empty(layout.MEMORY_SIZE)
         self._counts = np.zeros(layout.COUNTS_SIZE, dtype=np.int64)
+        self._obs_memory = np.empty(layout.OBS_MEMORY_SIZE)
+        self._obs_counts = np.zeros(layout.OBS_COUNTS_SIZE, dtype=np.int64)
         self._used = np.zeros(layout.WRENCHES_SIZE)
+        self._set_model(model)
         self.reset()
         self.warm_up()
+
+    def _set_model(self, model: WalkerModel) -> None:
+        """Step with ``model``'s constants: a copy the observer may adapt, read by the rules through a
+        read-only view (the same compiled form as a model's own constants)."""
+        self.model = model
+        self._constants = model.constants.copy()
+        self._constants_view = self._constants.view()
+        self._constants_view.flags.writeable = False
+        self._obs_settings = self.observer_config.settings(model.params)
+
+    @property
+    def observing(self) -> bool:
+        """Whether the observer corrects the state."""
+        return self.observer_config.enabled
+
+    @property
+    def constants(self) -> np.ndarray:
+        """The constants the model steps with (read-only; the adapted parameters included)."""
+        return self._constants_view
+
+    @property
+    def observer_counters(self) -> ObserverCounters:
+        """A snapshot of the observer's counts."""
+        return ObserverCounters.of(self._obs_counts)
+
+    @property
+    def estimates(self) -> dict[str, tuple[float, float]]:
+        """name → (estimate, sd) of the adapted parameters now."""
+        return observer.estimates(self._constants, self._obs_memory, self.observer_config.adapt)
 
     def warm_up(self) -> None:
         """Compile (or load from the cache) every kernel of a sample and of a tick, on scratch copies,
@@ -227,7 +266,12 @@ class ModelRunner:
         for now in (0.0, self.config.period + self.config.input_delay):
             rules.take_sample(self._settings, memory, counts, 0, now, np.zeros(layout.WRENCH_SIZE))
             rules.clock(self._settings, memory, counts, now)
-        rules.period(self.model.constants, self._settings, memory, counts, packed, np.zeros(layout.WRENCHES_SIZE))
+        rules.period(self.constants, self._settings, memory, counts, packed, np.zeros(layout.WRENCHES_SIZE))
+        if self.observing:
+            obs_memory, obs_counts, constants = self._obs_memory.copy(), self._obs_counts.copy(), self._constants.copy()
+            observer.take_measurement(self._obs_settings, obs_memory, obs_counts, math.nan, 0.0,
+                                      np.zeros(layout.MEASUREMENT_SIZE))
+            observer.correct(constants, self._obs_settings, obs_memory, obs_counts, packed, 0.0, self.config.period)
         state = WalkerState(packed)                # as a tick calls them: on a state's (read-only) array
         self.model.constraint_residual(state)
         tick_values(state.packed)
@@ -245,15 +289,17 @@ class ModelRunner:
     def reset(self) -> None:
         """Back to the initial pose, caster trailing, at rest; forget held wrenches and the time grid."""
         packed = np.empty(STATE_SIZE)
-        rules.reset(self.model.constants, self._settings, self._memory, packed)
+        rules.reset(self.constants, self._settings, self._memory, packed)
+        observer.reset_observer(self._obs_settings, self._obs_memory)
         self._state = WalkerState(packed)
 
     def update(self, model: WalkerModel | None = None, config: RunnerConfig | None = None) -> None:
         """From the next tick on, use ``model`` (new parameters; the state and its contact memory are
         kept) and/or ``config`` (only fields that may change live: not rate_hz or substeps); the held
-        wrenches and the time grid are kept."""
+        wrenches and the time grid are kept. The observer's estimates start again from ``model``'s values
+        (which are the estimates themselves when the node set them as its parameters)."""
         if model is not None:
-            self.model = model
+            self._set_model(model)
         if config is not None:
             self.config = config
             self._settings = config.settings()
@@ -273,6 +319,16 @@ class ModelRunner:
             raise ValueError(f'a wrench needs 6 numbers (Fx, Fy, Fz, Tx, Ty, Tz), got {wrench!r}')
         verdict = rules.take_sample(self._settings, self._memory, self._counts, index, float(stamp), values)
         return _DROP_REASONS[verdict]
+
+    def on_odometry(self, stamp: float, values: Sequence[float]) -> int:
+        """Take one odometry measurement (``layout.MEASUREMENT_SIZE`` values: pose, twist and their
+        covariances, ``nodes.messages.measurement_values``) stamped ``stamp`` (s, the tick clock's time
+        base) for the period of its stamp; returns ``observer.take_measurement``'s verdict."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != (layout.MEASUREMENT_SIZE,):
+            raise ValueError(f'a measurement needs {layout.MEASUREMENT_SIZE} numbers, got {values.shape}')
+        return observer.take_measurement(self._obs_settings, self._obs_memory, self._obs_counts,
+                                         rules.grid_stamp(self._settings, self._memory), float(stamp), values)
 
     def held_wrench(self, handle: str) -> np.ndarray:
         """The wrench of the newest sample ``handle`` kept, in frame-1 axes (N, N·m): held, or waiting
@@ -294,11 +350,12 @@ class ModelRunner:
         if not math.isfinite(now):
             raise ValueError(f'tick time must be finite, got {now!r}')
         packed = self._state.packed.copy()
-        constants, settings, memory, counts = self.model.constants, self._settings, self._memory, self._counts
+        constants, settings, memory, counts = self.constants, self._settings, self._memory, self._counts
         due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, float(now))
         time_reset = due == rules.TIME_RESET
         if time_reset:                       # the clock jumped back: the initial pose, and the grid anew
             rules.reset(constants, settings, memory, packed)
+            observer.reset_observer(self._obs_settings, self._obs_memory)
             due, stamp, stale_left, stale_right = rules.clock(settings, memory, counts, float(now))
         if due == 0:
             self._state = WalkerState(packed)
@@ -309,6 +366,9 @@ class ModelRunner:
             packed = packed.copy()
             stamp, steps, stale_left, stale_right = rules.period(constants, settings, memory, counts, packed,
                                                                  self._used)
+            if self.observing:
+                observer.correct(self._constants, self._obs_settings, self._obs_memory, self._obs_counts, packed,
+                                 stamp, self.config.period)
             self._state = WalkerState(packed)
             results.append(self._result(stamp, steps, (stale_left, stale_right), self.used,
                                         time_reset and not results, started))
@@ -318,10 +378,11 @@ class ModelRunner:
     def _result(self, stamp: float, steps: int, stale: tuple[bool, bool],
                 used: tuple[tuple[float, ...], tuple[float, ...]], time_reset: bool, started: float) -> TickResult:
         state = self._state
+        observed = {} if not self.observing else {'observer': self.observer_counters, 'estimates': self.estimates}
         return TickResult(stamp=stamp, state=state, steps=steps, stale=(bool(stale[0]), bool(stale[1])), used=used,
                           time_reset=time_reset, counters=RunnerCounters.of(self._counts),
                           constraint_residual=self.model.constraint_residual(state),
-                          step_time=time.perf_counter() - started)
+                          step_time=time.perf_counter() - started, **observed)
 
 
 _require = partial(check_number, InvalidRunnerParameterError)

@@ -276,8 +276,7 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     c = constants(p)
     pose = (q[0], q[1], q[2], q[3])
     sw, cw = math.sin(pose[2]), math.cos(pose[2])
-    arm = c.x_c * math.sin(pose[3]) + c.y_c * math.cos(pose[3]) + c.L_c
-    qd = (-sw * speed, cw * speed, yaw_rate, (speed * math.sin(pose[3]) + yaw_rate * arm) / c.L_c)
+    qd = (-sw * speed, cw * speed, yaw_rate, swivel_rate(c, pose[3], speed, yaw_rate))
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     eq = equations(c, pose, qd)
     load = loads_at(c, eq.kinematics, zero, zero)       # = loads(c, pose, ...), as a step calls it (one compile)
@@ -286,6 +285,15 @@ def initial_packed(p, q, speed: float, yaw_rate: float, out) -> None:
     _, forces, normal, _ = solve_loaded(c, qd, eq, load, sticking, directions)
     pack(pose, qd, normal, forces, sticking, directions, out)
     out[SUBSTEPS] = 0.0
+
+
+@kernel
+def swivel_rate(c, theta_c: float, speed: float, yaw_rate: float) -> float:
+    """rad/s: the caster swivel rate that keeps the caster rolling without sliding sideways when the rear
+    axle rolls at ``speed`` (m/s, forward, no sideways slip) and turns at ``yaw_rate`` (rad/s), caster at
+    ``theta_c`` (rad); linear in (speed, yaw_rate)."""
+    arm = c.x_c * math.sin(theta_c) + c.y_c * math.cos(theta_c) + c.L_c
+    return (speed * math.sin(theta_c) + yaw_rate * arm) / c.L_c
 
 
 @kernel
