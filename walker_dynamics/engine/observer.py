@@ -47,7 +47,7 @@ from .layout import (
     OBS_ENABLED, OBS_FIRST, OBS_GATE, OBS_GATED, OBS_GATED_RUN, OBS_INITIAL_VARIANCE, OBS_LAST_STAMP, OBS_LATE,
     OBS_MAX_AGE, OBS_MEMORY_SIZE, OBS_MIN_ACCEL, OBS_MIN_SPEED, OBS_NON_FINITE, OBS_OVERFLOW, OBS_PROCESS_NOISE, OBS_RECEIVED,
     OBS_RESYNC_AFTER, OBS_RESYNCS, OBS_SETTINGS_SIZE, OBS_SLOT, OBS_SLOTS, OBS_SPEED, OBS_VARIANCE_FLOOR,
-    OBS_WAITING)
+    OBS_WAITING, OBSERVED_ESTIMATES)
 
 TAKEN, NON_FINITE, LATE, OVERFLOW = 0, 1, 2, 3
 """Verdicts of ``take_measurement``."""
@@ -163,6 +163,23 @@ def estimates(p: np.ndarray, memory: np.ndarray, adapt: tuple[str, ...]) -> dict
         if name in adapt:
             variance = memory[OBS_COVARIANCE + (FMU + j) * (FILTER_SIZE + 1)]
             out[name] = (float(p[PARAMETER_INDEX[j]]), math.sqrt(max(float(variance), 0.0)))
+    return out
+
+
+def estimates_of_row(observed_row: np.ndarray, adapt: tuple[str, ...]) -> dict[str, tuple[float, float]]:
+    """name → (estimate, sd) of the adapted parameters in a row of ``loop.LoopResult.observed``."""
+    return {name: (float(observed_row[OBSERVED_ESTIMATES + 2 * j]), float(observed_row[OBSERVED_ESTIMATES + 2 * j + 1]))
+            for j, name in enumerate(ADAPTED_NAMES) if name in adapt}
+
+
+def adapted_constants(constants: np.ndarray, estimates: dict[str, tuple[float, float]]) -> np.ndarray:
+    """A read-only copy of a model's ``constants`` with the estimated parameters (``estimates``) in place: what
+    the model stepped with after that period (the look-ahead predicts with it)."""
+    out = constants.copy()
+    for j, name in enumerate(ADAPTED_NAMES):
+        if name in estimates:
+            out[PARAMETER_INDEX[j]] = estimates[name][0]
+    out.flags.writeable = False
     return out
 
 

@@ -20,6 +20,7 @@ from std_msgs.msg import Header
 from walker_dynamics.bags.cdr import WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds
 from walker_dynamics.bags.cdr_layout import Definitions, message_layout
 from walker_dynamics.engine import HANDLES, TickResult
+from walker_dynamics.engine.layout import MEASUREMENT_POSE_COV, MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV
 from walker_dynamics.model import LIFTED_BIT, Mode, slip_mode_byte  # noqa: F401 (re-exported)
 from walker_dynamics.model.frames import tick_values
 from walker_dynamics.nodes.message_definitions import rclpy_definitions
@@ -76,6 +77,28 @@ def wrench_values(msg: WrenchStamped) -> tuple[float, float, float, float, float
 def message_sample(msg: WrenchStamped) -> WrenchSample:
     """A received WrenchStamped as a WrenchSample."""
     return WrenchSample(stamp_to_seconds(msg.header.stamp), msg.header.frame_id, wrench_values(msg))
+
+
+ODOMETRY_AXES = (0, 1, 5)
+"""The rows and columns of a nav_msgs/Odometry 6×6 covariance that a planar measurement keeps: x, y, yaw
+(pose); v_forward, v_left, yaw_rate (twist, base_link)."""
+
+
+def measurement(msg) -> tuple[float, np.ndarray]:
+    """(header stamp s, the observer's MEASUREMENT_SIZE values) of a nav_msgs/Odometry: x, y, yaw (from the
+    quaternion), v_forward, v_left, yaw_rate, then the 3×3 x-y-yaw block of the pose covariance and the
+    vx-vy-wz block of the twist covariance (``engine.layout.MEASUREMENT_*``)."""
+    pose, twist = msg.pose.pose, msg.twist.twist
+    o = pose.orientation
+    yaw = math.atan2(2.0 * (o.w * o.z + o.x * o.y), 1.0 - 2.0 * (o.y * o.y + o.z * o.z))
+    values = np.empty(MEASUREMENT_SIZE)
+    values[:6] = (pose.position.x, pose.position.y, yaw, twist.linear.x, twist.linear.y, twist.angular.z)
+    pose_cov, twist_cov = msg.pose.covariance, msg.twist.covariance
+    for i, a in enumerate(ODOMETRY_AXES):
+        for j, b in enumerate(ODOMETRY_AXES):
+            values[MEASUREMENT_POSE_COV + 3 * i + j] = pose_cov[6 * a + b]
+            values[MEASUREMENT_TWIST_COV + 3 * i + j] = twist_cov[6 * a + b]
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, values
 
 
 def wrench_sample(data: bytes) -> WrenchSample:
@@ -234,6 +257,8 @@ class DiagnosticsWindow:
         statuses = [self._input_status(handle, index, first, last, span) for index, handle in enumerate(HANDLES)]
         statuses.append(self._dynamics_status(first, last))
         statuses[-1].values.extend(KeyValue(key=key, value=value) for key, value in (node_values or {}).items())
+        if last.observer is not None:
+            statuses.append(self._observer_status(first, last))
         self._window_start = last
         self._step_times = []
         self._max_residual = 0.0
@@ -287,6 +312,23 @@ class DiagnosticsWindow:
             'failed_steps': str(counters.failed_steps),
             'unpublishable_ticks': str(self._unpublishable),
         })
+
+
+    def _observer_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
+        """The observer's counts and estimates: WARN when measurements were gated, late or dropped in the window."""
+        now, before = last.observer, first.observer or last.observer
+        if (now.gated > before.gated or now.late > before.late or now.non_finite > before.non_finite
+                or now.overflow > before.overflow):
+            level, message = DiagnosticStatus.WARN, 'measurements gated, late or dropped'
+        elif now.applied == before.applied:
+            level, message = DiagnosticStatus.WARN, 'no measurement applied: open loop'
+        else:
+            level, message = DiagnosticStatus.OK, 'ok'
+        values = {name: str(getattr(now, name)) for name in
+                  ('received', 'applied', 'late', 'gated', 'non_finite', 'resyncs', 'overflow')}
+        for name, (estimate, sd) in last.estimates.items():
+            values[f'est_{name}'], values[f'est_{name}_sd'] = repr(estimate), repr(sd)
+        return _status(level, f'{self.name}: observer', message, values)
 
 
 def _status(level: bytes, name: str, message: str, values: dict[str, str]) -> DiagnosticStatus:

@@ -9,9 +9,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+import yaml
+
 from walker_dynamics.can.paths import resolve_config_path
 from walker_dynamics.engine import HANDLES, IDENTITY_ROTATION, RunnerConfig
+from walker_dynamics.engine.layout import ADAPTED_NAMES
 from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, HorizonConfig
+from walker_dynamics.engine.observer import ObserverConfig
 from walker_dynamics.model import InvalidParameterError, WalkerParams
 from walker_dynamics.nodes.messages import OutputConfig
 from walker_dynamics.nodes.node_main import AUTOSTART, PARAMETER_PREFIXES_OF_ROS, UnknownParameterError
@@ -30,6 +34,7 @@ class InvalidNodeParameterError(ParameterError):
 _DEFAULTS = RunnerConfig()
 _OUTPUT_DEFAULTS = OutputConfig()
 _HORIZON_DEFAULTS = HorizonConfig()
+_OBSERVER_DEFAULTS = ObserverConfig()
 
 NODE_PARAMETERS = (
     Spec('rate_hz', 'float', _DEFAULTS.rate_hz, 'tick and output rate', 'Hz', '(0, 1000]'),
@@ -96,6 +101,37 @@ NODE_PARAMETERS = (
          'lift warnings, at most horizon_s; 0 = off', 's', '>= 0'),
     Spec('horizon_trend_window', 'float', _HORIZON_DEFAULTS.trend_window,
          "the trend's rate is the slope of the wrenches of the predictions within this long", 's', '(0, 2]'),
+    Spec('observer.odom_topic', 'str', '', 'nav_msgs/Odometry topic of measured odometry (odom → base_link, REP '
+         '105; wheel encoders or motion capture) that the observer corrects the state to; empty = no observer '
+         '(the open-loop model)', empty=True),
+    Spec('observer.adapt', 'str', '', f'parameters the observer adapts online, comma-separated, of '
+         f'{", ".join(ADAPTED_NAMES)} (e.g. "mu,m1"); each estimate is the node\'s model.<name> value; empty = none',
+         empty=True),
+    Spec('observer.gate', 'float', _OBSERVER_DEFAULTS.gate,
+         'a measurement whose squared Mahalanobis distance from the state exceeds this is gated (counted, not '
+         'applied); chi-square with 5 dof, 20.515 = 99.9 %', range='> 0'),
+    Spec('observer.resync_after', 'int', _OBSERVER_DEFAULTS.resync_after,
+         'gated measurements in a row after which the state re-anchors on the measurement (counted as resyncs)',
+         range='[1, 100000]'),
+    Spec('observer.max_age', 'float', _OBSERVER_DEFAULTS.max_age,
+         'a measurement stamped longer than this before the last period corrected is late (counted, not applied)',
+         's', '[0, 10]'),
+    Spec('observer.process_noise', 'floats', list(_OBSERVER_DEFAULTS.process_noise),
+         'variance gained a second by x, y (m²/s), yaw (rad²/s), v_forward (m²/s³), yaw_rate (rad²/s³), mu (1/s), '
+         'm1 (kg²/s): how fast the filter lets the state and the adapted parameters move', range='>= 0', length=7),
+    Spec('observer.initial_sd', 'floats', list(_OBSERVER_DEFAULTS.initial_sd),
+         'sd of x, y (m), yaw (rad), v_forward (m/s), yaw_rate (rad/s), mu, m1 (kg) at the start; a parameter\'s '
+         'sd never grows past it', range='>= 0', length=7),
+    Spec('observer.variance_floor', 'floats', list(_OBSERVER_DEFAULTS.variance_floor),
+         'least variance of a measured x, y (m²), yaw (rad²), v_forward (m²/s²), yaw_rate (rad²/s²) (a message '
+         'covariance of 0 means unknown)', range='>= 0', length=5),
+    Spec('observer.min_speed', 'float', _OBSERVER_DEFAULTS.min_speed,
+         'mu is adapted only while |v_forward| exceeds this (otherwise held)', 'm/s', '>= 0'),
+    Spec('observer.min_accel', 'float', _OBSERVER_DEFAULTS.min_accel,
+         'm1 is adapted only while the forward acceleration exceeds this (otherwise held)', 'm/s²', '>= 0'),
+    Spec('observer.estimate_file', 'str', 'walker_estimate.yaml',
+         'where ~/save_estimate writes the estimates as a parameters overlay (model_node, offline and identify '
+         'take it as a further parameters file)'),
     Spec(AUTOSTART.name, 'bool', AUTOSTART.default, AUTOSTART.description),
 )
 """model_node's own parameters (besides ``model.*`` and ROS's ``use_sim_time``), in the order of --help."""
@@ -194,6 +230,9 @@ class NodeSettings:
     output_qos_depth: int
     diagnostics_period: float
     horizon: HorizonConfig = _HORIZON_DEFAULTS
+    observer: ObserverConfig = _OBSERVER_DEFAULTS
+    odom_topic: str = ''
+    estimate_file: str = 'walker_estimate.yaml'
 
 
 def check_value(name: str, value: Any) -> Any:
@@ -228,5 +267,28 @@ def settings_from(raw: Mapping[str, Any]) -> NodeSettings:
     horizon = HorizonConfig(period=values['horizon_period'], horizon=values['horizon_s'],
                             path_dt=values['horizon_dt'], step=values['horizon_step'],
                             trend=values['horizon_trend_s'], trend_window=values['horizon_trend_window'])
+    observer = observer_config(values, values['observer.odom_topic'] != '', adapt_names(values['observer.adapt']))
     return NodeSettings(params, runner, output, values['input_qos_depth'], values['output_qos_depth'],
-                        values['diagnostics_period'], horizon)
+                        values['diagnostics_period'], horizon, observer, values['observer.odom_topic'],
+                        values['observer.estimate_file'])
+
+
+def adapt_names(text: str) -> tuple[str, ...]:
+    """The parameter names of ``observer.adapt`` / ``--adapt`` ("mu,m1"; spaces and empty items ignored)."""
+    return tuple(name.strip() for name in text.split(',') if name.strip())
+
+
+def observer_config(values: Mapping[str, Any], enabled: bool, adapt: tuple[str, ...]) -> ObserverConfig:
+    """The observer's settings from checked ``observer.*`` values; raises InvalidObserverParameterError."""
+    return ObserverConfig(
+        enabled=enabled, gate=values['observer.gate'], resync_after=values['observer.resync_after'],
+        process_noise=tuple(values['observer.process_noise']), initial_sd=tuple(values['observer.initial_sd']),
+        adapt=adapt, min_speed=values['observer.min_speed'], min_accel=values['observer.min_accel'],
+        variance_floor=tuple(values['observer.variance_floor']), max_age=values['observer.max_age'])
+
+
+def estimate_overlay(estimates: Mapping[str, float], node_name: str = NODE_NAME) -> str:
+    """A parameters overlay (YAML text) of the adapted parameters: ``node: ros__parameters: model: {...}``,
+    exact floats; model_node, offline and identify read it after their other parameters files."""
+    body = {node_name: {'ros__parameters': {'model': {name: float(value) for name, value in estimates.items()}}}}
+    return '# model parameters estimated online by the observer (observer.adapt)\n' + yaml.safe_dump(body)

@@ -193,7 +193,7 @@ def main(args, params: Sequence[Path]) -> int:
                     'them, or choose another --out', EXIT_INVALID)
     try:
         output_dir.check_output_dir(out)
-        settings = offline_run.load_settings(params)
+        settings = offline_run.load_settings(params, args.observer, args.adapt)
     except (output_dir.OutputDirError, ParamsFileError) as error:
         return fail(str(error), EXIT_INVALID)
     except ParameterError as error:

@@ -10,6 +10,7 @@ import numpy as np
 
 from walker_dynamics.engine.layout import INFO_STAMP, INFO_TIME_RESET, LEFT, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
+from walker_dynamics.engine.observer import adapted_constants, estimates_of_row
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.tools.ticks import Ticks
@@ -44,11 +45,12 @@ class Lookahead:
         return columns
 
 
-def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lookahead:
+def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig, adapt: tuple[str, ...] = ()) -> Lookahead:
     """model_node's look-ahead over a run: at the first published tick at or past each multiple of
     ``horizon.period`` (HorizonConfig's default when the parameters turn it off) of the model time,
-    from that tick's state with the wrenches it integrated; its warning bits go into the slip_mode of
-    the ticks after it (the node predicts after publishing). A clock jumping back forgets it."""
+    from that tick's state (the observer's corrected state with one) with the wrenches it integrated and
+    the parameters ``adapt`` as estimated then; its warning bits go into the slip_mode of the ticks
+    after it (the node predicts after publishing). A clock jumping back forgets it."""
     if not horizon.enabled:
         horizon = dataclasses.replace(horizon, period=HorizonConfig.period)
     loop, predictor = ticks.loop, Predictor(horizon)
@@ -70,7 +72,9 @@ def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig) -> Lo
         if stamp >= due:
             due = next_prediction(stamp, horizon.period)
             used = loop.used[k]
-            prediction = predictor.predict(model.constants, loop.states[k], used[LEFT:RIGHT], used[RIGHT:], stamp)
+            constants = (model.constants if not adapt
+                         else adapted_constants(model.constants, estimates_of_row(loop.observed[k], adapt)))
+            prediction = predictor.predict(constants, loop.states[k], used[LEFT:RIGHT], used[RIGHT:], stamp)
             bits = prediction.warning_bits
             rows.append(row)
             predictions.append(prediction)

@@ -16,7 +16,8 @@ from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import ParameterError, ParamsFileError
 from walker_dynamics.tools import batch
-from walker_dynamics.tools.offline_run import process, summary_text
+from walker_dynamics.tools.odometry_input import OdometryTopicError
+from walker_dynamics.tools.offline_run import load_settings, process, summary_text
 from walker_dynamics.tools.output_dir import OutputDirError, OutputExistsError
 
 
@@ -41,6 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--horizon', action='store_true',
                         help="also model_node's look-ahead every horizon_period of the bag clock: its topics in the "
                              'bag, its fields in the CSV, stop points and predicted-lift warnings in the plots')
+    parser.add_argument('--observer', metavar='TOPIC',
+                        help="correct the state to the bag's nav_msgs/Odometry on TOPIC (model_node's observer, "
+                             'observer.odom_topic): the outputs, the CSV and the look-ahead are of the corrected state')
+    parser.add_argument('--adapt', metavar='NAMES',
+                        help='with --observer: adapt these parameters online, comma-separated (mu,m1; '
+                             'observer.adapt): est_<name> and est_<name>_sd in the CSV, the final estimates in the '
+                             "summary and a batch's fleet report")
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     parser.add_argument('--csv', action=argparse.BooleanOptionalAction, default=False,
                         help="also write model_output.csv: every tick's outputs, model coordinates and the wrenches "
@@ -60,15 +68,20 @@ def main(argv: list[str] | None = None) -> int:
         except MissingOptionalLibraryError as error:
             print(f'offline: {error}', file=sys.stderr)
             return EXIT_INVALID
+    if args.adapt is not None and args.observer is None:
+        print('offline: --adapt needs --observer TOPIC (the measured odometry the estimates come from)',
+              file=sys.stderr)
+        return EXIT_INVALID
     out = Path(args.out)
     if len(args.bags) > 1 or Path(args.bags[0]).exists() and not batch.is_bag(Path(args.bags[0])):
         return batch.main(args, params)
     try:
         with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)):
+            settings = load_settings(params, args.observer, args.adapt)
             result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
                              show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
-                             csv=args.csv)
-    except (OutputExistsError, OutputDirError, ParamsFileError) as error:
+                             csv=args.csv, settings=settings)
+    except (OutputExistsError, OutputDirError, ParamsFileError, OdometryTopicError) as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
     except BagOpenError as error:

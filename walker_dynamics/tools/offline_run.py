@@ -29,16 +29,18 @@ from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.engine import RunnerCounters
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.model import WalkerModel
+from walker_dynamics.nodes.messages import WRENCH_TOPICS
 from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.progress import ProgressLine
 from walker_dynamics.tools.events import lookahead_summary, summarize
 from walker_dynamics.tools.lookahead_replay import LOOKAHEAD_COLUMNS, lookahead_of
+from walker_dynamics.tools.odometry_input import check_odometry_topic, odometry_measurements
 from walker_dynamics.tools.output_bag import write_outputs
 from walker_dynamics.tools.output_dir import (
     OutputExistsError, check_output_dir, commit_outputs, existing_outputs, staging_dir)
 from walker_dynamics.tools.table_csv import write_csv
-from walker_dynamics.tools.ticks import COLUMNS, Ticks
+from walker_dynamics.tools.ticks import COLUMNS, OBSERVER_COLUMNS_ALL, Ticks
 from walker_dynamics.tools.wrench_input import wrench_samples
 
 
@@ -59,12 +61,19 @@ class OfflineResult:
     """What ``process`` wrote into ``--out`` (for the summary)."""
 
 
-def load_settings(params_files: str | Path | Sequence[str | Path]):
+def load_settings(params_files: str | Path | Sequence[str | Path], observer: str | None = None,
+                  adapt: str | None = None):
     """model_node's settings from parameters files (later files override earlier ones), read and
     validated by model_node's own parameter code without rclpy (``model_parameters.values_from_files``);
-    raises ParamsFileError or a ParameterError naming the parameter."""
+    ``observer`` (a topic) and ``adapt`` ("mu,m1") stand for ``observer.odom_topic`` and ``observer.adapt``
+    (``offline --observer/--adapt``). Raises ParamsFileError or a ParameterError naming the parameter."""
     files = [params_files] if isinstance(params_files, (str, Path)) else list(params_files)
-    return settings_from(values_from_files(files))
+    values = values_from_files(files)
+    if observer is not None:
+        values['observer.odom_topic'] = observer
+    if adapt is not None:
+        values['observer.adapt'] = adapt
+    return settings_from(values)
 
 
 def params_file_args(files: Sequence[str | Path]) -> list[str]:
@@ -88,18 +97,22 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     started = time.perf_counter()
     opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
               else BagReader(bag, gap_s=settings.runner.input_timeout))
+    observer = settings.observer
     with opened as reader:
         duration = reader.duration_ns / 1e9
         samples = wrench_samples(reader)
-        foreign = {i.topic: reader.topics[i.topic].count for i in reader.issues if i.kind == 'foreign_topic'}
+        odometry = odometry_measurements(reader, settings.odom_topic) if observer.enabled else None
+        used = set(WRENCH_TOPICS.values()) | ({settings.odom_topic} if observer.enabled else set())
+        foreign = {i.topic: reader.topics[i.topic].count for i in reader.issues
+                   if i.kind == 'foreign_topic' and i.topic not in used}
         reader.issues[:] = [i for i in reader.issues if i.kind != 'foreign_topic']
         issues = reader.issue_summary()
     if progress is not None:
         progress(0.0, duration)
     model = WalkerModel(settings.params)
-    loop = run_loop(model, settings.runner, *samples)
+    loop = run_loop(model, settings.runner, *samples, observer, odometry)
     ticks = Ticks.of(loop, time.perf_counter() - started)
-    looks = lookahead_of(ticks, model, settings.horizon) if horizon else None
+    looks = lookahead_of(ticks, model, settings.horizon, observer.adapt) if horizon else None
     if looks is not None:
         ticks = looks.ticks
     if output_bag is not None:
@@ -109,6 +122,8 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     if progress is not None:
         progress(bag_duration, bag_duration)
     table = ticks.table() if looks is None else {**ticks.table(), **looks.columns()}
+    if observer.enabled:
+        table.update(ticks.observer_table(observer.adapt))
     return OfflineResult(table, issues, counters, ticks.unpublishable, bag_duration,
                          time.perf_counter() - started, settings, foreign)
 
@@ -137,6 +152,8 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
                      f'{c.non_finite} non-finite, {c.absurd} absurd, {c.out_of_order} out of order')
     if 'lookahead_t' in result.table and len(result.table['t']):
         lines.append(lookahead_summary(result.table))
+    if 'obs_applied' in result.table and len(result.table['t']):
+        lines.append(observer_summary(result.table, result.settings.observer.adapt, result.settings.odom_topic))
     if result.unpublishable:
         lines.append(f'  {result.unpublishable} ticks not published (non-finite outputs)')
     lines += [f'  bag problem: {line}' for line in result.issues] or ['  bag problems: none']
@@ -146,6 +163,20 @@ def summary_text(result: OfflineResult, bag: str, out_dir: Optional[Path] = None
     if out_dir is not None:
         lines.append(f'  outputs in {out_dir}/: {", ".join(result.outputs)}')
     return '\n'.join(lines)
+
+
+def observer_summary(table: dict[str, np.ndarray], adapt: Sequence[str], topic: str) -> str:
+    """The summary lines of the observer: its measurements and the final estimates."""
+    counts = ', '.join(f'{int(table["obs_" + name][-1])} {name}' for name in ('applied', 'late', 'gated'))
+    line = f'  observer        {topic}: {int(table["obs_received"][-1])} measurements, {counts}'
+    for name in adapt:
+        line += f'\n  estimate        {name} = {table["est_" + name][-1]:.6g} ± {table["est_" + name + "_sd"][-1]:.2g} (final)'
+    return line
+
+
+def csv_columns(table: dict[str, np.ndarray], horizon: bool) -> tuple[str, ...]:
+    """The CSV's columns of a run's table: COLUMNS, the look-ahead's, the observer's (those it has)."""
+    return COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()) + tuple(name for name in OBSERVER_COLUMNS_ALL if name in table)
 
 
 def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequence[str | Path], *,
@@ -178,19 +209,22 @@ def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequ
 
     opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
               else BagReader(bag, gap_s=settings.runner.input_timeout))
-    with opened as reader, staging_dir(out) as staging:
-        with BagWriter(staging / 'model_output', storage=storage) as writer:
-            result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
-        bar.total = max(result.bag_duration, 1e-9)
-        bar.finish(result.bag_duration)
-        if csv:
-            write_csv(result.table, staging / 'model_output.csv', COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()))
-        if plots and len(result.table['t']):
-            from walker_dynamics.tools.plots import plot_all
-            plot_all(result.table, settings.params, staging, period=settings.runner.period)
-        result.outputs = ('model_output/ (bag)', *['model_output.csv'] * csv,
-                          *['*.png'] * (plots and len(result.table['t']) > 0), 'summary.txt')
-        text = summary_text(result, str(reader.path if isinstance(bag, BagReader) else bag), out)
-        (staging / 'summary.txt').write_text(text + '\n', encoding='utf-8')
-        commit_outputs(staging, out)
+    with opened as reader:
+        if settings.observer.enabled:       # before any work: a bag without the topic is bad input
+            check_odometry_topic(reader, settings.odom_topic)
+        with staging_dir(out) as staging:
+            with BagWriter(staging / 'model_output', storage=storage) as writer:
+                result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
+            bar.total = max(result.bag_duration, 1e-9)
+            bar.finish(result.bag_duration)
+            if csv:
+                write_csv(result.table, staging / 'model_output.csv', csv_columns(result.table, horizon))
+            if plots and len(result.table['t']):
+                from walker_dynamics.tools.plots import plot_all
+                plot_all(result.table, settings.params, staging, period=settings.runner.period)
+            result.outputs = ('model_output/ (bag)', *['model_output.csv'] * csv,
+                              *['*.png'] * (plots and len(result.table['t']) > 0), 'summary.txt')
+            text = summary_text(result, str(reader.path if isinstance(bag, BagReader) else bag), out)
+            (staging / 'summary.txt').write_text(text + '\n', encoding='utf-8')
+            commit_outputs(staging, out)
     return result

@@ -30,6 +30,8 @@ POSE_TOLERANCE = 0.01
 YAW_TOLERANCE = 0.01
 """rad: an end heading that turned more than this is a change."""
 EVENTS = ('rear_slides', 'caster_slides', 'lift_offs')
+ESTIMATE_FIELDS = ('est_mu', 'est_mu_sd', 'est_m1', 'est_m1_sd')
+"""The columns of the observer's final estimates (the CSV columns of the same names, their last row)."""
 """Event counts whose change (vs ``--compare``) is a change."""
 
 
@@ -59,6 +61,11 @@ class Row:
     end_y: float = math.nan
     end_yaw: float = math.nan
     bag_problems: int = 0
+    est_mu: float = math.nan
+    est_mu_sd: float = math.nan
+    est_m1: float = math.nan
+    est_m1_sd: float = math.nan
+    """the observer's final estimates and their sd (``offline --adapt``; NaN: not adapted)."""
     error: str = ''
     changed: str = ''
 
@@ -92,7 +99,8 @@ def row_of(bag: str, result: OfflineResult, start_ns: int) -> Row:
         lift_offs=len(s.lift_off_times), min_n1=s.min_normal[0], min_n2=s.min_normal[1], min_n3=s.min_normal[2],
         stop_distance=float(np.max(table['stop_distance'])) if 'stop_distance' in table and len(mode) else math.nan,
         dropped_samples=sum(c.dropped for c in handles), late_samples=sum(c.out_of_order for c in handles),
-        end_x=end['x'], end_y=end['y'], end_yaw=end['yaw'], bag_problems=len(result.issues))
+        end_x=end['x'], end_y=end['y'], end_yaw=end['yaw'], bag_problems=len(result.issues),
+        **{name: float(table[name][-1]) for name in ESTIMATE_FIELDS if name in table and len(table[name])})
 
 
 def failed_row(bag: str, error: str) -> Row:
@@ -158,17 +166,22 @@ COLUMNS_MD = (('bag', 'bag', '{}'), ('start (UTC)', 'start_time', '{}'), ('s', '
               ('lift-offs', 'lift_offs', '{}'), ('min N1', 'min_n1', '{:.0f}'), ('min N2', 'min_n2', '{:.0f}'),
               ('min N3', 'min_n3', '{:.0f}'), ('stop m', 'stop_distance', '{:.2f}'),
               ('dropped', 'dropped_samples', '{}'), ('late', 'late_samples', '{}'))
+ESTIMATE_COLUMNS_MD = (('est mu', 'est_mu', '{:.4g}'), ('± mu', 'est_mu_sd', '{:.2g}'), ('est m1 kg', 'est_m1', '{:.4g}'),
+                       ('± m1', 'est_m1_sd', '{:.2g}'))
+"""The estimates' columns, in a report one of whose bags has them (``offline --adapt``)."""
 
 
 def markdown(rows: Sequence[Row], compared: bool = False) -> str:
     """The report as a Markdown table (a terminal reads it as is), failed bags with their error."""
-    head = [title for title, _, _ in COLUMNS_MD] + (['what changed'] if compared else [])
+    estimated = any(not math.isnan(getattr(row, name)) for row in rows for name in ESTIMATE_FIELDS)
+    columns = COLUMNS_MD + (ESTIMATE_COLUMNS_MD if estimated else ())
+    head = [title for title, _, _ in columns] + (['what changed'] if compared else [])
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for row in rows:
         if row.failed:
-            cells = [row.bag, '**failed**: ' + row.error.replace('|', '\\|')] + [''] * (len(COLUMNS_MD) - 2)
+            cells = [row.bag, '**failed**: ' + row.error.replace('|', '\\|')] + [''] * (len(columns) - 2)
         else:
-            cells = [_cell(fmt, getattr(row, name)) for _, name, fmt in COLUMNS_MD]
+            cells = [_cell(fmt, getattr(row, name)) for _, name, fmt in columns]
         lines.append('| ' + ' | '.join(cells + ([row.changed] if compared else [])) + ' |')
     failed = sum(row.failed for row in rows)
     changed = sum(bool(row.changed) for row in rows)

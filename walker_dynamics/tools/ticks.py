@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from walker_dynamics.engine.layout import INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS
+from walker_dynamics.engine.layout import (
+    ADAPTED_NAMES, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, OBSERVED_COUNTS, OBSERVED_ESTIMATES)
 from walker_dynamics.model.layout import Q, THETA_W, X_W, Y_W
 from walker_dynamics.engine.loop import LoopResult, tick_values_of
 from walker_dynamics.model.frames import TICK_VALUES
@@ -27,7 +28,14 @@ COLUMNS = (
 stamp; metres, radians, m/s, rad/s, newtons, N·m."""
 
 
-INTEGER_COLUMNS = ('stamp_ns', 'slip_mode', 'stale_left', 'stale_right')
+OBSERVER_COUNT_COLUMNS = ('obs_received', 'obs_applied', 'obs_late', 'obs_gated', 'obs_non_finite', 'obs_resyncs',
+                          'obs_overflow')
+"""The observer's counts (cumulative), in the order of ``engine.layout.OBS_RECEIVED`` …"""
+OBSERVER_COLUMNS_ALL = (*OBSERVER_COUNT_COLUMNS, *(f'est_{name}{part}' for name in ADAPTED_NAMES for part in ('', '_sd')))
+"""Every column a run with the observer may add: its counts, then est_<name> and est_<name>_sd of each adapted
+parameter (the estimate the next period steps with, and its sd)."""
+
+INTEGER_COLUMNS = ('stamp_ns', 'slip_mode', 'stale_left', 'stale_right', *OBSERVER_COUNT_COLUMNS)
 """Columns held as int64 and written as integers (ns, the slip-mode byte, 0/1 flags)."""
 
 
@@ -72,6 +80,18 @@ class Ticks:
         table['stale_left'] = loop.info[rows, INFO_STALE_LEFT].astype(np.int64)
         table['stale_right'] = loop.info[rows, INFO_STALE_RIGHT].astype(np.int64)
         return {name: np.asarray(table[name], dtype=column_dtype(name)) for name in COLUMNS}
+
+
+    def observer_table(self, adapt: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """The observer's columns (OBSERVER_COUNT_COLUMNS, est_<name>, est_<name>_sd of ``adapt``), one row per
+        published tick."""
+        observed = self.loop.observed[self.published]
+        table = {name: observed[:, OBSERVED_COUNTS + i].astype(np.int64) for i, name in enumerate(OBSERVER_COUNT_COLUMNS)}
+        for j, name in enumerate(ADAPTED_NAMES):
+            if name in adapt:
+                table[f'est_{name}'] = observed[:, OBSERVED_ESTIMATES + 2 * j].copy()
+                table[f'est_{name}_sd'] = observed[:, OBSERVED_ESTIMATES + 2 * j + 1].copy()
+        return table
 
 
 def column_dtype(name: str) -> type:
