@@ -76,7 +76,7 @@ class ObserverConfig:
     enabled: bool = False
     gate: float = CHI2_5_999
     resync_after: int = 10
-    process_noise: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 0.05, 0.05, 1e-4, 0.05)
+    process_noise: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 0.01, 0.05, 1e-5, 0.05)
     initial_sd: tuple[float, ...] = (1.0, 1.0, 0.5, 0.5, 0.5, 0.05, 2.0)
     adapt: tuple[str, ...] = ()
     min_speed: float = 0.05

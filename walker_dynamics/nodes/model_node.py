@@ -4,7 +4,10 @@ A managed (lifecycle) node: configure checks the parameters and builds the model
 the ticks at the initial pose. Subscribes to the two handle wrenches (sensor-data QoS), runs the
 model at a fixed ``rate_hz`` on the node clock (sim time works), publishes odometry, caster joint,
 normal and constraint forces and the slip mode (reliable, keep last), /diagnostics at about 1 Hz
-and offers ``~/reset``. Live parameters (model.*, input limits, timeout, covariances, ...) are
+and offers ``~/reset``. With ``observer.odom_topic`` it subscribes to measured nav_msgs/Odometry and
+corrects its state to it (walker_dynamics.engine.observer); with ``observer.adapt`` the estimates become
+its model.* parameter values (through the same checks as ``ros2 param set``) and ``~/save_estimate``
+writes them as a parameters overlay. Live parameters (model.*, input limits, timeout, covariances, ...) are
 applied from the next tick on; the others are read-only. Every ``horizon_period`` a look-ahead
 (walker_dynamics.engine.lookahead, on a worker thread) adds the predicted and stop paths, its summary
 and markers. All behaviour lives in walker_dynamics.engine, walker_dynamics.nodes.messages and
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 from typing import Any, Callable
 
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
@@ -38,12 +42,13 @@ from walker_dynamics.engine.lookahead import BackgroundPredictor, next_predictio
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, NonFiniteOutputError, TickEncoder, tick_outputs, wrench_sample)
+    DiagnosticsWindow, NonFiniteOutputError, TickEncoder, measurement, tick_outputs, wrench_sample)
+from walker_dynamics.engine.observer import adapted_constants
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
 from walker_dynamics.nodes.model_parameters import (
-    DEFAULT_PARAMS_FILE, MODEL_PREFIX, NODE_NAME, PARAMETERS, NodeSettings, check_value, settings_from,
-    shipped_defaults, shipped_parameters)
+    DEFAULT_PARAMS_FILE, MODEL_PREFIX, NODE_NAME, PARAMETERS, NodeSettings, check_value, estimate_overlay,
+    settings_from, shipped_defaults, shipped_parameters)
 from walker_dynamics.parameters import ParameterError
 from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node
 
@@ -86,7 +91,7 @@ class ModelNode(ManagedNode):
         self._settings = settings
         self._predictor = BackgroundPredictor(settings.horizon) if settings.horizon.enabled else None
         with announced(NODE_NAME, self.get_logger().info):  # compile (or load) every kernel now, not on a tick
-            self._runner = ModelRunner(WalkerModel(settings.params), settings.runner)
+            self._runner = ModelRunner(WalkerModel(settings.params), settings.runner, settings.observer)
             if self._predictor is not None:   # and what its messages call (markers, paths) from Python
                 packed = self._runner.state.packed     # read-only, as _predict passes it
                 LookaheadEncoder(settings.output.odom_frame_id).encode(
@@ -111,6 +116,8 @@ class ModelNode(ManagedNode):
                 (MarkerArray, MARKERS_TOPIC))] if self._predictor is not None else []
         self._forget_prediction()
         self._reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        self._save_service = (self.create_service(Trigger, '~/save_estimate', self._on_save_estimate)
+                              if settings.observer.adapt else None)
         return super().on_configure(state)
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
@@ -126,6 +133,9 @@ class ModelNode(ManagedNode):
                                        input_qos, raw=True) for handle in HANDLES),
             self.create_timer(settings.runner.period, self._on_tick),
             self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
+        if settings.odom_topic:
+            self._active_entities.append(self.create_subscription(Odometry, settings.odom_topic, self._on_odometry,
+                                                                  input_qos))
         self._held_back = False
         if self._predictor is not None:   # the ticks held back for a look-ahead go on when it is done (wall time)
             self._active_entities.append(self.create_timer(settings.runner.period, self._on_held_back,
@@ -133,7 +143,9 @@ class ModelNode(ManagedNode):
         self.get_logger().info(
             f'running at {settings.runner.rate_hz:g} Hz × {settings.runner.substeps} substeps '
             f'(dt {1e3 * settings.runner.dt:.3g} ms), input_timeout {settings.runner.input_timeout:g} s, '
-            f'input_delay {settings.runner.input_delay:g} s')
+            f'input_delay {settings.runner.input_delay:g} s'
+            + (f', observer on {settings.odom_topic}' if settings.odom_topic else '')
+            + (f' adapting {", ".join(settings.observer.adapt)}' if settings.observer.adapt else ''))
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
@@ -169,6 +181,8 @@ class ModelNode(ManagedNode):
         for publisher in (*self._publishers_of_tick, *self._publishers_of_horizon, self._diagnostics_pub):
             self.destroy_lifecycle_publisher(publisher)
         self.destroy_service(self._reset_service)
+        if self._save_service is not None:
+            self.destroy_service(self._save_service)
         self._settings = None
 
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -228,6 +242,10 @@ class ModelNode(ManagedNode):
             sample = wrench_sample(data)
             self._runner.on_wrench(handle, sample.stamp, sample.wrench)
         return on_wrench
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        stamp, values = measurement(msg)
+        self._runner.on_odometry(stamp, values)
 
     def _on_tick(self) -> None:
         """Publish every period due, each its own tick with its own stamp. With input_delay > 0 and the
@@ -293,7 +311,9 @@ class ModelNode(ManagedNode):
         left, right = result.used
         packed = result.state.packed.copy()
         packed.flags.writeable = False    # one type for every kernel called on it (compiled at configure)
-        self._predictor.submit(self._runner.model.constants, packed, left, right, result.stamp)
+        constants = (adapted_constants(self._runner.model.constants, result.estimates) if result.estimates
+                     else self._runner.model.constants)     # the parameters as estimated at this tick
+        self._predictor.submit(constants, packed, left, right, result.stamp)
         self._predicted_from = (packed, (*left, *right), self._settings.params, result.stamp)
 
     def _publish_prediction(self) -> None:
@@ -335,10 +355,41 @@ class ModelNode(ManagedNode):
         self._failed_steps = failed
 
     def _on_diagnostics(self) -> None:
+        self._publish_estimates()
         array = self._diagnostics.build(self._now(), {'parameter_changes': str(self.parameter_changes),
                                                       'last_parameter_change': self.last_parameter_change})
         if array is not None:
             self._diagnostics_pub.publish(array)
+
+    def _publish_estimates(self) -> None:
+        """Make each estimate that moved by more than a tenth of its sd the node's model.<name> value, through
+        the checks of a ``ros2 param set`` (the runner then steps with exactly the value it already has)."""
+        changed = [Parameter(MODEL_PREFIX + name, value=estimate)
+                   for name, (estimate, sd) in self._runner.estimates.items()
+                   if abs(estimate - self._values[MODEL_PREFIX + name]) > 0.1 * sd]
+        if changed:
+            for result in self.set_parameters(changed):
+                if not result.successful:
+                    self.get_logger().warning(f'estimate not taken as a parameter: {result.reason}',
+                                              throttle_duration_sec=10.0)
+
+    def _on_save_estimate(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Write the estimates now as a parameters overlay to observer.estimate_file (whole or not at all)."""
+        estimates = {name: value for name, (value, _) in self._runner.estimates.items()}
+        path = Path(self._settings.estimate_file).expanduser()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            staging = path.with_name(f'.{path.name}.partial')
+            staging.write_text(estimate_overlay(estimates), encoding='utf-8')
+            staging.replace(path)
+        except OSError as error:
+            response.success, response.message = False, f'cannot write {path}: {error}'
+            self.get_logger().error(response.message)
+            return response
+        shown = ', '.join(f'{name} = {value!r}' for name, value in estimates.items())
+        response.success, response.message = True, f'wrote {path.resolve()}: {shown}'
+        self.get_logger().info(response.message)
+        return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._runner.reset()

@@ -1,0 +1,210 @@
+"""The observer (engine.observer) on walks the estimator did not see, made here with the model itself and noisy
+odometry (observer_bags): a floor whose rolling resistance doubles mid-walk is learnt and held; without
+excitation the estimates do not drift; dropped, late and glitched odometry is counted and harms nothing; the
+live runner and the whole-bag loop are one implementation; offline --observer/--adapt on a bag."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from observer_bags import (
+    ODOMETRY_TOPIC, START_S, WALKER_10_6, generate, held, params_of, walking, write_walk_bag)
+from walker_dynamics.engine import HANDLES, ModelRunner
+from walker_dynamics.engine.layout import (
+    INFO_STAMP, OBS_APPLIED, OBS_GATED, OBS_LATE, OBS_RECEIVED, OBSERVED_COUNTS, OBSERVED_ESTIMATES)
+from walker_dynamics.engine.loop import run_loop, tick_values_of
+from walker_dynamics.engine.observer import ObserverConfig
+from walker_dynamics.model import WalkerModel
+from walker_dynamics.tools.offline import main as offline_main
+from walker_dynamics.tools.offline_run import load_settings
+from walker_dynamics.tools.table_csv import read_csv
+
+from ros_fixtures import REPO
+
+CONFIG = REPO / 'config' / 'walker.yaml'
+ADAPTING = ObserverConfig(enabled=True, adapt=('mu', 'm1'))
+
+
+@pytest.fixture(scope='module')
+def settings():
+    return load_settings([CONFIG])
+
+
+@pytest.fixture(scope='module')
+def params(settings):
+    return params_of(settings.params, **WALKER_10_6)
+
+
+@pytest.fixture(scope='module')
+def floor_change(settings, params):
+    """60 s of walking; the floor's mu doubles at 30 s (the user pushes harder from then on)."""
+    return generate(walking(60.0, harder_from=30.0, harder=1.7), params, settings.runner,
+                    changes={'mu': 2.0 * params.mu}, change_at=30.0, seed=11)
+
+
+def observe(walk, params, settings, config=ADAPTING, odometry=None):
+    loop = run_loop(WalkerModel(params), settings.runner, *walk.samples, config,
+                    walk.odometry if odometry is None else odometry)
+    return loop, loop.info[:, INFO_STAMP] - START_S
+
+
+def estimate(loop, j=0):
+    return loop.observed[:, OBSERVED_ESTIMATES + 2 * j], loop.observed[:, OBSERVED_ESTIMATES + 2 * j + 1]
+
+
+def position_error(loop, walk) -> np.ndarray:
+    """m, the corrected base_link position against the true one at each tick's stamp."""
+    values = tick_values_of(loop.states)
+    rows = np.searchsorted(walk.truth_t, loop.info[:, INFO_STAMP] - 1e-9)
+    keep = rows < len(walk.truth_t)
+    return np.hypot(values[keep, 0] - walk.truth[rows[keep], 0], values[keep, 1] - walk.truth[rows[keep], 1])
+
+
+def test_the_estimate_follows_a_floor_whose_mu_doubles_within_10_s_and_holds_it(floor_change, params, settings):
+    loop, t = observe(floor_change, params, settings)
+    mu, sd = estimate(loop)
+    before = (t > 20.0) & (t < 30.0)
+    after = t > 40.0
+    assert np.all(np.abs(mu[before] - params.mu) < 0.15 * params.mu), mu[before].min()
+    assert np.all(np.abs(mu[after] - 2.0 * params.mu) < 0.15 * 2.0 * params.mu), (mu[after].min(), mu[after].max())
+    assert np.all(sd > 0.0)
+    # the state stays on the walker the whole walk (open loop it ends metres away)
+    assert np.max(position_error(loop, floor_change)) < 0.03
+    counts = loop.observed[-1, OBSERVED_COUNTS:]
+    assert counts[OBS_APPLIED] == counts[OBS_RECEIVED] == len(floor_change.odometry[0])
+    open_loop = run_loop(WalkerModel(params), settings.runner, *floor_change.samples)
+    assert np.max(position_error(open_loop, floor_change)) > 1.0
+
+
+@pytest.mark.parametrize('scenario, moving', [
+    (held(20.0, [0, 0, -10, 0, 0, 0], [0, 0, -10, 0, 0, 0]), False),            # standing, hands resting
+    (held(20.0, [0, 2.3, -20, 0, 0, 0], [0, 2.3, -20, 0, 0, 0]), True)])       # pushing straight, nearly steady
+def test_without_excitation_the_estimates_do_not_drift_beyond_their_sd(scenario, moving, params, settings):
+    """Standing, nothing is adapted: both estimates are held exactly. Pushing straight (speed creeping up,
+    no acceleration to speak of), mu is observed: once the filter has settled (5 s) it moves less than its
+    own sd and stays within 2 sd of the truth; m1 stays within its sd."""
+    walk = generate(scenario, params, settings.runner, seed=4)
+    loop, t = observe(walk, params, settings)
+    speed = np.abs(walk.truth[:, 3])
+    assert (speed.max() > 0.1) == moving
+    settled = t >= 5.0
+    at = int(np.argmax(settled))
+    for j, true in enumerate((params.mu, params.m1)):
+        value, sd = estimate(loop, j)
+        if not moving:
+            assert np.all(value == true) and np.all(sd == sd[0])
+        drift = np.abs(value[settled] - value[at])
+        assert np.all(drift <= sd[at]), (j, drift.max(), sd[at])
+        assert np.all(np.abs(value[settled] - true) <= 2.0 * sd[settled]), j
+
+
+def test_dropped_and_late_odometry_is_counted_and_the_estimate_still_converges(floor_change, params, settings):
+    receive_ns, stamps, values = floor_change.odometry
+    rng = np.random.default_rng(2)
+    kept = rng.random(len(stamps)) > 0.3                       # 30 % dropped
+    late = kept & (rng.random(len(stamps)) < 0.05)             # 5 % arrive 0.3 s late (beyond max_age 0.1 s)
+    receive_ns = receive_ns + np.where(late, 300_000_000, 0)
+    order = np.argsort(receive_ns[kept], kind='stable')
+    odometry = (receive_ns[kept][order], stamps[kept][order], values[kept][order])
+    loop, t = observe(floor_change, params, settings, odometry=odometry)
+    counts = loop.observed[-1, OBSERVED_COUNTS:]
+    assert counts[OBS_RECEIVED] == np.count_nonzero(kept)
+    assert counts[OBS_LATE] == np.count_nonzero(late)            # each of them older than the newest applied
+    assert counts[OBS_APPLIED] == np.count_nonzero(kept & ~late)
+    mu, _ = estimate(loop)
+    assert np.all(np.abs(mu[t > 40.0] - 2.0 * params.mu) < 0.15 * 2.0 * params.mu)
+    assert np.max(position_error(loop, floor_change)) < 0.05
+
+
+def test_a_one_metre_glitch_is_gated_counted_and_leaves_the_state_unharmed(floor_change, params, settings):
+    receive_ns, stamps, values = floor_change.odometry
+    glitch = int(np.searchsorted(stamps, START_S + 20.0))
+    glitched = values.copy()
+    glitched[glitch, 0] += 1.0                                  # mocap: 1 m off in x, once
+    loop, _ = observe(floor_change, params, settings, odometry=(receive_ns, stamps, glitched))
+    counts = loop.observed[-1, OBSERVED_COUNTS:]
+    assert counts[OBS_GATED] == 1 and counts[OBS_APPLIED] == len(stamps) - 1
+    # a gated measurement changes nothing: the run is the run without that message, bit for bit
+    keep = np.arange(len(stamps)) != glitch
+    without, _ = observe(floor_change, params, settings, odometry=(receive_ns[keep], stamps[keep], values[keep]))
+    assert np.array_equal(loop.states, without.states)
+    assert np.array_equal(loop.observed[:, :OBSERVED_COUNTS], without.observed[:, :OBSERVED_COUNTS])
+
+
+def test_the_live_runner_gives_the_loops_ticks_bit_for_bit(settings, params):
+    """model_node's path (ModelRunner: a sample, a measurement, a tick per call) and offline's (run_loop: the
+    whole walk in one compiled call) are one implementation of the observer's rules."""
+    walk = generate(walking(12.0, harder_from=6.0, harder=1.7), params, settings.runner,
+                    changes={'mu': 2.0 * params.mu}, change_at=6.0, seed=8)
+    loop, _ = observe(walk, params, settings)
+    runner = ModelRunner(WalkerModel(params), settings.runner, ADAPTING)
+    times_ns, handles, stamps, wrenches = walk.samples
+    odom_ns, odom_stamps, odom_values = walk.odometry
+    period_ns = int(round(1e9 / settings.runner.rate_hz))
+    events = sorted([(int(t), 0, k) for k, t in enumerate(times_ns)] + [(int(t), 1, k) for k, t in enumerate(odom_ns)])
+    states, observed, clock = [], [], events[0][0]
+    results = runner.tick(clock * 1e-9)
+    fire = (clock // period_ns + 1) * period_ns
+    for time_ns, kind, k in events:
+        if kind == 0:
+            runner.on_wrench(HANDLES[handles[k]], stamps[k], wrenches[k])
+        else:
+            runner.on_odometry(odom_stamps[k], odom_values[k])
+        clock = max(clock, time_ns)
+        if clock >= fire:
+            results = runner.tick(clock * 1e-9)
+            fire = (clock // period_ns + 1) * period_ns
+            for result in results:
+                if result.steps:
+                    states.append(result.state.packed.copy())
+                    observed.append([value for pair in result.estimates.values() for value in pair])
+    stepped = loop.info[:, 1] > 0
+    assert np.array_equal(np.array(states), loop.states[stepped])
+    assert np.array_equal(np.array(observed), loop.observed[stepped, :4])
+    assert runner.observer_counters.applied == len(odom_ns)
+
+
+@pytest.fixture(scope='module')
+def walk_bag(tmp_path_factory, settings, params):
+    walk = generate(walking(12.0, harder_from=6.0, harder=1.7), params, settings.runner,
+                    changes={'mu': 2.0 * params.mu}, change_at=6.0, seed=9)
+    path = tmp_path_factory.mktemp('observer') / 'walk'
+    write_walk_bag(path, walk)
+    overlay = path.parent / 'walker_10_6.yaml'
+    overlay.write_text(f'model_node:\n  ros__parameters:\n    model:\n      m1: {params.m1!r}\n', encoding='utf-8')
+    return path, overlay
+
+
+def test_offline_observer_writes_the_corrected_state_and_the_estimates(walk_bag, tmp_path, capsys, settings, params):
+    bag, overlay = walk_bag
+    code = offline_main([str(bag), '--out', str(tmp_path / 'run'), '--params', str(CONFIG), str(overlay),
+                         '--observer', ODOMETRY_TOPIC, '--adapt', 'mu,m1', '--csv', '--no-plots', '--quiet'])
+    assert code == 0
+    table = read_csv(tmp_path / 'run' / 'model_output.csv')
+    assert table['est_mu'][-1] == pytest.approx(2.0 * params.mu, rel=0.15)
+    assert np.all(table['est_mu_sd'] > 0.0) and np.all(table['est_m1'] > 0.0)
+    assert table['obs_applied'][-1] > 500 and table['obs_gated'][-1] == 0
+    summary = capsys.readouterr().out
+    assert 'estimate        mu = ' in summary and f'{ODOMETRY_TOPIC}: ' in summary
+    plain = offline_main([str(bag), '--out', str(tmp_path / 'plain'), '--params', str(CONFIG), str(overlay),
+                          '--csv', '--no-plots', '--quiet'])
+    assert plain == 0
+    open_loop = read_csv(tmp_path / 'plain' / 'model_output.csv')
+    assert 'est_mu' not in open_loop
+    assert not np.array_equal(open_loop['x'], table['x'])
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--observer', '/no/such/topic'], 'no odometry topic /no/such/topic'),
+    (['--observer', '/walker/left_handle/wrench'], 'not nav_msgs/msg/Odometry'),
+    (['--adapt', 'mu'], '--adapt needs --observer'),
+    (['--observer', ODOMETRY_TOPIC, '--adapt', 'mu,k'], "'k' cannot be adapted")])
+def test_bad_observer_input_is_one_line_and_exit_2_before_any_output(walk_bag, tmp_path, capsys, args, message):
+    bag, _ = walk_bag
+    code = offline_main([str(bag), '--out', str(tmp_path / 'run'), '--no-plots', '--quiet', *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / 'run').exists() or not any((tmp_path / 'run').iterdir())
