@@ -20,9 +20,12 @@ from std_msgs.msg import UInt8
 
 from walker_dynamics.bags.bulk import header_stamp_ns
 from walker_dynamics.bags.cdr import WrenchDecoder, typestore_layouts
+from walker_dynamics.bags.cdr_layout import message_layout
+from walker_dynamics.nodes.message_definitions import rclpy_definitions
 from std_msgs.msg import Header
 from walker_dynamics.nodes.messages import (
-    CASTER_JOINT_NAME, WRENCH_DECODER, OutputConfig, TickEncoder, message_sample, tick_outputs, wrench_sample)
+    CASTER_JOINT_NAME, ODOMETRY_DECODER, WRENCH_DECODER, OutputConfig, TickEncoder, measurement, message_sample,
+    odometry_measurement, tick_outputs, wrench_sample)
 
 from test_engine import make_runner
 
@@ -141,6 +144,70 @@ def test_trailing_bytes_are_ignored_as_rclpy_ignores_them():
     data = serialize_message(msg) + b'\x01\x02\x03'
     assert unpack_wrench_stamped(data) is not None
     assert_same_sample(wrench_sample(data), message_sample(deserialize_message(data, WrenchStamped)))
+
+
+def random_odometry(rng: random.Random) -> Odometry:
+    msg = Odometry()
+    msg.header.stamp.sec = rng.randint(-2**31, 2**31 - 1)
+    msg.header.stamp.nanosec = rng.randint(0, 2**32 - 1)
+    msg.header.frame_id = ''.join(rng.choice(ALPHABET) for _ in range(rng.randint(0, 12)))
+    msg.child_frame_id = ''.join(rng.choice(ALPHABET) for _ in range(rng.randint(0, 12)))
+    number = lambda: rng.choice(SPECIAL) if rng.random() < 0.1 else rng.uniform(-50.0, 50.0)  # noqa: E731
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = (number() for _ in range(7))
+    v, w = msg.twist.twist.linear, msg.twist.twist.angular
+    v.x, v.y, v.z, w.x, w.y, w.z = (number() for _ in range(6))
+    msg.pose.covariance = [number() for _ in range(36)]
+    msg.twist.covariance = [number() for _ in range(36)]
+    return msg
+
+
+def odometry_big_endian(data: bytes, msg: Odometry) -> bytes:
+    """The same Odometry in big-endian CDR: every number's bytes reversed, the layout unchanged."""
+    shape = {'header.frame_id': len(msg.header.frame_id.encode()), 'child_frame_id': len(msg.child_frame_id.encode())}
+    layout = message_layout(rclpy_definitions, 'nav_msgs/msg/Odometry', shape)
+    fields = list(struct.unpack_from(layout.format('<'), data))
+    for name in ('header.frame_id', 'child_frame_id'):
+        at = layout.names.index(name)
+        fields[at] = fields[at][3::-1] + fields[at][4:]      # its uint32 length, big-endian
+    out = bytearray(struct.pack(layout.format('>'), *fields))
+    out[0:2] = b'\x00\x00'
+    return bytes(out)
+
+
+def same_measurement(a, b) -> bool:
+    return struct.pack('<d', a[0]) == struct.pack('<d', b[0]) and a[1].tobytes() == b[1].tobytes()
+
+
+def test_random_odometry_reads_exactly_as_rclpy_deserializes_it_in_both_byte_orders():
+    """The observer's measurement from the bytes (model_node and offline) is the one of rclpy's message, bit
+    for bit (NaN, infinities, -0.0 included), whatever the lengths of the two frame ids."""
+    rng = random.Random(20261224)
+    for _ in range(1000):
+        msg = random_odometry(rng)
+        little = serialize_message(msg)
+        for data in (little, odometry_big_endian(little, msg)):
+            assert ODOMETRY_DECODER.decode(data) is not None        # everything rclpy writes takes the fast path
+            assert same_measurement(odometry_measurement(data), measurement(deserialize_message(data, Odometry)))
+
+
+def test_odometry_off_the_plain_layout_goes_to_rclpy_and_gives_its_value_or_its_error():
+    msg = random_odometry(random.Random(3))
+    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+    data = serialize_message(msg)
+    child = 16 + 8                              # 'odom' + NUL is 5 bytes, padded to 8
+    broken = [data[:1] + b'\x03' + data[2:], data[:16] + b'\x00' + data[17:], data[:child + 4] + b'\xff' + data[child + 5:],
+              data[:child] + struct.pack('<I', 0) + data[child + 4:], data[:child] + struct.pack('<I', 2**31) + data[child + 4:],
+              *(data[:cut] for cut in range(0, len(data), 37))]
+    for variant in broken:
+        assert ODOMETRY_DECODER.decode(variant) is None
+        try:
+            reference = measurement(deserialize_message(variant, Odometry))
+        except Exception as error:  # rclpy raises RMWError (or RuntimeError) for bad bytes
+            with pytest.raises(type(error)):
+                odometry_measurement(variant)
+        else:
+            assert same_measurement(odometry_measurement(variant), reference)
 
 
 @pytest.mark.parametrize('odom, base', [('odom', 'base_link'), ('o', 'b'), ('odöm_frame', 'walker/base_link_xyz')])

@@ -14,10 +14,12 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Header
 
-from walker_dynamics.bags.cdr import WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds
+from walker_dynamics.bags.cdr import (
+    OdometryDecoder, OdometryFields, WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds)
 from walker_dynamics.bags.cdr_layout import Definitions, message_layout
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.engine.layout import MEASUREMENT_POSE_COV, MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV
@@ -41,6 +43,8 @@ STAMP = ('header.stamp.sec', 'header.stamp.nanosec')
 """The leaves of a std_msgs/Header's stamp, as a message's first field (cdr_layout names)."""
 WRENCH_DECODER = WrenchDecoder(rclpy_definitions)
 """The fast decoder of WrenchStamped, laid out by rclpy's own class (refuses at import if it changed)."""
+ODOMETRY_DECODER = OdometryDecoder(rclpy_definitions)
+"""The same for nav_msgs/Odometry (the observer's measurements)."""
 
 
 class NonFiniteOutputError(ValueError):
@@ -85,20 +89,37 @@ ODOMETRY_AXES = (0, 1, 5)
 
 
 def measurement(msg) -> tuple[float, np.ndarray]:
-    """(header stamp s, the observer's MEASUREMENT_SIZE values) of a nav_msgs/Odometry: x, y, yaw (from the
-    quaternion), v_forward, v_left, yaw_rate, then the 3×3 x-y-yaw block of the pose covariance and the
-    vx-vy-wz block of the twist covariance (``engine.layout.MEASUREMENT_*``)."""
+    """(header stamp s, the observer's MEASUREMENT_SIZE values) of a nav_msgs/Odometry (``measurement_of``)."""
     pose, twist = msg.pose.pose, msg.twist.twist
-    o = pose.orientation
-    yaw = math.atan2(2.0 * (o.w * o.z + o.x * o.y), 1.0 - 2.0 * (o.y * o.y + o.z * o.z))
+    o, p, v, w = pose.orientation, pose.position, twist.linear, twist.angular
+    return measurement_of(OdometryFields(
+        stamp_seconds(msg.header.stamp.sec, msg.header.stamp.nanosec), (p.x, p.y, p.z), (o.x, o.y, o.z, o.w),
+        msg.pose.covariance, (v.x, v.y, v.z, w.x, w.y, w.z), msg.twist.covariance))
+
+
+def measurement_of(fields: OdometryFields) -> tuple[float, np.ndarray]:
+    """(header stamp s, the observer's MEASUREMENT_SIZE values) of an Odometry's numbers: x, y, yaw (from
+    the quaternion), v_forward, v_left, yaw_rate, then the 3×3 x-y-yaw block of the pose covariance and the
+    vx-vy-wz block of the twist covariance (``engine.layout.MEASUREMENT_*``)."""
+    qx, qy, qz, qw = fields.orientation
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     values = np.empty(MEASUREMENT_SIZE)
-    values[:6] = (pose.position.x, pose.position.y, yaw, twist.linear.x, twist.linear.y, twist.angular.z)
-    pose_cov, twist_cov = msg.pose.covariance, msg.twist.covariance
+    twist = fields.twist
+    values[:6] = (fields.position[0], fields.position[1], yaw, twist[0], twist[1], twist[5])
+    pose_cov, twist_cov = fields.pose_covariance, fields.twist_covariance
     for i, a in enumerate(ODOMETRY_AXES):
         for j, b in enumerate(ODOMETRY_AXES):
             values[MEASUREMENT_POSE_COV + 3 * i + j] = pose_cov[6 * a + b]
             values[MEASUREMENT_TWIST_COV + 3 * i + j] = twist_cov[6 * a + b]
-    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, values
+    return fields.stamp, values
+
+
+def odometry_measurement(data: bytes) -> tuple[float, np.ndarray]:
+    """The serialized bytes of a nav_msgs/Odometry as ``measurement`` gives them, equal to rclpy's decoding:
+    the plain CDR layout read directly (ODOMETRY_DECODER, a few µs), anything else through
+    ``rclpy.serialization.deserialize_message`` (raising what it raises)."""
+    fields = ODOMETRY_DECODER.decode(data)
+    return measurement(deserialize_message(data, Odometry)) if fields is None else measurement_of(fields)
 
 
 def wrench_sample(data: bytes) -> WrenchSample:

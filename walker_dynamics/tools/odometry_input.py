@@ -6,7 +6,7 @@ from nav_msgs.msg import Odometry
 
 from walker_dynamics.bags import BagReader
 from walker_dynamics.engine.layout import MEASUREMENT_SIZE
-from walker_dynamics.nodes.messages import measurement
+from walker_dynamics.nodes.messages import odometry_measurement
 
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 
@@ -27,15 +27,15 @@ def check_odometry_topic(reader: BagReader, topic: str) -> None:
 
 def odometry_measurements(reader: BagReader, topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The messages of ``topic`` in bag order as ``engine.loop.run_loop``'s odometry: receive time (ns),
-    header stamp (s), MEASUREMENT_SIZE values each (``messages.measurement``, as model_node reads them);
+    header stamp (s), MEASUREMENT_SIZE values each (``messages.odometry_measurement``, as model_node reads them);
     an undecodable message is reported by the reader and left out."""
     check_odometry_topic(reader, topic)
     times, stamps, rows = [], [], []
     for message in reader.messages({topic: Odometry}):
-        msg = reader.decode(message)
-        if msg is None:
+        decoded = reader.decode(message, odometry_measurement)
+        if decoded is None:
             continue
-        stamp, values = measurement(msg)
+        stamp, values = decoded
         times.append(message.time_ns)
         stamps.append(stamp)
         rows.append(values)
