@@ -42,7 +42,7 @@ from walker_dynamics.engine.lookahead import BackgroundPredictor, next_predictio
 from walker_dynamics.nodes.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
-    DiagnosticsWindow, NonFiniteOutputError, TickEncoder, measurement, tick_outputs, wrench_sample)
+    DiagnosticsWindow, NonFiniteOutputError, TickEncoder, odometry_measurement, tick_outputs, wrench_sample)
 from walker_dynamics.engine.observer import adapted_constants
 from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
 from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
@@ -135,7 +135,7 @@ class ModelNode(ManagedNode):
             self.create_timer(settings.diagnostics_period, self._on_diagnostics)]
         if settings.odom_topic:
             self._active_entities.append(self.create_subscription(Odometry, settings.odom_topic, self._on_odometry,
-                                                                  input_qos))
+                                                                  input_qos, raw=True))
         self._held_back = False
         if self._predictor is not None:   # the ticks held back for a look-ahead go on when it is done (wall time)
             self._active_entities.append(self.create_timer(settings.runner.period, self._on_held_back,
@@ -243,9 +243,8 @@ class ModelNode(ManagedNode):
             self._runner.on_wrench(handle, sample.stamp, sample.wrench)
         return on_wrench
 
-    def _on_odometry(self, msg: Odometry) -> None:
-        stamp, values = measurement(msg)
-        self._runner.on_odometry(stamp, values)
+    def _on_odometry(self, data: bytes) -> None:
+        self._runner.on_odometry(*odometry_measurement(data))
 
     def _on_tick(self) -> None:
         """Publish every period due, each its own tick with its own stamp. With input_delay > 0 and the
@@ -362,16 +361,18 @@ class ModelNode(ManagedNode):
             self._diagnostics_pub.publish(array)
 
     def _publish_estimates(self) -> None:
-        """Make each estimate that moved by more than a tenth of its sd the node's model.<name> value, through
-        the checks of a ``ros2 param set`` (the runner then steps with exactly the value it already has)."""
-        changed = [Parameter(MODEL_PREFIX + name, value=estimate)
-                   for name, (estimate, sd) in self._runner.estimates.items()
-                   if abs(estimate - self._values[MODEL_PREFIX + name]) > 0.1 * sd]
-        if changed:
-            for result in self.set_parameters(changed):
-                if not result.successful:
-                    self.get_logger().warning(f'estimate not taken as a parameter: {result.reason}',
-                                              throttle_duration_sec=10.0)
+        """Once an estimate moved by more than a tenth of its sd, make every estimate the node's model.<name>
+        value at once (``set_parameters_atomically``, the checks of a ``ros2 param set``): the runner's new
+        model then has exactly the constants it already steps with (an estimate left out would go back to
+        its older value)."""
+        estimates = self._runner.estimates
+        if any(abs(estimate - self._values[MODEL_PREFIX + name]) > 0.1 * sd
+               for name, (estimate, sd) in estimates.items()):
+            result = self.set_parameters_atomically(
+                [Parameter(MODEL_PREFIX + name, value=estimate) for name, (estimate, _) in estimates.items()])
+            if not result.successful:
+                self.get_logger().warning(f'estimates not taken as parameters: {result.reason}',
+                                          throttle_duration_sec=10.0)
 
     def _on_save_estimate(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """Write the estimates now as a parameters overlay to observer.estimate_file (whole or not at all)."""

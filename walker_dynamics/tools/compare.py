@@ -3,7 +3,8 @@
 The regression check of docs/bags.md: ``model_node`` (a child process, ``use_sim_time``) gets the bag's
 wrenches from ``replay`` (a child process too); its outputs are recorded here and compared with a
 reference: ``offline`` on the same bag with the same parameters (default), or a stored bag of
-model_node's topics (``--reference``: an earlier ``offline`` output bag or a ``--record``). Both sides
+model_node's topics (``--reference``: an earlier ``offline`` output bag or a ``--record``); with the
+observer on (``observer.odom_topic``) the bag's odometry is replayed too and offline runs ``--observer``. Both sides
 run with the same parameters files plus an overlay of ``input_delay`` (by default the bag's largest
 receive − stamp latency plus one and a half periods and ``--margin`` for the node's scheduling, in
 whole periods: every sample reaches the node in time), ``max_catchup_ticks`` and the queue depths
@@ -117,10 +118,12 @@ class Recorder:
             self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
 
     def counts(self) -> str:
-        """Samples received, dropped and late per handle and the dynamics' skipped periods, from the
-        latest /diagnostics."""
-        handles = [f'{name.split(": ")[-1].split()[0]} {v.get("received")} received, {v.get("dropped")} dropped, '
-                   f'{v.get("late")} late' for name, v in sorted(self.diagnostics.items()) if 'late' in v]
+        """Samples received, dropped and late per handle (measurements received, applied, late and gated by the
+        observer) and the dynamics' skipped periods, from the latest /diagnostics."""
+        handles = [f'{name.split(": ")[-1].split()[0]} {v.get("received")} received, '
+                   + (f'{v.get("applied")} applied, {v.get("late")} late, {v.get("gated")} gated' if 'applied' in v
+                      else f'{v.get("dropped")} dropped, {v.get("late")} late')
+                   for name, v in sorted(self.diagnostics.items()) if 'late' in v]
         dynamics = next((v for n, v in self.diagnostics.items() if n.endswith('dynamics')), {})
         return (f'{"; ".join(handles) or "no /diagnostics"}; skipped periods {dynamics.get("skipped_periods", "?")}, '
                 f'overruns {dynamics.get("overruns", "?")}')
@@ -139,13 +142,13 @@ def spin_until(node, predicate, timeout: float) -> bool:
 
 
 def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: float, logs: Path,
-                last_stamp: int) -> Recorder:
-    """Start model_node and replay (children), record the outputs until replay is done, the node
-    published the tick stamped ``last_stamp`` (ns; or went silent for SILENCE_S) and then nothing for QUIET_S."""
+                last_stamp: int, inputs: Sequence[str]) -> Recorder:
+    """Start model_node and replay (children; the bag's topics ``inputs``), record the outputs until replay is
+    done, the node published the tick stamped ``last_stamp`` (ns; or went silent for SILENCE_S) and then
+    nothing for QUIET_S."""
     import rclpy
     from rclpy.node import Node
 
-    from walker_dynamics.nodes.messages import WRENCH_TOPICS
     from walker_dynamics.tools.offline_run import params_file_args
 
     rclpy.init(args=['compare'])
@@ -155,12 +158,12 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
         recorder = Recorder(node, topics)
         children.append(_start([sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
                                 *params_file_args(files), '-p', 'use_sim_time:=true'], logs / 'model_node.log'))
-        active = lambda: all(node.count_subscribers(topic) > 0 for topic in WRENCH_TOPICS.values())  # noqa: E731
+        active = lambda: all(node.count_subscribers(topic) > 0 for topic in inputs)  # noqa: E731
         if not spin_until(node, lambda: active() or children[0].poll() is not None, START_TIMEOUT_S) \
                 or children[0].poll() is not None:
             raise ChildFailedError(f'model_node did not start; see {logs / "model_node.log"}')
         children.append(_start([sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet',
-                                '--wait-for-subscribers', '--rate', repr(rate), '--topics', *WRENCH_TOPICS.values()],
+                                '--wait-for-subscribers', '--rate', repr(rate), '--topics', *inputs],
                                logs / 'replay.log'))
         spin_until(node, lambda: children[1].poll() is not None, math.inf)
         if children[1].returncode != 0:
@@ -244,6 +247,7 @@ def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
     """The whole command after the arguments are checked; returns the exit code."""
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
+    from walker_dynamics.nodes.messages import WRENCH_TOPICS
     from walker_dynamics.tools.offline_run import load_settings
     from walker_dynamics.tools.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
 
@@ -268,7 +272,8 @@ def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
               f'reference {"offline" if args.reference is None else args.reference}', flush=True)
         reference = reference_record(reference_bag, topics)
         expected = tick_table(reference)
-        recorder = record_live(args.bag, files, topics, args.rate, logs, max(expected, default=-1))
+        inputs = [*WRENCH_TOPICS.values(), *([settings.odom_topic] if settings.observer.enabled else [])]
+        recorder = record_live(args.bag, files, topics, args.rate, logs, max(expected, default=-1), inputs)
         if args.record:
             write_record(recorder.record, topics, Path(args.record))
         results = [('ticks', compare_tables(tick_table(recorder.record), expected, TICK_FIELDS))]
