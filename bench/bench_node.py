@@ -11,6 +11,9 @@
    with both handles at 1 kHz, and its late ticks at 1000 Hz × 2, for each executor
    (``--executor events`` and ``single``), with the real model and with a no-op model step (the
    shell's own cost: rclpy, messages, runner bookkeeping).
+4. Observer: model_node's CPU at 200 Hz × 2 with both handles at 1 kHz and wheel odometry at 50 Hz
+   (``observer.odom_topic``, ``observer.adapt`` mu,m1) against the same without the observer (the odometry
+   published all the same), alternately, ``--rounds`` times: the observer's share of today's node.
 
 Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/bench_node.py
 """
@@ -35,6 +38,9 @@ ECHO_TOPIC = '/bench/echo'
 INPUT_RATE_HZ = 1000.0
 PUSH = [0.0, 20.0, 0.0, 0.0, 0.0, 0.0]
 ZERO = [0.0] * 6
+WHEEL_ODOM_TOPIC = '/bench/wheel_odom'
+WHEEL_ODOM_RATE_HZ = 50.0
+OBSERVER_TARGET = 0.10
 
 
 def run_floor_node(mode: str, rate_hz: float) -> None:
@@ -75,7 +81,7 @@ def run_floor_node(mode: str, rate_hz: float) -> None:
 class Probe:
     """Publishes both wrenches at 1 kHz and watches an Odometry topic."""
 
-    def __init__(self, odometry_topic: str):
+    def __init__(self, odometry_topic: str, wheel_odometry: bool = False):
         import rclpy
         from geometry_msgs.msg import WrenchStamped
         from nav_msgs.msg import Odometry
@@ -93,6 +99,9 @@ class Probe:
         self.node.create_subscription(Odometry, odometry_topic, self._on_odometry,
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         self.node.create_timer(1.0 / INPUT_RATE_HZ, self._publish)
+        if wheel_odometry:    # the walker at rest at the origin, as its wheel odometry says
+            self.wheel = self.node.create_publisher(Odometry, WHEEL_ODOM_TOPIC, qos_profile_sensor_data)
+            self.node.create_timer(1.0 / WHEEL_ODOM_RATE_HZ, self._publish_wheel_odometry)
         self.reset_client = self.node.create_client(Trigger, '/model_node/reset')
         self.wrench = ZERO
         self.publishing = True
@@ -108,6 +117,16 @@ class Probe:
         stamp = self.node.get_clock().now().nanoseconds * 1e-9
         for pub in self.pubs:
             pub.publish(self._array_to_wrench(self.wrench, stamp, 'load_cell'))
+
+    def _publish_wheel_odometry(self) -> None:
+        from nav_msgs.msg import Odometry
+        msg = Odometry()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+        msg.pose.pose.orientation.w = 1.0
+        for i in (0, 7, 35):
+            msg.pose.covariance[i] = msg.twist.covariance[i] = 1e-4
+        self.wheel.publish(msg)
 
     def _on_odometry(self, msg) -> None:
         self.stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
@@ -160,13 +179,14 @@ def launch(args: list[str]) -> subprocess.Popen:
 
 
 def launch_model_node(rate_hz: float, substeps: int, executor: str = 'events', noop: bool = False,
-                      horizon_period: float | None = None) -> subprocess.Popen:
+                      horizon_period: float | None = None, extra: tuple[str, ...] = ()) -> subprocess.Popen:
     """model_node as a child on ``executor``; ``noop``: its model step returns the state unchanged;
-    ``horizon_period``: the look-ahead's (None: the YAML's, 20 Hz; 0: off)."""
+    ``horizon_period``: the look-ahead's (None: the YAML's, 20 Hz; 0: off); ``extra``: more ``-p`` arguments."""
     program = [__file__, '--noop-model-node'] if noop else ['-m', 'walker_dynamics.nodes.model_node']
     horizon = [] if horizon_period is None else ['-p', f'horizon_period:={horizon_period}']
     return launch([*program, '--executor', executor, '--ros-args', '--params-file', str(CONFIG),
-                   '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0', *horizon])
+                   '-p', f'rate_hz:={rate_hz}', '-p', f'substeps:={substeps}', '-p', 'input_timeout:=1.0', *horizon,
+                   *extra])
 
 
 def run_noop_model_node(argv: list[str]) -> int:
@@ -213,8 +233,8 @@ def cpu_figures(executor: str, noop: bool, window: float, horizon_period: float 
     return idle, loaded, 100.0 * late / max(seen, 1)
 
 
-def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = True):
-    probe = Probe(topic)
+def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = True, wheel_odometry: bool = False):
+    probe = Probe(topic, wheel_odometry)
     try:
         up = (lambda: probe.node.count_publishers(topic) > 0
               and (not needs_input or probe.pubs[0].get_subscription_count() > 0))
@@ -224,6 +244,25 @@ def with_probe(process: subprocess.Popen, topic: str, work, needs_input: bool = 
     finally:
         probe.destroy()
         processes.stop(process)
+
+
+def observer_section(args: argparse.Namespace) -> None:
+    """model_node's CPU with both handles at 1 kHz and wheel odometry at 50 Hz, observer off / on, alternately."""
+    observing = ('-p', f'observer.odom_topic:={WHEEL_ODOM_TOPIC}', '-p', 'observer.adapt:=mu,m1')
+    figures: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(args.rounds):
+        for on in (False, True):
+            process = launch_model_node(200.0, 2, 'events', horizon_period=args.horizon_period,
+                                        extra=observing if on else ())
+            figures[on].append(with_probe(process, ODOMETRY_TOPIC, lambda p: cpu_percent(
+                p, process.pid, args.cpu_window, with_input=True), wheel_odometry=True))
+    without, with_ = (float(np.median(figures[on])) for on in (False, True))
+    share = (with_ - without) / without
+    print(f'model_node CPU at 200 Hz x2, both handles at 1 kHz, wheel odometry at {WHEEL_ODOM_RATE_HZ:g} Hz '
+          f'(median of {args.rounds}, alternately): without the observer {without:.1f} % '
+          f'({", ".join(f"{v:.1f}" for v in figures[False])}), with it adapting mu, m1 {with_:.1f} % '
+          f'({", ".join(f"{v:.1f}" for v in figures[True])}): +{share:.1%} (target <= {OBSERVER_TARGET:.0%}: '
+          f'{"met" if share <= OBSERVER_TARGET else "NOT met"})')
 
 
 def percentiles(values: list[float]) -> str:
@@ -265,8 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--window', type=float, default=1.0, help='s per rate measurement')
     parser.add_argument('--rates', type=float, nargs='+', default=[200.0, 500.0, 1000.0])
     parser.add_argument('--substeps', type=int, default=2, help='substeps in the rate sweep (YAML: 2)')
-    parser.add_argument('--sections', nargs='+', choices=['latency', 'rate', 'cpu'],
-                        default=['latency', 'rate', 'cpu'], help='what to measure (default: all)')
+    parser.add_argument('--sections', nargs='+', choices=['latency', 'rate', 'cpu', 'observer'],
+                        default=['latency', 'rate', 'cpu', 'observer'], help='what to measure (default: all)')
+    parser.add_argument('--rounds', type=int, default=3, help='alternate rounds of the observer section')
     parser.add_argument('--cpu-window', type=float, default=3.0, help='s per CPU measurement')
     parser.add_argument('--horizon-period', type=float,
                         help="s, the look-ahead's period in the CPU section (default: the YAML's 0.05; 0: off)")
@@ -297,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
                     idle, loaded, late = cpu_figures(executor, noop, args.cpu_window, args.horizon_period)
                     model = 'no-op model step' if noop else 'real model      '
                     print(f'  {model} {executor:6s}: {idle:5.1f} % | {loaded:5.1f} % | {late:5.1f} % late')
+        if 'observer' in args.sections:
+            observer_section(args)
     finally:
         rclpy.try_shutdown()
     print(f'total {time.monotonic() - started:.1f} s')

@@ -189,6 +189,11 @@ def test_offline_observer_writes_the_corrected_state_and_the_estimates(walk_bag,
     assert table['obs_applied'][-1] > 500 and table['obs_gated'][-1] == 0
     summary = capsys.readouterr().out
     assert 'estimate        mu = ' in summary and f'{ODOMETRY_TOPIC}: ' in summary
+    shipped = offline_main([str(bag), '--out', str(tmp_path / 'overlay'), '--params', str(CONFIG), str(overlay),
+                            str(REPO / 'config' / 'observer.yaml'), '--csv', '--no-plots', '--quiet'])
+    assert shipped == 0        # config/observer.yaml is the same observer as --observer --adapt mu,m1
+    overlaid = read_csv(tmp_path / 'overlay' / 'model_output.csv')
+    assert all(np.array_equal(overlaid[name], table[name]) for name in table)
     plain = offline_main([str(bag), '--out', str(tmp_path / 'plain'), '--params', str(CONFIG), str(overlay),
                           '--csv', '--no-plots', '--quiet'])
     assert plain == 0
