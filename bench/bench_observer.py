@@ -127,7 +127,8 @@ def main() -> int:
         d = drift(loop, walk)
         errors = look_error(walk, *lookahead_errors(loop, model, shipped, adapt))
         print(f'{name}: state off the truth at the end {d[-1]:.3g} m (max {d.max():.3g} m); 2 s look-ahead '
-              f'end off the truth {np.median(errors):.3g} m median, {errors.max():.3g} m max ({len(errors)} predictions)')
+              f'end off the truth {np.median(errors):.3g} m median, {errors.max():.3g} m max '
+              f'({len(errors)} predictions)')
 
     t = observed.info[:, INFO_STAMP] - START_S
     mu = observed.observed[:, OBSERVED_ESTIMATES]

@@ -75,8 +75,8 @@ def walking(duration: float = 60.0, seed: int = 3, harder_from: float = math.inf
 
 def held(duration: float, left, right, *, seed: int = 5) -> Scenario:
     """The same wrenches throughout (N, N·m per handle): standing with the hands resting, or a steady push."""
-    return Scenario.from_mapping({'rate_hz': 250, 'segments': [{'until': duration, 'left': list(left),
-                                                                 'right': list(right)}],
+    segment = {'until': duration, 'left': list(left), 'right': list(right)}
+    return Scenario.from_mapping({'rate_hz': 250, 'segments': [segment],
                                   'noise': {'force': 0.3, 'torque': 0.01, 'seed': seed}})
 
 

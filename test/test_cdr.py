@@ -196,8 +196,9 @@ def test_odometry_off_the_plain_layout_goes_to_rclpy_and_gives_its_value_or_its_
     msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
     data = serialize_message(msg)
     child = 16 + 8                              # 'odom' + NUL is 5 bytes, padded to 8
-    broken = [data[:1] + b'\x03' + data[2:], data[:16] + b'\x00' + data[17:], data[:child + 4] + b'\xff' + data[child + 5:],
-              data[:child] + struct.pack('<I', 0) + data[child + 4:], data[:child] + struct.pack('<I', 2**31) + data[child + 4:],
+    broken = [data[:1] + b'\x03' + data[2:], data[:16] + b'\x00' + data[17:],
+              data[:child + 4] + b'\xff' + data[child + 5:], data[:child] + struct.pack('<I', 0) + data[child + 4:],
+              data[:child] + struct.pack('<I', 2**31) + data[child + 4:],
               *(data[:cut] for cut in range(0, len(data), 37))]
     for variant in broken:
         assert ODOMETRY_DECODER.decode(variant) is None

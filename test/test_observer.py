@@ -4,8 +4,7 @@ excitation the estimates do not drift; dropped, late and glitched odometry is co
 live runner and the whole-bag loop are one implementation; offline --observer/--adapt on a bag."""
 from __future__ import annotations
 
-import dataclasses
-import math
+import shutil
 
 import numpy as np
 import pytest
@@ -213,3 +212,21 @@ def test_bad_observer_input_is_one_line_and_exit_2_before_any_output(walk_bag, t
     err = capsys.readouterr().err.strip()
     assert code == 2 and message in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / 'run').exists() or not any((tmp_path / 'run').iterdir())
+
+
+def test_a_batch_reports_each_bags_final_estimates_as_its_single_run_gives_them(walk_bag, tmp_path, capsys, params):
+    """The fleet report of ``offline DIR --observer --adapt`` carries the final estimates of each bag."""
+    from walker_dynamics.tools import report
+    bag, overlay = walk_bag
+    fleet = tmp_path / 'fleet'
+    shutil.copytree(bag, fleet / 'floor' / 'walk')
+    common = ['--params', str(CONFIG), str(overlay), '--observer', ODOMETRY_TOPIC, '--adapt', 'mu,m1', '--no-plots',
+              '--quiet']
+    assert offline_main([str(fleet), '--out', str(tmp_path / 'batch'), '--jobs', '1', *common]) == 0
+    assert offline_main([str(bag), '--out', str(tmp_path / 'single'), '--csv', *common]) == 0
+    single = read_csv(tmp_path / 'single' / 'model_output.csv')
+    (row,) = report.read_csv(tmp_path / 'batch' / report.REPORT_CSV)
+    for name in report.ESTIMATE_FIELDS:
+        assert getattr(row, name) == pytest.approx(single[name][-1], rel=1e-12), name
+    assert row.est_mu == pytest.approx(2.0 * params.mu, rel=0.15)
+    assert 'est mu' in (tmp_path / 'batch' / report.REPORT_MD).read_text(encoding='utf-8')

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import pytest
 import rclpy
@@ -18,7 +17,7 @@ from std_srvs.srv import Trigger
 
 from observer_bags import ODOMETRY_TOPIC, WALKER_10_6, generate, params_of, walking, write_walk_bag
 from ros_fixtures import REPO, running, spin_until
-from test_replay import compare, cpu_hog, identical_share  # noqa: F401 (fixture)
+from test_replay import compare, cpu_hog, identical_share  # noqa: F401 (a fixture)
 from walker_dynamics.tools.offline_run import load_settings
 
 CONFIG = REPO / 'config' / 'walker.yaml'
@@ -44,7 +43,8 @@ def walk(tmp_path_factory):
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(1500)   # a replay in real time on a loaded machine
-def test_live_observer_and_adaptation_give_offlines_ticks_and_predictions_bit_for_bit(walk, tmp_path, cpu_hog):
+@pytest.mark.usefixtures('cpu_hog')
+def test_live_observer_and_adaptation_give_offlines_ticks_and_predictions_bit_for_bit(walk, tmp_path):
     bag, overlay, _ = walk
     code, report = compare(bag, tmp_path, '--min-share', '0.999', extra_params=[CONFIG, overlay])
     assert identical_share(report) >= 0.999 and identical_share(report, 'predictions') >= 0.999
@@ -79,7 +79,8 @@ def test_diagnostics_count_the_measurements_and_the_estimates_are_parameters_and
                           '--wait-for-subscribers'], ENV, tmp_path / 'replay.log') as replay:
                 assert spin_until(node, lambda: replay.poll() is not None, 300) and replay.returncode == 0
             last = next(s for s in reversed(statuses) if s is not None)
-            counts = {name: int(last[name]) for name in ('received', 'applied', 'late', 'gated', 'non_finite', 'overflow')}
+            counts = {name: int(last[name])
+                      for name in ('received', 'applied', 'late', 'gated', 'non_finite', 'overflow')}
             # every message is accounted for; live on a loaded machine a wrench may come after its period
             # (input_delay 0) and the measurements of such a stretch be gated, which offline never sees
             assert counts['received'] == sum(counts.values()) - counts['received'] and counts['non_finite'] == 0

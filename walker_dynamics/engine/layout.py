@@ -206,8 +206,8 @@ OBS_MEMORY_FIELDS = ((OBS_COVARIANCE, FILTER_SIZE * FILTER_SIZE), (OBS_LAST_STAM
 
 OBS_RECEIVED, OBS_APPLIED, OBS_LATE, OBS_GATED, OBS_NON_FINITE, OBS_RESYNCS, OBS_OVERFLOW = range(7)
 """The observer's counts: received, applied, late (stamped before the newest one applied, or more than
-OBS_MAX_AGE before the end of the last period corrected), gated (beyond the gate), non-finite, re-anchored after OBS_RESYNC_AFTER gated in a row,
-dropped because OBS_BUFFER_SLOTS were waiting."""
+OBS_MAX_AGE before the end of the last period corrected), gated (beyond the gate), non-finite, re-anchored
+after OBS_RESYNC_AFTER gated in a row, dropped because OBS_BUFFER_SLOTS were waiting."""
 OBS_COUNTS_SIZE = 7
 OBS_COUNTS_FIELDS = tuple((i, 1) for i in range(OBS_COUNTS_SIZE))
 

@@ -334,7 +334,6 @@ class DiagnosticsWindow:
             'unpublishable_ticks': str(self._unpublishable),
         })
 
-
     def _observer_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
         """The observer's counts and estimates: WARN when measurements were gated, late or dropped in the window."""
         now, before = last.observer, first.observer or last.observer

@@ -170,13 +170,15 @@ def observer_summary(table: dict[str, np.ndarray], adapt: Sequence[str], topic: 
     counts = ', '.join(f'{int(table["obs_" + name][-1])} {name}' for name in ('applied', 'late', 'gated'))
     line = f'  observer        {topic}: {int(table["obs_received"][-1])} measurements, {counts}'
     for name in adapt:
-        line += f'\n  estimate        {name} = {table["est_" + name][-1]:.6g} ± {table["est_" + name + "_sd"][-1]:.2g} (final)'
+        estimate, sd = table['est_' + name][-1], table['est_' + name + '_sd'][-1]
+        line += f'\n  estimate        {name} = {estimate:.6g} ± {sd:.2g} (final)'
     return line
 
 
 def csv_columns(table: dict[str, np.ndarray], horizon: bool) -> tuple[str, ...]:
     """The CSV's columns of a run's table: COLUMNS, the look-ahead's, the observer's (those it has)."""
-    return COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()) + tuple(name for name in OBSERVER_COLUMNS_ALL if name in table)
+    observed = tuple(name for name in OBSERVER_COLUMNS_ALL if name in table)
+    return COLUMNS + (LOOKAHEAD_COLUMNS if horizon else ()) + observed
 
 
 def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequence[str | Path], *,

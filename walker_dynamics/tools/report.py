@@ -30,9 +30,9 @@ POSE_TOLERANCE = 0.01
 YAW_TOLERANCE = 0.01
 """rad: an end heading that turned more than this is a change."""
 EVENTS = ('rear_slides', 'caster_slides', 'lift_offs')
+"""Event counts whose change (vs ``--compare``) is a change."""
 ESTIMATE_FIELDS = ('est_mu', 'est_mu_sd', 'est_m1', 'est_m1_sd')
 """The columns of the observer's final estimates (the CSV columns of the same names, their last row)."""
-"""Event counts whose change (vs ``--compare``) is a change."""
 
 
 @dataclass(frozen=True)
@@ -166,8 +166,8 @@ COLUMNS_MD = (('bag', 'bag', '{}'), ('start (UTC)', 'start_time', '{}'), ('s', '
               ('lift-offs', 'lift_offs', '{}'), ('min N1', 'min_n1', '{:.0f}'), ('min N2', 'min_n2', '{:.0f}'),
               ('min N3', 'min_n3', '{:.0f}'), ('stop m', 'stop_distance', '{:.2f}'),
               ('dropped', 'dropped_samples', '{}'), ('late', 'late_samples', '{}'))
-ESTIMATE_COLUMNS_MD = (('est mu', 'est_mu', '{:.4g}'), ('± mu', 'est_mu_sd', '{:.2g}'), ('est m1 kg', 'est_m1', '{:.4g}'),
-                       ('± m1', 'est_m1_sd', '{:.2g}'))
+ESTIMATE_COLUMNS_MD = (('est mu', 'est_mu', '{:.4g}'), ('± mu', 'est_mu_sd', '{:.2g}'),
+                       ('est m1 kg', 'est_m1', '{:.4g}'), ('± m1', 'est_m1_sd', '{:.2g}'))
 """The estimates' columns, in a report one of whose bags has them (``offline --adapt``)."""
 
 

@@ -31,7 +31,8 @@ stamp; metres, radians, m/s, rad/s, newtons, N·m."""
 OBSERVER_COUNT_COLUMNS = ('obs_received', 'obs_applied', 'obs_late', 'obs_gated', 'obs_non_finite', 'obs_resyncs',
                           'obs_overflow')
 """The observer's counts (cumulative), in the order of ``engine.layout.OBS_RECEIVED`` …"""
-OBSERVER_COLUMNS_ALL = (*OBSERVER_COUNT_COLUMNS, *(f'est_{name}{part}' for name in ADAPTED_NAMES for part in ('', '_sd')))
+OBSERVER_COLUMNS_ALL = (*OBSERVER_COUNT_COLUMNS,
+                        *(f'est_{name}{part}' for name in ADAPTED_NAMES for part in ('', '_sd')))
 """Every column a run with the observer may add: its counts, then est_<name> and est_<name>_sd of each adapted
 parameter (the estimate the next period steps with, and its sd)."""
 
@@ -81,12 +82,12 @@ class Ticks:
         table['stale_right'] = loop.info[rows, INFO_STALE_RIGHT].astype(np.int64)
         return {name: np.asarray(table[name], dtype=column_dtype(name)) for name in COLUMNS}
 
-
     def observer_table(self, adapt: tuple[str, ...]) -> dict[str, np.ndarray]:
         """The observer's columns (OBSERVER_COUNT_COLUMNS, est_<name>, est_<name>_sd of ``adapt``), one row per
         published tick."""
         observed = self.loop.observed[self.published]
-        table = {name: observed[:, OBSERVED_COUNTS + i].astype(np.int64) for i, name in enumerate(OBSERVER_COUNT_COLUMNS)}
+        table = {name: observed[:, OBSERVED_COUNTS + i].astype(np.int64)
+                 for i, name in enumerate(OBSERVER_COUNT_COLUMNS)}
         for j, name in enumerate(ADAPTED_NAMES):
             if name in adapt:
                 table[f'est_{name}'] = observed[:, OBSERVED_ESTIMATES + 2 * j].copy()
