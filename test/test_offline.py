@@ -216,8 +216,9 @@ def test_offline_command_writes_bag_csv_plots_and_summary(tmp_path, capsys, samp
     table = read_csv(out / 'model_output.csv')
     np.testing.assert_array_equal(table['x'], sample_run.table['x'])
     assert_written_as_integers(out / 'model_output.csv')
-    assert set(integer_columns_as_text(out / 'model_output.csv')) == set(INTEGER_COLUMNS)
-    for name in INTEGER_COLUMNS:
+    written = {name for name in INTEGER_COLUMNS if name in table}    # the observer's counts only with --observer
+    assert set(integer_columns_as_text(out / 'model_output.csv')) == written and 'obs_applied' not in written
+    for name in written:
         np.testing.assert_array_equal(table[name], sample_run.table[name], err_msg=name)
     assert table['slip_mode'].max() > 0  # the columns carry the run's values, not only zeros
     with BagReader(out / 'model_output') as bag:
