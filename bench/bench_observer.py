@@ -12,10 +12,11 @@ m1 9.0 kg, mu 0.03), as ``offline --horizon`` would run it; the observer adapts 
   of the new value, the final m1;
 - the CPU cost (process time, best of ``--repeat``, interleaved) of the observer with adaptation in
   model_node's per-message path (``ModelRunner``: each Odometry message's bytes read with
-  ``messages.odometry_measurement`` and taken; each tick corrected) over the same path without it;
+  ``messages.odometry_measurement`` and taken; each tick corrected) over the same path without it (its
+  share of the whole node: ``bench/bench_node.py --sections observer``);
 - ``offline --observer`` over a bag of the walk (``offline_run.run``): × real time.
-The issue's targets: mu within 15 % of the new value within 10 s and held; the observer's cost ≤ 10 % of
-model_node's CPU; ``offline --observer`` ≥ 200× real time.
+The targets: mu within 15 % of the new value within 10 s and held; ``offline --observer`` ≥ 200× real time
+(and the observer's cost ≤ 10 % of model_node's CPU: ``bench_node``).
 """
 import argparse
 import gc
@@ -154,9 +155,9 @@ def main() -> int:
         with_.append(per_message(adapting, walk, messages))
     base, cost = min(without), min(with_) - min(without)
     print(f'per-message path over {args.seconds:g} s: {1e3 * base / args.seconds:.2f} CPU ms/s without, '
-          f'+{1e3 * cost / args.seconds:.2f} ms/s with the observer and adaptation at 50 Hz = '
-          f'{cost / base:.1%} of the runner alone (model_node costs more than its runner: '
-          f'target ≤ {COST_TARGET:.0%}: {"met" if cost / base <= COST_TARGET else "NOT met"})')
+          f'+{1e3 * cost / args.seconds:.2f} ms/s with the observer and adaptation at 50 Hz ({cost / base:.0%} of '
+          f'the runner alone, which is a small part of model_node: its share of the node, target ≤ '
+          f'{COST_TARGET:.0%}, is what bench/bench_node.py --sections observer measures)')
 
     with tempfile.TemporaryDirectory() as directory:
         bag = Path(directory) / 'walk'
