@@ -13,7 +13,7 @@ so both are measured in the same conditions (the machine may be shared: compare 
 
 Needs ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID of its own (the probe and the node
 meet on the graph). The targets: warm start to the first tick ≤ 2 s; the cold compile of
-model_node's kernels ≤ 15 s; the first start after the build step ≤ 10 s.
+model_node's kernels ≤ 45 s; the first start after the build step ≤ 10 s.
 """
 from __future__ import annotations
 

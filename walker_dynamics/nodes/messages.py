@@ -14,12 +14,15 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Header
 
-from walker_dynamics.bags.cdr import WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds
+from walker_dynamics.bags.cdr import (
+    OdometryDecoder, OdometryFields, WrenchDecoder, WrenchSample, stamp_parts, stamp_seconds)
 from walker_dynamics.bags.cdr_layout import Definitions, message_layout
 from walker_dynamics.engine import HANDLES, TickResult
+from walker_dynamics.engine.layout import MEASUREMENT_POSE_COV, MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV
 from walker_dynamics.model import LIFTED_BIT, Mode, slip_mode_byte  # noqa: F401 (re-exported)
 from walker_dynamics.model.frames import tick_values
 from walker_dynamics.nodes.message_definitions import rclpy_definitions
@@ -40,6 +43,8 @@ STAMP = ('header.stamp.sec', 'header.stamp.nanosec')
 """The leaves of a std_msgs/Header's stamp, as a message's first field (cdr_layout names)."""
 WRENCH_DECODER = WrenchDecoder(rclpy_definitions)
 """The fast decoder of WrenchStamped, laid out by rclpy's own class (refuses at import if it changed)."""
+ODOMETRY_DECODER = OdometryDecoder(rclpy_definitions)
+"""The same for nav_msgs/Odometry (the observer's measurements)."""
 
 
 class NonFiniteOutputError(ValueError):
@@ -76,6 +81,45 @@ def wrench_values(msg: WrenchStamped) -> tuple[float, float, float, float, float
 def message_sample(msg: WrenchStamped) -> WrenchSample:
     """A received WrenchStamped as a WrenchSample."""
     return WrenchSample(stamp_to_seconds(msg.header.stamp), msg.header.frame_id, wrench_values(msg))
+
+
+ODOMETRY_AXES = (0, 1, 5)
+"""The rows and columns of a nav_msgs/Odometry 6×6 covariance that a planar measurement keeps: x, y, yaw
+(pose); v_forward, v_left, yaw_rate (twist, base_link)."""
+
+
+def measurement(msg) -> tuple[float, np.ndarray]:
+    """(header stamp s, the observer's MEASUREMENT_SIZE values) of a nav_msgs/Odometry (``measurement_of``)."""
+    pose, twist = msg.pose.pose, msg.twist.twist
+    o, p, v, w = pose.orientation, pose.position, twist.linear, twist.angular
+    return measurement_of(OdometryFields(
+        stamp_seconds(msg.header.stamp.sec, msg.header.stamp.nanosec), (p.x, p.y, p.z), (o.x, o.y, o.z, o.w),
+        msg.pose.covariance, (v.x, v.y, v.z, w.x, w.y, w.z), msg.twist.covariance))
+
+
+def measurement_of(fields: OdometryFields) -> tuple[float, np.ndarray]:
+    """(header stamp s, the observer's MEASUREMENT_SIZE values) of an Odometry's numbers: x, y, yaw (from
+    the quaternion), v_forward, v_left, yaw_rate, then the 3×3 x-y-yaw block of the pose covariance and the
+    vx-vy-wz block of the twist covariance (``engine.layout.MEASUREMENT_*``)."""
+    qx, qy, qz, qw = fields.orientation
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    values = np.empty(MEASUREMENT_SIZE)
+    twist = fields.twist
+    values[:6] = (fields.position[0], fields.position[1], yaw, twist[0], twist[1], twist[5])
+    pose_cov, twist_cov = fields.pose_covariance, fields.twist_covariance
+    for i, a in enumerate(ODOMETRY_AXES):
+        for j, b in enumerate(ODOMETRY_AXES):
+            values[MEASUREMENT_POSE_COV + 3 * i + j] = pose_cov[6 * a + b]
+            values[MEASUREMENT_TWIST_COV + 3 * i + j] = twist_cov[6 * a + b]
+    return fields.stamp, values
+
+
+def odometry_measurement(data: bytes) -> tuple[float, np.ndarray]:
+    """The serialized bytes of a nav_msgs/Odometry as ``measurement`` gives them, equal to rclpy's decoding:
+    the plain CDR layout read directly (ODOMETRY_DECODER, a few µs), anything else through
+    ``rclpy.serialization.deserialize_message`` (raising what it raises)."""
+    fields = ODOMETRY_DECODER.decode(data)
+    return measurement(deserialize_message(data, Odometry)) if fields is None else measurement_of(fields)
 
 
 def wrench_sample(data: bytes) -> WrenchSample:
@@ -253,6 +297,8 @@ class DiagnosticsWindow:
         statuses = [self._input_status(handle, index, first, last, span) for index, handle in enumerate(HANDLES)]
         statuses.append(self._dynamics_status(first, last))
         statuses[-1].values.extend(KeyValue(key=key, value=value) for key, value in (node_values or {}).items())
+        if last.observer is not None:
+            statuses.append(self._observer_status(first, last))
         self._window_start = last
         self._step_times = []
         self._max_residual = 0.0
@@ -315,6 +361,22 @@ class DiagnosticsWindow:
                 'predictions_skipped': str(self._skipped_predictions),
                 'stale_prediction_ticks': str(self._stale_ticks)} if self._predictions else {}),
         })
+
+    def _observer_status(self, first: TickResult, last: TickResult) -> DiagnosticStatus:
+        """The observer's counts and estimates: WARN when measurements were gated, late or dropped in the window."""
+        now, before = last.observer, first.observer or last.observer
+        if (now.gated > before.gated or now.late > before.late or now.non_finite > before.non_finite
+                or now.overflow > before.overflow):
+            level, message = DiagnosticStatus.WARN, 'measurements gated, late or dropped'
+        elif now.applied == before.applied:
+            level, message = DiagnosticStatus.WARN, 'no measurement applied: open loop'
+        else:
+            level, message = DiagnosticStatus.OK, 'ok'
+        values = {name: str(getattr(now, name)) for name in
+                  ('received', 'applied', 'late', 'gated', 'non_finite', 'resyncs', 'overflow')}
+        for name, (estimate, sd) in last.estimates.items():
+            values[f'est_{name}'], values[f'est_{name}_sd'] = repr(estimate), repr(sd)
+        return _status(level, f'{self.name}: observer', message, values)
 
 
 def _status(level: bytes, name: str, message: str, values: dict[str, str]) -> DiagnosticStatus:
