@@ -161,7 +161,7 @@ OBS_ADAPT = OBS_INITIAL_VARIANCE + FILTER_SIZE
 OBS_BOUNDS = OBS_ADAPT + 2
 """(4) low, high of mu, then of m1 (the physical range of WalkerParams)."""
 OBS_MIN_SPEED = OBS_BOUNDS + 4
-"""m/s: mu is adapted only while |v_forward| is above this (rolling resistance acts)."""
+"""m/s: mu is adapted only while abs(v_forward) is above this (rolling resistance acts)."""
 OBS_MIN_ACCEL = OBS_MIN_SPEED + 1
 """m/s²: m1 is adapted only while the forward acceleration is above this."""
 OBS_VARIANCE_FLOOR = OBS_MIN_ACCEL + 1

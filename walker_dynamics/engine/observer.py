@@ -15,7 +15,7 @@ and applies every measurement stamped in the period, in stamp order:
 - an applied one moves the pose and the velocities (the caster's swivel rate by the rolling constraint,
   so a state that rolled without sliding still does; the caster angle, which odometry does not see, and
   the contact memory stay the model's) and the adapted parameters, each clamped to its physical range;
-- a parameter is adapted only while the motion excites it (mu: |v| > min_speed; m1: |v̇| > min_accel);
+- a parameter is adapted only while the motion excites it (mu: abs(v) > min_speed; m1: abs(dv/dt) > min_accel);
   otherwise its cross-covariances are cleared and its estimate and variance held (no drift);
 - a measurement is applied at the end of the period of its stamp, or of the first period corrected after
   it came (odometry of the state at t comes after the period ending at t was integrated); one stamped
