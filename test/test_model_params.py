@@ -5,6 +5,7 @@ import pytest
 import yaml
 
 from walker_dynamics.model import InvalidParameterError, WalkerParams
+from walker_dynamics.parameters import ParameterError
 
 from model_fixtures import CONFIG
 
@@ -82,3 +83,28 @@ def test_a_wildcard_section_is_read_as_rcl_and_offline_read_it(tmp_path):
     params = WalkerParams.from_yaml(CONFIG, overlay)
     assert (params.mu, params.m1) == (0.031, 12.5)
     assert params == settings_from(values_from_files([CONFIG, overlay])).params
+
+
+@pytest.mark.parametrize('name', ['input_qos_depth', 'output_qos_depth'])
+@pytest.mark.parametrize('value', [2**31, 2**32, 10**11])
+def test_a_queue_depth_beyond_what_rmw_takes_is_refused_naming_the_bound(tmp_path, name, value):
+    """Fault: a depth past a C int passed the spec and failed the node's configure or activate without
+    a reason (rclpy's QoS profile refuses it); it is refused naming the largest depth that works."""
+    from walker_dynamics.nodes.model_parameters import MAX_QOS_DEPTH
+    from walker_dynamics.tools.offline_run import load_settings
+
+    overlay = tmp_path / 'depth.yaml'
+    overlay.write_text(f'model_node:\n  ros__parameters:\n    {name}: {value}\n', encoding='utf-8')
+    with pytest.raises(ParameterError, match=f'{name}.*{MAX_QOS_DEPTH}'):
+        load_settings([CONFIG, overlay])
+    overlay.write_text(f'model_node:\n  ros__parameters:\n    {name}: {MAX_QOS_DEPTH}\n', encoding='utf-8')
+    assert getattr(load_settings([CONFIG, overlay]), name) == MAX_QOS_DEPTH
+
+
+def test_the_largest_queue_depth_is_the_largest_rclpy_takes():
+    from rclpy.qos import QoSProfile
+
+    from walker_dynamics.nodes.model_parameters import MAX_QOS_DEPTH
+    assert QoSProfile(depth=MAX_QOS_DEPTH).get_c_qos_profile().to_dict()['depth'] == MAX_QOS_DEPTH
+    with pytest.raises(TypeError):
+        QoSProfile(depth=MAX_QOS_DEPTH + 1).get_c_qos_profile()
