@@ -4,6 +4,7 @@ reported and the rest is processed; the command writes bag, CSV, plots and summa
 import csv
 import dataclasses
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
-from walker_dynamics.tools import offline_run
+from walker_dynamics.tools import offline_run, output_dir
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
@@ -321,15 +322,19 @@ sys.exit(offline.main())
 lands in the middle of the run whatever the machine's speed."""
 
 
-def test_ctrl_c_exits_130_and_leaves_no_partial_output(tmp_path):
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, signum):
+    """Fault (SIGTERM): the default action killed the run at once (exit 143) and left its staging folder."""
     out = tmp_path / 'out'
     process = start([sys.executable, '-c', HELD_OFFLINE, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
                      *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines = iter(process.stderr.readline, '')               # a cold kernel cache announces its compile first
         assert 'held\n' in lines
-        staging, = tmp_path.iterdir()                        # the run's outputs so far, hidden
+        staging, = (p for p in out.iterdir() if p.name != output_dir.LOCK_FILE)   # the outputs so far, hidden
         assert staging.name.startswith('.offline-partial-') and (staging / 'model_output').is_dir()
+        process.send_signal(signum)
+        process.wait(timeout=30)
     finally:
         code = stop(process)
     printed, error = process.communicate()

@@ -50,6 +50,22 @@ def _default_stop_signals() -> None:
         signal.signal(signum, signal.SIG_DFL)
 
 
+def die_with_parent() -> None:
+    """Ask the kernel to SIGKILL this process when its parent dies (Linux; elsewhere nothing): for a
+    worker that a pool started (``multiprocessing`` runs no ``preexec_fn``)."""
+    if sys.platform.startswith('linux'):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+
+
+def interrupt_on_stop_signals() -> None:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt in this process's main thread, also when it was
+    started with SIGINT ignored or blocked (a shell's background job): a tool ends the same way on
+    either (exit 130, its children stopped, no half-written output)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.default_int_handler)
+
+
 def start(command: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:
     """``subprocess.Popen(command, **popen_kwargs)`` whose child is SIGKILLed when this process dies."""
     return subprocess.Popen(list(command), preexec_fn=_parent_death_hook(), **popen_kwargs)

@@ -12,7 +12,10 @@ worker processes, or a Dask distributed cluster; the same task functions and the
 
 ``backend.map(function, tasks, shared=None)`` yields ``(index, result)`` as tasks finish (any order);
 ``function(task)`` or, with ``shared``, ``function(shared, task)``: a value each worker gets once (Dask
-scatters it to every worker, a local pool hands it to each worker process as it starts).
+scatters it to every worker, a local pool hands it to each worker process as it starts). A task whose
+worker died (killed, out of memory) runs once more on a fresh worker; lost again, its result is
+``lost(task, reason)``, or WorkerLostError without ``lost``. Local workers die with their parent and
+leave SIGINT to it: a Ctrl-C or SIGTERM of the parent lets the running tasks finish, cancels the rest.
 """
 from __future__ import annotations
 
@@ -20,9 +23,14 @@ import concurrent.futures
 import contextlib
 import multiprocessing
 import os
+import signal
+import socket
+import urllib.parse
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Optional, Sequence
 
 from walker_dynamics.optional import require
+from walker_dynamics.processes import die_with_parent
 
 FLEET_EXTRA = "'.[fleet]' (walker_dynamics' extra: dask[distributed])"
 """How to get the Dask backend, for its missing-library error."""
@@ -36,10 +44,29 @@ def default_jobs() -> int:
 WORKER_ENVIRONMENT = {'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1', 'OPENBLAS_NUM_THREADS': '1'}
 """The environment local workers start with (dask.distributed's default ``nanny.pre-spawn-environ``)."""
 
+SCHEDULER_SCHEMES = ('tcp', 'tls')
+"""The address schemes of a Dask scheduler that ``--scheduler`` takes (``tcp://host:8786``)."""
+CONNECT_TIMEOUT_S = 10.0
+"""s to reach the scheduler before ``--scheduler`` fails."""
+LOST = 'its worker process died twice (killed, or out of memory)'
+"""The reason of a task lost with its worker on both tries."""
+
 _SHARED: dict[int, Any] = {}
 
 
-def _set_shared(key: int, value: Any) -> None:
+class WorkerLostError(RuntimeError):
+    """A task's worker died on both tries and the caller gave no ``lost``."""
+
+
+class SchedulerAddressError(ValueError):
+    """A ``--scheduler`` that is not a Dask scheduler address (exit 2)."""
+
+
+def _start_worker(key: int, value: Any) -> None:
+    """A local worker's start: it dies with its parent, leaves Ctrl-C to the parent (which lets the
+    running task finish), and keeps the shared value."""
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _SHARED[key] = value
 
 
@@ -57,7 +84,8 @@ class SerialBackend:
 
     workers = 1
 
-    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None,
+            lost: Optional[Callable[[Any, str], Any]] = None) -> Iterator[tuple[int, Any]]:
         for index, task in enumerate(tasks):
             yield index, _call(function, shared, task)
 
@@ -84,27 +112,42 @@ class LocalBackend(SerialBackend):
             self.close()
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 self.workers, mp_context=multiprocessing.get_context('spawn'),
-                initializer=_set_shared, initargs=(id(shared), shared))
+                initializer=_start_worker, initargs=(id(shared), shared))
             self._shared = shared
         return self._pool
 
-    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
-        pool = self._pool_for(shared)
-        with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
-            if shared is None:
-                futures = {pool.submit(function, task): index for index, task in enumerate(tasks)}
-            else:
-                futures = {pool.submit(_call_shared, function, id(shared), task): index
-                           for index, task in enumerate(tasks)}
-        try:
-            for future in concurrent.futures.as_completed(futures):
-                yield futures[future], future.result()
-        finally:
-            for future in futures:
-                future.cancel()
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None,
+            lost: Optional[Callable[[Any, str], Any]] = None) -> Iterator[tuple[int, Any]]:
+        pending = dict(enumerate(tasks))
+        tries = dict.fromkeys(pending, 0)
+        while pending:
+            pool = self._pool_for(shared)
+            with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
+                futures = {(pool.submit(function, task) if shared is None
+                            else pool.submit(_call_shared, function, id(shared), task)): index
+                           for index, task in pending.items()}
+            try:
+                for future in concurrent.futures.as_completed(futures):
+                    index = futures[future]
+                    try:
+                        result = future.result()
+                    except BrokenProcessPool:       # a worker died: every unfinished task is lost with it
+                        tries[index] += 1
+                        if tries[index] < 2:
+                            continue                  # again on the fresh pool below
+                        if lost is None:
+                            raise WorkerLostError(f'task {index}: {LOST}') from None
+                        result = lost(pending[index], LOST)
+                    del pending[index]
+                    yield index, result
+            finally:
+                for future in futures:
+                    future.cancel()
+            if pending:
+                self.close()
 
     def close(self) -> None:
-        """Stop the workers (pending tasks are cancelled)."""
+        """Stop the workers (pending tasks are cancelled, running ones finish)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
@@ -131,12 +174,16 @@ class DaskBackend(SerialBackend):
     def __init__(self, address: str) -> None:
         require('distributed', '--scheduler', package=FLEET_EXTRA)
         from distributed import Client
-        self.client = Client(address, set_as_default=False)
+        host, port = scheduler_address(address)
+        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):   # refused or silent: fail now
+            pass
+        self.client = Client(address, set_as_default=False, timeout=CONNECT_TIMEOUT_S)
         self.workers = max(1, len(self.client.scheduler_info().get('workers', {})))
         self._held: dict[int, Any] = {}
 
-    def map(self, function: Callable, tasks: Sequence, shared: Any = None) -> Iterator[tuple[int, Any]]:
-        from distributed import as_completed
+    def map(self, function: Callable, tasks: Sequence, shared: Any = None,
+            lost: Optional[Callable[[Any, str], Any]] = None) -> Iterator[tuple[int, Any]]:
+        from distributed import KilledWorker, as_completed
         held = None
         if shared is not None:      # scattered once per value: identify maps over the same bags many times
             if id(shared) not in self._held:     # the value is kept with it: its id is not reused
@@ -146,7 +193,14 @@ class DaskBackend(SerialBackend):
         index = {future.key: k for k, future in enumerate(futures)}
         try:
             for future in as_completed(futures, loop=self.client.loop):
-                yield index[future.key], future.result()
+                k = index[future.key]
+                try:
+                    result = future.result()
+                except KilledWorker:            # the scheduler ran it on a fresh worker, which died too
+                    if lost is None:
+                        raise WorkerLostError(f'task {k}: {LOST}') from None
+                    result = lost(tasks[k], LOST)
+                yield k, result
         finally:
             self.client.cancel(futures)
 
@@ -155,9 +209,35 @@ class DaskBackend(SerialBackend):
         self.client.close()
 
 
-def backend(jobs: Optional[int] = None, scheduler: Optional[str] = None) -> SerialBackend:
-    """The backend of ``--jobs N`` (default: the cores; 1 = this process) or ``--scheduler ADDRESS``."""
+def scheduler_address(address: str) -> tuple[str, int]:
+    """(host, port) of a Dask scheduler address ``tcp://host:port`` (or ``tls://``, or ``host:port``);
+    raises SchedulerAddressError naming what is wrong."""
+    parsed = urllib.parse.urlsplit(address if '://' in address else f'tcp://{address}')
+    if parsed.scheme not in SCHEDULER_SCHEMES:
+        raise SchedulerAddressError(f'--scheduler {address}: a Dask scheduler address is tcp://HOST:PORT '
+                                    f'(not {parsed.scheme}://)')
+    try:
+        port = parsed.port
+    except ValueError:
+        port = None
+    if not parsed.hostname or port is None or port == 0 or parsed.path not in ('', '/') or parsed.query:
+        raise SchedulerAddressError(f'--scheduler {address}: a Dask scheduler address is tcp://HOST:PORT '
+                                    '(e.g. tcp://127.0.0.1:8786)')
+    return parsed.hostname, port
+
+
+def backend(jobs: Optional[int] = None, scheduler: Optional[str] = None,
+            tasks: Optional[int] = None) -> SerialBackend:
+    """The backend of ``--jobs N`` (default: the cores; 1 = this process) or ``--scheduler ADDRESS``;
+    local workers at most ``tasks`` and the cores (``local_workers``)."""
     if scheduler:
         return DaskBackend(scheduler)
-    jobs = default_jobs() if jobs is None else jobs
+    jobs = local_workers(jobs, tasks)
     return SerialBackend() if jobs <= 1 else LocalBackend(jobs)
+
+
+def local_workers(jobs: Optional[int], tasks: Optional[int] = None) -> int:
+    """The local worker processes of ``--jobs`` (None: the cores): at most the cores and ``tasks``
+    (more would only wait for a core or a task)."""
+    cores = default_jobs()
+    return max(1, min(cores if jobs is None else jobs, cores, tasks if tasks is not None else cores))

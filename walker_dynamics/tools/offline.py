@@ -15,9 +15,11 @@ from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVAL
 from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import ParameterError, ParamsFileError
+from walker_dynamics.processes import interrupt_on_stop_signals
 from walker_dynamics.tools import batch
 from walker_dynamics.tools.offline_run import process, summary_text
-from walker_dynamics.tools.output_dir import OutputDirError, OutputExistsError
+from walker_dynamics.tools.output_dir import (
+    OutputDirError, OutputExistsError, check_output_dir, owned, remove_staging)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     batch.add_arguments(parser)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    interrupt_on_stop_signals()
     params = [resolve_config_path(name) for name in args.params]
     missing = [str(path) for path in params if not path.is_file()]
     if missing:
@@ -61,10 +64,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f'offline: {error}', file=sys.stderr)
             return EXIT_INVALID
     out = Path(args.out)
-    if len(args.bags) > 1 or Path(args.bags[0]).exists() and not batch.is_bag(Path(args.bags[0])):
-        return batch.main(args, params)
     try:
-        with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)):
+        single = len(args.bags) == 1 and (not Path(args.bags[0]).exists() or batch.is_bag(Path(args.bags[0])))
+    except OSError as error:
+        print(f'offline: {args.bags[0]}: cannot be read ({error.strerror})', file=sys.stderr)
+        return EXIT_INVALID
+    if not single:
+        return batch.main(args, params)
+    bag = Path(args.bags[0]).resolve()
+    if bag == out.resolve() or bag in out.resolve().parents:
+        print(f'offline: --out {out}: inside the input bag {args.bags[0]}; choose an --out outside it', file=sys.stderr)
+        return EXIT_INVALID
+    try:
+        check_output_dir(out)
+        with announced('offline', lambda text: print(text, file=sys.stderr, flush=True)), owned(out):
+            remove_staging(out)         # a killed run's leftovers: this run holds out
             result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
                              show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
                              csv=args.csv)

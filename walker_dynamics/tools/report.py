@@ -115,21 +115,54 @@ def _text(value) -> str:
     return str(value)
 
 
+class ReportFileError(ValueError):
+    """A fleet_report.csv that cannot be read back (not UTF-8 text, other columns, a bad value, no rows)."""
+
+
 def read_csv(path: str | Path) -> list[Row]:
-    """The rows of a fleet_report.csv (columns it lacks keep their defaults)."""
-    with open(path, newline='', encoding='utf-8') as stream:
-        records = list(csv.DictReader(stream))
+    """The rows of a fleet_report.csv (columns it lacks keep their defaults); raises ReportFileError
+    naming the file and what is wrong with it."""
     parse = {'float': lambda t: float(t) if t else math.nan, 'int': int, 'str': str}
-    return [Row(**{name: parse[_TYPES[name]](text) for name, text in record.items() if name in _TYPES})
-            for record in records]
+    try:
+        with open(path, newline='', encoding='utf-8') as stream:
+            reader = csv.DictReader(stream)
+            columns = reader.fieldnames or []
+            unknown = [name for name in columns if name not in _TYPES]
+            if 'bag' not in columns or unknown:
+                what = f'unknown columns {", ".join(unknown[:3])}' if unknown else 'no bag column'
+                raise ReportFileError(f'{path}: not a fleet report: {what}')
+            rows = []
+            for line, record in enumerate(reader, start=2):
+                if None in record or None in record.values():
+                    raise ReportFileError(f'{path}: line {line} has {len(columns)} fields expected')
+                try:
+                    rows.append(Row(**{name: parse[_TYPES[name]](text) for name, text in record.items()}))
+                except ValueError as error:
+                    raise ReportFileError(f'{path}: line {line}: {error}') from None
+    except (UnicodeDecodeError, csv.Error) as error:
+        raise ReportFileError(f'{path}: not a fleet report ({error})') from None
+    if not rows:
+        raise ReportFileError(f'{path}: holds no bags')
+    return rows
 
 
 def compare(rows: Sequence[Row], reference: Sequence[Row]) -> list[Row]:
     """``rows`` with their "what changed" against ``reference`` (matched by bag), changed ones first
     (each group in the order given); the bags only in the reference are not listed."""
     before = {row.bag: row for row in reference}
-    marked = [dataclasses.replace(row, changed=changes(row, before.get(row.bag))) for row in rows]
+    names = {row.bag for row in rows}
+    unmatched = [r for r in reference if r.bag not in names]
+    marked = [dataclasses.replace(row, changed=changes(row, before.get(row.bag) or _same_bag(row, unmatched)))
+              for row in rows]
     return [r for r in marked if r.changed] + [r for r in marked if not r.changed]
+
+
+def _same_bag(row: Row, candidates: Sequence[Row]) -> Optional[Row]:
+    """The one row of ``candidates`` of the same bag as ``row`` under another name (the inputs were given
+    from another folder): same file or folder name and same first receive time."""
+    same = [r for r in candidates if r.start_ns and r.start_ns == row.start_ns
+            and r.bag.rsplit('/', 1)[-1] == row.bag.rsplit('/', 1)[-1]]
+    return same[0] if len(same) == 1 else None
 
 
 def changes(row: Row, old: Optional[Row]) -> str:
