@@ -62,6 +62,10 @@ class SchedulerAddressError(ValueError):
     """A ``--scheduler`` that is not a Dask scheduler address (exit 2)."""
 
 
+class SchedulerUnreachableError(OSError):
+    """No Dask scheduler answers at a ``--scheduler`` address (exit 1)."""
+
+
 def _start_worker(key: int, value: Any) -> None:
     """A local worker's start: it dies with its parent, leaves Ctrl-C to the parent (which lets the
     running task finish), and keeps the shared value."""
@@ -175,9 +179,12 @@ class DaskBackend(SerialBackend):
         require('distributed', '--scheduler', package=FLEET_EXTRA)
         from distributed import Client
         host, port = scheduler_address(address)
-        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):   # refused or silent: fail now
-            pass
-        self.client = Client(address, set_as_default=False, timeout=CONNECT_TIMEOUT_S)
+        try:
+            with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):   # refused or silent: fail now
+                pass
+            self.client = Client(address, set_as_default=False, timeout=CONNECT_TIMEOUT_S)
+        except OSError as error:
+            raise SchedulerUnreachableError(f'--scheduler {address}: cannot reach it ({error})') from None
         self.workers = max(1, len(self.client.scheduler_info().get('workers', {})))
         self._held: dict[int, Any] = {}
 

@@ -275,8 +275,8 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
         runner = backends.backend(args.jobs, args.scheduler, tasks=len(jobs))
     except (MissingOptionalLibraryError, backends.SchedulerAddressError) as error:
         return fail(str(error), EXIT_INVALID)
-    except OSError as error:
-        return fail(f'--scheduler {args.scheduler}: {error}', EXIT_FAILED)
+    except backends.SchedulerUnreachableError as error:
+        return fail(str(error), EXIT_FAILED)
     if args.jobs is not None and not args.scheduler and runner.workers < args.jobs:
         print(f'offline: --jobs {args.jobs}: {runner.workers} worker processes ({len(jobs)} bags, '
               f'{backends.default_jobs()} cores)', file=sys.stderr)

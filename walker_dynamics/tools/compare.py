@@ -20,6 +20,7 @@ agree (at least ``--min-share`` of the reference ticks published live, identical
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import subprocess
 import sys
@@ -96,6 +97,7 @@ class Recorder:
         self.diagnostics: dict[str, dict[str, str]] = {}
         self.last_message = time.monotonic()
         self.last_stamp = -1
+        self.diagnostics_stamp = -1
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000, reliability=ReliabilityPolicy.RELIABLE)
         for topic, msg_type in topics.items():
             node.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
@@ -115,6 +117,7 @@ class Recorder:
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
             self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+        self.diagnostics_stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
     def counts(self) -> str:
         """Samples received, dropped and late per handle and the dynamics' skipped periods, from the
@@ -123,7 +126,8 @@ class Recorder:
                    f'{v.get("late")} late' for name, v in sorted(self.diagnostics.items()) if 'late' in v]
         dynamics = next((v for n, v in self.diagnostics.items() if n.endswith('dynamics')), {})
         return (f'{"; ".join(handles) or "no /diagnostics"}; skipped periods {dynamics.get("skipped_periods", "?")}, '
-                f'overruns {dynamics.get("overruns", "?")}')
+                f'overruns {dynamics.get("overruns", "?")} (model_node\'s last /diagnostics, stamped '
+                f'{self.diagnostics_stamp * 1e-9:.2f} s: later samples are not counted there)')
 
 
 def spin_until(node, predicate, timeout: float) -> bool:
@@ -148,7 +152,9 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
     from walker_dynamics.nodes.messages import WRENCH_TOPICS
     from walker_dynamics.tools.offline_run import params_file_args
 
-    rclpy.init(args=['compare'])
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=['compare'], signal_handler_options=SignalHandlerOptions.NO)   # SIGINT, SIGTERM: main
     node = Node(NODE_NAME)
     children = []
     try:
@@ -212,10 +218,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class NothingToCompareError(RuntimeError):
+    """The bag or the reference gives no tick to compare (exit 1: a check that cannot fail says so)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics compare BAG``; exit codes in the module doc."""
+    from walker_dynamics.bags import BagOpenError
+    from walker_dynamics.parameters import ParamsFileError
+    from walker_dynamics.tools.output_dir import OutputDirError
+
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    processes.interrupt_on_stop_signals()
     if not (math.isfinite(args.rate) and args.rate > 0.0):
         parser.error('--rate must be a finite number > 0')
     if not 0.0 <= args.min_share <= 1.0:
@@ -229,10 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INVALID
     try:
         return run_comparison(args, params)
-    except ParameterError as error:
+    except (ParameterError, ParamsFileError, OutputDirError, InputError) as error:
         print(f'compare: {error}', file=sys.stderr)
         return EXIT_INVALID
-    except ChildFailedError as error:
+    except (ChildFailedError, NothingToCompareError, BagOpenError) as error:
         print(f'compare: {error}', file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
@@ -240,36 +255,92 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
+class InputError(ValueError):
+    """A command-line value that cannot be used (exit 2); the message names it."""
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """``--record`` (a new folder, or an empty one) and ``--logs`` can be written: InputError or
+    OutputDirError naming them, before any work."""
+    from walker_dynamics.tools.output_dir import check_output_dir
+
+    if args.record:
+        record = Path(args.record)
+        if record.is_file() or record.is_dir() and any(record.iterdir()):
+            raise InputError(f'--record {record}: exists and is not an empty folder; give a new folder for the bag')
+        check_output_dir(record.parent, '--record')
+    if args.logs:
+        check_output_dir(Path(args.logs), '--logs')
+
+
+def check_bags(args: argparse.Namespace, topics: dict[str, type]) -> None:
+    """The bag has handle wrenches and ``--reference`` is a bag of model_node's ticks; otherwise
+    NothingToCompareError (or InputError: a reference that is no bag), before any work."""
+    from walker_dynamics.bags import BagOpenError, BagReader
+    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+
+    with BagReader(args.bag) as reader:
+        if not sum(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics):
+            raise NothingToCompareError(f'{args.bag} holds no handle wrenches ({", ".join(WRENCH_TOPICS.values())}): '
+                                        'nothing to compare')
+    if args.reference is None:
+        return
+    try:
+        with BagReader(args.reference) as reader:
+            ticks = reader.topics[ODOMETRY_TOPIC].count if ODOMETRY_TOPIC in reader.topics else 0
+    except BagOpenError as error:
+        raise InputError(f'--reference {args.reference}: not a bag ({error})') from None
+    if not ticks:
+        raise NothingToCompareError(f'--reference {args.reference} holds no ticks of model_node ({ODOMETRY_TOPIC}): '
+                                    'nothing to compare')
+
+
+def verdict(agree: bool, rate: float) -> str:
+    """The last line of a comparison; a difference at ``rate`` > 1 says that the replay may have outrun
+    the live chain (best-effort wrenches lost on the way change the ticks)."""
+    if agree:
+        return 'compare: agree'
+    if rate > 1.0:
+        return (f'compare: DIFFER (at --rate {rate:g} the replay may outrun the live chain: wrenches lost on the '
+                'way change the ticks; compare at --rate 1 to tell)')
+    return 'compare: DIFFER'
+
+
 def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
     """The whole command after the arguments are checked; returns the exit code."""
-    from walker_dynamics.bags import BagOpenError
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
     from walker_dynamics.tools.offline_run import load_settings
     from walker_dynamics.tools.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
 
+    base = load_settings(params)
+    check_outputs(args)
+    period = base.runner.period
+    topics = dict(OUTPUT_TOPICS[:-1] + (LOOKAHEAD_TOPICS if base.horizon.enabled else ()))
+    check_bags(args, topics)
+    latency = bag_latency(args.bag)
+    limit = MAX_INPUT_DELAY_PERIODS * period
+    delay = auto_delay(latency, args.margin, period, math.inf) if args.input_delay is None else args.input_delay
+    if args.input_delay is None and delay > limit:
+        raise InputError(f'--margin {args.margin:g}: the input_delay would be {delay:g} s, more than model_node '
+                         f'takes ({limit:g} s, {MAX_INPUT_DELAY_PERIODS} periods)')
     with tempfile.TemporaryDirectory(prefix='walker-compare-') as tmp:
         directory = Path(tmp)
         logs = Path(args.logs) if args.logs else directory
         logs.mkdir(parents=True, exist_ok=True)
-        base = load_settings(params)
-        period = base.runner.period
-        try:
-            latency = bag_latency(args.bag)
-        except BagOpenError as error:
-            print(f'compare: {error}', file=sys.stderr)
-            return EXIT_FAILED
-        delay = (auto_delay(latency, args.margin, period, MAX_INPUT_DELAY_PERIODS * period)
-                 if args.input_delay is None else args.input_delay)
         files = [*params, overlay_file(directory, delay, args.catchup, 10000)]
         settings = load_settings(files)
-        topics = dict(OUTPUT_TOPICS[:-1] + (LOOKAHEAD_TOPICS if settings.horizon.enabled else ()))
         reference_bag = args.reference or offline_reference(args.bag, settings, directory)
         print(f'compare: {args.bag}, input_delay {delay:g} s (bag latency up to {1e3 * latency:.1f} ms), '
               f'reference {"offline" if args.reference is None else args.reference}', flush=True)
         reference = reference_record(reference_bag, topics)
         expected = tick_table(reference)
+        if not expected:
+            raise NothingToCompareError('the reference holds no ticks (the bag gave the model no tick): '
+                                        'nothing to compare')
         recorder = record_live(args.bag, files, topics, args.rate, logs, max(expected, default=-1))
         if args.record:
+            with contextlib.suppress(OSError):
+                Path(args.record).rmdir()       # an empty folder given: the bag takes its place
             write_record(recorder.record, topics, Path(args.record))
         results = [('ticks', compare_tables(tick_table(recorder.record), expected, TICK_FIELDS))]
         if settings.horizon.enabled:
@@ -284,7 +355,7 @@ def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
         print(f'  {"":11s} worst difference: {worst}')
         agree = agree and result.share >= args.min_share
     print(f'  live        {recorder.counts()}')
-    print('compare: ' + ('agree' if agree else 'DIFFER'))
+    print(verdict(agree, args.rate))
     return 0 if agree else EXIT_FAILED
 
 

@@ -134,8 +134,8 @@ def compare_tables(live: dict[int, np.ndarray], reference: dict[int, np.ndarray]
             difference = float(diff[index])
             name = fields[index] if fields is not None else f'value {index}'
             if first is None:
-                first = (f'tick at {(stamp - start) * 1e-9:.3f} s (stamp {stamp} ns): {name} live {got[index]!r}, '
-                         f'reference {expected[index]!r} (|Δ| {difference:.3g})')
+                first = (f'tick at {(stamp - start) * 1e-9:.3f} s (stamp {stamp} ns): {name} live '
+                         f'{float(got[index])!r}, reference {float(expected[index])!r} (|Δ| {difference:.3g})')
         if difference > worst:
             worst, worst_field = difference, name
     return Comparison(len(reference), len(live), identical, missing, first, worst, worst_field)

@@ -194,10 +194,10 @@ class Evaluator:
     def __init__(self, bags: list[BagData], parametrisation: Parametrisation, jobs: int,
                  scheduler: Optional[str] = None):
         self.bags = bags
-        self._backend = backends.backend(jobs, scheduler)
+        total = sum(len(bag.segments) for bag in bags)
+        self._backend = backends.backend(jobs, scheduler, tasks=total)
         self._shared = (bags, parametrisation)
         workers = self._backend.workers
-        total = sum(len(bag.segments) for bag in bags)
         per_unit = max(1, math.ceil(total / (4 * workers))) if workers > 1 else total
         self.units = [(b, tuple(range(k, min(k + per_unit, len(bag.segments)))))
                       for b, bag in enumerate(bags) for k in range(0, len(bag.segments), per_unit)]

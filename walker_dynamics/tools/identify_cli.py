@@ -33,7 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='start parameters: model_node parameters file(s), later ones override earlier ones '
                              '(default: the package config/walker.yaml)')
     parser.add_argument('--out', required=True, help='output directory (created if needed; its outputs replaced)')
-    parser.add_argument('--jobs', type=positive_int, default=1, help='worker processes (default 1)')
+    parser.add_argument('--jobs', type=positive_int, default=1,
+                        help='worker processes (default 1; at most the cores and the segments)')
     parser.add_argument('--scheduler', metavar='ADDRESS',
                         help="evaluate on the Dask cluster whose scheduler is at ADDRESS (tcp://host:8786; pip install "
                              "'.[fleet]'), as offline --scheduler")
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     written), 2 invalid arguments, parameters or bags that cannot be fitted, 130 interrupted.
     """
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from walker_dynamics.tools import identify as core, identify_data, identify_report
+    from walker_dynamics.processes import interrupt_on_stop_signals
+    interrupt_on_stop_signals()
+    from walker_dynamics.tools import backends, identify as core, identify_data, identify_report
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.optional import MissingOptionalLibraryError
@@ -79,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
                      'default set', EXIT_INVALID)
     out = Path(args.out)
     try:
+        if args.scheduler:
+            backends.scheduler_address(args.scheduler)
         check_output_dir(out)
         settings = load_settings(params)
         bags = [identify_data.load_bag(bag, args.truth, settings.params, settings.runner, args.segment)
@@ -86,13 +91,15 @@ def main(argv: list[str] | None = None) -> int:
         names = tuple(n.strip() for n in args.fit.split(',')) if args.fit is not None else core.default_fit(bags)
         result = core.identify(bags, settings.params, names, jobs=args.jobs, max_evaluations=args.max_evaluations,
                                scheduler=args.scheduler)
-    except (OutputDirError, ParamsFileError) as error:
+    except (OutputDirError, ParamsFileError, backends.SchedulerAddressError) as error:
         return _fail(str(error), EXIT_INVALID)
     except ParameterError as error:
         return _fail(f'{" + ".join(map(str, params))}: {error}', EXIT_INVALID)
     except (identify_data.IdentifyInputError, MissingOptionalLibraryError) as error:
         return _fail(str(error), EXIT_INVALID)
     except BagOpenError as error:
+        return _fail(str(error), EXIT_FAILED)
+    except backends.SchedulerUnreachableError as error:
         return _fail(str(error), EXIT_FAILED)
     except KeyboardInterrupt:
         return _fail('interrupted', EXIT_INTERRUPTED)

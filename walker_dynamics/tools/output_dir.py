@@ -106,20 +106,21 @@ def user_mode() -> int:
     return 0o777 & ~mask
 
 
-def check_output_dir(out_dir: str | Path) -> None:
+def check_output_dir(out_dir: str | Path, option: str = '--out') -> None:
     """Raise OutputDirError unless ``out_dir`` is a directory that can be written, or can be created:
-    tried by making (and removing) a directory in it or in its nearest existing parent, before any work."""
+    tried by making (and removing) a directory in it or in its nearest existing parent, before any work;
+    ``option`` names it in the message."""
     out = Path(out_dir)
     base = out
     while not base.exists() and base != base.parent:
         base = base.parent
     if not base.is_dir():
         what = 'is a file' if base == out else f'cannot be created: {base} is a file'
-        raise OutputDirError(f'--out {out} {what}, not a directory; choose another --out')
+        raise OutputDirError(f'{option} {out} {what}, not a directory; choose another {option}')
     try:
         Path(tempfile.mkdtemp(prefix='.write-test-', dir=base)).rmdir()
     except OSError as error:
-        raise OutputDirError(f'--out {out} cannot be written: {base}: {error.strerror}') from None
+        raise OutputDirError(f'{option} {out} cannot be written: {base}: {error.strerror}') from None
 
 
 def existing_outputs(out_dir: str | Path) -> list[str]:

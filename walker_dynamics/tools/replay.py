@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import time
 from typing import Optional
 
 from walker_dynamics.bags import BagOpenError, BagReader, message_class
-from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED
+from walker_dynamics.processes import interrupt_on_stop_signals
+from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.progress import ProgressLine
 
 CLOCK_TOPIC = '/clock'
@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class TopicsError(ValueError):
+    """``--topics`` names no topic of the bag (exit 2: nothing would be played)."""
+
+
 class Player:
     """Publishes the messages of one bag through an rclpy node at the recorded pace."""
 
@@ -64,6 +68,10 @@ class Player:
         self.reader = BagReader(bag)
         wanted = set(topics) if topics else set(self.reader.topics) - {CLOCK_TOPIC}
         missing = wanted - set(self.reader.topics)
+        if topics and missing == wanted:
+            self.reader.close()
+            raise TopicsError(f'--topics {" ".join(topics)}: none is in {bag} (its topics: '
+                              f'{", ".join(sorted(self.reader.topics)) or "none"})')
         if missing:
             node.get_logger().warning(f'not in {bag}: {", ".join(sorted(missing))}')
         self.classes: dict[str, type] = {}
@@ -141,7 +149,8 @@ class Player:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics replay BAG [--rate R] [--loop] [--topics ...]``.
 
-    Exit codes: 0 played to the end, 1 bag unreadable, 2 bad option, 130 Ctrl-C."""
+    Exit codes: 0 played to the end, 1 bag unreadable, 2 bad option (or --topics naming no topic of the bag),
+    130 Ctrl-C or SIGTERM."""
     argv = sys.argv if argv is None else argv
     from rclpy.utilities import remove_ros_args
     parser = build_parser()
@@ -154,9 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
-    # Ctrl-C is Python's KeyboardInterrupt (also when started in the background, where SIGINT comes
-    # in ignored): rclpy's handler would invalidate the context in the middle of a publish.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Ctrl-C and SIGTERM are Python's KeyboardInterrupt (also when started in the background, where SIGINT
+    # comes in ignored): rclpy's handler would invalidate the context in the middle of a publish.
+    interrupt_on_stop_signals()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = Node(NODE_NAME)
     player = None
@@ -179,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     except BagOpenError as error:
         node.get_logger().fatal(str(error))
         return EXIT_FAILED
+    except TopicsError as error:
+        node.get_logger().fatal(str(error))
+        return EXIT_INVALID
     except KeyboardInterrupt:
         print(file=sys.stderr)
         node.get_logger().info('interrupted')
