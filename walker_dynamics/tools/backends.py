@@ -13,8 +13,9 @@ worker processes, or a Dask distributed cluster; the same task functions and the
 ``backend.map(function, tasks, shared=None)`` yields ``(index, result)`` as tasks finish (any order);
 ``function(task)`` or, with ``shared``, ``function(shared, task)``: a value each worker gets once (Dask
 scatters it to every worker, a local pool hands it to each worker process as it starts). A task whose
-worker died (killed, out of memory) runs once more on a fresh worker; lost again, its result is
-``lost(task, reason)``, or WorkerLostError without ``lost``. Local workers die with their parent and
+worker died (killed, out of memory) runs once more on a fresh worker (locally: alone, so that only the
+task that kills its worker is blamed); lost again, its result is ``lost(task, reason)``, or
+WorkerLostError without ``lost``. Local workers die with their parent and
 leave SIGINT to it: a Ctrl-C or SIGTERM of the parent lets the running tasks finish, cancels the rest.
 """
 from __future__ import annotations
@@ -114,41 +115,64 @@ class LocalBackend(SerialBackend):
     def _pool_for(self, shared: Any) -> concurrent.futures.ProcessPoolExecutor:
         if self._pool is None or self._shared is not shared:
             self.close()
-            self._pool = concurrent.futures.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context('spawn'),
-                initializer=_start_worker, initargs=(id(shared), shared))
+            self._pool = self._new_pool(self.workers, shared)
             self._shared = shared
         return self._pool
 
     def map(self, function: Callable, tasks: Sequence, shared: Any = None,
             lost: Optional[Callable[[Any, str], Any]] = None) -> Iterator[tuple[int, Any]]:
-        pending = dict(enumerate(tasks))
-        tries = dict.fromkeys(pending, 0)
-        while pending:
-            pool = self._pool_for(shared)
-            with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
-                futures = {(pool.submit(function, task) if shared is None
-                            else pool.submit(_call_shared, function, id(shared), task)): index
-                           for index, task in pending.items()}
-            try:
-                for future in concurrent.futures.as_completed(futures):
-                    index = futures[future]
-                    try:
-                        result = future.result()
-                    except BrokenProcessPool:       # a worker died: every unfinished task is lost with it
-                        tries[index] += 1
-                        if tries[index] < 2:
-                            continue                  # again on the fresh pool below
-                        if lost is None:
-                            raise WorkerLostError(f'task {index}: {LOST}') from None
-                        result = lost(pending[index], LOST)
-                    del pending[index]
-                    yield index, result
-            finally:
-                for future in futures:
-                    future.cancel()
-            if pending:
-                self.close()
+        pool = self._pool_for(shared)
+        with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
+            futures = {self._submit(pool, function, shared, task): index for index, task in enumerate(tasks)}
+        again = []
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                try:
+                    result = future.result()
+                except BrokenProcessPool:       # a worker died: the tasks unfinished then are lost with it
+                    again.append(futures[future])
+                    continue
+                yield futures[future], result
+        finally:
+            for future in futures:
+                future.cancel()
+        if again:
+            self.close()
+            yield from self._alone(function, tasks, sorted(again), shared, lost)
+
+    def _alone(self, function: Callable, tasks: Sequence, indices: list[int], shared: Any,
+               lost: Optional[Callable[[Any, str], Any]]) -> Iterator[tuple[int, Any]]:
+        """``tasks[indices]`` again, one at a time on a fresh worker (a new one after each that died):
+        a task lost there is the one that kills its worker."""
+        pool = None
+        try:
+            for index in indices:
+                if pool is None:
+                    pool = self._new_pool(1, shared)
+                with _environment(WORKER_ENVIRONMENT):
+                    future = self._submit(pool, function, shared, tasks[index])
+                try:
+                    result = future.result()
+                except BrokenProcessPool:
+                    pool.shutdown(wait=True)
+                    pool = None
+                    if lost is None:
+                        raise WorkerLostError(f'task {index}: {LOST}') from None
+                    result = lost(tasks[index], LOST)
+                yield index, result
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+
+    @staticmethod
+    def _new_pool(workers: int, shared: Any) -> concurrent.futures.ProcessPoolExecutor:
+        return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context('spawn'),
+                                                      initializer=_start_worker, initargs=(id(shared), shared))
+
+    @staticmethod
+    def _submit(pool, function: Callable, shared: Any, task: Any) -> concurrent.futures.Future:
+        return (pool.submit(function, task) if shared is None
+                else pool.submit(_call_shared, function, id(shared), task))
 
     def close(self) -> None:
         """Stop the workers (pending tasks are cancelled, running ones finish)."""
@@ -178,10 +202,8 @@ class DaskBackend(SerialBackend):
     def __init__(self, address: str) -> None:
         require('distributed', '--scheduler', package=FLEET_EXTRA)
         from distributed import Client
-        host, port = scheduler_address(address)
+        reach_scheduler(address)
         try:
-            with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):   # refused or silent: fail now
-                pass
             self.client = Client(address, set_as_default=False, timeout=CONNECT_TIMEOUT_S)
         except OSError as error:
             raise SchedulerUnreachableError(f'--scheduler {address}: cannot reach it ({error})') from None
@@ -231,6 +253,17 @@ def scheduler_address(address: str) -> tuple[str, int]:
         raise SchedulerAddressError(f'--scheduler {address}: a Dask scheduler address is tcp://HOST:PORT '
                                     '(e.g. tcp://127.0.0.1:8786)')
     return parsed.hostname, port
+
+
+def reach_scheduler(address: str) -> None:
+    """Check that ``address`` is a scheduler address (SchedulerAddressError) and that something listens
+    there (SchedulerUnreachableError at once if refused, after CONNECT_TIMEOUT_S if silent)."""
+    host, port = scheduler_address(address)
+    try:
+        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError as error:
+        raise SchedulerUnreachableError(f'--scheduler {address}: cannot reach it ({error.strerror or error})') from None
 
 
 def backend(jobs: Optional[int] = None, scheduler: Optional[str] = None,

@@ -129,6 +129,17 @@ def _is_batch_output(folder: Path) -> bool:
     return (folder / REPORT_CSV).is_file() or (folder / output_dir.LOCK_FILE).exists()
 
 
+def inside_bag(out: Path) -> Optional[Path]:
+    """The bag that ``out`` is, or lies in (None: none)."""
+    for folder in (out, *out.parents):
+        try:
+            if folder.is_dir() and is_bag(folder):
+                return folder
+        except OSError:
+            continue
+    return None
+
+
 def inside_inputs(jobs: Sequence[BagJob], out: Path) -> Optional[str]:
     """The first bag of ``jobs`` whose outputs (``out``/name) would be inside an input bag or hold one;
     None if none."""
@@ -242,6 +253,9 @@ def main(args, params: Sequence[Path]) -> int:
         return fail(str(error), EXIT_INVALID)
     if not jobs:
         return fail(f'no bags in {" ".join(args.bags)}', EXIT_INVALID)
+    holder = inside_bag(out)
+    if holder is not None:
+        return fail(f'--out {out}: inside the bag {holder}; choose an --out outside the bags', EXIT_INVALID)
     clash = inside_inputs(jobs, out)
     if clash is not None:
         return fail(f'--out {out}: the outputs of {clash} would go into an input bag; choose an --out outside '

@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         if args.scheduler:
-            backends.scheduler_address(args.scheduler)
+            backends.reach_scheduler(args.scheduler)
         check_output_dir(out)
         settings = load_settings(params)
         bags = [identify_data.load_bag(bag, args.truth, settings.params, settings.runner, args.segment)

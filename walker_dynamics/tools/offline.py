@@ -71,9 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INVALID
     if not single:
         return batch.main(args, params)
-    bag = Path(args.bags[0]).resolve()
-    if bag == out.resolve() or bag in out.resolve().parents:
-        print(f'offline: --out {out}: inside the input bag {args.bags[0]}; choose an --out outside it', file=sys.stderr)
+    holder = batch.inside_bag(out.resolve())
+    if holder is not None:
+        print(f'offline: --out {out}: inside the bag {holder}; choose an --out outside the bags', file=sys.stderr)
         return EXIT_INVALID
     try:
         check_output_dir(out)
