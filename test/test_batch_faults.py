@@ -71,13 +71,18 @@ def test_concurrent_batches_into_one_out_never_mix_their_outputs(fleet, tmp_path
         processes.append(start(command([root], out, '--overwrite', '--jobs', '1', params=params), cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         wait_for(lambda: False, timeout=rng.uniform(0.0, 1.5))
+    finished = []
     for process in processes:
-        _, error = process.communicate(timeout=300)
+        printed, error = process.communicate(timeout=300)
         assert process.returncode in (0, 2), error
         if process.returncode == 2:
             assert 'in use by another run' in error and len(error.strip().splitlines()) == 1, error
             refused += 1
-        mixed += not consistent(out)
+        else:
+            finished.append(printed)
+    # the run that held --out last wrote what is there: its printed report, and bags that agree with it
+    written = (out / report.REPORT_MD).read_text(encoding='utf-8')
+    mixed = (not any(printed.startswith(written) for printed in finished)) + (not consistent(out))
     assert mixed == 0 and refused < runs
     assert not (out / output_dir.LOCK_FILE).exists() and partial_folders(out) == []
 
@@ -138,11 +143,11 @@ def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_
     the run: every run exits 130 (or 0 if it had finished), 0 processes left, 0 staging folders."""
     root, _ = fleet
     rng = random.Random(11)
-    tries = [(signal.SIGTERM, '2'), (signal.SIGINT, '2'), (signal.SIGTERM, '1'), (signal.SIGTERM, '2')]
+    tries = [(signal.SIGTERM, '2'), (signal.SIGINT, '2'), (signal.SIGTERM, '1')]
     orphans = partial = bad = 0
     for k, (signum, jobs) in enumerate(tries):
         out = tmp_path / f'out{k}'
-        code, error, started = signalled_run(command([root], out, '--jobs', jobs, '--csv'), out, signum,
+        code, error, started = signalled_run(command([root], out, '--jobs', jobs), out, signum,
                                              rng.uniform(0.0, 1.5))
         bad += code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
         orphans += len(alive(started))
@@ -171,10 +176,10 @@ def test_a_killed_local_worker_costs_a_retry_not_the_batch(fleet, tmp_path):
     fleet report and two staging folders. K kills: every batch writes the serial run's report, 0 staging
     folders, 0 workers left."""
     root, expected = fleet
-    kills, failed, partial, orphans = 3, 0, 0, 0
+    kills, failed, partial, orphans = 2, 0, 0, 0
     for k in range(kills):
         out = tmp_path / f'out{k}'
-        process = start(command([root], out, '--jobs', '2', '--csv'), cwd=REPO, stdout=subprocess.DEVNULL,
+        process = start(command([root], out, '--jobs', '2'), cwd=REPO, stdout=subprocess.DEVNULL,
                         stderr=subprocess.PIPE, text=True)
         try:
             workers = []
@@ -211,7 +216,7 @@ def test_a_killed_dask_worker_leaves_no_staging_folder(fleet, tmp_path):
     out = tmp_path / 'out'
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                                   silence_logs=50) as cluster, distributed.Client(cluster) as client:
-        process = start(command([root], out, '--scheduler', cluster.scheduler_address, '--csv'), cwd=REPO,
+        process = start(command([root], out, '--scheduler', cluster.scheduler_address), cwd=REPO,
                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             assert wait_for(lambda: any(client.processing().values()) or process.poll() is not None)

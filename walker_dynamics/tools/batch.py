@@ -229,7 +229,7 @@ def main(args, params: Sequence[Path]) -> int:
     """``offline BAG_OR_DIR... --out DIR``: every bag, then the fleet report. Exit 0 if every bag ran,
     1 if one failed (its row says why), 2 for invalid inputs or options, or an --out another run holds,
     130 on Ctrl-C or SIGTERM."""
-    from walker_dynamics.exit_codes import EXIT_INVALID
+    from walker_dynamics.exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
     from walker_dynamics.parameters import ParameterError, ParamsFileError
     from walker_dynamics.tools import report
 
@@ -265,6 +265,8 @@ def main(args, params: Sequence[Path]) -> int:
         settings = offline_run.load_settings(params)
         with output_dir.owned(out):
             return _run(args, jobs, out, settings, reference, fail)
+    except KeyboardInterrupt:
+        return fail('interrupted', EXIT_INTERRUPTED)
     except (output_dir.OutputDirError, ParamsFileError) as error:
         return fail(str(error), EXIT_INVALID)
     except ParameterError as error:
@@ -273,7 +275,7 @@ def main(args, params: Sequence[Path]) -> int:
 
 def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> int:
     """The batch in ``out``, which this run holds; returns the exit code."""
-    from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+    from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INVALID
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.tools import backends, compile_kernels, report
@@ -304,22 +306,19 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
         bar.update(done, f'ETA {elapsed / done * (total - done):.0f} s')
 
     try:
-        try:
-            with runner:
-                rows = run_batch(jobs, options, runner, progress)
-        finally:
-            remove_staging(jobs, out)   # a lost worker's
-        bar.finish(len(jobs), f'in {time.monotonic() - started:.1f} s')
-        if reference is not None:
-            rows = report.compare(rows, reference)
-        text = report.markdown(rows, compared=reference is not None)
-        with output_dir.signals_held():      # the report whole, or an interrupt before it
-            report.write_csv(rows, out / report.REPORT_CSV)
-            (out / report.REPORT_MD).write_text(text, encoding='utf-8')
-            if options.plots and any(not row.failed for row in rows):
-                report.plot_overview(rows, out / report.OVERVIEW_PNG)
-    except KeyboardInterrupt:
-        return fail('interrupted', EXIT_INTERRUPTED)
+        with runner:
+            rows = run_batch(jobs, options, runner, progress)
+    finally:
+        remove_staging(jobs, out)   # a lost worker's
+    bar.finish(len(jobs), f'in {time.monotonic() - started:.1f} s')
+    if reference is not None:
+        rows = report.compare(rows, reference)
+    text = report.markdown(rows, compared=reference is not None)
+    with output_dir.signals_held():      # the report whole, or an interrupt before it
+        report.write_csv(rows, out / report.REPORT_CSV)
+        (out / report.REPORT_MD).write_text(text, encoding='utf-8')
+        if options.plots and any(not row.failed for row in rows):
+            report.plot_overview(rows, out / report.OVERVIEW_PNG)
     print(text)
     print(f'offline: wrote {len(rows)} bags into {out}/, {report.REPORT_CSV}, {report.REPORT_MD}'
           + ('' if not options.plots else f', {report.OVERVIEW_PNG}'))
