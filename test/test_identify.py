@@ -18,7 +18,8 @@ from nav_msgs.msg import Odometry
 
 from synthetic_bags import TruthNoise, scenario_samples, write_synthetic_bag
 from walker_dynamics.bags import BagReader, BagWriter
-from walker_dynamics.tools.identify import default_fit, identify
+from walker_dynamics.tools.backends import default_jobs
+from walker_dynamics.tools.identify import Evaluator, Parametrisation, default_fit, identify
 from walker_dynamics.tools.identify_data import load_bag
 from walker_dynamics.tools.identify_report import overlay_yaml
 from walker_dynamics.tools.identify_residuals import full_errors, rms
@@ -309,3 +310,14 @@ def test_a_bag_whose_left_load_cell_failed_fits_on_the_right_samples(settings, t
     write_synthetic_bag(tmp_path / 'right_only', (times_ns, handles, stamps, wrenches), true_params, settings.runner)
     bag = load_bag(tmp_path / 'right_only', TRUTH, settings.params, settings.runner, 2.0)
     assert bag.segments and np.all(bag.used[:, 0:6] == 0.0) and np.any(bag.used[:, 6:12] != 0.0)
+
+
+def test_jobs_far_beyond_the_segments_and_cores_start_no_more_workers(bags, settings):
+    """Fault: ``identify --jobs 1000`` started a worker process per segment (23.6 s against 9 s on Dask)."""
+    loaded = load(bags, settings, 'A')
+    segments = len(loaded[0].segments)
+    evaluator = Evaluator(loaded, Parametrisation(settings.params, ['m1']), jobs=1000)
+    try:
+        assert evaluator._backend.workers == min(segments, default_jobs())     # noqa: SLF001
+    finally:
+        evaluator.close()

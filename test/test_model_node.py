@@ -387,6 +387,20 @@ def test_an_invalid_node_parameter_without_a_params_file_is_named(colcon_install
     assert 'model.m1' not in output and 'Traceback' not in output
 
 
+@pytest.mark.parametrize('setting', ['input_qos_depth:=2147483648', 'input_qos_depth:=4294967296',
+                                     'output_qos_depth:=100000000000'])
+def test_a_queue_depth_past_what_rmw_takes_is_named_not_a_bare_activate_failed(colcon_install, setting):  # noqa: F811
+    """Fault: these gave "activate failed" (input) or "configure failed" (output) and nothing more."""
+    done = subprocess.run([str(colcon_install.executable('model_node')), '--ros-args', '-p', setting],
+                          env=colcon_install.env, capture_output=True, text=True, timeout=60)
+    output = done.stdout + done.stderr
+    name = setting.split(':=')[0]
+    assert done.returncode == 2, output
+    fatal = [line for line in output.splitlines() if '[FATAL]' in line]
+    assert len(fatal) == 1 and f"invalid parameter '{name}'" in fatal[0] and '2147483647' in fatal[0], output
+    assert 'Traceback' not in output
+
+
 def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  # noqa: F811
     from walker_dynamics.nodes.model_parameters import PARAMETERS
     done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
