@@ -59,16 +59,17 @@ def consistent(out: Path) -> bool:
 
 def test_concurrent_batches_into_one_out_never_mix_their_outputs(fleet, tmp_path):
     """Fault: two batches into the same --out both ran and both exited 0; the fleet report was one run's,
-    the bags' outputs the other's. Now a run holds --out: N runs started at random offsets (dry and wet
-    floor alternately, all --overwrite): each either ran alone or was refused in one line (exit 2)."""
+    the bags' outputs the other's. Now a run holds --out: N runs started at random offsets (dry floor
+    serially and wet floor on two workers alternately, so that a later run can overtake an earlier one;
+    all --overwrite): each either ran alone or was refused in one line (exit 2), never mixed."""
     root, _ = fleet
     out = tmp_path / 'out'
     rng = random.Random(7)
     runs, mixed, refused = 4, 0, 0
     processes = []
     for k in range(runs):
-        params = (DRY,) if k % 2 == 0 else (DRY, WET)
-        processes.append(start(command([root], out, '--overwrite', '--jobs', '1', params=params), cwd=REPO,
+        params, jobs = ((DRY,), '1') if k % 2 == 0 else ((DRY, WET), '2')
+        processes.append(start(command([root], out, '--overwrite', '--jobs', jobs, params=params), cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         wait_for(lambda: False, timeout=rng.uniform(0.0, 1.5))
     finished = []
@@ -123,11 +124,11 @@ def test_a_second_batch_is_refused_while_the_first_holds_the_out(fleet, tmp_path
 
 
 def signalled_run(args: list[str], out: Path, signum: int, delay: float) -> tuple[int, str, list[int]]:
-    """A batch stopped by ``signum`` ``delay`` s after it took --out: (exit code, stderr, the processes it
+    """A batch stopped by ``signum`` ``delay`` s after it made --out: (exit code, stderr, the processes it
     had started then)."""
     process = start(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        assert wait_for(lambda: (out / output_dir.LOCK_FILE).exists() or process.poll() is not None)
+        assert wait_for(lambda: out.exists() or process.poll() is not None)
         wait_for(lambda: process.poll() is not None, timeout=delay)
         started = children(process.pid)
         process.send_signal(signum)
@@ -149,13 +150,12 @@ def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_
         out = tmp_path / f'out{k}'
         code, error, started = signalled_run(command([root], out, '--jobs', jobs), out, signum,
                                              rng.uniform(0.0, 1.5))
-        bad += code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
+        bad += (code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
+                or code == EXIT_INTERRUPTED and ('interrupted' not in error or (out / report.REPORT_CSV).exists()))
         orphans += len(alive(started))
         partial += len(partial_folders(tmp_path))
-        assert not (out / output_dir.LOCK_FILE).exists()
-        if code == EXIT_INTERRUPTED:
-            assert 'interrupted' in error and not (out / report.REPORT_CSV).exists()
     assert (bad, orphans, partial) == (0, 0, 0)
+    assert not any((tmp_path / f'out{k}' / output_dir.LOCK_FILE).exists() for k in range(len(tries)))
 
 
 def test_sigterm_on_a_dask_batch_exits_130_and_its_bags_leave_no_staging_folder(fleet, tmp_path):
@@ -219,7 +219,7 @@ def test_a_killed_dask_worker_leaves_no_staging_folder(fleet, tmp_path):
         process = start(command([root], out, '--scheduler', cluster.scheduler_address), cwd=REPO,
                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            assert wait_for(lambda: any(client.processing().values()) or process.poll() is not None)
+            assert wait_for(lambda: len(partial_folders(out)) == 2 or process.poll() is not None)  # both mid-bag
             busy = next(worker for worker, tasks in client.processing().items() if tasks)
             os.kill(client.run(os.getpid, workers=[busy])[busy], signal.SIGKILL)
             process.communicate(timeout=300)
@@ -363,9 +363,9 @@ def test_output_folders_are_made_with_the_users_umask(tmp_path, umask):
 def test_jobs_beyond_the_bags_and_cores_start_no_more_workers(tmp_path, capsys):
     """Fault: --jobs 1000 started one process per bag (12.9 s against 1.6 s serially for 10 bags)."""
     cores = backends.default_jobs()
-    assert backends.local_workers(1000, 3) == min(3, cores)
-    assert backends.local_workers(None, 1) == 1 and backends.local_workers(2, None) == min(2, cores)
-    assert backends.backend(1000, tasks=1).workers == 1
     root = archive(tmp_path / 'tree', 2)
     assert offline.main([str(root), '--out', str(tmp_path / 'out'), '--quiet', '--no-plots', '--jobs', '1000']) == 0
     assert f'--jobs 1000: {min(2, cores)} worker processes (2 bags, {cores} cores)' in capsys.readouterr().err
+    assert backends.local_workers(1000, 3) == min(3, cores)
+    assert backends.local_workers(None, 1) == 1 and backends.local_workers(2, None) == min(2, cores)
+    assert backends.backend(1000, tasks=1).workers == 1

@@ -14,7 +14,7 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
-from walker_dynamics.tools import offline_run, output_dir
+from walker_dynamics.tools import offline_run
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
@@ -331,7 +331,7 @@ def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, sign
     try:
         lines = iter(process.stderr.readline, '')               # a cold kernel cache announces its compile first
         assert 'held\n' in lines
-        staging, = (p for p in out.iterdir() if p.name != output_dir.LOCK_FILE)   # the outputs so far, hidden
+        staging, = tmp_path.rglob('.offline-partial-*')               # the outputs so far, hidden
         assert staging.name.startswith('.offline-partial-') and (staging / 'model_output').is_dir()
         process.send_signal(signum)
         process.wait(timeout=30)
