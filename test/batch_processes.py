@@ -24,6 +24,18 @@ def children(pid: int) -> list[int]:
     return out
 
 
+def pool_workers(pid: int) -> list[int]:
+    """The worker processes of the local pools of process ``pid`` (not their resource tracker)."""
+    workers = []
+    for child in children(pid):
+        try:
+            if b'spawn_main' in (Path('/proc') / str(child) / 'cmdline').read_bytes():
+                workers.append(child)
+        except OSError:
+            pass
+    return workers
+
+
 def alive(pids) -> list[int]:
     """Those of ``pids`` still running, after up to 10 s for them to go (zombies do not count)."""
     deadline = time.monotonic() + 10.0

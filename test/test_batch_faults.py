@@ -17,7 +17,7 @@ from walker_dynamics.exit_codes import EXIT_INTERRUPTED
 from walker_dynamics.processes import start, stop
 from walker_dynamics.tools import backends, batch, offline, output_dir, report
 
-from batch_processes import alive, children, die_on, die_once, partial_folders, wait_for
+from batch_processes import alive, children, die_on, die_once, partial_folders, pool_workers, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / 'test' / 'data' / 'sample_bag'
@@ -145,16 +145,18 @@ def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_
     root, _ = fleet
     rng = random.Random(11)
     tries = [(signal.SIGTERM, '2'), (signal.SIGINT, '2'), (signal.SIGTERM, '1')]
-    orphans = partial = bad = 0
+    orphans = partial = 0
+    bad = []
     for k, (signum, jobs) in enumerate(tries):
         out = tmp_path / f'out{k}'
         code, error, started = signalled_run(command([root], out, '--jobs', jobs), out, signum,
                                              rng.uniform(0.0, 1.5))
-        bad += (code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
-                or code == EXIT_INTERRUPTED and ('interrupted' not in error or (out / report.REPORT_CSV).exists()))
+        if (code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
+                or code == EXIT_INTERRUPTED and ('interrupted' not in error or (out / report.REPORT_CSV).exists())):
+            bad.append((signum.name, jobs, code, error[-400:]))
         orphans += len(alive(started))
         partial += len(partial_folders(tmp_path))
-    assert (bad, orphans, partial) == (0, 0, 0)
+    assert (bad, orphans, partial) == ([], 0, 0)
     assert not any((tmp_path / f'out{k}' / output_dir.LOCK_FILE).exists() for k in range(len(tries)))
 
 
@@ -176,23 +178,26 @@ def test_a_killed_local_worker_costs_a_retry_not_the_batch(fleet, tmp_path):
     fleet report and two staging folders. K kills: every batch writes the serial run's report, 0 staging
     folders, 0 workers left."""
     root, expected = fleet
-    kills, failed, partial, orphans = 2, 0, 0, 0
+    kills, partial, orphans = 2, 0, 0
+    failed = []
     for k in range(kills):
         out = tmp_path / f'out{k}'
         process = start(command([root], out, '--jobs', '2'), cwd=REPO, stdout=subprocess.DEVNULL,
                         stderr=subprocess.PIPE, text=True)
         try:
-            workers = []
-            assert wait_for(lambda: len(workers.extend(children(process.pid)) or workers) >= 2
+            workers = set()
+            assert wait_for(lambda: len(workers.union(pool_workers(process.pid))) >= 2
                             or process.poll() is not None)
-            os.kill(workers[-1], signal.SIGKILL)
+            workers.update(pool_workers(process.pid))
+            os.kill(max(workers), signal.SIGKILL)
             _, error = process.communicate(timeout=300)
         finally:
             stop(process)
-        failed += process.returncode != 0 or (out / report.REPORT_CSV).read_bytes() != expected
+        if process.returncode != 0 or (out / report.REPORT_CSV).read_bytes() != expected:
+            failed.append((process.returncode, error[-400:]))
         partial += len(partial_folders(tmp_path))
-        orphans += len(alive(set(workers)))
-    assert (failed, partial, orphans) == (0, 0, 0)
+        orphans += len(alive(workers))
+    assert (failed, partial, orphans) == ([], 0, 0)
 
 
 def test_a_bag_that_kills_its_worker_twice_is_reported_lost_and_the_others_run():

@@ -78,9 +78,9 @@ NODE_PARAMETERS = (
          'variances of the odometry twist (m²/s², rad²/s²)', range='>= 0', length=6, live=True),
     Spec('input_qos_depth', 'int', 50, 'keep-last depth of the wrench subscriptions (best effort): holds the '
          'samples that arrive while a tick and its look-ahead run (25 ms at 2 kHz; a look-ahead blocks the '
-         'executor 2–3 ms, with 5 the wrench queue dropped samples at 1 kHz per handle); at most MAX_QOS_DEPTH',
+         'executor 2–3 ms, with 5 the wrench queue dropped samples at 1 kHz per handle)',
          range=f'[1, {MAX_QOS_DEPTH}]'),
-    Spec('output_qos_depth', 'int', 10, 'keep-last depth of the outputs (reliable); at most MAX_QOS_DEPTH',
+    Spec('output_qos_depth', 'int', 10, 'keep-last depth of the outputs (reliable)',
          range=f'[1, {MAX_QOS_DEPTH}]'),
     Spec('diagnostics_period', 'float', 1.0, 'period of /diagnostics', 's', '> 0'),
     Spec('horizon_period', 'float', _HORIZON_DEFAULTS.period,

@@ -285,8 +285,9 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
         listed = ', '.join(earlier[:3]) + (', ...' if len(earlier) > 3 else '')
         return fail(f'--out {out} holds the outputs of an earlier run ({listed}); pass --overwrite to replace '
                     'them, or choose another --out', EXIT_INVALID)
-    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, args.overwrite, args.horizon,
-                           args.csv)
+    # earlier outputs were refused above while this run holds out: any found from now on are this run's own
+    # (a bag run again after its worker died past its commit), so the bags replace them
+    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, True, args.horizon, args.csv)
     try:
         runner = backends.backend(args.jobs, args.scheduler, tasks=len(jobs))
     except (MissingOptionalLibraryError, backends.SchedulerAddressError) as error:
