@@ -123,40 +123,55 @@ def test_a_second_batch_is_refused_while_the_first_holds_the_out(fleet, tmp_path
     assert (out / report.REPORT_CSV).read_bytes() == expected and consistent(out)
 
 
-def signalled_run(args: list[str], out: Path, signum: int, delay: float) -> tuple[int, str, list[int]]:
-    """A batch stopped by ``signum`` ``delay`` s after it made --out: (exit code, stderr, the processes it
-    had started then)."""
-    process = start(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def signalled_run(args: list[str], out: Path, signum: int, delay: float,
+                  group: bool = False) -> tuple[int, str, list[int]]:
+    """A batch stopped by ``signum`` ``delay`` s after it made --out, sent to the batch alone or, with
+    ``group``, to its whole process group (as a shell's Ctrl-C or ``kill -TERM -PGID``): (exit code,
+    stderr, the processes it had started then)."""
+    process = start(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                    process_group=0 if group else None)
     try:
         assert wait_for(lambda: out.exists() or process.poll() is not None)
         wait_for(lambda: process.poll() is not None, timeout=delay)
         started = children(process.pid)
-        process.send_signal(signum)
+        if group:
+            os.killpg(process.pid, signum)
+        else:
+            process.send_signal(signum)
         _, error = process.communicate(timeout=120)
     finally:
         stop(process)
     return process.returncode, error, started
 
 
+def half_written(out: Path) -> list[str]:
+    """The bag folders in ``out`` without a complete run's outputs (its summary and its bag's metadata)."""
+    return [p.name for p in out.iterdir() if p.is_dir() and not p.name.startswith('.')
+            and not ((p / 'summary.txt').is_file() and (p / 'model_output' / 'metadata.yaml').is_file())]
+
+
 def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_folder(fleet, tmp_path):
     """Fault: SIGTERM killed the batch at once (exit 143); its two workers and the resource tracker went on
-    writing into --out, then hung. K signals (SIGINT and SIGTERM, serial and --jobs 2) at random moments of
-    the run: every run exits 130 (or 0 if it had finished), 0 processes left, 0 staging folders."""
+    writing into --out, then hung. K signals (SIGINT and SIGTERM, serial and --jobs 2, to the batch or to
+    its process group) at random moments of the run: every run exits 130 (or 0 if it had finished), 0
+    processes left, 0 staging folders, 0 bag folders half written."""
     root, _ = fleet
     rng = random.Random(11)
-    tries = [(signal.SIGTERM, '2'), (signal.SIGINT, '2'), (signal.SIGTERM, '1')]
+    tries = [(signal.SIGTERM, '2', False), (signal.SIGINT, '2', False), (signal.SIGTERM, '1', False),
+             (signal.SIGTERM, '2', True), (signal.SIGINT, '2', True)]
     orphans = partial = 0
-    bad = []
-    for k, (signum, jobs) in enumerate(tries):
+    bad, torn = [], []
+    for k, (signum, jobs, group) in enumerate(tries):
         out = tmp_path / f'out{k}'
         code, error, started = signalled_run(command([root], out, '--jobs', jobs), out, signum,
-                                             rng.uniform(0.0, 1.5))
+                                             rng.uniform(0.0, 1.5), group)
         if (code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
                 or code == EXIT_INTERRUPTED and ('interrupted' not in error or (out / report.REPORT_CSV).exists())):
-            bad.append((signum.name, jobs, code, error[-400:]))
+            bad.append((signum.name, jobs, group, code, error[-400:]))
         orphans += len(alive(started))
         partial += len(partial_folders(tmp_path))
-    assert (bad, orphans, partial) == ([], 0, 0)
+        torn += half_written(out) if out.is_dir() else []
+    assert (bad, orphans, partial, torn) == ([], 0, 0, [])
     assert not any((tmp_path / f'out{k}' / output_dir.LOCK_FILE).exists() for k in range(len(tries)))
 
 

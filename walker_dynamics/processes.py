@@ -7,12 +7,13 @@ way Ctrl-C would (SIGINT, clean rclpy shutdown), then SIGKILL after a grace peri
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
 import subprocess
 import sys
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """The signals that stop a process cleanly (Ctrl-C, ``kill``): what ``stop`` sends, what the nodes and
@@ -64,6 +65,17 @@ def interrupt_on_stop_signals() -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.default_int_handler)
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit. A process
+    started meanwhile inherits the mask: it starts with them blocked."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def start(command: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:

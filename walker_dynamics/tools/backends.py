@@ -31,7 +31,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Optional, Sequence
 
 from walker_dynamics.optional import require
-from walker_dynamics.processes import die_with_parent
+from walker_dynamics.processes import STOP_SIGNALS, die_with_parent, signals_held
 
 FLEET_EXTRA = "'.[fleet]' (walker_dynamics' extra: dask[distributed])"
 """How to get the Dask backend, for its missing-library error."""
@@ -68,11 +68,22 @@ class SchedulerUnreachableError(OSError):
 
 
 def _start_worker(key: int, value: Any) -> None:
-    """A local worker's start: it dies with its parent, leaves Ctrl-C to the parent (which lets the
-    running task finish), and keeps the shared value."""
+    """A local worker's start: it dies with its parent, leaves SIGINT and SIGTERM to the parent (which lets
+    the running task finish; a signal to the process group too), and keeps the shared value. It was
+    started with them blocked (``_spawning``), so one that came before is dropped here, not a traceback."""
     die_with_parent()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     _SHARED[key] = value
+
+
+@contextlib.contextmanager
+def _spawning() -> Iterator[None]:
+    """Submits that may start local workers: the worker environment, and SIGINT and SIGTERM held here so
+    that the workers start with them blocked (the mask is inherited) until ``_start_worker`` ignores them."""
+    with _environment(WORKER_ENVIRONMENT), signals_held():
+        yield
 
 
 def _call_shared(function: Callable, key: int, task: Any) -> Any:
@@ -122,7 +133,7 @@ class LocalBackend(SerialBackend):
     def map(self, function: Callable, tasks: Sequence, shared: Any = None,
             lost: Optional[Callable[[Any, str], Any]] = None) -> Iterator[tuple[int, Any]]:
         pool = self._pool_for(shared)
-        with _environment(WORKER_ENVIRONMENT):      # the workers start at the first submit
+        with _spawning():      # the workers start at the first submit
             futures = {self._submit(pool, function, shared, task): index for index, task in enumerate(tasks)}
         again = []
         try:
@@ -149,7 +160,7 @@ class LocalBackend(SerialBackend):
             for index in indices:
                 if pool is None:
                     pool = self._new_pool(1, shared)
-                with _environment(WORKER_ENVIRONMENT):
+                with _spawning():
                     future = self._submit(pool, function, shared, tasks[index])
                 try:
                     result = future.result()

@@ -21,6 +21,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from walker_dynamics.bags import BagReader
 from walker_dynamics.nodes.messages import WRENCH_TOPICS
+from walker_dynamics.processes import signals_held
 from walker_dynamics.tools import offline_run, output_dir
 from walker_dynamics.tools.backends import SerialBackend
 from walker_dynamics.tools.identify_cli import positive_int
@@ -315,7 +316,7 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
     if reference is not None:
         rows = report.compare(rows, reference)
     text = report.markdown(rows, compared=reference is not None)
-    with output_dir.signals_held():      # the report whole, or an interrupt before it
+    with signals_held():      # the report whole, or an interrupt before it
         report.write_csv(rows, out / report.REPORT_CSV)
         (out / report.REPORT_MD).write_text(text, encoding='utf-8')
         if options.plots and any(not row.failed for row in rows):

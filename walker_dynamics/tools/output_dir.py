@@ -7,12 +7,11 @@ import contextlib
 import fcntl
 import os
 import shutil
-import signal
 import tempfile
 from pathlib import Path
 from typing import Iterator
 
-from walker_dynamics.processes import STOP_SIGNALS
+from walker_dynamics.processes import signals_held
 
 
 STAGING_PREFIX = '.offline-partial-'
@@ -156,13 +155,3 @@ def commit_outputs(staging: Path, out: Path) -> None:
             (out / name).rename(replaced / name)
         for path in finished:
             path.rename(out / path.name)
-
-
-@contextlib.contextmanager
-def signals_held() -> Iterator[None]:
-    """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
