@@ -7,12 +7,13 @@ way Ctrl-C would (SIGINT, clean rclpy shutdown), then SIGKILL after a grace peri
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
 import subprocess
 import sys
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """The signals that stop a process cleanly (Ctrl-C, ``kill``): what ``stop`` sends, what the nodes and
@@ -48,6 +49,33 @@ def _default_stop_signals() -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_DFL)
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to SIGKILL this process when its parent dies (Linux; elsewhere nothing): for a
+    worker that a pool started (``multiprocessing`` runs no ``preexec_fn``)."""
+    if sys.platform.startswith('linux'):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+
+
+def interrupt_on_stop_signals() -> None:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt in this process's main thread, also when it was
+    started with SIGINT ignored or blocked (a shell's background job): a tool ends the same way on
+    either (exit 130, its children stopped, no half-written output)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.default_int_handler)
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit. A process
+    started meanwhile inherits the mask: it starts with them blocked."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def start(command: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:
