@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from std_msgs.msg import Float64MultiArray
 
-    from walker_dynamics.nodes.messages import (
+    from walker_dynamics.interface.messages import (
         DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench)
     rclpy.init()
     command = [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', '--params-file', str(CONFIG),

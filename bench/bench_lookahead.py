@@ -3,7 +3,7 @@
 1. One prediction (``engine.lookahead.Predictor.predict``: hold and release roll-outs, 2 s at 5 ms,
    i.e. 400 steps each, plus the trend roll-out of the wrenches' recent rate, 60 steps) from a walker
    rolling at walking pace under a forward push that varies, compiled; then its four messages as CDR
-   bytes (two nav_msgs/Path, the summary, the MarkerArray: nodes/lookahead_messages.py), as model_node
+   bytes (two nav_msgs/Path, the summary, the MarkerArray: interface/lookahead_messages.py), as model_node
    publishes them. Target ≤ 1 ms a prediction.
 2. model_node CPU (% of one core, from /proc, as bench/bench_node.py measures it) at 200 Hz × 2
    substeps with the look-ahead at 20 Hz (horizon_period 0.05) and with it off (0), in the same run:
@@ -60,8 +60,8 @@ floor, each followed by a lean on the left handle that lifts the right rear whee
 def prediction_figures(repeats: int) -> tuple[list[float], list[float], int, int]:
     """(µs per prediction, µs per translation into messages, hold steps, release steps, trend steps)."""
     from walker_dynamics.engine.lookahead import HorizonConfig, Predictor
+    from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
     from walker_dynamics.model import WalkerModel, WalkerParams
-    from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
     params = WalkerParams.from_yaml(CONFIG)
     model, config = WalkerModel(params), HorizonConfig()
     state, push = model.initial_state(), np.array(WALK)
@@ -99,7 +99,7 @@ def node_cpu(horizon_period: float, window: float) -> tuple[float, float, int]:
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from std_msgs.msg import Float64MultiArray
 
-    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
+    from walker_dynamics.interface.messages import LOOKAHEAD_TOPIC, ODOMETRY_TOPIC, WRENCH_TOPICS, array_to_wrench
     process = processes.start([sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args',
                                '--params-file', str(CONFIG), '-p', 'rate_hz:=200.0', '-p', 'substeps:=2',
                                '-p', f'horizon_period:={horizon_period}'],
@@ -222,8 +222,8 @@ def encode_figures(repeats: int = 300) -> list[float]:
     """ms per encoding (LookaheadEncoder.encode) of a 200-pose prediction, other predictions' lengths between."""
     import dataclasses
     from walker_dynamics.engine.lookahead import HorizonConfig, Predictor
+    from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
     from walker_dynamics.model import WalkerModel, WalkerParams
-    from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
     params = WalkerParams.from_yaml(CONFIG)
     model, push = WalkerModel(params), np.array(WALK)
     state = model.initial_state(speed=1.0).packed

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from walker_dynamics import processes
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC
 
 REPO = Path(__file__).absolute().parent.parent
 CONFIG = REPO / 'config' / 'walker.yaml'
@@ -89,7 +89,7 @@ class Probe:
         from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from std_srvs.srv import Trigger
 
-        from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+        from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
         self._array_to_wrench, self._trigger = array_to_wrench, Trigger
         self.node = rclpy.create_node('bench_probe')
         self.executor = SingleThreadedExecutor()

@@ -38,8 +38,8 @@ from observer_bags import ODOMETRY_TOPIC, START_S, WALKER_10_6, generate, odomet
 from walker_dynamics.engine import HANDLES, ModelRunner  # noqa: E402
 from walker_dynamics.engine.layout import INFO_STAMP, OBSERVED_ESTIMATES, POSE_X, POSE_Y  # noqa: E402
 from walker_dynamics.engine.loop import run_loop, tick_values_of  # noqa: E402
+from walker_dynamics.interface.messages import odometry_measurement  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
-from walker_dynamics.nodes.messages import odometry_measurement  # noqa: E402
 from walker_dynamics.tools import offline_run  # noqa: E402
 from walker_dynamics.tools.lookahead_replay import lookahead_of  # noqa: E402
 from walker_dynamics.tools.ticks import Ticks  # noqa: E402

@@ -45,15 +45,15 @@ sys.path.insert(0, str(REPO))
 from geometry_msgs.msg import WrenchStamped  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 
-from walker_dynamics.tools import offline_run, output_bag, table_csv, wrench_input  # noqa: E402
-from walker_dynamics.tools.ticks import Ticks  # noqa: E402
 from walker_dynamics.bags import BagReader, BagWriter  # noqa: E402
-from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
 from walker_dynamics.engine import HANDLES, ModelRunner  # noqa: E402
 from walker_dynamics.engine.loop import run_loop  # noqa: E402
-from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
+from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
+from walker_dynamics.tools import offline_run, output_bag, table_csv, wrench_input  # noqa: E402
+from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
+from walker_dynamics.tools.ticks import Ticks  # noqa: E402
 
 TARGET = 300.0
 PARALLEL_TARGET = 1.7

@@ -34,7 +34,7 @@ from nav_msgs.msg import Odometry
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC  # noqa: E402
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC  # noqa: E402
 
 TARGETS = {'warm': 2.0, 'compile': 15.0, 'after build': 10.0}
 ANNOUNCEMENT = 'compiling the kernels of model_node'

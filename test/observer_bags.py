@@ -138,7 +138,7 @@ def write_walk_bag(path: str | Path, walk: Walk, topic: str = ODOMETRY_TOPIC,
         messages.append((int(t), topic, serialize_message(odometry_message(stamp, row))))
     messages.sort(key=lambda m: m[0])
     with BagWriter(path, storage='mcap') as writer:
-        from walker_dynamics.nodes.messages import WRENCH_TOPICS
+        from walker_dynamics.interface.messages import WRENCH_TOPICS
         for name in WRENCH_TOPICS.values():
             writer.add_topic(name, WrenchStamped)
         writer.add_topic(topic, Odometry)

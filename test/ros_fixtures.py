@@ -135,7 +135,7 @@ def odometry_from(command: list[str], env: dict[str, str], log_path: Path, timeo
     """The first nav_msgs/Odometry on /walker/predicted_odom while ``command`` runs (its log in the failure)."""
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
+    from walker_dynamics.interface.messages import ODOMETRY_TOPIC
 
     received = []
     rclpy.init()

@@ -12,10 +12,10 @@ from walker_dynamics.bags.cdr import WRENCH_FIELDS, WRENCH_STAMPED
 from walker_dynamics.bags.cdr_layout import message_layout
 from walker_dynamics.engine import HANDLES, RunnerConfig
 from walker_dynamics.engine.loop import run_loop
+from walker_dynamics.interface.message_definitions import rclpy_definitions
+from walker_dynamics.interface.messages import STAMP, WRENCH_TOPICS, OutputConfig, TickEncoder
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import TICK_VALUES, yaw_quaternion
-from walker_dynamics.nodes.message_definitions import rclpy_definitions
-from walker_dynamics.nodes.messages import STAMP, WRENCH_TOPICS, OutputConfig, TickEncoder
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.ticks import Ticks
 

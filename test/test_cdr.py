@@ -21,9 +21,9 @@ from std_msgs.msg import UInt8
 from walker_dynamics.bags.bulk import header_stamp_ns
 from walker_dynamics.bags.cdr import WrenchDecoder, typestore_layouts
 from walker_dynamics.bags.cdr_layout import message_layout
-from walker_dynamics.nodes.message_definitions import rclpy_definitions
+from walker_dynamics.interface.message_definitions import rclpy_definitions
 from std_msgs.msg import Header
-from walker_dynamics.nodes.messages import (
+from walker_dynamics.interface.messages import (
     CASTER_JOINT_NAME, ODOMETRY_DECODER, WRENCH_DECODER, OutputConfig, TickEncoder, measurement, message_sample,
     odometry_measurement, tick_outputs, wrench_sample)
 

@@ -18,9 +18,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from walker_dynamics.bags.cdr import WrenchDecoder, header_offsets
 from walker_dynamics.bags.cdr_layout import LayoutError, message_layout, typestore_definitions
-from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-from walker_dynamics.nodes.message_definitions import rclpy_definitions
-from walker_dynamics.nodes.messages import OutputConfig, TickEncoder, TickOutputs
+from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
+from walker_dynamics.interface.message_definitions import rclpy_definitions
+from walker_dynamics.interface.messages import OutputConfig, TickEncoder, TickOutputs
 
 TYPES = ('geometry_msgs/msg/WrenchStamped', 'std_msgs/msg/Header', 'nav_msgs/msg/Odometry',
          'sensor_msgs/msg/JointState', 'geometry_msgs/msg/Vector3Stamped', 'std_msgs/msg/UInt8',

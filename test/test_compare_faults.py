@@ -15,7 +15,7 @@ from std_msgs.msg import String
 
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.processes import stop
 from walker_dynamics.tools import compare
 from walker_dynamics.tools.compare_tables import compare_tables

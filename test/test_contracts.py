@@ -20,7 +20,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 
 from walker_dynamics.bags import BagWriter
-from walker_dynamics.nodes.messages import array_to_wrench
+from walker_dynamics.interface.messages import array_to_wrench
 
 REPO = Path(__file__).absolute().parent.parent
 LEFT, RIGHT, ODOM = '/walker/left_handle/wrench', '/walker/right_handle/wrench', '/walker/odom'

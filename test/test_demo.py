@@ -20,10 +20,10 @@ from ros_fixtures import processes_mentioning
 from walker_dynamics import processes
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.bags.bulk import header_stamp_ns
-from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares, skipped_samples
 from walker_dynamics.can.device import SKIPPED_LINE
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
+from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares, skipped_samples
 from walker_dynamics.tools.offline_run import load_settings, run
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 

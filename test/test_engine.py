@@ -14,7 +14,7 @@ from walker_dynamics.engine import layout
 from walker_dynamics.engine import (
     IDENTITY_ROTATION, DropReason, InvalidRunnerParameterError, ModelRunner, RunnerConfig,
     UnknownHandleError)
-from walker_dynamics.nodes.messages import (
+from walker_dynamics.interface.messages import (
     NonFiniteOutputError, OutputConfig, TickEncoder, array_to_wrench, seconds_to_stamp, slip_mode_byte,
     stamp_to_seconds, tick_outputs, wrench_values)
 from walker_dynamics.model import Mode, WalkerModel, WalkerParams, WalkerState

@@ -14,7 +14,7 @@ from std_msgs.msg import String
 
 from walker_dynamics import optional
 from walker_dynamics.bags import BagReader, BagWriter
-from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
+from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
 from walker_dynamics.tools import events, offline, offline_run, output_dir, report
 from walker_dynamics.tools.batch import find_bags
 

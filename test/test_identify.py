@@ -18,17 +18,17 @@ from nav_msgs.msg import Odometry
 
 from synthetic_bags import TruthNoise, scenario_samples, write_synthetic_bag
 from walker_dynamics.bags import BagReader, BagWriter
+from walker_dynamics.interface.messages import WRENCH_TOPICS
+from walker_dynamics.model import WalkerModel, WalkerParams
+from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.backends import default_jobs
 from walker_dynamics.tools.identify import Evaluator, Parametrisation, default_fit, identify
+from walker_dynamics.tools.identify_cli import main
 from walker_dynamics.tools.identify_data import load_bag
 from walker_dynamics.tools.identify_report import overlay_yaml
 from walker_dynamics.tools.identify_residuals import full_errors, rms
-from walker_dynamics.tools.identify_cli import main
-from walker_dynamics.nodes.messages import WRENCH_TOPICS
-from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.tools.offline_run import load_settings
 from walker_dynamics.tools.wrench_input import wrench_samples
-from walker_dynamics.scenario import Scenario
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 

@@ -74,13 +74,17 @@ MAY_IMPORT = {
     'can': set(),
     'bags': {'model'},
     'helpers': {'model'},
-    'nodes': {'helpers', 'model', 'engine', 'can', 'bags'},
-    'tools': {'helpers', 'model', 'engine', 'can', 'bags', 'nodes'},
+    'interface': {'helpers', 'model', 'engine', 'can', 'bags'},
+    'nodes': {'helpers', 'model', 'engine', 'can', 'bags', 'interface'},
+    'tools': {'helpers', 'model', 'engine', 'can', 'bags', 'interface'},
 }
 """Layer → the layers its modules may import (besides their own layer and BASE): every import points down.
-'helpers' are the other modules at the package's top (compiling, processes, scenario, progress, ...)."""
+'helpers' are the other modules at the package's top (compiling, processes, scenario, progress, ...);
+'interface' is what nodes/ and tools/ share (topic names, message encoders and definitions, parameter specs), so
+no tool imports nodes/."""
 NOT_IN = {'rclpy': ('model', 'engine', 'can', 'helpers'), 'can': ('model', 'engine', 'bags', 'helpers'),
-          'rosbags': ('model', 'engine', 'can'), 'matplotlib': ('model', 'engine', 'can', 'bags', 'nodes')}
+          'rosbags': ('model', 'engine', 'can'),
+          'matplotlib': ('model', 'engine', 'can', 'bags', 'interface', 'nodes')}
 """Third-party package → the layers that must not import it (ROS message packages count as rclpy)."""
 
 
@@ -108,42 +112,27 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
                   and layer(target) not in MAY_IMPORT[layer(source)])
 
 
-INTERFACE = {f'walker_dynamics.nodes.{name}' for name in
-             ('messages', 'lookahead_messages', 'message_definitions', 'model_parameters', 'can_parameters')}
-"""The shared interface that lies in nodes/ (topic names, message encoders and definitions, parameter specs): the
-only modules of nodes/ another layer may import; they import no other module of nodes/ (no node, no node_main)."""
-
-
-def interface_leaks(graph: dict[str, set[str]]) -> list[str]:
-    """Every import of a nodes/ module outside INTERFACE by another layer or by INTERFACE itself."""
-    return sorted(f'{source} imports {target}' for source, targets in graph.items() for target in targets
-                  if layer(target) == 'nodes' and target not in INTERFACE
-                  and (layer(source) != 'nodes' or source in INTERFACE))
-
-
 def test_an_import_that_points_up_is_found():
     assert layer_violations({'walker_dynamics.model.terms': {'walker_dynamics.engine.rules', BASE},
                              'walker_dynamics.engine.rules': {'walker_dynamics.model.terms'}}) == [
         'walker_dynamics.model.terms imports walker_dynamics.engine.rules']
 
 
-def test_every_import_points_down_the_layers_the_readme_names():
-    """model (the physics) and can imports no other layer, engine and bags only model, nodes no tool."""
-    assert layer_violations(import_graph()) == []
-
-
-def test_an_import_of_a_node_outside_the_interface_is_found():
+def test_an_import_of_a_node_by_a_tool_or_by_the_interface_is_found():
     graph = {'walker_dynamics.tools.demo': {'walker_dynamics.nodes.loadcell_emulator',
-                                            'walker_dynamics.nodes.messages'},
-             'walker_dynamics.nodes.model_parameters': {'walker_dynamics.nodes.node_main'},
-             'walker_dynamics.nodes.model_node': {'walker_dynamics.nodes.node_main'}}
-    assert interface_leaks(graph) == ['walker_dynamics.nodes.model_parameters imports walker_dynamics.nodes.node_main',
-                                      'walker_dynamics.tools.demo imports walker_dynamics.nodes.loadcell_emulator']
+                                            'walker_dynamics.interface.messages'},
+             'walker_dynamics.interface.model_parameters': {'walker_dynamics.nodes.node_main'},
+             'walker_dynamics.nodes.model_node': {'walker_dynamics.nodes.node_main',
+                                                  'walker_dynamics.interface.messages'}}
+    assert layer_violations(graph) == [
+        'walker_dynamics.interface.model_parameters imports walker_dynamics.nodes.node_main',
+        'walker_dynamics.tools.demo imports walker_dynamics.nodes.loadcell_emulator']
 
 
-def test_the_tools_reach_nodes_only_through_the_shared_interface():
-    """offline and every other tool import from nodes/ only INTERFACE, a closed set: no node, no node_main."""
-    assert interface_leaks(import_graph()) == []
+def test_every_import_points_down_the_layers_the_architecture_names():
+    """model (the physics) and can import no other layer, engine and bags only model, the interface no node
+    and no tool, nodes no tool, the tools no node (offline never goes through the ROS shell)."""
+    assert layer_violations(import_graph()) == []
 
 
 def test_the_core_layers_import_no_ros_and_no_can():

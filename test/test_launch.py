@@ -17,7 +17,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from graph_clients import NodeClient
 from ros_fixtures import REPO, colcon_install, processes_mentioning, running, spin_until  # noqa: F401 (fixture)
 from walker_dynamics import processes
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 

@@ -18,9 +18,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from graph_clients import NodeClient
 from ros_fixtures import REPO, colcon_install, ros, running  # noqa: F401 (fixtures)
 from walker_dynamics.can import InvalidCanParameterError
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.scenario import Scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]

@@ -21,11 +21,11 @@ from std_srvs.srv import Trigger
 
 from graph_clients import NodeClient
 from ros_fixtures import REPO, colcon_install, ros, running  # noqa: F401 (fixtures)
-from walker_dynamics.nodes.can_driver_node import CanDriverNode
 from walker_dynamics.engine import HANDLES, DropReason, ModelRunner, RunnerConfig
-from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
-from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench
+from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench
 from walker_dynamics.model import WalkerModel, WalkerParams, slip_mode_byte
+from walker_dynamics.nodes.can_driver_node import CanDriverNode
+from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
 from walker_dynamics.scenario import Scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]

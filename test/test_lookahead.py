@@ -137,7 +137,7 @@ def test_model_node_publishes_the_look_ahead_and_keeps_ticking():
     from visualization_msgs.msg import MarkerArray
 
     from ros_fixtures import spin_until
-    from walker_dynamics.nodes.messages import (
+    from walker_dynamics.interface.messages import (
         LOOKAHEAD_TOPIC, MARKERS_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC,
         WRENCH_TOPICS, array_to_wrench, stamp_to_seconds)
     from walker_dynamics.nodes.model_node import ModelNode
@@ -256,7 +256,7 @@ def test_lift_is_predicted_before_the_lean_lifts_a_wheel(sample_lookahead):
     """Demo lean (13.0–13.4 s ramp): "lift predicted" is up before the lift-off and stays up until
     it; the last prediction before it gives the lift-off time within 0.1 s. With the shipped load
     transfer the held lean alone is 0.11 s late: the trend roll-out makes it (test below)."""
-    from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.interface.messages import LIFTED_BIT
     lifts = onsets(sample_lookahead, LIFTED_BIT)
     assert len(lifts) == 1 and 13.0 < lifts[0] < 14.4
     assert_warned_ahead(sample_lookahead, LIFTED_BIT, LIFT_PREDICTED_BIT, 'time_to_lift')
@@ -276,7 +276,7 @@ def test_without_the_trend_neither_warning_comes_ahead(sample_settings):
     tick that slides (lead 0) and gives the lift-off time more than 0.1 s late."""
     import dataclasses
 
-    from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.interface.messages import LIFTED_BIT
     from walker_dynamics.tools.events import warnings_ahead
     from walker_dynamics.tools.offline_run import run
     settings = dataclasses.replace(sample_settings, horizon=dataclasses.replace(sample_settings.horizon, trend=0.0))
@@ -291,7 +291,7 @@ def test_without_the_trend_neither_warning_comes_ahead(sample_settings):
 def test_warnings_are_followed_by_their_event_on_the_demo_run(sample_lookahead):
     """Never crying wolf for long: of the 3,200 ticks of the demo run, under 1 % carry a slide (lift)
     warning with no slide (lift) within the horizon after it (the trend extrapolates the end of a ramp)."""
-    from walker_dynamics.nodes.messages import LIFTED_BIT
+    from walker_dynamics.interface.messages import LIFTED_BIT
     t, mode = sample_lookahead['t'], sample_lookahead['slip_mode'].astype(int)
     for warning, event in ((SLIDE_PREDICTED_BIT, 3), (LIFT_PREDICTED_BIT, LIFTED_BIT)):
         happens = (mode & event) != 0
@@ -345,7 +345,7 @@ def test_a_steady_push_has_no_trend_and_predicts_as_held():
 
 def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_settings, tmp_path):
     from walker_dynamics.bags import BagReader
-    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
+    from walker_dynamics.interface.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
     from walker_dynamics.tools.lookahead_replay import LOOKAHEAD_COLUMNS
     from walker_dynamics.tools.offline_run import process, run
     from walker_dynamics.tools.table_csv import read_csv
@@ -375,7 +375,7 @@ def test_shipped_views_show_the_look_ahead_topics_and_only_published_ones():
 
     import yaml
 
-    from walker_dynamics.nodes import messages
+    from walker_dynamics.interface import messages
     published = {value for name, value in vars(messages).items() if name.endswith('_TOPIC')}
     rviz = yaml.safe_load((CONFIG.parent / 'walker.rviz').read_text())
     rviz_topics = {d['Topic']['Value'] for d in rviz['Visualization Manager']['Displays'] if 'Topic' in d}
@@ -421,8 +421,8 @@ def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):
     """What configure (and ``ros2 param set``) checks: the look-ahead's parameters with model_node's others."""
     import dataclasses
 
+    from walker_dynamics.interface.model_parameters import MODEL_PREFIX, PARAMETERS, settings_from
     from walker_dynamics.model import WalkerParams
-    from walker_dynamics.nodes.model_parameters import MODEL_PREFIX, PARAMETERS, settings_from
     values = {spec.name: spec.default for spec in PARAMETERS.values()}
     values.update({MODEL_PREFIX + key: v for key, v in dataclasses.asdict(WalkerParams.from_yaml(CONFIG)).items()})
     assert settings_from(values).horizon == HORIZON

@@ -1,4 +1,4 @@
-"""The look-ahead topics packed as CDR bytes (nodes/lookahead_messages.py) read back by rclpy as the
+"""The look-ahead topics packed as CDR bytes (interface/lookahead_messages.py) read back by rclpy as the
 messages they stand for: every field, for paths of every length, markers of every shape, odd frame ids."""
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from visualization_msgs.msg import Marker, MarkerArray
 from model_fixtures import shipped_params, wrench
 from walker_dynamics.bags.cdr import stamp_parts
 from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Predictor
+from walker_dynamics.interface.lookahead_messages import LookaheadEncoder, marker_specs
+from walker_dynamics.interface.messages import NonFiniteOutputError, seconds_to_stamp
 from walker_dynamics.model import WalkerModel
-from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder, marker_specs
-from walker_dynamics.nodes.messages import NonFiniteOutputError, seconds_to_stamp
 
 PARAMS = shipped_params()
 MODEL = WalkerModel(PARAMS)

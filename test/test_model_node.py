@@ -20,7 +20,7 @@ from std_srvs.srv import Trigger
 
 from ros_fixtures import REPO, colcon_install, running, spin_until  # noqa: F401 (fixture)
 from walker_dynamics.engine import HANDLES, ModelRunner, RunnerConfig
-from walker_dynamics.nodes.messages import (
+from walker_dynamics.interface.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, array_to_wrench, seconds_to_stamp,
     slip_mode_byte, stamp_to_seconds)
@@ -402,7 +402,7 @@ def test_a_queue_depth_past_what_rmw_takes_is_named_not_a_bare_activate_failed(c
 
 
 def test_help_lists_every_parameter_with_its_default_and_unit(colcon_install):  # noqa: F811
-    from walker_dynamics.nodes.model_parameters import PARAMETERS
+    from walker_dynamics.interface.model_parameters import PARAMETERS
     done = subprocess.run([str(colcon_install.executable('model_node')), '--help'],
                           env=colcon_install.env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr

@@ -77,7 +77,7 @@ def test_overlay_file_overrides_only_its_parameters():
 def test_a_wildcard_section_is_read_as_rcl_and_offline_read_it(tmp_path):
     """``/**`` applies to every node (rcl): before, from_yaml took the file's top level as the model's
     mapping and refused '/**' as an unknown parameter, while offline and model_node read it."""
-    from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
+    from walker_dynamics.interface.model_parameters import settings_from, values_from_files
     overlay = tmp_path / 'all_nodes.yaml'
     overlay.write_text(yaml.safe_dump({'/**': {'ros__parameters': {'model': {'mu': 0.031, 'm1': 12.5}}}}))
     params = WalkerParams.from_yaml(CONFIG, overlay)
@@ -90,7 +90,7 @@ def test_a_wildcard_section_is_read_as_rcl_and_offline_read_it(tmp_path):
 def test_a_queue_depth_beyond_what_rmw_takes_is_refused_naming_the_bound(tmp_path, name, value):
     """Fault: a depth past a C int passed the spec and failed the node's configure or activate without
     a reason (rclpy's QoS profile refuses it); it is refused naming the largest depth that works."""
-    from walker_dynamics.nodes.model_parameters import MAX_QOS_DEPTH
+    from walker_dynamics.interface.model_parameters import MAX_QOS_DEPTH
     from walker_dynamics.tools.offline_run import load_settings
 
     overlay = tmp_path / 'depth.yaml'
@@ -104,7 +104,7 @@ def test_a_queue_depth_beyond_what_rmw_takes_is_refused_naming_the_bound(tmp_pat
 def test_the_largest_queue_depth_is_the_largest_rclpy_takes():
     from rclpy.qos import QoSProfile
 
-    from walker_dynamics.nodes.model_parameters import MAX_QOS_DEPTH
+    from walker_dynamics.interface.model_parameters import MAX_QOS_DEPTH
     assert QoSProfile(depth=MAX_QOS_DEPTH).get_c_qos_profile().to_dict()['depth'] == MAX_QOS_DEPTH
     with pytest.raises(TypeError):
         QoSProfile(depth=MAX_QOS_DEPTH + 1).get_c_qos_profile()

@@ -22,7 +22,7 @@ from rclpy.qos import qos_profile_sensor_data
 
 from ros_fixtures import REPO, colcon_install, spin_until  # noqa: F401 (fixture)
 from walker_dynamics import processes
-from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
+from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
 
 pytestmark = [pytest.mark.ros, pytest.mark.usefixtures('compiled_kernels')]
 

@@ -14,17 +14,17 @@ import pytest
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import String
 
-from walker_dynamics.tools import offline_run
 from walker_dynamics.bags import BagReader, BagWriter
-from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.exit_codes import EXIT_INTERRUPTED
+from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+from walker_dynamics.processes import start, stop
+from walker_dynamics.tools import offline_run
+from walker_dynamics.tools.demo import DEFAULT_PARAMS
+from walker_dynamics.tools.events import summarize
 from walker_dynamics.tools.offline import main
 from walker_dynamics.tools.offline_run import load_settings, run
 from walker_dynamics.tools.table_csv import read_csv
 from walker_dynamics.tools.ticks import INTEGER_COLUMNS
-from walker_dynamics.tools.events import summarize
-from walker_dynamics.processes import start, stop
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 

@@ -19,10 +19,10 @@ from rclpy.qos import qos_profile_sensor_data
 
 from graph_clients import NodeClient, not_set
 from walker_dynamics.engine.lookahead import STEP_BUDGET, HorizonConfig
+from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
+from walker_dynamics.interface.model_parameters import PARAMETERS, settings_from, shipped_parameters
 from walker_dynamics.model import WalkerModel
-from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
 from walker_dynamics.nodes.model_node import ModelNode
-from walker_dynamics.nodes.model_parameters import PARAMETERS, settings_from, shipped_parameters
 
 pytestmark = pytest.mark.ros
 

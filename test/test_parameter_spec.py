@@ -10,9 +10,9 @@ import pytest
 import rclpy
 import yaml
 
+from walker_dynamics.interface.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
+from walker_dynamics.interface.model_parameters import PARAMETERS, shipped_parameters
 from walker_dynamics.nodes import can_driver_node, emulated_driver, loadcell_emulator, model_node
-from walker_dynamics.nodes.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
-from walker_dynamics.nodes.model_parameters import PARAMETERS, shipped_parameters
 from walker_dynamics.parameters import ParameterError, Spec, read_params_files
 from walker_dynamics.tools import parameter_docs
 from walker_dynamics.tools.offline_run import load_settings
@@ -171,7 +171,7 @@ def test_the_range_of_a_spec_is_the_rule_of_the_settings_it_builds(spec, monkeyp
     Spec is their only rule, the core config (RunnerConfig, HorizonConfig, WalkerParams) refuses it by
     itself too: the Spec's range is what the core enforces, not a second, different rule."""
     from walker_dynamics import parameters
-    from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
+    from walker_dynamics.interface.model_parameters import settings_from, values_from_files
     values = values_from_files([REPO / 'config' / 'walker.yaml'])
     settings_from(values)
     for value in outside(spec):

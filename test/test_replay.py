@@ -16,10 +16,10 @@ from rosgraph_msgs.msg import Clock
 from ros_fixtures import running, spin_until
 from walker_dynamics import processes
 from walker_dynamics.bags import BagWriter
+from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario
 from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
 from walker_dynamics.tools.offline_run import load_settings, run
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
@@ -249,7 +249,7 @@ def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_h
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Path as PathMsg
 
-    from walker_dynamics.nodes.messages import DIAGNOSTICS_TOPIC, PREDICTED_PATH_TOPIC
+    from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, PREDICTED_PATH_TOPIC
     from walker_dynamics.tools.offline_run import params_file_args
     stamps: list[float] = []
     dynamics: dict[str, str] = {}

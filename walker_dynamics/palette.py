@@ -1,4 +1,4 @@
-"""The colours of the walker's contact modes: one palette for the RViz markers (nodes.lookahead_messages)
+"""The colours of the walker's contact modes: one palette for the RViz markers (interface.lookahead_messages)
 and the offline plots (tools.plots). RGB in [0, 1] (matplotlib's tab10, to two digits)."""
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ then the pose, its covariance, the twist and its covariance as float64).
 
 ``WrenchDecoder.decode`` (and ``OdometryDecoder.decode``) returns None for anything it is not sure about
 (another encapsulation, a string without its NUL or with an embedded one, invalid UTF-8, a frame_id longer
-than 4 kB, too few bytes): the caller then lets rclpy decide (``walker_dynamics.nodes.messages.wrench_sample``,
+than 4 kB, too few bytes): the caller then lets rclpy decide (``walker_dynamics.interface.messages.wrench_sample``,
 ``odometry_measurement``), so the fast path never accepts bytes that rclpy would read differently.
 """
 from __future__ import annotations

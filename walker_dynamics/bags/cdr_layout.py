@@ -1,6 +1,6 @@
 """CDR message layouts derived from the message definitions (ROS-free): the one source of every fast
-encoder and decoder of the package (``bags.cdr``, ``bags.bulk``, ``nodes.messages``,
-``nodes.lookahead_messages``).
+encoder and decoder of the package (``bags.cdr``, ``bags.bulk``, ``interface.messages``,
+``interface.lookahead_messages``).
 
 ``message_layout(definitions, msgtype, shape)`` flattens a message definition into its leaves (named
 by their path: ``header.stamp.sec``, ``poses[2].pose.position.x``, ``len(poses)`` for a sequence's
@@ -16,7 +16,7 @@ sequence's count or a list of its elements' shapes (strings, or mappings relativ
 string not named is '' and a sequence not named is empty.
 
 ``definitions`` is a function from a type name (``pkg/msg/Name``) to its fields in the form of
-rosbags' type store (``typestore_definitions``; ``nodes.message_definitions`` gives rclpy's own in the
+rosbags' type store (``typestore_definitions``; ``interface.message_definitions`` gives rclpy's own in the
 same form). A ``Packer`` sets every numeric leaf, either as a constant or as an argument, or refuses
 at its construction: a changed definition stops the encoder at start-up instead of writing wrong
 bytes; ``CdrLayout.check`` does the same for a decoder's expectations.

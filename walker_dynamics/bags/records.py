@@ -78,7 +78,7 @@ class BagMessage:
         """Return the rclpy message; raises :class:`BagDecodeError` if the bytes are not valid.
 
         ``decoder`` (bytes → value, raising on bytes that are not a message of this type) stands in
-        for rclpy's deserialization, e.g. ``walker_dynamics.nodes.messages.wrench_sample``; its result
+        for rclpy's deserialization, e.g. ``walker_dynamics.interface.messages.wrench_sample``; its result
         is not cached.
         """
         if decoder is None and self._msg is not None:

@@ -323,7 +323,7 @@ class ModelRunner:
 
     def on_odometry(self, stamp: float, values: Sequence[float]) -> int:
         """Take one odometry measurement (``layout.MEASUREMENT_SIZE`` values: pose, twist and their
-        covariances, ``nodes.messages.measurement``) stamped ``stamp`` (s, the tick clock's time
+        covariances, ``interface.messages.measurement``) stamped ``stamp`` (s, the tick clock's time
         base) for the period of its stamp; returns ``observer.take_measurement``'s verdict."""
         values = np.asarray(values, dtype=np.float64)
         if values.shape != (layout.MEASUREMENT_SIZE,):

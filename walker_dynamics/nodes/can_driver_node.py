@@ -12,7 +12,7 @@ A managed (lifecycle) node: configure checks the parameters and opens the bus (a
 open fails it), activate starts the sensors, the receive thread and publishing, deactivate stops
 them. The sign, axis map, calibration and bias of a sensor, ``timeout`` and ``tare_samples`` change
 at run time; the other parameters are read-only.
-Parameters: nodes.can_parameters.DRIVER_PARAMETERS (and docs/can_driver.md).
+Parameters: interface.can_parameters.DRIVER_PARAMETERS (and docs/can_driver.md).
 """
 from __future__ import annotations
 
@@ -29,11 +29,11 @@ from rclpy.lifecycle import State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
+from walker_dynamics.bags.cdr import stamp_parts
 from walker_dynamics.can import (BusDecoder, CanProfileError, InvalidCanParameterError, LogReplayBus,
                                  Profile, Receiver, SensorCommander, SensorDecoder, mounting_matrix,
                                  resolve_config_path)
-from walker_dynamics.bags.cdr import stamp_parts
-from walker_dynamics.nodes.can_parameters import (
+from walker_dynamics.interface.can_parameters import (
     DRIVER_PARAMETERS, SENSOR_KEYS, bus_kwargs, check_base_ids, checked, load_profile)
 from walker_dynamics.nodes.driver_diagnostics import DriverDiagnostics
 from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node

@@ -11,8 +11,8 @@ import sys
 
 from rclpy.node import Node
 
+from walker_dynamics.interface.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
 from walker_dynamics.nodes.can_driver_node import CanDriverNode
-from walker_dynamics.nodes.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
 from walker_dynamics.nodes.loadcell_emulator import LoadCellEmulatorNode
 from walker_dynamics.nodes.node_main import parse_cli, run_node
 

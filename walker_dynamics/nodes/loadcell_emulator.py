@@ -15,7 +15,8 @@ from rclpy.node import Node
 
 from walker_dynamics.can import DeviceLoop, EmulatedDevice, InvalidCanParameterError, resolve_config_path
 from walker_dynamics.can.device import SENT_LINE, SKIPPED_LINE
-from walker_dynamics.nodes.can_parameters import EMULATOR_PARAMETERS, bus_kwargs, check_base_ids, checked, load_profile
+from walker_dynamics.interface.can_parameters import (
+    EMULATOR_PARAMETERS, bus_kwargs, check_base_ids, checked, load_profile)
 from walker_dynamics.nodes.node_main import declare, parse_cli, run_node
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario, ScenarioError

@@ -10,8 +10,8 @@ its model.* parameter values (through the same checks as ``ros2 param set``) and
 writes them as a parameters overlay. Live parameters (model.*, input limits, timeout, covariances, ...) are
 applied from the next tick on; the others are read-only. Every ``horizon_period`` a look-ahead
 (walker_dynamics.engine.lookahead, on a worker thread) adds the predicted and stop paths, its summary
-and markers. All behaviour lives in walker_dynamics.engine, walker_dynamics.nodes.messages and
-walker_dynamics.nodes.lookahead_messages (the outputs as CDR bytes); this module only wires ROS to them.
+and markers. All behaviour lives in walker_dynamics.engine, walker_dynamics.interface.messages and
+walker_dynamics.interface.lookahead_messages (the outputs as CDR bytes); this module only wires ROS to them.
 """
 from __future__ import annotations
 
@@ -40,19 +40,19 @@ from walker_dynamics.compiling import announced
 from walker_dynamics.engine import HANDLES, ModelRunner, TickResult
 from walker_dynamics.engine.layout import WRENCHES_SIZE
 from walker_dynamics.engine.lookahead import BackgroundPredictor, next_prediction
-from walker_dynamics.nodes.messages import (
+from walker_dynamics.engine.observer import adapted_constants
+from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
+from walker_dynamics.interface.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC,
     NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, WRENCH_TOPICS,
     DiagnosticsWindow, NonFiniteOutputError, TickEncoder, odometry_measurement, tick_outputs, wrench_sample)
-from walker_dynamics.engine.observer import adapted_constants
-from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
-from walker_dynamics.model.contacts import PREDICTION_STALE_BIT
-from walker_dynamics.nodes.model_parameters import (
+from walker_dynamics.interface.model_parameters import (
     DEFAULT_PARAMS_FILE, MODEL_PREFIX, NODE_NAME, PARAMETERS, NodeSettings, check_value, estimate_overlay,
     settings_from, shipped_defaults, shipped_parameters)
-from walker_dynamics.parameters import ParameterError
+from walker_dynamics.model import NonFiniteInputError, NonFiniteStateError, WalkerModel
+from walker_dynamics.model.contacts import PREDICTION_STALE_BIT
 from walker_dynamics.nodes.node_main import ManagedNode, declare, parse_cli, plain_value, run_node
+from walker_dynamics.parameters import ParameterError
 
 _ZERO = (0.0,) * 6
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
 from walker_dynamics.bags import BagReader
-from walker_dynamics.nodes.messages import WRENCH_TOPICS
+from walker_dynamics.interface.messages import WRENCH_TOPICS
 from walker_dynamics.processes import signals_held
 from walker_dynamics.tools import offline_run, output_dir
 from walker_dynamics.tools.backends import SerialBackend

@@ -106,7 +106,7 @@ class Recorder:
 
     def _keeper(self, topic: str):
         from walker_dynamics.bags.bulk import header_stamp_ns
-        from walker_dynamics.nodes.messages import ODOMETRY_TOPIC
+        from walker_dynamics.interface.messages import ODOMETRY_TOPIC
 
         def keep(data: bytes) -> None:
             self.record.add(topic, data, time.time_ns())
@@ -280,7 +280,7 @@ def check_bags(args: argparse.Namespace, topics: dict[str, type]) -> None:
     """The bag has handle wrenches and ``--reference`` is a bag of model_node's ticks; otherwise
     NothingToCompareError (or InputError: a reference that is no bag), before any work."""
     from walker_dynamics.bags import BagOpenError, BagReader
-    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
+    from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 
     with BagReader(args.bag) as reader:
         if not sum(reader.topics[t].count for t in WRENCH_TOPICS.values() if t in reader.topics):
@@ -312,7 +312,7 @@ def verdict(agree: bool, rate: float) -> str:
 def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
     """The whole command after the arguments are checked; returns the exit code."""
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
-    from walker_dynamics.nodes.messages import WRENCH_TOPICS
+    from walker_dynamics.interface.messages import WRENCH_TOPICS
     from walker_dynamics.tools.offline_run import load_settings
     from walker_dynamics.tools.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
 

@@ -38,7 +38,7 @@ def tick_table(record: Record) -> dict[int, np.ndarray]:
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import UInt8
 
-    from walker_dynamics.nodes.messages import CONSTRAINT_FORCES_TOPIC, NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, \
+    from walker_dynamics.interface.messages import CONSTRAINT_FORCES_TOPIC, NORMAL_FORCES_TOPIC, ODOMETRY_TOPIC, \
         SLIP_MODE_TOPIC
 
     def vectors(topic: str) -> dict[int, tuple[float, ...]]:
@@ -71,7 +71,7 @@ def prediction_table(record: Record) -> dict[int, np.ndarray]:
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
 
-    from walker_dynamics.nodes.messages import LOOKAHEAD_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
+    from walker_dynamics.interface.messages import LOOKAHEAD_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
 
     def paths(topic: str) -> list[tuple[int, list[float]]]:
         out = []

@@ -30,9 +30,9 @@ def model_node_kernels() -> None:
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.engine import ModelRunner, RunnerConfig
     from walker_dynamics.engine.lookahead import BackgroundPredictor, HorizonConfig
+    from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
+    from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.model import WalkerModel, WalkerParams
-    from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
 
     params = WalkerParams.from_yaml(resolve_config_path(DEFAULT_PARAMS_FILE))
     runner = ModelRunner(WalkerModel(params), RunnerConfig())
@@ -53,8 +53,8 @@ def offline_kernels() -> None:
 
     from walker_dynamics.bags import BagWriter
     from walker_dynamics.can.paths import resolve_config_path
-    from walker_dynamics.nodes.messages import WRENCH_TOPICS, array_to_wrench
-    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
+    from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
+    from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.tools.offline_run import process
 
     with tempfile.TemporaryDirectory(prefix='compile_kernels-') as tmp:

@@ -128,12 +128,12 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.bags import copy_topics
     from walker_dynamics.can import InvalidCanParameterError
     from walker_dynamics.can.device import MAX_CATCH_UP_S
-    from walker_dynamics.compiling import announced
     from walker_dynamics.can.paths import not_found, resolve_config_path
-    from walker_dynamics.nodes.messages import WRENCH_TOPICS
+    from walker_dynamics.compiling import announced
+    from walker_dynamics.interface.messages import WRENCH_TOPICS
+    from walker_dynamics.scenario import ScenarioError
     from walker_dynamics.tools.events import summarize
     from walker_dynamics.tools.offline_run import process
-    from walker_dynamics.scenario import ScenarioError
 
     params = [resolve_config_path(name) for name in args.params]
     scenario = resolve_config_path(args.scenario)

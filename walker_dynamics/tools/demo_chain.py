@@ -64,13 +64,13 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from std_msgs.msg import UInt8
 
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.nodes.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, wrench_sample
-    from walker_dynamics.parameters import HANDLES
-    from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
-    from walker_dynamics.progress import ProgressLine
     from walker_dynamics.bags.recorder import BagRecorder
     from walker_dynamics.compiling import BAG_RECORDER, announced
+    from walker_dynamics.interface.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS, wrench_sample
+    from walker_dynamics.parameters import HANDLES
+    from walker_dynamics.progress import ProgressLine
     from walker_dynamics.scenario import Scenario
+    from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
 
     scenario = Scenario.from_yaml(scenario_path)
     reliable = QoSProfile(depth=100)

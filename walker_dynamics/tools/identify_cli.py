@@ -62,12 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     from walker_dynamics.processes import interrupt_on_stop_signals
     interrupt_on_stop_signals()
-    from walker_dynamics.tools import backends, identify as core, identify_data, identify_report
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import not_found, resolve_config_path
+    from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
-    from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
+    from walker_dynamics.tools import backends, identify as core, identify_data, identify_report
     from walker_dynamics.tools.offline_run import load_settings
     from walker_dynamics.tools.output_dir import OutputDirError, check_output_dir
 

@@ -6,7 +6,7 @@ from nav_msgs.msg import Odometry
 
 from walker_dynamics.bags import BagReader
 from walker_dynamics.engine.layout import MEASUREMENT_SIZE
-from walker_dynamics.nodes.messages import odometry_measurement
+from walker_dynamics.interface.messages import odometry_measurement
 
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 

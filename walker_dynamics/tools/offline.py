@@ -12,7 +12,7 @@ from walker_dynamics.bags import BagOpenError
 from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.compiling import announced
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
-from walker_dynamics.nodes.model_parameters import DEFAULT_PARAMS_FILE
+from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import ParameterError, ParamsFileError
 from walker_dynamics.processes import interrupt_on_stop_signals

@@ -1,7 +1,7 @@
 """offline_run: one bag through the walker model, as ``offline BAG --out DIR`` runs it (``run``, ``process``).
 
 The run goes through the same code as ``model_node`` (walker_dynamics.engine.ModelRunner for the
-physics and input handling, walker_dynamics.nodes.messages for the output messages, model_node's parameter
+physics and input handling, walker_dynamics.interface.messages for the output messages, model_node's parameter
 reading for the parameters file), on the bag's receive times instead of the node clock:
 
 - every wrench message is handed to the runner as the node's subscription would, before the clock
@@ -28,9 +28,9 @@ import numpy as np
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.engine import RunnerCounters
 from walker_dynamics.engine.loop import run_loop
+from walker_dynamics.interface.messages import WRENCH_TOPICS
+from walker_dynamics.interface.model_parameters import settings_from, values_from_files
 from walker_dynamics.model import WalkerModel
-from walker_dynamics.nodes.messages import WRENCH_TOPICS
-from walker_dynamics.nodes.model_parameters import settings_from, values_from_files
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.progress import ProgressLine
 from walker_dynamics.tools.events import lookahead_summary, summarize

@@ -20,11 +20,11 @@ from walker_dynamics.engine import RunnerCounters, TickResult
 from walker_dynamics.engine.layout import (
     INFO_RESIDUAL, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP, INFO_STEPS, INFO_TIME_RESET, LEFT, RIGHT)
 from walker_dynamics.engine.loop import LoopResult
-from walker_dynamics.model import WalkerState
-from walker_dynamics.nodes.lookahead_messages import LookaheadEncoder
-from walker_dynamics.nodes.messages import (
+from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
+from walker_dynamics.interface.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, DiagnosticsWindow, TickEncoder)
+from walker_dynamics.model import WalkerState
 from walker_dynamics.tools.lookahead_replay import Lookahead
 from walker_dynamics.tools.ticks import Ticks
 

@@ -21,8 +21,8 @@ DOCS = Path(__file__).resolve().parents[2] / 'docs'
 
 def tables() -> dict[str, tuple[str, Sequence[Spec], dict[str, Any]]]:
     """node -> (docs page, its Specs, the defaults shown for those without one)."""
-    from walker_dynamics.nodes.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
-    from walker_dynamics.nodes.model_parameters import PARAMETERS, shipped_parameters
+    from walker_dynamics.interface.can_parameters import DRIVER_PARAMETERS, EMULATOR_PARAMETERS
+    from walker_dynamics.interface.model_parameters import PARAMETERS, shipped_parameters
     return {'model_node': ('model_node.md', list(PARAMETERS.values()), shipped_parameters()[1]),
             'can_driver_node': ('can_driver.md', DRIVER_PARAMETERS, {}),
             'loadcell_emulator': ('can_driver.md', EMULATOR_PARAMETERS, {})}

@@ -7,7 +7,7 @@ from geometry_msgs.msg import WrenchStamped
 
 from walker_dynamics.bags import BagMessage, BagReader
 from walker_dynamics.bags.bulk import decode_wrench_stamped
-from walker_dynamics.nodes.messages import WRENCH_DECODER, WRENCH_TOPICS, wrench_sample
+from walker_dynamics.interface.messages import WRENCH_DECODER, WRENCH_TOPICS, wrench_sample
 from walker_dynamics.parameters import HANDLES
 
 

@@ -16,8 +16,8 @@ from walker_dynamics.engine import HANDLES, IDENTITY_ROTATION, RunnerConfig
 from walker_dynamics.engine.layout import ADAPTED_NAMES
 from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, HorizonConfig
 from walker_dynamics.engine.observer import ObserverConfig
+from walker_dynamics.interface.messages import OutputConfig
 from walker_dynamics.model import InvalidParameterError, WalkerParams
-from walker_dynamics.nodes.messages import OutputConfig
 from walker_dynamics.parameters import (
     AUTOSTART, PARAMETER_PREFIXES_OF_ROS, ParameterError, Spec, UnknownParameterError, check_all, read_params_file,
     read_params_files)

@@ -27,12 +27,12 @@ from walker_dynamics.bags.cdr import stamp_parts, stamps_parts
 from walker_dynamics.bags.cdr_layout import PAYLOAD, Definitions, LayoutError, Packer, message_layout
 from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_QZ, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
+from walker_dynamics.interface.message_definitions import rclpy_definitions
+from walker_dynamics.interface.messages import STAMP, require_finite
 from walker_dynamics.model import WalkerParams
 from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT, STATE_BITS, slip_mode_bits
 from walker_dynamics.model.frames import footprint, odom_point
 from walker_dynamics.model.layout import NORMAL, Q
-from walker_dynamics.nodes.message_definitions import rclpy_definitions
-from walker_dynamics.nodes.messages import STAMP, require_finite
 from walker_dynamics.palette import MODE_COLOURS, mode_name
 
 MARKER_COLOURS = {**MODE_COLOURS, 'force': (0.1, 0.1, 0.1)}

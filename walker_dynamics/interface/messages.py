@@ -23,9 +23,9 @@ from walker_dynamics.bags.cdr import (
 from walker_dynamics.bags.cdr_layout import Definitions, message_layout
 from walker_dynamics.engine import HANDLES, TickResult
 from walker_dynamics.engine.layout import MEASUREMENT_POSE_COV, MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV
+from walker_dynamics.interface.message_definitions import rclpy_definitions
 from walker_dynamics.model import LIFTED_BIT, Mode, slip_mode_byte  # noqa: F401 (re-exported)
 from walker_dynamics.model.frames import tick_values
-from walker_dynamics.nodes.message_definitions import rclpy_definitions
 
 WRENCH_TOPICS = {handle: f'/walker/{handle}_handle/wrench' for handle in HANDLES}
 ODOMETRY_TOPIC = '/walker/predicted_odom'
