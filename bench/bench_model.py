@@ -29,7 +29,8 @@ from scipy.integrate import solve_ivp
 
 from walker_dynamics.engine import RunnerConfig, layout
 from walker_dynamics.engine.loop import run_loop
-from walker_dynamics.model import Mode, WalkerModel, WalkerParams, integrator, jit
+from walker_dynamics.kernels import jit
+from walker_dynamics.model import Mode, WalkerModel, WalkerParams, integrator
 from walker_dynamics.model.layout import STATE_SIZE
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'walker.yaml'

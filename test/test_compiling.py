@@ -13,7 +13,7 @@ import pytest
 
 from ros_fixtures import colcon_install  # noqa: F401 (fixture)
 from walker_dynamics import processes
-from walker_dynamics.model import jit
+from walker_dynamics.kernels import jit
 
 pytestmark = [pytest.mark.skipif(not jit.COMPILED, reason='the kernels run interpreted (NUMBA_DISABLE_JIT=1)'),
               pytest.mark.usefixtures('compiled_kernels')]

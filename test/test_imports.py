@@ -69,22 +69,24 @@ def test_the_package_has_no_import_circle():
 BASE = 'walker_dynamics.parameters'
 """The one shared module below every layer (handle names, ParameterError, the number check, Spec)."""
 MAY_IMPORT = {
-    'model': set(),
-    'engine': {'model'},
+    'kernels': set(),
+    'model': {'kernels'},
+    'engine': {'kernels', 'model'},
     'can': set(),
-    'bags': {'model'},
-    'helpers': {'model'},
-    'interface': {'helpers', 'model', 'engine', 'can', 'bags'},
-    'nodes': {'helpers', 'model', 'engine', 'can', 'bags', 'interface'},
-    'tools': {'helpers', 'model', 'engine', 'can', 'bags', 'interface'},
+    'bags': {'kernels'},
+    'helpers': {'kernels', 'model'},
+    'interface': {'helpers', 'kernels', 'model', 'engine', 'can', 'bags'},
+    'nodes': {'helpers', 'kernels', 'model', 'engine', 'can', 'bags', 'interface'},
+    'tools': {'helpers', 'kernels', 'model', 'engine', 'can', 'bags', 'interface'},
 }
 """Layer → the layers its modules may import (besides their own layer and BASE): every import points down.
-'helpers' are the other modules at the package's top (compiling, processes, scenario, progress, ...);
-'interface' is what nodes/ and tools/ share (topic names, message encoders and definitions, parameter specs), so
-no tool imports nodes/."""
-NOT_IN = {'rclpy': ('model', 'engine', 'can', 'helpers'), 'can': ('model', 'engine', 'bags', 'helpers'),
-          'rosbags': ('model', 'engine', 'can'),
-          'matplotlib': ('model', 'engine', 'can', 'bags', 'interface', 'nodes')}
+'kernels' is the switch between compiled and interpreted kernels that model, engine and bags share (bags
+import no model); 'helpers' are the other modules at the package's top (compiling, processes, scenario,
+progress, ...); 'interface' is what nodes/ and tools/ share (topic names, message encoders and definitions,
+parameter specs), so no tool imports nodes/."""
+NOT_IN = {'rclpy': ('kernels', 'model', 'engine', 'can', 'helpers'),
+          'can': ('kernels', 'model', 'engine', 'bags', 'helpers'), 'rosbags': ('kernels', 'model', 'engine', 'can'),
+          'matplotlib': ('kernels', 'model', 'engine', 'can', 'bags', 'interface', 'nodes')}
 """Third-party package → the layers that must not import it (ROS message packages count as rclpy)."""
 
 
@@ -118,6 +120,14 @@ def test_an_import_that_points_up_is_found():
         'walker_dynamics.model.terms imports walker_dynamics.engine.rules']
 
 
+def test_an_import_of_the_model_by_the_bags_or_by_the_kernels_is_found():
+    graph = {'walker_dynamics.bags.bulk': {'walker_dynamics.kernels.jit', 'walker_dynamics.model.frames'},
+             'walker_dynamics.kernels.jit': {'walker_dynamics.model.layout'},
+             'walker_dynamics.model.terms': {'walker_dynamics.kernels.jit'}}
+    assert layer_violations(graph) == ['walker_dynamics.bags.bulk imports walker_dynamics.model.frames',
+                                       'walker_dynamics.kernels.jit imports walker_dynamics.model.layout']
+
+
 def test_an_import_of_a_node_by_a_tool_or_by_the_interface_is_found():
     graph = {'walker_dynamics.tools.demo': {'walker_dynamics.nodes.loadcell_emulator',
                                             'walker_dynamics.interface.messages'},
@@ -130,8 +140,9 @@ def test_an_import_of_a_node_by_a_tool_or_by_the_interface_is_found():
 
 
 def test_every_import_points_down_the_layers_the_architecture_names():
-    """model (the physics) and can import no other layer, engine and bags only model, the interface no node
-    and no tool, nodes no tool, the tools no node (offline never goes through the ROS shell)."""
+    """kernels and can import no other layer, model only kernels, engine only model and kernels, bags only
+    kernels (no model), the interface no node and no tool, nodes no tool, the tools no node (offline never
+    goes through the ROS shell)."""
     assert layer_violations(import_graph()) == []
 
 

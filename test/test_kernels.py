@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from walker_dynamics.tools import offline_run, wrench_input
 from walker_dynamics.bags import BagReader
 from walker_dynamics.engine import HANDLES, ModelRunner, RunnerCounters
 from walker_dynamics.engine.loop import run_loop
-from walker_dynamics.model import WalkerModel, jit
+from walker_dynamics.kernels import jit
+from walker_dynamics.model import WalkerModel
+from walker_dynamics.tools import offline_run, wrench_input
 
 from ros_fixtures import REPO
 
@@ -32,10 +33,11 @@ REFERENCE_SECONDS = 11.2
 SCENARIO = textwrap.dedent('''
     import sys
     import numpy as np
-    from walker_dynamics.tools import offline_run, wrench_input
     from walker_dynamics.bags import BagReader
     from walker_dynamics.engine.loop import run_loop
-    from walker_dynamics.model import WalkerModel, jit
+    from walker_dynamics.kernels import jit
+    from walker_dynamics.model import WalkerModel
+    from walker_dynamics.tools import offline_run, wrench_input
     settings = offline_run.load_settings(sys.argv[2:])
     with BagReader(sys.argv[1]) as reader:
         times, handles, stamps, wrenches = wrench_input.wrench_samples(reader)
@@ -113,7 +115,8 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
     cache = tmp_path / 'cache'
     program = textwrap.dedent('''
         import numpy as np
-        from walker_dynamics.model import frames, jit
+        from walker_dynamics.kernels import jit
+        from walker_dynamics.model import frames
         frames.odometry_from_state(np.zeros(4), np.ones(4))    # a small kernel: the cache rule is the same
         stats = frames.odometry_from_state.stats
         print(jit.CACHE_DIR, sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))
@@ -136,7 +139,8 @@ def test_a_read_only_install_caches_its_kernels_per_user(tmp_path):
 
 COPY_PROGRAM = textwrap.dedent('''
     import json
-    from walker_dynamics.model import frames, jit
+    from walker_dynamics.kernels import jit
+    from walker_dynamics.model import frames
     point = frames.odom_from_frame0(1.0, 2.0)
     stats = frames.odom_from_frame0.stats
     print(json.dumps([str(jit.CACHE_DIR), sum(stats.cache_hits.values()), sum(stats.cache_misses.values()),

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState, jit, walker
+from walker_dynamics.kernels import jit
+from walker_dynamics.model import Contact, Mode, NonFiniteInputError, WalkerModel, WalkerState, walker
 
 from model_fixtures import asymmetric_params, run, shipped_params, wrench
 

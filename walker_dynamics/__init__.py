@@ -2,7 +2,8 @@
 
 The folders are the layers, every import pointing down:
 
-- ``model``: the physics core (params, terms, contacts, linalg, integrator, frames, jit), no ROS, no CAN;
+- ``kernels``: the switch between compiled and interpreted kernels (``jit``) and their cache, below all;
+- ``model``: the physics core (params, terms, contacts, linalg, integrator, frames), no ROS, no CAN;
 - ``engine``: the runner's input and timing rules and the whole-bag loop, on top of the model (no ROS);
 - ``can``: the CAN layer (profiles, decoding as a pure function of frames, receiver, device), no ROS;
 - ``bags``: rosbag2 reading and writing, the CDR fast paths, bulk codecs (no ROS graph), and the demo's recorder node;

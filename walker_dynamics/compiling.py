@@ -15,7 +15,7 @@ import threading
 import time
 from typing import Callable, Iterator
 
-from walker_dynamics.model import jit
+from walker_dynamics.kernels import jit
 
 if jit.COMPILED:
     from numba.core.event import Listener, install_listener

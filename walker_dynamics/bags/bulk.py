@@ -26,7 +26,7 @@ from rosbags.rosbag2.storage_mcap import decompress
 
 from walker_dynamics.bags.cdr import MAX_FRAME_ID, WRENCH_BYTES, header_offsets
 from walker_dynamics.bags.cdr_layout import PAYLOAD
-from walker_dynamics.model.jit import kernel
+from walker_dynamics.kernels.jit import kernel
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 _HEADER, _CHANNEL, _MESSAGE, _CHUNK, _DATA_END = 0x01, 0x04, 0x05, 0x06, 0x0F

@@ -31,11 +31,11 @@ from functools import partial
 
 import numpy as np
 
+from walker_dynamics.kernels.jit import copy_into, kernel
 from walker_dynamics.model import integrator
 from walker_dynamics.model.contacts import (
     CASTER_SLIDING_BIT, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT, slip_mode_bits)
 from walker_dynamics.model.frames import odometry_from_state, yaw_quaternion
-from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.model.layout import NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS, X_W, Y_W
 from walker_dynamics.parameters import ParameterError, check_number
 

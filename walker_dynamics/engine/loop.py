@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from walker_dynamics.kernels.jit import copy_into, kernel
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES, tick_values
 from walker_dynamics.model.integrator import constraint_residual
-from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.model.layout import STATE_SIZE
 
 from . import rules

@@ -33,9 +33,9 @@ from functools import partial
 
 import numpy as np
 
+from walker_dynamics.kernels.jit import kernel
 from walker_dynamics.model.frames import frame0_from_odom, odom_from_frame0, odometry_from_state
 from walker_dynamics.model.integrator import swivel_rate
-from walker_dynamics.model.jit import kernel
 from walker_dynamics.model.layout import NORMAL, Q, QD, THETA_C
 from walker_dynamics.model.params import WalkerParams
 from walker_dynamics.model.terms import Constants, constants

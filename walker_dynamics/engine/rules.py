@@ -25,9 +25,9 @@ import math
 
 import numpy as np
 
+from walker_dynamics.kernels.jit import copy_into, kernel
 from walker_dynamics.model import integrator
 from walker_dynamics.model.frames import rotate_into
-from walker_dynamics.model.jit import copy_into, kernel
 from walker_dynamics.model.layout import STATE_SIZE, THETA_C
 
 from .layout import (

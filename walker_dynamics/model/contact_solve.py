@@ -9,8 +9,9 @@ dropping the wheels that lift. Forces in N, N·m; rows and terms of ``terms.Term
 """
 from __future__ import annotations
 
+from walker_dynamics.kernels.jit import kernel
+
 from .contacts import limits, wheel_friction
-from .jit import kernel
 from .linalg import ZERO4, columns5, constrained_solve, constrained_solve3, dot4, factor4
 from .terms import inertia_moments, transfer_columns
 

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
-from .jit import kernel
+from walker_dynamics.kernels.jit import kernel
+
 from .layout import NORMAL, STICKING
 
 

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import math
 
+from walker_dynamics.kernels.jit import kernel
+
 from .contacts import slip_mode_bits
-from .jit import kernel
 from .layout import FORCES, NORMAL, Q, QD, THETA_C
 
 TICK_VALUES = ('x', 'y', 'yaw', 'qz', 'qw', 'v_forward', 'v_left', 'yaw_rate', 'theta_c', 'theta_c_rate',

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import math
 
+from walker_dynamics.kernels.jit import kernel
+
 from .contact_solve import solve_loaded
 from .contacts import limits
-from .jit import kernel
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STICKING, SUBSTEPS
 from .linalg import NONE5, ZERO5, dot4, spans_all_coordinates, with_item
 from .sticking import candidates, hold, project, settle, worst_breakaway

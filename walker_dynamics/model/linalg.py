@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .jit import kernel
+from walker_dynamics.kernels.jit import kernel
 
 NAN = math.nan
 _NAN10 = (NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN)

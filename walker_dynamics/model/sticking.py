@@ -8,8 +8,9 @@ limits while the others still lock every coordinate. Forces in N; rows of ``term
 """
 from __future__ import annotations
 
+from walker_dynamics.kernels.jit import kernel
+
 from .contact_solve import solve, solve_loaded
-from .jit import kernel
 from .linalg import NONE5, ZERO4, ZERO5, dot4, factor4, project_velocity, sign, spans_all_coordinates, with_item
 
 

@@ -16,8 +16,9 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from walker_dynamics.kernels.jit import kernel
+
 from .frames import caster_contact
-from .jit import kernel
 from .linalg import dot4
 from .params import WalkerParams
 

@@ -27,7 +27,9 @@ from typing import Sequence
 
 import numpy as np
 
-from . import contact_solve, contacts, integrator, jit, linalg, terms
+from walker_dynamics.kernels import jit
+
+from . import contact_solve, contacts, integrator, linalg, terms
 from .contacts import CASTER_LATERAL, LATERAL_BITS, LIFTED_BIT, REAR_LATERAL, Mode, slip_mode_bits
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STATE_SIZE, STICKING, SUBSTEPS
 from .params import WalkerParams

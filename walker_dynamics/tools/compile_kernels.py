@@ -77,7 +77,7 @@ KERNELS = {'model_node': model_node_kernels, 'offline': offline_kernels}
 
 def ready_mark(target: str) -> Path:
     """The file that says ``target``'s kernels are compiled for these sources (jit.CACHE_DIR is per source hash)."""
-    from walker_dynamics.model import jit
+    from walker_dynamics.kernels import jit
     return jit.CACHE_DIR / f'{target}.ready'
 
 
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     for target in targets:
         if target not in KERNELS:
             parser.error(f'TARGET: {target!r} is not one of {", ".join(TARGETS)}')
-    from walker_dynamics.model import jit
+    from walker_dynamics.kernels import jit
 
     def say(text: str) -> None:
         print(f'compile_kernels: {text}', file=sys.stderr, flush=True)

@@ -29,7 +29,7 @@ except ImportError:  # pragma: no cover - numba is a runtime dependency; this ke
     numba = None
 
 _PACKAGE = Path(__file__).resolve().parent.parent
-KERNEL_SOURCES = ('model', 'engine', 'bags')
+KERNEL_SOURCES = ('kernels', 'model', 'engine', 'bags')
 """Where the kernels live, relative to the package: the cache key hashes every .py file there."""
 
 
