@@ -22,10 +22,10 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / 'test'))  # synthetic_bags, shared with the tests
 
 from synthetic_bags import scenario_samples, write_synthetic_bag  # noqa: E402
-from walker_dynamics.tools.identify import DEFAULT_FIT, identify  # noqa: E402
-from walker_dynamics.tools.identify_data import load_bag  # noqa: E402
-from walker_dynamics.tools.offline_run import load_settings  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
+from walker_dynamics.tools.identify.identify import DEFAULT_FIT, identify  # noqa: E402
+from walker_dynamics.tools.identify.identify_data import load_bag  # noqa: E402
+from walker_dynamics.tools.offline.offline_run import load_settings  # noqa: E402
 
 TARGET_S = 30.0
 TRUE = {'m1': 11.7, 'mu': 0.022, 'I1': 1.05, 'v1': 0.25, 'k': 0.013}

@@ -150,7 +150,7 @@ def stream_samples(name: str, runner):
     """``run_loop``'s wrench arrays of stream ``name`` (STREAMS)."""
     from walker_dynamics.bags import BagReader
     from walker_dynamics.scenario import Scenario
-    from walker_dynamics.tools.wrench_input import wrench_samples
+    from walker_dynamics.tools.offline.wrench_input import wrench_samples
     sys.path.insert(0, str(REPO / 'test'))   # synthetic_bags, shared with the tests
     from synthetic_bags import scenario_samples
     if name.startswith('sample'):
@@ -167,9 +167,9 @@ def stream_figures(name: str) -> dict:
     from walker_dynamics.engine import lookahead
     from walker_dynamics.engine.loop import run_loop
     from walker_dynamics.model import WalkerModel
-    from walker_dynamics.tools.lookahead_replay import lookahead_of
-    from walker_dynamics.tools.offline_run import load_settings, process
-    from walker_dynamics.tools.ticks import Ticks
+    from walker_dynamics.tools.offline.lookahead_replay import lookahead_of
+    from walker_dynamics.tools.offline.offline_run import load_settings, process
+    from walker_dynamics.tools.offline.ticks import Ticks
     settings = load_settings(STREAMS[name])
     model = WalkerModel(settings.params)
     samples = stream_samples(name, settings.runner)
@@ -211,9 +211,10 @@ def offline_cli_figures(params: list[Path], rounds: int = 3) -> list[float]:
     with tempfile.TemporaryDirectory() as out:
         for _ in range(rounds):
             for horizon in (False, True):
-                done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', str(SAMPLE), '--out', out,
-                                       '--overwrite', '--no-plots', '--quiet', '--params', *map(str, params),
-                                       *(['--horizon'] if horizon else [])], capture_output=True, text=True, check=True)
+                done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline.offline', str(SAMPLE),
+                                       '--out', out, '--overwrite', '--no-plots', '--quiet', '--params',
+                                       *map(str, params), *(['--horizon'] if horizon else [])],
+                                      capture_output=True, text=True, check=True)
                 runs[horizon].append(float(re.search(r'run in ([\d.]+) s', done.stdout).group(1)))
     return [statistics.median(runs[False]), statistics.median(runs[True])]
 

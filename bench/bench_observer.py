@@ -40,9 +40,9 @@ from walker_dynamics.engine.layout import INFO_STAMP, OBSERVED_ESTIMATES, POSE_X
 from walker_dynamics.engine.loop import run_loop, tick_values_of  # noqa: E402
 from walker_dynamics.interface.messages import odometry_measurement  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
-from walker_dynamics.tools import offline_run  # noqa: E402
-from walker_dynamics.tools.lookahead_replay import lookahead_of  # noqa: E402
-from walker_dynamics.tools.ticks import Ticks  # noqa: E402
+from walker_dynamics.tools.offline import offline_run  # noqa: E402
+from walker_dynamics.tools.offline.lookahead_replay import lookahead_of  # noqa: E402
+from walker_dynamics.tools.offline.ticks import Ticks  # noqa: E402
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 TRACKING = 0.15

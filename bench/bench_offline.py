@@ -6,7 +6,7 @@ then batches of bags on one and two cores and on a Dask LocalCluster.
 Writes a bag of the demo scenario's wrenches at 1 kHz per handle (mcap, in a temporary directory),
 then times, in the same run (best of ``--repeat``, interleaved; the garbage collected before each stage,
 so that no stage pays for the objects the one before left, e.g. rosbags' Writer's):
-- ``offline``: walker_dynamics.tools.offline_run.run with the output bag written (the command's work without
+- ``offline``: walker_dynamics.tools.offline.offline_run.run with the output bag written (the command's work without
   plots, its default: no CSV), and with the CSV (``--csv``); the plots are timed separately;
 - its stages: reading + decoding the wrenches (``wrench_input.wrench_samples``), the loop kernel
   (``engine.loop.run_loop``: the model steps and the runner's rules), selecting and evaluating the
@@ -15,7 +15,7 @@ so that no stage pays for the objects the one before left, e.g. rosbags' Writer'
   (what model_node does live), for comparison;
 - ``rosbags Writer``: the same output messages written one by one through rosbags' public Writer (what
   the output bag costs without the bulk mcap writer of ``bags.mcap_writer``), for comparison;
-- a batch (``tools.batch.run_batch``) of ``--bags`` copies of the bag, no plots: in this process, in
+- a batch (``tools.offline.batch.run_batch``) of ``--bags`` copies of the bag, no plots: in this process, in
   2 local worker processes (``--jobs 2``) and on a Dask LocalCluster of 2 worker processes (when
   dask.distributed is installed); bags/s and × real time of the median of ``--repeat`` batches, the
   workers warm (their start-up, timed once, is printed apart), with the machine's load average, and
@@ -51,9 +51,9 @@ from walker_dynamics.engine.loop import run_loop  # noqa: E402
 from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench  # noqa: E402
 from walker_dynamics.model import WalkerModel  # noqa: E402
 from walker_dynamics.scenario import Scenario  # noqa: E402
-from walker_dynamics.tools import offline_run, output_bag, table_csv, wrench_input  # noqa: E402
-from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
-from walker_dynamics.tools.ticks import Ticks  # noqa: E402
+from walker_dynamics.tools.demo.demo import DEFAULT_PARAMS  # noqa: E402
+from walker_dynamics.tools.offline import offline_run, output_bag, table_csv, wrench_input  # noqa: E402
+from walker_dynamics.tools.offline.ticks import Ticks  # noqa: E402
 
 TARGET = 300.0
 PARALLEL_TARGET = 1.7
@@ -181,14 +181,15 @@ def time_start_up(bag: Path, out: Path, cache: str | None) -> float:
     if cache is not None:
         env['WALKER_DYNAMICS_CACHE'] = cache
     started = time.perf_counter()
-    subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--out', str(out), '--overwrite',
-                    '--no-plots', '--quiet', '--params', *[str(REPO / 'config' / n) for n in DEFAULT_PARAMS]],
+    subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline.offline', str(bag), '--out', str(out),
+                    '--overwrite', '--no-plots', '--quiet', '--params',
+                    *[str(REPO / 'config' / n) for n in DEFAULT_PARAMS]],
                    check=True, capture_output=True, env=env)
     return time.perf_counter() - started
 
 
 def time_plots(result, settings, out: Path) -> float:
-    from walker_dynamics.tools.plots import plot_all
+    from walker_dynamics.tools.offline.plots import plot_all
     started = time.perf_counter()
     plot_all(result.table, settings.params, out, period=settings.runner.period)
     return time.perf_counter() - started
@@ -196,7 +197,7 @@ def time_plots(result, settings, out: Path) -> float:
 
 def time_batches(bag: Path, tmp: Path, settings, count: int, repeat: int) -> dict[str, tuple[float, float]]:
     """(median s of a batch of ``count`` copies of ``bag``, worker start-up s) serial, --jobs 2 and on Dask."""
-    from walker_dynamics.tools import backends, batch
+    from walker_dynamics.tools.offline import backends, batch
     archive = tmp / 'archive'
     for k in range(count):
         shutil.copytree(bag, archive / f'walker{k % 4}' / f'walk{k:03d}')
@@ -251,7 +252,7 @@ def cpu_task(iterations: int) -> int:
 def time_control(count: int, repeat: int, task_s: float) -> float:
     """× serial of ``count`` CPU-only tasks of about ``task_s`` s each on ``--jobs 2`` (the same local
     backend as the batch): what this machine and the pool allow two workers, whatever the bags cost."""
-    from walker_dynamics.tools import backends
+    from walker_dynamics.tools.offline import backends
     started = time.perf_counter()
     cpu_task(100_000)
     iterations = int(100_000 * task_s / max(time.perf_counter() - started, 1e-9))

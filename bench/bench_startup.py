@@ -145,7 +145,8 @@ def main() -> int:
     rclpy.init()
     node = rclpy.create_node('startup_probe')
     bag = REPO / 'test' / 'data' / 'sample_bag'
-    offline = [sys.executable, '-m', 'walker_dynamics.tools.offline', str(bag), '--no-plots', '--quiet', '--overwrite']
+    offline = [sys.executable, '-m', 'walker_dynamics.tools.offline.offline', str(bag), '--no-plots', '--quiet',
+               '--overwrite']
     lines = []
     with tempfile.TemporaryDirectory() as tmp:
         caches = iter(range(10**6))
@@ -162,7 +163,8 @@ def main() -> int:
         builds, after = [], []
         for _ in range(args.cold):
             env = cold()
-            builds.append(whole([sys.executable, '-m', 'walker_dynamics.tools.compile_kernels', 'model_node'], env))
+            builds.append(whole([sys.executable, '-m', 'walker_dynamics.tools.offline.compile_kernels', 'model_node'],
+                                env))
             after.append(first_tick(node, env)[1])
         offline_warm = min(whole([*offline, '--out', f'{tmp}/o'], warm) for _ in range(args.repeat))
         offline_cold = statistics.median(whole([*offline, '--out', f'{tmp}/o'], cold()) for _ in range(args.cold))

@@ -19,7 +19,7 @@ def compiled_kernels():
     The modules of such tests say ``pytestmark = pytest.mark.usefixtures('compiled_kernels')``."""
     from pathlib import Path
 
-    from walker_dynamics.tools import offline_run
+    from walker_dynamics.tools.offline import offline_run
 
     repo = Path(__file__).resolve().parents[1]
     offline_run.run(repo / 'test' / 'data' / 'sample_bag', offline_run.load_settings([repo / 'config' / 'walker.yaml']))

@@ -17,7 +17,7 @@ from walker_dynamics.interface.messages import STAMP, WRENCH_TOPICS, OutputConfi
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.frames import TICK_VALUES, yaw_quaternion
 from walker_dynamics.scenario import Scenario
-from walker_dynamics.tools.ticks import Ticks
+from walker_dynamics.tools.offline.ticks import Ticks
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import pytest
 
 from walker_dynamics.exit_codes import EXIT_INTERRUPTED
 from walker_dynamics.processes import start, stop
-from walker_dynamics.tools import backends, batch, offline, output_dir, report
+from walker_dynamics.tools.offline import backends, batch, offline, output_dir, report
 
 from batch_processes import alive, children, die_on, die_once, partial_folders, pool_workers, wait_for
 
@@ -43,8 +43,8 @@ def fleet(tmp_path_factory):
 
 
 def command(inputs, out: Path, *extra, params=(DRY,)) -> list[str]:
-    return [sys.executable, '-m', 'walker_dynamics.tools.offline', *map(str, inputs), '--out', str(out), '--quiet',
-            '--no-plots', '--params', *map(str, params), *extra]
+    return [sys.executable, '-m', 'walker_dynamics.tools.offline.offline', *map(str, inputs), '--out', str(out),
+            '--quiet', '--no-plots', '--params', *map(str, params), *extra]
 
 
 def consistent(out: Path) -> bool:
@@ -91,7 +91,7 @@ def test_concurrent_batches_into_one_out_never_mix_their_outputs(fleet, tmp_path
 HELD_BATCH = """
 import sys
 from pathlib import Path
-from walker_dynamics.tools import batch, offline
+from walker_dynamics.tools.offline import batch, offline
 run_bag = batch.run_bag
 def held(options, job):   # one bag done, then wait for the test
     row = run_bag(options, job)
@@ -345,8 +345,8 @@ def test_a_malformed_scheduler_address_is_one_line_and_exit_2_in_offline_and_ide
     pytest.importorskip('distributed')
     root, _ = fleet
     for args in (command([root], tmp_path / 'out', '--scheduler', address),
-                 [sys.executable, '-m', 'walker_dynamics.tools.identify_cli', str(root / 'bag01'), '--truth', '/odom',
-                  '--out', str(tmp_path / 'fit'), '--scheduler', address]):
+                 [sys.executable, '-m', 'walker_dynamics.tools.identify.identify_cli', str(root / 'bag01'),
+                  '--truth', '/odom', '--out', str(tmp_path / 'fit'), '--scheduler', address]):
         done = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
         assert address in done.stderr and 'tcp://HOST:PORT' in done.stderr
@@ -358,8 +358,8 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_1_in_offline_and_identify
     pytest.importorskip('distributed')
     root, _ = fleet
     for args in (command([root], tmp_path / 'out', '--scheduler', 'tcp://127.0.0.1:1'),
-                 [sys.executable, '-m', 'walker_dynamics.tools.identify_cli', str(root / 'bag01'), '--truth', '/odom',
-                  '--out', str(tmp_path / 'fit'), '--scheduler', 'tcp://127.0.0.1:1']):
+                 [sys.executable, '-m', 'walker_dynamics.tools.identify.identify_cli', str(root / 'bag01'),
+                  '--truth', '/odom', '--out', str(tmp_path / 'fit'), '--scheduler', 'tcp://127.0.0.1:1']):
         done = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
         assert 'tcp://127.0.0.1:1: cannot reach it' in done.stderr

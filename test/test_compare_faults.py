@@ -17,8 +17,8 @@ from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.processes import stop
-from walker_dynamics.tools import compare
-from walker_dynamics.tools.compare_tables import compare_tables
+from walker_dynamics.tools.live import compare
+from walker_dynamics.tools.live.compare_tables import compare_tables
 
 from batch_processes import alive, children
 
@@ -113,7 +113,7 @@ def test_a_difference_at_a_rate_above_1_says_the_replay_may_have_outrun_the_live
 
 
 def compare_process(args: list[str], **popen) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', 'walker_dynamics.tools.compare', str(SAMPLE), *args], cwd=REPO,
+    return subprocess.Popen([sys.executable, '-m', 'walker_dynamics.tools.live.compare', str(SAMPLE), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 
 
@@ -144,8 +144,8 @@ def test_sigterm_or_an_ignored_sigint_mid_run_exits_130_and_leaves_no_child(tmp_
 @pytest.mark.ros
 def test_replay_of_topics_the_bag_lacks_plays_nothing_and_exits_2(tmp_path):
     """Fault: ``replay --topics /nope`` played nothing and exited 0."""
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.replay', str(SAMPLE), '--quiet', '--topics',
-                           '/nope', '/nor_this'], cwd=REPO, capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.live.replay', str(SAMPLE), '--quiet',
+                           '--topics', '/nope', '/nor_this'], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == EXIT_INVALID, done.stderr
     assert '--topics /nope /nor_this: none is in' in done.stderr and WRENCH_TOPICS['left'] in done.stderr
     assert 'Traceback' not in done.stderr
@@ -154,7 +154,7 @@ def test_replay_of_topics_the_bag_lacks_plays_nothing_and_exits_2(tmp_path):
 @pytest.mark.ros
 def test_replay_exits_130_on_sigterm_as_on_ctrl_c(tmp_path):
     """Fault: replay exited 143 on SIGTERM."""
-    process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.tools.replay', str(SAMPLE), '--loop'],
+    process = subprocess.Popen([sys.executable, '-m', 'walker_dynamics.tools.live.replay', str(SAMPLE), '--loop'],
                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         assert any('publishing /clock' in line for line in iter(process.stderr.readline, ''))

@@ -89,7 +89,7 @@ def test_after_compile_kernels_the_installed_model_node_starts_without_compiling
 
 
 def test_a_bad_target_is_one_line_naming_it_and_exit_2():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.compile_kernels', 'model_nod'],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline.compile_kernels', 'model_nod'],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "'model_nod'" in done.stderr and 'Traceback' not in done.stderr
 
@@ -97,7 +97,7 @@ def test_a_bad_target_is_one_line_naming_it_and_exit_2():
 def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_ready(tmp_path, monkeypatch):
     """offline's batch path: before its workers start, it compiles (announced) in its own process unless
     the kernels of these sources were marked ready; compile_kernels always compiles (or loads) anew."""
-    from walker_dynamics.tools import compile_kernels
+    from walker_dynamics.tools.offline import compile_kernels
 
     runs, said = [], []
     monkeypatch.setattr(jit, 'CACHE_DIR', tmp_path / 'kernels-x')

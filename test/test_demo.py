@@ -22,8 +22,8 @@ from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.bags.bulk import header_stamp_ns
 from walker_dynamics.can.device import SKIPPED_LINE
 from walker_dynamics.interface.messages import ODOMETRY_TOPIC, SLIP_MODE_TOPIC, WRENCH_TOPICS
-from walker_dynamics.tools.demo import DEFAULT_PARAMS, analysis_settings, sample_shares, skipped_samples
-from walker_dynamics.tools.offline_run import load_settings, run
+from walker_dynamics.tools.demo.demo import DEFAULT_PARAMS, analysis_settings, sample_shares, skipped_samples
+from walker_dynamics.tools.offline.offline_run import load_settings, run
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -85,7 +85,7 @@ def forward_lines(stream, into: queue.Queue) -> None:
 
 
 def demo_command(tmp_path: Path, *extra: str) -> list[str]:
-    return [sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', str(tmp_path / 'out'), '--quiet',
+    return [sys.executable, '-m', 'walker_dynamics.tools.demo.demo', '--out', str(tmp_path / 'out'), '--quiet',
             '--params', *own_params(tmp_path), *extra]
 
 
@@ -181,7 +181,7 @@ def test_ctrl_c_stops_the_demo_and_its_model_node(tmp_path):
 def test_a_ctrl_c_lost_inside_a_finalizer_still_stops_the_demo(monkeypatch):
     """A CI failure: SIGINT landed in rclpy's ``Future.__del__``, Python dropped the
     KeyboardInterrupt, and the demo ran to the end with exit 0. The flag the loops check survives."""
-    from walker_dynamics.tools import demo_chain
+    from walker_dynamics.tools.demo import demo_chain
 
     class Finalized:
         def __del__(self):
@@ -201,7 +201,7 @@ def test_a_ctrl_c_lost_inside_a_finalizer_still_stops_the_demo(monkeypatch):
                                            ('--scenario', 'no_such_scenario.yaml'),
                                            ('--sensor-rate', '0')])
 def test_a_bad_option_is_one_line_naming_it_and_exit_2(tmp_path, option, value):
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', str(tmp_path / 'out'),
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.demo', '--out', str(tmp_path / 'out'),
                            option, value], capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 2, done.stdout + done.stderr
     assert 'Traceback' not in done.stderr
@@ -209,6 +209,6 @@ def test_a_bad_option_is_one_line_naming_it_and_exit_2(tmp_path, option, value):
 
 
 def test_demo_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--help'], capture_output=True,
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.demo', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--out' in done.stdout and '--scenario' in done.stdout

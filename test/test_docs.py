@@ -60,8 +60,8 @@ def test_the_python_api_documents_every_module_with_its_members(build):
                               else path.relative_to(REPO).with_suffix('').parts) for path in package.rglob('*.py'))
     missing = [name for name in modules if not (html / f'{name}.html').is_file()]
     assert missing == []
-    for name, member in (('walker_dynamics.tools.wrench_input', 'wrench_samples'),
-                         ('walker_dynamics.tools.ticks', 'Ticks'),
+    for name, member in (('walker_dynamics.tools.offline.wrench_input', 'wrench_samples'),
+                         ('walker_dynamics.tools.offline.ticks', 'Ticks'),
                          ('walker_dynamics.model.terms', 'equations'),
                          ('walker_dynamics.nodes.model_node', 'main')):
         assert f'id="{name}.{member}"' in (html / f'{name}.html').read_text(encoding='utf-8'), (name, member)

@@ -1,7 +1,7 @@
-"""offline over many bags (tools.batch, tools.report, tools.backends): a folder tree of real bags with a
-damaged one and two of the same name; the fleet report's figures are the single-bag runs'; --compare
-finds exactly the bags a parameter change moved; serial, --jobs 2 and a Dask LocalCluster write the
-same outputs."""
+"""offline over many bags (tools.offline.batch, tools.offline.report, tools.offline.backends): a folder tree
+of real bags with a damaged one and two of the same name; the fleet report's figures are the single-bag
+runs'; --compare finds exactly the bags a parameter change moved; serial, --jobs 2 and a Dask LocalCluster
+write the same outputs."""
 import shutil
 import subprocess
 import sys
@@ -15,8 +15,8 @@ from std_msgs.msg import String
 from walker_dynamics import optional
 from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, WRENCH_TOPICS
-from walker_dynamics.tools import events, offline, offline_run, output_dir, report
-from walker_dynamics.tools.batch import find_bags
+from walker_dynamics.tools.offline import events, offline, offline_run, output_dir, report
+from walker_dynamics.tools.offline.batch import find_bags
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -189,7 +189,7 @@ def test_bags_are_named_by_their_path_below_the_common_folder(tmp_path):
 
 FAULTS_OF_RUNS = """
 import resource, sys
-from walker_dynamics.tools import batch, offline_run
+from walker_dynamics.tools.offline import batch, offline_run
 options = batch.BatchOptions(offline_run.load_settings(sys.argv[2:]), sys.argv[1], plots=False, overwrite=True)
 job = batch.BagJob(%r, 'walk')
 for run in range(4):

@@ -10,7 +10,7 @@ from walker_dynamics.interface.lookahead_messages import _point
 from walker_dynamics.model import WalkerParams
 from walker_dynamics.model.frames import (
     caster_contact, footprint, frame0_from_odom, odom_from_frame0, odom_point, odometry_from_state, yaw_quaternion)
-from walker_dynamics.tools.plots import _outline, _to_odom
+from walker_dynamics.tools.offline.plots import _outline, _to_odom
 
 from ros_fixtures import REPO
 

@@ -21,14 +21,14 @@ from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.interface.messages import WRENCH_TOPICS
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.scenario import Scenario
-from walker_dynamics.tools.backends import default_jobs
-from walker_dynamics.tools.identify import Evaluator, Parametrisation, default_fit, identify
-from walker_dynamics.tools.identify_cli import main
-from walker_dynamics.tools.identify_data import load_bag
-from walker_dynamics.tools.identify_report import overlay_yaml
-from walker_dynamics.tools.identify_residuals import full_errors, rms
-from walker_dynamics.tools.offline_run import load_settings
-from walker_dynamics.tools.wrench_input import wrench_samples
+from walker_dynamics.tools.identify.identify import Evaluator, Parametrisation, default_fit, identify
+from walker_dynamics.tools.identify.identify_cli import main
+from walker_dynamics.tools.identify.identify_data import load_bag
+from walker_dynamics.tools.identify.identify_report import overlay_yaml
+from walker_dynamics.tools.identify.identify_residuals import full_errors, rms
+from walker_dynamics.tools.offline.backends import default_jobs
+from walker_dynamics.tools.offline.offline_run import load_settings
+from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -238,7 +238,7 @@ def test_an_unusable_out_params_file_or_fit_is_one_line_and_exit_2_before_any_fi
         bags, tmp_path, capsys, monkeypatch, case, message):
     """Bad arguments and ``--fit ''``: found after the whole fit (a traceback, the fit lost), read as
     "use the defaults", an rclpy traceback, or the default set fitted instead."""
-    import walker_dynamics.tools.identify as core
+    import walker_dynamics.tools.identify.identify as core
 
     def no_fit(*args, **kwargs):
         raise AssertionError('the fit started')

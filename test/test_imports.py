@@ -129,14 +129,14 @@ def test_an_import_of_the_model_by_the_bags_or_by_the_kernels_is_found():
 
 
 def test_an_import_of_a_node_by_a_tool_or_by_the_interface_is_found():
-    graph = {'walker_dynamics.tools.demo': {'walker_dynamics.nodes.loadcell_emulator',
-                                            'walker_dynamics.interface.messages'},
+    graph = {'walker_dynamics.tools.demo.demo': {'walker_dynamics.nodes.loadcell_emulator',
+                                                 'walker_dynamics.interface.messages'},
              'walker_dynamics.interface.model_parameters': {'walker_dynamics.nodes.node_main'},
              'walker_dynamics.nodes.model_node': {'walker_dynamics.nodes.node_main',
                                                   'walker_dynamics.interface.messages'}}
     assert layer_violations(graph) == [
         'walker_dynamics.interface.model_parameters imports walker_dynamics.nodes.node_main',
-        'walker_dynamics.tools.demo imports walker_dynamics.nodes.loadcell_emulator']
+        'walker_dynamics.tools.demo.demo imports walker_dynamics.nodes.loadcell_emulator']
 
 
 def test_every_import_points_down_the_layers_the_architecture_names():
@@ -144,6 +144,38 @@ def test_every_import_points_down_the_layers_the_architecture_names():
     kernels (no model), the interface no node and no tool, nodes no tool, the tools no node (offline never
     goes through the ROS shell)."""
     assert layer_violations(import_graph()) == []
+
+
+TOOL_JOBS = {'offline': set(), 'identify': {'offline'}, 'live': {'offline'}, 'demo': {'offline', 'live'},
+             'tools': set()}
+"""Subpackage (job) of tools/ → the jobs its modules may import: the whole-bag runs below, fitting and the live
+tools on them, the demo on both; 'tools' are the modules at the top of tools/ (parameter_docs)."""
+
+
+def tool_job(module: str) -> str:
+    """The job (subpackage of tools/) of a tools module; 'tools' for the modules at the top of tools/."""
+    parts = module.split('.')
+    return parts[2] if len(parts) > 2 and (PACKAGE / 'tools' / parts[2]).is_dir() else 'tools'
+
+
+def tool_job_violations(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of one tools module by another that points up or across the jobs of TOOL_JOBS."""
+    return sorted(f'{source} imports {target}' for source, targets in graph.items() for target in targets
+                  if layer(source) == layer(target) == 'tools' and tool_job(target) != tool_job(source)
+                  and tool_job(target) not in TOOL_JOBS[tool_job(source)])
+
+
+def test_an_import_of_a_tool_of_a_job_above_is_found():
+    graph = {'walker_dynamics.tools.offline.batch': {'walker_dynamics.tools.identify.identify_cli',
+                                                     'walker_dynamics.tools.offline.report'},
+             'walker_dynamics.tools.demo.demo': {'walker_dynamics.tools.live.compare'}}
+    assert tool_job_violations(graph) == [
+        'walker_dynamics.tools.offline.batch imports walker_dynamics.tools.identify.identify_cli']
+
+
+def test_the_tools_import_only_the_jobs_below_theirs():
+    """offline imports no other tool; identify and live only offline; the demo only offline and live."""
+    assert tool_job_violations(import_graph()) == []
 
 
 def test_the_core_layers_import_no_ros_and_no_can():

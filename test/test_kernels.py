@@ -19,7 +19,7 @@ from walker_dynamics.engine import HANDLES, ModelRunner, RunnerCounters
 from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.kernels import jit
 from walker_dynamics.model import WalkerModel
-from walker_dynamics.tools import offline_run, wrench_input
+from walker_dynamics.tools.offline import offline_run, wrench_input
 
 from ros_fixtures import REPO
 
@@ -37,7 +37,7 @@ SCENARIO = textwrap.dedent('''
     from walker_dynamics.engine.loop import run_loop
     from walker_dynamics.kernels import jit
     from walker_dynamics.model import WalkerModel
-    from walker_dynamics.tools import offline_run, wrench_input
+    from walker_dynamics.tools.offline import offline_run, wrench_input
     settings = offline_run.load_settings(sys.argv[2:])
     with BagReader(sys.argv[1]) as reader:
         times, handles, stamps, wrenches = wrench_input.wrench_samples(reader)

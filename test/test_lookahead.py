@@ -215,13 +215,13 @@ SAMPLE_PARAMS = [CONFIG, CONFIG.parent / 'wet_floor.yaml']     # as the sample (
 
 @pytest.fixture(scope='module')
 def sample_settings():
-    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.offline.offline_run import load_settings
     return load_settings(SAMPLE_PARAMS)
 
 
 @pytest.fixture(scope='module')
 def sample_lookahead(sample_settings):
-    from walker_dynamics.tools.offline_run import run
+    from walker_dynamics.tools.offline.offline_run import run
     return run(SAMPLE, sample_settings, horizon=True).table
 
 
@@ -241,7 +241,7 @@ def predicted_at(table, field: str, event_t: float) -> tuple[float, float]:
 def assert_warned_ahead(table, event_bit: int, warning_bit: int, field: str) -> float:
     """The one rise of ``event_bit``: ``warning_bit`` is up at least one horizon period before it and
     stays up until it; the last prediction made before it gives its time within 0.1 s. Returns the lead."""
-    from walker_dynamics.tools.events import warnings_ahead
+    from walker_dynamics.tools.offline.events import warnings_ahead
     [(onset, first)] = warnings_ahead(table['slip_mode'], event_bit, warning_bit)
     assert first >= 0, 'the warning was not up at the event'
     event = table['t'][onset]
@@ -277,8 +277,8 @@ def test_without_the_trend_neither_warning_comes_ahead(sample_settings):
     import dataclasses
 
     from walker_dynamics.interface.messages import LIFTED_BIT
-    from walker_dynamics.tools.events import warnings_ahead
-    from walker_dynamics.tools.offline_run import run
+    from walker_dynamics.tools.offline.events import warnings_ahead
+    from walker_dynamics.tools.offline.offline_run import run
     settings = dataclasses.replace(sample_settings, horizon=dataclasses.replace(sample_settings.horizon, trend=0.0))
     table = run(SAMPLE, settings, horizon=True).table
     [(onset, first)] = warnings_ahead(table['slip_mode'], 1, SLIDE_PREDICTED_BIT)
@@ -346,10 +346,10 @@ def test_a_steady_push_has_no_trend_and_predicts_as_held():
 def test_offline_horizon_adds_the_topics_and_columns_and_keeps_the_rest(sample_settings, tmp_path):
     from walker_dynamics.bags import BagReader
     from walker_dynamics.interface.messages import LOOKAHEAD_TOPIC, MARKERS_TOPIC, PREDICTED_PATH_TOPIC, STOP_PATH_TOPIC
-    from walker_dynamics.tools.lookahead_replay import LOOKAHEAD_COLUMNS
-    from walker_dynamics.tools.offline_run import process, run
-    from walker_dynamics.tools.table_csv import read_csv
-    from walker_dynamics.tools.ticks import COLUMNS
+    from walker_dynamics.tools.offline.lookahead_replay import LOOKAHEAD_COLUMNS
+    from walker_dynamics.tools.offline.offline_run import process, run
+    from walker_dynamics.tools.offline.table_csv import read_csv
+    from walker_dynamics.tools.offline.ticks import COLUMNS
     plain = run(SAMPLE, sample_settings).table
     result = process(SAMPLE, tmp_path / 'out', SAMPLE_PARAMS, show_progress=False, horizon=True, csv=True)
     table = read_csv(tmp_path / 'out' / 'model_output.csv')

@@ -13,10 +13,10 @@ from walker_dynamics.engine.loop import run_loop
 from walker_dynamics.engine.lookahead import HorizonConfig
 from walker_dynamics.model import WalkerModel, WalkerState
 from walker_dynamics.model.layout import SUBSTEPS
-from walker_dynamics.tools.lookahead_replay import lookahead_of
-from walker_dynamics.tools.offline_run import load_settings
-from walker_dynamics.tools.ticks import Ticks
-from walker_dynamics.tools.wrench_input import wrench_samples
+from walker_dynamics.tools.offline.lookahead_replay import lookahead_of
+from walker_dynamics.tools.offline.offline_run import load_settings
+from walker_dynamics.tools.offline.ticks import Ticks
+from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
 SAMPLE = CONFIG.parents[1] / 'test' / 'data' / 'sample_bag'
 PARAMS = {'shipped': [CONFIG], 'wet_floor': [CONFIG, CONFIG.parent / 'wet_floor.yaml']}

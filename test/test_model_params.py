@@ -91,7 +91,7 @@ def test_a_queue_depth_beyond_what_rmw_takes_is_refused_naming_the_bound(tmp_pat
     """Fault: a depth past a C int passed the spec and failed the node's configure or activate without
     a reason (rclpy's QoS profile refuses it); it is refused naming the largest depth that works."""
     from walker_dynamics.interface.model_parameters import MAX_QOS_DEPTH
-    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.offline.offline_run import load_settings
 
     overlay = tmp_path / 'depth.yaml'
     overlay.write_text(f'model_node:\n  ros__parameters:\n    {name}: {value}\n', encoding='utf-8')

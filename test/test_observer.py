@@ -17,9 +17,9 @@ from walker_dynamics.engine.layout import (
 from walker_dynamics.engine.loop import run_loop, tick_values_of
 from walker_dynamics.engine.observer import ObserverConfig
 from walker_dynamics.model import WalkerModel
-from walker_dynamics.tools.offline import main as offline_main
-from walker_dynamics.tools.offline_run import load_settings
-from walker_dynamics.tools.table_csv import read_csv
+from walker_dynamics.tools.offline.offline import main as offline_main
+from walker_dynamics.tools.offline.offline_run import load_settings
+from walker_dynamics.tools.offline.table_csv import read_csv
 
 from ros_fixtures import REPO
 
@@ -216,7 +216,7 @@ def test_bad_observer_input_is_one_line_and_exit_2_before_any_output(walk_bag, t
 
 def test_a_batch_reports_each_bags_final_estimates_as_its_single_run_gives_them(walk_bag, tmp_path, capsys, params):
     """The fleet report of ``offline DIR --observer --adapt`` carries the final estimates of each bag."""
-    from walker_dynamics.tools import report
+    from walker_dynamics.tools.offline import report
     bag, overlay = walk_bag
     fleet = tmp_path / 'fleet'
     shutil.copytree(bag, fleet / 'floor' / 'walk')

@@ -18,7 +18,7 @@ from std_srvs.srv import Trigger
 from observer_bags import ODOMETRY_TOPIC, WALKER_10_6, generate, params_of, walking, write_walk_bag
 from ros_fixtures import REPO, running, spin_until
 from test_replay import compare, cpu_hog, identical_share  # noqa: F401 (a fixture)
-from walker_dynamics.tools.offline_run import load_settings
+from walker_dynamics.tools.offline.offline_run import load_settings
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get('PYTHONPATH')) if p))
@@ -75,7 +75,7 @@ def test_diagnostics_count_the_measurements_and_the_estimates_are_parameters_and
                      tmp_path / 'model_node.log') as model_node:
             assert spin_until(node, lambda: node.count_subscribers(ODOMETRY_TOPIC) > 0, 300), \
                 (tmp_path / 'model_node.log').read_text()
-            with running([sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet',
+            with running([sys.executable, '-m', 'walker_dynamics.tools.live.replay', str(bag), '--quiet',
                           '--wait-for-subscribers'], ENV, tmp_path / 'replay.log') as replay:
                 assert spin_until(node, lambda: replay.poll() is not None, 300) and replay.returncode == 0
             last = next(s for s in reversed(statuses) if s is not None)

@@ -18,13 +18,13 @@ from walker_dynamics.bags import BagReader, BagWriter
 from walker_dynamics.exit_codes import EXIT_INTERRUPTED
 from walker_dynamics.interface.messages import ODOMETRY_TOPIC, WRENCH_TOPICS
 from walker_dynamics.processes import start, stop
-from walker_dynamics.tools import offline_run
-from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.tools.events import summarize
-from walker_dynamics.tools.offline import main
-from walker_dynamics.tools.offline_run import load_settings, run
-from walker_dynamics.tools.table_csv import read_csv
-from walker_dynamics.tools.ticks import INTEGER_COLUMNS
+from walker_dynamics.tools.demo.demo import DEFAULT_PARAMS
+from walker_dynamics.tools.offline import offline_run
+from walker_dynamics.tools.offline.events import summarize
+from walker_dynamics.tools.offline.offline import main
+from walker_dynamics.tools.offline.offline_run import load_settings, run
+from walker_dynamics.tools.offline.table_csv import read_csv
+from walker_dynamics.tools.offline.ticks import INTEGER_COLUMNS
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -312,7 +312,7 @@ def test_a_failure_half_way_leaves_no_partial_output_and_earlier_outputs_as_they
 
 HELD_OFFLINE = """
 import sys, time
-from walker_dynamics.tools import offline, offline_run
+from walker_dynamics.tools.offline import offline, offline_run
 write = offline_run.write_outputs
 def held(*args, **kwargs):   # the output bag half written in the staging directory, then a pause
     write(*args, **kwargs)
@@ -348,7 +348,7 @@ def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, sign
 
 
 def test_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline', '--help'],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.offline.offline', '--help'],
                           capture_output=True, text=True, timeout=60, cwd=REPO)
     assert done.returncode == 0 and '--out' in done.stdout and '--params' in done.stdout
 
@@ -358,7 +358,7 @@ def test_the_csv_is_what_the_csv_module_writes_and_reads_back_exactly(tmp_path):
     back bit for bit, NaN, ±Inf and −0.0 included."""
     import io
 
-    from walker_dynamics.tools.table_csv import write_csv
+    from walker_dynamics.tools.offline.table_csv import write_csv
     values = np.random.default_rng(3).normal(size=(50, 3)) * 10.0 ** np.arange(-150, 150, 100)
     values[[1, 2, 3, 4], 0] = [np.nan, np.inf, -np.inf, -0.0]
     table = {'t': values[:, 0], 'x': values[:, 1], 'y': values[:, 2], 'slip_mode': np.arange(50) % 8,

@@ -15,7 +15,7 @@ from walker_dynamics.interface.model_parameters import PARAMETERS, shipped_param
 from walker_dynamics.nodes import can_driver_node, emulated_driver, loadcell_emulator, model_node
 from walker_dynamics.parameters import ParameterError, Spec, read_params_files
 from walker_dynamics.tools import parameter_docs
-from walker_dynamics.tools.offline_run import load_settings
+from walker_dynamics.tools.offline.offline_run import load_settings
 
 REPO = Path(__file__).absolute().parent.parent
 MODEL_SPECS = list(PARAMETERS.values())

@@ -19,8 +19,8 @@ from walker_dynamics.bags import BagWriter
 from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.scenario import Scenario
-from walker_dynamics.tools.demo import DEFAULT_PARAMS
-from walker_dynamics.tools.offline_run import load_settings, run
+from walker_dynamics.tools.demo.demo import DEFAULT_PARAMS
+from walker_dynamics.tools.offline.offline_run import load_settings, run
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -41,7 +41,7 @@ def probe():
 
 
 def replay_command(bag, *extra):
-    return [sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet', *extra]
+    return [sys.executable, '-m', 'walker_dynamics.tools.live.replay', str(bag), '--quiet', *extra]
 
 
 def wait(process: subprocess.Popen, node, timeout: float) -> int:
@@ -92,7 +92,7 @@ def cpu_hog():
 
 def compare(bag, tmp_path, *extra, extra_params=()) -> tuple[int, str]:
     """``compare BAG`` (docs/bags.md) with the sample's parameters; (exit code, its report)."""
-    command = [sys.executable, '-m', 'walker_dynamics.tools.compare', str(bag),
+    command = [sys.executable, '-m', 'walker_dynamics.tools.live.compare', str(bag),
                '--params', *map(str, [*PARAMS, *extra_params]), '--logs', str(tmp_path / 'logs'), *extra]
     done = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=REPO, env=ENV)
     print(done.stdout, done.stderr)
@@ -203,13 +203,13 @@ def test_a_sample_later_than_the_input_delay_is_counted_late_and_the_run_complet
 
 
 def test_replay_help_needs_no_ros():
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.replay', '--help'], capture_output=True,
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.live.replay', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--rate' in done.stdout and '--loop' in done.stdout
 
 
 def test_compare_help_needs_no_ros_and_a_missing_parameters_file_exits_2(tmp_path):
-    command = [sys.executable, '-m', 'walker_dynamics.tools.compare']
+    command = [sys.executable, '-m', 'walker_dynamics.tools.live.compare']
     done = subprocess.run([*command, '--help'], capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
     assert done.returncode == 0 and '--reference' in done.stdout and '--input-delay' in done.stdout
     done = subprocess.run([*command, str(SAMPLE), '--params', str(tmp_path / 'nope.yaml')], capture_output=True,
@@ -250,7 +250,7 @@ def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_h
     from nav_msgs.msg import Path as PathMsg
 
     from walker_dynamics.interface.messages import DIAGNOSTICS_TOPIC, PREDICTED_PATH_TOPIC
-    from walker_dynamics.tools.offline_run import params_file_args
+    from walker_dynamics.tools.offline.offline_run import params_file_args
     stamps: list[float] = []
     dynamics: dict[str, str] = {}
     probe.create_subscription(PathMsg, PREDICTED_PATH_TOPIC,

@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from walker_dynamics.tools import simulate
 from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.scenario import Scenario
+from walker_dynamics.tools.demo import simulate
 
 pytestmark = pytest.mark.usefixtures('compiled_kernels')
 
@@ -29,14 +29,14 @@ def test_demo_scenario_on_the_wet_floor_walks_turns_slides_and_lifts():
 
 
 def test_cli_prints_a_table_and_rejects_a_bad_parameter(tmp_path):
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--every', '0.5'],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.simulate', '--every', '0.5'],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and 'lifted' in done.stdout
     data = yaml.safe_load((CONFIG / 'walker.yaml').read_text())
     data['model_node']['ros__parameters']['model']['L_c'] = -0.04
     bad = tmp_path / 'bad.yaml'
     bad.write_text(yaml.safe_dump(data))
-    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--params', str(bad)],
+    done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.simulate', '--params', str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "'L_c'" in done.stderr
 
@@ -46,6 +46,6 @@ def test_an_unusable_parameters_file_is_one_line_and_exit_2(tmp_path):
     file into ParamsFileError, which simulate let through as a traceback."""
     (tmp_path / 'other.yaml').write_text('can_driver_node:\n  ros__parameters: {}\n')
     for name, message in (('missing.yaml', 'cannot read it'), ('other.yaml', 'has no model_node section')):
-        done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.simulate', '--params',
+        done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.simulate', '--params',
                                str(tmp_path / name)], capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and message in done.stderr and len(done.stderr.splitlines()) == 1, done.stderr

@@ -1,5 +1,5 @@
 """The colours of the walker's contact modes: one palette for the RViz markers (interface.lookahead_messages)
-and the offline plots (tools.plots). RGB in [0, 1] (matplotlib's tab10, to two digits)."""
+and the offline plots (tools.offline.plots). RGB in [0, 1] (matplotlib's tab10, to two digits)."""
 from __future__ import annotations
 
 from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, LATERAL_BITS, LIFTED_BIT, REAR_SLIDING_BIT

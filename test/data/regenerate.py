@@ -21,9 +21,9 @@ DATA = Path(__file__).resolve().parent
 REPO = DATA.parent.parent
 sys.path.insert(0, str(REPO))
 
-from walker_dynamics.tools.demo import DEFAULT_PARAMS  # noqa: E402
-from walker_dynamics.tools.offline_run import load_settings, run  # noqa: E402
-from walker_dynamics.tools.table_csv import write_csv  # noqa: E402
+from walker_dynamics.tools.demo.demo import DEFAULT_PARAMS  # noqa: E402
+from walker_dynamics.tools.offline.offline_run import load_settings, run  # noqa: E402
+from walker_dynamics.tools.offline.table_csv import write_csv  # noqa: E402
 
 SAMPLE_PARAMS = [REPO / 'config' / name for name in DEFAULT_PARAMS]
 GOLDEN_PARAMS = [*SAMPLE_PARAMS, REPO / 'config' / 'quasi_static.yaml']   # no load transfer: z1 = z2 = 0
@@ -39,7 +39,7 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             if sample.exists():
                 shutil.rmtree(sample)
-            subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo', '--out', tmp, '--quiet',
+            subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.demo.demo', '--out', tmp, '--quiet',
                             '--sample-out', str(sample)], cwd=REPO, check=True)
     result = run(sample, load_settings(GOLDEN_PARAMS))
     write_csv(result.table, DATA / 'sample_golden.csv', GOLDEN_COLUMNS, GOLDEN_EVERY)

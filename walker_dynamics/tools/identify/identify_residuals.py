@@ -19,7 +19,7 @@ from walker_dynamics.engine.rules import integrate
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
 from walker_dynamics.model.layout import STATE_SIZE
-from walker_dynamics.tools.identify_data import BagData
+from walker_dynamics.tools.identify.identify_data import BagData
 
 
 SCALES = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.02])

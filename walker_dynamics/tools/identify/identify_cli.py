@@ -3,7 +3,7 @@
 The model, driven by the recorded wrenches, is made to reproduce the measured motion (wheel odometry
 or motion capture).
 
-The shell around ``walker_dynamics.tools.identify``: reads the parameters files with model_node's own code
+The shell around ``walker_dynamics.tools.identify.identify``: reads the parameters files with model_node's own code
 (``offline_run.load_settings``), loads the bags, fits, and writes into ``--out DIR``: ``identified.yaml``
 (a parameters overlay with the fitted values), ``report.md`` and one ``fit_*.png`` per bag.
 """
@@ -14,11 +14,12 @@ import sys
 from pathlib import Path
 
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+from walker_dynamics.tools.offline.backends import positive_int
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``identify``."""
-    from walker_dynamics.tools.identify import BOUNDS, DEFAULT_FIT
+    from walker_dynamics.tools.identify.identify import BOUNDS, DEFAULT_FIT
     parser = argparse.ArgumentParser(
         prog='identify', description=__doc__.splitlines()[0],
         epilog='Example: identify bag1 bag2 --truth /odom --params config/walker.yaml --out calib  '
@@ -46,13 +47,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be >= 1, got {text}')
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics identify BAG... --truth TOPIC --out DIR``.
 
@@ -67,9 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.parameters import ParameterError, ParamsFileError
-    from walker_dynamics.tools import backends, identify as core, identify_data, identify_report
-    from walker_dynamics.tools.offline_run import load_settings
-    from walker_dynamics.tools.output_dir import OutputDirError, check_output_dir
+    from walker_dynamics.tools.identify import identify as core, identify_data, identify_report
+    from walker_dynamics.tools.offline import backends
+    from walker_dynamics.tools.offline.offline_run import load_settings
+    from walker_dynamics.tools.offline.output_dir import OutputDirError, check_output_dir
 
     names = args.params or [DEFAULT_PARAMS_FILE]
     params = [resolve_config_path(name) for name in names]

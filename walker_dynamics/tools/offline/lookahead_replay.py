@@ -13,7 +13,7 @@ from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, 
 from walker_dynamics.engine.observer import adapted_constants, estimates_of_row
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
-from walker_dynamics.tools.ticks import Ticks
+from walker_dynamics.tools.offline.ticks import Ticks
 
 
 LOOKAHEAD_COLUMNS = ('lookahead_t', *FIELDS, 'stop_x', 'stop_y')

@@ -28,7 +28,7 @@ from walker_dynamics.model import WalkerModel, WalkerParams
 from walker_dynamics.model.contacts import CASTER_LATERAL, REAR_LATERAL
 from walker_dynamics.model.frames import frame0_from_odom
 from walker_dynamics.model.layout import STICKING
-from walker_dynamics.tools.wrench_input import wrench_samples
+from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
 
 LOG = logging.getLogger('identify')

@@ -8,8 +8,8 @@ from typing import Sequence
 import numpy as np
 import yaml
 
-from walker_dynamics.tools.identify import FitResult, WEAK_EFFECT
-from walker_dynamics.tools.identify_residuals import rms
+from walker_dynamics.tools.identify.identify import FitResult, WEAK_EFFECT
+from walker_dynamics.tools.identify.identify_residuals import rms
 
 
 def overlay_yaml(result: FitResult, node_name: str = 'model_node') -> str:

@@ -26,7 +26,7 @@ from walker_dynamics.model.contacts import (  # noqa: E402
     CASTER_SLIDING_BIT, LATERAL_BITS, LIFT_PREDICTED_BIT, LIFTED_BIT, REAR_SLIDING_BIT, SLIDE_PREDICTED_BIT)
 from walker_dynamics.model.frames import footprint, odom_point  # noqa: E402
 from walker_dynamics.palette import MODE_COLOURS as PALETTE, mode_name  # noqa: E402
-from walker_dynamics.tools.events import lift_off_onsets, warnings_ahead  # noqa: E402
+from walker_dynamics.tools.offline.events import lift_off_onsets, warnings_ahead  # noqa: E402
 
 MODE_COLOURS = {bits: PALETTE[mode_name(bits)] for bits in (0, REAR_SLIDING_BIT, CASTER_SLIDING_BIT, LATERAL_BITS)}
 """RGB of the path by its lateral slip bits (``palette``, as the markers)."""

@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from walker_dynamics.tools.ticks import COLUMNS, column_dtype
+from walker_dynamics.tools.offline.ticks import COLUMNS, column_dtype
 
 
 def write_csv(table: dict[str, np.ndarray], path: str | Path, columns: Sequence[str] = COLUMNS,

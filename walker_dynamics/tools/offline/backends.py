@@ -20,6 +20,7 @@ leave SIGINT to it: a Ctrl-C or SIGTERM of the parent lets the running tasks fin
 """
 from __future__ import annotations
 
+import argparse
 import concurrent.futures
 import contextlib
 import multiprocessing
@@ -35,6 +36,15 @@ from walker_dynamics.processes import STOP_SIGNALS, die_with_parent, signals_hel
 
 FLEET_EXTRA = "'.[fleet]' (walker_dynamics' extra: dask[distributed])"
 """How to get the Dask backend, for its missing-library error."""
+
+
+def positive_int(text: str) -> int:
+    """``text`` as an int of at least 1: the argparse type of ``--jobs`` (offline, identify) and
+    ``--max-evaluations`` (identify)."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be >= 1, got {text}')
+    return value
 
 
 def default_jobs() -> int:

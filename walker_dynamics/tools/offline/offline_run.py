@@ -33,15 +33,15 @@ from walker_dynamics.interface.model_parameters import settings_from, values_fro
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.parameters import HANDLES
 from walker_dynamics.progress import ProgressLine
-from walker_dynamics.tools.events import lookahead_summary, summarize
-from walker_dynamics.tools.lookahead_replay import LOOKAHEAD_COLUMNS, lookahead_of
-from walker_dynamics.tools.odometry_input import check_odometry_topic, odometry_measurements
-from walker_dynamics.tools.output_bag import write_outputs
-from walker_dynamics.tools.output_dir import (
+from walker_dynamics.tools.offline.events import lookahead_summary, summarize
+from walker_dynamics.tools.offline.lookahead_replay import LOOKAHEAD_COLUMNS, lookahead_of
+from walker_dynamics.tools.offline.odometry_input import check_odometry_topic, odometry_measurements
+from walker_dynamics.tools.offline.output_bag import write_outputs
+from walker_dynamics.tools.offline.output_dir import (
     OutputExistsError, check_output_dir, commit_outputs, existing_outputs, staging_dir)
-from walker_dynamics.tools.table_csv import write_csv
-from walker_dynamics.tools.ticks import COLUMNS, OBSERVER_COLUMNS_ALL, Ticks
-from walker_dynamics.tools.wrench_input import wrench_samples
+from walker_dynamics.tools.offline.table_csv import write_csv
+from walker_dynamics.tools.offline.ticks import COLUMNS, OBSERVER_COLUMNS_ALL, Ticks
+from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
 
 @dataclass
@@ -222,7 +222,7 @@ def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequ
             if csv:
                 write_csv(result.table, staging / 'model_output.csv', csv_columns(result.table, horizon))
             if plots and len(result.table['t']):
-                from walker_dynamics.tools.plots import plot_all
+                from walker_dynamics.tools.offline.plots import plot_all
                 plot_all(result.table, settings.params, staging, period=settings.runner.period)
             result.outputs = ('model_output/ (bag)', *['model_output.csv'] * csv,
                               *['*.png'] * (plots and len(result.table['t']) > 0), 'summary.txt')

@@ -55,7 +55,7 @@ def offline_kernels() -> None:
     from walker_dynamics.can.paths import resolve_config_path
     from walker_dynamics.interface.messages import WRENCH_TOPICS, array_to_wrench
     from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
-    from walker_dynamics.tools.offline_run import process
+    from walker_dynamics.tools.offline.offline_run import process
 
     with tempfile.TemporaryDirectory(prefix='compile_kernels-') as tmp:
         for storage in ('mcap', 'sqlite3'):

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
-from walker_dynamics.tools.demo_chain import CtrlC, record
+from walker_dynamics.tools.demo.demo_chain import CtrlC, record
 
 DEFAULT_SCENARIO = 'scenarios/demo.yaml'
 DEFAULT_PARAMS = ('walker.yaml', 'wet_floor.yaml')
@@ -82,7 +82,7 @@ def sample_shares(bag: Path, chain_log: Path) -> dict[str, tuple[int, int, float
     from walker_dynamics.bags import BagReader
     from walker_dynamics.can.device import SENT_LINE
     from walker_dynamics.parameters import HANDLES
-    from walker_dynamics.tools.wrench_input import wrench_samples
+    from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
     found = re.search(re.escape(SENT_LINE) + r'(.*)', chain_log.read_text(encoding='utf-8', errors='replace'))
     sent = {name: int(n) for name, n in re.findall(r'(\w+) (\d+)', found.group(1))} if found else {}
@@ -104,8 +104,8 @@ def analysis_settings(bag: Path, params: list[Path]):
     import dataclasses
 
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
-    from walker_dynamics.tools.compare import auto_delay, bag_latency
-    from walker_dynamics.tools.offline_run import load_settings
+    from walker_dynamics.tools.live.compare import auto_delay, bag_latency
+    from walker_dynamics.tools.offline.offline_run import load_settings
 
     settings = load_settings(params)
     period, latency = settings.runner.period, bag_latency(bag)
@@ -132,8 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     from walker_dynamics.compiling import announced
     from walker_dynamics.interface.messages import WRENCH_TOPICS
     from walker_dynamics.scenario import ScenarioError
-    from walker_dynamics.tools.events import summarize
-    from walker_dynamics.tools.offline_run import process
+    from walker_dynamics.tools.offline.events import summarize
+    from walker_dynamics.tools.offline.offline_run import process
 
     params = [resolve_config_path(name) for name in args.params]
     scenario = resolve_config_path(args.scenario)

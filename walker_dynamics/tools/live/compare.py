@@ -9,7 +9,7 @@ run with the same parameters files plus an overlay of ``input_delay`` (by defaul
 receive − stamp latency plus one and a half periods and ``--margin`` for the node's scheduling, in
 whole periods: every sample reaches the node in time), ``max_catchup_ticks`` and the queue depths
 (a node held up, e.g. by a long look-ahead, loses no input and no output). The comparison itself
-(tick and prediction tables, bit for bit) is ``tools.compare_tables``.
+(tick and prediction tables, bit for bit) is ``tools.live.compare_tables``.
 
 A tick is identified by its stamp (ns); its values are the fields of the odometry (pose, twist),
 normal and constraint forces and the slip-mode byte, compared bit for bit; with the look-ahead on,
@@ -36,7 +36,7 @@ from walker_dynamics import processes
 from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.parameters import ParameterError
-from walker_dynamics.tools.compare_tables import (
+from walker_dynamics.tools.live.compare_tables import (
     TICK_FIELDS, Record, compare_tables, prediction_table, reference_record, tick_table, write_record)
 
 NODE_NAME = 'walker_compare'
@@ -52,7 +52,7 @@ START_TIMEOUT_S = 300.0
 def bag_latency(bag: str | Path) -> float:
     """s: the largest bag receive time − header stamp of the bag's wrench messages (0 if none is later)."""
     from walker_dynamics.bags import BagReader
-    from walker_dynamics.tools.wrench_input import wrench_samples
+    from walker_dynamics.tools.offline.wrench_input import wrench_samples
 
     with BagReader(bag) as reader:
         times, handles, stamps, _ = wrench_samples(reader)
@@ -78,7 +78,7 @@ def overlay_file(directory: Path, input_delay: float, catchup: int, depth: int) 
 def offline_reference(bag: str | Path, settings, directory: Path) -> Path:
     """``offline``'s output bag of ``bag`` (with the look-ahead when the parameters turn it on)."""
     from walker_dynamics.bags import BagWriter
-    from walker_dynamics.tools.offline_run import run
+    from walker_dynamics.tools.offline.offline_run import run
 
     path = directory / 'offline_output'
     with BagWriter(path, storage='mcap') as writer:
@@ -153,7 +153,7 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
     import rclpy
     from rclpy.node import Node
 
-    from walker_dynamics.tools.offline_run import params_file_args
+    from walker_dynamics.tools.offline.offline_run import params_file_args
 
     from rclpy.signals import SignalHandlerOptions
 
@@ -168,7 +168,7 @@ def record_live(bag: str, files: Sequence[Path], topics: dict[str, type], rate: 
         if not spin_until(node, lambda: active() or children[0].poll() is not None, START_TIMEOUT_S) \
                 or children[0].poll() is not None:
             raise ChildFailedError(f'model_node did not start; see {logs / "model_node.log"}')
-        children.append(_start([sys.executable, '-m', 'walker_dynamics.tools.replay', str(bag), '--quiet',
+        children.append(_start([sys.executable, '-m', 'walker_dynamics.tools.live.replay', str(bag), '--quiet',
                                 '--wait-for-subscribers', '--rate', repr(rate), '--topics', *inputs],
                                logs / 'replay.log'))
         spin_until(node, lambda: children[1].poll() is not None, math.inf)
@@ -229,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics compare BAG``; exit codes in the module doc."""
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.parameters import ParamsFileError
-    from walker_dynamics.tools.output_dir import OutputDirError
+    from walker_dynamics.tools.offline.output_dir import OutputDirError
 
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -265,7 +265,7 @@ class InputError(ValueError):
 def check_outputs(args: argparse.Namespace) -> None:
     """``--record`` (a new folder, or an empty one) and ``--logs`` can be written: InputError or
     OutputDirError naming them, before any work."""
-    from walker_dynamics.tools.output_dir import check_output_dir
+    from walker_dynamics.tools.offline.output_dir import check_output_dir
 
     if args.record:
         record = Path(args.record)
@@ -313,8 +313,8 @@ def run_comparison(args: argparse.Namespace, params: list[Path]) -> int:
     """The whole command after the arguments are checked; returns the exit code."""
     from walker_dynamics.engine.runner import MAX_INPUT_DELAY_PERIODS
     from walker_dynamics.interface.messages import WRENCH_TOPICS
-    from walker_dynamics.tools.offline_run import load_settings
-    from walker_dynamics.tools.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
+    from walker_dynamics.tools.offline.offline_run import load_settings
+    from walker_dynamics.tools.offline.output_bag import LOOKAHEAD_TOPICS, OUTPUT_TOPICS
 
     base = load_settings(params)
     check_outputs(args)

@@ -1,7 +1,7 @@
 """offline: run the walker model over a bag's handle wrenches, as fast as possible, deterministically.
 
-The command line of ``offline`` (one bag, or a batch: ``tools.batch``); the run itself is
-``tools.offline_run``."""
+The command line of ``offline`` (one bag, or a batch: ``tools.offline.batch``); the run itself is
+``tools.offline.offline_run``."""
 from __future__ import annotations
 
 import argparse
@@ -16,10 +16,10 @@ from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import ParameterError, ParamsFileError
 from walker_dynamics.processes import interrupt_on_stop_signals
-from walker_dynamics.tools import batch
-from walker_dynamics.tools.odometry_input import OdometryTopicError
-from walker_dynamics.tools.offline_run import load_settings, process, summary_text
-from walker_dynamics.tools.output_dir import (
+from walker_dynamics.tools.offline import batch
+from walker_dynamics.tools.offline.odometry_input import OdometryTopicError
+from walker_dynamics.tools.offline.offline_run import load_settings, process, summary_text
+from walker_dynamics.tools.offline.output_dir import (
     OutputDirError, OutputExistsError, check_output_dir, owned, remove_staging)
 
 

@@ -34,7 +34,7 @@ lost 7.5 % of the samples the driver had published)."""
 
 def model_node_command(params: list[Path]) -> list[str]:
     """model_node as its own process, from this interpreter (works in a venv and a colcon install)."""
-    from walker_dynamics.tools.offline_run import params_file_args
+    from walker_dynamics.tools.offline.offline_run import params_file_args
     return [sys.executable, '-m', 'walker_dynamics.nodes.model_node', '--ros-args', *params_file_args(params)]
 
 
@@ -70,7 +70,7 @@ def record(args: argparse.Namespace, params: list[Path], scenario_path: Path, ba
     from walker_dynamics.parameters import HANDLES
     from walker_dynamics.progress import ProgressLine
     from walker_dynamics.scenario import Scenario
-    from walker_dynamics.tools.output_bag import OUTPUT_TOPICS
+    from walker_dynamics.tools.offline.output_bag import OUTPUT_TOPICS
 
     scenario = Scenario.from_yaml(scenario_path)
     reliable = QoSProfile(depth=100)

@@ -25,8 +25,8 @@ from walker_dynamics.interface.messages import (
     CASTER_JOINT_TOPIC, CONSTRAINT_FORCES_TOPIC, DIAGNOSTICS_TOPIC, LOOKAHEAD_TOPIC, MARKERS_TOPIC, NORMAL_FORCES_TOPIC,
     ODOMETRY_TOPIC, PREDICTED_PATH_TOPIC, SLIP_MODE_TOPIC, STOP_PATH_TOPIC, DiagnosticsWindow, TickEncoder)
 from walker_dynamics.model import WalkerState
-from walker_dynamics.tools.lookahead_replay import Lookahead
-from walker_dynamics.tools.ticks import Ticks
+from walker_dynamics.tools.offline.lookahead_replay import Lookahead
+from walker_dynamics.tools.offline.ticks import Ticks
 
 
 OUTPUT_TOPICS = (

@@ -1,5 +1,5 @@
 """offline over many bags: find them, run each as a single-bag ``offline`` run into its own subfolder
-on a backend (``tools.backends``), and collect one fleet-report row per bag (``tools.report``).
+on a backend (``tools.offline.backends``), and collect one fleet-report row per bag (``tools.offline.report``).
 
 A bag is a directory holding ``metadata.yaml`` or a bare ``.mcap``/``.db3`` file; a folder given on
 the command line is searched recursively (hidden folders, ``--out`` itself and the outputs of earlier
@@ -22,10 +22,9 @@ from typing import Callable, Iterable, Optional, Sequence
 from walker_dynamics.bags import BagReader
 from walker_dynamics.interface.messages import WRENCH_TOPICS
 from walker_dynamics.processes import signals_held
-from walker_dynamics.tools import offline_run, output_dir
-from walker_dynamics.tools.backends import SerialBackend
-from walker_dynamics.tools.identify_cli import positive_int
-from walker_dynamics.tools.report import Row, failed_row, row_of
+from walker_dynamics.tools.offline import offline_run, output_dir
+from walker_dynamics.tools.offline.backends import SerialBackend, positive_int
+from walker_dynamics.tools.offline.report import Row, failed_row, row_of
 
 STORAGE_SUFFIXES = ('.mcap', '.db3')
 HEAP_KEPT = 128 << 20
@@ -126,7 +125,7 @@ def _search(folder: Path, skip: Optional[Path], warn: Callable[[str], None]) -> 
 
 def _is_batch_output(folder: Path) -> bool:
     """Whether ``folder`` is the --out of a batch (its fleet report, or the lock of a run in it)."""
-    from walker_dynamics.tools.report import REPORT_CSV
+    from walker_dynamics.tools.offline.report import REPORT_CSV
     return (folder / REPORT_CSV).is_file() or (folder / output_dir.LOCK_FILE).exists()
 
 
@@ -232,7 +231,7 @@ def main(args, params: Sequence[Path]) -> int:
     130 on Ctrl-C or SIGTERM."""
     from walker_dynamics.exit_codes import EXIT_INTERRUPTED, EXIT_INVALID
     from walker_dynamics.parameters import ParameterError, ParamsFileError
-    from walker_dynamics.tools import report
+    from walker_dynamics.tools.offline import report
 
     def fail(message: str, code: int) -> int:
         print(f'offline: {message}', file=sys.stderr)
@@ -279,7 +278,7 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
     from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INVALID
     from walker_dynamics.optional import MissingOptionalLibraryError
     from walker_dynamics.progress import ProgressLine
-    from walker_dynamics.tools import backends, compile_kernels, report
+    from walker_dynamics.tools.offline import backends, compile_kernels, report
 
     earlier = existing_outputs(jobs, out) + [n for n in report.OUTPUTS if (out / n).exists()]
     if earlier and not args.overwrite:

@@ -19,8 +19,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from walker_dynamics.model.contacts import CASTER_SLIDING_BIT, REAR_SLIDING_BIT
-from walker_dynamics.tools.events import summarize
-from walker_dynamics.tools.offline_run import OfflineResult
+from walker_dynamics.tools.offline.events import summarize
+from walker_dynamics.tools.offline.offline_run import OfflineResult
 
 REPORT_CSV, REPORT_MD, OVERVIEW_PNG = 'fleet_report.csv', 'fleet_report.md', 'fleet_overview.png'
 OUTPUTS = (REPORT_CSV, REPORT_MD, OVERVIEW_PNG)
@@ -230,7 +230,7 @@ def _cell(fmt: str, value) -> str:
 
 def plot_overview(rows: Sequence[Row], path: str | Path) -> Path:
     """Slide time (rear, caster) and lift-offs of each run bag, over the bags' start times."""
-    from walker_dynamics.tools.plots import plt
+    from walker_dynamics.tools.offline.plots import plt
     ran = sorted((r for r in rows if not r.failed), key=lambda r: (r.start_ns, r.bag))
     when = [datetime.fromtimestamp(r.start_ns / 1e9, timezone.utc) for r in ran]
     figure, (slides, lifts) = plt.subplots(2, 1, sharex=True, figsize=(9, 5), constrained_layout=True)

@@ -13,9 +13,10 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from walker_dynamics.model import WalkerModel, WalkerParams
-from walker_dynamics.tools import backends
-from walker_dynamics.tools.identify_data import BagData, IdentifyInputError
-from walker_dynamics.tools.identify_residuals import SCALES, bag_errors, residual_columns, spread, start_sensitivity
+from walker_dynamics.tools.identify.identify_data import BagData, IdentifyInputError
+from walker_dynamics.tools.identify.identify_residuals import (
+    SCALES, bag_errors, residual_columns, spread, start_sensitivity)
+from walker_dynamics.tools.offline import backends
 
 
 DEFAULT_FIT = ('m1', 'mu', 'I1', 'v1', 'k')
@@ -187,7 +188,7 @@ def _unit_starts(shared: tuple[list[BagData], Parametrisation], task: tuple[int,
 
 
 class Evaluator:
-    """truth − model of all bags for many parameter vectors at once, on a ``tools.backends`` backend
+    """truth − model of all bags for many parameter vectors at once, on a ``tools.offline.backends`` backend
     (``jobs`` local processes or the Dask cluster at ``scheduler``; each worker holds the bags and
     computes the blocks of a few segments) or in this process."""
 

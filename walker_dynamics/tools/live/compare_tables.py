@@ -2,7 +2,7 @@
 as tables of ticks and of predictions keyed by stamp (ns), one table against another, and a recording
 kept as a bag.
 
-Used by ``tools.compare`` (which runs the live chain); starts no ROS graph (rclpy only deserializes).
+Used by ``tools.live.compare`` (which runs the live chain); starts no ROS graph (rclpy only deserializes).
 """
 from __future__ import annotations
 
