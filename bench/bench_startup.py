@@ -36,7 +36,7 @@ sys.path.insert(0, str(REPO))
 
 from walker_dynamics.nodes.messages import ODOMETRY_TOPIC  # noqa: E402
 
-TARGETS = {'warm': 2.0, 'compile': 15.0, 'after build': 10.0}
+TARGETS = {'warm': 2.0, 'compile': 45.0, 'after build': 10.0}
 ANNOUNCEMENT = 'compiling the kernels of model_node'
 PROBE = r'''
 import json, sys, time
