@@ -136,15 +136,17 @@ POSE_FIELDS = ((POSE_X, 1), (POSE_Y, 1), (POSE_QZ, 1), (POSE_QW, 1), (POSE_MODE,
 
 
 # -- the observer (``engine.observer``): its settings, memory and counts ------------------------------
-FILTER_SIZE = 7
+FILTER_SIZE = 8
 """The observer's filter states: x, y (m, odom), yaw (rad), v_forward (m/s), yaw_rate (rad/s) of base_link,
-then the adapted parameters mu and m1 (kg)."""
-FX, FY, FYAW, FV, FW, FMU, FM1 = range(FILTER_SIZE)
+then the adapted parameters mu, m1 (kg) and mu_n."""
+FX, FY, FYAW, FV, FW, FMU, FM1, FMUN = range(FILTER_SIZE)
 """Offsets of the filter states (rows and columns of its covariance)."""
 MEASURED = 5
 """Filter states a measurement gives: x, y, yaw, v_forward, yaw_rate."""
-ADAPTED_NAMES = ('mu', 'm1')
-"""The parameters the observer can adapt, in the order of their filter states (FMU, FM1)."""
+ADAPTED_NAMES = ('mu', 'm1', 'mu_n')
+"""The parameters the observer can adapt, in the order of their filter states (FMU, FM1, FMUN)."""
+ADAPTED = 3
+"""len(ADAPTED_NAMES), for the kernels."""
 
 OBS_ENABLED = 0
 """1: the observer corrects the state (0: off, no kernel of it runs)."""
@@ -157,21 +159,24 @@ OBS_PROCESS_NOISE = 3
 OBS_INITIAL_VARIANCE = OBS_PROCESS_NOISE + FILTER_SIZE
 """(FILTER_SIZE) the filter's variances at a reset (units²); a parameter's variance never exceeds its own."""
 OBS_ADAPT = OBS_INITIAL_VARIANCE + FILTER_SIZE
-"""(2) 1.0 per parameter of ADAPTED_NAMES that is adapted."""
-OBS_BOUNDS = OBS_ADAPT + 2
-"""(4) low, high of mu, then of m1 (the physical range of WalkerParams)."""
-OBS_MIN_SPEED = OBS_BOUNDS + 4
+"""(ADAPTED) 1.0 per parameter of ADAPTED_NAMES that is adapted."""
+OBS_BOUNDS = OBS_ADAPT + ADAPTED
+"""(2·ADAPTED) low, high of mu, then of m1, then of mu_n (the physical range of WalkerParams)."""
+OBS_MIN_SPEED = OBS_BOUNDS + 2 * ADAPTED
 """m/s: mu is adapted only while abs(v_forward) is above this (rolling resistance acts)."""
 OBS_MIN_ACCEL = OBS_MIN_SPEED + 1
 """m/s²: m1 is adapted only while the forward acceleration is above this."""
-OBS_VARIANCE_FLOOR = OBS_MIN_ACCEL + 1
+OBS_MIN_SLIP = OBS_MIN_ACCEL + 1
+"""m/s: mu_n is adapted only while a lateral contact of the model slides faster than this."""
+OBS_VARIANCE_FLOOR = OBS_MIN_SLIP + 1
 """(MEASURED) the least variance of each measured value (a message's zero covariance means unknown)."""
 OBS_MAX_AGE = OBS_VARIANCE_FLOOR + MEASURED
 """s: a measurement stamped longer than this before the end of the last period corrected is late."""
 OBS_SETTINGS_SIZE = OBS_MAX_AGE + 1
 OBS_SETTINGS_FIELDS = ((OBS_ENABLED, 1), (OBS_GATE, 1), (OBS_RESYNC_AFTER, 1), (OBS_PROCESS_NOISE, FILTER_SIZE),
-                       (OBS_INITIAL_VARIANCE, FILTER_SIZE), (OBS_ADAPT, 2), (OBS_BOUNDS, 4), (OBS_MIN_SPEED, 1),
-                       (OBS_MIN_ACCEL, 1), (OBS_VARIANCE_FLOOR, MEASURED), (OBS_MAX_AGE, 1))
+                       (OBS_INITIAL_VARIANCE, FILTER_SIZE), (OBS_ADAPT, ADAPTED), (OBS_BOUNDS, 2 * ADAPTED),
+                       (OBS_MIN_SPEED, 1), (OBS_MIN_ACCEL, 1), (OBS_MIN_SLIP, 1), (OBS_VARIANCE_FLOOR, MEASURED),
+                       (OBS_MAX_AGE, 1))
 
 MEASUREMENT_VALUES = 6
 """(6) x, y (m, odom), yaw (rad), v_forward, v_left (m/s), yaw_rate (rad/s): a nav_msgs/Odometry's pose and twist."""
@@ -213,11 +218,12 @@ OBS_COUNTS_FIELDS = tuple((i, 1) for i in range(OBS_COUNTS_SIZE))
 
 # -- the loop's observer rows (LoopResult.observed, OBSERVED_SIZE columns) -----------------------------
 OBSERVED_ESTIMATES = 0
-"""(4) mu, its sd, m1 (kg), its sd: the constants the next period steps with and the filter's sds (0: not adapted)."""
-OBSERVED_COUNTS = 4
+"""(2·ADAPTED) mu, its sd, m1 (kg), its sd, mu_n, its sd: the constants the next period steps with and the
+filter's sds (0: not adapted)."""
+OBSERVED_COUNTS = 2 * ADAPTED
 """(OBS_COUNTS_SIZE) the observer's counts, cumulative."""
 OBSERVED_SIZE = OBSERVED_COUNTS + OBS_COUNTS_SIZE
-OBSERVED_FIELDS = ((OBSERVED_ESTIMATES, 4), (OBSERVED_COUNTS, OBS_COUNTS_SIZE))
+OBSERVED_FIELDS = ((OBSERVED_ESTIMATES, 2 * ADAPTED), (OBSERVED_COUNTS, OBS_COUNTS_SIZE))
 
 LAYOUTS = {'settings': (SETTINGS_FIELDS, SETTINGS_SIZE), 'memory handle': (HANDLE_FIELDS, HANDLE_STRIDE),
            'memory slot': (SLOT_FIELDS, SLOT), 'memory buffer': (BUFFER_FIELDS, BUFFER_STRIDE),

@@ -34,10 +34,10 @@ from walker_dynamics.model.layout import STATE_SIZE
 from . import rules
 from . import observer
 from .layout import (
-    COUNTS_SIZE, FILTER_SIZE, FMU, INFO_RESIDUAL, INFO_SIZE, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP,
+    ADAPTED, COUNTS_SIZE, FILTER_SIZE, FMU, INFO_RESIDUAL, INFO_SIZE, INFO_STALE_LEFT, INFO_STALE_RIGHT, INFO_STAMP,
     INFO_STEPS, INFO_TIME_RESET, MEASUREMENT_SIZE, MEMORY_SIZE, OBS_ADAPT, OBS_COUNTS_SIZE, OBS_COVARIANCE,
     OBS_ENABLED, OBS_MEMORY_SIZE, OBSERVED_COUNTS, OBSERVED_ESTIMATES, OBSERVED_SIZE, PERIOD, WRENCHES_SIZE)
-from .observer import P_M1, P_MU, ObserverConfig
+from .observer import P_M1, P_MU, P_MUN, ObserverConfig
 from .runner import RunnerConfig
 
 
@@ -163,10 +163,10 @@ def _tick(p, settings, memory, counts, state, clock, row, obs_settings, obs_memo
 @kernel
 def _observed(p, obs_settings, obs_memory, obs_counts, out) -> None:
     """One row of ``LoopResult.observed``: the estimates (0 for a parameter not adapted) and the counts."""
-    for j in range(2):
+    for j in range(ADAPTED):
         adapted = obs_settings[OBS_ADAPT + j] != 0.0
         variance = obs_memory[OBS_COVARIANCE + (FMU + j) * (FILTER_SIZE + 1)]
-        out[OBSERVED_ESTIMATES + 2 * j] = p[P_MU if j == 0 else P_M1] if adapted else 0.0
+        out[OBSERVED_ESTIMATES + 2 * j] = p[P_MU if j == 0 else (P_M1 if j == 1 else P_MUN)] if adapted else 0.0
         out[OBSERVED_ESTIMATES + 2 * j + 1] = math.sqrt(max(variance, 0.0)) if adapted else 0.0
     for i in range(OBS_COUNTS_SIZE):
         out[OBSERVED_COUNTS + i] = obs_counts[i]

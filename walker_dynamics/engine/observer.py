@@ -34,7 +34,7 @@ from functools import partial
 import numpy as np
 
 from walker_dynamics.model.frames import frame0_from_odom, odom_from_frame0, odometry_from_state
-from walker_dynamics.model.integrator import swivel_rate
+from walker_dynamics.model.integrator import lateral_friction_rate, swivel_rate
 from walker_dynamics.model.jit import kernel
 from walker_dynamics.model.layout import NORMAL, Q, QD, THETA_C
 from walker_dynamics.model.params import WalkerParams
@@ -42,18 +42,18 @@ from walker_dynamics.model.terms import Constants, constants
 from walker_dynamics.parameters import ParameterError, check_number
 
 from .layout import (
-    ADAPTED_NAMES, FILTER_SIZE, FM1, FMU, FV, FW, FX, FY, FYAW, MEASURED, MEASUREMENT_POSE_COV, MEASUREMENT_SIZE,
-    MEASUREMENT_TWIST_COV, OBS_ADAPT, OBS_APPLIED, OBS_BOUNDS, OBS_BUFFER_SLOTS, OBS_COUNTS_SIZE, OBS_COVARIANCE,
-    OBS_ENABLED, OBS_FIRST, OBS_GATE, OBS_GATED, OBS_GATED_RUN, OBS_INITIAL_VARIANCE, OBS_LAST_STAMP, OBS_LATE,
-    OBS_MAX_AGE, OBS_MIN_ACCEL, OBS_MIN_SPEED, OBS_NON_FINITE, OBS_OVERFLOW, OBS_PROCESS_NOISE, OBS_RECEIVED,
-    OBS_RESYNC_AFTER, OBS_RESYNCS, OBS_SETTINGS_SIZE, OBS_SLOT, OBS_SLOTS, OBS_SPEED, OBS_VARIANCE_FLOOR,
-    OBS_WAITING, OBSERVED_ESTIMATES)
+    ADAPTED, ADAPTED_NAMES, FILTER_SIZE, FM1, FMU, FMUN, FV, FW, FX, FY, FYAW, MEASURED, MEASUREMENT_POSE_COV,
+    MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV, OBS_ADAPT, OBS_APPLIED, OBS_BOUNDS, OBS_BUFFER_SLOTS, OBS_COUNTS_SIZE,
+    OBS_COVARIANCE, OBS_ENABLED, OBS_FIRST, OBS_GATE, OBS_GATED, OBS_GATED_RUN, OBS_INITIAL_VARIANCE, OBS_LAST_STAMP,
+    OBS_LATE, OBS_MAX_AGE, OBS_MIN_ACCEL, OBS_MIN_SLIP, OBS_MIN_SPEED, OBS_NON_FINITE, OBS_OVERFLOW, OBS_PROCESS_NOISE,
+    OBS_RECEIVED, OBS_RESYNC_AFTER, OBS_RESYNCS, OBS_SETTINGS_SIZE, OBS_SLOT, OBS_SLOTS, OBS_SPEED,
+    OBS_VARIANCE_FLOOR, OBS_WAITING, OBSERVED_ESTIMATES)
 
 TAKEN, NON_FINITE, LATE, OVERFLOW = 0, 1, 2, 3
 """Verdicts of ``take_measurement``."""
 PARAMETER_INDEX = tuple(Constants._fields.index(name) for name in ADAPTED_NAMES)
 """Where each adapted parameter sits in the constants array ``p``."""
-P_MU, P_M1 = PARAMETER_INDEX
+P_MU, P_M1, P_MUN = PARAMETER_INDEX
 BOUNDARY_TOLERANCE = 1e-6
 """Periods: a measurement stamped this close past a period's end still belongs to it (as ``rules``)."""
 CHI2_5_999 = 20.515
@@ -69,18 +69,19 @@ class ObserverConfig:
     """The observer's settings (``observer.*`` of model_node); ``adapt`` names parameters of ADAPTED_NAMES.
 
     ``process_noise``: variance gained a second by x, y (m²/s), yaw (rad²/s), v_forward (m²/s³), yaw_rate
-    (rad²/s³), mu (1/s), m1 (kg²/s); ``initial_sd``: the sd of the same at a reset (the parameters' also
+    (rad²/s³), mu (1/s), m1 (kg²/s), mu_n (1/s); ``initial_sd``: the sd of the same at a reset (the parameters' also
     their largest). ``variance_floor``: the least variance of a measured x, y, yaw, v_forward, yaw_rate.
     """
 
     enabled: bool = False
     gate: float = CHI2_5_999
     resync_after: int = 10
-    process_noise: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 0.01, 0.05, 1e-5, 0.05)
-    initial_sd: tuple[float, ...] = (1.0, 1.0, 0.5, 0.5, 0.5, 0.05, 2.0)
+    process_noise: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 0.01, 0.05, 1e-5, 0.05, 1e-3)
+    initial_sd: tuple[float, ...] = (1.0, 1.0, 0.5, 0.5, 0.5, 0.05, 2.0, 0.2)
     adapt: tuple[str, ...] = ()
     min_speed: float = 0.05
     min_accel: float = 0.2
+    min_slip: float = 0.05
     variance_floor: tuple[float, ...] = (1e-8, 1e-8, 1e-8, 1e-8, 1e-8)
     max_age: float = 0.1
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
@@ -108,6 +109,7 @@ class ObserverConfig:
             raise InvalidObserverParameterError('observer.adapt', 'needs the observer (an odometry topic)')
         _require('observer.min_speed', self.min_speed, lambda v: v >= 0.0, 'must be >= 0 m/s')
         _require('observer.min_accel', self.min_accel, lambda v: v >= 0.0, 'must be >= 0 m/s²')
+        _require('observer.min_slip', self.min_slip, lambda v: v >= 0.0, 'must be >= 0 m/s')
         _require('observer.max_age', self.max_age, lambda v: 0.0 <= v <= 10.0, 'must lie in [0, 10] s')
 
     def settings(self, params: WalkerParams) -> np.ndarray:
@@ -123,7 +125,7 @@ class ObserverConfig:
             if not adapted:        # a parameter not adapted is not a filter state
                 out[OBS_PROCESS_NOISE + FMU + j] = out[OBS_INITIAL_VARIANCE + FMU + j] = 0.0
             out[OBS_BOUNDS + 2 * j:OBS_BOUNDS + 2 * j + 2] = self.bounds.get(name, physical_range(params, name))
-        out[OBS_MIN_SPEED], out[OBS_MIN_ACCEL] = self.min_speed, self.min_accel
+        out[OBS_MIN_SPEED], out[OBS_MIN_ACCEL], out[OBS_MIN_SLIP] = self.min_speed, self.min_accel, self.min_slip
         out[OBS_VARIANCE_FLOOR:OBS_VARIANCE_FLOOR + MEASURED] = self.variance_floor
         out[OBS_MAX_AGE] = self.max_age
         return out
@@ -131,9 +133,12 @@ class ObserverConfig:
 
 def physical_range(params: WalkerParams, name: str) -> tuple[float, float]:
     """(low, high) that an adapted parameter may take with the other parameters of ``params`` fixed: the
-    rules of ``WalkerParams.validate`` (mu in [0, 1]; m1 > 0 and m1·(u1² + v1²) < I1)."""
+    rules of ``WalkerParams.validate`` (mu in [0, 1]; m1 > 0 and m1·(u1² + v1²) < I1; mu_n >= 0, kept at
+    least 1e-3 since a floor without grip never slides against a force and so could never be learnt again)."""
     if name == 'mu':
         return 0.0, 1.0
+    if name == 'mu_n':
+        return 1e-3, math.inf
     arm = params.u1 ** 2 + params.v1 ** 2
     return 1e-3, (params.I1 / arm) * (1.0 - 1e-9) if arm > 0.0 else math.inf
 
@@ -265,6 +270,8 @@ def _propagate(p, settings, memory, state, cov, period: float) -> None:
     direction = 1.0 if v > 0.0 else -1.0
     excited_mu = settings[OBS_ADAPT] != 0.0 and abs(v) > settings[OBS_MIN_SPEED]
     excited_m1 = settings[OBS_ADAPT + 1] != 0.0 and abs(accel) > settings[OBS_MIN_ACCEL]
+    slip, rate = lateral_friction_rate(c, state) if settings[OBS_ADAPT + 2] != 0.0 else (0.0, (0.0, 0.0, 0.0, 0.0))
+    excited_mu_n = slip > settings[OBS_MIN_SLIP]
     jac = np.zeros((FILTER_SIZE, FILTER_SIZE))
     for i in range(FILTER_SIZE):
         jac[i, i] = 1.0
@@ -276,6 +283,9 @@ def _propagate(p, settings, memory, state, cov, period: float) -> None:
         jac[FV, FMU] = -period * direction * (state[NORMAL] + state[NORMAL + 1] + state[NORMAL + 2]) / mass
     if excited_m1:
         jac[FV, FM1] = -period * (c.mu * c.g * direction + accel) / mass
+    if excited_mu_n:               # the frame-0 accelerations of the slide's friction, in base_link's forward axis
+        jac[FV, FMUN] = period * (-s * rate[0] + co * rate[1])
+        jac[FW, FMUN] = period * rate[2]
     half = np.zeros((FILTER_SIZE, FILTER_SIZE))
     for i in range(FILTER_SIZE):
         for k in range(FILTER_SIZE):
@@ -290,7 +300,7 @@ def _propagate(p, settings, memory, state, cov, period: float) -> None:
             cov[i, j] = total
     for i in range(FMU):
         cov[i, i] += settings[OBS_PROCESS_NOISE + i] * period
-    for k, excited in ((FMU, excited_mu), (FM1, excited_m1)):
+    for k, excited in ((FMU, excited_mu), (FM1, excited_m1), (FMUN, excited_mu_n)):
         if excited:
             cov[k, k] += settings[OBS_PROCESS_NOISE + k] * period
             limit = settings[OBS_INITIAL_VARIANCE + k]
@@ -346,7 +356,7 @@ def _apply(p, settings, memory, counts, state, cov, stamp: float, measured_at: f
         if memory[OBS_GATED_RUN] < settings[OBS_RESYNC_AFTER]:
             return
         counts[OBS_RESYNCS] += 1       # the model is lost: take the measurement as it is
-        _move(p, state, innovation, np.zeros(2), settings)
+        _move(p, state, innovation, np.zeros(ADAPTED), settings)
         for i in range(FILTER_SIZE):
             for j in range(FILTER_SIZE):
                 if i < MEASURED or j < MEASURED:
@@ -425,7 +435,7 @@ def _measurement_noise(values, noise) -> None:
 @kernel
 def _move(p, state, motion, parameters, settings) -> None:
     """Move ``state`` by ``motion`` (x, y, yaw, v_forward, yaw_rate; m, rad, m/s, rad/s) and the adapted
-    parameters in ``p`` by ``parameters`` (mu, m1), clamped to their bounds. The sideways velocity and
+    parameters in ``p`` by ``parameters`` (mu, m1, mu_n), clamped to their bounds. The sideways velocity and
     the caster angle stay; the swivel rate changes as the rolling constraint demands."""
     c = constants(p)
     theta_w = state[Q + 2]
@@ -441,9 +451,9 @@ def _move(p, state, motion, parameters, settings) -> None:
     state[QD], state[QD + 1] = -s * forward + co * right, co * forward + s * right
     state[QD + 2] += motion[FW]
     state[QD + THETA_C] += swivel_rate(c, state[Q + THETA_C], motion[FV], motion[FW])
-    for j in range(2):
+    for j in range(ADAPTED):
         if settings[OBS_ADAPT + j] != 0.0:
-            at = P_MU if j == 0 else P_M1
+            at = P_MU if j == 0 else (P_M1 if j == 1 else P_MUN)
             p[at] = min(max(p[at] + parameters[j], settings[OBS_BOUNDS + 2 * j]), settings[OBS_BOUNDS + 2 * j + 1])
 
 

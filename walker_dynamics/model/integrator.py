@@ -32,7 +32,7 @@ from .contact_solve import solve_loaded
 from .contacts import limits
 from .jit import kernel
 from .layout import DIRECTIONS, FORCES, NORMAL, Q, QD, STICKING, SUBSTEPS
-from .linalg import NONE5, ZERO5, dot4, spans_all_coordinates, with_item
+from .linalg import NONE5, ZERO4, ZERO5, columns5, constrained_solve, dot4, factor4, spans_all_coordinates, with_item
 from .sticking import candidates, hold, project, settle, worst_breakaway
 from .terms import constants, equations, loads_at
 
@@ -307,6 +307,33 @@ def swivel_rate(c, theta_c: float, speed: float, yaw_rate: float) -> float:
     ``theta_c`` (rad); linear in (speed, yaw_rate)."""
     arm = c.x_c * math.sin(theta_c) + c.y_c * math.cos(theta_c) + c.L_c
     return (speed * math.sin(theta_c) + yaw_rate * arm) / c.L_c
+
+
+@kernel
+def lateral_friction_rate(c, state) -> tuple:
+    """(slip, ∂q̈/∂mu_n) of a packed state: the fastest slip speed of its sliding lateral contacts (m/s; 0 when
+    none slides) and how q̈ (m/s², rad/s²) changes per unit mu_n, as its contact configuration responds to their
+    forces mu_n·N·direction (N2 + N3 at the rear axle, N1 at the caster) with the normal forces held."""
+    q = (state[Q], state[Q + 1], state[Q + 2], state[Q + 3])
+    qd = (state[QD], state[QD + 1], state[QD + 2], state[QD + 3])
+    eq = equations(c, q, qd)
+    sticking = (state[STICKING] != 0.0, state[STICKING + 1] != 0.0, state[STICKING + 2] != 0.0,
+                state[STICKING + 3] != 0.0, state[STICKING + 4] != 0.0)
+    n1, n2, n3 = max(state[NORMAL], 0.0), max(state[NORMAL + 1], 0.0), max(state[NORMAL + 2], 0.0)
+    slip, r0, r1, r2, r3 = 0.0, 0.0, 0.0, 0.0, 0.0
+    for i in range(2):                  # REAR_LATERAL, CASTER_LATERAL
+        force = state[DIRECTIONS + i] * (n2 + n3 if i == 0 else n1)
+        if sticking[i] or force == 0.0:
+            continue
+        row = eq.rows[i]
+        slip = max(slip, abs(dot4(row, qd)))
+        r0, r1, r2, r3 = r0 + force * row[0], r1 + force * row[1], r2 + force * row[2], r3 + force * row[3]
+    if slip == 0.0:
+        return 0.0, ZERO4
+    mass_factor = factor4(eq.mass)
+    rate, _ = constrained_solve(mass_factor, columns5(mass_factor, eq.rows, sticking), (r0, r1, r2, r3), eq.rows,
+                                sticking, ZERO5, c.regularization)
+    return slip, rate
 
 
 @kernel

@@ -13,7 +13,7 @@ import yaml
 
 from walker_dynamics.can.paths import not_found, resolve_config_path
 from walker_dynamics.engine import HANDLES, IDENTITY_ROTATION, RunnerConfig
-from walker_dynamics.engine.layout import ADAPTED_NAMES
+from walker_dynamics.engine.layout import ADAPTED_NAMES, FILTER_SIZE
 from walker_dynamics.engine.lookahead import MAX_PATH_POSES, STEP_BUDGET, HorizonConfig
 from walker_dynamics.engine.observer import ObserverConfig
 from walker_dynamics.model import InvalidParameterError, WalkerParams
@@ -110,8 +110,8 @@ NODE_PARAMETERS = (
          '105; wheel encoders or motion capture) that the observer corrects the state to; empty = no observer '
          '(the open-loop model)', empty=True),
     Spec('observer.adapt', 'str', '', f'parameters the observer adapts online, comma-separated, of '
-         f'{", ".join(ADAPTED_NAMES)} (e.g. "mu,m1"); each estimate is the node\'s model.<name> value; empty = none',
-         empty=True),
+         f'{", ".join(ADAPTED_NAMES)} (e.g. "mu,m1,mu_n"); each estimate is the node\'s model.<name> value; '
+         'empty = none', empty=True),
     Spec('observer.gate', 'float', _OBSERVER_DEFAULTS.gate,
          'a measurement whose squared Mahalanobis distance from the state exceeds this is gated (counted, not '
          'applied); chi-square with 5 dof, 20.515 = 99.9 %', range='> 0'),
@@ -123,10 +123,11 @@ NODE_PARAMETERS = (
          's', '[0, 10]'),
     Spec('observer.process_noise', 'floats', list(_OBSERVER_DEFAULTS.process_noise),
          'variance gained a second by x, y (m²/s), yaw (rad²/s), v_forward (m²/s³), yaw_rate (rad²/s³), mu (1/s), '
-         'm1 (kg²/s): how fast the filter lets the state and the adapted parameters move', range='>= 0', length=7),
+         'm1 (kg²/s), mu_n (1/s): how fast the filter lets the state and the adapted parameters move', range='>= 0',
+         length=FILTER_SIZE),
     Spec('observer.initial_sd', 'floats', list(_OBSERVER_DEFAULTS.initial_sd),
-         'sd of x, y (m), yaw (rad), v_forward (m/s), yaw_rate (rad/s), mu, m1 (kg) at the start; a parameter\'s '
-         'sd never grows past it', range='>= 0', length=7),
+         'sd of x, y (m), yaw (rad), v_forward (m/s), yaw_rate (rad/s), mu, m1 (kg), mu_n at the start; a '
+         'parameter\'s sd never grows past it', range='>= 0', length=FILTER_SIZE),
     Spec('observer.variance_floor', 'floats', list(_OBSERVER_DEFAULTS.variance_floor),
          'least variance of a measured x, y (m²), yaw (rad²), v_forward (m²/s²), yaw_rate (rad²/s²) (a message '
          'covariance of 0 means unknown)', range='>= 0', length=5),
@@ -134,6 +135,9 @@ NODE_PARAMETERS = (
          'mu is adapted only while |v_forward| exceeds this (otherwise held)', 'm/s', '>= 0'),
     Spec('observer.min_accel', 'float', _OBSERVER_DEFAULTS.min_accel,
          'm1 is adapted only while the forward acceleration exceeds this (otherwise held)', 'm/s²', '>= 0'),
+    Spec('observer.min_slip', 'float', _OBSERVER_DEFAULTS.min_slip,
+         'mu_n is adapted only while a lateral contact of the model (rear axle or caster) slides faster than this '
+         '(otherwise held)', 'm/s', '>= 0'),
     Spec('observer.estimate_file', 'str', 'walker_estimate.yaml',
          'where ~/save_estimate writes the estimates as a parameters overlay (model_node, offline and identify '
          'take it as a further parameters file)'),
@@ -289,6 +293,7 @@ def observer_config(values: Mapping[str, Any], enabled: bool, adapt: tuple[str, 
         enabled=enabled, gate=values['observer.gate'], resync_after=values['observer.resync_after'],
         process_noise=tuple(values['observer.process_noise']), initial_sd=tuple(values['observer.initial_sd']),
         adapt=adapt, min_speed=values['observer.min_speed'], min_accel=values['observer.min_accel'],
+        min_slip=values['observer.min_slip'],
         variance_floor=tuple(values['observer.variance_floor']), max_age=values['observer.max_age'])
 
 
