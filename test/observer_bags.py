@@ -73,6 +73,28 @@ def walking(duration: float = 60.0, seed: int = 3, harder_from: float = math.inf
                                   'noise': {'force': 0.3, 'torque': 0.01, 'seed': seed}})
 
 
+def sliding(duration: float = 30.0, twist: float = 35.0, pulse: float = 0.4, calm_from: float = math.inf,
+            seed: int = 3) -> Scenario:
+    """A walk of ``duration`` s whose steady pushes alternate with ``pulse`` s twists of the handles (one pulled
+    back and the other pushed by ``twist`` N, left then right) that spin the walker faster than its rear tyres
+    hold: the rear axle slides sideways; from ``calm_from`` s on the twists stop (walking and easing off only)."""
+    cycle = [(2.0, 0.3, 4.0, 4.0), (pulse, 0.1, -twist, twist), (2.0, 0.3, 3.0, 3.0), (pulse, 0.1, twist, -twist)]
+    segments = [{'until': 1.0, 'ramp': 0.0, 'left': [0, 0, -10, 0, 0, 0], 'right': [0, 0, -10, 0, 0, 0]}]
+    t = 1.0
+    while t < duration:
+        for length, ramp, left, right in cycle:
+            if t >= calm_from and left != right:
+                left = right = 3.5
+            end = min(duration, t + length)
+            segments.append({'until': end, 'ramp': min(ramp, end - t), 'left': [0, left, -20, 0, 0, 0],
+                             'right': [0, right, -20, 0, 0, 0]})
+            t = end
+            if t >= duration:
+                break
+    return Scenario.from_mapping({'rate_hz': 250, 'segments': segments,
+                                  'noise': {'force': 0.3, 'torque': 0.01, 'seed': seed}})
+
+
 def held(duration: float, left, right, *, seed: int = 5) -> Scenario:
     """The same wrenches throughout (N, N·m per handle): standing with the hands resting, or a steady push."""
     segment = {'until': duration, 'left': list(left), 'right': list(right)}

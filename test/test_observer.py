@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 
 from observer_bags import (
-    ODOMETRY_TOPIC, START_S, WALKER_10_6, generate, held, params_of, walking, write_walk_bag)
+    ODOMETRY_TOPIC, START_S, WALKER_10_6, generate, held, params_of, sliding, walking, write_walk_bag)
 from walker_dynamics.engine import HANDLES, ModelRunner
 from walker_dynamics.engine.layout import (
     INFO_STAMP, OBS_APPLIED, OBS_GATED, OBS_LATE, OBS_RECEIVED, OBSERVED_COUNTS, OBSERVED_ESTIMATES)
 from walker_dynamics.engine.loop import run_loop, tick_values_of
-from walker_dynamics.engine.observer import ObserverConfig
+from walker_dynamics.engine.observer import ObserverConfig, physical_range
 from walker_dynamics.model import WalkerModel
+from walker_dynamics.model.contacts import REAR_LATERAL
+from walker_dynamics.model.layout import STICKING
 from walker_dynamics.tools.offline import main as offline_main
 from walker_dynamics.tools.offline_run import load_settings
 from walker_dynamics.tools.table_csv import read_csv
@@ -25,6 +27,9 @@ from ros_fixtures import REPO
 
 CONFIG = REPO / 'config' / 'walker.yaml'
 ADAPTING = ObserverConfig(enabled=True, adapt=('mu', 'm1'))
+GRIP = ObserverConfig(enabled=True, adapt=('mu_n',))
+SLIDE_SPEED = 0.05
+"""m/s: a true sideways speed of the rear axle above this is a slide (the odometry's noise is 0.02)."""
 
 
 @pytest.fixture(scope='module')
@@ -98,6 +103,66 @@ def test_without_excitation_the_estimates_do_not_drift_beyond_their_sd(scenario,
         drift = np.abs(value[settled] - value[at])
         assert np.all(drift <= sd[at]), (j, drift.max(), sd[at])
         assert np.all(np.abs(value[settled] - true) <= 2.0 * sd[settled]), j
+
+
+@pytest.fixture(scope='module', params=[0.5, 0.75], ids=['less-grip', 'more-grip'])
+def slides(request, settings, params):
+    """(truth mu_n, walk): 16 s of walking with twists that slide the rear axle of a walker whose floor grips
+    with mu_n = 0.5 or 0.75 (the model's is the shipped 0.6), then 20 s of walking without twists."""
+    truth = request.param
+    twist = 30.0 if truth < params.mu_n else 45.0     # enough to slide the truth's rear axle, and the model's
+    return truth, generate(sliding(36.0, twist, calm_from=16.0), params_of(params, mu_n=truth), settings.runner,
+                           seed=11)
+
+
+def test_mu_n_is_learnt_within_10_s_of_sliding_and_held_while_nothing_slides(slides, params, settings):
+    truth, walk = slides
+    assert truth != params.mu_n
+    loop, t = observe(walk, params, settings, GRIP)
+    value, sd = estimate(loop, 2)
+    slid = np.abs(walk.truth[:, 4]) > SLIDE_SPEED
+    first, last = walk.truth_t[slid][[0, -1]] - START_S
+    model_slid = np.any(loop.states[:, STICKING:STICKING + 2] == 0.0, axis=1)
+    first = min(first, t[model_slid][0])                        # the walker's first slide, or the model's
+    assert first < 5.0 and last < 17.0
+    assert np.all(value[t < first] == params.mu_n)              # nothing slid yet: the prior, held
+    learnt = t >= first + 10.0
+    assert np.all(np.abs(value[learnt] - truth) < 0.15 * truth), np.abs(value[learnt] - truth).max()
+    # no slide (the model's rear axle and caster both stick): the estimate and its sd are held exactly
+    calm = t > last + 0.5
+    assert not np.any(loop.states[calm][:, STICKING:STICKING + 2] == 0.0)
+    at = int(np.argmax(calm))
+    assert np.all(value[calm] == value[at]) and np.all(sd[calm] == sd[at])
+    assert np.all(np.abs(value[calm] - truth) <= 2.0 * sd[at] + 0.05 * truth)
+    # the estimate moves only in a period that the model ends sliding
+    moved = np.flatnonzero(np.diff(value) != 0.0) + 1
+    assert len(moved) > 0 and np.all(model_slid[moved])
+    assert np.any(loop.states[:, STICKING + REAR_LATERAL] == 0.0)
+
+
+def test_a_walk_without_slides_leaves_mu_n_where_it_was(params, settings):
+    """Walking, pushing harder, turning and braking on the shipped floor: no lateral contact slides, so mu_n is
+    never adapted (estimate and sd exactly held) even with mu and m1 adapted beside it."""
+    walk = generate(walking(30.0), params, settings.runner, seed=4)
+    assert np.max(np.abs(walk.truth[:, 4])) < SLIDE_SPEED
+    loop, _ = observe(walk, params, settings, ObserverConfig(enabled=True, adapt=('mu', 'm1', 'mu_n')))
+    value, sd = estimate(loop, 2)
+    assert np.all(value == params.mu_n) and np.all(sd == sd[0]) and sd[0] > 0.0
+    mu, _ = estimate(loop, 0)
+    assert np.ptp(mu) > 0.0                                      # the others are adapted meanwhile
+
+
+def test_the_mu_n_estimate_stays_within_its_bounds(slides, params, settings):
+    """mu_n's range (WalkerParams: >= 0, kept off 0 so it can be learnt again); with bounds that exclude the
+    truth the estimate ends on the bound nearest to it and never passes it."""
+    truth, walk = slides
+    low, high = physical_range(params, 'mu_n')
+    assert low == 1e-3 and high == np.inf
+    bounds = (0.55, 0.7)
+    loop, t = observe(walk, params, settings, ObserverConfig(enabled=True, adapt=('mu_n',), bounds={'mu_n': bounds}))
+    value, _ = estimate(loop, 2)
+    assert np.all((value >= bounds[0]) & (value <= bounds[1]))
+    assert value[-1] == (bounds[0] if truth < bounds[0] else bounds[1])
 
 
 def test_dropped_and_late_odometry_is_counted_and_the_estimate_still_converges(floor_change, params, settings):
@@ -227,6 +292,10 @@ def test_a_batch_reports_each_bags_final_estimates_as_its_single_run_gives_them(
     single = read_csv(tmp_path / 'single' / 'model_output.csv')
     (row,) = report.read_csv(tmp_path / 'batch' / report.REPORT_CSV)
     for name in report.ESTIMATE_FIELDS:
-        assert getattr(row, name) == pytest.approx(single[name][-1], rel=1e-12), name
+        if name in single:
+            assert getattr(row, name) == pytest.approx(single[name][-1], rel=1e-12), name
+        else:
+            assert np.isnan(getattr(row, name)), name                 # mu_n is not adapted here
     assert row.est_mu == pytest.approx(2.0 * params.mu, rel=0.15)
-    assert 'est mu' in (tmp_path / 'batch' / report.REPORT_MD).read_text(encoding='utf-8')
+    markdown = (tmp_path / 'batch' / report.REPORT_MD).read_text(encoding='utf-8')
+    assert 'est mu ' in markdown and 'est mu_n' not in markdown

@@ -3,10 +3,15 @@ kernels (ROS-free), one source for model_node (``runner.ModelRunner``) and offli
 
 An extended Kalman filter whose mean is the model itself: the filter states (``layout.FILTER_SIZE``) are
 base_link's x, y, yaw in odom, v_forward and yaw_rate (REP 105, ``frames.odometry_from_state``) and the
-adapted parameters (mu, m1). Each period the model advances the state (``rules.period``); ``correct``
-then grows the covariance by the period's Jacobian of a rolling walker (the parameters enter through
-v_forward: ∂v̇/∂mu = −sign(v)·(N1 + N2 + N3)/m, ∂v̇/∂m1 = −(mu·g·sign(v) + v̇)/m) and the process noise,
-and applies every measurement stamped in the period, in stamp order:
+adapted parameters (mu, m1, mu_n). Each period the model advances the state (``rules.period``); ``correct``
+then grows the covariance by the period's Jacobian of a rolling walker (mu and m1 enter through v_forward:
+∂v̇/∂mu = −sign(v)·(N1 + N2 + N3)/m, ∂v̇/∂m1 = −(mu·g·sign(v) + v̇)/m) and the process noise,
+and applies every measurement stamped in the period, in stamp order. mu_n enters only while a lateral contact
+slides: its force is then mu_n·N·d (N = N2 + N3 at the rear axle, N1 at the caster; d = ±1 against the slip),
+so ∂q̈/∂mu_n is the response of the state's contact configuration (the KKT system of ``contact_solve``, the
+sticking contacts held) to the generalized force Σ aᵢᵀ·N·d of the sliding ones, with the normal forces held
+(``integrator.lateral_friction_rate``; load transfer's share, a few per cent, is left out): the Jacobian's
+∂v̇_forward/∂mu_n = −sin θ_w·∂ẍ_w/∂mu_n + cos θ_w·∂ÿ_w/∂mu_n and ∂(yaw_rate)˙/∂mu_n = ∂θ̈_w/∂mu_n:
 
 - a measurement (``layout.MEASUREMENT_*``: pose, twist and their covariances, as a nav_msgs/Odometry
   holds them) is carried to the period's end by its own twist, compared with the state (5 values; its
@@ -15,8 +20,13 @@ and applies every measurement stamped in the period, in stamp order:
 - an applied one moves the pose and the velocities (the caster's swivel rate by the rolling constraint,
   so a state that rolled without sliding still does; the caster angle, which odometry does not see, and
   the contact memory stay the model's) and the adapted parameters, each clamped to its physical range;
-- a parameter is adapted only while the motion excites it (mu: abs(v) > min_speed; m1: abs(dv/dt) > min_accel);
-  otherwise its cross-covariances are cleared and its estimate and variance held (no drift);
+- a parameter is adapted only while the motion excites it (mu: abs(v) > min_speed; m1: abs(dv/dt) > min_accel;
+  mu_n: a lateral contact of the model slides faster than min_slip, since only then does mu_n enter the model's
+  dynamics: a sticking contact's force is a constraint force that mu_n does not change, and near a slide's start
+  or end the friction's direction is not yet settled); otherwise its cross-covariances are cleared and its
+  estimate and variance held (no drift). A slide of the walker that the model does not make (a floor with less
+  grip than the estimate, under a shove the estimate still holds) therefore teaches nothing until the model
+  slides too;
 - a measurement is applied at the end of the period of its stamp, or of the first period corrected after
   it came (odometry of the state at t comes after the period ending at t was integrated); one stamped
   before the newest one applied, or more than ``max_age`` before the end of the last period corrected,

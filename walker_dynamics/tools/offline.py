@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="correct the state to the bag's nav_msgs/Odometry on TOPIC (model_node's observer, "
                              'observer.odom_topic): the outputs, the CSV and the look-ahead are of the corrected state')
     parser.add_argument('--adapt', metavar='NAMES',
-                        help='with --observer: adapt these parameters online, comma-separated (mu,m1; '
+                        help='with --observer: adapt these parameters online, comma-separated (of mu, m1, mu_n; '
                              'observer.adapt): est_<name> and est_<name>_sd in the CSV, the final estimates in the '
                              "summary and a batch's fleet report")
     parser.add_argument('--no-plots', action='store_true', help='skip the PNG plots')

@@ -31,7 +31,7 @@ YAW_TOLERANCE = 0.01
 """rad: an end heading that turned more than this is a change."""
 EVENTS = ('rear_slides', 'caster_slides', 'lift_offs')
 """Event counts whose change (vs ``--compare``) is a change."""
-ESTIMATE_FIELDS = ('est_mu', 'est_mu_sd', 'est_m1', 'est_m1_sd')
+ESTIMATE_FIELDS = ('est_mu', 'est_mu_sd', 'est_m1', 'est_m1_sd', 'est_mu_n', 'est_mu_n_sd')
 """The columns of the observer's final estimates (the CSV columns of the same names, their last row)."""
 
 
@@ -65,6 +65,8 @@ class Row:
     est_mu_sd: float = math.nan
     est_m1: float = math.nan
     est_m1_sd: float = math.nan
+    est_mu_n: float = math.nan
+    est_mu_n_sd: float = math.nan
     """the observer's final estimates and their sd (``offline --adapt``; NaN: not adapted)."""
     error: str = ''
     changed: str = ''
@@ -200,14 +202,15 @@ COLUMNS_MD = (('bag', 'bag', '{}'), ('start (UTC)', 'start_time', '{}'), ('s', '
               ('min N3', 'min_n3', '{:.0f}'), ('stop m', 'stop_distance', '{:.2f}'),
               ('dropped', 'dropped_samples', '{}'), ('late', 'late_samples', '{}'))
 ESTIMATE_COLUMNS_MD = (('est mu', 'est_mu', '{:.4g}'), ('± mu', 'est_mu_sd', '{:.2g}'),
-                       ('est m1 kg', 'est_m1', '{:.4g}'), ('± m1', 'est_m1_sd', '{:.2g}'))
-"""The estimates' columns, in a report one of whose bags has them (``offline --adapt``)."""
+                       ('est m1 kg', 'est_m1', '{:.4g}'), ('± m1', 'est_m1_sd', '{:.2g}'),
+                       ('est mu_n', 'est_mu_n', '{:.4g}'), ('± mu_n', 'est_mu_n_sd', '{:.2g}'))
+"""The estimates' columns; a report has those that one of its bags has (``offline --adapt``)."""
 
 
 def markdown(rows: Sequence[Row], compared: bool = False) -> str:
     """The report as a Markdown table (a terminal reads it as is), failed bags with their error."""
-    estimated = any(not math.isnan(getattr(row, name)) for row in rows for name in ESTIMATE_FIELDS)
-    columns = COLUMNS_MD + (ESTIMATE_COLUMNS_MD if estimated else ())
+    columns = COLUMNS_MD + tuple(column for column in ESTIMATE_COLUMNS_MD
+                                 if any(not math.isnan(getattr(row, column[1])) for row in rows))
     head = [title for title, _, _ in columns] + (['what changed'] if compared else [])
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for row in rows:
