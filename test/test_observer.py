@@ -16,9 +16,12 @@ from walker_dynamics.engine.layout import (
     INFO_STAMP, OBS_APPLIED, OBS_GATED, OBS_LATE, OBS_RECEIVED, OBSERVED_COUNTS, OBSERVED_ESTIMATES)
 from walker_dynamics.engine.loop import run_loop, tick_values_of
 from walker_dynamics.engine.observer import ObserverConfig, physical_range
-from walker_dynamics.model import WalkerModel
+from walker_dynamics.model import WalkerModel, WalkerState
 from walker_dynamics.model.contacts import REAR_LATERAL
-from walker_dynamics.model.layout import STICKING
+from walker_dynamics.model.frames import odometry_from_state
+from walker_dynamics.model.integrator import lateral_friction_rate
+from walker_dynamics.model.layout import STICKING, THETA_W
+from walker_dynamics.model.terms import constants
 from walker_dynamics.tools.offline import main as offline_main
 from walker_dynamics.tools.offline_run import load_settings
 from walker_dynamics.tools.table_csv import read_csv
@@ -138,6 +141,35 @@ def test_mu_n_is_learnt_within_10_s_of_sliding_and_held_while_nothing_slides(sli
     moved = np.flatnonzero(np.diff(value) != 0.0) + 1
     assert len(moved) > 0 and np.all(model_slid[moved])
     assert np.any(loop.states[:, STICKING + REAR_LATERAL] == 0.0)
+
+
+def test_the_mu_n_jacobian_is_the_models_own_derivative_while_the_rear_axle_slides(params):
+    """``lateral_friction_rate`` (the observer's ∂q̈/∂mu_n) against a 1 ms step of the model with mu_n and
+    mu_n + 1e-4, from states of a twist that slides the rear axle (quasi-static loads: z1 = z2 = 0)."""
+    quasi_static = params_of(params, z1=0.0, z2=0.0)
+    model, nudged = WalkerModel(quasi_static), WalkerModel(params_of(quasi_static, mu_n=quasi_static.mu_n + 1e-4))
+    state = model.initial_state()
+    push, left, right = [0, 5, -20, 0, 0, 0], [0, -40, -20, 0, 0, 0], [0, 40, -20, 0, 0, 0]
+    for _ in range(400):
+        state = model.step(state, push, push, 0.0025)
+    checked = 0
+    for k in range(1, 201):
+        state = model.step(state, left, right, 0.0025)
+        slip, rate = lateral_friction_rate(constants(model.constants), state.packed)
+        assert (slip > 0.0) == (state.packed[STICKING + REAR_LATERAL] == 0.0)     # the caster sticks here
+        if k % 20 or slip == 0.0:
+            continue
+        ends = []
+        for walker in (model, nudged):
+            stepped = walker.step(WalkerState(state.packed), left, right, 1e-3)
+            ends.append(np.array(odometry_from_state(stepped.q, stepped.qd)))
+        derivative = (ends[1] - ends[0]) / 1e-4 / 1e-3
+        yaw = state.packed[THETA_W]
+        assert rate[2] == pytest.approx(derivative[5], rel=1e-3)
+        assert -np.sin(yaw) * rate[0] + np.cos(yaw) * rate[1] == pytest.approx(derivative[3], abs=0.05)
+        assert abs(rate[2]) > 10.0              # a slide of the rear axle spins the walker about the caster
+        checked += 1
+    assert checked >= 5
 
 
 def test_a_walk_without_slides_leaves_mu_n_where_it_was(params, settings):
