@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -173,6 +174,33 @@ def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_
         torn += half_written(out) if out.is_dir() else []
     assert (bad, orphans, partial, torn) == ([], 0, 0, [])
     assert not any((tmp_path / f'out{k}' / output_dir.LOCK_FILE).exists() for k in range(len(tries)))
+
+
+def test_a_stop_signal_at_any_moment_is_exit_130_without_a_report_or_0_with_the_whole_one(fleet, tmp_path):
+    """Faults: SIGTERM in the last ~0.3 s of a run, after its report was written, killed it (exit -15: the
+    interpreter's exit had restored the default handler); one while an import ran exited by SIGINT (-2)
+    although the run said 'interrupted'; one while --jobs 2 spawned its workers left a worker's EOFError
+    traceback. SIGTERM at 9 moments spread over a whole serial run and a two-worker run (each timed
+    first, unsignalled): never a death by a signal, a traceback, or a report from an interrupted run."""
+    root, expected = fleet
+    bad = []
+    for jobs in ('1', '2'):
+        out = tmp_path / f'timed{jobs}'
+        process = start(command([root], out, '--jobs', jobs), cwd=REPO, stdout=subprocess.DEVNULL)
+        assert wait_for(lambda: out.exists() or process.poll() is not None)
+        began = time.monotonic()
+        assert process.wait(timeout=300) == 0
+        length = time.monotonic() - began
+        for k in range(9):
+            out = tmp_path / f'out{jobs}-{k}'
+            code, error, _ = signalled_run(command([root], out, '--jobs', jobs), out, signal.SIGTERM,
+                                           length * 1.1 * k / 8)
+            finished = (out / report.REPORT_CSV).exists()
+            if not (code == EXIT_INTERRUPTED and not finished or code == 0 and finished) or 'Traceback' in error:
+                bad.append((jobs, k, code, finished, error[-300:]))
+            elif finished:
+                assert (out / report.REPORT_CSV).read_bytes() == expected
+    assert bad == []
 
 
 def test_sigterm_on_a_dask_batch_exits_130_and_its_bags_leave_no_staging_folder(fleet, tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -61,21 +62,79 @@ def die_with_parent() -> None:
 def interrupt_on_stop_signals() -> None:
     """SIGINT and SIGTERM both raise KeyboardInterrupt in this process's main thread, also when it was
     started with SIGINT ignored or blocked (a shell's background job): a tool ends the same way on
-    either (exit 130, its children stopped, no half-written output)."""
+    either (exit 130, its children stopped, no half-written output), until ``outputs_committed``."""
+    global _committed, _pending
+    _committed = _pending = False
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     for signum in STOP_SIGNALS:
-        signal.signal(signum, signal.default_int_handler)
+        signal.signal(signum, _interrupt)
+
+
+_committed = False
+"""Whether this run's outputs are complete (``outputs_committed``): a stop signal then changes nothing."""
+_held = 0
+"""How many ``signals_held`` blocks are open: a stop signal waits for the last to close."""
+_pending = False
+"""Whether a stop signal came while held (raised as KeyboardInterrupt when the last hold ends)."""
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """The stop signals' handler of a tool: KeyboardInterrupt, deferred while held, none once committed."""
+    global _pending
+    if _committed:
+        return
+    if _held:
+        _pending = True
+        return
+    raise KeyboardInterrupt
+
+
+def outputs_committed() -> None:
+    """The run's outputs are complete: a stop signal from now on is ignored and the run ends with its own
+    exit code (a finished run is never reported interrupted)."""
+    global _committed
+    _committed = True
+
+
+def command(main: Callable[[Optional[Sequence[str]]], int]) -> Callable[[Optional[Sequence[str]]], int]:
+    """A tool's ``main(argv) -> exit code`` as a command. Run as one (``argv`` None: the console script,
+    ``python -m``) it leaves SIGINT and SIGTERM ignored when it returns (the interpreter's exit restores
+    the default handler of a signal it handled, not of an ignored one: a late stop signal killed a
+    finished run, exit -15) and exits with main's code. Called in-process (argv given) it restores the
+    handlers it found."""
+    @functools.wraps(main)
+    def run(argv: Optional[Sequence[str]] = None) -> int:
+        handlers = [signal.getsignal(signum) for signum in STOP_SIGNALS]
+        try:
+            return main(argv)
+        finally:
+            for signum, handler in zip(STOP_SIGNALS, handlers):
+                signal.signal(signum, signal.SIG_IGN if argv is None else handler)
+            if argv is None:
+                # CPython exits by SIGINT (-2, not 130) once a KeyboardInterrupt left code that an extension
+                # ran through PyRun_String (seen in interrupted imports), even if caught later: running a
+                # statement through the public PyRun_SimpleString clears that mark, so main's code stands
+                ctypes.pythonapi.PyRun_SimpleString(b'pass')
+    return run
 
 
 @contextlib.contextmanager
 def signals_held() -> Iterator[None]:
-    """Block SIGINT and SIGTERM in this thread; a signal that came meanwhile is handled on exit. A process
-    started meanwhile inherits the mask: it starts with them blocked."""
+    """Block SIGINT and SIGTERM in this thread and defer a tool's KeyboardInterrupt (``_interrupt``; the
+    kernel may hand a signal to another thread) until the block ends. A process started meanwhile
+    inherits the mask: it starts with them blocked."""
+    global _held, _pending
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    _held += 1
     try:
         yield
     finally:
+        _held -= 1
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        if not _held and _pending:
+            _pending = False
+            if not _committed:
+                raise KeyboardInterrupt
 
 
 def start(command: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:

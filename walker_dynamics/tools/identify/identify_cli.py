@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
+from walker_dynamics.processes import command, interrupt_on_stop_signals
 from walker_dynamics.tools.offline.backends import positive_int
 
 
@@ -47,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics identify BAG... --truth TOPIC --out DIR``.
 
@@ -54,7 +56,6 @@ def main(argv: list[str] | None = None) -> int:
     written), 2 invalid arguments, parameters or bags that cannot be fitted, 130 interrupted.
     """
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from walker_dynamics.processes import interrupt_on_stop_signals
     interrupt_on_stop_signals()
     from walker_dynamics.bags import BagOpenError
     from walker_dynamics.can.paths import not_found, resolve_config_path

@@ -225,6 +225,7 @@ class NothingToCompareError(RuntimeError):
     """The bag or the reference gives no tick to compare (exit 1: a check that cannot fail says so)."""
 
 
+@processes.command
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics compare BAG``; exit codes in the module doc."""
     from walker_dynamics.bags import BagOpenError

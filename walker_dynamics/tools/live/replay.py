@@ -16,7 +16,7 @@ import time
 from typing import Optional
 
 from walker_dynamics.bags import BagOpenError, BagReader, message_class
-from walker_dynamics.processes import interrupt_on_stop_signals
+from walker_dynamics.processes import command, interrupt_on_stop_signals
 from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID
 from walker_dynamics.progress import ProgressLine
 
@@ -146,6 +146,7 @@ class Player:
         self.reader.close()
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics replay BAG [--rate R] [--loop] [--topics ...]``.
 

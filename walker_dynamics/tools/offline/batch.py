@@ -21,7 +21,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from walker_dynamics.bags import BagReader
 from walker_dynamics.interface.messages import WRENCH_TOPICS
-from walker_dynamics.processes import signals_held
+from walker_dynamics.processes import outputs_committed, signals_held
 from walker_dynamics.tools.offline import offline_run, output_dir
 from walker_dynamics.tools.offline.backends import SerialBackend, positive_int
 from walker_dynamics.tools.offline.report import Row, failed_row, row_of
@@ -320,6 +320,7 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
         (out / report.REPORT_MD).write_text(text, encoding='utf-8')
         if options.plots and any(not row.failed for row in rows):
             report.plot_overview(rows, out / report.OVERVIEW_PNG)
+        outputs_committed()
     print(text)
     print(f'offline: wrote {len(rows)} bags into {out}/, {report.REPORT_CSV}, {report.REPORT_MD}'
           + ('' if not options.plots else f', {report.OVERVIEW_PNG}'))

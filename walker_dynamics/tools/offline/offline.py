@@ -15,7 +15,7 @@ from walker_dynamics.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVAL
 from walker_dynamics.interface.model_parameters import DEFAULT_PARAMS_FILE
 from walker_dynamics.optional import MissingOptionalLibraryError, require
 from walker_dynamics.parameters import ParameterError, ParamsFileError
-from walker_dynamics.processes import interrupt_on_stop_signals
+from walker_dynamics.processes import command, interrupt_on_stop_signals, outputs_committed
 from walker_dynamics.tools.offline import batch
 from walker_dynamics.tools.offline.odometry_input import OdometryTopicError
 from walker_dynamics.tools.offline.offline_run import load_settings, process, summary_text
@@ -23,6 +23,7 @@ from walker_dynamics.tools.offline.output_dir import (
     OutputDirError, OutputExistsError, check_output_dir, owned, remove_staging)
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run walker_dynamics offline BAG --out DIR``."""
     parser = argparse.ArgumentParser(
@@ -95,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             result = process(args.bags[0], out, params, storage=args.storage, plots=not args.no_plots,
                              show_progress=not args.quiet, overwrite=args.overwrite, horizon=args.horizon,
                              csv=args.csv, settings=settings)
+            outputs_committed()
     except (OutputExistsError, OutputDirError, ParamsFileError, OdometryTopicError) as error:
         print(f'offline: {error}', file=sys.stderr)
         return EXIT_INVALID
