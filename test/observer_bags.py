@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from synthetic_bags import scenario_samples
-from walker_dynamics.bags import BagWriter
 from walker_dynamics.engine import ModelRunner, RunnerConfig
 from walker_dynamics.engine.layout import MEASUREMENT_POSE_COV, MEASUREMENT_SIZE, MEASUREMENT_TWIST_COV
 from walker_dynamics.model import WalkerModel, WalkerParams
@@ -150,21 +149,12 @@ def generate(scenario: Scenario, params: WalkerParams, runner: RunnerConfig, *, 
 def write_walk_bag(path: str | Path, walk: Walk, topic: str = ODOMETRY_TOPIC,
                    odometry: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
     """A bag of the walk's wrenches and its odometry (``odometry``: another one, e.g. with faults) on ``topic``."""
-    from geometry_msgs.msg import WrenchStamped
-    from nav_msgs.msg import Odometry
     from rclpy.serialization import serialize_message
-    from synthetic_bags import wrench_messages
+    from synthetic_bags import write_wrenches_and_odometry
     receive_ns, stamps, values = walk.odometry if odometry is None else odometry
-    messages = wrench_messages(walk.samples)
-    for t, stamp, row in zip(receive_ns.tolist(), stamps.tolist(), values):
-        messages.append((int(t), topic, serialize_message(odometry_message(stamp, row))))
-    messages.sort(key=lambda m: m[0])
-    with BagWriter(path, storage='mcap') as writer:
-        from walker_dynamics.interface.messages import WRENCH_TOPICS
-        for name in WRENCH_TOPICS.values():
-            writer.add_topic(name, WrenchStamped)
-        writer.add_topic(topic, Odometry)
-        writer.write_many([m[1] for m in messages], [m[0] for m in messages], [m[2] for m in messages])
+    write_wrenches_and_odometry(path, walk.samples, topic, [
+        (int(t), serialize_message(odometry_message(stamp, row)))
+        for t, stamp, row in zip(receive_ns.tolist(), stamps.tolist(), values)])
 
 
 def odometry_message(stamp: float, values):

@@ -45,8 +45,6 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
     """A bag of the wrench samples (``run_loop``'s arrays) and the odometry of the model with ``params``
     driven by them (``run_loop``), every ``rate_hz/truth_rate``-th published tick, plus Gaussian noise:
     what ``identify`` needs, from known parameters."""
-    from geometry_msgs.msg import WrenchStamped
-    from nav_msgs.msg import Odometry
     times_ns, handles, stamps, wrenches = samples
     loop = run_loop(WalkerModel(params), runner, times_ns, handles, stamps, wrenches)
     ticks = Ticks.of(loop, 0.0)
@@ -60,13 +58,22 @@ def write_synthetic_bag(path: str | Path, samples: tuple[np.ndarray, ...], param
     values[:, [column['qz'], column['qw']]] = [yaw_quaternion(yaw) for yaw in values[:, column['yaw']].tolist()]
     sec, nanosec = np.divmod(ticks.stamp_ns[::every], 1_000_000_000)
     odometry = TickEncoder(OutputConfig()).encode_many(sec, nanosec, values)[0]
-    messages = [(int(loop.clock_ns[row]), truth_topic, data) for row, data in zip(ticks.published[::every], odometry)]
-    messages += wrench_messages(samples)
+    received = loop.clock_ns[ticks.published[::every]].tolist()
+    write_wrenches_and_odometry(path, samples, truth_topic, list(zip(received, odometry)))
+
+
+def write_wrenches_and_odometry(path: str | Path, samples: tuple[np.ndarray, ...], odometry_topic: str,
+                                odometry: list[tuple[int, bytes]]) -> None:
+    """An mcap bag of the wrench samples (``run_loop``'s arrays) and ``odometry`` ((receive time ns,
+    nav_msgs/Odometry CDR bytes)) on ``odometry_topic``, in receive order."""
+    from geometry_msgs.msg import WrenchStamped
+    from nav_msgs.msg import Odometry
+    messages = wrench_messages(samples) + [(t, odometry_topic, data) for t, data in odometry]
     messages.sort(key=lambda m: m[0])
     with BagWriter(path, storage='mcap') as writer:
         for topic in WRENCH_TOPICS.values():
             writer.add_topic(topic, WrenchStamped)
-        writer.add_topic(truth_topic, Odometry)
+        writer.add_topic(odometry_topic, Odometry)
         writer.write_many([m[1] for m in messages], [m[0] for m in messages], [m[2] for m in messages])
 
 

@@ -145,6 +145,14 @@ def signalled_run(args: list[str], out: Path, signum: int, delay: float,
     return process.returncode, error, started
 
 
+def ended_cleanly(code: int, error: str, out: Path) -> bool:
+    """Whether a signalled batch ended as it must: exit 130 saying 'interrupted' with no fleet report, or
+    exit 0 with one (it had finished), and no traceback."""
+    finished = (out / report.REPORT_CSV).exists()
+    return 'Traceback' not in error and (code == EXIT_INTERRUPTED and 'interrupted' in error and not finished
+                                         or code == 0 and finished)
+
+
 def half_written(out: Path) -> list[str]:
     """The bag folders in ``out`` without a complete run's outputs (its summary and its bag's metadata)."""
     return [p.name for p in out.iterdir() if p.is_dir() and not p.name.startswith('.')
@@ -166,8 +174,7 @@ def test_sigint_and_sigterm_at_random_moments_never_leave_a_worker_or_a_partial_
         out = tmp_path / f'out{k}'
         code, error, started = signalled_run(command([root], out, '--jobs', jobs), out, signum,
                                              rng.uniform(0.0, 1.5), group)
-        if (code not in (EXIT_INTERRUPTED, 0) or 'Traceback' in error
-                or code == EXIT_INTERRUPTED and ('interrupted' not in error or (out / report.REPORT_CSV).exists())):
+        if not ended_cleanly(code, error, out):
             bad.append((signum.name, jobs, group, code, error[-400:]))
         orphans += len(alive(started))
         partial += len(partial_folders(tmp_path))
@@ -195,10 +202,9 @@ def test_a_stop_signal_at_any_moment_is_exit_130_without_a_report_or_0_with_the_
             out = tmp_path / f'out{jobs}-{k}'
             code, error, _ = signalled_run(command([root], out, '--jobs', jobs), out, signal.SIGTERM,
                                            length * 1.1 * k / 8)
-            finished = (out / report.REPORT_CSV).exists()
-            if not (code == EXIT_INTERRUPTED and not finished or code == 0 and finished) or 'Traceback' in error:
-                bad.append((jobs, k, code, finished, error[-300:]))
-            elif finished:
+            if not ended_cleanly(code, error, out):
+                bad.append((jobs, k, code, error[-300:]))
+            elif code == 0:
                 assert (out / report.REPORT_CSV).read_bytes() == expected
     assert bad == []
 
