@@ -195,6 +195,74 @@ def test_a_step_from_the_runaway_state_stays_bounded_and_reports_the_lift():
     assert np.all(np.isfinite(after.packed)) and np.max(np.abs(after.qd[:3])) < 10.0
 
 
+def inputs(p, q, qd, left, right, mode) -> tuple:
+    """(c, eq, mass factor, columns, load, q̇, sticking, directions): ``transfer_solve``'s arguments at one state."""
+    c = terms.Constants.of(p)
+    q, qd = tuple(q), tuple(qd)
+    t, load = terms.equations(c, q, qd), terms.loads(c, q, tuple(left), tuple(right))
+    sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
+    directions = tuple(-linalg.sign(np.dot(row, qd)) for row in t.rows)
+    mass_factor = linalg.factor4(t.mass)
+    return c, t, mass_factor, linalg.columns5(mass_factor, t.rows, sticking), load, qd, sticking, directions
+
+
+def all_wheels_first(c, eq, mass_factor, columns, load, qd, sticking, directions) -> tuple:
+    """The active set started from all three wheels on the ground (as the solve did before it started from
+    the wheels that carry load at q̈ = 0): (q̈, forces, N) of the wheel set it settles on, or None where none
+    is consistent (the walker tips)."""
+    kx, ky, k0x, k0y = terms.inertia_moments(c, eq.kinematics)
+    ux, uy = terms.transfer_columns(c, eq.kinematics)
+    base = tuple(load.normal[j] + ux[j] * k0x + uy[j] * k0y for j in range(3))
+    targets = tuple(-v for v in eq.rows_dot_qd)
+    on = (True, True, True)
+    for _ in range(4):
+        qdd, forces, normal, det = contact_solve.coupled(
+            c.mu, c.mu_n, c.regularization, eq.rows, eq.coupling, targets, contact_solve.damped(c, load.handle, qd),
+            mass_factor, columns, sticking, directions, kx, ky, base, ux, uy, on)
+        kept = tuple(on[j] and normal[j] > 0.0 for j in range(3))
+        if det <= contact_solve.DET_MIN:
+            return None
+        if kept == on:
+            return (qdd, forces, normal) if all(on[j] or normal[j] <= 0.0 for j in range(3)) else None
+        on = kept
+    return None
+
+
+@settings(max_examples=1500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(PARAMS, STATE, RATE, WRENCH, WRENCH, MODES)
+def test_the_wheels_on_the_ground_are_those_of_the_solve_from_all_wheels_on(values, q, qd, left, right, mode):
+    """The solve starts from the wheels that carry load at q̈ = 0. Over random walkers, states and wrenches it
+    never settles on other numbers than the active set started from all three wheels where that finds a
+    consistent wheel set (bit for bit). Where that finds none (it dropped a wheel that then presses again),
+    the solve tips too or has found a consistent set that the drops skipped (0.3 % of 20 000 such draws),
+    whose state balances (``check``)."""
+    p = walker(values)
+    args = inputs(p, q, qd, left, right, mode)
+    qdd, forces, normal, planar = contact_solve.transfer_solve(*args)
+    reference = all_wheels_first(*args)
+    if reference is not None:
+        assert planar and (qdd, forces, normal) == reference
+    elif planar:
+        check(p, list(q), list(qd), list(left), list(right), mode)
+
+
+def test_a_walker_on_two_wheels_is_solved_in_one_solve(monkeypatch):
+    """A lean on the left handle that lifts the right rear wheel (N3 < 0 at q̈ = 0): one solve of the
+    coupled system, with that wheel off, gives the consistent state. Failed before with two a call
+    (all wheels on, then the right one dropped): a lifted walker's step cost twice a rolling one's."""
+    p = WalkerParams.from_yaml(CONFIG)
+    args = inputs(p, [0.0, 0.0, 0.0, math.pi], [0.0, 0.3, 0.0, 0.0], [-25.0, 0.0, -350.0, 0.0, 0.0, 0.0],
+                  [0.0] * 6, Mode(0))
+    solves = []
+    compiled = contact_solve.coupled
+    monkeypatch.setattr(contact_solve, 'coupled', lambda *a: solves.append(a[-1]) or compiled(*a))
+    python = getattr(contact_solve.transfer_solve, 'py_func', contact_solve.transfer_solve)
+    qdd, forces, normal, planar = python(*args)
+    assert planar and normal[2] < 0.0 < min(normal[:2])
+    assert solves == [(True, True, False)]
+    assert (qdd, forces, normal) == all_wheels_first(*args)
+
+
 def fixed_point(p, q, qd, left, right, mode, tolerance=1e-10, rounds=500):
     """The iteration the exact solve replaced (normal forces ↔ accelerations), or None where it does not
     converge: (q̈, forces, N)."""

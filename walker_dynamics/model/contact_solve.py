@@ -138,9 +138,10 @@ def loaded(c, qd, eq, load, sticking, directions) -> tuple:
 @kernel
 def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) -> tuple:
     """(q̈, forces, normal forces, planar) of ``solve_loaded`` with load transfer, by an active set of the
-    wheels on the ground (each round drops the wheels whose N came out <= 0; at most four solves).
+    wheels on the ground: the wheels loaded at q̈ = 0 when that set is consistent (one solve for a walker
+    on two wheels), else all three, each round dropping the wheels whose N came out <= 0 (four solves at most).
 
-    ``planar`` is False where no consistent planar state exists: the walker tips. That is where the
+    ``planar`` is False where neither finds a consistent planar state: the walker tips. That is where the
     transfer's own friction feedback has a gain near or above 1 (det(I − G) <= DET_MIN), or where a
     dropped wheel, without friction, would press on the ground again. Then q̈ and the forces are
     those of the friction of the loads before the walker's own acceleration (N at q̈ = 0, clamped at
@@ -154,13 +155,20 @@ def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) 
     normal = load.normal
     base = (normal[0] + ux[0] * k0x + uy[0] * k0y, normal[1] + ux[1] * k0x + uy[1] * k0y,
             normal[2] + ux[2] * k0x + uy[2] * k0y)               # N at q̈ = 0, N
-    on, gx, gy = (True, True, True), kx, ky
+    guess = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
+    on = guess if not (guess[0] and guess[1] and guess[2]) else (True, True, True)
+    gx, gy = kx, ky
     lifting, rounds = -1, 0
     while True:                # one call of ``coupled``: a kernel's second call site would compile it twice
         qdd, forces, normal, det = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor,
                                            columns, sticking, directions, gx, gy, base, ux, uy, on)
         if rounds < 0:                                  # the tipping state's solve: done
             break
+        if rounds == 0 and on != (True, True, True):   # the guess: kept if consistent, else all wheels on
+            if det > DET_MIN and consistent(normal, on):
+                return qdd, forces, normal, True
+            on = (True, True, True)
+            continue
         rounds += 1
         kept = (on[0] and normal[0] > 0.0, on[1] and normal[1] > 0.0, on[2] and normal[2] > 0.0)
         if det > DET_MIN and kept != on:
@@ -183,6 +191,12 @@ def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) 
     normal = (0.0 if lifting == 0 else normal[0], 0.0 if lifting == 1 else normal[1],
               0.0 if lifting == 2 else normal[2])
     return qdd, forces, normal, False
+
+
+@kernel
+def consistent(normal, on) -> bool:
+    """Whether normal forces ``normal`` (N) are those of wheels ``on`` the ground: > 0 on it, <= 0 off it."""
+    return ((normal[0] > 0.0) == on[0]) and ((normal[1] > 0.0) == on[1]) and ((normal[2] > 0.0) == on[2])
 
 
 @kernel
