@@ -2,7 +2,9 @@
 messages they stand for: every field, for paths of every length, markers of every shape, odd frame ids."""
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from model_fixtures import shipped_params, wrench
 from walker_dynamics.bags.cdr import stamp_parts
+from walker_dynamics.engine.layout import POSE_QW
 from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Predictor
 from walker_dynamics.interface.lookahead_messages import LookaheadEncoder, marker_specs
 from walker_dynamics.interface.messages import NonFiniteOutputError, seconds_to_stamp
@@ -110,7 +113,7 @@ def test_nothing_non_finite_is_encoded():
     broken = prediction.hold_poses.copy()
     broken[3, 0] = math.inf
     with pytest.raises(NonFiniteOutputError):
-        encoder.path(broken, prediction.hold_times, 1.0)
+        encoder.path(broken, prediction.hold_times, 1.0, 'predicted path')
     with pytest.raises(NonFiniteOutputError):
         encoder.summary([*prediction.summary[:-1], math.nan])
     bad = wrenches.copy()
@@ -119,18 +122,39 @@ def test_nothing_non_finite_is_encoded():
         encoder.encode(prediction, state, bad, PARAMS, 1.0)
 
 
+def long_prediction():
+    """(packed state, push, prediction) of a walker at 1 m/s pushed on for 10 s: a predicted path of
+    more than 200 poses."""
+    long = HorizonConfig(horizon=10.0, path_dt=0.05, step=0.01, trend=0.0, period=0.5)
+    push = wrench(fy=6.0, fz=-20.0)
+    state = MODEL.initial_state(speed=1.0).packed
+    return state, push, Predictor(long).predict(MODEL.constants, state, push, push)
+
+
+def test_a_non_finite_pose_deep_in_a_path_is_caught_and_named():
+    state, push, full = long_prediction()
+    encoder = LookaheadEncoder('odom')
+    last = len(full.release_poses) - 1
+    for field, row, column, what in (('hold_poses', 149, 0, 'predicted path'),
+                                     ('hold_poses', 149, POSE_QW, 'predicted path'),
+                                     ('release_poses', last, 1, 'stop path'),
+                                     ('hold_times', 149, None, 'predicted path times')):
+        broken = getattr(full, field).copy()
+        broken[row if column is None else (row, column)] = math.nan
+        at = f'({row},)' if column is None else f'({row}, {column})'
+        with pytest.raises(NonFiniteOutputError, match=re.escape(f'{what} not finite at {at}')):
+            encoder.encode(dataclasses.replace(full, **{field: broken}), state, np.concatenate([push, push]),
+                           PARAMS, 1.0)
+
+
 def test_the_encoder_memory_stays_bounded_however_the_path_lengths_vary():
     """One compiled layout per path length and marker point count, never evicted
     (390 layouts, 476 MB over a long offline run). Paths of every length up to 200 poses: encoding a
     second set of lengths holds no more memory than the first did."""
-    import dataclasses
     import random
     import tracemalloc
 
-    long = HorizonConfig(horizon=10.0, path_dt=0.05, step=0.01, trend=0.0, period=0.5)
-    push = wrench(fy=6.0, fz=-20.0)
-    state = MODEL.initial_state(speed=1.0).packed
-    full = Predictor(long).predict(MODEL.constants, state, push, push)
+    state, push, full = long_prediction()
     assert len(full.hold_poses) > 200
     encoder = LookaheadEncoder('odom')
 

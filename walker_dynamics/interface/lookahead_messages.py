@@ -15,6 +15,7 @@ LAYOUT_CACHE_SIZE). A changed message definition stops the encoder at its constr
 """
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from collections import OrderedDict
@@ -25,7 +26,7 @@ from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import stamp_parts, stamps_parts
 from walker_dynamics.bags.cdr_layout import PAYLOAD, Definitions, LayoutError, Packer, message_layout
-from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_QZ, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
 from walker_dynamics.interface.message_definitions import rclpy_definitions
 from walker_dynamics.interface.messages import STAMP, require_finite
@@ -90,33 +91,36 @@ class LookaheadEncoder:
         with ``wrenches`` (left 0:6, right 6:12, frame 1) at ``stamp_s`` (s), the walker's geometry
         from ``params``; raises NonFiniteOutputError rather than carry NaN/Inf."""
         require_finite('look-ahead stamp', [stamp_s])
-        return (self.path(prediction.hold_poses, prediction.hold_times, stamp_s),
-                self.path(prediction.release_poses, prediction.release_times, stamp_s),
+        return (self.path(prediction.hold_poses, prediction.hold_times, stamp_s, 'predicted path'),
+                self.path(prediction.release_poses, prediction.release_times, stamp_s, 'stop path'),
                 self.summary(prediction.summary),
                 self.markers(marker_specs(state, wrenches, prediction, params), stamp_s))
 
-    def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> bytes:
+    def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float, what: str) -> bytes:
         """nav_msgs/Path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``,
-        each pose stamped with its future time."""
-        require_finite('predicted path', [*poses[:, POSE_X:POSE_QW + 1].ravel().tolist(), *times.tolist()])
-        count = len(poses)
-        packer, more = self._cached(('path', min(count, 2)), lambda: self._path_packer(min(count, 2)))
+        each pose stamped with its future time; NonFiniteOutputError naming ``what`` (the path) on NaN/Inf."""
+        planar = require_finite(what, poses[:, POSE_X:POSE_QW + 1])
+        require_finite(what + ' times', times)
+        count, laid = len(poses), min(len(poses), 2)
+        packer, more = self._cached(('path', laid), lambda: self._path_packer(laid))
         sec, nanosec = stamps_parts(stamp_s + times)
         values = [*stamp_parts(stamp_s)]
-        for k in range(min(count, 2)):
-            values += (int(sec[k]), int(nanosec[k]), *poses[k, POSE_X:POSE_QW + 1].tolist())
+        for stamp, pose in zip(zip(sec[:2].tolist(), nanosec[:2].tolist()), planar[:2].tolist()):
+            values += (*stamp, *pose)
         data = packer.pack(tuple(values))
         if count <= 2:
             return data
         count_at, first, element = more
-        rows = np.tile(np.frombuffer(data, np.uint8, offset=first), count - 2)
+        message = np.empty(len(data) + (count - 2) * element.itemsize, np.uint8)
+        message[:len(data)] = np.frombuffer(data, np.uint8)
+        rows = message[len(data):]
+        rows.reshape(count - 2, element.itemsize)[:] = message[first:len(data)]
         table = rows.view(element)
         table[STAMP[0]], table[STAMP[1]] = sec[2:], nanosec[2:]
-        for name, column in zip(POSE_ARGUMENTS[2:], (POSE_X, POSE_Y, POSE_QZ, POSE_QW)):
-            table[name] = poses[2:, column]
-        head = bytearray(data)
-        struct.pack_into('<I', head, count_at, count)
-        return bytes(head) + rows.tobytes()
+        for name, column in zip(POSE_ARGUMENTS[2:], planar[2:].T):
+            table[name] = column
+        message[count_at:count_at + 4].view('<u4')[0] = count
+        return message.tobytes()
 
     def summary(self, summary: Sequence[float]) -> bytes:
         """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
@@ -138,12 +142,12 @@ class LookaheadEncoder:
         if not extra:
             return data
         head, parts, at = bytearray(data), [], 0
+        view = memoryview(head)
         for (count_at, end, as_bytes), items in extra:
             struct.pack_into('<I', head, count_at, len(items))
-        for (count_at, end, as_bytes), items in extra:
-            parts += (head[at:end], as_bytes(items[1:]))
+            parts += (view[at:end], as_bytes(items[1:]))
             at = end
-        parts.append(head[at:])
+        parts.append(view[at:])
         return b''.join(parts)
 
     def _cached(self, key: object, make: Callable[[], object]):
@@ -219,13 +223,16 @@ def _marker_runs(specs: Sequence[MarkerSpec]) -> list:
 
 
 def _points_bytes(points) -> bytes:
-    """geometry_msgs/Point elements (x, y, z float64) of ``points``."""
-    return np.asarray(points, '<f8').tobytes()
+    """geometry_msgs/Point elements (x, y, z float64) of ``points`` (an array, or tuples of 3 floats)."""
+    if isinstance(points, np.ndarray):
+        return points.astype('<f8', copy=False).tobytes()
+    return struct.pack(f'<{3 * len(points)}d', *itertools.chain.from_iterable(points))
 
 
 def _colours_bytes(colours) -> bytes:
     """std_msgs/ColorRGBA elements (r, g, b float32, alpha 1) of RGB ``colours``."""
-    rgba = np.ones((len(colours), 4), '<f4')
+    rgba = np.empty((len(colours), 4), '<f4')
+    rgba[:, 3] = 1.0
     rgba[:, :3] = colours
     return rgba.tobytes()
 
@@ -238,12 +245,13 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
     require_finite('marker state', state[Q:NORMAL + 3])
-    require_finite('marker paths', [*prediction.hold_poses[:, POSE_X:POSE_Y + 1].ravel(),
-                                    *prediction.release_poses[:, POSE_X:POSE_Y + 1].ravel()])
+    require_finite('predicted path markers', prediction.hold_poses[:, POSE_X:POSE_Y + 1])
+    require_finite('stop path markers', prediction.release_poses[:, POSE_X:POSE_Y + 1])
     require_finite('handle wrenches', wrenches)
-    q = state[Q:Q + 4]
-    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(q[3]), math.cos(q[3]))
-    *contacts, hinge = (_point(q, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
+    x_w, y_w, theta_w, theta_c = state[Q:Q + 4].tolist()
+    pose = (x_w, y_w, math.sin(theta_w), math.cos(theta_w))
+    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(theta_c), math.cos(theta_c))
+    *contacts, hinge = (_point(pose, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
     bits = slip_mode_bits(state)
     force = MARKER_COLOURS['force']
     specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
@@ -257,13 +265,13 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
         specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
                                 (contact, top)))
     for i, (sign, at) in enumerate(((-1.0, LEFT), (1.0, RIGHT))):
-        cell = _point(q, sign * params.x_lc, params.y_lc, params.h)
-        fx, fy, fz = (float(v) for v in wrenches[at:at + 3])
-        tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
+        cell = _point(pose, sign * params.x_lc, params.y_lc, params.h)
+        fx, fy, fz = map(float, wrenches[at:at + 3])
+        tip = _point(pose, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
         specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
     hold, release = _plane_points(prediction.hold_poses), _plane_points(prediction.release_poses)
-    modes = _MODE_COLOURS[prediction.hold_poses[:, POSE_MODE].astype(np.int64) & STATE_BITS]
+    modes = _MODE_COLOURS.take(prediction.hold_poses[:, POSE_MODE].astype(np.intp) & STATE_BITS, axis=0)
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
                          MARKER_COLOURS['rolling'], hold, modes),
@@ -283,9 +291,10 @@ def _plane_points(poses: np.ndarray) -> np.ndarray:
     return points
 
 
-def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
-    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (``frames.odom_point``)."""
-    x, y = odom_point(q[0], q[1], math.sin(q[2]), math.cos(q[2]), a, b)
+def _point(pose: tuple[float, float, float, float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
+    """The frame-1 point (a, b, z) (m) in odom of a walker at ``pose`` (x_w, y_w m, sin θ_w, cos θ_w; Python
+    floats: numba calls ``frames.odom_point`` fastest with those)."""
+    x, y = odom_point(*pose, a, b)
     return float(x), float(y), float(z)
 
 

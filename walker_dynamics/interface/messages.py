@@ -384,10 +384,18 @@ def _status(level: bytes, name: str, message: str, values: dict[str, str]) -> Di
                             values=[KeyValue(key=key, value=value) for key, value in values.items()])
 
 
-def require_finite(what: str, numbers: Sequence[float]) -> Sequence[float]:
-    """``numbers``, or NonFiniteOutputError naming ``what`` if one is NaN or Inf."""
-    if not all(map(math.isfinite, numbers)):
-        raise NonFiniteOutputError(f'{what} not finite: {tuple(numbers)}')
+def require_finite(what: str, numbers: Sequence[float] | np.ndarray) -> Sequence[float] | np.ndarray:
+    """``numbers`` (floats, or a numpy array checked in place), or NonFiniteOutputError naming ``what`` if one
+    is NaN or Inf (for an array: the index of the first and its row)."""
+    if not isinstance(numbers, np.ndarray):
+        if not all(map(math.isfinite, numbers)):
+            raise NonFiniteOutputError(f'{what} not finite: {tuple(numbers)}')
+        return numbers
+    if not math.isfinite(numbers.sum()):                # a sum of finite numbers is finite unless it overflows
+        bad = np.argwhere(~np.isfinite(numbers))
+        if len(bad):
+            at = tuple(bad[0].tolist())
+            raise NonFiniteOutputError(f'{what} not finite at {at}: {numbers[at[0]]}')
     return numbers
 
 
