@@ -111,7 +111,7 @@ class LookaheadEncoder:
         if count <= 2:
             return data
         count_at, first, element = more
-        message = np.empty(len(data) + (count - 2) * element.itemsize, np.uint8)
+        message = np.empty(PAYLOAD + len(data) + (count - 2) * element.itemsize, np.uint8)[PAYLOAD:]  # payload aligned
         message[:len(data)] = np.frombuffer(data, np.uint8)
         rows = message[len(data):]
         rows.reshape(count - 2, element.itemsize)[:] = message[first:len(data)]
@@ -137,16 +137,14 @@ class LookaheadEncoder:
             values += (*stamp, s.id, s.type, *s.position, *s.scale, *s.rgb)
             values += (*s.points[0],) if len(s.points) else ()
             values += (*s.colours[0], 1.0) if len(s.colours) else ()
-        data = packer.pack(tuple(values))
-        extra = [(run, items) for run, items in zip(runs, _marker_runs(specs)) if len(items) > 1]
-        if not extra:
-            return data
-        head, parts, at = bytearray(data), [], 0
+        head, parts, at = bytearray(packer.pack(tuple(values))), [], 0
         view = memoryview(head)
-        for (count_at, end, as_bytes), items in extra:
-            struct.pack_into('<I', head, count_at, len(items))
-            parts += (view[at:end], as_bytes(items[1:]))
-            at = end
+        for run, items in zip(runs, _marker_runs(specs)):
+            if len(items) > 1:
+                count_at, end, as_bytes = run
+                struct.pack_into('<I', head, count_at, len(items))
+                parts += (view[at:end], as_bytes(items[1:]))
+                at = end
         parts.append(view[at:])
         return b''.join(parts)
 
@@ -245,10 +243,11 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
     require_finite('marker state', state[Q:NORMAL + 3])
-    require_finite('predicted path markers', prediction.hold_poses[:, POSE_X:POSE_Y + 1])
-    require_finite('stop path markers', prediction.release_poses[:, POSE_X:POSE_Y + 1])
-    require_finite('handle wrenches', wrenches)
+    forces = np.asarray(require_finite('handle wrenches', wrenches), np.float64).tolist()
+    hold = _plane_points('predicted path markers', prediction.hold_poses)
+    release = _plane_points('stop path markers', prediction.release_poses)
     x_w, y_w, theta_w, theta_c = state[Q:Q + 4].tolist()
+    normal = state[NORMAL:NORMAL + 3].tolist()
     pose = (x_w, y_w, math.sin(theta_w), math.cos(theta_w))
     outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(theta_c), math.cos(theta_c))
     *contacts, hinge = (_point(pose, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
@@ -258,19 +257,18 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
                         (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
     for i, contact in enumerate(contacts):
         sliding = bits & (CASTER_SLIDING_BIT if i == 0 else REAR_SLIDING_BIT)
-        colour = MARKER_COLOURS['lifted' if state[NORMAL + i] <= 0.0 else ('caster' if i == 0 else 'rear')
+        colour = MARKER_COLOURS['lifted' if normal[i] <= 0.0 else ('caster' if i == 0 else 'rear')
                                 if sliding else 'rolling']
         specs.append(MarkerSpec('wheels', i, Marker.SPHERE, contact, _line(0.08), colour))
-        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[NORMAL + i]), 0.0))
+        top = (contact[0], contact[1], FORCE_SCALE * max(normal[i], 0.0))
         specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
                                 (contact, top)))
     for i, (sign, at) in enumerate(((-1.0, LEFT), (1.0, RIGHT))):
         cell = _point(pose, sign * params.x_lc, params.y_lc, params.h)
-        fx, fy, fz = map(float, wrenches[at:at + 3])
+        fx, fy, fz = forces[at:at + 3]
         tip = _point(pose, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
         specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
-    hold, release = _plane_points(prediction.hold_poses), _plane_points(prediction.release_poses)
     modes = _MODE_COLOURS.take(prediction.hold_poses[:, POSE_MODE].astype(np.intp) & STATE_BITS, axis=0)
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
@@ -284,11 +282,11 @@ _MODE_COLOURS = np.array([MARKER_COLOURS[mode_name(bits)] for bits in range(STAT
 """RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
 
 
-def _plane_points(poses: np.ndarray) -> np.ndarray:
-    """(x, y, 0) rows (m, odom) of rows of POSE_* columns."""
+def _plane_points(what: str, poses: np.ndarray) -> np.ndarray:
+    """(x, y, 0) rows (m, odom) of rows of POSE_* columns; NonFiniteOutputError naming ``what`` on NaN/Inf."""
     points = np.zeros((len(poses), 3))
     points[:, :2] = poses[:, POSE_X:POSE_Y + 1]
-    return points
+    return require_finite(what, points)
 
 
 def _point(pose: tuple[float, float, float, float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
