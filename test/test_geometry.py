@@ -38,11 +38,11 @@ def test_the_markers_and_the_plots_draw_the_same_walker():
     """The footprint points of the RViz markers (scalars, one state) and of the plots (columns) agree."""
     outline = _outline(POSES, PARAMS)
     for k in range(len(POSES['x_w'])):
-        q = [POSES[name][k] for name in ('x_w', 'y_w', 'theta_w', 'theta_c')]
-        scalar = footprint(PARAMS.L, PARAMS.x_c, PARAMS.y_c, PARAMS.L_c, math.sin(q[3]), math.cos(q[3]))
+        x_w, y_w, theta_w, theta_c = (float(POSES[name][k]) for name in ('x_w', 'y_w', 'theta_w', 'theta_c'))
+        scalar = footprint(PARAMS.L, PARAMS.x_c, PARAMS.y_c, PARAMS.L_c, math.sin(theta_c), math.cos(theta_c))
         for point, (a, b) in zip(outline, scalar):
             xs, ys = _to_odom(POSES, point)
-            assert _point(q, a, b) == (xs[k], ys[k], 0.0)
+            assert _point((x_w, y_w, math.sin(theta_w), math.cos(theta_w)), a, b) == (xs[k], ys[k], 0.0)
 
 
 def test_a_trailing_caster_touches_the_ground_behind_its_hinge_and_a_turned_one_beside_it():

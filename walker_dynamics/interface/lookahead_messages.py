@@ -7,7 +7,8 @@ model_node publishes these bytes (``Publisher.publish`` takes serialized message
 rclpy messages and having rclpy convert and serialize them. Path lengths vary from one prediction to
 the next (the stop path ends at rest), so no layout is made per length: a path is laid out with at
 most two poses and its further poses are copies of the second's bytes (each pose after the first
-starts 8-byte aligned, so every later one is laid out alike), filled in as one numpy array; a marker's
+starts 8-byte aligned, so every later one is laid out alike), filled in as one numpy array (its payload
+8-byte aligned in memory: numpy writes aligned float64 about twice as fast); a marker's
 points and colours past its first are appended after it the same way (24 and 16 bytes each, so what
 follows keeps its alignment). A handful of layouts serve every path length (``_cached``, bounded by
 LAYOUT_CACHE_SIZE). A changed message definition stops the encoder at its construction (LayoutError).
@@ -111,7 +112,7 @@ class LookaheadEncoder:
         if count <= 2:
             return data
         count_at, first, element = more
-        message = np.empty(PAYLOAD + len(data) + (count - 2) * element.itemsize, np.uint8)[PAYLOAD:]  # payload aligned
+        message = np.empty(PAYLOAD + len(data) + (count - 2) * element.itemsize, np.uint8)[PAYLOAD:]
         message[:len(data)] = np.frombuffer(data, np.uint8)
         rows = message[len(data):]
         rows.reshape(count - 2, element.itemsize)[:] = message[first:len(data)]
@@ -135,8 +136,10 @@ class LookaheadEncoder:
         values: list = []
         for s in specs:
             values += (*stamp, s.id, s.type, *s.position, *s.scale, *s.rgb)
-            values += (*s.points[0],) if len(s.points) else ()
-            values += (*s.colours[0], 1.0) if len(s.colours) else ()
+            if len(s.points):
+                values.extend(s.points[0])
+            if len(s.colours):
+                values += (*s.colours[0], 1.0)
         head, parts, at = bytearray(packer.pack(tuple(values))), [], 0
         view = memoryview(head)
         for run, items in zip(runs, _marker_runs(specs)):
