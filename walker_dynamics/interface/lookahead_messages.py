@@ -7,7 +7,8 @@ model_node publishes these bytes (``Publisher.publish`` takes serialized message
 rclpy messages and having rclpy convert and serialize them. Path lengths vary from one prediction to
 the next (the stop path ends at rest), so no layout is made per length: a path is laid out with at
 most two poses and its further poses are copies of the second's bytes (each pose after the first
-starts 8-byte aligned, so every later one is laid out alike), filled in as one numpy array; a marker's
+starts 8-byte aligned, so every later one is laid out alike), filled in as one numpy array (its payload
+8-byte aligned in memory: numpy writes aligned float64 about twice as fast); a marker's
 points and colours past its first are appended after it the same way (24 and 16 bytes each, so what
 follows keeps its alignment). A handful of layouts serve every path length (``_cached``, bounded by
 LAYOUT_CACHE_SIZE). A changed message definition stops the encoder at its construction (LayoutError).
@@ -15,6 +16,7 @@ LAYOUT_CACHE_SIZE). A changed message definition stops the encoder at its constr
 """
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from collections import OrderedDict
@@ -25,7 +27,7 @@ from visualization_msgs.msg import Marker
 
 from walker_dynamics.bags.cdr import stamp_parts, stamps_parts
 from walker_dynamics.bags.cdr_layout import PAYLOAD, Definitions, LayoutError, Packer, message_layout
-from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_QZ, POSE_X, POSE_Y, RIGHT
+from walker_dynamics.engine.layout import LEFT, POSE_MODE, POSE_QW, POSE_X, POSE_Y, RIGHT
 from walker_dynamics.engine.lookahead import FIELDS, Prediction
 from walker_dynamics.interface.message_definitions import rclpy_definitions
 from walker_dynamics.interface.messages import STAMP, require_finite
@@ -90,33 +92,36 @@ class LookaheadEncoder:
         with ``wrenches`` (left 0:6, right 6:12, frame 1) at ``stamp_s`` (s), the walker's geometry
         from ``params``; raises NonFiniteOutputError rather than carry NaN/Inf."""
         require_finite('look-ahead stamp', [stamp_s])
-        return (self.path(prediction.hold_poses, prediction.hold_times, stamp_s),
-                self.path(prediction.release_poses, prediction.release_times, stamp_s),
+        return (self.path(prediction.hold_poses, prediction.hold_times, stamp_s, 'predicted path'),
+                self.path(prediction.release_poses, prediction.release_times, stamp_s, 'stop path'),
                 self.summary(prediction.summary),
                 self.markers(marker_specs(state, wrenches, prediction, params), stamp_s))
 
-    def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float) -> bytes:
+    def path(self, poses: np.ndarray, times: np.ndarray, stamp_s: float, what: str) -> bytes:
         """nav_msgs/Path of ``poses`` (rows of lookahead.POSE_* columns), ``times`` s after ``stamp_s``,
-        each pose stamped with its future time."""
-        require_finite('predicted path', [*poses[:, POSE_X:POSE_QW + 1].ravel().tolist(), *times.tolist()])
-        count = len(poses)
-        packer, more = self._cached(('path', min(count, 2)), lambda: self._path_packer(min(count, 2)))
+        each pose stamped with its future time; NonFiniteOutputError naming ``what`` (the path) on NaN/Inf."""
+        planar = require_finite(what, poses[:, POSE_X:POSE_QW + 1])
+        require_finite(what + ' times', times)
+        count, laid = len(poses), min(len(poses), 2)
+        packer, more = self._cached(('path', laid), lambda: self._path_packer(laid))
         sec, nanosec = stamps_parts(stamp_s + times)
         values = [*stamp_parts(stamp_s)]
-        for k in range(min(count, 2)):
-            values += (int(sec[k]), int(nanosec[k]), *poses[k, POSE_X:POSE_QW + 1].tolist())
+        for stamp, pose in zip(zip(sec[:2].tolist(), nanosec[:2].tolist()), planar[:2].tolist()):
+            values += (*stamp, *pose)
         data = packer.pack(tuple(values))
         if count <= 2:
             return data
         count_at, first, element = more
-        rows = np.tile(np.frombuffer(data, np.uint8, offset=first), count - 2)
+        message = np.empty(PAYLOAD + len(data) + (count - 2) * element.itemsize, np.uint8)[PAYLOAD:]
+        message[:len(data)] = np.frombuffer(data, np.uint8)
+        rows = message[len(data):]
+        rows.reshape(count - 2, element.itemsize)[:] = message[first:len(data)]
         table = rows.view(element)
         table[STAMP[0]], table[STAMP[1]] = sec[2:], nanosec[2:]
-        for name, column in zip(POSE_ARGUMENTS[2:], (POSE_X, POSE_Y, POSE_QZ, POSE_QW)):
-            table[name] = poses[2:, column]
-        head = bytearray(data)
-        struct.pack_into('<I', head, count_at, count)
-        return bytes(head) + rows.tobytes()
+        for name, column in zip(POSE_ARGUMENTS[2:], planar[2:].T):
+            table[name] = column
+        message[count_at:count_at + 4].view('<u4')[0] = count
+        return message.tobytes()
 
     def summary(self, summary: Sequence[float]) -> bytes:
         """std_msgs/Float64MultiArray: one layout dimension per field of ``lookahead.FIELDS`` (label the
@@ -131,19 +136,19 @@ class LookaheadEncoder:
         values: list = []
         for s in specs:
             values += (*stamp, s.id, s.type, *s.position, *s.scale, *s.rgb)
-            values += (*s.points[0],) if len(s.points) else ()
-            values += (*s.colours[0], 1.0) if len(s.colours) else ()
-        data = packer.pack(tuple(values))
-        extra = [(run, items) for run, items in zip(runs, _marker_runs(specs)) if len(items) > 1]
-        if not extra:
-            return data
-        head, parts, at = bytearray(data), [], 0
-        for (count_at, end, as_bytes), items in extra:
-            struct.pack_into('<I', head, count_at, len(items))
-        for (count_at, end, as_bytes), items in extra:
-            parts += (head[at:end], as_bytes(items[1:]))
-            at = end
-        parts.append(head[at:])
+            if len(s.points):
+                values.extend(s.points[0])
+            if len(s.colours):
+                values += (*s.colours[0], 1.0)
+        head, parts, at = bytearray(packer.pack(tuple(values))), [], 0
+        view = memoryview(head)
+        for run, items in zip(runs, _marker_runs(specs)):
+            if len(items) > 1:
+                count_at, end, as_bytes = run
+                struct.pack_into('<I', head, count_at, len(items))
+                parts += (view[at:end], as_bytes(items[1:]))
+                at = end
+        parts.append(view[at:])
         return b''.join(parts)
 
     def _cached(self, key: object, make: Callable[[], object]):
@@ -219,13 +224,16 @@ def _marker_runs(specs: Sequence[MarkerSpec]) -> list:
 
 
 def _points_bytes(points) -> bytes:
-    """geometry_msgs/Point elements (x, y, z float64) of ``points``."""
-    return np.asarray(points, '<f8').tobytes()
+    """geometry_msgs/Point elements (x, y, z float64) of ``points`` (an array, or tuples of 3 floats)."""
+    if isinstance(points, np.ndarray):
+        return points.astype('<f8', copy=False).tobytes()
+    return struct.pack(f'<{3 * len(points)}d', *itertools.chain.from_iterable(points))
 
 
 def _colours_bytes(colours) -> bytes:
     """std_msgs/ColorRGBA elements (r, g, b float32, alpha 1) of RGB ``colours``."""
-    rgba = np.ones((len(colours), 4), '<f4')
+    rgba = np.empty((len(colours), 4), '<f4')
+    rgba[:, 3] = 1.0
     rgba[:, :3] = colours
     return rgba.tobytes()
 
@@ -238,32 +246,33 @@ def marker_specs(state: np.ndarray, wrenches: Sequence[float], prediction: Predi
     normal forces as vertical arrows at the wheels, the predicted path coloured by contact mode and the
     stop path with its end; FORCE_SCALE m per N. Raises NonFiniteOutputError."""
     require_finite('marker state', state[Q:NORMAL + 3])
-    require_finite('marker paths', [*prediction.hold_poses[:, POSE_X:POSE_Y + 1].ravel(),
-                                    *prediction.release_poses[:, POSE_X:POSE_Y + 1].ravel()])
-    require_finite('handle wrenches', wrenches)
-    q = state[Q:Q + 4]
-    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(q[3]), math.cos(q[3]))
-    *contacts, hinge = (_point(q, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
+    forces = np.asarray(require_finite('handle wrenches', wrenches), np.float64).tolist()
+    hold = _plane_points('predicted path markers', prediction.hold_poses)
+    release = _plane_points('stop path markers', prediction.release_poses)
+    x_w, y_w, theta_w, theta_c = state[Q:Q + 4].tolist()
+    normal = state[NORMAL:NORMAL + 3].tolist()
+    pose = (x_w, y_w, math.sin(theta_w), math.cos(theta_w))
+    outline = footprint(params.L, params.x_c, params.y_c, params.L_c, math.sin(theta_c), math.cos(theta_c))
+    *contacts, hinge = (_point(pose, *point) for point in outline)      # contacts: N1 caster, N2 left, N3 right
     bits = slip_mode_bits(state)
     force = MARKER_COLOURS['force']
     specs = [MarkerSpec('footprint', 0, Marker.LINE_LIST, (0.0, 0.0, 0.0), _line(0.02), force,
                         (contacts[1], contacts[2], contacts[1], hinge, contacts[2], hinge, hinge, contacts[0]))]
     for i, contact in enumerate(contacts):
         sliding = bits & (CASTER_SLIDING_BIT if i == 0 else REAR_SLIDING_BIT)
-        colour = MARKER_COLOURS['lifted' if state[NORMAL + i] <= 0.0 else ('caster' if i == 0 else 'rear')
+        colour = MARKER_COLOURS['lifted' if normal[i] <= 0.0 else ('caster' if i == 0 else 'rear')
                                 if sliding else 'rolling']
         specs.append(MarkerSpec('wheels', i, Marker.SPHERE, contact, _line(0.08), colour))
-        top = (contact[0], contact[1], FORCE_SCALE * max(float(state[NORMAL + i]), 0.0))
+        top = (contact[0], contact[1], FORCE_SCALE * max(normal[i], 0.0))
         specs.append(MarkerSpec('normal_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), colour,
                                 (contact, top)))
     for i, (sign, at) in enumerate(((-1.0, LEFT), (1.0, RIGHT))):
-        cell = _point(q, sign * params.x_lc, params.y_lc, params.h)
-        fx, fy, fz = (float(v) for v in wrenches[at:at + 3])
-        tip = _point(q, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
+        cell = _point(pose, sign * params.x_lc, params.y_lc, params.h)
+        fx, fy, fz = forces[at:at + 3]
+        tip = _point(pose, sign * params.x_lc + FORCE_SCALE * fx, params.y_lc + FORCE_SCALE * fy,
                      params.h + FORCE_SCALE * fz)
         specs.append(MarkerSpec('handle_forces', i, Marker.ARROW, (0.0, 0.0, 0.0), _arrow(0.02), force, (cell, tip)))
-    hold, release = _plane_points(prediction.hold_poses), _plane_points(prediction.release_poses)
-    modes = _MODE_COLOURS[prediction.hold_poses[:, POSE_MODE].astype(np.int64) & STATE_BITS]
+    modes = _MODE_COLOURS.take(prediction.hold_poses[:, POSE_MODE].astype(np.intp) & STATE_BITS, axis=0)
     stop = MARKER_COLOURS['stop']
     specs += [MarkerSpec('predicted_path', 0, Marker.LINE_STRIP, (0.0, 0.0, 0.0), _line(0.03),
                          MARKER_COLOURS['rolling'], hold, modes),
@@ -276,16 +285,17 @@ _MODE_COLOURS = np.array([MARKER_COLOURS[mode_name(bits)] for bits in range(STAT
 """RGB by the bits of a state's slip mode (``contacts.slip_mode_bits``)."""
 
 
-def _plane_points(poses: np.ndarray) -> np.ndarray:
-    """(x, y, 0) rows (m, odom) of rows of POSE_* columns."""
+def _plane_points(what: str, poses: np.ndarray) -> np.ndarray:
+    """(x, y, 0) rows (m, odom) of rows of POSE_* columns; NonFiniteOutputError naming ``what`` on NaN/Inf."""
     points = np.zeros((len(poses), 3))
     points[:, :2] = poses[:, POSE_X:POSE_Y + 1]
-    return points
+    return require_finite(what, points)
 
 
-def _point(q: Sequence[float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
-    """The frame-1 point (a, b, z) (m) of a walker at pose q in odom (``frames.odom_point``)."""
-    x, y = odom_point(q[0], q[1], math.sin(q[2]), math.cos(q[2]), a, b)
+def _point(pose: tuple[float, float, float, float], a: float, b: float, z: float = 0.0) -> tuple[float, float, float]:
+    """The frame-1 point (a, b, z) (m) in odom of a walker at ``pose`` (x_w, y_w m, sin θ_w, cos θ_w; Python
+    floats: numba calls ``frames.odom_point`` fastest with those)."""
+    x, y = odom_point(*pose, a, b)
     return float(x), float(y), float(z)
 
 
