@@ -220,7 +220,8 @@ def offline_cli_figures(params: list[Path], rounds: int = 3) -> list[float]:
 
 
 def encode_figures(repeats: int = 300) -> list[float]:
-    """ms per encoding (LookaheadEncoder.encode) of a 200-pose prediction, other predictions' lengths between."""
+    """ms per encoding (LookaheadEncoder.encode) of a prediction whose two paths have 200 poses each, other
+    predictions' lengths between."""
     import dataclasses
     from walker_dynamics.engine.lookahead import HorizonConfig, Predictor
     from walker_dynamics.interface.lookahead_messages import LookaheadEncoder
@@ -228,8 +229,9 @@ def encode_figures(repeats: int = 300) -> list[float]:
     params = WalkerParams.from_yaml(CONFIG)
     model, push = WalkerModel(params), np.array(WALK)
     state = model.initial_state(speed=1.0).packed
-    full = Predictor(HorizonConfig(horizon=10.0, path_dt=0.05, step=0.01, trend=0.0, period=0.5)).predict(
+    rolling = Predictor(HorizonConfig(horizon=10.0, path_dt=0.05, step=0.01, trend=0.0, period=0.5)).predict(
         model.constants, state, push, push)
+    full = dataclasses.replace(rolling, release_poses=rolling.hold_poses, release_times=rolling.hold_times)
     encoder, wrenches, rng, times = LookaheadEncoder('odom'), np.concatenate([push, push]), np.random.default_rng(1), []
     for k in range(2 * repeats):
         n, m = (200, 200) if k % 2 else (int(v) for v in rng.integers(1, 200, 2))
