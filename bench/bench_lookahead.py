@@ -9,9 +9,9 @@
    substeps with the look-ahead at 20 Hz (horizon_period 0.05) and with it off (0), in the same run:
    without input (at rest) and with both handles pushing forward at 100 Hz (rolling: full roll-outs).
    Target ≤ 10 % of a core in total.
-3. Per stream, every prediction of an ``offline --horizon`` run (``lookahead_of``), by thread CPU time
-   around ``Predictor.predict``: min, median, p99, max (targets max ≤ 5× and p99 ≤ 3× the median) on
-   the sample bag (shipped and wet-floor parameters), the demo scenario's stream (walker.yaml +
+3. Per stream, every prediction of an ``offline --horizon`` run (``lookahead_of`` on one thread), by
+   thread CPU time around ``Predictor.predict``: min, median, p99, max (targets max ≤ 5× and p99 ≤ 3×
+   the median) on the sample bag (shipped and wet-floor parameters), the demo scenario's stream (walker.yaml +
    wet_floor.yaml, as the demo records it) and a generated stream of leans and shoves that lift and
    slide; then ``offline --horizon`` against the plain run on the sample bag (the summary's ``run in``
    of the command, and warm in-process CPU; no plots; target ≤ 3×) and the encoding of a 200-pose
@@ -181,10 +181,10 @@ def stream_figures(name: str) -> dict:
         times.append(1e3 * (time.thread_time() - started))
         return prediction
     ticks = Ticks.of(run_loop(model, settings.runner, *samples), 0.0)
-    lookahead_of(ticks, model, settings.horizon)             # compiled / loaded
+    lookahead_of(ticks, model, settings.horizon, workers=1)   # compiled / loaded
     times.clear()
     lookahead.Predictor.predict = timed
-    lookahead_of(ticks, model, settings.horizon)
+    lookahead_of(ticks, model, settings.horizon, workers=1)   # each prediction on this thread
     lookahead.Predictor.predict = original
     figures = {'predict_ms': times}
     if name.startswith('sample'):

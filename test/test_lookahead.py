@@ -415,6 +415,64 @@ def test_the_background_predictor_gives_the_predictors_predictions_in_order():
         background.close()
 
 
+def same_bits(a, b) -> bool:
+    """Whether two arrays are equal bit for bit (dtype, shape and bytes: −0.0 and NaN too)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_offline_predictions_on_worker_threads_are_the_one_threads_bit_for_bit(sample_settings, monkeypatch):
+    """``offline --horizon`` runs its kernels on a few threads (``predict_all``): on the sample with the
+    wet floor (slides, a lift, growing pushes) every prediction, in order, its trend rate and the slip
+    bits are bit for bit those made one after another on one thread."""
+    import dataclasses
+
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.engine.lookahead import Prediction
+    from walker_dynamics.engine.loop import run_loop
+    from walker_dynamics.tools.offline.lookahead_replay import lookahead_of
+    from walker_dynamics.tools.offline.ticks import Ticks
+    from walker_dynamics.tools.offline.wrench_input import wrench_samples
+    with BagReader(SAMPLE, gap_s=sample_settings.runner.input_timeout) as reader:
+        samples = wrench_samples(reader)
+    model = WalkerModel(sample_settings.params)
+    ticks = Ticks.of(run_loop(model, sample_settings.runner, *samples), 0.0)
+    rates, rate_of = [], Predictor._rate
+
+    def recorded(self, stamp, wrenches):
+        rates.append(rate_of(self, stamp, wrenches))
+        return rates[-1]
+    monkeypatch.setattr(Predictor, '_rate', recorded)
+    one = lookahead_of(ticks, model, sample_settings.horizon, workers=1)
+    one_rates, rates[:] = rates[:], []
+    pooled = lookahead_of(ticks, model, sample_settings.horizon, workers=3)
+    assert len(one.predictions) > 300 and sum(rate.any() for rate in one_rates) > 50    # the trend ran
+    assert len(rates) == len(one_rates) and all(map(same_bits, rates, one_rates))
+    assert len(pooled.predictions) == len(one.predictions)
+    for a, b in zip(one.predictions, pooled.predictions):
+        assert all(same_bits(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(Prediction))
+    assert same_bits(one.rows, pooled.rows) and same_bits(one.latest, pooled.latest)
+    assert same_bits(one.ticks.values, pooled.ticks.values)
+    columns = pooled.columns()
+    assert all(same_bits(values, columns[name]) for name, values in one.columns().items())
+
+
+def test_a_failing_kernel_on_a_worker_thread_raises_as_on_one_thread_and_leaves_no_thread():
+    """``predict_all``: an input the kernel cannot take (no state) raises in the caller the error one
+    thread gives, and no worker thread outlives the call."""
+    import threading
+
+    from walker_dynamics.engine.lookahead import predict_all
+    state = rolling_state(0.5).packed
+    inputs = [(MODEL.constants, None if k == 5 else state, PUSH, PUSH, k * HORIZON.period) for k in range(12)]
+    with pytest.raises(Exception) as inline:
+        predict_all(Predictor(HORIZON), inputs, workers=1)
+    threads = set(threading.enumerate())
+    with pytest.raises(type(inline.value)):
+        predict_all(Predictor(HORIZON), inputs, workers=3)
+    assert set(threading.enumerate()) == threads
+
+
 @pytest.mark.parametrize('name, value', [('horizon_trend_s', -0.1), ('horizon_trend_s', 3.0),
                                          ('horizon_trend_window', 0.0), ('horizon_period', -1.0)])
 def test_model_node_refuses_a_bad_horizon_parameter_naming_it(name, value):

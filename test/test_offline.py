@@ -323,14 +323,33 @@ sys.exit(offline.main())
 """
 """``offline`` (its arguments follow) stopping for a minute once the output bag is written: a Ctrl-C then
 lands in the middle of the run whatever the machine's speed."""
+HELD_PREDICTING = """
+import sys, time
+from walker_dynamics.engine import lookahead
+from walker_dynamics.tools.offline import offline
+arguments, taken = lookahead.Predictor.kernel_args, []
+def held(self, *args, **kwargs):   # the 20th prediction's rate, kernels in flight on the worker threads
+    taken.append(args)
+    if len(taken) == 20:
+        print('held', file=sys.stderr, flush=True)
+        time.sleep(60)
+    return arguments(self, *args, **kwargs)
+lookahead.Predictor.kernel_args = held
+lookahead.prediction_workers = lambda: 3
+sys.exit(offline.main())
+"""
+"""``offline --horizon`` (its arguments follow) stopping for a minute amid its predictions, made on three
+worker threads whatever the machine's CPUs."""
 
 
+@pytest.mark.parametrize('held, script, options', [('bag written', HELD_OFFLINE, []),
+                                                   ('predicting', HELD_PREDICTING, ['--horizon'])])
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
-def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, signum):
+def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, signum, held, script, options):
     """Fault (SIGTERM): the default action killed the run at once (exit 143) and left its staging folder."""
     out = tmp_path / 'out'
-    process = start([sys.executable, '-c', HELD_OFFLINE, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
-                     *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start([sys.executable, '-c', script, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
+                     *options, *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines = iter(process.stderr.readline, '')               # a cold kernel cache announces its compile first
         assert 'held\n' in lines

@@ -18,16 +18,20 @@ component on its way to zero stops there (a push that eases off is a release, no
 a lean that is still growing slides or lifts the walker before the held wrench would: the times to
 slide and to lift are the earliest of the hold and the trend roll-outs. The paths are not changed.
 
-``Predictor`` holds the buffers and the trend's history; ``BackgroundPredictor`` runs its kernel on a
-worker thread (model_node), ``offline --horizon`` calls it inline: the same predictions.
+``Predictor`` holds the trend's history and one set of ``Buffers``; ``BackgroundPredictor`` runs its
+kernel on a worker thread (model_node), ``predict_all`` the kernels of a sequence of predictions on a few
+(``offline --horizon``): the same predictions as ``Predictor.predict`` one after another.
 """
 from __future__ import annotations
 
 import math
+import os
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
+from typing import Iterable
 
 import numpy as np
 
@@ -62,6 +66,8 @@ out from then on stays under REST_CREEP per step, 0.4 µm over the shipped horiz
 MAX_PATH_POSES = 200
 """Poses of one predicted path at most (horizon_s / horizon_dt): the tick thread packs each prediction
 into messages, and a long path costs there what the worker thread saved."""
+MAX_WORKERS = 4
+"""Threads ``predict_all`` runs kernels on at most: each keeps a core busy."""
 
 
 class InvalidHorizonParameterError(ParameterError):
@@ -153,19 +159,27 @@ class Prediction:
         return warning_bits(self.summary)
 
 
+class Buffers:
+    """The arrays of one ``predict`` kernel call: the wrenches it holds (N, N·m) and the paths and summary
+    it writes (rows: max(steps, trend_steps) // every + 2); one set per call in flight."""
+
+    def __init__(self, config: HorizonConfig):
+        rows = max(config.steps, config.trend_steps) // config.every + 2
+        self.wrenches = np.zeros(WRENCHES_SIZE)
+        self.hold = np.zeros((rows, STATE_SIZE))
+        self.hold_times = np.zeros(rows)
+        self.release = np.zeros((rows, STATE_SIZE))
+        self.release_times = np.zeros(rows)
+        self.summary = np.zeros(SUMMARY_SIZE)
+
+
 class Predictor:
-    """Buffers and settings of the look-ahead kernel for one model (``constants``: WalkerModel.constants),
+    """Settings and ``buffers`` of the look-ahead kernel for one model (``constants``: WalkerModel.constants),
     and the recent wrenches of its predictions that the trend roll-out extrapolates."""
 
     def __init__(self, config: HorizonConfig):
         self.config = config
-        rows = max(config.steps, config.trend_steps) // config.every + 2
-        self._hold = np.zeros((rows, STATE_SIZE))
-        self._release = np.zeros((rows, STATE_SIZE))
-        self._hold_times = np.zeros(rows)
-        self._release_times = np.zeros(rows)
-        self._summary = np.zeros(SUMMARY_SIZE)
-        self._wrenches = np.zeros(WRENCHES_SIZE)
+        self.buffers = Buffers(config)
         self._history: list[tuple[float, np.ndarray]] = []
 
     def forget(self) -> None:
@@ -179,25 +193,29 @@ class Predictor:
         since ``stamp − trend_window``. The arrays returned are copies."""
         return self.prediction(predict(*self.kernel_args(constants, state, left, right, stamp)))
 
-    def kernel_args(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float | None = None
-                    ) -> tuple:
-        """The arguments of the ``predict`` kernel for these inputs (it writes into this predictor's buffers)."""
-        self._wrenches[:RIGHT] = left
-        self._wrenches[RIGHT:] = right
-        rate = self._rate(stamp)
-        return (constants, state, self._wrenches, rate, self.config.trend_steps if rate.any() else 0,
-                self.config.step, self.config.steps, self.config.every, self._hold, self._hold_times,
-                self._release, self._release_times, self._summary)
+    def kernel_args(self, constants: np.ndarray, state: np.ndarray, left, right, stamp: float | None = None,
+                    buffers: Buffers | None = None) -> tuple:
+        """The arguments of the ``predict`` kernel for these inputs, in ``buffers`` (default: this predictor's);
+        the trend's history takes this prediction in: call it in the predictions' order."""
+        buffers = self.buffers if buffers is None else buffers
+        buffers.wrenches[:RIGHT] = left
+        buffers.wrenches[RIGHT:] = right
+        rate = self._rate(stamp, buffers.wrenches)
+        return (constants, state, buffers.wrenches, rate, self.config.trend_steps if rate.any() else 0,
+                self.config.step, self.config.steps, self.config.every, buffers.hold, buffers.hold_times,
+                buffers.release, buffers.release_times, buffers.summary)
 
-    def prediction(self, rows: tuple[int, int]) -> Prediction:
-        """The Prediction in the buffers, ``rows`` = what the ``predict`` kernel returned (copies)."""
+    def prediction(self, rows: tuple[int, int, int], buffers: Buffers | None = None) -> Prediction:
+        """The Prediction in ``buffers`` (default: this predictor's), ``rows`` = what the ``predict`` kernel
+        returned (copies)."""
+        b = self.buffers if buffers is None else buffers
         n_hold, n_release, substeps = rows
-        hold, release = self._hold[:n_hold].copy(), self._release[:n_release].copy()
-        return Prediction(hold, self._hold_times[:n_hold].copy(), poses_of(hold),
-                          release, self._release_times[:n_release].copy(), poses_of(release), self._summary.copy(),
+        hold, release = b.hold[:n_hold].copy(), b.release[:n_release].copy()
+        return Prediction(hold, b.hold_times[:n_hold].copy(), poses_of(hold),
+                          release, b.release_times[:n_release].copy(), poses_of(release), b.summary.copy(),
                           int(substeps))
 
-    def _rate(self, stamp: float | None) -> np.ndarray:
+    def _rate(self, stamp: float | None, wrenches: np.ndarray) -> np.ndarray:
         """N/s (12): the least-squares slope of the wrenches over the predictions of the last
         ``trend_window`` s and this one; zeros without a stamp, the trend off or a single point."""
         if stamp is None or self.config.trend_steps == 0:
@@ -205,7 +223,7 @@ class Predictor:
         history = self._history
         if history and history[-1][0] >= stamp:        # the clock went back or stood still
             history.clear()
-        history.append((stamp, self._wrenches.copy()))
+        history.append((stamp, wrenches.copy()))
         while history[0][0] < stamp - self.config.trend_window - 1e-9:
             history.pop(0)
         if len(history) < 2:
@@ -273,6 +291,42 @@ class BackgroundPredictor:
         pending, self._pending = self._pending, None
         if pending is not None:
             pending.result()
+
+
+def prediction_workers() -> int:
+    """The threads ``predict_all`` runs kernels on by default: the CPUs this process may run on, at most
+    MAX_WORKERS."""
+    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+
+
+def predict_all(predictor: Predictor, inputs: Iterable[tuple], workers: int | None = None) -> list[Prediction]:
+    """``predictor.predict(*item)`` for each item of ``inputs`` in order, the kernels on ``workers`` threads
+    (default ``prediction_workers()``; 1: on this one), at most 2·workers in flight: the same Predictions.
+    Each item is read and its rate taken here just before its kernel starts, so a ``predictor.forget()``
+    the iterator makes between two items comes between them; a kernel's error is raised here."""
+    workers = prediction_workers() if workers is None else workers
+    if workers <= 1:
+        return [predictor.predict(*item) for item in inputs]
+    made, pending = [], deque()
+    free = [Buffers(predictor.config) for _ in range(2 * workers)]
+
+    def collect() -> None:
+        future, buffers = pending.popleft()
+        made.append(predictor.prediction(future.result(), buffers))
+        free.append(buffers)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix='lookahead') as pool:
+        try:
+            for item in inputs:
+                if not free:
+                    collect()
+                buffers = free.pop()
+                pending.append((pool.submit(predict, *predictor.kernel_args(*item, buffers=buffers)), buffers))
+            while pending:
+                collect()
+        finally:                # an error or Ctrl-C: the kernels not started never start, the pool waits for the rest
+            for future, _ in pending:
+                future.cancel()
+    return made
 
 
 def _timed(args: tuple) -> tuple[tuple, float]:

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from walker_dynamics.engine.layout import INFO_STAMP, INFO_TIME_RESET, LEFT, POSE_X, POSE_Y, RIGHT
-from walker_dynamics.engine.lookahead import FIELDS, HorizonConfig, Prediction, Predictor, next_prediction
+from walker_dynamics.engine.lookahead import (
+    FIELDS, HorizonConfig, Prediction, Predictor, next_prediction, predict_all)
 from walker_dynamics.engine.observer import adapted_constants, estimates_of_row
 from walker_dynamics.model import WalkerModel
 from walker_dynamics.model.frames import TICK_VALUES
@@ -45,38 +46,51 @@ class Lookahead:
         return columns
 
 
-def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig, adapt: tuple[str, ...] = ()) -> Lookahead:
+def lookahead_of(ticks: Ticks, model: WalkerModel, horizon: HorizonConfig, adapt: tuple[str, ...] = (),
+                 workers: int | None = None) -> Lookahead:
     """model_node's look-ahead over a run: at the first published tick at or past each multiple of
     ``horizon.period`` (HorizonConfig's default when the parameters turn it off) of the model time,
     from that tick's state (the observer's corrected state with one) with the wrenches it integrated and
     the parameters ``adapt`` as estimated then; its warning bits go into the slip_mode of the ticks
-    after it (the node predicts after publishing). A clock jumping back forgets it."""
+    after it (the node predicts after publishing). A clock jumping back forgets it. The kernels run on
+    ``workers`` threads (``lookahead.predict_all``)."""
     if not horizon.enabled:
         horizon = dataclasses.replace(horizon, period=HorizonConfig.period)
     loop, predictor = ticks.loop, Predictor(horizon)
     published = np.full(len(loop), -1, np.int64)
     published[ticks.published] = np.arange(len(ticks.published))
-    values = ticks.values.copy()
-    mode = TICK_VALUES.index('slip_mode')
-    rows, predictions, latest = [], [], np.zeros(len(ticks.published), np.int64)
-    bits, due = 0, -math.inf
+    made, forgotten = [], set()         # the loop's ticks that predict; the predictions after a time reset
+    rows, latest = [], np.zeros(len(ticks.published), np.int64)
+    carried = np.full(len(ticks.published), -1, np.int64)    # per published row: the prediction whose bits it has
+    before, due = -1, -math.inf
     for k in range(len(loop)):
         if loop.info[k, INFO_TIME_RESET]:
-            bits, due = 0, -math.inf
-            predictor.forget()
+            before, due = -1, -math.inf
+            forgotten.add(len(made))
         row = published[k]
         if row < 0:
             continue
-        values[row, mode] = int(values[row, mode]) | bits
+        carried[row] = before
         stamp = loop.info[k, INFO_STAMP]
         if stamp >= due:
             due = next_prediction(stamp, horizon.period)
+            before = len(made)
+            made.append(k)
+            rows.append(row)
+        latest[row] = len(made) - 1
+
+    def inputs():
+        """predict's arguments of each prediction in turn, the trend forgotten after a time reset."""
+        for i, k in enumerate(made):
+            if i in forgotten:
+                predictor.forget()
             used = loop.used[k]
             constants = (model.constants if not adapt
                          else adapted_constants(model.constants, estimates_of_row(loop.observed[k], adapt)))
-            prediction = predictor.predict(constants, loop.states[k], used[LEFT:RIGHT], used[RIGHT:], stamp)
-            bits = prediction.warning_bits
-            rows.append(row)
-            predictions.append(prediction)
-        latest[row] = len(predictions) - 1
+            yield constants, loop.states[k], used[LEFT:RIGHT], used[RIGHT:], loop.info[k, INFO_STAMP]
+    predictions = predict_all(predictor, inputs(), workers)
+    bits = np.array([p.warning_bits for p in predictions] + [0], np.int64)     # [-1]: no prediction before
+    values = ticks.values.copy()
+    mode = TICK_VALUES.index('slip_mode')
+    values[:, mode] = values[:, mode].astype(np.int64) | bits[carried]
     return Lookahead(dataclasses.replace(ticks, values=values), np.array(rows, np.int64), predictions, latest)
