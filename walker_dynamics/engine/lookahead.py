@@ -208,11 +208,11 @@ class Predictor:
     def prediction(self, rows: tuple[int, int, int], buffers: Buffers | None = None) -> Prediction:
         """The Prediction in ``buffers`` (default: this predictor's), ``rows`` = what the ``predict`` kernel
         returned (copies)."""
-        b = self.buffers if buffers is None else buffers
+        buffers = self.buffers if buffers is None else buffers
         n_hold, n_release, substeps = rows
-        hold, release = b.hold[:n_hold].copy(), b.release[:n_release].copy()
-        return Prediction(hold, b.hold_times[:n_hold].copy(), poses_of(hold),
-                          release, b.release_times[:n_release].copy(), poses_of(release), b.summary.copy(),
+        hold, release = buffers.hold[:n_hold].copy(), buffers.release[:n_release].copy()
+        return Prediction(hold, buffers.hold_times[:n_hold].copy(), poses_of(hold), release,
+                          buffers.release_times[:n_release].copy(), poses_of(release), buffers.summary.copy(),
                           int(substeps))
 
     def _rate(self, stamp: float | None, wrenches: np.ndarray) -> np.ndarray:
@@ -296,7 +296,8 @@ class BackgroundPredictor:
 def prediction_workers() -> int:
     """The threads ``predict_all`` runs kernels on by default: the CPUs this process may run on, at most
     MAX_WORKERS."""
-    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, cpus))
 
 
 def predict_all(predictor: Predictor, inputs: Iterable[tuple], workers: int | None = None) -> list[Prediction]:
