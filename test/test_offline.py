@@ -340,14 +340,15 @@ sys.exit(offline.main())
 """
 """``offline --horizon`` (its arguments follow) stopping for a minute amid its predictions, made on three
 worker threads whatever the machine's CPUs."""
+HELD = {'bag written': (HELD_OFFLINE, []), 'predicting': (HELD_PREDICTING, ['--horizon'])}
+"""Where a run is held for the signal: (script, its options)."""
 
 
-@pytest.mark.parametrize('held, script, options', [('bag written', HELD_OFFLINE, []),
-                                                   ('predicting', HELD_PREDICTING, ['--horizon'])])
+@pytest.mark.parametrize('held', sorted(HELD))
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
-def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, signum, held, script, options):
+def test_ctrl_c_or_sigterm_exits_130_and_leaves_no_partial_output(tmp_path, signum, held):
     """Fault (SIGTERM): the default action killed the run at once (exit 143) and left its staging folder."""
-    out = tmp_path / 'out'
+    out, (script, options) = tmp_path / 'out', HELD[held]
     process = start([sys.executable, '-c', script, str(SAMPLE), '--out', str(out), '--no-plots', '--quiet',
                      *options, *PARAM_ARGS], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
