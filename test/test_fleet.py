@@ -207,3 +207,20 @@ def test_a_process_running_bag_after_bag_reuses_its_memory_instead_of_faulting_i
                           capture_output=True, text=True, check=True, cwd=REPO)
     faults = [int(line) for line in done.stdout.split()]
     assert faults[0] > 200 and max(faults[2:]) < faults[0] / 20, faults
+
+
+def test_a_batch_runs_each_bags_look_ahead_on_one_thread(tmp_path, monkeypatch):
+    """A batch keeps one bag a core busy (``--jobs``): the look-ahead of each bag takes no threads of its own
+    (a bag's run alone takes one per CPU, ``lookahead.prediction_workers``), so ``--jobs 2 --horizon`` does not
+    run four kernels on two cores."""
+    from walker_dynamics.tools.offline import batch, lookahead_replay
+    threads, predict_all = [], lookahead_replay.predict_all
+    monkeypatch.setattr(lookahead_replay, 'predict_all',
+                        lambda predictor, inputs, workers=None: threads.append(workers) or predict_all(
+                            predictor, inputs, workers))
+    options = batch.BatchOptions(offline_run.load_settings(PARAMS), str(tmp_path), plots=False, horizon=True)
+    row = batch.run_bag(options, batch.BagJob(str(SAMPLE), 'walk'))
+    assert not row.failed and threads == [1]
+    threads.clear()
+    offline_run.run(SAMPLE, options.settings, horizon=True)
+    assert threads == [None]

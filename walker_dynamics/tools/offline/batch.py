@@ -183,7 +183,8 @@ def run_bag(options: BatchOptions, job: BagJob) -> Row:
                 return failed_row(job.name, 'no handle wrenches (' + ', '.join(WRENCH_TOPICS.values()) + ')')
             result = offline_run.process(reader, Path(options.out) / job.name, (), settings=options.settings,
                                          storage=options.storage, plots=options.plots, show_progress=False,
-                                         overwrite=options.overwrite, horizon=options.horizon, csv=options.csv)
+                                         overwrite=options.overwrite, horizon=options.horizon, csv=options.csv,
+                                         horizon_threads=1)     # the batch runs a bag per core already
     except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
         return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
     return row_of(job.name, result, start_ns)

@@ -82,7 +82,8 @@ def params_file_args(files: Sequence[str | Path]) -> list[str]:
 
 
 def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter] = None,
-        progress: Optional[Callable[[float, float], None]] = None, horizon: bool = False) -> OfflineResult:
+        progress: Optional[Callable[[float, float], None]] = None, horizon: bool = False,
+        horizon_threads: Optional[int] = None) -> OfflineResult:
     """Run the model over the wrench topics of ``bag``; write model_node's topics to ``output_bag``.
 
     ``bag`` is a path, or a BagReader opened by the caller (who closes it). ``progress(position_s,
@@ -92,7 +93,8 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     The bag is read and decoded in bulk (``wrench_samples``), the model and the runner's rules run
     over all samples in one compiled call (``engine.loop.run_loop``), and the outputs are encoded
     and written in bulk. ``horizon``: also the look-ahead of model_node (``settings.horizon``) at every
-    horizon period of the bag clock, as model_node makes it (``lookahead_of``).
+    horizon period of the bag clock, as model_node makes it (``lookahead_of``), its kernels on
+    ``horizon_threads`` threads (None: one per CPU, ``lookahead.prediction_workers``).
     """
     started = time.perf_counter()
     opened = (contextlib.nullcontext(bag) if isinstance(bag, BagReader)
@@ -112,7 +114,7 @@ def run(bag: str | Path | BagReader, settings, *, output_bag: Optional[BagWriter
     model = WalkerModel(settings.params)
     loop = run_loop(model, settings.runner, *samples, observer, odometry)
     ticks = Ticks.of(loop, time.perf_counter() - started)
-    looks = lookahead_of(ticks, model, settings.horizon, observer.adapt) if horizon else None
+    looks = lookahead_of(ticks, model, settings.horizon, observer.adapt, horizon_threads) if horizon else None
     if looks is not None:
         ticks = looks.ticks
     if output_bag is not None:
@@ -183,7 +185,8 @@ def csv_columns(table: dict[str, np.ndarray], horizon: bool) -> tuple[str, ...]:
 
 def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequence[str | Path], *,
             storage: str = 'mcap', plots: bool = True, show_progress: bool = True,
-            overwrite: bool = False, horizon: bool = False, settings=None, csv: bool = False) -> OfflineResult:
+            overwrite: bool = False, horizon: bool = False, settings=None, csv: bool = False,
+            horizon_threads: Optional[int] = None) -> OfflineResult:
     """The whole ``offline`` command: run, then write bag, CSV, plots and summary into ``out_dir``.
 
     Nothing is written before the parameters are valid and the bag is open. The outputs are made in
@@ -191,7 +194,8 @@ def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequ
     parents if needed) only once all are complete, so an error or Ctrl-C leaves no partial output
     and earlier outputs as they were. OUTPUTS already in ``out_dir`` raise OutputExistsError unless
     ``overwrite``, which replaces them all; other files in ``out_dir`` are left alone. ``horizon``: the
-    look-ahead too (``run``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its warnings in the plots.
+    look-ahead too (``run``, on ``horizon_threads``): its topics in the bag, LOOKAHEAD_COLUMNS in the CSV, its
+    warnings in the plots.
     ``settings``: model_node's settings already read (``load_settings``; then ``params_files`` is unused).
     ``csv``: also model_output.csv (every tick's outputs and the wrenches used; exact, so it costs more than
     the rest of the run). ``bag``: a path, or a BagReader opened by the caller (who closes it).
@@ -216,7 +220,8 @@ def process(bag: str | Path | BagReader, out_dir: str | Path, params_files: Sequ
             check_odometry_topic(reader, settings.odom_topic)
         with staging_dir(out) as staging:
             with BagWriter(staging / 'model_output', storage=storage) as writer:
-                result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon)
+                result = run(reader, settings, output_bag=writer, progress=progress, horizon=horizon,
+                             horizon_threads=horizon_threads)
             bar.total = max(result.bag_duration, 1e-9)
             bar.finish(result.bag_duration)
             if csv:
