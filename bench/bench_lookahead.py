@@ -24,6 +24,7 @@ Run: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=<yours> python bench/
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import subprocess
@@ -181,10 +182,11 @@ def stream_figures(name: str) -> dict:
         times.append(1e3 * (time.thread_time() - started))
         return prediction
     ticks = Ticks.of(run_loop(model, settings.runner, *samples), 0.0)
-    lookahead_of(ticks, model, settings.horizon, workers=1)   # compiled / loaded
+    one_thread = {'workers': 1} if 'workers' in inspect.signature(lookahead_of).parameters else {}   # a baseline's
+    lookahead_of(ticks, model, settings.horizon, **one_thread)   # compiled / loaded
     times.clear()
     lookahead.Predictor.predict = timed
-    lookahead_of(ticks, model, settings.horizon, workers=1)   # each prediction on this thread
+    lookahead_of(ticks, model, settings.horizon, **one_thread)   # each prediction on this thread
     lookahead.Predictor.predict = original
     figures = {'predict_ms': times}
     if name.startswith('sample'):
