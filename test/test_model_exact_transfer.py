@@ -266,12 +266,8 @@ def test_a_walker_on_two_wheels_is_solved_in_one_solve(monkeypatch):
 def fixed_point(p, q, qd, left, right, mode, tolerance=1e-10, rounds=500):
     """The iteration the exact solve replaced (normal forces ↔ accelerations), or None where it does not
     converge: (q̈, forces, N)."""
-    c = terms.Constants.of(p)
-    q, qd = tuple(q), tuple(qd)
-    t, load = terms.equations(c, q, qd), terms.loads(c, q, tuple(left), tuple(right))
-    kinematics = terms.com_kinematics(c, q, qd)
-    sticking = (Mode.REAR_SLIDING not in mode, Mode.CASTER_SLIDING not in mode, False, False, False)
-    directions = tuple(-linalg.sign(np.dot(row, qd)) for row in t.rows)
+    c, t, _, _, load, qd, sticking, directions = inputs(p, q, qd, left, right, mode)
+    kinematics = terms.com_kinematics(c, tuple(q), qd)
     normal = load.normal
     for _ in range(rounds):
         limit = contacts.limits(c.mu, c.mu_n, normal)
