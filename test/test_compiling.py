@@ -108,3 +108,24 @@ def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_read
     assert runs == ['offline']                              # marked ready: nothing to do
     assert compile_kernels.main(['offline']) == 0
     assert runs == ['offline', 'offline']
+
+
+def test_a_partial_compile_leaves_the_full_compiles_estimate(tmp_path, monkeypatch):
+    """Fault: a run that compiled two signatures into a full cache recorded them (0.2 s, 2), and the next full
+    compile of model_node (~40 s, ~200 signatures) announced "about 0 s" and counted "37/~2 signatures". The
+    first compile with new kernel sources, or a fuller one, is the estimate; a partial one is not."""
+    import numba
+    from walker_dynamics import compiling
+    monkeypatch.setattr(compiling, 'RECORD', tmp_path / 'compile-times.json')
+
+    def compile_some(count: int) -> None:
+        with compiling.announced('model_node', lambda line: None):
+            for k in range(count):
+                numba.njit(lambda x, k=k: x + k)(1.0)       # a new function: numba compiles it
+    compile_some(3)
+    assert compiling.expected('model_node')[1] == 3
+    compile_some(1)
+    assert compiling.expected('model_node')[1] == 3         # a signature added to the same kernels' cache
+    monkeypatch.setattr(jit, 'CACHE_DIR', tmp_path / 'kernels-of-other-sources')
+    compile_some(1)
+    assert compiling.expected('model_node')[1] == 1         # new kernel sources: a new, empty cache

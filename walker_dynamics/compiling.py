@@ -5,7 +5,9 @@
 makes ``say`` print one line naming ``what``, how long the last full compile of ``what`` took on this
 machine (or ``EXPECTED_S`` before any) and ``jit.CACHE_DIR``, then a progress line every
 ``PROGRESS_EVERY`` s and a closing one. The duration and the number of compiled signatures are kept
-in ``RECORD`` (beside the caches) for the next estimate.
+in ``RECORD`` (beside the caches) for the next estimate: the first compile with new kernel sources (a
+new, empty cache), or one that compiled more; a later partial compile (a signature or two added to a
+full cache) does not make the next full one announce a fraction of its time.
 """
 from __future__ import annotations
 
@@ -30,7 +32,8 @@ on a 2-core x86 machine with numba 0.58.1 and 0.68.1, bench/bench_startup.py).""
 PROGRESS_EVERY = 3.0
 """s between two progress lines while compiling."""
 RECORD = jit.CACHE_DIR.parent / 'compile-times.json'
-"""{what: [s, signatures]} of the last complete compile of each ``what``, for the next estimate."""
+"""{what: [s, signatures, cache]} of the last complete compile of each ``what`` (``cache``: the name of
+``jit.CACHE_DIR``, one per kernel sources), for the next estimate."""
 BUILD_COMMAND = 'compile_kernels'
 """The build step that compiles everything in advance (the README's set-up and colcon build run it)."""
 
@@ -44,7 +47,7 @@ def _records() -> dict:
 
 def expected(what: str) -> tuple[float, int]:
     """(s, signatures) the compile of ``what`` took last time here; (EXPECTED_S, 0) before any."""
-    seconds, count = _records().get(what, (EXPECTED_S.get(what, 30.0), 0))
+    seconds, count = _records().get(what, (EXPECTED_S.get(what, 30.0), 0))[:2]
     return float(seconds), int(count)
 
 
@@ -93,7 +96,11 @@ def announced(what: str, say: Callable[[str], None]) -> Iterator[None]:
     if announcer.started is not None:
         seconds = time.monotonic() - announcer.started
         say(f'compiled the kernels of {what}: {announcer.compiled} signatures in {seconds:.1f} s')
-        records = {**_records(), what: [round(seconds, 1), announcer.compiled]}
-        with contextlib.suppress(OSError):
-            RECORD.parent.mkdir(parents=True, exist_ok=True)
-            RECORD.write_text(json.dumps(records, indent=1) + '\n', encoding='utf-8')
+        records = _records()
+        last = records.get(what, ())
+        partial = len(last) == 3 and last[2] == jit.CACHE_DIR.name and announcer.compiled < last[1]
+        if not partial:            # a signature or two added to a full cache: the full compile stays the estimate
+            records[what] = [round(seconds, 1), announcer.compiled, jit.CACHE_DIR.name]
+            with contextlib.suppress(OSError):
+                RECORD.parent.mkdir(parents=True, exist_ok=True)
+                RECORD.write_text(json.dumps(records, indent=1) + '\n', encoding='utf-8')
