@@ -209,18 +209,29 @@ def test_a_process_running_bag_after_bag_reuses_its_memory_instead_of_faulting_i
     assert faults[0] > 200 and max(faults[2:]) < faults[0] / 20, faults
 
 
-def test_a_batch_runs_each_bags_look_ahead_on_one_thread(tmp_path, monkeypatch):
-    """A batch keeps one bag a core busy (``--jobs``): the look-ahead of each bag takes no threads of its own
-    (a bag's run alone takes one per CPU, ``lookahead.prediction_workers``), so ``--jobs 2 --horizon`` does not
-    run four kernels on two cores."""
-    from walker_dynamics.tools.offline import batch, lookahead_replay
+def test_a_parallel_batch_runs_each_bags_look_ahead_on_one_thread(tmp_path, monkeypatch):
+    """A batch on several workers keeps one bag a core busy: each bag's look-ahead takes no threads of its own, so
+    ``--jobs 2 --horizon`` does not run four kernels on two cores. A batch of one worker (this process) and a
+    single bag's run take one thread per CPU (``lookahead.prediction_workers``)."""
+    from walker_dynamics.tools.offline import backends, lookahead_replay
     threads, predict_all = [], lookahead_replay.predict_all
     monkeypatch.setattr(lookahead_replay, 'predict_all',
                         lambda predictor, inputs, workers=None: threads.append(workers) or predict_all(
                             predictor, inputs, workers))
-    options = batch.BatchOptions(offline_run.load_settings(PARAMS), str(tmp_path), plots=False, horizon=True)
-    row = batch.run_bag(options, batch.BagJob(str(SAMPLE), 'walk'))
-    assert not row.failed and threads == [1]
+
+    class Here(backends.SerialBackend):
+        """Workers that run their bags in this process, where predict_all is watched."""
+
+        def __init__(self, jobs: int):
+            self.workers = jobs
+    monkeypatch.setattr(backends, 'LocalBackend', Here)
+    shutil.copytree(SAMPLE, tmp_path / 'bags' / 'walk')
+    shutil.copytree(SAMPLE, tmp_path / 'bags' / 'again')
+    assert batch([tmp_path / 'bags'], tmp_path / 'parallel', '--jobs', '2', '--horizon') == 0
+    assert threads == [1, 1]
     threads.clear()
-    offline_run.run(SAMPLE, options.settings, horizon=True)
+    assert batch([tmp_path / 'bags'], tmp_path / 'serial', '--jobs', '1', '--horizon') == 0
+    assert threads == [None, None]
+    threads.clear()
+    offline_run.run(SAMPLE, offline_run.load_settings(PARAMS), horizon=True)
     assert threads == [None]

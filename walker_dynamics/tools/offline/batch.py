@@ -57,6 +57,9 @@ class BatchOptions:
     overwrite: bool = False
     horizon: bool = False
     csv: bool = False
+    horizon_threads: Optional[int] = 1
+    """threads of each bag's look-ahead kernels (``offline_run.process``): 1 while the batch has several
+    workers, each keeping a core busy; None (one per CPU) for a batch of one worker."""
 
 
 def is_bag(path: Path) -> bool:
@@ -184,7 +187,7 @@ def run_bag(options: BatchOptions, job: BagJob) -> Row:
             result = offline_run.process(reader, Path(options.out) / job.name, (), settings=options.settings,
                                          storage=options.storage, plots=options.plots, show_progress=False,
                                          overwrite=options.overwrite, horizon=options.horizon, csv=options.csv,
-                                         horizon_threads=1)     # the batch runs a bag per core already
+                                         horizon_threads=options.horizon_threads)
     except Exception as error:  # a damaged or odd bag: reported in its row, the batch goes on
         return failed_row(job.name, f'{type(error).__name__}: {error}'.splitlines()[0])
     return row_of(job.name, result, start_ns)
@@ -288,13 +291,14 @@ def _run(args, jobs: Sequence[BagJob], out: Path, settings, reference, fail) -> 
                     'them, or choose another --out', EXIT_INVALID)
     # earlier outputs were refused above while this run holds out: any found from now on are this run's own
     # (a bag run again after its worker died past its commit), so the bags replace them
-    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, True, args.horizon, args.csv)
     try:
         runner = backends.backend(args.jobs, args.scheduler, tasks=len(jobs))
     except (MissingOptionalLibraryError, backends.SchedulerAddressError) as error:
         return fail(str(error), EXIT_INVALID)
     except backends.SchedulerUnreachableError as error:
         return fail(str(error), EXIT_FAILED)
+    options = BatchOptions(settings, str(out), args.storage, not args.no_plots, True, args.horizon, args.csv,
+                           None if runner.workers <= 1 else 1)
     if args.jobs is not None and not args.scheduler and runner.workers < args.jobs:
         print(f'offline: --jobs {args.jobs}: {runner.workers} worker processes ({len(jobs)} bags, '
               f'{backends.default_jobs()} cores)', file=sys.stderr)
