@@ -155,9 +155,8 @@ def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) 
     normal = load.normal
     base = (normal[0] + ux[0] * k0x + uy[0] * k0y, normal[1] + ux[1] * k0x + uy[1] * k0y,
             normal[2] + ux[2] * k0x + uy[2] * k0y)               # N at q̈ = 0, N
-    guess = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)
-    on = guess if not (guess[0] and guess[1] and guess[2]) else (True, True, True)
-    gx, gy = kx, ky
+    carrying = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0)     # loaded at q̈ = 0: the first guess of the set
+    on, gx, gy = carrying, kx, ky
     lifting, rounds = -1, 0
     while True:                # one call of ``coupled``: a kernel's second call site would compile it twice
         qdd, forces, normal, det = coupled(c.mu, c.mu_n, c.regularization, rows, cp, targets, start, mass_factor,
@@ -177,14 +176,11 @@ def transfer_solve(c, eq, mass_factor, columns, load, qd, sticking, directions) 
             on = kept
             if rounds < 4:                  # the set shrinks every round: four solves at most
                 continue
-        planar = det > DET_MIN and kept == on
-        for j in range(3):
-            planar = planar and (on[j] or not normal[j] > 0.0)
-        if planar:
+        if det > DET_MIN and consistent(normal, on):
             return qdd, forces, normal, True
         if lifting < 0:
             lifting = 0 if base[0] <= min(base[1], base[2]) else (1 if base[1] <= base[2] else 2)
-        on, gx, gy = (base[0] > 0.0, base[1] > 0.0, base[2] > 0.0), ZERO4, ZERO4
+        on, gx, gy = carrying, ZERO4, ZERO4
         rounds = -1
     mx, my = dot4(kx, qdd), dot4(ky, qdd)
     normal = (base[0] + ux[0] * mx + uy[0] * my, base[1] + ux[1] * mx + uy[1] * my, base[2] + ux[2] * mx + uy[2] * my)
