@@ -113,7 +113,11 @@ def test_a_batch_compiles_once_in_its_own_process_and_not_again_once_marked_read
 def test_a_partial_compile_leaves_the_full_compiles_estimate(tmp_path, monkeypatch):
     """Fault: a run that compiled two signatures into a full cache recorded them (0.2 s, 2), and the next full
     compile of model_node (~40 s, ~200 signatures) announced "about 0 s" and counted "37/~2 signatures". The
-    first compile with new kernel sources, or a fuller one, is the estimate; a partial one is not."""
+    first compile with new kernel sources, or a fuller one, is the estimate; a partial one is not. The record
+    keeps the [s, signatures] an earlier version of the package, sharing the file, reads (one that unpacked
+    a third value failed there with ValueError)."""
+    import json
+
     import numba
     from walker_dynamics import compiling
     monkeypatch.setattr(compiling, 'RECORD', tmp_path / 'compile-times.json')
@@ -124,6 +128,8 @@ def test_a_partial_compile_leaves_the_full_compiles_estimate(tmp_path, monkeypat
                 numba.njit(lambda x, k=k: x + k)(1.0)       # a new function: numba compiles it
     compile_some(3)
     assert compiling.expected('model_node')[1] == 3
+    seconds, count = json.loads(compiling.RECORD.read_text())['model_node']   # as an earlier version reads it
+    assert count == 3 and seconds >= 0.0
     compile_some(1)
     assert compiling.expected('model_node')[1] == 3         # a signature added to the same kernels' cache
     monkeypatch.setattr(jit, 'CACHE_DIR', tmp_path / 'kernels-of-other-sources')

@@ -32,8 +32,11 @@ on a 2-core x86 machine with numba 0.58.1 and 0.68.1, bench/bench_startup.py).""
 PROGRESS_EVERY = 3.0
 """s between two progress lines while compiling."""
 RECORD = jit.CACHE_DIR.parent / 'compile-times.json'
-"""{what: [s, signatures, cache]} of the last complete compile of each ``what`` (``cache``: the name of
-``jit.CACHE_DIR``, one per kernel sources), for the next estimate."""
+"""{what: [s, signatures], what + CACHE_KEY: cache} of the last complete compile of each ``what`` (``cache``:
+the name of ``jit.CACHE_DIR``, one per kernel sources), for the next estimate; every installed version of
+the package shares the file, and those before the cache's entry read [s, signatures] only."""
+CACHE_KEY = ' cache'
+"""What a ``what`` of RECORD is suffixed with for the kernel cache its compile filled."""
 BUILD_COMMAND = 'compile_kernels'
 """The build step that compiles everything in advance (the README's set-up and colcon build run it)."""
 
@@ -47,7 +50,7 @@ def _records() -> dict:
 
 def expected(what: str) -> tuple[float, int]:
     """(s, signatures) the compile of ``what`` took last time here; (EXPECTED_S, 0) before any."""
-    seconds, count = _records().get(what, (EXPECTED_S.get(what, 30.0), 0))[:2]
+    seconds, count = _records().get(what, (EXPECTED_S.get(what, 30.0), 0))
     return float(seconds), int(count)
 
 
@@ -97,10 +100,9 @@ def announced(what: str, say: Callable[[str], None]) -> Iterator[None]:
         seconds = time.monotonic() - announcer.started
         say(f'compiled the kernels of {what}: {announcer.compiled} signatures in {seconds:.1f} s')
         records = _records()
-        last = records.get(what, ())
-        partial = len(last) == 3 and last[2] == jit.CACHE_DIR.name and announcer.compiled < last[1]
+        partial = records.get(what + CACHE_KEY) == jit.CACHE_DIR.name and announcer.compiled < announcer.count
         if not partial:            # a signature or two added to a full cache: the full compile stays the estimate
-            records[what] = [round(seconds, 1), announcer.compiled, jit.CACHE_DIR.name]
+            records[what], records[what + CACHE_KEY] = [round(seconds, 1), announcer.compiled], jit.CACHE_DIR.name
             with contextlib.suppress(OSError):
                 RECORD.parent.mkdir(parents=True, exist_ok=True)
                 RECORD.write_text(json.dumps(records, indent=1) + '\n', encoding='utf-8')
