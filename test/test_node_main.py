@@ -11,6 +11,7 @@ from __future__ import annotations
 import random
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -166,3 +167,29 @@ def test_help_documents_the_executor_choice(colcon_install):  # noqa: F811
                           env=colcon_install.env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and '--executor {events,single}' in done.stdout, done.stdout
     assert 'WALKER_EXECUTOR' in done.stdout
+
+
+HEAP_SCRIPT = """
+import gc, rclpy
+from walker_dynamics.nodes.model_node import ModelNode
+rclpy.init(args=['--ros-args', '--params-file', {config!r}])
+node = ModelNode()
+print(len(gc.get_objects(generation=2)), gc.get_freeze_count())
+node.stop()
+print(gc.get_freeze_count())
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def test_a_configured_node_leaves_the_collectors_full_pass_almost_nothing_to_walk():
+    """After configure the objects alive (numba's kernels, the model) sit in the frozen generation: a full
+    collection while the node ticks walks under 1 % of them; shut down, the node gives them back to the
+    collector. Before, the oldest generation held them all and one full pass on a tick stalled model_node
+    for 35 periods (170 ms)."""
+    script = HEAP_SCRIPT.format(config=str(REPO / 'config' / 'walker.yaml'))
+    done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    oldest, frozen, after_shutdown = map(int, done.stdout.split()[-3:])
+    assert frozen > 100_000 and oldest < 0.01 * frozen, (oldest, frozen)
+    assert after_shutdown == 0

@@ -245,7 +245,8 @@ def test_live_predictions_of_the_replayed_sample_come_every_period_under_a_cpu_h
     with the default look-ahead (every 0.05 s), three runs with a CPU hog on the other core: no two
     consecutive /walker/predicted_path stamps (sim time) are more than 0.15 s apart over the whole
     bag, and /diagnostics gives the predictions' time. Failed before: 1.97 s without a prediction in
-    the first run, while one from the sample's sliding and lifting states ran."""
+    the first run, while one from the sample's sliding and lifting states ran; then now and then
+    0.15-0.34 s, while a full pass of model_node's garbage collector walked numba's objects."""
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Path as PathMsg
 

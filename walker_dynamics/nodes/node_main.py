@@ -6,7 +6,7 @@
 - ``declare``: declare a node's parameters from their Specs (read-only unless live); a parameter given
   to a node that the node does not declare is a typo: ``UnknownParameterError`` names it.
 - ``ManagedNode``: the lifecycle base of model_node and can_driver_node (``autostart``, configure
-  errors, parameter changes logged and counted).
+  errors, parameter changes logged and counted, the heap frozen once configured).
 - ``run_node``: rclpy.init, build the node (a managed one with ``autostart`` configures and
   activates itself), spin rclpy's EventsExecutor (default) or SingleThreadedExecutor. A bad parameter is
   one FATAL line naming it and exit code 2. Ctrl-C (SIGINT) or SIGTERM, at any moment after
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import gc
 import os
 import signal
 import sys
@@ -30,7 +31,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -130,7 +131,9 @@ class ManagedNode(LifecycleNode):
     ``on_configure``; a configure that fails (invalid parameter, bus that does not open) answers
     FAILURE and the node stays unconfigured. With ``autostart`` the constructor configures and
     activates (``autostart()``), so constructing one gives a running node as a plain Node would.
-    Applied parameter changes are logged (name old → new) and counted for /diagnostics."""
+    Applied parameter changes are logged (name old → new) and counted for /diagnostics. A configure
+    that succeeds ends with ``freeze_heap``; cleanup and shutdown give the frozen objects back to the
+    collector (``gc.unfreeze``), so that what the node held is freed."""
 
     def __init__(self, node_name: str, **kwargs: Any):
         super().__init__(node_name, **kwargs)
@@ -155,6 +158,21 @@ class ManagedNode(LifecycleNode):
                 response.success = False
                 return response
         return on_change_state
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """What a subclass's ``on_configure`` returns once it has built everything: SUCCESS, the heap frozen."""
+        freeze_heap()
+        return super().on_configure(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        """What a subclass's ``on_cleanup`` returns once it has released everything: SUCCESS, the heap unfrozen."""
+        gc.unfreeze()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        """What a subclass's ``on_shutdown`` returns once it has released everything: SUCCESS, the heap unfrozen."""
+        gc.unfreeze()
+        return super().on_shutdown(state)
 
     def configure_failed(self, error: Exception) -> TransitionCallbackReturn:
         """What ``on_configure`` returns for ``error``: FAILURE, the error logged (raised by autostart)."""
@@ -196,6 +214,15 @@ class ManagedNode(LifecycleNode):
             self.last_parameter_change = f'{name}: {values[name]!r} → {value!r}'
             self.get_logger().info(f'parameter {self.last_parameter_change}')
         return new, changes
+
+
+def freeze_heap() -> None:
+    """Collect the garbage now and leave every object that survives (modules, compiled kernels, the model)
+    out of the collector's later passes (``gc.freeze``): a full pass while the node ticks then walks only
+    what was made since. Unfrozen, such a pass walks the ~150,000 objects of numba's kernels and holds
+    the ticks and the look-ahead up for tens of periods."""
+    gc.collect()
+    gc.freeze()
 
 
 class StopRequest:
