@@ -202,6 +202,74 @@ def test_a_sample_later_than_the_input_delay_is_counted_late_and_the_run_complet
     assert code == 0 and identical_share(report) == 1.0
 
 
+class PacedTime:
+    """monotonic() and sleep() of a replay without waiting; one publish (at ``stall_at`` s of bag time) is
+    held up by ``stall`` s, as a busy machine holds a process up."""
+
+    def __init__(self, stall_at: float, stall: float):
+        self.now, self.stall_at, self.stall = 1000.0, stall_at, stall
+        self.sent: list[tuple[float, int]] = []   # (wall s, bag time ns) of each message published
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+    def node(self):
+        """A stand-in for the replay's rclpy node: its publishers record what they send, and when."""
+        clock, sent = self, self.sent
+
+        class Publisher:
+            def __init__(self, topic: str):
+                self.topic = topic
+
+            def publish(self, data) -> None:
+                if self.topic != '/clock':
+                    sent.append((clock.now, clock.bag_ns))
+
+        class Stub:
+            def create_publisher(self, msg_type, topic, qos):
+                return Publisher(topic)
+
+            def get_logger(self):
+                return None
+        return Stub()
+
+
+def test_a_held_up_replay_goes_on_at_the_bags_pace_instead_of_catching_up_in_a_burst(monkeypatch):
+    """Held up 0.5 s at 0.3 s into the sample bag, replay plays the rest 0.5 s later, at the bag's pace:
+    nowhere does it send more than HELD_UP_S of the bag's time ahead of its pace. Before, it sent the
+    0.5 s it was late at once, ~500 wrenches a best-effort queue may not hold: the live ticks
+    differed from offline's."""
+    from walker_dynamics.bags import BagReader
+    from walker_dynamics.tools.live import replay
+
+    paced = PacedTime(stall_at=0.3, stall=0.5)
+    monkeypatch.setattr(replay, 'time', paced)
+    with BagReader(SAMPLE) as reader:
+        start_ns = reader.start_ns
+    messages = replay.BagReader.messages
+
+    def timed(reader, classes=None):
+        for message in messages(reader, classes):
+            paced.bag_ns = message.time_ns
+            if paced.stall and (message.time_ns - start_ns) * 1e-9 >= paced.stall_at:
+                paced.now, paced.stall = paced.now + paced.stall, 0.0
+            yield message
+    monkeypatch.setattr(replay.BagReader, 'messages', timed)
+    player = replay.Player(paced.node(), str(SAMPLE), rate=1.0, topics=None, clock=True, progress=False)
+    try:
+        player.play_once()
+    finally:
+        player.close()
+    wall, bag = np.array(paced.sent).T
+    ahead = (bag - bag[0]) * 1e-9 - (wall - wall[0])       # s of bag time sent ahead of the pace so far
+    assert len(wall) == 15901
+    assert np.max(ahead - np.minimum.accumulate(ahead)) <= replay.HELD_UP_S + 1e-9
+    assert len(player.pauses) == 1 and abs(player.pauses[0] - 0.5) < 1e-3
+
+
 def test_replay_help_needs_no_ros():
     done = subprocess.run([sys.executable, '-m', 'walker_dynamics.tools.live.replay', '--help'], capture_output=True,
                           text=True, timeout=60, cwd=REPO, env=ENV)

@@ -5,7 +5,10 @@ for sensor-data topics such as the wrenches), then ``/clock`` (rosgraph_msgs/Clo
 bag time, so that ``model_node --ros-args -p use_sim_time:=true`` runs on bag time and sees every
 message before the clock tick it belongs to (see docs/bags.md). Before the first message ``/clock``
 holds the bag's start time for ``--delay`` seconds so subscribers connect and sim-time timers start;
-after the last one it holds the last message's time for ``END_HOLD_S``.
+after the last one it holds the last message's time for ``END_HOLD_S``. A replay held up (a busy
+machine) by more than ``HELD_UP_S`` goes on at the bag's pace from where it stopped, the bag's time
+paused meanwhile: it never catches up in a burst, which a best-effort subscriber's queue may not
+hold (lost wrenches change the ticks). The pauses are logged at the end of each pass.
 """
 from __future__ import annotations
 
@@ -27,6 +30,10 @@ END_HOLD_S = 0.5
 """s that /clock repeats the last message's time before replay ends (or loops): /clock is best effort, and a
 busy machine may lose its last samples, which would leave a sim-time node's clock short of the bag's end,
 its last periods never due."""
+
+HELD_UP_S = 0.02
+"""s behind the bag's pace that a replay catches up (messages sent at once); held up longer, the rest of
+the bag is played later by that much."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +98,8 @@ class Player:
         self.duration = self.reader.duration_ns / 1e9
         self.progress = ProgressLine('replay', self.duration, enabled=progress)
         self.published = 0
+        self.pauses: list[float] = []
+        """s the last pass was held up by, each time more than HELD_UP_S (the bag's time paused)."""
 
     def publish_clock(self, time_ns: int) -> None:
         """Set /clock to ``time_ns`` (bag time, ns)."""
@@ -123,6 +132,7 @@ class Player:
         start_ns = self.reader.start_ns
         wall_start = None     # set when the first message is read (reading may take a moment)
         last_clock = None
+        self.pauses = []
         for message in self.reader.messages(self.classes):
             if wall_start is None:
                 wall_start = time.monotonic() - (message.time_ns - start_ns) * 1e-9 / self.rate
@@ -130,6 +140,9 @@ class Player:
             delay = due - time.monotonic()
             if delay > 0.0:
                 time.sleep(delay)
+            elif delay < -HELD_UP_S:
+                wall_start -= delay
+                self.pauses.append(-delay)
             self.publishers[message.topic].publish(message.data)
             self.published += 1
             if last_clock is None or message.time_ns > last_clock:
@@ -144,6 +157,14 @@ class Player:
     def close(self) -> None:
         """Close the bag."""
         self.reader.close()
+
+
+def log_pauses(node, pauses: list[float]) -> None:
+    """One warning line if the pass was held up (``Player.pauses``, s each)."""
+    if pauses:
+        node.get_logger().warning(
+            f'held up {len(pauses)} time(s), {sum(pauses):.3f} s in all (longest {max(pauses):.3f} s): the bag\'s '
+            'time paused meanwhile, its messages kept their pace (a busy machine)')
 
 
 @command
@@ -183,9 +204,11 @@ def main(argv: list[str] | None = None) -> int:
         player.play_once()
         for line in player.reader.issue_summary():
             node.get_logger().warning(f'bag problem: {line}')
+        log_pauses(node, player.pauses)
         while args.loop:
             player.hold(args.delay)
             player.play_once()
+            log_pauses(node, player.pauses)
     except BagOpenError as error:
         node.get_logger().fatal(str(error))
         return EXIT_FAILED
