@@ -4,6 +4,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -203,12 +204,14 @@ def test_a_sample_later_than_the_input_delay_is_counted_late_and_the_run_complet
 
 
 class PacedTime:
-    """monotonic() and sleep() of a replay without waiting; one publish (at ``stall_at`` s of bag time) is
-    held up by ``stall`` s, as a busy machine holds a process up."""
+    """monotonic() and sleep() of a replay without waiting, and its node, whose publishers record (wall s, bag
+    time ns) of each message sent; the first message at or past ``stall_at`` s into the bag is held up by
+    ``stall`` s, as a busy machine holds a process up."""
 
     def __init__(self, stall_at: float, stall: float):
         self.now, self.stall_at, self.stall = 1000.0, stall_at, stall
-        self.sent: list[tuple[float, int]] = []   # (wall s, bag time ns) of each message published
+        self.bag_ns = 0                           # bag time of the message being played
+        self.sent: list[tuple[float, int]] = []
 
     def monotonic(self) -> float:
         return self.now
@@ -216,25 +219,18 @@ class PacedTime:
     def sleep(self, seconds: float) -> None:
         self.now += seconds
 
-    def node(self):
-        """A stand-in for the replay's rclpy node: its publishers record what they send, and when."""
-        clock, sent = self, self.sent
+    def messages(self, read):
+        """``BagReader.messages`` (``read``) as the held-up replay reads them."""
+        def held_up(reader, classes=None):
+            for message in read(reader, classes):
+                self.bag_ns = message.time_ns
+                if self.stall and (message.time_ns - reader.start_ns) * 1e-9 >= self.stall_at:
+                    self.now, self.stall = self.now + self.stall, 0.0
+                yield message
+        return held_up
 
-        class Publisher:
-            def __init__(self, topic: str):
-                self.topic = topic
-
-            def publish(self, data) -> None:
-                if self.topic != '/clock':
-                    sent.append((clock.now, clock.bag_ns))
-
-        class Stub:
-            def create_publisher(self, msg_type, topic, qos):
-                return Publisher(topic)
-
-            def get_logger(self):
-                return None
-        return Stub()
+    def create_publisher(self, msg_type, topic: str, qos) -> SimpleNamespace:
+        return SimpleNamespace(publish=lambda data: topic == '/clock' or self.sent.append((self.now, self.bag_ns)))
 
 
 def test_a_held_up_replay_goes_on_at_the_bags_pace_instead_of_catching_up_in_a_burst(monkeypatch):
@@ -242,23 +238,12 @@ def test_a_held_up_replay_goes_on_at_the_bags_pace_instead_of_catching_up_in_a_b
     nowhere does it send more than HELD_UP_S of the bag's time ahead of its pace. Before, it sent the
     0.5 s it was late at once, ~500 wrenches a best-effort queue may not hold: the live ticks
     differed from offline's."""
-    from walker_dynamics.bags import BagReader
     from walker_dynamics.tools.live import replay
 
     paced = PacedTime(stall_at=0.3, stall=0.5)
     monkeypatch.setattr(replay, 'time', paced)
-    with BagReader(SAMPLE) as reader:
-        start_ns = reader.start_ns
-    messages = replay.BagReader.messages
-
-    def timed(reader, classes=None):
-        for message in messages(reader, classes):
-            paced.bag_ns = message.time_ns
-            if paced.stall and (message.time_ns - start_ns) * 1e-9 >= paced.stall_at:
-                paced.now, paced.stall = paced.now + paced.stall, 0.0
-            yield message
-    monkeypatch.setattr(replay.BagReader, 'messages', timed)
-    player = replay.Player(paced.node(), str(SAMPLE), rate=1.0, topics=None, clock=True, progress=False)
+    monkeypatch.setattr(replay.BagReader, 'messages', paced.messages(replay.BagReader.messages))
+    player = replay.Player(paced, str(SAMPLE), rate=1.0, topics=None, clock=True, progress=False)
     try:
         player.play_once()
     finally:

@@ -154,17 +154,17 @@ class Player:
         if self._clock_pub is not None and last_clock is not None:
             self.hold(END_HOLD_S, last_clock)
 
+    def log_pauses(self) -> None:
+        """One warning line if the last pass was held up (``pauses``)."""
+        if self.pauses:
+            self.node.get_logger().warning(
+                f'held up {len(self.pauses)} time(s), {sum(self.pauses):.3f} s in all (longest '
+                f'{max(self.pauses):.3f} s): the bag\'s time paused meanwhile, its messages kept their pace '
+                '(a busy machine)')
+
     def close(self) -> None:
         """Close the bag."""
         self.reader.close()
-
-
-def log_pauses(node, pauses: list[float]) -> None:
-    """One warning line if the pass was held up (``Player.pauses``, s each)."""
-    if pauses:
-        node.get_logger().warning(
-            f'held up {len(pauses)} time(s), {sum(pauses):.3f} s in all (longest {max(pauses):.3f} s): the bag\'s '
-            'time paused meanwhile, its messages kept their pace (a busy machine)')
 
 
 @command
@@ -204,11 +204,11 @@ def main(argv: list[str] | None = None) -> int:
         player.play_once()
         for line in player.reader.issue_summary():
             node.get_logger().warning(f'bag problem: {line}')
-        log_pauses(node, player.pauses)
+        player.log_pauses()
         while args.loop:
             player.hold(args.delay)
             player.play_once()
-            log_pauses(node, player.pauses)
+            player.log_pauses()
     except BagOpenError as error:
         node.get_logger().fatal(str(error))
         return EXIT_FAILED
